@@ -1,0 +1,5 @@
+import sys
+
+from rfidnav.cli import main
+
+sys.exit(main())

@@ -1,0 +1,172 @@
+"""The ``rfidnav`` command line."""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+from pathlib import Path
+
+SERVICE_MODULES = {
+    "sim": "sim.main",
+    "reader_gateway": "services.reader_gateway.main",
+    "velocity_injection": "services.velocity_injection.main",
+    "ranging": "services.ranging.main",
+    "fusion": "services.fusion.main",
+    "lane_positioning": "services.lane_positioning.main",
+    "recorder": "services.recorder.main",
+}
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    from rfidnav.launcher import up
+
+    return up(args.profile, name=args.name, speed=args.speed, duration=args.duration, seed=args.seed,
+              listen=args.listen, quiet=args.quiet, site=args.site, scenario=args.scenario,
+              connect=args.connect, runs_dir=args.runs_dir)
+
+
+def _connect_settings(args: argparse.Namespace):
+    from services.common.bus import ZenohSettings
+
+    return ZenohSettings(mode=args.mode, connect=args.connect or ["tcp/127.0.0.1:7447"])
+
+
+def _cmd_echo(args: argparse.Namespace) -> int:
+    import queue
+
+    from services.common.bus import open_session
+
+    received: queue.Queue = queue.Queue()
+    with open_session(_connect_settings(args)) as session:
+        session.declare_subscriber(args.key_expr, lambda s: received.put(
+            (str(s.key_expr), s.payload.to_bytes(), str(s.encoding))))
+        count, deadline = 0, (time.monotonic() + args.duration) if args.duration else None
+        try:
+            while (args.count is None or count < args.count) and (deadline is None or time.monotonic() < deadline):
+                try:
+                    key, payload, encoding = received.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                try:
+                    body = json.loads(payload)
+                except ValueError:
+                    body = payload.decode(errors="replace")
+                print(json.dumps({"key": key, "encoding": encoding, "payload": body}), flush=True)
+                count += 1
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    from rfidnav.status import status
+
+    return status(_connect_settings(args), args.site_id, args.seconds)
+
+
+def _cmd_schema(args: argparse.Namespace) -> int:
+    from schemas.export import export_json_schemas
+
+    for path in export_json_schemas(Path(args.directory)):
+        print(path)
+    return 0
+
+
+def _cmd_topics(args: argparse.Namespace) -> int:
+    from schemas.topics import markdown_table
+
+    print(markdown_table())
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    if args.json:
+        from rfidnav.report import read_mcap, summarize
+
+        print(json.dumps(summarize(read_mcap(args.mcap)).as_dict(), indent=2))
+    else:
+        from rfidnav.summary import print_summary
+
+        print_summary(args.mcap)
+    return 0
+
+
+def _cmd_recover(args: argparse.Namespace) -> int:
+    from services.recorder.recover import recover
+
+    out = args.out or str(args.damaged).removesuffix(".part").removesuffix(".mcap") + ".recovered.mcap"
+    print(f"{recover(args.damaged, out)} messages recovered into {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rfidnav", description="UHF RFID vehicle localization over Zenoh")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("up", help="run a profile's services as separate processes (the sim profile: everything)")
+    p.add_argument("--profile", default="sim")
+    p.add_argument("--name", help="run name: the recording is <runs_dir>/<name>.mcap")
+    p.add_argument("--speed", type=float, help="sim seconds per wall second (default from the profile)")
+    p.add_argument("--duration", type=float, help="override the scenario duration (s)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--site")
+    p.add_argument("--scenario")
+    p.add_argument("--listen", help="router endpoint (default from the profile, tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", action="append", default=[], help="another host's router endpoint")
+    p.add_argument("--runs-dir", help="where recordings and logs go (default from the profile)")
+    p.add_argument("--quiet", action="store_true", help="no live display")
+    p.set_defaults(func=_cmd_up)
+
+    p = sub.add_parser("run", help="run one service (rfidnav run <service> --help)", add_help=False)
+    p.add_argument("service", choices=sorted(SERVICE_MODULES))
+    p.set_defaults(func=None)
+
+    for name, helptext in (("echo", "print every message on a key expression as JSON lines"),
+                           ("status", "list running services and their rates")):
+        p = sub.add_parser(name, help=helptext)
+        if name == "echo":
+            p.add_argument("key_expr")
+            p.add_argument("--count", type=int)
+            p.add_argument("--duration", type=float)
+            p.set_defaults(func=_cmd_echo)
+        else:
+            p.add_argument("--site-id", default="*")
+            p.add_argument("--seconds", type=float, default=2.5)
+            p.set_defaults(func=_cmd_status)
+        p.add_argument("--connect", action="append", default=[], help="endpoint (default tcp/127.0.0.1:7447)")
+        p.add_argument("--mode", default="client", choices=["client", "peer"])
+
+    p = sub.add_parser("schema", help="JSON Schemas of the message types")
+    schema_sub = p.add_subparsers(dest="schema_command", required=True)
+    e = schema_sub.add_parser("export", help="write one JSON Schema per message type")
+    e.add_argument("directory")
+    e.set_defaults(func=_cmd_schema)
+
+    p = sub.add_parser("topics", help="print the topic table (markdown)")
+    p.set_defaults(func=_cmd_topics)
+
+    p = sub.add_parser("report", help="summary and accuracy of a recorded run")
+    p.add_argument("mcap")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_report)
+
+    p = sub.add_parser("recover", help="rewrite a crashed recording (.mcap.part) as a complete file")
+    p.add_argument("damaged")
+    p.add_argument("--out")
+    p.set_defaults(func=_cmd_recover)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["run"] and len(argv) >= 2 and argv[1] in SERVICE_MODULES:
+        module = importlib.import_module(SERVICE_MODULES[argv[1]])
+        return module.main(argv[2:])
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,60 @@
+"""The end-of-run summary table, computed from the MCAP file the run left behind."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from rfidnav.report import ErrorStats, RunReport, read_mcap, summarize
+from schemas.topics import TOPICS
+
+
+def _stats_row(table: Table, label: str, stats: ErrorStats | None) -> None:
+    if stats is None:
+        table.add_row(label, "0", "-", "-", "-", "-")
+    else:
+        table.add_row(label, str(stats.count), f"{stats.rmse:.3f}", f"{stats.median_abs:.3f}",
+                      f"{stats.p95_abs:.3f}", f"{stats.max_abs:.3f}")
+
+
+def render(report: RunReport, console: Console) -> None:
+    traffic = Table(title="messages per topic")
+    traffic.add_column("topic")
+    traffic.add_column("messages", justify="right")
+    for t in TOPICS:
+        if t.logged:
+            traffic.add_row(t.name, str(report.messages.get(t.name, 0)))
+    console.print(traffic)
+
+    problems = Table(title="rejected / dropped per service")
+    problems.add_column("service")
+    problems.add_column("rejected (by reason)")
+    problems.add_column("dropped", justify="right")
+    for who in sorted(set(report.rejected) | set(report.dropped)):
+        reasons = ", ".join(f"{k}={v}" for k, v in sorted(report.rejected.get(who, {}).items())) or "0"
+        problems.add_row(who, reasons, str(report.dropped.get(who, 0)))
+    console.print(problems)
+
+    accuracy = Table(title="accuracy against simulator ground truth (metres)")
+    for col in ("estimate", "n", "RMSE", "median |e|", "p95 |e|", "max |e|"):
+        accuracy.add_column(col, justify="left" if col == "estimate" else "right")
+    for label, stats in report.ranging.items():
+        _stats_row(accuracy, f"range ({label})", stats)
+    _stats_row(accuracy, "fused track along-road s", report.fused_s)
+    _stats_row(accuracy, "lane positioning along-road s", report.lane_s)
+    console.print(accuracy)
+
+    def pct(x: float | None) -> str:
+        return "-" if x is None else f"{100 * x:.1f} %"
+
+    console.print(f"lane-correct rate: lane positioning {pct(report.lane_correct)}, "
+                  f"fused tracks {pct(report.fused_lane_correct)}; "
+                  f"lane positions within their error bound {pct(report.lane_within_bound)}; "
+                  f"scenario finished: {'yes' if report.sim_finished else 'no'}")
+
+
+def print_summary(path: str | Path) -> RunReport:
+    report = summarize(read_mcap(path))
+    render(report, Console())
+    return report

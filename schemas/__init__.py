@@ -1,0 +1,1 @@
+"""The wire contract of rfidnav: message models, the topic table, site files."""

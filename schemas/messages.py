@@ -1,0 +1,259 @@
+"""Pydantic models for every message on the rfidnav bus.
+
+Every model carries a stable schema name and version (``SCHEMA_NAME``); payloads are JSON
+(zenoh encoding ``application/json;schema=<name>``) so any tool in any language can read them.
+Non-finite floats are refused at validation: NaN never crosses a service boundary.
+"""
+from __future__ import annotations
+
+import math
+from enum import Enum
+from typing import ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+EPC_PATTERN = r"^[0-9a-f]{4,64}$"
+
+
+class Message(BaseModel):
+    """Base of every bus message: strict JSON, finite numbers, a schema name and version."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.Message"
+    SCHEMA_VERSION: ClassVar[int] = 1
+
+    @classmethod
+    def schema_id(cls) -> str:
+        return f"{cls.SCHEMA_NAME}.v{cls.SCHEMA_VERSION}"
+
+
+class TagRead(Message):
+    """One singulation of one tag by one reader antenna, in physical units."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.TagRead"
+    reader_id: str
+    antenna_id: int = Field(ge=1, le=65535)
+    epc: str = Field(pattern=EPC_PATTERN, description="EPC as lower-case hex")
+    reader_time_us: int = Field(ge=0, description="reader's FirstSeenTimestampUTC, microseconds")
+    host_time_s: float = Field(description="gateway time when the read was received, seconds")
+    time_s: float = Field(description="read time on the common time base, seconds (monotonic per reader)")
+    channel_index: int = Field(ge=1, description="1-based index into the reader's hop table")
+    frequency_hz: float = Field(gt=0)
+    phase_rad: float = Field(ge=0.0, lt=2 * math.pi, description="reported RF phase, radians in [0, 2pi)")
+    peak_rssi_dbm: float
+    doppler_hz: float | None = None
+    user_memory: list[int] | None = Field(default=None, description="user-memory words (u16) read by an AccessSpec")
+
+    @field_validator("user_memory")
+    @classmethod
+    def _words_are_u16(cls, words: list[int] | None) -> list[int] | None:
+        if words is not None and any(not 0 <= w <= 0xFFFF for w in words):
+            raise ValueError("user memory words must be 16-bit unsigned")
+        return words
+
+
+class VelocitySource(str, Enum):
+    TAG_MEMORY = "tag_memory"
+    V2X = "v2x"
+
+
+class VehicleOdometry(Message):
+    """The vehicle's own speed measurement (wheel speed / CAN), as the vehicle computer sees it."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.VehicleOdometry"
+    vehicle_id: str
+    time_s: float
+    speed_mps: float = Field(ge=-100.0, le=100.0, description="speed along the direction of travel")
+    speed_sigma_mps: float = Field(gt=0.0)
+
+
+class TagMemoryWrite(Message):
+    """Words the vehicle writes (over SPI) into its EM4325 tag's user memory."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.TagMemoryWrite"
+    vehicle_id: str
+    epc: str = Field(pattern=EPC_PATTERN)
+    time_s: float
+    word_offset: int = Field(ge=0, le=255)
+    words: list[int] = Field(min_length=1, max_length=32)
+
+
+class VelocityReport(Message):
+    """Vehicle speed along the road, delivered through the tag's user memory or V2X."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.VelocityReport"
+    vehicle_id: str
+    epc: str = Field(pattern=EPC_PATTERN)
+    time_s: float = Field(description="time the speed was measured on the vehicle")
+    speed_mps: float = Field(ge=-100.0, le=100.0)
+    speed_sigma_mps: float = Field(gt=0.0)
+    source: VelocitySource
+    sequence: int = Field(ge=0)
+
+
+class RangeQuality(str, Enum):
+    OK = "ok"
+    WARMING_UP = "warming_up"
+    AMBIGUOUS = "ambiguous"
+    NO_VELOCITY = "no_velocity"
+    COASTING = "coasting"
+
+
+class RangeEstimate(Message):
+    """Distance from one roadside antenna to one tag."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.RangeEstimate"
+    rsu_id: str
+    antenna_id: int
+    epc: str = Field(pattern=EPC_PATTERN)
+    time_s: float
+    range_m: float = Field(ge=0.0)
+    sigma_m: float = Field(gt=0.0)
+    range_rate_mps: float | None = None
+    raw_range_m: float | None = Field(default=None, description="unfiltered estimate of this read")
+    method: str
+    reads_used: int = Field(ge=0)
+    quality: list[RangeQuality] = Field(default_factory=list)
+
+
+class GeodeticPosition(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    latitude_deg: float = Field(ge=-90, le=90)
+    longitude_deg: float = Field(ge=-180, le=180)
+    altitude_m: float
+
+
+class FusedTrack(Message):
+    """One tagged vehicle tracked in road coordinates by the roadside fusion service."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.FusedTrack"
+    track_id: str
+    epc: str = Field(pattern=EPC_PATTERN)
+    vehicle_id: str | None = None
+    time_s: float
+    road_id: int
+    lane: int
+    lane_probability: float = Field(ge=0.0, le=1.0)
+    s_m: float = Field(description="along-road position")
+    speed_mps: float
+    covariance: list[list[float]] = Field(description="2x2 covariance of [s_m, speed_mps]")
+    position: GeodeticPosition
+    coasting: bool = False
+    updates: int = Field(ge=0)
+
+
+class LanePosition(Message):
+    """The vehicle's own lane-level position from RFID-ANS road tags."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.LanePosition"
+    vehicle_id: str
+    time_s: float
+    road_id: int
+    lane: int
+    direction: int = Field(ge=0, le=7, description="3-bit lane direction code of the road tag")
+    s_m: float
+    error_bound_m: float = Field(ge=0.0)
+    speed_mps: float
+    last_tag_epc: str | None = None
+    lane_change: bool = False
+    source: Literal["road_tag", "dead_reckoning", "rsu_track"] = "road_tag"
+
+
+class ReadCommand(Message):
+    """What the lane-positioning scheduler asks of the bumper reader."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.ReadCommand"
+    vehicle_id: str
+    time_s: float
+    reading: bool
+    attempt_spacing_m: float = Field(ge=0.0)
+
+
+class ServiceHealth(Message):
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.ServiceHealth"
+    service: str
+    instance: str
+    host_time_s: float
+    uptime_s: float = Field(ge=0.0)
+    state: Literal["starting", "running", "degraded", "stopping"]
+    received: dict[str, int] = Field(default_factory=dict)
+    published: dict[str, int] = Field(default_factory=dict)
+    rejected: dict[str, int] = Field(default_factory=dict, description="rejections by reason")
+    dropped: int = 0
+    last_input_time_s: float | None = None
+    detail: dict[str, float | int | str] = Field(default_factory=dict)
+
+
+class VehicleTruth(Message):
+    """Simulator ground truth for one vehicle, so accuracy can be computed from a recording alone."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.VehicleTruth"
+    vehicle_id: str
+    epc: str = Field(pattern=EPC_PATTERN)
+    time_s: float
+    road_id: int
+    lane: int
+    s_m: float
+    lateral_m: float
+    speed_mps: float
+    accel_mps2: float
+    ranges_m: dict[str, float] = Field(default_factory=dict, description="true range per '<rsu>/<antenna>'")
+    position: GeodeticPosition
+
+
+class SimStatus(Message):
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.SimStatus"
+    scenario: str
+    seed: int
+    time_s: float
+    duration_s: float
+    finished: bool
+    reads_generated: int
+
+
+class RawTagReport(BaseModel):
+    """A tag report in reader units, exactly the fields an LLRP TagReportData carries."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    antenna_id: int
+    epc: str
+    first_seen_us: int
+    channel_index: int
+    phase_raw: int = Field(description="Impinj RFPhaseAngle, 0..4095 for 0..2pi")
+    rssi_centi_dbm: int = Field(description="Impinj PeakRSSI, dBm x 100")
+    doppler_raw: int | None = Field(default=None, description="Impinj RFDopplerFrequency, Hz x 16")
+    user_memory: list[int] | None = None
+
+
+class SimReaderReport(Message):
+    """What the simulated reader's air interface produced in one step (the sim-mode reader link)."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.SimReaderReport"
+    reader_id: str
+    time_s: float
+    reports: list[RawTagReport]
+
+
+class LocationFix(BaseModel):
+    """Foxglove's well-known foxglove.LocationFix (map panel), derived from fused tracks."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    SCHEMA_NAME: ClassVar[str] = "foxglove.LocationFix"
+    SCHEMA_VERSION: ClassVar[int] = 1
+    timestamp: dict[str, int]
+    frame_id: str
+    latitude: float
+    longitude: float
+    altitude: float
+    position_covariance: list[float] = Field(min_length=9, max_length=9)
+    position_covariance_type: int = Field(ge=0, le=3)
+
+    @classmethod
+    def schema_id(cls) -> str:
+        return cls.SCHEMA_NAME
+
+
+ALL_MODELS: tuple[type[BaseModel], ...] = (
+    TagRead, VehicleOdometry, TagMemoryWrite, VelocityReport, RangeEstimate, FusedTrack,
+    LanePosition, ReadCommand, ServiceHealth, VehicleTruth, SimStatus, SimReaderReport, LocationFix,
+)

@@ -1,0 +1,247 @@
+"""Site files: road geometry, RSU antenna poses and the RFID-ANS road-tag layout.
+
+One site file drives both the simulator and the services, so the world the simulator builds is
+exactly the one the estimators assume. Units are metres and degrees; lateral offsets are
+positive to the left of the road's +s direction.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from schemas.messages import GeodeticPosition
+from schemas.road_tag import RoadTag
+
+EARTH_RADIUS_M = 6_378_137.0
+FEET = 0.3048
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class GeodeticOrigin(_Strict):
+    latitude_deg: float = Field(ge=-90, le=90)
+    longitude_deg: float = Field(ge=-180, le=180)
+    altitude_m: float = 0.0
+
+
+class Lane(_Strict):
+    index: int = Field(ge=0, le=255)
+    center_offset_m: float = Field(description="lateral offset of the lane centre from the road line")
+    width_m: float = Field(gt=0)
+    direction: Literal[1, -1] = Field(1, description="+1: traffic moves towards +s")
+    direction_code: int = Field(0, ge=0, le=7, description="3-bit RFID-ANS lane direction")
+
+
+class Road(_Strict):
+    road_id: int = Field(ge=0, le=2047, description="11-bit RFID-ANS road name")
+    name: str
+    length_m: float = Field(gt=0)
+    heading_deg: float = Field(description="azimuth of +s, degrees clockwise from north")
+    origin: GeodeticOrigin
+    lanes: list[Lane] = Field(min_length=1)
+
+    def lane(self, index: int) -> Lane:
+        for lane in self.lanes:
+            if lane.index == index:
+                return lane
+        raise KeyError(f"road {self.road_id} has no lane {index}")
+
+    def lane_at(self, lateral_m: float) -> int:
+        return min(self.lanes, key=lambda ln: abs(ln.center_offset_m - lateral_m)).index
+
+    def to_geodetic(self, s_m: float, lateral_m: float, height_m: float = 0.0) -> GeodeticPosition:
+        psi = math.radians(self.heading_deg)
+        east = s_m * math.sin(psi) - lateral_m * math.cos(psi)
+        north = s_m * math.cos(psi) + lateral_m * math.sin(psi)
+        lat0 = math.radians(self.origin.latitude_deg)
+        return GeodeticPosition(
+            latitude_deg=self.origin.latitude_deg + math.degrees(north / EARTH_RADIUS_M),
+            longitude_deg=self.origin.longitude_deg + math.degrees(east / (EARTH_RADIUS_M * math.cos(lat0))),
+            altitude_m=self.origin.altitude_m + height_m,
+        )
+
+
+    def from_geodetic(self, latitude_deg: float, longitude_deg: float) -> tuple[float, float]:
+        """(s, lateral) of a geodetic point, inverse of ``to_geodetic`` (flat earth, fine over km)."""
+        lat0 = math.radians(self.origin.latitude_deg)
+        north = math.radians(latitude_deg - self.origin.latitude_deg) * EARTH_RADIUS_M
+        east = math.radians(longitude_deg - self.origin.longitude_deg) * EARTH_RADIUS_M * math.cos(lat0)
+        psi = math.radians(self.heading_deg)
+        return east * math.sin(psi) + north * math.cos(psi), -east * math.cos(psi) + north * math.sin(psi)
+
+
+class ReaderConnection(_Strict):
+    mode: Literal["sim", "llrp"] = "sim"
+    host: str = "127.0.0.1"
+    port: int = Field(5084, ge=1, le=65535)
+    tx_power_dbm: float = 30.0
+    user_memory_words: int = Field(5, ge=0, le=32, description="EM4325 words read per singulation")
+
+
+class Antenna(_Strict):
+    antenna_id: int = Field(ge=1, le=65535)
+    s_m: float
+    lateral_m: float
+    height_m: float = Field(gt=0)
+    yaw_deg: float = Field(180.0, description="boresight relative to +s; 180 faces oncoming +s traffic")
+    beamwidth_deg: float = Field(63.0, gt=0, le=180)
+    max_range_m: float = Field(50.0, gt=0)
+    phase_offset_slope_rad_per_hz: float = Field(0.0, description="calibrated slope m of thesis eq. 2.7")
+
+
+class Rsu(_Strict):
+    rsu_id: str = Field(pattern=r"^[A-Za-z0-9_\-]+$")
+    road_id: int
+    reader: ReaderConnection = ReaderConnection()
+    antennas: list[Antenna] = Field(min_length=1)
+
+    @property
+    def reader_id(self) -> str:
+        return f"{self.rsu_id}-reader"
+
+
+class RoadTagLayout(_Strict):
+    road_id: int
+    lanes: list[int] = Field(min_length=1)
+    first_s_m: float = 0.0
+    spacings_m: list[float] = Field(default=[18 * FEET, 36 * FEET], min_length=1)
+    switch_every: int = Field(50, ge=1, description="tags between spacing changes")
+    count: int = Field(ge=1, le=65535)
+    deployment_error_max_m: float = Field(0.0, ge=0)
+
+    def nominal_positions(self) -> list[float]:
+        positions, s = [], self.first_s_m
+        for i in range(self.count):
+            positions.append(s)
+            s += self.spacings_m[(i // self.switch_every) % len(self.spacings_m)]
+        return positions
+
+
+class BumperReaderDesign(_Strict):
+    """The RFID-ANS reader geometry and link budget (supplement section 5 defaults)."""
+
+    height_m: float = Field(1.23 * FEET, gt=0)
+    read_angle_deg: float = Field(141.3, gt=0, lt=180)
+    pitch_deg: float = 6.7
+    data_bits: int = Field(64, gt=0)
+    tag_rate_bps: float = Field(256_000, gt=0)
+    loss_ratio: float = Field(0.01, gt=0, le=1)
+
+    @cached_property
+    def read_area(self) -> tuple[float, float, float]:
+        """(rear edge, front edge, width): read area along the road relative to the antenna foot
+        point (eq. 1 split into its two terms) and its width (eq. 2)."""
+        half_gap = (math.pi - math.radians(self.read_angle_deg)) / 2
+        theta = math.radians(self.pitch_deg)
+        rear = -self.height_m / math.tan(half_gap + theta)
+        front = self.height_m / math.tan(half_gap - theta)
+        width = 2 * self.height_m * math.tan(math.radians(self.read_angle_deg) / 2)
+        return rear, front, width
+
+    @property
+    def attempt_time_s(self) -> float:
+        """T_min / delta: contact time an attempt needs (eqs. 3 and 17)."""
+        return self.data_bits / self.tag_rate_bps / self.loss_ratio
+
+
+class Site(_Strict):
+    site_id: str = Field(pattern=r"^[A-Za-z0-9_\-]+$")
+    description: str = ""
+    vehicle_tag_height_m: float = Field(1.2, gt=0)
+    roads: list[Road] = Field(min_length=1)
+    rsus: list[Rsu] = Field(default_factory=list)
+    road_tags: list[RoadTagLayout] = Field(default_factory=list)
+    bumper_reader: BumperReaderDesign = BumperReaderDesign()
+
+    @model_validator(mode="after")
+    def _references_resolve(self) -> "Site":
+        road_ids = {r.road_id for r in self.roads}
+        if len(road_ids) != len(self.roads):
+            raise ValueError("road ids must be unique")
+        for rsu in self.rsus:
+            if rsu.road_id not in road_ids:
+                raise ValueError(f"rsu {rsu.rsu_id} refers to unknown road {rsu.road_id}")
+            if len({a.antenna_id for a in rsu.antennas}) != len(rsu.antennas):
+                raise ValueError(f"rsu {rsu.rsu_id} has duplicate antenna ids")
+        if len({r.rsu_id for r in self.rsus}) != len(self.rsus):
+            raise ValueError("rsu ids must be unique")
+        for layout in self.road_tags:
+            if layout.road_id not in road_ids:
+                raise ValueError(f"road tag layout refers to unknown road {layout.road_id}")
+            road = self.road(layout.road_id)
+            for lane in layout.lanes:
+                road.lane(lane)
+        return self
+
+    def road(self, road_id: int) -> Road:
+        for road in self.roads:
+            if road.road_id == road_id:
+                return road
+        raise KeyError(f"no road {road_id}")
+
+    def rsu(self, rsu_id: str) -> Rsu:
+        for rsu in self.rsus:
+            if rsu.rsu_id == rsu_id:
+                return rsu
+        raise KeyError(f"no rsu {rsu_id}")
+
+    def antenna(self, rsu_id: str, antenna_id: int) -> Antenna:
+        for antenna in self.rsu(rsu_id).antennas:
+            if antenna.antenna_id == antenna_id:
+                return antenna
+        raise KeyError(f"rsu {rsu_id} has no antenna {antenna_id}")
+
+
+@dataclass(frozen=True)
+class RoadTagPlacement:
+    epc: str
+    road_id: int
+    lane: int
+    serial: int
+    s_m: float
+    lateral_m: float
+
+
+def road_tag_map(site: Site) -> list[RoadTagPlacement]:
+    """Every RFID-ANS road tag of the site at its nominal (surveyed) position."""
+    placements = []
+    for layout in site.road_tags:
+        road = site.road(layout.road_id)
+        for lane_index in layout.lanes:
+            lane = road.lane(lane_index)
+            for serial, s_m in enumerate(layout.nominal_positions()):
+                where = road.to_geodetic(s_m, lane.center_offset_m)
+                tag = RoadTag(where.latitude_deg, where.longitude_deg, lane.direction_code,
+                              road.road_id, lane_index, serial)
+                placements.append(RoadTagPlacement(tag.epc(), road.road_id, lane_index, serial,
+                                                   s_m, lane.center_offset_m))
+    return placements
+
+
+def bumper_reader_id(vehicle_id: str) -> str:
+    """Naming convention of a vehicle's bumper reader (its reads are keyed by the vehicle)."""
+    return f"{vehicle_id}-bumper"
+
+
+def load_site(path: str | Path) -> Site:
+    with open(path, "rb") as f:
+        return Site.model_validate(tomllib.load(f))
+
+
+def slant_range(antenna: Antenna, s_m: float, lateral_m: float, tag_height_m: float) -> float:
+    """Antenna-to-tag distance for a tag at road coordinates (s, lateral, height)."""
+    return math.sqrt((s_m - antenna.s_m) ** 2 + (lateral_m - antenna.lateral_m) ** 2
+                     + (tag_height_m - antenna.height_m) ** 2)
+
+
+def perpendicular_offset(antenna: Antenna, lateral_m: float, tag_height_m: float) -> float:
+    """Closest-approach distance between the antenna and a lane (the part of range s cannot change)."""
+    return math.hypot(lateral_m - antenna.lateral_m, tag_height_m - antenna.height_m)

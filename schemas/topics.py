@@ -1,0 +1,130 @@
+"""The one table of key expressions: every topic on the bus, its message type, rate and logging.
+
+The recorder, ``rfidnav echo``/``status``, the README's topic table and the health checks all
+derive from ``TOPICS``. Keys are hierarchical, versioned (``v1``) and put the site, RSU, antenna
+and vehicle ids in chunks, so ``rfidnav/v1/demo/rsu/rsu1/**`` selects one RSU and
+``rfidnav/v1/*/track/*`` every fused track on every site.
+"""
+from __future__ import annotations
+
+import re
+import string
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import BaseModel
+
+from schemas import messages as m
+
+ROOT = "rfidnav"
+VERSION = "v1"
+JSON_ENCODING = "application/json"
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    key_template: str
+    model: type[BaseModel]
+    rate_hz: float
+    logged: bool
+    description: str
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        return tuple(f for _, f, _, _ in string.Formatter().parse(self.key_template) if f)
+
+    def key(self, **fields: Any) -> str:
+        missing = set(self.fields) - set(fields)
+        if missing:
+            raise KeyError(f"{self.name}: missing key fields {sorted(missing)}")
+        for name, value in fields.items():
+            text = str(value)
+            if not text or any(c in text for c in "/*$?#@ "):
+                raise ValueError(f"{self.name}: key field {name}={text!r} is not a plain chunk")
+        return self.key_template.format(**{k: fields[k] for k in self.fields})
+
+    def selector(self, **fields: Any) -> str:
+        """Key expression matching this topic, with '*' for every field not given."""
+        values = {f: fields.get(f, "*") for f in self.fields}
+        return self.key_template.format(**values)
+
+    @property
+    def encoding(self) -> str:
+        return f"{JSON_ENCODING};{self.model.schema_id()}"  # type: ignore[attr-defined]
+
+    def parse_key(self, key: str) -> dict[str, str] | None:
+        match = _template_regex(self.key_template).fullmatch(key)
+        return match.groupdict() if match else None
+
+
+def _template_regex(template: str) -> re.Pattern[str]:
+    pattern = ""
+    for literal, field, _, _ in string.Formatter().parse(template):
+        pattern += re.escape(literal)
+        if field:
+            pattern += f"(?P<{field}>[^/]+)"
+    return re.compile(pattern)
+
+
+_P = f"{ROOT}/{VERSION}/{{site}}"
+
+TOPICS: tuple[Topic, ...] = (
+    Topic("rsu_tag_read", _P + "/rsu/{rsu}/antenna/{antenna}/tag_read", m.TagRead, 100.0, True,
+          "every read of a vehicle tag by a roadside antenna"),
+    Topic("bumper_tag_read", _P + "/vehicle/{vehicle}/bumper/tag_read", m.TagRead, 20.0, True,
+          "every read of an RFID-ANS road tag by a vehicle's bumper reader"),
+    Topic("odometry", _P + "/vehicle/{vehicle}/odometry", m.VehicleOdometry, 20.0, True,
+          "the vehicle's own wheel/CAN speed"),
+    Topic("tag_memory_write", _P + "/vehicle/{vehicle}/tag_memory_write", m.TagMemoryWrite, 10.0, True,
+          "velocity block written into the vehicle tag's EM4325 user memory"),
+    Topic("velocity", _P + "/vehicle/{vehicle}/velocity/{source}", m.VelocityReport, 10.0, True,
+          "vehicle speed delivered via tag memory (decoded at the RSU) or V2X"),
+    Topic("read_command", _P + "/vehicle/{vehicle}/bumper/read_command", m.ReadCommand, 1.0, True,
+          "lane positioning's read schedule for the bumper reader"),
+    Topic("lane_position", _P + "/vehicle/{vehicle}/lane_position", m.LanePosition, 10.0, True,
+          "RFID-ANS lane-level position of the vehicle"),
+    Topic("range", _P + "/rsu/{rsu}/antenna/{antenna}/range/{epc}", m.RangeEstimate, 30.0, True,
+          "antenna-to-tag distance from RF phase"),
+    Topic("track", _P + "/track/{epc}", m.FusedTrack, 30.0, True,
+          "fused vehicle track in road coordinates with covariance and geodetic position"),
+    Topic("location_fix", _P + "/track/{epc}/location_fix", m.LocationFix, 30.0, True,
+          "the same track as foxglove.LocationFix for map panels"),
+    Topic("health", _P + "/health/{service}/{instance}", m.ServiceHealth, 1.0, True,
+          "per-service counters, rates and rejections"),
+    Topic("truth", _P + "/sim/truth/{vehicle}", m.VehicleTruth, 10.0, True,
+          "simulator ground truth"),
+    Topic("sim_status", _P + "/sim/status", m.SimStatus, 1.0, True,
+          "simulator clock and end of scenario"),
+    Topic("sim_reader_raw", _P + "/sim/reader/{reader}/raw", m.SimReaderReport, 200.0, False,
+          "sim-mode air interface: what a simulated reader measured, in reader units"),
+)
+
+TOPICS_BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
+LIVELINESS_TEMPLATE = _P + "/alive/{service}/{instance}"
+
+
+def topic(name: str) -> Topic:
+    return TOPICS_BY_NAME[name]
+
+
+def liveliness_key(site: str, service: str, instance: str) -> str:
+    return LIVELINESS_TEMPLATE.format(site=site, service=service, instance=instance)
+
+
+def match_key(key: str) -> tuple[Topic, dict[str, str]] | None:
+    """Which table entry a concrete key belongs to (most specific template first)."""
+    for entry in sorted(TOPICS, key=lambda t: -len(t.key_template)):
+        fields = entry.parse_key(key)
+        if fields is not None:
+            return entry, fields
+    return None
+
+
+def markdown_table() -> str:
+    rows = ["| topic | key expression | message | rate (Hz) | logged | what |",
+            "| --- | --- | --- | --- | --- | --- |"]
+    for t in TOPICS:
+        rows.append(f"| {t.name} | `{t.key_template}` | `{t.model.schema_id()}` | "  # type: ignore[attr-defined]
+                    f"{t.rate_hz:g} | {'yes' if t.logged else 'no'} | {t.description} |")
+    return "\n".join(rows)

@@ -1,0 +1,1 @@
+"""rfidnav services: each a pure core (``core.py``) and a thin zenoh shell (``main.py``)."""

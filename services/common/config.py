@@ -1,0 +1,104 @@
+"""Host profiles (sim, rsu, vehicle): which services run, how zenoh connects, which site."""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from schemas.site import Site, load_site
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+PROFILE_DIR = REPO_ROOT / "deploy" / "profiles"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class ZenohProfile(_Strict):
+    mode: str = Field("client", pattern="^(client|peer|router)$")
+    connect: list[str] = Field(default_factory=list)
+    listen: list[str] = Field(default_factory=list)
+    config: str | None = Field(None, description="zenoh JSON5 config file, relative to the profile")
+
+
+class FleetVehicle(_Strict):
+    vehicle_id: str
+    epc: str
+
+
+class Profile(_Strict):
+    profile: str
+    description: str = ""
+    site: str
+    scenario: str | None = None
+    zenoh: ZenohProfile = ZenohProfile()
+    router_listen: list[str] = Field(default_factory=list, description="endpoints the launcher's router listens on")
+    router_connect: list[str] = Field(default_factory=list, description="other hosts' routers to connect to")
+    services: list[str]
+    vehicle_id: str | None = Field(None, description="this host's vehicle (vehicle profile)")
+    rsu_id: str | None = Field(None, description="this host's RSU (rsu profile)")
+    fleet: list[FleetVehicle] = Field(default_factory=list, description="enrolled vehicles and their tag EPCs")
+    runs_dir: str = "runs"
+    options: dict[str, dict[str, Any]] = Field(default_factory=dict, description="per-service options")
+
+
+@dataclass
+class LoadedProfile:
+    profile: Profile
+    path: Path
+    site: Site
+    site_path: Path
+    scenario_path: Path | None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def resolve(self, relative: str) -> Path:
+        return (self.path.parent / relative).resolve()
+
+    def options(self, service: str) -> dict[str, Any]:
+        return dict(self.profile.options.get(service, {}))
+
+    def fleet(self) -> dict[str, str]:
+        """vehicle id -> EPC: from the profile, and in the sim from the scenario's vehicles."""
+        fleet = {v.vehicle_id: v.epc for v in self.profile.fleet}
+        if self.scenario_path is not None:
+            from sim.scenario import load_scenario
+
+            scenario, _ = load_scenario(self.scenario_path)
+            fleet.update({v.vehicle_id: v.epc for v in scenario.vehicles})
+        return fleet
+
+
+def find_profile(name_or_path: str) -> Path:
+    path = Path(name_or_path)
+    if path.suffix == ".toml" and path.exists():
+        return path.resolve()
+    candidate = PROFILE_DIR / f"{name_or_path}.toml"
+    if candidate.exists():
+        return candidate
+    known = sorted(p.stem for p in PROFILE_DIR.glob("*.toml"))
+    raise FileNotFoundError(f"no profile {name_or_path!r}; known profiles: {', '.join(known)}")
+
+
+def load_profile(name_or_path: str, site_override: str | None = None,
+                 scenario_override: str | None = None) -> LoadedProfile:
+    path = find_profile(name_or_path)
+    with open(path, "rb") as f:
+        profile = Profile.model_validate(tomllib.load(f))
+    scenario_path = None
+    if scenario_override:
+        scenario_path = Path(scenario_override).resolve()
+    elif profile.scenario:
+        scenario_path = (path.parent / profile.scenario).resolve()
+    if site_override:
+        site_path = Path(site_override).resolve()
+    elif scenario_path is not None and not profile.site:
+        from sim.scenario import load_scenario
+
+        site_path = load_scenario(scenario_path)[1]
+    else:
+        site_path = (path.parent / profile.site).resolve()
+    return LoadedProfile(profile, path, load_site(site_path), site_path, scenario_path)

@@ -1,0 +1,20 @@
+"""Entry point for the message-driven services: the registry says what each one consumes."""
+from __future__ import annotations
+
+import argparse
+
+from services.common.cli import add_service_arguments, context_from_args
+from services.common.runner import run_message_service
+from services.registry import SERVICES
+
+
+def main(name: str, argv: list[str] | None = None) -> int:
+    entry = SERVICES[name]
+    parser = argparse.ArgumentParser(prog=f"rfidnav run {name}", description=entry.description)
+    add_service_arguments(parser)
+    args = parser.parse_args(argv)
+    ctx, profile = context_from_args(name, args)
+    assert entry.build_core is not None
+    core = entry.build_core(profile, args.vehicle)
+    run_message_service(ctx, core, entry.inputs)
+    return 0

@@ -1,0 +1,236 @@
+"""Fusion core: per-vehicle tracks in road coordinates from ranges and velocity reports.
+
+The thesis's 2-state filter (eqs. 2.12-2.18) tracks range and range rate. Here the state is kept
+in road coordinates instead, x = [s, v] (along-road position and speed), with the same
+constant-velocity model and a range measurement h(x) = sqrt((s - s_a)^2 + d_perp^2) from the
+site's antenna pose, so velocity reports (speed along the road) apply directly and several
+antennas and RSUs feed one track. The lane is not observable from one range, but it is from the
+shape of r(s) along a pass: each track runs one extended Kalman filter per lane hypothesis and
+weights them by their innovation likelihoods. Innovations beyond a chi-square gate are
+rejected and counted; a track coasts through gaps with growing covariance.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from pydantic import BaseModel
+
+from schemas.messages import FusedTrack, LocationFix, RangeEstimate, RangeQuality, VelocityReport
+from schemas.site import Antenna, Lane, Road, Site, perpendicular_offset
+from services.common.core import CoreBase, Output
+
+GATE_CHI2 = 9.0  # 3 sigma on a 1-D innovation
+MIN_RANGE_SIGMA_M = 0.3
+LANE_FORGETTING = 0.97  # lets the lane weights follow a lane change
+REINIT_AFTER_GATED = 15
+COAST_PUBLISH_INTERVAL_S = 0.1
+DROP_AFTER_S = 120.0
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    accel_noise_mps2: float = 1.5
+    initial_speed_mps: float = 25.0
+    initial_speed_sigma_mps: float = 15.0
+    velocity_latency_s: float = 0.0
+
+
+def _ekf(s: float, v: float, var_s: float, var_v: float) -> ExtendedKalmanFilter:
+    ekf = ExtendedKalmanFilter(dim_x=2, dim_z=1)
+    ekf.x = np.array([[s], [v]])
+    ekf.P = np.diag([var_s, var_v])
+    return ekf
+
+
+@dataclass
+class _Hypothesis:
+    lane: Lane
+    ekf: ExtendedKalmanFilter
+    log_weight: float = 0.0
+
+
+@dataclass
+class Track:
+    epc: str
+    road: Road
+    time_s: float
+    hypotheses: list[_Hypothesis]
+    vehicle_id: str | None = None
+    updates: int = 0
+    consecutive_gated: int = 0
+    last_range_time_s: float = -math.inf
+    last_publish_time_s: float = -math.inf
+
+    def best(self) -> tuple[_Hypothesis, float]:
+        logs = np.array([h.log_weight for h in self.hypotheses])
+        probs = np.exp(logs - logs.max())
+        probs /= probs.sum()
+        index = int(np.argmax(probs))
+        return self.hypotheses[index], float(probs[index])
+
+
+@dataclass
+class FusionCore(CoreBase):
+    site: Site
+    params: FusionParams = field(default_factory=FusionParams)
+    tracks: dict[str, Track] = field(default_factory=dict, init=False)
+    gated: int = 0
+    reinitialized: int = 0
+    _speed_hint: dict[str, tuple[float, float]] = field(default_factory=dict, init=False)
+    _vehicle_ids: dict[str, str] = field(default_factory=dict, init=False)  # EPC -> vehicle id (from V2X)
+    _last_velocity_sequence: dict[str, int] = field(default_factory=dict, init=False)
+
+    def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
+        if isinstance(message, RangeEstimate):
+            return self._on_range(message)
+        if isinstance(message, VelocityReport):
+            return self._on_velocity(message)
+        return self.reject("unexpected_topic", topic)
+
+    # -- model --------------------------------------------------------------------------------
+    def _predict(self, track: Track, time_s: float) -> None:
+        dt = time_s - track.time_s
+        if dt <= 0:
+            return
+        q = self.params.accel_noise_mps2 ** 2
+        for h in track.hypotheses:
+            h.ekf.F = np.array([[1.0, dt], [0.0, 1.0]])
+            h.ekf.Q = q * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
+            h.ekf.predict()
+        track.time_s = time_s
+
+    def _range_update(self, track: Track, antenna: Antenna, estimate: RangeEstimate) -> bool:
+        sigma = max(estimate.sigma_m, MIN_RANGE_SIGMA_M)
+        r_var = np.array([[sigma ** 2]])
+        accepted = False
+        for h in track.hypotheses:
+            d_perp = perpendicular_offset(antenna, h.lane.center_offset_m, self.site.vehicle_tag_height_m)
+
+            def hx(x: np.ndarray, a=antenna, d=d_perp) -> np.ndarray:
+                return np.array([[math.hypot(float(x[0, 0]) - a.s_m, d)]])
+
+            def jacobian(x: np.ndarray, a=antenna, d=d_perp) -> np.ndarray:
+                along = float(x[0, 0]) - a.s_m
+                return np.array([[along / max(math.hypot(along, d), 1e-3), 0.0]])
+
+            predicted = float(hx(h.ekf.x)[0, 0])
+            jac = jacobian(h.ekf.x)
+            innovation_var = float((jac @ h.ekf.P @ jac.T + r_var)[0, 0])
+            innovation = estimate.range_m - predicted
+            nis = innovation ** 2 / innovation_var
+            h.log_weight = LANE_FORGETTING * h.log_weight - 0.5 * (min(nis, 25.0) + math.log(innovation_var))
+            if nis > GATE_CHI2:
+                continue
+            h.ekf.update(np.array([[estimate.range_m]]), jacobian, hx, R=r_var)
+            accepted = True
+        return accepted
+
+    def _speed_update(self, track: Track, speed: float, sigma: float) -> None:
+        for h in track.hypotheses:
+            h.ekf.update(np.array([[speed]]), lambda x: np.array([[0.0, 1.0]]),
+                         lambda x: np.array([[float(x[1, 0])]]), R=np.array([[sigma ** 2]]))
+
+    def _new_track(self, estimate: RangeEstimate, antenna: Antenna, road: Road) -> Track:
+        speed, speed_sigma = self._speed_hint.get(
+            estimate.epc, (self.params.initial_speed_mps, self.params.initial_speed_sigma_mps))
+        hypotheses = []
+        for lane in road.lanes:
+            d_perp = perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
+            along = math.sqrt(max(estimate.range_m ** 2 - d_perp ** 2, 0.0))
+            # The tag is in the antenna's beam: upstream of it when it faces oncoming traffic.
+            facing = math.cos(math.radians(antenna.yaw_deg))
+            s0 = antenna.s_m + (along if facing > 0 else -along) * lane.direction
+            var_s = max(estimate.sigma_m, MIN_RANGE_SIGMA_M) ** 2 * 4 + 1.0
+            hypotheses.append(_Hypothesis(lane, _ekf(s0, speed * lane.direction, var_s, speed_sigma ** 2)))
+        return Track(estimate.epc, road, estimate.time_s, hypotheses)
+
+    # -- handlers -----------------------------------------------------------------------------
+    def _on_range(self, estimate: RangeEstimate) -> list[Output]:
+        if RangeQuality.WARMING_UP in estimate.quality:
+            return []
+        try:
+            antenna = self.site.antenna(estimate.rsu_id, estimate.antenna_id)
+            road = self.site.road(self.site.rsu(estimate.rsu_id).road_id)
+        except KeyError:
+            return self.reject("unknown_antenna", f"{estimate.rsu_id}/{estimate.antenna_id}")
+        track = self.tracks.get(estimate.epc)
+        if track is not None and estimate.time_s < track.time_s - 0.5:
+            return self.reject("out_of_order", f"range {estimate.epc} t={estimate.time_s}")
+        if track is None or track.road.road_id != road.road_id or track.consecutive_gated >= REINIT_AFTER_GATED:
+            if track is not None:
+                self.reinitialized += 1
+            track = self.tracks[estimate.epc] = self._new_track(estimate, antenna, road)
+            track.vehicle_id = self._vehicle_ids.get(estimate.epc)
+        else:
+            self._predict(track, estimate.time_s)
+            if not self._range_update(track, antenna, estimate):
+                self.gated += 1
+                track.consecutive_gated += 1
+                self.reject("gated_range", f"{estimate.epc} r={estimate.range_m:.2f}")
+                return self._maybe_publish(track, coasting=True)
+            track.consecutive_gated = 0
+        track.updates += 1
+        track.last_range_time_s = estimate.time_s
+        return self._publish(track, coasting=False)
+
+    def _on_velocity(self, report: VelocityReport) -> list[Output]:
+        if self._last_velocity_sequence.get(report.epc) == report.sequence:
+            return []  # the same measurement delivered by the other path (tag memory and V2X)
+        self._last_velocity_sequence[report.epc] = report.sequence
+        self._speed_hint[report.epc] = (report.speed_mps, report.speed_sigma_mps)
+        if report.vehicle_id != report.epc:
+            self._vehicle_ids[report.epc] = report.vehicle_id
+        track = self.tracks.get(report.epc)
+        if track is None:
+            return []
+        if track.vehicle_id is None and report.epc in self._vehicle_ids:
+            track.vehicle_id = self._vehicle_ids[report.epc]
+        measured_at = report.time_s + self.params.velocity_latency_s
+        if measured_at < track.time_s - 0.3:
+            return self.reject("stale_velocity", f"{report.epc} {track.time_s - measured_at:.2f}s old")
+        if report.time_s - track.last_range_time_s > DROP_AFTER_S:
+            del self.tracks[report.epc]
+            return []
+        self._predict(track, max(measured_at, track.time_s))
+        self._speed_update(track, report.speed_mps * track.best()[0].lane.direction, report.speed_sigma_mps)
+        return self._maybe_publish(track, coasting=report.time_s - track.last_range_time_s > 0.5)
+
+    def _maybe_publish(self, track: Track, coasting: bool) -> list[Output]:
+        if track.time_s - track.last_publish_time_s < COAST_PUBLISH_INTERVAL_S:
+            return []
+        return self._publish(track, coasting)
+
+    def _publish(self, track: Track, coasting: bool) -> list[Output]:
+        best, probability = track.best()
+        s, v = float(best.ekf.x[0, 0]), float(best.ekf.x[1, 0])
+        cov = best.ekf.P
+        position = track.road.to_geodetic(s, best.lane.center_offset_m, self.site.vehicle_tag_height_m)
+        track.last_publish_time_s = track.time_s
+        fused = FusedTrack(
+            track_id=f"trk-{track.epc[-8:]}", epc=track.epc, vehicle_id=track.vehicle_id, time_s=track.time_s,
+            road_id=track.road.road_id, lane=best.lane.index, lane_probability=probability, s_m=s,
+            speed_mps=v, covariance=[[float(cov[0, 0]), float(cov[0, 1])], [float(cov[1, 0]), float(cov[1, 1])]],
+            position=position, coasting=coasting, updates=track.updates)
+        return [Output("track", {"epc": track.epc}, fused),
+                Output("location_fix", {"epc": track.epc}, location_fix(fused, track.road, best.lane))]
+
+    def diagnostics(self) -> dict[str, float | int | str]:
+        return {"tracks": len(self.tracks), "gated": self.gated, "reinitialized": self.reinitialized}
+
+
+def location_fix(track: FusedTrack, road: Road, lane: Lane) -> LocationFix:
+    """Foxglove LocationFix with the along-road variance rotated into east/north."""
+    psi = math.radians(road.heading_deg)
+    along = np.array([math.sin(psi), math.cos(psi)])
+    left = np.array([-math.cos(psi), math.sin(psi)])
+    var_lat = lane.width_m ** 2 / 12
+    en = track.covariance[0][0] * np.outer(along, along) + var_lat * np.outer(left, left)
+    cov = [float(en[0, 0]), float(en[0, 1]), 0.0, float(en[1, 0]), float(en[1, 1]), 0.0, 0.0, 0.0, 1.0]
+    sec = math.floor(track.time_s)
+    return LocationFix(timestamp={"sec": int(sec), "nsec": int((track.time_s - sec) * 1e9)},
+                       frame_id=f"road_{road.road_id}", latitude=track.position.latitude_deg,
+                       longitude=track.position.longitude_deg, altitude=track.position.altitude_m,
+                       position_covariance=cov, position_covariance_type=3)

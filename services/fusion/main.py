@@ -1,0 +1,14 @@
+"""Zenoh shell of the fusion service: `rfidnav run fusion --profile ...`."""
+from __future__ import annotations
+
+import sys
+
+from services.common.generic_main import main as _run
+
+
+def main(argv: list[str] | None = None) -> int:
+    return _run("fusion", argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,191 @@
+"""Lane positioning on the vehicle: RFID-ANS (supplement sections 2.3, 2.4 and 3).
+
+Geometry of the bumper reader (eq. 1 split into its two terms): the read area spans
+[rear, front] along the road relative to the antenna's foot point. An attempt needs contact for
+T_min/delta, i.e. the vehicle travels L'_min = V * S_data / (R_tag * delta) (eq. 17) while the tag
+stays inside, so an attempt that succeeds started with the tag in the strip
+[rear + L'_min, front] of length L_success = L_read - L'_min. The supplement's main text that
+defines L_success is not available; this is the reading consistent with its statement that the
+error is bounded by L_success / 2. Eq. (18) then places the vehicle at the strip's centre:
+
+    s_vehicle(t_attempt) = P_tag - (front - L_success / 2),   |error| <= L_success / 2
+
+Between tags the position is dead-reckoned from odometry with a growing bound. Attempts are
+spaced D' = 0.9 * L_success (section 5), reading stops when the vehicle is stopped (2.3), and a
+tag of another lane marks a lane change.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from pydantic import BaseModel
+
+from schemas.messages import FusedTrack, LanePosition, ReadCommand, TagRead, VehicleOdometry
+from schemas.road_tag import RoadTagError, decode_epc
+from schemas.site import Site, road_tag_map
+from services.common.core import CoreBase, Output
+
+STOPPED_SPEED_MPS = 0.2
+DEAD_RECKONING_SCALE_ERROR = 0.02
+PUBLISH_INTERVAL_S = 0.1
+SPACING_CHANGE_TO_REPUBLISH = 0.1
+LANE_CHANGE_MEMORY_S = 5.0
+
+
+def success_strip(site: Site, speed_mps: float) -> tuple[float, float]:
+    """(L_success, centre of the success strip relative to the antenna foot point)."""
+    rear, front, _ = site.bumper_reader.read_area
+    l_read = front - rear
+    l_min = abs(speed_mps) * site.bumper_reader.attempt_time_s  # eq. 17
+    l_success = max(l_read - l_min, 0.0)
+    return l_success, front - l_success / 2
+
+
+@dataclass
+class _VehicleState:
+    time_s: float | None = None
+    speed_mps: float = 0.0
+    s_m: float | None = None
+    bound_m: float = math.inf
+    road_id: int | None = None
+    lane: int | None = None
+    direction: int = 0
+    last_tag_epc: str | None = None
+    last_tag_time_s: float = -math.inf
+    lane_change_time_s: float = -math.inf
+    last_publish_s: float = -math.inf
+    reading: bool | None = None
+    spacing_m: float = 0.0
+
+
+@dataclass
+class LanePositioningCore(CoreBase):
+    site: Site
+    vehicles: set[str] = field(default_factory=set)
+    # Off by default: an RSU track is only worth combining when its covariance is honest, which
+    # the thesis-method ranging does not guarantee on moving vehicles.
+    combine_rsu_tracks: bool = False
+    positions_from_tags: int = 0
+    _state: dict[str, _VehicleState] = field(default_factory=dict, init=False)
+    _tags: dict[str, tuple[int, int, float]] = field(default_factory=dict, init=False)
+    _survey_error_m: float = field(default=0.0, init=False)
+
+    def __post_init__(self) -> None:
+        self._tags = {t.epc: (t.road_id, t.lane, t.s_m) for t in road_tag_map(self.site)}
+        self._survey_error_m = max((lay.deployment_error_max_m for lay in self.site.road_tags), default=0.0)
+
+    def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
+        vehicle = fields.get("vehicle") or getattr(message, "vehicle_id", None)
+        if isinstance(message, FusedTrack):
+            return self._on_track(message)
+        if vehicle not in self.vehicles:
+            return self.reject("unknown_vehicle", str(vehicle))
+        state = self._state.setdefault(vehicle, _VehicleState())
+        if isinstance(message, VehicleOdometry):
+            return self._on_odometry(vehicle, state, message)
+        if isinstance(message, TagRead):
+            return self._on_road_tag(vehicle, state, message)
+        return self.reject("unexpected_topic", topic)
+
+    def _advance(self, state: _VehicleState, time_s: float) -> None:
+        if state.time_s is not None and state.s_m is not None and time_s > state.time_s:
+            travelled = state.speed_mps * (time_s - state.time_s)
+            direction = self._lane_direction(state)
+            state.s_m += travelled * direction
+            state.bound_m += abs(travelled) * DEAD_RECKONING_SCALE_ERROR
+        if state.time_s is None or time_s > state.time_s:
+            state.time_s = time_s
+
+    def _lane_direction(self, state: _VehicleState) -> int:
+        if state.road_id is None or state.lane is None:
+            return 1
+        return self.site.road(state.road_id).lane(state.lane).direction
+
+    def _on_odometry(self, vehicle: str, state: _VehicleState, odo: VehicleOdometry) -> list[Output]:
+        if state.time_s is not None and odo.time_s < state.time_s:
+            return self.reject("out_of_order", f"odometry {vehicle} t={odo.time_s}")
+        self._advance(state, odo.time_s)
+        state.speed_mps = odo.speed_mps
+        outputs = self._schedule(vehicle, state)
+        if state.s_m is not None and odo.time_s - state.last_publish_s >= PUBLISH_INTERVAL_S:
+            outputs.append(self._position(vehicle, state, "dead_reckoning"))
+        return outputs
+
+    def _schedule(self, vehicle: str, state: _VehicleState) -> list[Output]:
+        reading = abs(state.speed_mps) > STOPPED_SPEED_MPS
+        l_success, _ = success_strip(self.site, state.speed_mps)
+        spacing = 0.9 * l_success if reading else 0.0  # D' = 0.9 * L_success
+        changed = state.reading != reading or (
+            reading and abs(spacing - state.spacing_m) > SPACING_CHANGE_TO_REPUBLISH * max(state.spacing_m, 1e-6))
+        if not changed:
+            return []
+        state.reading, state.spacing_m = reading, spacing
+        return [Output("read_command", {"vehicle": vehicle}, ReadCommand(
+            vehicle_id=vehicle, time_s=state.time_s or 0.0, reading=reading, attempt_spacing_m=spacing))]
+
+    def _on_road_tag(self, vehicle: str, state: _VehicleState, read: TagRead) -> list[Output]:
+        try:
+            tag = decode_epc(read.epc)
+        except RoadTagError:
+            return self.reject("not_road_tag", read.epc)
+        if state.time_s is not None and read.time_s < state.last_tag_time_s:
+            return self.reject("out_of_order", f"road tag {read.epc} t={read.time_s}")
+        surveyed = self._tags.get(read.epc)
+        try:
+            road = self.site.road(tag.road_id)
+            road.lane(tag.lane)
+        except KeyError:
+            return self.reject("unknown_road", f"road {tag.road_id} lane {tag.lane}")
+        extra_bound = self._survey_error_m
+        if surveyed is not None:
+            s_tag = surveyed[2]
+        else:  # not in the map: fall back on the coordinates the tag itself carries (0.001')
+            s_tag, _ = road.from_geodetic(tag.latitude_deg, tag.longitude_deg)
+            extra_bound += 1.9
+        self._advance(state, read.time_s)
+        l_success, centre = success_strip(self.site, state.speed_mps)
+        direction = road.lane(tag.lane).direction
+        if state.lane is not None and state.road_id == tag.road_id and state.lane != tag.lane:
+            state.lane_change_time_s = read.time_s
+        # eq. (18) places the vehicle at the attempt's start (the read's first-seen time); the
+        # report reaches us later, so carry the estimate forward to our current time.
+        since_attempt = max((state.time_s or read.time_s) - read.time_s, 0.0)
+        state.s_m = s_tag - centre * direction + state.speed_mps * since_attempt * direction
+        state.bound_m = l_success / 2 + extra_bound
+        state.road_id, state.lane, state.direction = tag.road_id, tag.lane, tag.direction
+        state.last_tag_epc, state.last_tag_time_s = read.epc, read.time_s
+        self.positions_from_tags += 1
+        return [self._position(vehicle, state, "road_tag")]
+
+    def _on_track(self, track: FusedTrack) -> list[Output]:
+        vehicle = track.vehicle_id
+        if not self.combine_rsu_tracks:
+            return []
+        state = self._state.get(vehicle) if vehicle in self.vehicles else None
+        if state is None or state.s_m is None or state.time_s is None:
+            return []
+        if abs(track.time_s - state.time_s) > 0.2:
+            return []  # only combine estimates of (nearly) the same instant
+        sigma = math.sqrt(max(track.covariance[0][0], 1e-6))
+        own_sigma = state.bound_m / 2  # bound as a ~2-sigma interval
+        if sigma >= own_sigma:
+            return []
+        if (track.s_m - state.s_m) ** 2 > 9.0 * (sigma ** 2 + own_sigma ** 2):
+            return self.reject("inconsistent_rsu_track", f"{vehicle}: track {track.s_m:.1f} vs own {state.s_m:.1f}")
+        w = own_sigma ** 2 / (own_sigma ** 2 + sigma ** 2)
+        state.s_m = state.s_m + w * (track.s_m - state.s_m)
+        state.bound_m = 2 * math.sqrt(own_sigma ** 2 * sigma ** 2 / (own_sigma ** 2 + sigma ** 2))
+        return [self._position(vehicle, state, "rsu_track")]
+
+    def _position(self, vehicle: str, state: _VehicleState, source: str) -> Output:
+        state.last_publish_s = state.time_s or 0.0
+        return Output("lane_position", {"vehicle": vehicle}, LanePosition(
+            vehicle_id=vehicle, time_s=state.time_s or 0.0, road_id=state.road_id or 0, lane=state.lane or 0,
+            direction=state.direction, s_m=state.s_m or 0.0, error_bound_m=state.bound_m,
+            speed_mps=state.speed_mps, last_tag_epc=state.last_tag_epc,
+            lane_change=(state.time_s or 0.0) - state.lane_change_time_s < LANE_CHANGE_MEMORY_S,
+            source=source))
+
+    def diagnostics(self) -> dict[str, float | int | str]:
+        return {"positions_from_tags": self.positions_from_tags, "vehicles": len(self._state)}

@@ -1,0 +1,106 @@
+"""Reader gateway core: tag reports in reader units -> TagRead messages in physical units.
+
+The same conversion serves every reader link (the sim-mode air interface today, LLRP bytes
+decoded by the codec tomorrow): scaling of Impinj phase/RSSI/Doppler, ChannelIndex -> Hz via the
+reader's own hop table, and a common time base that stays monotonic per reader.
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from typing import Literal
+
+from pydantic import BaseModel
+
+from schemas.messages import RawTagReport, SimReaderReport, TagRead
+from schemas.rf_bands import PHASE_RAW_FULL_SCALE
+from services.common.core import CoreBase, Output
+
+_HEX = re.compile(r"^[0-9a-f]{4,64}$")
+
+
+@dataclass(frozen=True)
+class ReaderBinding:
+    """Where one reader's reads go on the bus."""
+
+    reader_id: str
+    kind: Literal["rsu", "vehicle"]
+    owner: str  # rsu id or vehicle id
+    hop_table_hz: tuple[float, ...]
+    antennas: frozenset[int] = frozenset()
+
+
+@dataclass
+class _ReaderClock:
+    last_time_s: float = -math.inf
+
+
+@dataclass
+class ReaderGatewayCore(CoreBase):
+    readers: dict[str, ReaderBinding] = field(default_factory=dict)
+    reads_published: int = 0
+    clock_steps: int = 0
+    _clocks: dict[str, _ReaderClock] = field(default_factory=dict, init=False)
+
+    def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
+        if topic != "sim_reader_raw" or not isinstance(message, SimReaderReport):
+            return self.reject("unexpected_topic", topic)
+        return self.convert(message.reader_id, message.reports, host_time_s=message.time_s)
+
+    def convert(self, reader_id: str, reports: list[RawTagReport], host_time_s: float) -> list[Output]:
+        binding = self.readers.get(reader_id)
+        if binding is None:
+            return self.reject("unknown_reader", reader_id)
+        clock = self._clocks.setdefault(reader_id, _ReaderClock())
+        outputs = []
+        for report in sorted(reports, key=lambda r: r.first_seen_us):
+            read = self._to_tag_read(binding, clock, report, host_time_s)
+            if read is None:
+                continue
+            if binding.kind == "rsu":
+                outputs.append(Output("rsu_tag_read", {"rsu": binding.owner, "antenna": read.antenna_id}, read))
+            else:
+                outputs.append(Output("bumper_tag_read", {"vehicle": binding.owner}, read))
+        self.reads_published += len(outputs)
+        return outputs
+
+    def _to_tag_read(self, binding: ReaderBinding, clock: _ReaderClock, report: RawTagReport,
+                     host_time_s: float) -> TagRead | None:
+        epc = report.epc.lower()
+        if not _HEX.match(epc):
+            self.reject("bad_epc", report.epc)
+            return None
+        if binding.antennas and report.antenna_id not in binding.antennas:
+            self.reject("unknown_antenna", f"{binding.reader_id}/{report.antenna_id}")
+            return None
+        if not 1 <= report.channel_index <= len(binding.hop_table_hz):
+            self.reject("bad_channel_index", f"{binding.reader_id} channel {report.channel_index}")
+            return None
+        if not 0 <= report.phase_raw < PHASE_RAW_FULL_SCALE:
+            self.reject("bad_phase", str(report.phase_raw))
+            return None
+        time_s = report.first_seen_us / 1e6
+        if time_s <= clock.last_time_s:
+            # Reader clock stepped back (NTP correction, reboot): keep our time base monotonic.
+            self.clock_steps += 1
+            time_s = clock.last_time_s + 1e-6
+        clock.last_time_s = time_s
+        return TagRead(
+            reader_id=binding.reader_id,
+            antenna_id=report.antenna_id,
+            epc=epc,
+            reader_time_us=report.first_seen_us,
+            host_time_s=host_time_s,
+            time_s=time_s,
+            channel_index=report.channel_index,
+            frequency_hz=binding.hop_table_hz[report.channel_index - 1],
+            phase_rad=report.phase_raw * 2 * math.pi / PHASE_RAW_FULL_SCALE,
+            peak_rssi_dbm=report.rssi_centi_dbm / 100,
+            doppler_hz=None if report.doppler_raw is None else report.doppler_raw / 16,
+            user_memory=report.user_memory,
+        )
+
+    def diagnostics(self) -> dict[str, float | int | str]:
+        return {"reads_published": self.reads_published, "reader_clock_steps": self.clock_steps,
+                "readers": len(self.readers)}

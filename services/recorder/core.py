@@ -1,0 +1,97 @@
+"""Recorder core: bus samples -> MCAP, one channel per concrete key, one schema per message type.
+
+No zenoh and no clock here: the shell hands in the key, payload and receive time, and the
+stream to write. Topic = key expression, message encoding json, schema encoding jsonschema,
+log_time = receive time, publish_time = the message's own time (sim or reader time base).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from schemas.topics import TOPICS, Topic, match_key
+from services.common.core import CoreBase
+
+PROFILE = "rfidnav"
+
+
+def schema_json(entry: Topic) -> bytes:
+    return json.dumps(entry.model.model_json_schema()).encode()
+
+
+@dataclass
+class McapRecorder(CoreBase):
+    stream: IO[bytes] = None  # type: ignore[assignment]
+    chunk_size: int = 256 * 1024
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    messages: dict[str, int] = field(default_factory=dict)
+    _writer: Writer = field(init=False)
+    _schemas: dict[str, int] = field(default_factory=dict, init=False)
+    _channels: dict[str, int] = field(default_factory=dict, init=False)
+    _sequence: dict[int, int] = field(default_factory=dict, init=False)
+    _finished: bool = field(default=False, init=False)
+
+    def __post_init__(self) -> None:
+        self._writer = Writer(self.stream, compression=CompressionType.ZSTD, chunk_size=self.chunk_size)
+        self._writer.start(profile=PROFILE, library="rfidnav-recorder")
+        for name, values in self.metadata.items():
+            self._writer.add_metadata(name, values)
+
+    def _channel(self, entry: Topic, key: str) -> int:
+        channel = self._channels.get(key)
+        if channel is None:
+            schema_name = entry.model.schema_id()  # type: ignore[attr-defined]
+            schema = self._schemas.get(schema_name)
+            if schema is None:
+                schema = self._writer.register_schema(name=schema_name, encoding="jsonschema",
+                                                      data=schema_json(entry))
+                self._schemas[schema_name] = schema
+            channel = self._writer.register_channel(
+                topic=key, message_encoding="json", schema_id=schema,
+                metadata={"rfidnav_topic": entry.name, "zenoh_encoding": entry.encoding})
+            self._channels[key] = channel
+        return channel
+
+    def record(self, key: str, payload: bytes, receive_time_ns: int) -> bool:
+        matched = match_key(key)
+        if matched is None:
+            self.reject("unknown_key", key)
+            return False
+        entry, _ = matched
+        if not entry.logged:
+            return False
+        try:
+            message: Any = json.loads(payload)
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            self.reject("invalid_json", key)
+            return False
+        publish_ns = receive_time_ns
+        if isinstance(message, dict) and isinstance(message.get("time_s"), (int, float)):
+            publish_ns = max(int(message["time_s"] * 1e9), 0)
+        channel = self._channel(entry, key)
+        sequence = self._sequence.get(channel, 0)
+        self._sequence[channel] = sequence + 1
+        self._writer.add_message(channel_id=channel, log_time=receive_time_ns, publish_time=publish_ns,
+                                 sequence=sequence, data=payload)
+        self.messages[entry.name] = self.messages.get(entry.name, 0) + 1
+        return True
+
+    def flush(self) -> None:
+        """Close the open chunk so a crash loses at most what arrived since."""
+        if not self._finished:
+            self._writer.flush()
+
+    def finish(self) -> None:
+        if not self._finished:
+            self._finished = True
+            self._writer.finish()
+
+    def diagnostics(self) -> dict[str, float | int | str]:
+        return {"channels": len(self._channels), "messages": sum(self.messages.values())}
+
+
+def logged_topics() -> list[Topic]:
+    return [t for t in TOPICS if t.logged]

@@ -1,0 +1,88 @@
+"""RF model of the roadside link: what a monostatic UHF reader measures from one tag.
+
+phase = (-4*pi*f*D/c + phi_tag + m*f + b + jitter[channel]) mod 2*pi, then reported modulo pi
+(a random pi flip), with Gaussian noise that grows at weak signal and 12-bit quantization
+(thesis eq. 2.2 and ../shared/notes/rf-ranging.md). RSSI follows two-way free-space loss
+(40 dB/decade) with an antenna pattern; the read rate falls off near the reader's sensitivity.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from schemas.rf_bands import FCC_CHANNEL_COUNT, FCC_HOP_TABLE_HZ, PHASE_RAW_FULL_SCALE, SPEED_OF_LIGHT_MPS
+
+
+class RfParams(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    dwell_s: float = Field(0.2, gt=0, le=0.4)
+    read_rate_hz: float = Field(30.0, gt=0)
+    rssi_at_1m_dbm: float = -16.0
+    sensitivity_dbm: float = -84.0
+    rate_falloff_db: float = Field(6.0, gt=0, description="read rate ramps up over this margin")
+    shadowing_db: float = Field(1.5, ge=0)
+    phase_noise_rad: float = Field(0.1, ge=0, description="at good signal")
+    good_signal_dbm: float = -65.0
+    max_phase_noise_rad: float = 1.0
+    pi_flip_probability: float = Field(0.5, ge=0, le=1)
+    offset_slope_rad_per_hz: float = Field(0.0, description="hardware slope m of phi_o(f) (cable/group delay)")
+    channel_jitter_rad: float = Field(0.0, ge=0, description="per-channel offset jitter (1-sigma)")
+    doppler_noise_hz: float = Field(2.0, ge=0)
+    quantize: bool = True
+
+
+def hop_sequence(rng: np.random.Generator) -> np.ndarray:
+    """A pseudo-random order of the 50 FCC channels (1-based channel indices)."""
+    return rng.permutation(FCC_CHANNEL_COUNT) + 1
+
+
+@dataclass
+class RoadsideLink:
+    """One reader antenna's view of tags: per-reader hop sequence and hardware offsets."""
+
+    params: RfParams
+    rng: np.random.Generator
+    hop_order: np.ndarray = field(init=False)
+    session_offset_rad: float = field(init=False)
+    channel_jitter: np.ndarray = field(init=False)
+    tag_offsets: dict[str, float] = field(default_factory=dict, init=False)
+
+    def __post_init__(self) -> None:
+        self.hop_order = hop_sequence(self.rng)
+        self.session_offset_rad = float(self.rng.uniform(0, 2 * math.pi))
+        self.channel_jitter = self.rng.normal(0, self.params.channel_jitter_rad, FCC_CHANNEL_COUNT)
+
+    def channel_at(self, time_s: float) -> int:
+        return int(self.hop_order[int(time_s // self.params.dwell_s) % FCC_CHANNEL_COUNT])
+
+    def rssi_dbm(self, range_m: float, off_boresight_rad: float, beamwidth_rad: float) -> float:
+        gain_db = -12.0 * (off_boresight_rad / beamwidth_rad) ** 2
+        return (self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.1)) + max(gain_db, -25.0)
+                + float(self.rng.normal(0, self.params.shadowing_db)))
+
+    def read_probability(self, rssi_dbm: float, dt: float) -> float:
+        margin = rssi_dbm - self.params.sensitivity_dbm
+        if margin <= 0:
+            return 0.0
+        return min(1.0, self.params.read_rate_hz * dt * min(1.0, margin / self.params.rate_falloff_db))
+
+    def measure(self, epc: str, channel_index: int, range_m: float, radial_velocity_mps: float,
+                rssi_dbm: float) -> tuple[int, int]:
+        """(phase_raw 0..4095, doppler_raw in 1/16 Hz) as an Impinj reader reports them."""
+        p = self.params
+        f = FCC_HOP_TABLE_HZ[channel_index - 1]
+        tag_offset = self.tag_offsets.setdefault(epc, float(self.rng.uniform(0.3, 5.8)))
+        phase = (-4 * math.pi * f * range_m / SPEED_OF_LIGHT_MPS + tag_offset + p.offset_slope_rad_per_hz * f
+                 + self.session_offset_rad + self.channel_jitter[channel_index - 1])
+        if self.rng.random() < p.pi_flip_probability:
+            phase += math.pi
+        noise = min(p.max_phase_noise_rad, p.phase_noise_rad * 10 ** ((p.good_signal_dbm - rssi_dbm) / 20))
+        noise = max(noise, p.phase_noise_rad)
+        phase = (phase + float(self.rng.normal(0, noise))) % (2 * math.pi)
+        raw = int(phase / (2 * math.pi) * PHASE_RAW_FULL_SCALE) % PHASE_RAW_FULL_SCALE if p.quantize \
+            else int(round(phase / (2 * math.pi) * PHASE_RAW_FULL_SCALE)) % PHASE_RAW_FULL_SCALE
+        doppler = -2 * radial_velocity_mps * f / SPEED_OF_LIGHT_MPS + float(self.rng.normal(0, p.doppler_noise_hz))
+        return raw, int(round(doppler * 16))

@@ -1,0 +1,274 @@
+"""The simulated world: vehicles on the site's road, their tags, RSU readers and bumper readers.
+
+Pure and seeded: ``World.step()`` advances time by one step and returns the messages the real
+hardware would have produced (reader reports in reader units, odometry, ground truth);
+``World.apply()`` takes what the services send to hardware (tag-memory writes, read commands).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel
+
+from schemas import velocity_block
+from schemas.messages import (RawTagReport, ReadCommand, SimReaderReport, SimStatus, TagMemoryWrite,
+                              VehicleOdometry, VehicleTruth)
+from schemas.site import Antenna, Rsu, Site, bumper_reader_id, road_tag_map, slant_range
+from services.common.core import Output
+from sim.rf import RoadsideLink
+from sim.scenario import Scenario, SimVehicle
+
+BUMPER_RSSI_DBM = -48.0
+
+
+@dataclass
+class VehicleState:
+    spec: SimVehicle
+    s_m: float
+    lateral_m: float
+    lane: int
+    speed_mps: float = 0.0
+    accel_mps2: float = 0.0
+    odometer_m: float = 0.0
+    speed_scale: float = 1.0
+    tag_memory: list[int] = field(default_factory=lambda: [0] * velocity_block.WORDS)
+    speed_history: deque = field(default_factory=lambda: deque(maxlen=200))
+    # bumper reader
+    reading: bool = True
+    attempt_spacing_m: float | None = None  # None: back-to-back attempts
+    next_attempt_odometer_m: float = 0.0
+    pending_reads: list[tuple[float, RawTagReport]] = field(default_factory=list)
+
+
+def _interp_speed(profile: list[tuple[float, float]], t: float) -> float:
+    times = [p[0] for p in profile]
+    speeds = [p[1] for p in profile]
+    return float(np.interp(t, times, speeds))
+
+
+@dataclass
+class _RoadTag:
+    epc: str
+    road_id: int
+    s_m: float
+    lateral_m: float
+
+
+class World:
+    def __init__(self, site: Site, scenario: Scenario, seed: int | None = None):
+        self.site = site
+        self.scenario = scenario
+        self.seed = scenario.seed if seed is None else seed
+        self.rng = np.random.default_rng(self.seed)
+        self.time_s = 0.0
+        self.reads_generated = 0
+        self.finished = False
+        self.vehicles: dict[str, VehicleState] = {}
+        for spec in scenario.vehicles:
+            road = site.road(spec.road_id)
+            state = VehicleState(spec=spec, s_m=spec.start_s_m, lateral_m=road.lane(spec.lane).center_offset_m,
+                                 lane=spec.lane, speed_mps=_interp_speed(spec.speed_profile, 0.0),
+                                 speed_scale=1.0 + float(self.rng.normal(0, scenario.odometry.scale_error)))
+            self.vehicles[spec.vehicle_id] = state
+        self.links: dict[tuple[str, int], RoadsideLink] = {}
+        for rsu in site.rsus:
+            for antenna in rsu.antennas:
+                self.links[(rsu.rsu_id, antenna.antenna_id)] = RoadsideLink(scenario.rf, self.rng)
+        layouts = {lay.road_id: lay for lay in site.road_tags}
+        self.road_tags: list[_RoadTag] = []
+        for placement in road_tag_map(site):
+            error_max = layouts[placement.road_id].deployment_error_max_m if scenario.road_tag_deployment_error else 0
+            error = float(self.rng.uniform(-error_max, error_max)) if error_max else 0.0
+            self.road_tags.append(_RoadTag(placement.epc, placement.road_id, placement.s_m + error,
+                                           placement.lateral_m))
+        self.road_tags.sort(key=lambda tag: tag.s_m)
+        self._tag_s = np.array([t.s_m for t in self.road_tags])
+        self._pending_rsu: dict[str, list[RawTagReport]] = {r.reader_id: [] for r in site.rsus}
+        self._next_report = scenario.report_interval_s
+        self._next_truth = 0.0
+        self._next_odometry = 0.0
+        self._next_status = 0.0
+
+    # -- inputs from the services ---------------------------------------------------------------
+    def apply(self, message: BaseModel) -> None:
+        if isinstance(message, TagMemoryWrite):
+            vehicle = self.vehicles.get(message.vehicle_id)
+            if vehicle is not None and vehicle.spec.epc == message.epc:
+                end = message.word_offset + len(message.words)
+                if len(vehicle.tag_memory) < end:
+                    vehicle.tag_memory.extend([0] * (end - len(vehicle.tag_memory)))
+                vehicle.tag_memory[message.word_offset:end] = message.words
+        elif isinstance(message, ReadCommand):
+            vehicle = self.vehicles.get(message.vehicle_id)
+            if vehicle is not None:
+                vehicle.reading = message.reading
+                vehicle.attempt_spacing_m = message.attempt_spacing_m or None
+
+    # -- time step ---------------------------------------------------------------------------
+    def step(self) -> list[Output]:
+        if self.finished:
+            return []
+        dt = self.scenario.step_s
+        self.time_s = round(self.time_s + dt, 9)
+        outputs: list[Output] = []
+        for vehicle in self.vehicles.values():
+            self._move(vehicle, dt)
+        for rsu in self.site.rsus:
+            self._roadside_reads(rsu, dt)
+        for vehicle in self.vehicles.values():
+            self._bumper_reads(vehicle)
+        if self.time_s + 1e-9 >= self._next_report:
+            self._next_report += self.scenario.report_interval_s
+            outputs.extend(self._flush_reports())
+        if self.time_s + 1e-9 >= self._next_odometry:
+            self._next_odometry += 1.0 / self.scenario.odometry.rate_hz
+            outputs.extend(self._odometry(v) for v in self.vehicles.values())
+        if self.time_s + 1e-9 >= self._next_truth:
+            self._next_truth += 1.0 / self.scenario.truth_rate_hz
+            outputs.extend(self._truth(v) for v in self.vehicles.values())
+        done = self.time_s + 1e-9 >= self.scenario.duration_s
+        if done or self.time_s + 1e-9 >= self._next_status:
+            self._next_status += 1.0
+            if done:
+                outputs.extend(self._flush_reports(final=True))
+                self.finished = True
+            outputs.append(Output("sim_status", {}, SimStatus(
+                scenario=self.scenario.name, seed=self.seed, time_s=self.time_s,
+                duration_s=self.scenario.duration_s, finished=self.finished, reads_generated=self.reads_generated)))
+        return outputs
+
+    def _move(self, v: VehicleState, dt: float) -> None:
+        speed = _interp_speed(v.spec.speed_profile, self.time_s)
+        v.accel_mps2 = (speed - v.speed_mps) / dt
+        v.speed_mps = speed
+        road = self.site.road(v.spec.road_id)
+        direction = road.lane(v.lane).direction
+        v.s_m += speed * dt * direction
+        v.odometer_m += speed * dt
+        v.speed_history.append((self.time_s, speed))
+        from_lane = v.spec.lane
+        v.lateral_m = road.lane(from_lane).center_offset_m
+        for change in v.spec.lane_changes:
+            if self.time_s < change.time_s:
+                break
+            progress = min(1.0, (self.time_s - change.time_s) / change.duration_s)
+            start = road.lane(from_lane).center_offset_m
+            end = road.lane(change.to_lane).center_offset_m
+            v.lateral_m = start + (end - start) * (1 - math.cos(math.pi * progress)) / 2
+            from_lane = change.to_lane
+        v.lane = road.lane_at(v.lateral_m)
+
+    def _in_view(self, antenna: Antenna, v: VehicleState) -> tuple[float, float] | None:
+        """(range, angle off boresight) when the antenna can see the vehicle's forward-facing tag."""
+        ds = v.s_m - antenna.s_m
+        dy = v.lateral_m - antenna.lateral_m
+        direction = self.site.road(v.spec.road_id).lane(v.lane).direction
+        if ds * direction >= 0:
+            return None  # the windscreen tag faces forward: once past the antenna it is out of view
+        r = slant_range(antenna, v.s_m, v.lateral_m, v.spec.tag_height_m)
+        if r > antenna.max_range_m:
+            return None
+        yaw = math.radians(antenna.yaw_deg)
+        cos_angle = (ds * math.cos(yaw) + dy * math.sin(yaw)) / max(math.hypot(ds, dy), 1e-6)
+        angle = math.acos(max(-1.0, min(1.0, cos_angle)))
+        if angle > math.radians(antenna.beamwidth_deg):
+            return None
+        return r, angle
+
+    def _roadside_reads(self, rsu: Rsu, dt: float) -> None:
+        for antenna in rsu.antennas:
+            link = self.links[(rsu.rsu_id, antenna.antenna_id)]
+            for v in self.vehicles.values():
+                view = self._in_view(antenna, v)
+                if view is None:
+                    continue
+                r, angle = view
+                rssi = link.rssi_dbm(r, angle, math.radians(antenna.beamwidth_deg) / 2)
+                if self.rng.random() >= link.read_probability(rssi, dt):
+                    continue
+                t_read = self.time_s - float(self.rng.uniform(0, dt))
+                direction = self.site.road(v.spec.road_id).lane(v.lane).direction
+                radial = v.speed_mps * direction * (v.s_m - antenna.s_m) / max(r, 1e-3)
+                channel = link.channel_at(t_read)
+                phase_raw, doppler_raw = link.measure(v.spec.epc, channel, r, radial, rssi)
+                self._pending_rsu[rsu.reader_id].append(RawTagReport(
+                    antenna_id=antenna.antenna_id, epc=v.spec.epc, first_seen_us=int(round(t_read * 1e6)),
+                    channel_index=channel, phase_raw=phase_raw, rssi_centi_dbm=int(round(rssi * 100)),
+                    doppler_raw=doppler_raw, user_memory=list(v.tag_memory) if rsu.reader.user_memory_words else None))
+                self.reads_generated += 1
+
+    def _bumper_reads(self, v: VehicleState) -> None:
+        if not v.reading or v.speed_mps <= 0:
+            return
+        design = self.site.bumper_reader
+        if v.odometer_m < v.next_attempt_odometer_m:
+            return
+        attempt_time = design.attempt_time_s
+        travel_during_attempt = v.speed_mps * attempt_time
+        spacing = v.attempt_spacing_m if v.attempt_spacing_m else travel_during_attempt
+        v.next_attempt_odometer_m = v.odometer_m + max(spacing, 1e-3)
+        rear, front, width = design.read_area
+        direction = self.site.road(v.spec.road_id).lane(v.lane).direction
+        lo = int(np.searchsorted(self._tag_s, v.s_m - 10.0))
+        hi = int(np.searchsorted(self._tag_s, v.s_m + 10.0))
+        for index in range(lo, hi):
+            tag = self.road_tags[index]
+            x = (tag.s_m - v.s_m) * direction
+            if tag.road_id != v.spec.road_id or abs(tag.lateral_m - v.lateral_m) > width / 2:
+                continue
+            if rear + travel_during_attempt <= x <= front:
+                report = RawTagReport(antenna_id=1, epc=tag.epc, first_seen_us=int(round(self.time_s * 1e6)),
+                                      channel_index=int(self.rng.integers(1, 51)),
+                                      phase_raw=int(self.rng.integers(0, 4096)),
+                                      rssi_centi_dbm=int(BUMPER_RSSI_DBM * 100))
+                v.pending_reads.append((self.time_s + attempt_time, report))
+                self.reads_generated += 1
+                break  # the design guarantees at most one tag in the read area
+
+    def _flush_reports(self, final: bool = False) -> list[Output]:
+        outputs = []
+        for reader_id, reports in self._pending_rsu.items():
+            if reports:
+                outputs.append(Output("sim_reader_raw", {"reader": reader_id},
+                                      SimReaderReport(reader_id=reader_id, time_s=self.time_s, reports=reports)))
+                self._pending_rsu[reader_id] = []
+        for v in self.vehicles.values():
+            due = [r for t, r in v.pending_reads if t <= self.time_s or final]
+            if due:
+                v.pending_reads = [(t, r) for t, r in v.pending_reads if not (t <= self.time_s or final)]
+                reader_id = bumper_reader_id(v.spec.vehicle_id)
+                outputs.append(Output("sim_reader_raw", {"reader": reader_id},
+                                      SimReaderReport(reader_id=reader_id, time_s=self.time_s, reports=due)))
+        return outputs
+
+    def _odometry(self, v: VehicleState) -> Output:
+        odo = self.scenario.odometry
+        target = self.time_s - odo.latency_s
+        speed = v.speed_history[0][1]
+        for t, value in v.speed_history:
+            if t <= target:
+                speed = value
+        measured = max(0.0, speed * v.speed_scale + float(self.rng.normal(0, odo.noise_mps)))
+        if speed == 0.0:
+            measured = 0.0  # wheel speed sensors read zero at standstill
+        return Output("odometry", {"vehicle": v.spec.vehicle_id}, VehicleOdometry(
+            vehicle_id=v.spec.vehicle_id, time_s=self.time_s, speed_mps=measured,
+            speed_sigma_mps=max(odo.noise_mps, 0.01) + abs(odo.scale_error) * speed))
+
+    def _truth(self, v: VehicleState) -> Output:
+        road = self.site.road(v.spec.road_id)
+        ranges = {f"{rsu.rsu_id}/{a.antenna_id}": slant_range(a, v.s_m, v.lateral_m, v.spec.tag_height_m)
+                  for rsu in self.site.rsus for a in rsu.antennas}
+        return Output("truth", {"vehicle": v.spec.vehicle_id}, VehicleTruth(
+            vehicle_id=v.spec.vehicle_id, epc=v.spec.epc, time_s=self.time_s, road_id=road.road_id, lane=v.lane,
+            s_m=v.s_m, lateral_m=v.lateral_m, speed_mps=v.speed_mps, accel_mps2=v.accel_mps2, ranges_m=ranges,
+            position=road.to_geodetic(v.s_m, v.lateral_m, v.spec.tag_height_m)))
+
+    def reader_ids(self) -> dict[str, tuple[str, str]]:
+        """reader id -> (kind, owner) for every reader in the world."""
+        readers = {rsu.reader_id: ("rsu", rsu.rsu_id) for rsu in self.site.rsus}
+        readers.update({bumper_reader_id(v): ("vehicle", v) for v in self.vehicles})
+        return readers

@@ -1,0 +1,248 @@
+"""Unit tests of each pure core: conversions, maths, and counted rejections of bad input."""
+import ast
+import math
+
+import numpy as np
+import pytest
+
+from schemas import velocity_block
+from schemas.messages import (RangeEstimate, RangeQuality, RawTagReport, SimReaderReport, TagRead,
+                              VehicleOdometry, VelocityReport, VelocitySource)
+from schemas.rf_bands import FCC_HOP_TABLE_HZ
+from schemas.site import perpendicular_offset, road_tag_map, slant_range
+from services.fusion.core import FusionCore
+from services.lane_positioning.core import LanePositioningCore, success_strip
+from services.ranging.core import RangingCore
+from services.ranging.thesis import ThesisRanger
+from services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
+from services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore
+from sim.rf import RfParams, RoadsideLink
+from tests.conftest import REPO
+
+EPC = "300833b2ddd9014000000001"
+
+
+def _raw(**kw):
+    base = dict(antenna_id=1, epc=EPC, first_seen_us=1_000_000, channel_index=3, phase_raw=1024,
+                rssi_centi_dbm=-6050, doppler_raw=-32)
+    return RawTagReport(**{**base, **kw})
+
+
+def test_cores_import_no_io():
+    for path in REPO.glob("services/*/core.py"):
+        tree = ast.parse(path.read_text())
+        imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        imported |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        assert not imported & {"zenoh", "socket", "asyncio", "time", "threading"}, path
+
+
+def test_gateway_scales_impinj_units_and_keys_by_owner():
+    core = ReaderGatewayCore(readers={"rsu1-reader": ReaderBinding("rsu1-reader", "rsu", "rsu1", FCC_HOP_TABLE_HZ,
+                                                                   frozenset({1}))})
+    [out] = core.handle("sim_reader_raw", {}, SimReaderReport(reader_id="rsu1-reader", time_s=1.0, reports=[_raw()]))
+    read = out.message
+    assert out.topic == "rsu_tag_read" and out.fields == {"rsu": "rsu1", "antenna": 1}
+    assert read.phase_rad == pytest.approx(math.pi / 2)
+    assert read.peak_rssi_dbm == pytest.approx(-60.5)
+    assert read.doppler_hz == pytest.approx(-2.0)
+    assert read.frequency_hz == FCC_HOP_TABLE_HZ[2]
+
+
+def test_gateway_rejects_bad_reports_and_keeps_the_good_ones():
+    core = ReaderGatewayCore(readers={"r": ReaderBinding("r", "rsu", "rsu1", FCC_HOP_TABLE_HZ, frozenset({1}))})
+    reports = [_raw(channel_index=51), _raw(antenna_id=9), _raw(phase_raw=4096), _raw(epc="zz"),
+               _raw(first_seen_us=2_000_000)]
+    outs = core.handle("sim_reader_raw", {}, SimReaderReport(reader_id="r", time_s=1.0, reports=reports))
+    assert len(outs) == 1
+    assert dict(core.rejected) == {"bad_channel_index": 1, "unknown_antenna": 1, "bad_phase": 1, "bad_epc": 1}
+    assert core.handle("sim_reader_raw", {}, SimReaderReport(reader_id="nope", time_s=1.0, reports=[_raw()])) == []
+    assert core.rejected["unknown_reader"] == 1
+
+
+def test_gateway_keeps_reader_time_monotonic():
+    core = ReaderGatewayCore(readers={"r": ReaderBinding("r", "rsu", "rsu1", FCC_HOP_TABLE_HZ)})
+    a = core.handle("sim_reader_raw", {}, SimReaderReport(reader_id="r", time_s=1, reports=[_raw(first_seen_us=5_000_000)]))
+    b = core.handle("sim_reader_raw", {}, SimReaderReport(reader_id="r", time_s=1, reports=[_raw(first_seen_us=4_000_000)]))
+    assert b[0].message.time_s > a[0].message.time_s
+    assert b[0].message.reader_time_us == 4_000_000 and core.clock_steps == 1
+
+
+def test_velocity_travels_through_tag_memory():
+    vehicle = VehicleVelocityCore(vehicle_epcs={"veh1": EPC})
+    rsu = RsuVelocityCore(fleet={EPC: "veh1"})
+    outs = vehicle.handle("odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=10.0, speed_mps=23.45,
+                                                           speed_sigma_mps=0.1))
+    write = next(o.message for o in outs if o.topic == "tag_memory_write")
+    v2x = next(o.message for o in outs if o.topic == "velocity")
+    assert v2x.source == VelocitySource.V2X and v2x.speed_mps == 23.45
+    read = TagRead(reader_id="r", antenna_id=1, epc=EPC, reader_time_us=10_030_000, host_time_s=10.03, time_s=10.03,
+                   channel_index=1, frequency_hz=9e8, phase_rad=0.1, peak_rssi_dbm=-50, user_memory=write.words)
+    [decoded] = rsu.handle("rsu_tag_read", {}, read)
+    report = decoded.message
+    assert report.source == VelocitySource.TAG_MEMORY and report.vehicle_id == "veh1"
+    assert report.speed_mps == pytest.approx(23.45) and report.time_s == pytest.approx(10.0)
+    assert rsu.handle("rsu_tag_read", {}, read.model_copy(update={"time_s": 10.05})) == []  # same record again
+    corrupt = read.model_copy(update={"user_memory": [w ^ 1 for w in write.words], "time_s": 10.1})
+    assert rsu.handle("rsu_tag_read", {}, corrupt) == [] and rsu.rejected["bad_velocity_block"] == 1
+    # out-of-order odometry is refused, and writes are rate-limited to 10 Hz
+    assert vehicle.handle("odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=9.0, speed_mps=1,
+                                                          speed_sigma_mps=0.1)) == []
+    assert vehicle.rejected["out_of_order"] == 1
+    assert vehicle.handle("odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=10.05, speed_mps=1,
+                                                          speed_sigma_mps=0.1)) == []
+
+
+def test_stale_velocity_block_is_rejected():
+    rsu = RsuVelocityCore()
+    words = velocity_block.encode(1, 10.0, 0.1, 5.0)
+    read = TagRead(reader_id="r", antenna_id=1, epc=EPC, reader_time_us=9_000_000, host_time_s=9, time_s=9.0,
+                   channel_index=1, frequency_hz=9e8, phase_rad=0.1, peak_rssi_dbm=-50, user_memory=words)
+    assert rsu.handle("rsu_tag_read", {}, read) == [] and rsu.rejected["stale_velocity_block"] == 1
+
+
+def _static_reads(distance, seconds=12.0, seed=3, rf=None):
+    rng = np.random.default_rng(seed)
+    link = RoadsideLink(rf or RfParams(), rng)
+    t = 0.0
+    while t < seconds:
+        t += rng.exponential(1 / 30)
+        channel = link.channel_at(t)
+        raw, _ = link.measure("e", channel, distance, 0.0, link.rssi_dbm(distance, 0.0, 0.55))
+        yield t, FCC_HOP_TABLE_HZ[channel - 1], raw * 2 * math.pi / 4096
+
+
+@pytest.mark.parametrize("distance", [2.0, 10.0, 20.0])
+def test_thesis_ranging_localizes_a_static_tag(distance):
+    ranger = ThesisRanger()
+    errors = []
+    for t, f, phase in _static_reads(distance):
+        result = ranger.update(t, f, phase, 0.0)
+        if result is not None and t > 4.0:
+            errors.append(result.range_m - distance)
+    rmse = float(np.sqrt(np.mean(np.square(errors))))
+    assert len(errors) > 200 and rmse < 0.5, rmse  # thesis: filtered error < 1 m
+
+
+def test_thesis_ranging_is_wrong_without_phase_information():
+    """The estimator must use the phase: random phases give no distance."""
+    rng = np.random.default_rng(0)
+    ranger = ThesisRanger()
+    errors = []
+    for t, f, _ in _static_reads(10.0):
+        result = ranger.update(t, f, float(rng.uniform(0, 2 * math.pi)), 0.0)
+        if result is not None and t > 4:
+            errors.append(result.range_m - 10.0)
+    assert float(np.sqrt(np.mean(np.square(errors)))) > 2.0
+
+
+def test_ranging_core_projects_road_speed_and_rejects_bad_input(site):
+    core = RangingCore(site=site)
+    outs = []
+    for n, (t, f, phase) in enumerate(_static_reads(15.0, seconds=6)):
+        core.handle("velocity", {}, VelocityReport(vehicle_id="v", epc=EPC, time_s=t, speed_mps=0.0,
+                                                   speed_sigma_mps=0.1, source=VelocitySource.V2X, sequence=n))
+        read = TagRead(reader_id="rsu1-reader", antenna_id=1, epc=EPC, reader_time_us=int(t * 1e6), host_time_s=t,
+                       time_s=t, channel_index=1, frequency_hz=f, phase_rad=phase, peak_rssi_dbm=-60)
+        outs += core.handle("rsu_tag_read", {"rsu": "rsu1", "antenna": "1"}, read)
+    last = outs[-1].message
+    assert last.method == "thesis" and abs(last.range_m - 15.0) < 0.5 and RangeQuality.OK in last.quality
+    assert outs[-1].fields == {"rsu": "rsu1", "antenna": 1, "epc": EPC}
+    stale = TagRead(reader_id="rsu1-reader", antenna_id=1, epc=EPC, reader_time_us=0, host_time_s=0, time_s=0.0,
+                    channel_index=1, frequency_hz=9e8, phase_rad=0.1, peak_rssi_dbm=-60)
+    assert core.handle("rsu_tag_read", {"rsu": "rsu1", "antenna": "1"}, stale) == []
+    assert core.rejected["out_of_order"] == 1
+    assert core.handle("rsu_tag_read", {"rsu": "rsu1", "antenna": "7"}, stale.model_copy(update={"antenna_id": 7})) == []
+    assert core.rejected["unknown_antenna"] == 1
+
+
+def test_fusion_tracks_a_pass_and_finds_the_lane(site):
+    antenna = site.antenna("rsu1", 1)
+    road = site.road(101)
+    rng = np.random.default_rng(5)
+    for true_lane in (0, 1):
+        core = FusionCore(site=site)
+        lateral = road.lane(true_lane).center_offset_m
+        outs, s, t, speed = [], antenna.s_m - 48.0, 0.0, 20.0
+        while s < antenna.s_m - 2.0:
+            t += 1 / 30
+            s += speed / 30
+            r = slant_range(antenna, s, lateral, site.vehicle_tag_height_m) + rng.normal(0, 0.05)
+            outs += core.handle("range", {}, RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=t, range_m=r,
+                                                           sigma_m=0.05, method="test", reads_used=3,
+                                                           quality=[RangeQuality.OK]))
+            if int(t * 30) % 3 == 0:
+                outs += core.handle("velocity", {}, VelocityReport(
+                    vehicle_id="veh1", epc=EPC, time_s=t, speed_mps=speed + rng.normal(0, 0.1), speed_sigma_mps=0.1,
+                    source=VelocitySource.V2X, sequence=int(t * 100)))
+        track = [o.message for o in outs if o.topic == "track"][-1]
+        assert abs(track.s_m - s) < 0.5, (true_lane, track.s_m, s)
+        assert abs(track.speed_mps - speed) < 0.5
+        assert track.lane == true_lane and track.lane_probability > 0.9
+        assert track.vehicle_id == "veh1"
+        assert any(o.topic == "location_fix" for o in outs)
+
+
+def test_fusion_coasts_through_a_gap_and_gates_outliers(site):
+    core = FusionCore(site=site)
+    antenna = site.antenna("rsu1", 1)
+    lateral = site.road(101).lane(0).center_offset_m
+    s, t = antenna.s_m - 45.0, 0.0
+    for _ in range(40):
+        t += 1 / 30
+        s += 20 / 30
+        core.handle("range", {}, RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=t,
+                                               range_m=slant_range(antenna, s, lateral, 1.2), sigma_m=0.05,
+                                               method="t", reads_used=3, quality=[RangeQuality.OK]))
+    sigma_before = math.sqrt(core.tracks[EPC].best()[0].ekf.P[0, 0])
+    outs = core.handle("velocity", {}, VelocityReport(vehicle_id="v", epc=EPC, time_s=t + 3.0, speed_mps=20.0,
+                                                      speed_sigma_mps=0.1, source=VelocitySource.V2X, sequence=1))
+    coast = next(o.message for o in outs if o.topic == "track")
+    assert coast.coasting and math.sqrt(coast.covariance[0][0]) > sigma_before
+    assert abs(coast.s_m - (s + 60.0)) < 2.0
+    outlier = RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=t + 3.05, range_m=200.0, sigma_m=0.05,
+                            method="t", reads_used=3, quality=[RangeQuality.OK])
+    core.handle("range", {}, outlier)
+    assert core.rejected["gated_range"] == 1
+
+
+def test_lane_positioning_eq18_and_lane_change(site):
+    core = LanePositioningCore(site=site, vehicles={"veh1"})
+    tags = [t for t in road_tag_map(site) if t.lane == 0][20:23] + [t for t in road_tag_map(site) if t.lane == 1][24:25]
+    speed = 30.0
+    core.handle("odometry", {"vehicle": "veh1"}, VehicleOdometry(vehicle_id="veh1", time_s=0.0, speed_mps=speed,
+                                                                  speed_sigma_mps=0.1))
+    l_success, centre = success_strip(site, speed)
+    outs = []
+    for tag in tags:
+        t = 1.0 + tag.s_m / speed
+        read = TagRead(reader_id="veh1-bumper", antenna_id=1, epc=tag.epc, reader_time_us=int(t * 1e6), host_time_s=t,
+                       time_s=t, channel_index=1, frequency_hz=9e8, phase_rad=0.0, peak_rssi_dbm=-48)
+        outs = core.handle("bumper_tag_read", {"vehicle": "veh1"}, read)
+        pos = outs[0].message
+        assert pos.s_m == pytest.approx(tag.s_m - centre)
+        assert pos.error_bound_m == pytest.approx(l_success / 2 + site.road_tags[0].deployment_error_max_m)
+        assert pos.lane == tag.lane
+    assert pos.lane_change and pos.lane == 1
+    bogus = read.model_copy(update={"epc": EPC, "time_s": 99.0})
+    assert core.handle("bumper_tag_read", {"vehicle": "veh1"}, bogus) == [] and core.rejected["not_road_tag"] == 1
+    assert core.handle("odometry", {"vehicle": "vehX"}, VehicleOdometry(vehicle_id="vehX", time_s=0.0, speed_mps=1,
+                                                                         speed_sigma_mps=0.1)) == []
+    assert core.rejected["unknown_vehicle"] == 1
+
+
+def test_lane_positioning_stops_reading_when_stopped(site):
+    core = LanePositioningCore(site=site, vehicles={"veh1"})
+    moving = core.handle("odometry", {"vehicle": "veh1"}, VehicleOdometry(vehicle_id="veh1", time_s=0.0, speed_mps=20,
+                                                                           speed_sigma_mps=0.1))
+    command = next(o.message for o in moving if o.topic == "read_command")
+    assert command.reading and command.attempt_spacing_m == pytest.approx(0.9 * success_strip(site, 20)[0])
+    stopped = core.handle("odometry", {"vehicle": "veh1"}, VehicleOdometry(vehicle_id="veh1", time_s=1.0, speed_mps=0,
+                                                                            speed_sigma_mps=0.1))
+    assert not next(o.message for o in stopped if o.topic == "read_command").reading
+
+
+def test_perpendicular_offset_is_the_closest_approach(site):
+    antenna = site.antenna("rsu1", 1)
+    lateral = site.road(101).lane(1).center_offset_m
+    d = perpendicular_offset(antenna, lateral, 1.2)
+    assert slant_range(antenna, antenna.s_m, lateral, 1.2) == pytest.approx(d)

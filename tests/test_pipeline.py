@@ -1,0 +1,33 @@
+"""The whole graph of cores in one process: deterministic, and accurate where it should be."""
+import json
+
+from rfidnav.pipeline import run_scenario
+from rfidnav.report import records_from_pipeline, summarize
+
+
+def test_sim_scenario_is_deterministic(sim_profile):
+    a = run_scenario(sim_profile, duration_s=8)
+    b = run_scenario(sim_profile, duration_s=8)
+    dump = lambda p: [(o.topic, o.message.model_dump_json()) for o in p.log]  # noqa: E731
+    assert dump(a) == dump(b)
+    c = run_scenario(sim_profile, seed=99, duration_s=8)
+    assert dump(c) != dump(a)
+
+
+def test_full_scenario_through_every_core(sim_profile):
+    pipeline = run_scenario(sim_profile)
+    report = summarize(records_from_pipeline(pipeline.log))
+    for name in ("rsu_tag_read", "bumper_tag_read", "velocity", "range", "track", "lane_position", "truth",
+                 "tag_memory_write", "read_command", "location_fix"):
+        assert report.messages[name] > 0, name
+    sources = {json.loads(o.message.model_dump_json())["source"] for o in pipeline.log if o.topic == "velocity"}
+    assert sources == {"v2x", "tag_memory"}
+    # The thesis algorithm works on the stopped vehicle (veh3 queued 28 m from rsu2) ...
+    assert report.ranging["thesis static"].median_abs < 0.5
+    # ... RFID-ANS keeps every vehicle in its lane, inside the eq. (18) bound
+    assert report.lane_correct > 0.98
+    assert report.lane_within_bound > 0.95
+    assert report.lane_s.max_abs < 2 * 0.3048 * 8  # never worse than one read length
+    assert report.sim_finished
+    for name, core in pipeline.cores.items():
+        assert "core_error" not in core.rejected, name

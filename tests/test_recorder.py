@@ -1,0 +1,59 @@
+import json
+
+from mcap.reader import make_reader
+
+from schemas.messages import SimStatus, TagRead
+from schemas.topics import topic
+from services.recorder.core import McapRecorder
+from services.recorder.recover import recover
+
+READ = TagRead(reader_id="r", antenna_id=1, epc="300833b2ddd9014000000001", reader_time_us=1, host_time_s=0.0,
+               time_s=1.5, channel_index=1, frequency_hz=902.75e6, phase_rad=1.0, peak_rssi_dbm=-60.0)
+
+
+def test_recorded_file_reads_back_with_schemas_and_times(tmp_path):
+    path = tmp_path / "r.mcap"
+    key = topic("rsu_tag_read").key(site="demo", rsu="rsu1", antenna=1)
+    with open(path, "wb") as f:
+        rec = McapRecorder(stream=f, metadata={"rfidnav": {"profile": "test"}})
+        for i in range(100):
+            assert rec.record(key, READ.model_copy(update={"time_s": i * 0.1}).model_dump_json().encode(), 10**9 + i)
+        status_key = topic("sim_status").key(site="demo")
+        rec.record(status_key, SimStatus(scenario="s", seed=1, time_s=1, duration_s=2, finished=True,
+                                         reads_generated=3).model_dump_json().encode(), 2 * 10**9)
+        assert not rec.record("rfidnav/v1/demo/sim/reader/x/raw", b"{}", 1)  # not a logged topic
+        assert not rec.record("somewhere/else", b"{}", 1) and rec.rejected["unknown_key"] == 1
+        assert not rec.record(key, b"{not json", 1) and rec.rejected["invalid_json"] == 1
+        rec.finish()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == 101
+        schemas = {s.name: s for s in summary.schemas.values()}
+        assert set(schemas) == {"rfidnav.TagRead.v1", "rfidnav.SimStatus.v1"}
+        assert json.loads(schemas["rfidnav.TagRead.v1"].data)["title"] == "TagRead"
+        messages = list(reader.iter_messages(topics=[key]))
+        assert len(messages) == 100
+        _, channel, last = messages[-1]
+        assert channel.message_encoding == "json" and channel.metadata["rfidnav_topic"] == "rsu_tag_read"
+        assert last.publish_time == int(9.9 * 1e9) and last.sequence == 99
+        assert TagRead.model_validate_json(last.data).time_s == 9.9
+        assert {m.name for m in reader.iter_metadata()} == {"rfidnav"}
+
+
+def test_a_file_cut_short_keeps_its_flushed_chunks(tmp_path):
+    path = tmp_path / "cut.mcap"
+    key = topic("rsu_tag_read").key(site="demo", rsu="rsu1", antenna=1)
+    with open(path, "wb") as f:
+        rec = McapRecorder(stream=f)
+        for i in range(50):
+            rec.record(key, READ.model_dump_json().encode(), i)
+        rec.flush()
+        for i in range(10):
+            rec.record(key, READ.model_dump_json().encode(), 100 + i)
+        f.flush()  # crash here: no finish(), the last 10 are still in the open chunk
+    assert recover(path, tmp_path / "fixed.mcap") == 50
+    with open(tmp_path / "fixed.mcap", "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_summary().statistics.message_count == 50
+        assert {s.name for s in reader.get_summary().schemas.values()} == {"rfidnav.TagRead.v1"}

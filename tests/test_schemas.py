@@ -1,0 +1,84 @@
+import json
+import math
+
+import pytest
+from pydantic import ValidationError
+
+from schemas import road_tag, velocity_block
+from schemas.export import export_json_schemas
+from schemas.messages import ALL_MODELS, TagRead
+from schemas.site import FEET, Site, load_site
+from tests.conftest import REPO
+
+READ = dict(reader_id="r", antenna_id=1, epc="300833b2ddd9014000000001", reader_time_us=1, host_time_s=0.0,
+            time_s=0.0, channel_index=1, frequency_hz=902.75e6, phase_rad=1.0, peak_rssi_dbm=-60.0)
+
+
+def test_nan_and_out_of_range_values_are_refused():
+    TagRead(**READ)
+    for field, value in (("phase_rad", math.nan), ("phase_rad", 7.0), ("frequency_hz", math.inf),
+                         ("epc", "XYZ"), ("antenna_id", 0)):
+        with pytest.raises(ValidationError):
+            TagRead(**{**READ, field: value})
+    with pytest.raises(ValidationError):
+        TagRead(**{**READ, "user_memory": [70000]})
+    with pytest.raises(ValidationError):
+        TagRead.model_validate_json(json.dumps({**READ, "surprise": 1}))
+
+
+def test_json_schema_export_writes_one_valid_schema_per_type(tmp_path):
+    paths = export_json_schemas(tmp_path)
+    assert len(paths) == len(ALL_MODELS)
+    for path in paths:
+        schema = json.loads(path.read_text())
+        assert schema["$id"] == path.stem and "properties" in schema
+
+
+def test_velocity_block_round_trip_and_corruption():
+    words = velocity_block.encode(7, -12.34, 0.1, 123.456)
+    block = velocity_block.decode(words)
+    assert (block.sequence, block.speed_mps, block.sigma_mps) == (7, -12.34, 0.1)
+    assert velocity_block.unwrap_time(block.time_ms_mod, 123.9) == pytest.approx(123.456)
+    assert velocity_block.unwrap_time(block.time_ms_mod, 123.456 + 65.536 + 0.2) == pytest.approx(123.456 + 65.536)
+    for i in range(5):
+        bad = list(words)
+        bad[i] ^= 0x0100
+        with pytest.raises(velocity_block.VelocityBlockError):
+            velocity_block.decode(bad)
+    with pytest.raises(velocity_block.VelocityBlockError):
+        velocity_block.decode(words[:3])
+
+
+def test_road_tag_64_bit_layout_round_trips():
+    tag = road_tag.RoadTag(30.62798, -96.33435, direction=5, road_id=2047, lane=3, serial=65535)
+    data = tag.tag_data()
+    assert data < 2 ** 64
+    assert data & 0x7FF == 2047 and (data >> 11) & 0x7 == 5  # 11 bits road, 3 bits direction
+    decoded = road_tag.decode_epc(tag.epc())
+    assert (decoded.direction, decoded.road_id, decoded.lane, decoded.serial) == (5, 2047, 3, 65535)
+    # xxx-xx.xxx: a thousandth of a minute
+    assert abs(decoded.latitude_deg - 30.62798) <= 1 / 60_000
+    assert abs(decoded.longitude_deg + 96.33435) <= 1 / 60_000
+    with pytest.raises(road_tag.RoadTagError):
+        road_tag.decode_epc("300833b2ddd9014000000001")
+
+
+def test_demo_site_and_supplement_read_area():
+    site = load_site(REPO / "deploy/sites/demo.toml")
+    rear, front, width = site.bumper_reader.read_area
+    assert (front - rear) / FEET == pytest.approx(8.0, abs=0.05)  # supplement section 5: L_read ~ 8 ft
+    assert width / FEET == pytest.approx(7.0, abs=0.05)  # W_read ~ 7 ft
+
+
+def test_site_rejects_dangling_references():
+    raw = load_site(REPO / "deploy/sites/demo.toml").model_dump()
+    raw["rsus"][0]["road_id"] = 999
+    with pytest.raises(ValidationError):
+        Site.model_validate(raw)
+
+
+def test_geodetic_round_trip(site):
+    road = site.roads[0]
+    where = road.to_geodetic(1234.5, -1.83)
+    s, lateral = road.from_geodetic(where.latitude_deg, where.longitude_deg)
+    assert s == pytest.approx(1234.5, abs=1e-3) and lateral == pytest.approx(-1.83, abs=1e-3)

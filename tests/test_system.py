@@ -1,0 +1,127 @@
+"""Real processes over a real zenoh router on loopback: the launcher, every service, a user's script."""
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from schemas.topics import TOPICS, match_key
+from tests.conftest import REPO
+
+pytestmark = pytest.mark.slow
+
+
+def readme_snippet(endpoint: str, seconds: float) -> str:
+    """The README's 'print fused tracks' snippet, pointed at this test's router."""
+    text = (REPO / "README.md").read_text()
+    match = re.search(r"<!-- snippet:print_tracks -->\s*```python\n(.*?)```", text, re.S)
+    assert match, "README lost its print_tracks snippet"
+    code = match.group(1)
+    assert len(code.strip().splitlines()) <= 12
+    return code.replace("tcp/127.0.0.1:7447", endpoint).replace("time.sleep(60)", f"time.sleep({seconds})")
+
+
+def run_processes(run_dir: Path, launcher_pid: int) -> list[int]:
+    """PIDs of the launcher and of every service it started (they carry its pid)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            mine = str(run_dir) in cmd or f"--parent-pid {launcher_pid} " in cmd + " "
+            if mine and int(entry.name) != os.getpid():
+                pids.append(int(entry.name))
+    return pids
+
+
+def wait_for_port(endpoint: str, timeout: float = 30.0) -> None:
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection((host, int(port)), timeout=0.5).close()
+            return
+        except OSError:
+            time.sleep(0.1)
+    raise TimeoutError(endpoint)
+
+
+def launch(endpoint: str, run_dir: Path, duration: float, speed: float) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "rfidnav", "up", "--profile", "sim", "--name", "t", "--duration", str(duration),
+         "--speed", str(speed), "--listen", endpoint, "--runs-dir", str(run_dir), "--quiet"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_demo_runs_end_to_end_and_a_user_script_receives_tracks(endpoint, tmp_path):
+    run_dir = tmp_path / "runs"
+    launcher = launch(endpoint, run_dir, duration=14.0, speed=2.0)
+    script = tmp_path / "print_tracks.py"
+    script.write_text(readme_snippet(endpoint, seconds=20))
+    wait_for_port(endpoint)  # a user starts the script while the demo runs
+    user = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        out, _ = launcher.communicate(timeout=120)
+        user_out, _ = user.communicate(timeout=40)
+    finally:
+        for p in (launcher, user):
+            if p.poll() is None:
+                p.kill()
+    assert launcher.returncode == 0, out
+    track_lines = [line for line in user_out.splitlines() if " lane " in line and " s=" in line]
+    assert len(track_lines) > 10, user_out
+    assert "messages per topic" in out and "lane-correct rate" in out
+
+    mcap_path = run_dir / "t.mcap"
+    with open(mcap_path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        seen = {match_key(c.topic)[0].name for c in summary.channels.values()}
+        counts = {}
+        for _, channel, _ in reader.iter_messages():
+            name = match_key(channel.topic)[0].name
+            counts[name] = counts.get(name, 0) + 1
+    for t in TOPICS:
+        if t.logged:
+            assert t.name in seen and counts.get(t.name, 0) > 0, f"{t.name} missing from the recording"
+        else:
+            assert t.name not in seen
+    assert not run_processes(run_dir, launcher.pid)
+
+
+def test_ctrl_c_stops_every_process_within_3_s_and_finishes_the_recording(endpoint, tmp_path):
+    run_dir = tmp_path / "runs"
+    launcher = launch(endpoint, run_dir, duration=120.0, speed=1.0)
+    try:
+        deadline = time.monotonic() + 60
+        part = run_dir / "t.mcap.part"
+        while time.monotonic() < deadline and not (part.exists() and part.stat().st_size > 20_000):
+            assert launcher.poll() is None, launcher.stdout.read()
+            time.sleep(0.2)
+        assert part.exists(), "recording never started"
+        assert len(run_processes(run_dir, launcher.pid)) >= 8  # launcher + 7 services
+        launcher.send_signal(signal.SIGINT)
+        sent = time.monotonic()
+        while run_processes(run_dir, launcher.pid) and time.monotonic() - sent < 10:
+            time.sleep(0.05)
+        elapsed = time.monotonic() - sent
+        assert not run_processes(run_dir, launcher.pid), "processes left after SIGINT"
+        assert elapsed < 3.0, f"took {elapsed:.2f} s to stop"
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+        launcher.communicate(timeout=10)
+    with open(run_dir / "t.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > 100
