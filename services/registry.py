@@ -69,7 +69,7 @@ def _velocity(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
 def _ranging(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
     from services.ranging.core import RangingCore
 
-    return RangingCore(site=profile.site, method=profile.options("ranging").get("method", "thesis"))
+    return RangingCore(site=profile.site, method=profile.options("ranging").get("method", "multifreq"))
 
 
 def _fusion(profile: LoadedProfile, vehicle: str | None) -> CoreBase:

@@ -31,6 +31,7 @@ class RfParams(BaseModel):
     offset_slope_rad_per_hz: float = Field(0.0, description="hardware slope m of phi_o(f) (cable/group delay)")
     channel_jitter_rad: float = Field(0.0, ge=0, description="per-channel offset jitter (1-sigma)")
     doppler_noise_hz: float = Field(2.0, ge=0)
+    two_ray_reflection: float = Field(0.0, ge=-1, le=1, description="ground reflection coefficient (0: free space)")
     quantize: bool = True
 
 
@@ -69,14 +70,28 @@ class RoadsideLink:
             return 0.0
         return min(1.0, self.params.read_rate_hz * dt * min(1.0, margin / self.params.rate_falloff_db))
 
+    def multipath(self, channel_index: int, horizontal_m: float, antenna_height_m: float,
+                  tag_height_m: float) -> tuple[float, float]:
+        """(phase error rad, gain dB) of the two-ray ground reflection, squared for the round trip."""
+        gamma = self.params.two_ray_reflection
+        if gamma == 0.0:
+            return 0.0, 0.0
+        f = FCC_HOP_TABLE_HZ[channel_index - 1]
+        direct = math.hypot(horizontal_m, antenna_height_m - tag_height_m)
+        reflected = math.hypot(horizontal_m, antenna_height_m + tag_height_m)
+        path = 1 + gamma * direct / reflected * complex(math.cos(-2 * math.pi * f * (reflected - direct) / SPEED_OF_LIGHT_MPS),
+                                                         math.sin(-2 * math.pi * f * (reflected - direct) / SPEED_OF_LIGHT_MPS))
+        round_trip = path * path
+        return math.atan2(round_trip.imag, round_trip.real), 20 * math.log10(max(abs(round_trip), 1e-6))
+
     def measure(self, epc: str, channel_index: int, range_m: float, radial_velocity_mps: float,
-                rssi_dbm: float) -> tuple[int, int]:
+                rssi_dbm: float, phase_error_rad: float = 0.0) -> tuple[int, int]:
         """(phase_raw 0..4095, doppler_raw in 1/16 Hz) as an Impinj reader reports them."""
         p = self.params
         f = FCC_HOP_TABLE_HZ[channel_index - 1]
         tag_offset = self.tag_offsets.setdefault(epc, float(self.rng.uniform(0.3, 5.8)))
         phase = (-4 * math.pi * f * range_m / SPEED_OF_LIGHT_MPS + tag_offset + p.offset_slope_rad_per_hz * f
-                 + self.session_offset_rad + self.channel_jitter[channel_index - 1])
+                 + self.session_offset_rad + self.channel_jitter[channel_index - 1] + phase_error_rad)
         if self.rng.random() < p.pi_flip_probability:
             phase += math.pi
         noise = min(p.max_phase_noise_rad, p.phase_noise_rad * 10 ** ((p.good_signal_dbm - rssi_dbm) / 20))

@@ -186,14 +186,16 @@ class World:
                 if view is None:
                     continue
                 r, angle = view
-                rssi = link.rssi_dbm(r, angle, math.radians(antenna.beamwidth_deg) / 2)
+                t_read = self.time_s - float(self.rng.uniform(0, dt))
+                channel = link.channel_at(t_read)
+                horizontal = math.hypot(v.s_m - antenna.s_m, v.lateral_m - antenna.lateral_m)
+                phase_error, gain_db = link.multipath(channel, horizontal, antenna.height_m, v.spec.tag_height_m)
+                rssi = link.rssi_dbm(r, angle, math.radians(antenna.beamwidth_deg) / 2) + gain_db
                 if self.rng.random() >= link.read_probability(rssi, dt):
                     continue
-                t_read = self.time_s - float(self.rng.uniform(0, dt))
                 direction = self.site.road(v.spec.road_id).lane(v.lane).direction
                 radial = v.speed_mps * direction * (v.s_m - antenna.s_m) / max(r, 1e-3)
-                channel = link.channel_at(t_read)
-                phase_raw, doppler_raw = link.measure(v.spec.epc, channel, r, radial, rssi)
+                phase_raw, doppler_raw = link.measure(v.spec.epc, channel, r, radial, rssi, phase_error)
                 self._pending_rsu[rsu.reader_id].append(RawTagReport(
                     antenna_id=antenna.antenna_id, epc=v.spec.epc, first_seen_us=int(round(t_read * 1e6)),
                     channel_index=channel, phase_raw=phase_raw, rssi_centi_dbm=int(round(rssi * 100)),
@@ -252,11 +254,12 @@ class World:
             if t <= target:
                 speed = value
         measured = max(0.0, speed * v.speed_scale + float(self.rng.normal(0, odo.noise_mps)))
+        sigma = max(odo.noise_mps, 0.01) + abs(odo.scale_error) * speed
         if speed == 0.0:
-            measured = 0.0  # wheel speed sensors read zero at standstill
+            # Wheel-speed sensors see no ticks at standstill: zero, and certain of it.
+            measured, sigma = 0.0, 0.005
         return Output("odometry", {"vehicle": v.spec.vehicle_id}, VehicleOdometry(
-            vehicle_id=v.spec.vehicle_id, time_s=self.time_s, speed_mps=measured,
-            speed_sigma_mps=max(odo.noise_mps, 0.01) + abs(odo.scale_error) * speed))
+            vehicle_id=v.spec.vehicle_id, time_s=self.time_s, speed_mps=measured, speed_sigma_mps=sigma))
 
     def _truth(self, v: VehicleState) -> Output:
         road = self.site.road(v.spec.road_id)

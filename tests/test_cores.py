@@ -136,7 +136,7 @@ def test_thesis_ranging_is_wrong_without_phase_information():
 
 
 def test_ranging_core_projects_road_speed_and_rejects_bad_input(site):
-    core = RangingCore(site=site)
+    core = RangingCore(site=site, method="thesis")
     outs = []
     for n, (t, f, phase) in enumerate(_static_reads(15.0, seconds=6)):
         core.handle("velocity", {}, VelocityReport(vehicle_id="v", epc=EPC, time_s=t, speed_mps=0.0,

@@ -22,8 +22,8 @@ def test_full_scenario_through_every_core(sim_profile):
         assert report.messages[name] > 0, name
     sources = {json.loads(o.message.model_dump_json())["source"] for o in pipeline.log if o.topic == "velocity"}
     assert sources == {"v2x", "tag_memory"}
-    # The thesis algorithm works on the stopped vehicle (veh3 queued 28 m from rsu2) ...
-    assert report.ranging["thesis static"].median_abs < 0.5
+    # The stopped vehicle (veh3 queued 28 m from rsu2) is ranged to centimetres ...
+    assert report.ranging["multifreq static"].median_abs < 0.2
     # ... RFID-ANS keeps every vehicle in its lane, inside the eq. (18) bound
     assert report.lane_correct > 0.98
     assert report.lane_within_bound > 0.95

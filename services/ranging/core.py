@@ -1,45 +1,52 @@
 """Ranging core: RSU tag reads + velocity reports -> one range estimate per read.
 
-Velocity reports give speed along the road; the thesis algorithm wants radial velocity, so it
-is projected with the site geometry: a tag seen by an antenna that faces oncoming traffic is
-approaching, and v_r = -v * sqrt(1 - d_perp^2 / r^2), with d_perp the antenna's closest-approach
-offset to the road's lanes and r the current range estimate.
+Two methods, selectable per deployment (``method``): ``multifreq`` (default, the motion-aware
+multi-frequency estimator of ``multifreq.py``) and ``thesis`` (Leiker 2019, ``thesis.py``).
+Velocity reports give speed along the road; both want radial velocity, projected with the site
+geometry: a tag seen by an antenna that faces oncoming traffic is approaching, and
+v_r = -v * sqrt(1 - d_perp^2 / r^2), with d_perp the antenna's closest-approach offset to the
+road's lanes and r the current range estimate. For ``multifreq`` this is only a prior.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from pydantic import BaseModel
 
 from schemas.messages import RangeEstimate, RangeQuality, TagRead, VelocityReport
 from schemas.site import Antenna, Site, perpendicular_offset
 from services.common.core import CoreBase, Output
+from services.ranging.multifreq import MotionPrior, MultiFreqParams, MultiFreqRanger
 from services.ranging.thesis import ThesisParams, ThesisRanger
 
 VELOCITY_MAX_AGE_S = 1.0
+METHODS = ("multifreq", "thesis")
 
 
 @dataclass
 class _Velocity:
     time_s: float
     speed_mps: float
+    sigma_mps: float
     sequence: int
 
 
 @dataclass
 class RangingCore(CoreBase):
     site: Site
-    method: str = "thesis"
+    method: str = "multifreq"
     thesis: ThesisParams = field(default_factory=ThesisParams)
+    multifreq: MultiFreqParams = field(default_factory=MultiFreqParams)
+    use_velocity: bool = True  # False: phase-only ranging even when velocity reports arrive
     estimates: int = 0
-    _rangers: dict[tuple[str, int, str], ThesisRanger] = field(default_factory=dict, init=False)
+    _rangers: dict[tuple[str, int, str], ThesisRanger | MultiFreqRanger] = field(default_factory=dict, init=False)
     _last_read_time: dict[tuple[str, int, str], float] = field(default_factory=dict, init=False)
     _velocity: dict[str, _Velocity] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
-        if self.method != "thesis":
-            raise ValueError(f"unknown ranging method {self.method!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"unknown ranging method {self.method!r}; known: {', '.join(METHODS)}")
 
     def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
         if isinstance(message, VelocityReport):
@@ -54,7 +61,8 @@ class RangingCore(CoreBase):
             return []  # the same measurement delivered by the other path (tag memory and V2X)
         if last is not None and report.time_s < last.time_s:
             return self.reject("superseded_velocity", f"{report.epc} t={report.time_s} is older than the last report")
-        self._velocity[report.epc] = _Velocity(report.time_s, report.speed_mps, report.sequence)
+        self._velocity[report.epc] = _Velocity(report.time_s, report.speed_mps, report.speed_sigma_mps,
+                                               report.sequence)
         return []
 
     def _antenna(self, rsu_id: str, antenna_id: int) -> Antenna | None:
@@ -63,18 +71,42 @@ class RangingCore(CoreBase):
         except KeyError:
             return None
 
-    def _radial_velocity(self, rsu_id: str, antenna: Antenna, epc: str, time_s: float,
-                         range_m: float | None) -> float | None:
-        velocity = self._velocity.get(epc)
-        if velocity is None or time_s - velocity.time_s > VELOCITY_MAX_AGE_S:
-            return None
+    def _geometry(self, rsu_id: str, antenna: Antenna) -> tuple[float, float, float]:
+        """(closest-approach offset, sign of v_r for traffic in the beam, minimum possible range)."""
         road = self.site.road(self.site.rsu(rsu_id).road_id)
-        d_perp = min(perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
-                     for lane in road.lanes)
+        offsets = [perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
+                   for lane in road.lanes]
+        facing_oncoming = math.cos(math.radians(antenna.yaw_deg)) * road.lanes[0].direction < 0
+        return sum(offsets) / len(offsets), (-1.0 if facing_oncoming else 1.0), min(offsets)
+
+    def _motion_prior(self, rsu_id: str, antenna: Antenna, epc: str, time_s: float) -> MotionPrior:
+        road = self.site.road(self.site.rsu(rsu_id).road_id)
+        offsets = tuple(perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
+                        for lane in road.lanes)
+        facing_oncoming = math.cos(math.radians(antenna.yaw_deg)) * road.lanes[0].direction < 0
+        sign = -1.0 if facing_oncoming else 1.0
+        velocity = self._velocity.get(epc)
+        if not self.use_velocity or velocity is None or time_s - velocity.time_s > VELOCITY_MAX_AGE_S:
+            return MotionPrior(None, 0.0, sign, offsets)
+        age = max(time_s - velocity.time_s, 0.0)
+        if velocity.speed_mps == 0.0:
+            return MotionPrior(0.0, velocity.sigma_mps, sign, offsets)  # standstill until it moves again
+        return MotionPrior(velocity.speed_mps, math.hypot(velocity.sigma_mps, 2.0 * age), sign, offsets)
+
+    def _radial_velocity(self, rsu_id: str, antenna: Antenna, epc: str, time_s: float,
+                         range_m: float | None) -> tuple[float, float] | None:
+        """(v_r, sigma) from the latest velocity report, or None when there is none recent."""
+        velocity = self._velocity.get(epc)
+        if not self.use_velocity or velocity is None or time_s - velocity.time_s > VELOCITY_MAX_AGE_S:
+            return None
+        d_perp, sign, _ = self._geometry(rsu_id, antenna)
         r = range_m if range_m is not None else antenna.max_range_m
         along = math.sqrt(max(0.0, 1.0 - (d_perp / max(r, d_perp)) ** 2))
-        facing_oncoming = math.cos(math.radians(antenna.yaw_deg)) * road.lanes[0].direction < 0
-        return (-1.0 if facing_oncoming else 1.0) * velocity.speed_mps * along
+        age = max(time_s - velocity.time_s, 0.0)
+        if velocity.speed_mps == 0.0:
+            return 0.0, velocity.sigma_mps  # standstill is reported until the vehicle moves again
+        sigma = math.hypot(velocity.sigma_mps * along, 2.0 * age)  # up to 2 m/s^2 since the report
+        return sign * velocity.speed_mps * along, sigma
 
     def _on_read(self, rsu_id: str, read: TagRead) -> list[Output]:
         antenna = self._antenna(rsu_id, read.antenna_id)
@@ -86,29 +118,45 @@ class RangingCore(CoreBase):
         self._last_read_time[key] = read.time_s
         ranger = self._rangers.get(key)
         if ranger is None:
-            params = self.thesis
-            if antenna.phase_offset_slope_rad_per_hz:
-                params = ThesisParams(**{**params.__dict__, "offset_slope_rad_per_hz": antenna.phase_offset_slope_rad_per_hz})
-            ranger = self._rangers[key] = ThesisRanger(params)
-        radial = self._radial_velocity(rsu_id, antenna, read.epc, read.time_s, ranger.current_range_m)
-        result = ranger.update(read.time_s, read.frequency_hz, read.phase_rad, radial or 0.0)
-        if result is None:
-            return []
-        quality = []
-        if result.warming_up:
-            quality.append(RangeQuality.WARMING_UP)
+            ranger = self._rangers[key] = self._new_ranger(antenna)
+        if isinstance(ranger, ThesisRanger):
+            radial = self._radial_velocity(rsu_id, antenna, read.epc, read.time_s, ranger.current_range_m)
+            result = ranger.update(read.time_s, read.frequency_hz, read.phase_rad, radial[0] if radial else 0.0)
+            if result is None:
+                return []
+            quality = [RangeQuality.WARMING_UP] if result.warming_up else []
+            if result.raw_range_m is None:
+                quality.append(RangeQuality.COASTING)
+            estimate = dict(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
+                            raw_range_m=result.raw_range_m, reads_used=result.pairs_used)
+        else:
+            motion = self._motion_prior(rsu_id, antenna, read.epc, read.time_s)
+            radial = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
+            limits = (max(min(motion.lane_offsets_m) - 0.5, 0.0), antenna.max_range_m + 10.0)
+            result = ranger.update(read.time_s, read.frequency_hz, read.phase_rad, read.peak_rssi_dbm, motion, limits)
+            if result is None:
+                return []
+            quality = [RangeQuality.WARMING_UP] if result.warming_up else []
+            if result.ambiguous:
+                quality.append(RangeQuality.AMBIGUOUS)
+            estimate = dict(range_m=result.range_m, sigma_m=max(result.sigma_m, 1e-4),
+                            range_rate_mps=result.range_rate_mps, reads_used=result.reads_used)
         if radial is None:
             quality.append(RangeQuality.NO_VELOCITY)
-        if result.raw_range_m is None:
-            quality.append(RangeQuality.COASTING)
-        if not quality:
-            quality.append(RangeQuality.OK)
+        if not quality or quality == [RangeQuality.NO_VELOCITY] and self.method == "multifreq":
+            quality.insert(0, RangeQuality.OK)
         self.estimates += 1
         return [Output("range", {"rsu": rsu_id, "antenna": read.antenna_id, "epc": read.epc}, RangeEstimate(
-            rsu_id=rsu_id, antenna_id=read.antenna_id, epc=read.epc, time_s=read.time_s,
-            range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
-            raw_range_m=result.raw_range_m, method=self.method, reads_used=result.pairs_used,
-            quality=quality))]
+            rsu_id=rsu_id, antenna_id=read.antenna_id, epc=read.epc, time_s=read.time_s, method=self.method,
+            quality=quality, **estimate))]
+
+    def _new_ranger(self, antenna: Antenna) -> ThesisRanger | MultiFreqRanger:
+        slope = antenna.phase_offset_slope_rad_per_hz
+        if self.method == "thesis":
+            params = self.thesis if not slope else replace(self.thesis, offset_slope_rad_per_hz=slope)
+            return ThesisRanger(params)
+        params = self.multifreq if not slope else replace(self.multifreq, offset_slope_rad_per_hz=slope)
+        return MultiFreqRanger(params)
 
     def diagnostics(self) -> dict[str, float | int | str]:
         return {"estimates": self.estimates, "tags_tracked": len(self._rangers), "method": self.method}

@@ -1,0 +1,1 @@
+"""Benchmarks that print their figures: `python -m benchmarks.<name> --help`."""

@@ -1,0 +1,116 @@
+"""Scenario builders for the ranging benchmark and tests, on top of the real World.
+
+Static (thesis layout): antenna and tag at the same height on one line, the tag stopped at a
+known distance, optionally with the antenna turned off-axis. Moving: a pass through the read
+zone at a given speed with a random acceleration profile. Both run the real simulator, reader
+gateway and velocity-injection cores, so the reads and the velocity reports are exactly what the
+services would see.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from rfidnav.pipeline import Pipeline
+from schemas.messages import TagMemoryWrite, TagRead, VehicleTruth, VelocityReport
+from schemas.site import Site, bumper_reader_id
+from services.common.core import Output
+from services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
+from services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore, VelocityInjectionCore
+from schemas.rf_bands import FCC_HOP_TABLE_HZ
+from sim.rf import RfParams
+from sim.scenario import OdometryParams, Scenario, SimVehicle
+from sim.world import World
+
+EPC = "300833b2ddd90140000000aa"
+REALISTIC_RF = RfParams(channel_jitter_rad=0.05, offset_slope_rad_per_hz=2e-9, two_ray_reflection=-0.3)
+
+
+@dataclass
+class Recording:
+    reads: list[TagRead]
+    velocities: list[VelocityReport]
+    truth: list[VehicleTruth]
+    site: Site
+
+    def true_range(self, times: np.ndarray, key: str = "rsu1/1") -> np.ndarray:
+        t = np.array([x.time_s for x in self.truth])
+        r = np.array([x.ranges_m[key] for x in self.truth])
+        return np.interp(times, t, r)
+
+
+def bench_site(base: Site, yaw_offset_deg: float = 0.0, in_lane: bool = True) -> Site:
+    """The demo road with one RSU antenna; ``in_lane`` puts it on the lane line (thesis layout)."""
+    road = base.roads[0]
+    lane = road.lane(0)
+    antenna = base.rsus[0].antennas[0].model_copy(update={
+        "lateral_m": lane.center_offset_m if in_lane else base.rsus[0].antennas[0].lateral_m,
+        "height_m": base.vehicle_tag_height_m if in_lane else base.rsus[0].antennas[0].height_m,
+        "yaw_deg": 180.0 + yaw_offset_deg, "max_range_m": 55.0})
+    rsu = base.rsus[0].model_copy(update={"antennas": [antenna]})
+    return base.model_copy(update={"rsus": [rsu], "road_tags": []})
+
+
+def _record(site: Site, vehicle: SimVehicle, duration_s: float, seed: int, rf: RfParams,
+            inject_velocity: bool) -> Recording:
+    scenario = Scenario(name="bench", site="-", seed=seed, duration_s=duration_s, rf=rf,
+                        odometry=OdometryParams(), vehicles=[vehicle], road_tag_deployment_error=False)
+    world = World(site, scenario)
+    rsu = site.rsus[0]
+    gateway = ReaderGatewayCore(readers={
+        rsu.reader_id: ReaderBinding(rsu.reader_id, "rsu", rsu.rsu_id, FCC_HOP_TABLE_HZ, frozenset({1}))})
+    velocity = VelocityInjectionCore(vehicle=VehicleVelocityCore(vehicle_epcs={vehicle.vehicle_id: vehicle.epc}),
+                                     rsu=RsuVelocityCore(fleet={vehicle.epc: vehicle.vehicle_id}))
+    pipeline = Pipeline({"reader_gateway": gateway, "velocity_injection": velocity})
+    reads, velocities, truth = [], [], []
+    while not world.finished:
+        for output in world.step():
+            if output.topic == "sim_reader_raw" and output.message.reader_id == bumper_reader_id(vehicle.vehicle_id):
+                continue
+            for item in pipeline.feed(output):
+                if isinstance(item.message, TagMemoryWrite):
+                    world.apply(item.message)
+                elif item.topic == "rsu_tag_read":
+                    reads.append(item.message)
+                elif item.topic == "velocity" and item.fields["source"] == "tag_memory" and inject_velocity:
+                    velocities.append(item.message)
+                elif item.topic == "truth":
+                    truth.append(item.message)
+    return Recording(reads, velocities, truth, site)
+
+
+def static_recording(base: Site, distance_m: float, seed: int, duration_s: float = 20.0,
+                     yaw_offset_deg: float = 0.0, rf: RfParams = REALISTIC_RF) -> Recording:
+    site = bench_site(base, yaw_offset_deg)
+    antenna = site.rsus[0].antennas[0]
+    vehicle = SimVehicle(vehicle_id="bench", epc=EPC, road_id=site.roads[0].road_id, lane=0,
+                         start_s_m=antenna.s_m - distance_m, speed_profile=[(0.0, 0.0)])
+    return _record(site, vehicle, duration_s, seed, rf, inject_velocity=True)
+
+
+def moving_recording(base: Site, speed_mps: float, seed: int, max_accel_mps2: float = 2.0,
+                     inject_velocity: bool = True, rf: RfParams = REALISTIC_RF, zone_m: float = 45.0) -> Recording:
+    site = bench_site(base, in_lane=False)
+    antenna = site.rsus[0].antennas[0]
+    rng = np.random.default_rng(seed + 1000)
+    # speed knots every 0.5 s with accelerations uniform in +-max_accel (speed kept positive)
+    duration = (zone_m + 10.0) / max(speed_mps, 0.5) + 1.0
+    knots, v = [(0.0, speed_mps)], speed_mps
+    t = 0.0
+    while t < duration:
+        t += 0.5
+        v = max(0.3, v + float(rng.uniform(-max_accel_mps2, max_accel_mps2)) * 0.5)
+        knots.append((t, v))
+    vehicle = SimVehicle(vehicle_id="bench", epc=EPC, road_id=site.roads[0].road_id, lane=0,
+                         start_s_m=antenna.s_m - zone_m - 2.0, speed_profile=knots)
+    return _record(site, vehicle, min(duration, 40.0), seed, rf, inject_velocity)
+
+
+def as_outputs(recording: Recording) -> list[Output]:
+    """The recording as bus messages in time order, ready for a ranging core."""
+    items = [(r.time_s, Output("rsu_tag_read", {"rsu": "rsu1", "antenna": "1"}, r)) for r in recording.reads]
+    items += [(v.time_s, Output("velocity", {"vehicle": v.vehicle_id, "source": v.source.value}, v))
+              for v in recording.velocities]
+    items.sort(key=lambda x: x[0])
+    return [o for _, o in items]
