@@ -101,6 +101,34 @@ def _cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_design(args: argparse.Namespace) -> int:
+    from services.lane_positioning.design import DesignInputs, parse_length, parse_speed, report
+
+    defaults = DesignInputs()
+    inputs = DesignInputs(
+        lane_width_m=parse_length(args.lane_width) if args.lane_width else defaults.lane_width_m,
+        min_vehicle_length_m=parse_length(args.vehicle_length) if args.vehicle_length else defaults.min_vehicle_length_m,
+        min_vehicle_width_m=parse_length(args.vehicle_width) if args.vehicle_width else defaults.min_vehicle_width_m,
+        tag_data_bits=args.data_bits, tag_rate_bps=args.tag_rate, loss_ratio=args.loss_ratio,
+        speed_limit_mps=parse_speed(args.speed_limit) if args.speed_limit else defaults.speed_limit_mps,
+        read_interval_m=parse_length(args.read_interval) if args.read_interval else defaults.read_interval_m)
+    height = parse_length(args.height) if args.height else None
+    print(report(inputs, height, args.read_angle, args.pitch))
+    return 0
+
+
+def _cmd_ans_study(args: argparse.Namespace) -> int:
+    from sim.ans_study import StudyConfig, run_study, write_outputs
+
+    started = time.perf_counter()
+    results = run_study(StudyConfig(runs=args.runs), seed=args.seed)
+    elapsed = time.perf_counter() - started
+    for path in write_outputs(results, Path(args.out), elapsed):
+        print(path)
+    print((Path(args.out) / "ans_study.md").read_text())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rfidnav", description="UHF RFID vehicle localization over Zenoh")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -151,6 +179,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("mcap")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_report)
+
+    p = sub.add_parser("design", help="RFID-ANS reader design bounds, read area and h/alpha/theta search")
+    p.add_argument("--lane-width", help="e.g. 12ft or 3.66m (default: the supplement's section-4 values)")
+    p.add_argument("--vehicle-length", help="minimum vehicle length")
+    p.add_argument("--vehicle-width", help="minimum vehicle width")
+    p.add_argument("--data-bits", type=int, default=64)
+    p.add_argument("--tag-rate", type=float, default=256_000.0, help="tag data rate, bit/s")
+    p.add_argument("--speed-limit", help="e.g. 75mph, 120km/h or m/s")
+    p.add_argument("--loss-ratio", type=float, default=0.6, help="delta of eq. (5)")
+    p.add_argument("--read-interval", help="required read interval (upper bound on tag spacing)")
+    p.add_argument("--height", default="1.23ft", help="antenna height h")
+    p.add_argument("--read-angle", type=float, default=141.3, help="alpha, degrees")
+    p.add_argument("--pitch", type=float, default=6.7, help="theta, degrees")
+    p.set_defaults(func=_cmd_design)
+
+    p = sub.add_parser("ans-study", help="the RFID-ANS simulation study (supplement section 5), both schedulers")
+    p.add_argument("--out", default="runs/ans-study")
+    p.add_argument("--runs", type=int, default=100)
+    p.add_argument("--seed", type=int, default=2024)
+    p.set_defaults(func=_cmd_ans_study)
 
     p = sub.add_parser("recover", help="rewrite a crashed recording (.mcap.part) as a complete file")
     p.add_argument("damaged")

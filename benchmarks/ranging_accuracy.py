@@ -1,0 +1,91 @@
+"""Ranging accuracy benchmark: thesis method vs multifreq, same recordings, printed as a table.
+
+    python -m benchmarks.ranging_accuracy [--seeds N] [--distances 2,10,20,30,40] [--speeds 1,5,15,30]
+
+Static: thesis layout (antenna and tag at one height on a line), 20 s per distance, optional
+off-axis antenna. Moving: a pass through a 45 m zone with accelerations up to 2 m/s^2, injected
+speed through the tag's user memory (1 % scale error, 0.1 m/s noise, 50 ms latency), and without
+it. Impairments: phase noise growing at weak signal, pi flips, per-channel offset jitter
+(0.05 rad), an uncalibrated offset slope (2e-9 rad/Hz, ~5 cm bias), two-ray ground multipath,
+the read-rate model and 12-bit quantization. Error statistics use estimates made after the
+first 2 s of reads (static) or all non-warming estimates within 40 m (moving).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from services.common.config import load_profile
+from services.ranging.core import RangingCore
+from sim.ranging_scenarios import Recording, as_outputs, moving_recording, static_recording
+
+
+def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: float, max_range: float):
+    core = RangingCore(site=recording.site, method=method, use_velocity=use_velocity)
+    estimates = []
+    started = time.perf_counter()
+    for output in as_outputs(recording):
+        fields = {k: str(v) for k, v in output.fields.items()}
+        estimates += [o.message for o in core.handle(output.topic, fields, output.message)]
+    cost = time.perf_counter() - started
+    if not recording.reads:
+        return None
+    t0 = recording.reads[0].time_s
+    valid = [e for e in estimates if "warming_up" not in e.quality]
+    first_valid = (valid[0].time_s - t0) if valid else float("nan")
+    chosen = [e for e in valid if e.time_s - t0 >= after_s]
+    if not chosen:
+        return None
+    times = np.array([e.time_s for e in chosen])
+    truth = recording.true_range(times)
+    keep = truth <= max_range
+    err = np.array([e.range_m for e in chosen])[keep] - truth[keep]
+    if err.size == 0:
+        return None
+    return dict(rmse=float(np.sqrt(np.mean(err ** 2))), p95=float(np.percentile(np.abs(err), 95)),
+                max=float(np.abs(err).max()), first=first_valid, outliers=float(np.mean(np.abs(err) > 1.0)),
+                us_per_read=cost / len(recording.reads) * 1e6, n=int(err.size))
+
+
+def row(label: str, results: list[dict | None]) -> str:
+    good = [r for r in results if r]
+    if not good:
+        return f"| {label} | - | - | - | - | - | - |"
+    mean = lambda k: float(np.mean([r[k] for r in good]))  # noqa: E731
+    rmse = float(np.sqrt(np.mean([r["rmse"] ** 2 for r in good])))
+    return (f"| {label} | {rmse:.3f} | {mean('p95'):.3f} | {max(r['max'] for r in good):.2f} | {mean('first'):.2f} | "
+            f"{100 * mean('outliers'):.1f} % | {mean('us_per_read'):.0f} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--distances", default="2,4,6,8,10,15,20,25,30,35,40")
+    parser.add_argument("--angles", default="22,45")
+    parser.add_argument("--speeds", default="1,5,15,30")
+    args = parser.parse_args()
+    site = load_profile("sim").site
+    seeds = range(args.seeds)
+    print("| case / method | RMSE m | p95 m | max m | first valid s | outliers >1 m | us/read |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for distance in [float(d) for d in args.distances.split(",") if d]:
+        recordings = [static_recording(site, distance, seed) for seed in seeds]
+        for method in ("thesis", "multifreq"):
+            print(row(f"static {distance:g} m, {method}", [evaluate(r, method, True, 2.0, 1e9) for r in recordings]),
+                  flush=True)
+    for angle in [float(a) for a in args.angles.split(",") if a]:
+        recordings = [static_recording(site, 30.0, seed, yaw_offset_deg=angle) for seed in seeds]
+        for method in ("thesis", "multifreq"):
+            print(row(f"static 30 m, {angle:g} deg off-axis, {method}",
+                      [evaluate(r, method, True, 2.0, 1e9) for r in recordings]), flush=True)
+    for speed in [float(s) for s in args.speeds.split(",") if s]:
+        recordings = [moving_recording(site, speed, seed) for seed in seeds]
+        for method, injected in (("thesis", True), ("multifreq", True), ("multifreq", False)):
+            label = f"moving {speed:g} m/s, {method}{'' if injected else ', no injected speed'}"
+            print(row(label, [evaluate(r, method, injected, 0.0, 40.0) for r in recordings]), flush=True)
+
+
+if __name__ == "__main__":
+    main()

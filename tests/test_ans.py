@@ -1,0 +1,82 @@
+"""RFID-ANS: the design calculator reproduces the supplement; the study runs and compares schedulers."""
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from schemas.site import FEET
+from services.lane_positioning.design import DesignInputs, bounds, check, parse_length, parse_speed, read_area, search
+from sim.ans_study import StudyConfig, run_point, tag_layout, write_outputs
+from tests.conftest import REPO
+
+
+def test_section_4_bounds():
+    b = bounds(DesignInputs())
+    assert b.w_min_m / FEET == pytest.approx(6.9, abs=1e-6)
+    assert b.w_max_m / FEET == pytest.approx(12.0, abs=1e-6)
+    assert b.l_min_m / FEET == pytest.approx(0.046, abs=5e-4)
+    assert b.l_max_m / FEET == pytest.approx(8.8, abs=1e-6)
+    assert (b.diagonal_max_m / FEET) ** 2 == pytest.approx(144.0)
+
+
+def test_section_5_read_area():
+    length, width = read_area(1.23 * FEET, math.radians(141.3), math.radians(6.7))
+    assert length / FEET == pytest.approx(8.0, abs=0.05)
+    assert width / FEET == pytest.approx(7.0, abs=0.05)
+    assert bounds(DesignInputs()).tag_spacing_min_m(width, length) / FEET == pytest.approx(10.7, abs=0.1)
+    assert all(check(bounds(DesignInputs()), length, width).values())
+    with pytest.raises(ValueError):
+        read_area(1.0, math.radians(141.3), math.radians(30))
+
+
+def test_search_maximizes_read_length_within_every_bound():
+    b = bounds(DesignInputs())
+    design = search(b)
+    assert design is not None and all(check(b, design.read_length_m, design.read_width_m).values())
+    assert design.read_length_m > read_area(1.23 * FEET, math.radians(141.3), math.radians(6.7))[0]
+    assert design.read_length_m > 0.95 * b.l_max_m  # the binding bound is L_Vmin
+
+
+def test_units_parse():
+    assert parse_length("12ft") == pytest.approx(3.6576) and parse_length("3.66m") == 3.66
+    assert parse_speed("75mph") == pytest.approx(33.528) and parse_speed("36km/h") == pytest.approx(10.0)
+
+
+def test_layout_is_five_miles_of_alternating_spacing():
+    positions = tag_layout(StudyConfig())
+    gaps = np.diff(positions)
+    assert len(positions) == 1000 and set(np.round(gaps)) == {18.0, 36.0}
+    assert (positions[-1] - positions[0]) / 5280 == pytest.approx(5.1, abs=0.1)
+
+
+def test_study_point_and_the_better_scheduler():
+    cfg = StudyConfig(tags=300, runs=20)
+    paper = run_point(cfg, 70, 0.1, "paper", np.random.default_rng(1))
+    ours = run_point(cfg, 70, 0.1, "interval", np.random.default_rng(1))
+    assert paper.tags_read > 0.97 and 0.5 < paper.attempts_successful < 0.9
+    assert ours.tags_read >= 0.99 and ours.attempts_successful >= 0.9
+    assert ours.position_error_mean_ft < paper.position_error_mean_ft
+    worse = run_point(cfg, 70, 0.6, "paper", np.random.default_rng(1))
+    assert worse.tags_read < paper.tags_read  # deployment error costs reads (Fig. 8)
+    again = run_point(cfg, 70, 0.1, "paper", np.random.default_rng(1))
+    assert again == paper
+
+
+def test_outputs_include_both_figures(tmp_path):
+    cfg = StudyConfig(tags=60, runs=3)
+    results = [run_point(cfg, limit, 0.1, s, np.random.default_rng(0)) for limit in (50, 60, 70, 80, 90, 100)
+               for s in ("paper", "interval")]
+    results += [run_point(cfg, 70, e, s, np.random.default_rng(0)) for e in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+                for s in ("paper", "interval")]
+    paths = write_outputs(results, tmp_path, 0.1)
+    names = {p.name for p in paths}
+    assert {"fig7_speed_limit.png", "fig8_deployment_error.png", "ans_study.md", "ans_study.csv"} <= names
+    assert (tmp_path / "fig7_speed_limit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_design_cli_prints_the_example():
+    out = subprocess.run([sys.executable, "-m", "rfidnav", "design"], cwd=REPO, capture_output=True, text=True,
+                         check=True).stdout
+    assert "6.900" in out and "8.800" in out and "0.046" in out and "144.0" in out
