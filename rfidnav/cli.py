@@ -129,6 +129,13 @@ def _cmd_ans_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sim_reader(args: argparse.Namespace) -> int:
+    from sim.reader_emulator import run_standalone
+
+    run_standalone(args.host, args.port, args.tags, args.rate, args.flood)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rfidnav", description="UHF RFID vehicle localization over Zenoh")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -199,6 +206,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--seed", type=int, default=2024)
     p.set_defaults(func=_cmd_ans_study)
+
+    p = sub.add_parser("sim", help="simulator tools")
+    sim_sub = p.add_subparsers(dest="sim_command", required=True)
+    r = sim_sub.add_parser("reader", help="a stand-alone LLRP reader emulator for any LLRP client")
+    r.add_argument("--host", default="127.0.0.1")
+    r.add_argument("--port", type=int, default=5084)
+    r.add_argument("--tags", type=int, default=3)
+    r.add_argument("--rate", type=float, default=30.0, help="reads per second per tag")
+    r.add_argument("--flood", type=float, default=0.0, help="instead: this many reads/s in total (benchmarks)")
+    r.set_defaults(func=_cmd_sim_reader)
 
     p = sub.add_parser("recover", help="rewrite a crashed recording (.mcap.part) as a complete file")
     p.add_argument("damaged")

@@ -22,7 +22,7 @@ import zenoh
 from schemas.topics import LIVELINESS_TEMPLATE, topic
 from services.common.bus import ZenohSettings, open_session
 from services.common.config import LoadedProfile, load_profile
-from services.registry import START_ORDER
+from services.registry import START_ORDER, reader_endpoints, reader_link
 
 READY_TIMEOUT_S = 60.0
 STOP_GRACE_S = 1.0
@@ -69,6 +69,28 @@ class LiveState:
         with self.lock:
             self.sim_time_s, self.sim_duration_s = s["time_s"], s["duration_s"]
             self.sim_finished = self.sim_finished or bool(s.get("finished"))
+
+
+def free_port_block(count: int, attempts: int = 50) -> int:
+    """A base port such that base .. base+count-1 are free on loopback now."""
+    import random
+    import socket
+
+    for _ in range(attempts):
+        base = random.randint(20000, 60000 - count)
+        sockets = []
+        try:
+            for port in range(base, base + count):
+                s = socket.socket()
+                s.bind(("127.0.0.1", port))
+                sockets.append(s)
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in sockets:
+                s.close()
+    raise RuntimeError("no block of free loopback ports")
 
 
 def _child_command(name: str, profile: LoadedProfile, endpoint: str, extra: list[str]) -> list[str]:
@@ -194,6 +216,9 @@ def up(profile_name: str = "sim", name: str | None = None, speed: float | None =
                 router.declare_subscriber(topic("sim_status").selector(site=site_id), state.on_status)]
         try:
             extras = {"recorder": ["--out", str(out)]}
+            if "sim" in services and reader_link(profile) == "llrp":
+                base = ["--llrp-port-base", str(free_port_block(len(reader_endpoints(profile))))]
+                extras["reader_gateway"] = base
             sim_extra = []
             if speed is not None:
                 sim_extra += ["--speed", str(speed)]
@@ -201,7 +226,7 @@ def up(profile_name: str = "sim", name: str | None = None, speed: float | None =
                 sim_extra += ["--duration", str(duration)]
             if seed is not None:
                 sim_extra += ["--seed", str(seed)]
-            extras["sim"] = sim_extra
+            extras["sim"] = sim_extra + extras.get("reader_gateway", [])
             deadline = time.monotonic() + READY_TIMEOUT_S
             for service in services:
                 if service == "sim":

@@ -105,3 +105,33 @@ SERVICES: dict[str, ServiceEntry] = {e.name: e for e in (
 
 # Start order: the recorder first so it misses nothing, the simulator last so everything listens.
 START_ORDER = ("recorder", "reader_gateway", "velocity_injection", "ranging", "fusion", "lane_positioning", "sim")
+
+
+def reader_link(profile: LoadedProfile) -> str:
+    """How the gateway reaches its readers: "llrp" (TCP, real or emulated) or "zenoh" (the
+    simulator's air interface published on the bus; no LLRP)."""
+    return str(profile.options("reader_gateway").get("link", "llrp"))
+
+
+def reader_endpoints(profile: LoadedProfile, port_base: int | None = None,
+                     vehicle: str | None = None) -> dict[str, tuple[str, int, int]]:
+    """reader id -> (host, port, user-memory words) for every reader this host's gateway serves.
+
+    With ``port_base`` (the sim profile) every reader, in reader-id order, listens on
+    127.0.0.1:port_base+i, so the simulator's emulators and the gateway agree without config.
+    """
+    from schemas.site import bumper_reader_id
+
+    readers: dict[str, tuple[str, int, int]] = {}
+    roles = _host_roles(profile)
+    if "rsu" in roles:
+        for rsu in profile.site.rsus:
+            if not profile.profile.rsu_id or rsu.rsu_id == profile.profile.rsu_id:
+                readers[rsu.reader_id] = (rsu.reader.host, rsu.reader.port, rsu.reader.user_memory_words)
+    if "vehicle" in roles:
+        bumper = profile.options("reader_gateway").get("bumper_reader", {})
+        for vehicle_id in _vehicles(profile, vehicle):
+            readers[bumper_reader_id(vehicle_id)] = (bumper.get("host", "127.0.0.1"), int(bumper.get("port", 5084)), 0)
+    if port_base is not None:
+        readers = {rid: ("127.0.0.1", port_base + i, words) for i, (rid, (_, _, words)) in enumerate(sorted(readers.items()))}
+    return readers

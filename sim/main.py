@@ -17,7 +17,7 @@ from services.common.bus import Bus, Inbox, open_session
 from services.common.cli import add_service_arguments, context_from_args
 from services.common.core import CoreBase
 from services.common.runner import log, publish_outputs
-from services.registry import SERVICES
+from services.registry import SERVICES, reader_endpoints, reader_link
 from sim.scenario import load_scenario
 from sim.world import World
 
@@ -32,6 +32,74 @@ class _SimCounters(CoreBase):
                 "reads_generated": self.world.reads_generated}
 
 
+class Emulators:
+    """One emulated LLRP reader per simulated reader, served from a background asyncio thread.
+    Reader time is the simulation clock, so reports carry sim time like the rest of the bus."""
+
+    def __init__(self, endpoints: dict[str, tuple[str, int, int]], world: World):
+        import asyncio
+        import threading
+
+        from sim.reader_emulator import QueueTagSource, serve
+
+        from sim.reader_emulator import EmulatedReader
+
+        self.sources = {reader_id: QueueTagSource() for reader_id in endpoints}
+        self.states: dict[str, list[EmulatedReader]] = {reader_id: [] for reader_id in endpoints}
+        self.loop = asyncio.new_event_loop()
+        self.ready = threading.Event()
+        self.servers = []
+
+        async def start() -> None:
+            for reader_id, (host, port, _) in endpoints.items():
+                def factory(states=self.states[reader_id]) -> EmulatedReader:
+                    states.append(EmulatedReader())
+                    return states[-1]
+
+                self.servers.append(await serve(host, port, self.sources[reader_id],
+                                                clock_us=lambda: int(world.time_s * 1e6), reader_factory=factory))
+            self.ready.set()
+
+        def run() -> None:
+            asyncio.set_event_loop(self.loop)
+            self.loop.run_until_complete(start())
+            self.loop.run_forever()
+
+        self.thread = threading.Thread(target=run, name="llrp-emulators", daemon=True)
+        self.thread.start()
+        if not self.ready.wait(10):
+            raise RuntimeError("LLRP emulators did not start")
+        log.info("sim: LLRP readers on %s", ", ".join(f"{r}@{h}:{p}" for r, (h, p, _) in endpoints.items()))
+
+    def wait_until_inventorying(self, timeout_s: float) -> bool:
+        """True once every reader has a client whose ROSpec is running (a gateway is listening)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if all(any(s.running is not None for s in states) for states in self.states.values()):
+                return True
+            time.sleep(0.05)
+        return False
+
+    def stop(self) -> None:
+        import asyncio
+
+        async def shutdown() -> None:
+            for server in self.servers:
+                server.kill()
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            self.loop.stop()
+
+        asyncio.run_coroutine_threadsafe(shutdown(), self.loop)
+        self.thread.join(timeout=2)
+
+
+def start_emulators(profile, port_base: int, world: World) -> Emulators:
+    return Emulators(reader_endpoints(profile, port_base), world)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="rfidnav run sim", description=SERVICES["sim"].description)
     add_service_arguments(parser)
@@ -39,6 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, help="override the scenario's duration (s)")
     parser.add_argument("--seed", type=int, help="override the scenario's seed")
     parser.add_argument("--start-delay", type=float, default=0.0, help="wait before the first step (s)")
+    parser.add_argument("--link", choices=["llrp", "zenoh"], help="override the profile's reader link")
+    parser.add_argument("--llrp-port-base", type=int, default=5084, help="emulated readers on 127.0.0.1:<base + i>")
+    parser.add_argument("--wait-for-readers", type=float, default=15.0,
+                        help="wait this long for gateways to start inventory before the first step (s)")
     args = parser.parse_args(argv)
     ctx, profile = context_from_args("sim", args)
     if profile.scenario_path is None:
@@ -49,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     speed = args.speed if args.speed is not None else float(profile.options("sim").get("speed", 1.0))
     world = World(profile.site, scenario, args.seed)
     counters = _SimCounters(world)
+    emulators = start_emulators(profile, args.llrp_port_base, world) if (args.link or reader_link(profile)) == "llrp" else None
 
     with open_session(ctx.zenoh) as session:
         bus = Bus(session, ctx.site_id)
@@ -57,6 +130,8 @@ def main(argv: list[str] | None = None) -> int:
             inbox.subscribe(topic(name), topic(name).selector(site=ctx.site_id))
         token = session.liveliness().declare_token(liveliness_key(ctx.site_id, "sim", ctx.instance))
         time.sleep(args.start_delay)
+        if emulators is not None and not emulators.wait_until_inventorying(args.wait_for_readers):
+            log.warning("sim: not every reader has an LLRP client after %.0f s; starting anyway", args.wait_for_readers)
         log.info("sim: scenario %s, %.0f s at %sx", scenario.name, scenario.duration_s, speed or "max")
         wall_start = time.monotonic()
         next_health = wall_start
@@ -72,7 +147,13 @@ def main(argv: list[str] | None = None) -> int:
                         world.apply(item.topic.model.model_validate_json(item.payload))
                     except ValidationError:
                         counters.reject("invalid_payload", item.key)
-                publish_outputs(bus, world.step())
+                outputs = world.step()
+                if emulators is not None:  # the readers' air interface goes out as LLRP over TCP
+                    for output in outputs:
+                        if output.topic == "sim_reader_raw":
+                            emulators.sources[output.message.reader_id].push(output.message.reports)
+                    outputs = [o for o in outputs if o.topic != "sim_reader_raw"]
+                publish_outputs(bus, outputs)
                 now = time.monotonic()
                 if speed > 0:
                     ahead = world.time_s / speed - (now - wall_start)
@@ -89,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
             inbox.close()
             token.undeclare()
             bus.close()
+            if emulators is not None:
+                emulators.stop()
     log.info("sim finished at t=%.2f s, %d reads", world.time_s, world.reads_generated)
     return 0
 

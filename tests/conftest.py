@@ -32,3 +32,8 @@ def free_tcp_port() -> int:
 @pytest.fixture
 def endpoint() -> str:
     return f"tcp/127.0.0.1:{free_tcp_port()}"
+
+
+@pytest.fixture
+def unused_port() -> int:
+    return free_tcp_port()

@@ -43,6 +43,13 @@ class ReaderGatewayCore(CoreBase):
     clock_steps: int = 0
     _clocks: dict[str, _ReaderClock] = field(default_factory=dict, init=False)
 
+    def set_hop_table(self, reader_id: str, table_hz: tuple[float, ...]) -> None:
+        """The reader's own frequency table, as its capabilities reported it."""
+        binding = self.readers.get(reader_id)
+        if binding is not None and table_hz:
+            self.readers[reader_id] = ReaderBinding(binding.reader_id, binding.kind, binding.owner,
+                                                    tuple(table_hz), binding.antennas)
+
     def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
         if topic != "sim_reader_raw" or not isinstance(message, SimReaderReport):
             return self.reject("unexpected_topic", topic)

@@ -1,13 +1,114 @@
-"""Zenoh shell of the reader_gateway service: `rfidnav run reader_gateway --profile ...`."""
+"""Zenoh shell of the reader gateway: `rfidnav run reader_gateway --profile ...`.
+
+With the LLRP link (the default) one asyncio LLRP client per reader runs in a background thread;
+its reports are handed to the pure core on the main thread, which publishes them. With the
+"zenoh" link the simulator's air-interface messages are consumed from the bus instead.
+"""
 from __future__ import annotations
 
+import argparse
+import asyncio
+import queue
 import sys
+import threading
+import time
 
-from services.common.generic_main import main as _run
+from schemas.topics import liveliness_key
+from services.common.bus import Bus, open_session
+from services.common.cli import add_service_arguments, context_from_args
+from services.common.runner import log, publish_outputs, run_message_service
+from services.reader_gateway.core import ReaderGatewayCore
+from services.reader_gateway.llrp_client import ClientConfig, LLRPClient
+from services.registry import SERVICES, reader_endpoints, reader_link
 
 
 def main(argv: list[str] | None = None) -> int:
-    return _run("reader_gateway", argv)
+    entry = SERVICES["reader_gateway"]
+    parser = argparse.ArgumentParser(prog="rfidnav run reader_gateway", description=entry.description)
+    add_service_arguments(parser)
+    parser.add_argument("--link", choices=["llrp", "zenoh"], help="override the profile's reader link")
+    parser.add_argument("--llrp-port-base", type=int, help="sim: readers on 127.0.0.1:<base + i>")
+    args = parser.parse_args(argv)
+    ctx, profile = context_from_args("reader_gateway", args)
+    core = entry.build_core(profile, args.vehicle)
+    if (args.link or reader_link(profile)) == "zenoh":
+        run_message_service(ctx, core, entry.inputs)
+        return 0
+    run_llrp(ctx, core, reader_endpoints(profile, args.llrp_port_base, args.vehicle))
+    return 0
+
+
+def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, int]]) -> None:
+    inbox: queue.Queue = queue.Queue(maxsize=1_000_000)
+    dropped = [0]
+    clients: dict[str, LLRPClient] = {}
+    hop_tables: queue.Queue = queue.Queue()
+
+    def make_client(reader_id: str, host: str, port: int, words: int) -> LLRPClient:
+        def on_reports(reports: list, host_time: float) -> None:
+            try:
+                inbox.put_nowait((reader_id, reports, host_time))
+            except queue.Full:
+                dropped[0] += len(reports)
+
+        return LLRPClient(ClientConfig(host=host, port=port, user_memory_words=words, report_every_n=64),
+                          on_reports, lambda table: hop_tables.put((reader_id, table)))
+
+    for reader_id, (host, port, words) in endpoints.items():
+        if reader_id in core.readers:
+            clients[reader_id] = make_client(reader_id, host, port, words)
+    loop = asyncio.new_event_loop()
+    stop_async = asyncio.Event()
+
+    def network() -> None:
+        asyncio.set_event_loop(loop)
+        loop.run_until_complete(asyncio.gather(*(c.run(stop_async) for c in clients.values())))
+
+    thread = threading.Thread(target=network, name="llrp", daemon=True)
+    thread.start()
+    with open_session(ctx.zenoh) as session:
+        bus = Bus(session, ctx.site_id)
+        token = session.liveliness().declare_token(liveliness_key(ctx.site_id, ctx.name, ctx.instance))
+        log.info("reader_gateway: LLRP to %s", ", ".join(f"{r}@{h}:{p}" for r, (h, p, _) in endpoints.items()))
+        next_health = time.monotonic()
+        last_input = None
+        try:
+            while not ctx.stop.is_set() and not ctx.parent_gone():
+                while not hop_tables.empty():
+                    reader_id, table = hop_tables.get_nowait()
+                    core.set_hop_table(reader_id, table)
+                batch = []
+                try:
+                    batch.append(inbox.get(timeout=0.05))
+                    while len(batch) < 200:
+                        batch.append(inbox.get_nowait())
+                except queue.Empty:
+                    pass
+                for reader_id, reports, host_time in batch:
+                    ctx.received["llrp_tag_report"] += len(reports)
+                    publish_outputs(bus, core.convert(reader_id, reports, host_time))
+                    last_input = host_time
+                ctx.log_rejections(core)
+                if time.monotonic() >= next_health:
+                    next_health += 1.0
+                    health = ctx.health(core, bus, None, "running", last_input)
+                    detail = dict(health.detail)
+                    for reader_id, client in clients.items():
+                        s = client.stats
+                        detail[f"{reader_id}.connected"] = int(s.connected)
+                        detail[f"{reader_id}.reconnects"] = s.reconnects
+                        detail[f"{reader_id}.decode_errors"] = s.decode_errors
+                        detail[f"{reader_id}.refused_steps"] = s.refused_steps
+                        detail[f"{reader_id}.last_gap_s"] = round(s.last_gap_s, 3)
+                    state = "running" if all(c.stats.connected for c in clients.values()) else "degraded"
+                    bus.put("health", health.model_copy(update={"detail": detail, "state": state,
+                                                                "dropped": dropped[0]}),
+                            service=ctx.name, instance=ctx.instance)
+        finally:
+            loop.call_soon_threadsafe(stop_async.set)
+            thread.join(timeout=2.0)
+            token.undeclare()
+            bus.close()
 
 
 if __name__ == "__main__":

@@ -1,0 +1,83 @@
+"""Reader-gateway throughput: LLRP bytes over TCP -> decode -> TagRead -> zenoh, end to end.
+
+    python -m benchmarks.llrp_throughput [--offered 30000] [--seconds 10]
+
+Three processes on this machine: an emulated reader flooding RO_ACCESS_REPORTs
+(`rfidnav sim reader --flood`), the real reader-gateway service connected to it over LLRP, and
+this process, a zenoh router that counts the TagRead messages it receives. The same-process
+baseline decodes and converts the same reports without any I/O, for the ratio.
+"""
+from __future__ import annotations
+
+import argparse
+import socket
+import subprocess
+import sys
+import time
+
+from services.common.bus import ZenohSettings, open_session
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def baseline(reports_per_frame: int = 64, frames: int = 300) -> float:
+    from schemas.rf_bands import FCC_HOP_TABLE_HZ
+    from services.common.bus import encode
+    from services.reader_gateway import llrp
+    from services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
+    from sim.reader_emulator import FloodSource
+
+    source = FloodSource(1e6)
+    source.take(0)
+    reads = source.take(reports_per_frame)
+    frame = llrp.ro_access_report(1, [llrp.encode_tag_report(r, access_spec_id=15) for r in reads])
+    core = ReaderGatewayCore(readers={"r": ReaderBinding("r", "rsu", "rsu1", FCC_HOP_TABLE_HZ)})
+    started = time.perf_counter()
+    for _ in range(frames):
+        for output in core.convert("r", llrp.parse_tag_reports(frame), 0.0):
+            encode(output.message)
+    return frames * len(reads) / (time.perf_counter() - started)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--offered", type=float, default=30000.0, help="reads/s the emulator sends")
+    parser.add_argument("--seconds", type=float, default=10.0)
+    args = parser.parse_args()
+    llrp_base, zenoh_port = free_port(), free_port()
+    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
+    count = [0]
+    with open_session(ZenohSettings(mode="router", listen=[endpoint])) as session:
+        session.declare_subscriber("rfidnav/v1/demo/rsu/*/antenna/*/tag_read", lambda s: count.__setitem__(0, count[0] + 1))
+        reader = subprocess.Popen([sys.executable, "-m", "rfidnav", "sim", "reader", "--port", str(llrp_base),
+                                   "--flood", str(args.offered)], stdout=subprocess.DEVNULL)
+        gateway = subprocess.Popen([sys.executable, "-m", "rfidnav", "run", "reader_gateway", "--profile", "rsu",
+                                    "--llrp-port-base", str(llrp_base), "--connect", endpoint, "--log-level", "WARNING"])
+        try:
+            deadline = time.monotonic() + 30
+            while count[0] == 0 and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(1.0)  # let it settle
+            start_count, started = count[0], time.monotonic()
+            time.sleep(args.seconds)
+            rate = (count[0] - start_count) / (time.monotonic() - started)
+        finally:
+            for p in (gateway, reader):
+                p.terminate()
+            for p in (gateway, reader):
+                p.wait(timeout=10)
+    base = baseline()
+    print("| measure | reads/s |")
+    print("| --- | --- |")
+    print(f"| offered by the emulator | {args.offered:.0f} |")
+    print(f"| received over zenoh from the gateway (end to end) | {rate:.0f} |")
+    print(f"| baseline: decode + convert + JSON in one process, no I/O | {base:.0f} |")
+    print(f"| ratio end-to-end / baseline | {rate / base:.2f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,202 @@
+"""asyncio LLRP client for Impinj-class readers: a thin shell over the sans-I/O codec.
+
+Connect (port 5084), wait for the reader's connection event, enable Impinj extensions, read
+capabilities (the hop table, so ChannelIndex maps to Hz), reset the reader's configuration,
+clear old specs, add/enable a ROSpec reporting phase/RSSI/channel/Doppler/first-seen time, an
+optional AccessSpec reading N words of user memory, enable events, and always send START_ROSPEC.
+Then: reports go to ``on_reports``, KEEPALIVEs are answered, silence longer than
+``silence_timeout_s`` or a malformed frame resets the connection, and it reconnects with
+exponential backoff, re-applying the configuration. Optional steps that a reader refuses are
+warnings (see ../shared/notes/llrp.md "Real readers differ").
+"""
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from services.reader_gateway import llrp
+from services.reader_gateway.llrp import Message, Msg
+
+log = logging.getLogger("rfidnav.llrp")
+
+
+@dataclass(frozen=True)
+class ClientConfig:
+    host: str
+    port: int = 5084
+    antennas: tuple[int, ...] = (0,)  # 0: all antennas
+    user_memory_words: int = 0
+    report_every_n: int = 1
+    rospec_id: int = 14
+    accessspec_id: int = 15
+    keepalive_ms: int = 2000
+    silence_timeout_s: float = 6.0
+    response_timeout_s: float = 5.0
+    backoff_initial_s: float = 0.2
+    backoff_max_s: float = 5.0
+
+
+@dataclass
+class ClientStats:
+    connected: bool = False
+    connections: int = 0
+    reconnects: int = 0
+    decode_errors: int = 0
+    refused_steps: int = 0
+    reports: int = 0
+    last_gap_s: float = 0.0
+    disconnected_at: float | None = None
+    last_error: str = ""
+
+
+class SessionError(Exception):
+    pass
+
+
+@dataclass
+class LLRPClient:
+    config: ClientConfig
+    on_reports: Callable[[list, float], None]
+    on_hop_table: Callable[[tuple[float, ...]], None] = lambda table: None
+    stats: ClientStats = field(default_factory=ClientStats)
+    _next_id: int = 1
+    _waiting: dict[int, asyncio.Future] = field(default_factory=dict)
+    _writer: asyncio.StreamWriter | None = None
+
+    async def run(self, stop: asyncio.Event) -> None:
+        backoff = self.config.backoff_initial_s
+        while not stop.is_set():
+            try:
+                await self._session(stop)
+                backoff = self.config.backoff_initial_s
+            except (OSError, SessionError, asyncio.TimeoutError, llrp.LLRPError) as exc:
+                self.stats.last_error = f"{type(exc).__name__}: {exc}"
+                if isinstance(exc, llrp.LLRPError):
+                    self.stats.decode_errors += 1
+                log.warning("LLRP %s:%d: %s; reconnecting in %.1f s", self.config.host, self.config.port,
+                            self.stats.last_error, backoff)
+            if self.stats.connected:
+                self.stats.connected = False
+                self.stats.disconnected_at = time.monotonic()
+            if stop.is_set():
+                break
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=backoff)
+            except asyncio.TimeoutError:
+                pass
+            backoff = min(backoff * 2, self.config.backoff_max_s)
+            self.stats.reconnects += 1
+
+    def _id(self) -> int:
+        self._next_id += 1
+        return self._next_id
+
+    async def _request(self, message: Message, optional: bool = False) -> Message | None:
+        future = asyncio.get_running_loop().create_future()
+        self._waiting[message.id] = future
+        self._writer.write(llrp.encode_message(message))
+        await self._writer.drain()
+        try:
+            answer = await asyncio.wait_for(future, self.config.response_timeout_s)
+        except asyncio.TimeoutError:
+            if optional:
+                self.stats.refused_steps += 1
+                log.warning("LLRP: no answer to optional message %d", message.type)
+                return None
+            raise SessionError(f"no answer to message type {message.type}") from None
+        finally:
+            self._waiting.pop(message.id, None)
+        code, text = llrp.status_of(answer)
+        if answer.type == Msg.ERROR_MESSAGE or code != 0:
+            if optional:
+                self.stats.refused_steps += 1
+                log.warning("LLRP: reader refused optional message %d: %s (%d)", message.type, text, code)
+                return answer
+            raise SessionError(f"reader refused message type {message.type}: {text} ({code})")
+        return answer
+
+    async def _session(self, stop: asyncio.Event) -> None:
+        c = self.config
+        reader, writer = await asyncio.wait_for(asyncio.open_connection(c.host, c.port), c.response_timeout_s)
+        self._writer = writer
+        frames = llrp.FrameBuffer()
+        listener = asyncio.create_task(self._listen(reader, frames))
+        try:
+            await self._configure()
+            self.stats.connected = True
+            self.stats.connections += 1
+            if self.stats.disconnected_at is not None:
+                self.stats.last_gap_s = time.monotonic() - self.stats.disconnected_at
+                self.stats.disconnected_at = None
+            log.info("LLRP %s:%d: inventory running", c.host, c.port)
+            stopper = asyncio.create_task(stop.wait())
+            done, _ = await asyncio.wait({listener, stopper}, return_when=asyncio.FIRST_COMPLETED)
+            stopper.cancel()
+            if listener in done:
+                listener.result()  # re-raise what ended the stream
+                raise SessionError("reader closed the connection")
+            try:  # a polite goodbye, like a real client
+                writer.write(llrp.encode_message(llrp.simple(Msg.CLOSE_CONNECTION, self._id())))
+                await asyncio.wait_for(writer.drain(), 0.5)
+            except (OSError, asyncio.TimeoutError):
+                pass
+        finally:
+            listener.cancel()
+            try:
+                await listener
+            except BaseException:  # noqa: BLE001 - the listener's fate is already accounted for
+                pass
+            for future in self._waiting.values():
+                future.cancel()
+            self._waiting.clear()
+            writer.close()
+            self._writer = None
+
+    async def _configure(self) -> None:
+        c = self.config
+        await self._request(llrp.impinj_enable_extensions(self._id()), optional=True)
+        caps = await self._request(llrp.get_reader_capabilities(self._id()))
+        table = llrp.hop_table_hz(caps) if caps is not None else ()
+        if table:
+            self.on_hop_table(table)
+        await self._request(llrp.set_reader_config(self._id(), reset=True, keepalive_ms=c.keepalive_ms),
+                            optional=True)
+        await self._request(llrp.simple(Msg.DELETE_ACCESSSPEC, self._id(), 0), optional=True)
+        answer = await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), 0), optional=True)
+        if answer is None or llrp.status_of(answer)[0] != 0:  # some readers refuse "all": delete ours
+            await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), c.rospec_id), optional=True)
+        await self._request(llrp.add_rospec(self._id(), llrp.rospec(c.rospec_id, c.antennas, c.report_every_n)))
+        await self._request(llrp.simple(Msg.ENABLE_ROSPEC, self._id(), c.rospec_id))
+        if c.user_memory_words:
+            await self._request(llrp.add_accessspec(self._id(), llrp.accessspec(
+                c.accessspec_id, c.rospec_id, c.user_memory_words)), optional=True)
+            await self._request(llrp.simple(Msg.ENABLE_ACCESSSPEC, self._id(), c.accessspec_id), optional=True)
+        self._writer.write(llrp.encode_message(llrp.simple(Msg.ENABLE_EVENTS_AND_REPORTS, self._id())))
+        await self._request(llrp.simple(Msg.START_ROSPEC, self._id(), c.rospec_id))
+
+    async def _listen(self, reader: asyncio.StreamReader, frames: llrp.FrameBuffer) -> None:
+        while True:
+            try:
+                data = await asyncio.wait_for(reader.read(262144), self.config.silence_timeout_s)
+            except asyncio.TimeoutError:
+                raise SessionError(f"reader silent for {self.config.silence_timeout_s:.0f} s") from None
+            if not data:
+                raise SessionError("reader closed the connection")
+            host_time = time.time()
+            for frame in frames.feed(data):
+                kind = ((frame[0] << 8) | frame[1]) & 0x3FF
+                if kind == Msg.RO_ACCESS_REPORT:
+                    reports = llrp.parse_tag_reports(frame)
+                    self.stats.reports += len(reports)
+                    self.on_reports(reports, host_time)
+                    continue
+                message = llrp.decode_message(frame)
+                if message.type == Msg.KEEPALIVE:
+                    self._writer.write(llrp.encode_message(llrp.simple(Msg.KEEPALIVE_ACK, message.id)))
+                elif message.id in self._waiting and message.type != Msg.READER_EVENT_NOTIFICATION:
+                    future = self._waiting[message.id]
+                    if not future.done():
+                        future.set_result(message)
