@@ -8,7 +8,10 @@ speed through the tag's user memory (1 % scale error, 0.1 m/s noise, 50 ms laten
 it. Impairments: phase noise growing at weak signal, pi flips, per-channel offset jitter
 (0.05 rad), an uncalibrated offset slope (2e-9 rad/Hz, ~5 cm bias), two-ray ground multipath,
 the read-rate model and 12-bit quantization. Error statistics use estimates made after the
-first 2 s of reads (static) or all non-warming estimates within 40 m (moving).
+first 2 s of reads (static) or all estimates within 40 m (moving) that are neither warming up
+nor flagged ambiguous; "valid estimates" is that share of all estimates. The bound column
+compares with the static Cramer-Rao bound of the reads so far (for a moving tag it is the bound
+with the motion known, so a lower bound).
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ import numpy as np
 
 from services.common.config import load_profile
 from services.ranging.core import RangingCore
+from services.ranging.multifreq import MultiFreqRanger, crlb_range_variance
 from sim.ranging_scenarios import Recording, as_outputs, moving_recording, static_recording
 
 
@@ -33,8 +37,10 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     if not recording.reads:
         return None
     t0 = recording.reads[0].time_s
-    valid = [e for e in estimates if "warming_up" not in e.quality]
+    valid = [e for e in estimates if "warming_up" not in e.quality and "ambiguous" not in e.quality]
     first_valid = (valid[0].time_s - t0) if valid else float("nan")
+    in_zone = [e for e in estimates if e.time_s - t0 >= after_s
+               and recording.true_range(np.array([e.time_s]))[0] <= max_range]
     chosen = [e for e in valid if e.time_s - t0 >= after_s]
     if not chosen:
         return None
@@ -44,19 +50,28 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     err = np.array([e.range_m for e in chosen])[keep] - truth[keep]
     if err.size == 0:
         return None
+    # Cramer-Rao bound for a static tag from every read up to each estimate
+    sigma = MultiFreqRanger().phase_sigma
+    freqs = np.array([r.frequency_hz for r in recording.reads])
+    sig = np.array([sigma(r.peak_rssi_dbm) for r in recording.reads])
+    read_t = np.array([r.time_s for r in recording.reads])
+    bounds = [crlb_range_variance(freqs[read_t <= t], sig[read_t <= t]) for t in times[keep]]
+    finite = [b for b in bounds if np.isfinite(b)]
     return dict(rmse=float(np.sqrt(np.mean(err ** 2))), p95=float(np.percentile(np.abs(err), 95)),
                 max=float(np.abs(err).max()), first=first_valid, outliers=float(np.mean(np.abs(err) > 1.0)),
-                us_per_read=cost / len(recording.reads) * 1e6, n=int(err.size))
+                us_per_read=cost / len(recording.reads) * 1e6, n=int(err.size),
+                coverage=err.size / max(len(in_zone), 1), crlb=float(np.sqrt(np.mean(finite))) if finite else float("nan"))
 
 
 def row(label: str, results: list[dict | None]) -> str:
     good = [r for r in results if r]
     if not good:
-        return f"| {label} | - | - | - | - | - | - |"
+        return f"| {label} | - | - | - | - | - | - | - | - |"
     mean = lambda k: float(np.mean([r[k] for r in good]))  # noqa: E731
     rmse = float(np.sqrt(np.mean([r["rmse"] ** 2 for r in good])))
+    crlb = float(np.sqrt(np.mean([r["crlb"] ** 2 for r in good])))
     return (f"| {label} | {rmse:.3f} | {mean('p95'):.3f} | {max(r['max'] for r in good):.2f} | {mean('first'):.2f} | "
-            f"{100 * mean('outliers'):.1f} % | {mean('us_per_read'):.0f} |")
+            f"{100 * mean('outliers'):.1f} % | {100 * mean('coverage'):.0f} % | {rmse / crlb:.2f} | {mean('us_per_read'):.0f} |")
 
 
 def main() -> None:
@@ -68,8 +83,9 @@ def main() -> None:
     args = parser.parse_args()
     site = load_profile("sim").site
     seeds = range(args.seeds)
-    print("| case / method | RMSE m | p95 m | max m | first valid s | outliers >1 m | us/read |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| case / method | RMSE m | p95 m | max m | first valid s | outliers >1 m | valid estimates "
+          "| RMSE / sqrt(CRLB) | us/read |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for distance in [float(d) for d in args.distances.split(",") if d]:
         recordings = [static_recording(site, distance, seed) for seed in seeds]
         for method in ("thesis", "multifreq"):

@@ -94,14 +94,15 @@ def moving_recording(base: Site, speed_mps: float, seed: int, max_accel_mps2: fl
     site = bench_site(base, in_lane=False)
     antenna = site.rsus[0].antennas[0]
     rng = np.random.default_rng(seed + 1000)
-    # speed knots every 0.5 s with accelerations uniform in +-max_accel (speed kept positive)
+    # Acceleration varies smoothly within +-max_accel (periods 2-6 s, so jerk stays below ~6 m/s^3,
+    # as in real driving); the speed profile is sampled every 50 ms and kept positive.
     duration = (zone_m + 10.0) / max(speed_mps, 0.5) + 1.0
-    knots, v = [(0.0, speed_mps)], speed_mps
-    t = 0.0
-    while t < duration:
-        t += 0.5
-        v = max(0.3, v + float(rng.uniform(-max_accel_mps2, max_accel_mps2)) * 0.5)
-        knots.append((t, v))
+    period = float(rng.uniform(2.0, 6.0))
+    phase = float(rng.uniform(0, 2 * np.pi))
+    times = np.arange(0.0, duration + 0.05, 0.05)
+    accel = max_accel_mps2 * np.sin(2 * np.pi * times / period + phase)
+    speeds = np.maximum(speed_mps + np.concatenate([[0.0], np.cumsum(accel[:-1] * 0.05)]), 0.3)
+    knots = list(zip(times.tolist(), speeds.tolist()))
     vehicle = SimVehicle(vehicle_id="bench", epc=EPC, road_id=site.roads[0].road_id, lane=0,
                          start_s_m=antenna.s_m - zone_m - 2.0, speed_profile=knots)
     return _record(site, vehicle, min(duration, 40.0), seed, rf, inject_velocity)

@@ -185,16 +185,20 @@ class World:
                 view = self._in_view(antenna, v)
                 if view is None:
                     continue
-                r, angle = view
+                _, angle = view
                 t_read = self.time_s - float(self.rng.uniform(0, dt))
+                direction = self.site.road(v.spec.road_id).lane(v.lane).direction
+                # The phase must belong to the reported read time, not to the end of the step:
+                # at 30 m/s a 5 ms step is 15 cm, several carrier cycles.
+                s_read = v.s_m - v.speed_mps * direction * (self.time_s - t_read)
+                r = slant_range(antenna, s_read, v.lateral_m, v.spec.tag_height_m)
                 channel = link.channel_at(t_read)
-                horizontal = math.hypot(v.s_m - antenna.s_m, v.lateral_m - antenna.lateral_m)
+                horizontal = math.hypot(s_read - antenna.s_m, v.lateral_m - antenna.lateral_m)
                 phase_error, gain_db = link.multipath(channel, horizontal, antenna.height_m, v.spec.tag_height_m)
                 rssi = link.rssi_dbm(r, angle, math.radians(antenna.beamwidth_deg) / 2) + gain_db
                 if self.rng.random() >= link.read_probability(rssi, dt):
                     continue
-                direction = self.site.road(v.spec.road_id).lane(v.lane).direction
-                radial = v.speed_mps * direction * (v.s_m - antenna.s_m) / max(r, 1e-3)
+                radial = v.speed_mps * direction * (s_read - antenna.s_m) / max(r, 1e-3)
                 phase_raw, doppler_raw = link.measure(v.spec.epc, channel, r, radial, rssi, phase_error)
                 self._pending_rsu[rsu.reader_id].append(RawTagReport(
                     antenna_id=antenna.antenna_id, epc=v.spec.epc, first_seen_us=int(round(t_read * 1e6)),

@@ -23,7 +23,7 @@ from schemas.site import Antenna, Lane, Road, Site, perpendicular_offset
 from services.common.core import CoreBase, Output
 
 GATE_CHI2 = 9.0  # 3 sigma on a 1-D innovation
-MIN_RANGE_SIGMA_M = 0.3
+MIN_RANGE_SIGMA_M = 0.03
 LANE_FORGETTING = 0.97  # lets the lane weights follow a lane change
 REINIT_AFTER_GATED = 15
 COAST_PUBLISH_INTERVAL_S = 0.1

@@ -17,7 +17,7 @@ from pydantic import BaseModel
 from schemas.messages import RangeEstimate, RangeQuality, TagRead, VelocityReport
 from schemas.site import Antenna, Site, perpendicular_offset
 from services.common.core import CoreBase, Output
-from services.ranging.multifreq import MotionPrior, MultiFreqParams, MultiFreqRanger
+from services.ranging.multifreq import MotionPrior, MultiFreqEstimator, MultiFreqParams
 from services.ranging.thesis import ThesisParams, ThesisRanger
 
 VELOCITY_MAX_AGE_S = 1.0
@@ -40,7 +40,7 @@ class RangingCore(CoreBase):
     multifreq: MultiFreqParams = field(default_factory=MultiFreqParams)
     use_velocity: bool = True  # False: phase-only ranging even when velocity reports arrive
     estimates: int = 0
-    _rangers: dict[tuple[str, int, str], ThesisRanger | MultiFreqRanger] = field(default_factory=dict, init=False)
+    _rangers: dict[tuple[str, int, str], ThesisRanger | MultiFreqEstimator] = field(default_factory=dict, init=False)
     _last_read_time: dict[tuple[str, int, str], float] = field(default_factory=dict, init=False)
     _velocity: dict[str, _Velocity] = field(default_factory=dict, init=False)
 
@@ -88,10 +88,9 @@ class RangingCore(CoreBase):
         velocity = self._velocity.get(epc)
         if not self.use_velocity or velocity is None or time_s - velocity.time_s > VELOCITY_MAX_AGE_S:
             return MotionPrior(None, 0.0, sign, offsets)
-        age = max(time_s - velocity.time_s, 0.0)
         if velocity.speed_mps == 0.0:
-            return MotionPrior(0.0, velocity.sigma_mps, sign, offsets)  # standstill until it moves again
-        return MotionPrior(velocity.speed_mps, math.hypot(velocity.sigma_mps, 2.0 * age), sign, offsets)
+            return MotionPrior(0.0, velocity.sigma_mps, sign, offsets, velocity.time_s)  # standstill until it moves
+        return MotionPrior(velocity.speed_mps, velocity.sigma_mps, sign, offsets, velocity.time_s)
 
     def _radial_velocity(self, rsu_id: str, antenna: Antenna, epc: str, time_s: float,
                          range_m: float | None) -> tuple[float, float] | None:
@@ -150,13 +149,13 @@ class RangingCore(CoreBase):
             rsu_id=rsu_id, antenna_id=read.antenna_id, epc=read.epc, time_s=read.time_s, method=self.method,
             quality=quality, **estimate))]
 
-    def _new_ranger(self, antenna: Antenna) -> ThesisRanger | MultiFreqRanger:
+    def _new_ranger(self, antenna: Antenna) -> ThesisRanger | MultiFreqEstimator:
         slope = antenna.phase_offset_slope_rad_per_hz
         if self.method == "thesis":
             params = self.thesis if not slope else replace(self.thesis, offset_slope_rad_per_hz=slope)
             return ThesisRanger(params)
         params = self.multifreq if not slope else replace(self.multifreq, offset_slope_rad_per_hz=slope)
-        return MultiFreqRanger(params)
+        return MultiFreqEstimator(params)
 
     def diagnostics(self) -> dict[str, float | int | str]:
         return {"estimates": self.estimates, "tags_tracked": len(self._rangers), "method": self.method}

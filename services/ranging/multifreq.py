@@ -89,6 +89,7 @@ class MotionPrior:
     speed_sigma_mps: float
     radial_sign: float  # -1: approaching the antenna (it faces oncoming traffic)
     lane_offsets_m: tuple[float, ...]  # closest-approach distance for each lane
+    speed_time_s: float | None = None  # when the injected speed was measured
 
     def radial(self, range_m: float, offset_m: float) -> float:
         along = math.sqrt(max(0.0, 1.0 - (offset_m / max(range_m, offset_m)) ** 2))
@@ -437,3 +438,42 @@ def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: flo
         offset = 0.5 * (a - c) / denom if denom != 0 else 0.0
         return float(fine[i] + offset * (fine[1] - fine[0])), ambiguous
     return float(fine[i]), ambiguous
+
+
+@dataclass
+class MultiFreqEstimator:
+    """rfidnav's default ranging: a stopped tag gets the zero-velocity periodogram of
+    ``MultiFreqRanger``; a moving one the road-coordinate EKF bank of ``tracker.PhaseTracker``."""
+
+    params: MultiFreqParams = field(default_factory=MultiFreqParams)
+    static: MultiFreqRanger = field(init=False)
+    tracker: "PhaseTracker | None" = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        self.static = MultiFreqRanger(self.params)
+
+    @property
+    def last_range_m(self) -> float | None:
+        if self.tracker is not None and self.tracker.x is not None:
+            return self.tracker._result().range_m
+        return self.static.last_range_m
+
+    def update(self, time_s: float, frequency_hz: float, phase_rad: float, rssi_dbm: float | None,
+               motion: MotionPrior, range_limits: tuple[float, float]) -> MultiFreqResult | None:
+        from services.ranging.tracker import PhaseTracker, TrackerParams
+
+        if motion.stopped:
+            self.tracker = None
+            return self.static.update(time_s, frequency_hz, phase_rad, rssi_dbm, motion, range_limits)
+        if self.tracker is None:
+            self.tracker = PhaseTracker(motion.lane_offsets_m, motion.radial_sign < 0, range_limits,
+                                        TrackerParams(offset_slope_rad_per_hz=self.params.offset_slope_rad_per_hz))
+        speed = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
+        result = self.tracker.update(time_s, frequency_hz, phase_rad, self.static.phase_sigma(rssi_dbm), speed,
+                                     motion.speed_time_s)
+        if result is None:
+            return None
+        channels = len(self.tracker.channels)
+        return MultiFreqResult(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
+                               reads_used=self.tracker.reads, channels=channels, warming_up=channels < 3,
+                               ambiguous=result.ambiguous, crlb_sigma_m=result.sigma_m)

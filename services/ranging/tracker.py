@@ -1,0 +1,237 @@
+"""Moving tags: a bank of extended Kalman filters in road coordinates on the wrapped phase itself.
+
+State per hypothesis x = [u, v, a, phi0]: u the tag's along-road distance from the antenna's foot
+(upstream positive), v its speed, a its acceleration, phi0 the common phase offset (doubled
+domain). The site geometry gives r = sqrt(u^2 + d^2) with d the lane's closest-approach offset,
+so the measurement is psi = wrap(-K f r + phi0 + 2 m f), with H = [-K f u / r, 0, 0, 1]. No
+per-hop phase reset is needed: phi0 is common to all channels, so each hop tests the absolute
+range (a range error dr shows as K * delta_f * dr of phase) and the filter converges on it.
+
+The unknowns that are not locally observable (which lane, the absolute range before a few hops,
+and without an injected speed the speed itself) are covered by many hypotheses at once, run as
+one batch of numpy arrays and scored by their innovation likelihood with an outlier floor.
+Hypotheses far behind the best are pruned. The injected speed enters as a measurement of v
+with its stated sigma (scale error and latency included), never as truth.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+
+K = 8 * math.pi / C
+TWO_PI = 2 * math.pi
+
+
+@dataclass(frozen=True)
+class TrackerParams:
+    range_step_m: float = 0.4  # initial hypotheses along the road
+    speed_step_mps: float = 0.8  # initial hypotheses in speed when no speed is injected
+    max_speed_mps: float = 45.0
+    jerk_mps3: float = 8.0
+    outlier_probability: float = 0.02
+    prune_log_likelihood: float = 25.0
+    max_hypotheses: int = 4000
+    merge_u_m: float = 0.03
+    merge_v_mps: float = 0.03
+    max_gap_s: float = 1.5
+    offset_slope_rad_per_hz: float = 0.0
+
+
+@dataclass
+class TrackerResult:
+    range_m: float
+    sigma_m: float
+    range_rate_mps: float
+    along_m: float
+    speed_mps: float
+    lane_index: int
+    hypotheses: int
+    ambiguous: bool
+    converged: bool
+
+
+@dataclass
+class PhaseTracker:
+    lane_offsets_m: tuple[float, ...]
+    approaching: bool = True
+    range_limits: tuple[float, float] = (0.0, 60.0)
+    params: TrackerParams = field(default_factory=TrackerParams)
+    x: np.ndarray | None = field(default=None, init=False)  # (H, 4)
+    P: np.ndarray | None = field(default=None, init=False)  # (H, 4, 4)
+    lane: np.ndarray | None = field(default=None, init=False)  # (H,) lane index into lane_offsets_m
+    ll: np.ndarray | None = field(default=None, init=False)
+    time_s: float = field(default=0.0, init=False)
+    reads: int = field(default=0, init=False)
+    channels: set = field(default_factory=set, init=False)
+    _speed_time: float | None = field(default=None, init=False)
+    _pending: list = field(default_factory=list, init=False)
+
+    # -- hypotheses ------------------------------------------------------------------------
+    def _spawn(self, t: float, f: float, psi: float, speed: tuple[float, float] | None,
+               radial_candidates: list[float] | None = None) -> None:
+        p = self.params
+        lo, hi = self.range_limits
+        us, lanes = [], []
+        for index, d in enumerate(self.lane_offsets_m):
+            r = np.arange(max(lo, d + 0.05), hi, p.range_step_m)
+            us.append(np.sqrt(np.maximum(r ** 2 - d ** 2, 0.0)))
+            lanes.append(np.full(r.size, index))
+        u = np.concatenate(us)
+        lane = np.concatenate(lanes)
+        d = np.asarray(self.lane_offsets_m)[lane]
+        if speed is not None:
+            v = np.full(u.size, max(speed[0], 0.0))
+            speed_var = speed[1] ** 2
+        else:
+            # phase only: the radial speeds the first dwell's phases cohere at, turned into road
+            # speed through each hypothesis' geometry (v = |v_r| r / u)
+            candidates = np.abs(np.asarray(radial_candidates or [10.0]))
+            r_all = np.hypot(u, d)
+            u, lane, d, r_all = (np.repeat(x, candidates.size) for x in (u, lane, d, r_all))
+            v = np.tile(candidates, u.size // candidates.size) * r_all / np.maximum(u, 0.5)
+            speed_var = 0.15 ** 2
+        n = u.size
+        r = np.hypot(u, d)
+        phi0 = (psi + K * f * r - 2 * p.offset_slope_rad_per_hz * f) % TWO_PI  # explains this first read
+        self.x = np.stack([u, v, np.zeros(n), phi0], axis=1)
+        self.P = np.zeros((n, 4, 4))
+        self.P[:, 0, 0] = (p.range_step_m / 2) ** 2
+        self.P[:, 1, 1] = speed_var
+        self.P[:, 2, 2] = 1.5 ** 2
+        self.P[:, 3, 3] = 0.3 ** 2
+        self.lane, self.ll = lane, np.zeros(n)
+        self.time_s = t
+        self.channels = {round(f / 1e5)}
+        self.reads = 1
+
+    def _predict(self, dt: float) -> None:
+        if dt <= 0:
+            return
+        sign = -1.0 if self.approaching else 1.0
+        F = np.array([[1.0, sign * dt, sign * dt * dt / 2, 0.0], [0.0, 1.0, dt, 0.0],
+                      [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+        G = np.array([sign * dt ** 3 / 6, dt ** 2 / 2, dt, 0.0])
+        Q = np.outer(G, G) * self.params.jerk_mps3 ** 2
+        self.x = self.x @ F.T
+        self.P = F @ self.P @ F.T + Q
+
+    def _update(self, H: np.ndarray, innovation: np.ndarray, r_var: float, score: bool) -> None:
+        """Batched scalar update; H is (n, 4)."""
+        PH = np.einsum("nij,nj->ni", self.P, H)
+        S = np.einsum("ni,ni->n", H, PH) + r_var
+        if score:
+            eps = self.params.outlier_probability
+            gauss = np.exp(-0.5 * innovation ** 2 / S) / np.sqrt(TWO_PI * S)
+            self.ll += np.log((1 - eps) * gauss + eps / TWO_PI)
+        gate = innovation ** 2 < 16.0 * S  # a 4-sigma outlier moves nothing
+        Kg = PH / S[:, None] * gate[:, None]
+        self.x = self.x + Kg * innovation[:, None]
+        self.P = self.P - np.einsum("ni,nj->nij", Kg, PH)
+
+    def _prune(self) -> None:
+        p = self.params
+        keep = self.ll > self.ll.max() - p.prune_log_likelihood
+        keep &= (self.x[:, 0] > -5.0) & (self.x[:, 1] > -1.0) & (self.x[:, 1] < p.max_speed_mps + 5)
+        if not keep.any():
+            keep = self.ll >= self.ll.max()  # nothing plausible left: keep the best and let it recover
+        if keep.sum() > p.max_hypotheses:
+            keep &= self.ll >= np.sort(self.ll)[-p.max_hypotheses]
+        self.x, self.P, self.lane, self.ll = self.x[keep], self.P[keep], self.lane[keep], self.ll[keep]
+        if self.x.shape[0] > 1:  # hypotheses that converged onto each other are one
+            order = np.argsort(-self.ll)
+            cells = {}
+            for i in order:
+                key = (int(self.lane[i]), round(self.x[i, 0] / p.merge_u_m), round(self.x[i, 1] / p.merge_v_mps))
+                cells.setdefault(key, i)
+            chosen = np.array(sorted(cells.values()))
+            self.x, self.P, self.lane, self.ll = self.x[chosen], self.P[chosen], self.lane[chosen], self.ll[chosen]
+        self.ll -= self.ll.max()
+
+    # -- public ----------------------------------------------------------------------------
+    def update(self, t: float, f: float, phase_rad: float, sigma_phase_rad: float,
+               speed: tuple[float, float] | None, speed_time_s: float | None = None) -> TrackerResult | None:
+        """One read. ``speed`` (m/s, sigma) is applied once per report (``speed_time_s``): applying
+        the same report at every read would count its scale error many times over."""
+        psi = (2.0 * phase_rad) % TWO_PI
+        r_var = (2.0 * sigma_phase_rad) ** 2
+        if self.x is not None and t - self.time_s > self.params.max_gap_s:
+            self.x = None  # too long a silence: start over
+        if self.x is None:
+            if speed is not None:
+                self._spawn(t, f, psi, speed)
+                self._speed_time = speed_time_s
+                return None
+            return self._acquire(t, f, phase_rad, sigma_phase_rad)
+        self._predict(t - self.time_s)
+        self.time_s = t
+        fresh = speed is not None and (speed_time_s is None or self._speed_time is None
+                                       or speed_time_s > self._speed_time)
+        if fresh:
+            self._speed_time = speed_time_s
+            # the report measured v at its own time: v(t - age) = v - a * age
+            age = 0.0 if speed_time_s is None else max(t - speed_time_s, 0.0)
+            n = self.x.shape[0]
+            H = np.zeros((n, 4))
+            H[:, 1] = 1.0
+            H[:, 2] = -age
+            self._update(H, speed[0] - (self.x[:, 1] - age * self.x[:, 2]), speed[1] ** 2, score=True)
+        d = np.asarray(self.lane_offsets_m)[self.lane]
+        u = self.x[:, 0]
+        r = np.hypot(u, d)
+        predicted = -K * f * r + self.x[:, 3] + 2 * self.params.offset_slope_rad_per_hz * f
+        innovation = (psi - predicted + math.pi) % TWO_PI - math.pi
+        H = np.zeros((self.x.shape[0], 4))
+        H[:, 0] = -K * f * u / np.maximum(r, 1e-3)
+        H[:, 3] = 1.0
+        self._update(H, innovation, r_var, score=True)
+        self.x[:, 3] %= TWO_PI
+        self.reads += 1
+        self.channels.add(round(f / 1e5))
+        self._prune()
+        return self._result()
+
+    def _acquire(self, t: float, f: float, phase_rad: float, sigma: float) -> TrackerResult | None:
+        """Phase only: wait for a few reads on one channel, find the radial speeds they cohere at
+        (a Doppler periodogram over the random read times), then spawn and replay them."""
+        if self._pending and abs(self._pending[0][1] - f) > 1.0:
+            self._pending = []
+        self._pending.append((t, f, phase_rad, sigma))
+        if len(self._pending) < 5 or t - self._pending[0][0] < 0.08:
+            return None
+        times = np.array([x[0] for x in self._pending]) - self._pending[0][0]
+        psis = (2.0 * np.array([x[2] for x in self._pending])) % TWO_PI
+        weights = 1.0 / np.square([2 * x[3] for x in self._pending])
+        grid = np.arange(0.0, self.params.max_speed_mps, 0.05) * (-1.0 if self.approaching else 1.0)
+        power = np.abs((weights * np.exp(1j * (psis[None, :] + K * f * grid[:, None] * times[None, :]))).sum(axis=1))
+        peaks = []
+        for i in np.argsort(-power):
+            if all(abs(grid[i] - q) > 0.6 for q in peaks):
+                peaks.append(float(grid[i]))
+            if len(peaks) == 4:
+                break
+        pending, self._pending = self._pending, []
+        t0, f0, phase0, _ = pending[0]
+        self._spawn(t0, f0, (2.0 * phase0) % TWO_PI, None, peaks)
+        result = None
+        for tn, fn, phn, sn in pending[1:]:
+            result = self.update(tn, fn, phn, sn, None)
+        return result
+
+    def _result(self) -> TrackerResult:
+        best = int(np.argmax(self.ll))
+        u, v, _, _ = self.x[best]
+        d = self.lane_offsets_m[int(self.lane[best])]
+        r = math.hypot(u, d)
+        var_u = float(self.P[best, 0, 0])
+        rivals = self.ll > -3.0  # within 3 log-likelihood units of the best
+        spread = float(np.max(np.abs(np.hypot(self.x[rivals, 0], np.asarray(self.lane_offsets_m)[self.lane[rivals]]) - r)))
+        sigma = math.sqrt(var_u * (u / max(r, 1e-3)) ** 2 + spread ** 2)
+        sign = -1.0 if self.approaching else 1.0
+        return TrackerResult(range_m=r, sigma_m=max(sigma, 1e-4), range_rate_mps=sign * v * u / max(r, 1e-3),
+                             along_m=float(u), speed_mps=float(v), lane_index=int(self.lane[best]),
+                             hypotheses=int(self.x.shape[0]), ambiguous=spread > 0.5,
+                             converged=len(self.channels) >= 3 and spread <= 0.5)
