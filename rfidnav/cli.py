@@ -136,6 +136,28 @@ def _cmd_sim_reader(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from rfidnav.offline import run_calibrate
+
+    result = run_calibrate(args.reads, args.distance, args.out, args.per_tag)
+    for antenna, cal in result["antennas"].items():
+        print(f"antenna {antenna}: m = {cal['slope_rad_per_hz'] * 1e6:.5f} +- {cal['slope_sigma_rad_per_hz'] * 1e6:.5f} "
+              f"rad/MHz (range bias {cal['range_bias_m'] * 100:.1f} cm), {cal['channels']} channels, {cal['reads']} reads")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_range(args: argparse.Namespace) -> int:
+    from rfidnav.offline import run_range
+    from schemas.site import load_site
+    from services.common.config import load_profile
+
+    site = load_site(args.site) if args.site else load_profile("sim").site
+    count = run_range(args.reads, site, args.out, args.velocity, args.calibration, args.method, args.rsu)
+    print(f"{count} range estimates written to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rfidnav", description="UHF RFID vehicle localization over Zenoh")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -216,6 +238,24 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rate", type=float, default=30.0, help="reads per second per tag")
     r.add_argument("--flood", type=float, default=0.0, help="instead: this many reads/s in total (benchmarks)")
     r.set_defaults(func=_cmd_sim_reader)
+
+    p = sub.add_parser("calibrate", help="phase-offset slope from a static recording at a known distance")
+    p.add_argument("reads", help="CSV: time_s,antenna,epc,frequency_hz,phase_rad,rssi_dbm")
+    p.add_argument("--distance", type=float, required=True, help="true antenna-to-tag distance, metres")
+    p.add_argument("--site", help="site file (unused by the fit; accepted for symmetry with `range`)")
+    p.add_argument("--per-tag", action="store_true", help="also fit each tag separately")
+    p.add_argument("--out", required=True, help="calibration JSON")
+    p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("range", help="offline ranging of logged reads with the service's cores")
+    p.add_argument("reads", help="CSV: time_s,antenna,epc,frequency_hz,phase_rad,rssi_dbm[,doppler_hz]")
+    p.add_argument("--velocity", help="CSV: time_s,epc,speed_mps")
+    p.add_argument("--site", help="site file (default: the demo site)")
+    p.add_argument("--rsu", help="which RSU of the site the antenna ids belong to (default: the first)")
+    p.add_argument("--calibration", help="calibration JSON from `rfidnav calibrate`")
+    p.add_argument("--method", default="multifreq", choices=["multifreq", "thesis"])
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=_cmd_range)
 
     p = sub.add_parser("recover", help="rewrite a crashed recording (.mcap.part) as a complete file")
     p.add_argument("damaged")

@@ -130,8 +130,11 @@ def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
             continue
         speed = truth.value(series, est["time_s"], lambda m: m["speed_mps"]) or 0.0
         regime = "static" if abs(speed) < 0.05 else "moving"
-        range_errors[f"{est['method']} all"].append(est["range_m"] - true_range)
-        range_errors[f"{est['method']} {regime}"].append(est["range_m"] - true_range)
+        error = est["range_m"] - true_range
+        range_errors[f"{est['method']} all"].append(error)
+        range_errors[f"{est['method']} {regime}"].append(error)
+        if "ambiguous" not in est.get("quality", []):
+            range_errors[f"{est['method']} {regime}, not ambiguous"].append(error)
     report.ranging = {k: ErrorStats.of(v) for k, v in sorted(range_errors.items())}
 
     s_errors, lane_hits = [], []

@@ -115,3 +115,21 @@ def as_outputs(recording: Recording) -> list[Output]:
               for v in recording.velocities]
     items.sort(key=lambda x: x[0])
     return [o for _, o in items]
+
+
+def write_csvs(recording: Recording, reads_path, velocity_path=None) -> None:
+    """The recording in the offline tools' CSV formats."""
+    import csv
+
+    with open(reads_path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["time_s", "antenna", "epc", "frequency_hz", "phase_rad", "rssi_dbm", "doppler_hz"])
+        for r in recording.reads:
+            writer.writerow([f"{r.time_s:.6f}", r.antenna_id, r.epc, f"{r.frequency_hz:.0f}", f"{r.phase_rad:.6f}",
+                             f"{r.peak_rssi_dbm:.2f}", "" if r.doppler_hz is None else f"{r.doppler_hz:.4f}"])
+    if velocity_path is not None:
+        with open(velocity_path, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["time_s", "epc", "speed_mps"])
+            for v in recording.velocities:
+                writer.writerow([f"{v.time_s:.6f}", v.epc, f"{v.speed_mps:.3f}"])

@@ -149,8 +149,8 @@ class FusionCore(CoreBase):
 
     # -- handlers -----------------------------------------------------------------------------
     def _on_range(self, estimate: RangeEstimate) -> list[Output]:
-        if RangeQuality.WARMING_UP in estimate.quality:
-            return []
+        if RangeQuality.WARMING_UP in estimate.quality or RangeQuality.AMBIGUOUS in estimate.quality:
+            return []  # a range that may be another lobe's would start or drag a track wrongly
         try:
             antenna = self.site.antenna(estimate.rsu_id, estimate.antenna_id)
             road = self.site.road(self.site.rsu(estimate.rsu_id).road_id)

@@ -39,6 +39,7 @@ class RangingCore(CoreBase):
     thesis: ThesisParams = field(default_factory=ThesisParams)
     multifreq: MultiFreqParams = field(default_factory=MultiFreqParams)
     use_velocity: bool = True  # False: phase-only ranging even when velocity reports arrive
+    calibration: dict[str, float] = field(default_factory=dict)  # 'antenna' or 'antenna/epc' -> slope m
     estimates: int = 0
     _rangers: dict[tuple[str, int, str], ThesisRanger | MultiFreqEstimator] = field(default_factory=dict, init=False)
     _last_read_time: dict[tuple[str, int, str], float] = field(default_factory=dict, init=False)
@@ -117,7 +118,7 @@ class RangingCore(CoreBase):
         self._last_read_time[key] = read.time_s
         ranger = self._rangers.get(key)
         if ranger is None:
-            ranger = self._rangers[key] = self._new_ranger(antenna)
+            ranger = self._rangers[key] = self._new_ranger(antenna, read.epc)
         if isinstance(ranger, ThesisRanger):
             radial = self._radial_velocity(rsu_id, antenna, read.epc, read.time_s, ranger.current_range_m)
             result = ranger.update(read.time_s, read.frequency_hz, read.phase_rad, radial[0] if radial else 0.0)
@@ -149,8 +150,9 @@ class RangingCore(CoreBase):
             rsu_id=rsu_id, antenna_id=read.antenna_id, epc=read.epc, time_s=read.time_s, method=self.method,
             quality=quality, **estimate))]
 
-    def _new_ranger(self, antenna: Antenna) -> ThesisRanger | MultiFreqEstimator:
-        slope = antenna.phase_offset_slope_rad_per_hz
+    def _new_ranger(self, antenna: Antenna, epc: str) -> ThesisRanger | MultiFreqEstimator:
+        slope = self.calibration.get(f"{antenna.antenna_id}/{epc}",
+                                     self.calibration.get(str(antenna.antenna_id), antenna.phase_offset_slope_rad_per_hz))
         if self.method == "thesis":
             params = self.thesis if not slope else replace(self.thesis, offset_slope_rad_per_hz=slope)
             return ThesisRanger(params)

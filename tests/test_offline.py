@@ -1,0 +1,53 @@
+"""`rfidnav calibrate` and `rfidnav range`: the cores over logged CSV files."""
+import csv
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from services.ranging.calibration import CsvFormatError, calibrate, read_reads_csv
+from sim.rf import RfParams
+from sim.ranging_scenarios import moving_recording, static_recording, write_csvs
+from tests.conftest import REPO
+
+SLOPE = 5e-9  # rad/Hz: ~12 cm of range bias if uncalibrated
+
+
+def test_calibration_recovers_the_offset_slope(sim_profile, tmp_path):
+    recording = static_recording(sim_profile.site, 2.0, seed=1, duration_s=20.0,
+                                 rf=RfParams(offset_slope_rad_per_hz=SLOPE))
+    write_csvs(recording, tmp_path / "static.csv")
+    cal = calibrate(read_reads_csv(tmp_path / "static.csv"), 2.0)
+    # two-ray multipath at 2 m also tilts the phase with frequency, so allow its share
+    assert cal.slope_rad_per_hz == pytest.approx(SLOPE, abs=3e-9)
+    assert cal.channels >= 40 and cal.slope_sigma_rad_per_hz > 0
+    out = subprocess.run([sys.executable, "-m", "rfidnav", "calibrate", str(tmp_path / "static.csv"), "--distance", "2",
+                          "--out", str(tmp_path / "cal.json")], cwd=REPO, capture_output=True, text=True, check=True)
+    assert "rad/MHz" in out.stdout and (tmp_path / "cal.json").exists()
+
+
+def test_range_cli_over_a_logged_pass(sim_profile, tmp_path):
+    recording = moving_recording(sim_profile.site, 15.0, seed=0)
+    write_csvs(recording, tmp_path / "reads.csv", tmp_path / "vel.csv")
+    subprocess.run([sys.executable, "-m", "rfidnav", "range", str(tmp_path / "reads.csv"), "--velocity",
+                    str(tmp_path / "vel.csv"), "--out", str(tmp_path / "out.csv")], cwd=REPO, check=True,
+                   capture_output=True)
+    with open(tmp_path / "out.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {"time_s", "antenna", "epc", "range_m", "sigma_m", "s_m"} <= set(rows[0])
+    good = [r for r in rows if "ambiguous" not in r["quality"] and "warming_up" not in r["quality"]]
+    times = np.array([float(r["time_s"]) for r in good])
+    errors = np.array([float(r["range_m"]) for r in good]) - recording.true_range(times)
+    assert len(good) > 20 and float(np.sqrt(np.mean(errors ** 2))) < 0.5
+    assert any(r["s_m"] for r in rows)
+
+
+def test_csv_format_errors_are_clear(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,antenna,epc\n1,1,ab\n")
+    with pytest.raises(CsvFormatError, match="missing columns"):
+        read_reads_csv(bad)
+    bad.write_text("time_s,antenna,epc,frequency_hz,phase_rad,rssi_dbm\n1,1,abcd,nan,1,2\n")
+    with pytest.raises(CsvFormatError, match="non-finite"):
+        read_reads_csv(bad)
