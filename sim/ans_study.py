@@ -31,6 +31,8 @@ from schemas.site import FEET
 from services.lane_positioning.design import MPH
 
 MS = 0.001
+SETTLE_READS = 20
+PROBE_SUCCESS = 0.95
 
 
 @dataclass(frozen=True)
@@ -69,7 +71,7 @@ class PointResult:
     position_error_p95_ft: float
     position_error_mean_ft: float
     attempts_per_tag: float
-    steady_error_max_ft: float  # after each run's first read (the one that locates the vehicle)
+    steady_error_max_ft: float  # after each run's first SETTLE_READS reads (locating the vehicle)
     steady_error_p95_ft: float
 
 
@@ -120,6 +122,8 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
     first = np.ones(runs, dtype=bool)  # no read yet: the paper's rule searches every D'
     reads = np.zeros(runs)
     attempts = np.zeros(runs)
+    bayes = _PositionPosterior(runs, 9.0 - start, l_read) if scheduler == "bayes" else None
+    read_count = np.zeros(runs, dtype=int)
     position_errors: list[np.ndarray] = []
     steady_errors: list[np.ndarray] = []
     for k in range(cfg.tags):
@@ -127,6 +131,14 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
         index = np.clip((n - front - error).astype(int), 0, speeds.shape[1] - 1)
         l_min = speeds[rows, index] * cfg.attempt_time_s  # eq. (17), from the vehicle's own speed
         l_success = np.maximum(l_read - l_min, 1e-6)
+        if scheduler == "bayes":
+            success_k, attempts_k, errs = bayes.read_tag(d, l_success, e_max, k)
+            reads += success_k
+            attempts += attempts_k
+            position_errors.append(errs[success_k])
+            steady_errors.append(errs[success_k & (read_count >= SETTLE_READS)])
+            read_count += success_k
+            continue
         if scheduler == "paper":
             d_prime = cfg.attempt_spacing_fraction * l_success
             searching = np.ceil((18.0 + 2 * e_max) / d_prime).astype(int) + 1
@@ -165,7 +177,8 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
                 hi = np.where(cut_high, z_lo, hi)
             error = np.where(success, new_error, error)
             position_errors.append(np.abs(error[success]))
-            steady_errors.append(np.abs(error[success & ~first]))
+            steady_errors.append(np.abs(error[success & (read_count >= SETTLE_READS)]))
+            read_count += success
             done |= success
             reads += success
         first &= ~done
@@ -196,14 +209,14 @@ def write_outputs(results: list[PointResult], out: Path, elapsed_s: float) -> li
         for r in results:
             writer.writerow([getattr(r, k) for k in fields])
     written.append(out / "ans_study.csv")
-    fig7 = [r for r in results if r.error_fraction == 0.1 and r is not None][: 2 * len(SPEED_LIMITS_MPH)]
-    fig8 = results[2 * len(SPEED_LIMITS_MPH):]
+    fig7 = results[: len(SCHEDULERS) * len(SPEED_LIMITS_MPH)]
+    fig8 = results[len(SCHEDULERS) * len(SPEED_LIMITS_MPH):]
     lines = [f"RFID-ANS study: {len(results)} points, 100 runs each, {elapsed_s:.1f} s", ""]
     for title, rows, key in (("Fig. 7: 10 % deployment error", fig7, "speed_limit_mph"),
                              ("Fig. 8: 70 mph", fig8, "error_fraction")):
         lines += [f"### {title}", "",
                   "| scheduler | speed limit mph | deployment error (x L_read) | tags read | attempts successful "
-                  "| attempts/tag | position error max ft | p95 ft | mean ft | after first read: max ft | p95 ft |",
+                  f"| attempts/tag | position error max ft | p95 ft | mean ft | after {SETTLE_READS} reads: max ft | p95 ft |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in rows:
             lines.append(f"| {r.scheduler} | {r.speed_limit_mph:g} | {r.error_fraction:.0%} | {r.tags_read:.2%} | "
@@ -212,7 +225,7 @@ def write_outputs(results: list[PointResult], out: Path, elapsed_s: float) -> li
                          f"{r.steady_error_p95_ft:.2f} |")
         lines.append("")
         fig, ax = plt.subplots(figsize=(6, 4))
-        for scheduler, style in (("paper", "-"), ("interval", "--")):
+        for scheduler, style in (("paper", "-"), ("interval", "--"), ("bayes", ":")):
             sub = [r for r in rows if r.scheduler == scheduler]
             x = [getattr(r, key) * (100 if key == "error_fraction" else 1) for r in sub]
             ax.plot(x, [r.tags_read for r in sub], "o" + style, label=f"tags read ({scheduler})")
@@ -233,22 +246,122 @@ def write_outputs(results: list[PointResult], out: Path, elapsed_s: float) -> li
     return written
 
 
+class _PositionPosterior:
+    """The "bayes" scheduler: a grid posterior over the vehicle's position error (exact odometry
+    keeps it constant between tags), updated by every attempt's outcome.
+
+    With a tag's deployment error d uniform in +-E, an attempt at offset o succeeds with
+    probability P(d + error in [o - L_success, o]); the posterior of U = error + d is the error's
+    posterior convolved with that box, so every candidate o is scored with two cumulative sums.
+    The first attempt at each tag is placed where it succeeds with ~93 % probability, alternately
+    at the low and the high edge, so its outcome cuts the posterior (information), and a failure
+    is followed by the attempt most likely to succeed (so the tag is still read).
+    """
+
+    def __init__(self, runs: int, true_error: np.ndarray, l_read: float, half_width_ft: float = 12.0,
+                 cell_ft: float = 0.05):
+        self.l_read = l_read
+        self.grid = np.arange(-half_width_ft, half_width_ft + cell_ft / 2, cell_ft)
+        self.cell = cell_ft
+        self.post = np.zeros((runs, self.grid.size))
+        self.post[:, np.abs(self.grid) <= 9.0] = 1.0  # it starts somewhere in (0, 18) ft: error within +-9
+        self.post /= self.post.sum(axis=1, keepdims=True)
+        self.error = true_error  # estimate - truth, before correction; the estimate is p_hat - mean
+        self.rows = np.arange(runs)
+
+    def _u_cdf(self, e_max: float) -> np.ndarray:
+        width = max(int(round(2 * e_max / self.cell)), 1)
+        cdf = np.cumsum(self.post, axis=1)
+        shifted = np.concatenate([np.zeros((cdf.shape[0], width)), cdf[:, :-width]], axis=1)
+        return (cdf - shifted) / width  # density of U = error + d on the grid (shifted by -E)
+
+    def _success_probability(self, offsets: np.ndarray, l_success: np.ndarray, e_max: float) -> np.ndarray:
+        """P(success) for each run (rows) and candidate offset (columns)."""
+        cdf = np.cumsum(self._u_cdf(e_max), axis=1)
+        start = self.grid[0] - e_max
+
+        def at(x: np.ndarray) -> np.ndarray:
+            index = np.clip(((x - start) / self.cell).astype(int), 0, self.grid.size - 1)
+            return np.take_along_axis(cdf, index, axis=1)
+
+        return at(offsets) - at(offsets - l_success[:, None])
+
+    def _u_cdf_at(self, candidates: np.ndarray, l_success: np.ndarray, e_max: float) -> np.ndarray:
+        """P(U < o - L_success) for each run and candidate o: mass an attempt at o would skip."""
+        cdf = np.cumsum(self._u_cdf(e_max), axis=1)
+        start = self.grid[0] - e_max
+        x = candidates[None, :] - l_success[:, None]
+        index = np.clip(((x - start) / self.cell).astype(int), 0, self.grid.size - 1)
+        return np.take_along_axis(cdf, index, axis=1)
+
+    def _likelihood(self, o: np.ndarray, l_success: np.ndarray, e_max: float, success: np.ndarray) -> np.ndarray:
+        e = max(e_max, self.cell / 2)
+        lo = o[:, None] - l_success[:, None] - self.grid[None, :]
+        hi = o[:, None] - self.grid[None, :]
+        overlap = np.clip(np.minimum(hi, e) - np.maximum(lo, -e), 0.0, None) / (2 * e)
+        return np.where(success[:, None], overlap, 1.0 - overlap)
+
+    def read_tag(self, d: np.ndarray, l_success: np.ndarray, e_max: float, k: int):
+        """Attempts at one tag for every run: (read?, attempts made, |position error| after it)."""
+        runs = d.size
+        done = np.zeros(runs, dtype=bool)
+        attempts = np.zeros(runs)
+        candidates = np.linspace(-12.0, 12.0, 161)
+        earliest = np.full(runs, -np.inf)  # the vehicle only moves forward: later attempts, larger o
+        l_min = np.maximum(self.l_read - l_success, 0.0)
+        for i in range(12):
+            active = ~done
+            if not active.any():
+                break
+            prob = self._success_probability(np.broadcast_to(candidates, (runs, candidates.size)), l_success, e_max)
+            allowed = candidates[None, :] >= earliest[:, None]
+            prob = np.where(allowed, prob, -1.0)
+            # Only the earliest attempt that is likely to succeed is safe: if it fails the tag is
+            # still ahead (U > o) and a later attempt can read it; its outcome cuts the posterior
+            # from above (success) or below (failure). When no attempt is that likely, start
+            # where the uncertain region starts, so nothing is skipped.
+            good = prob >= PROBE_SUCCESS
+            earliest_good = good.argmax(axis=1)
+            below = self._u_cdf_at(candidates, l_success, e_max)
+            start_cover = np.where(allowed & (below > 0.005), 1, 0).argmax(axis=1) - 1
+            start_cover = np.clip(np.maximum(start_cover, allowed.argmax(axis=1)), 0, candidates.size - 1)
+            idx = np.where(good.any(axis=1), earliest_good, start_cover)
+            o = candidates[idx]
+            u = d + self.error - o
+            success = active & (u >= -l_success) & (u <= 0.0)
+            attempts += active
+            like = self._likelihood(o, l_success, e_max, success)
+            post = np.where(active[:, None], self.post * like, self.post)
+            total = post.sum(axis=1, keepdims=True)
+            self.post = np.where(total > 0, post / np.maximum(total, 1e-300), self.post)
+            earliest = np.where(active, o + l_min + 1e-6, earliest)
+            done |= success
+        mean = self.post @ self.grid
+        return done, attempts, np.abs(self.error - mean)
+
+
 SPEED_LIMITS_MPH = (50, 60, 70, 80, 90, 100)
 ERROR_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+SCHEDULERS = ("paper", "interval", "bayes")
 
 
-def run_study(cfg: StudyConfig = StudyConfig(), seed: int = 2024) -> list[PointResult]:
-    """Fig. 7 (speed limits at 10 % deployment error) and Fig. 8 (errors at 70 mph), both schedulers
-    on the same vehicles and tags."""
-    results = []
+def _point(args: tuple) -> list[PointResult]:
+    """One point of a figure for every scheduler, on the same vehicles and the same tags."""
+    cfg, limit, fraction, seed, key = args
     length = float(tag_layout(cfg)[-1]) + 20.0
-    for limit in SPEED_LIMITS_MPH:
-        speeds = speed_on_grid(cfg, limit, length, np.random.default_rng([seed, limit]))
-        for scheduler in ("paper", "interval"):
-            results.append(run_point(cfg, limit, 0.1, scheduler, np.random.default_rng([seed, limit, 1]), speeds))
-    speeds = speed_on_grid(cfg, 70, length, np.random.default_rng([seed, 70]))
-    for fraction in ERROR_FRACTIONS:
-        for scheduler in ("paper", "interval"):
-            results.append(run_point(cfg, 70, fraction, scheduler,
-                                     np.random.default_rng([seed, 70, int(fraction * 100)]), speeds))
-    return results
+    speeds = speed_on_grid(cfg, limit, length, np.random.default_rng([seed, limit]))
+    return [run_point(cfg, limit, fraction, scheduler, np.random.default_rng([seed, *key]), speeds)
+            for scheduler in SCHEDULERS]
+
+
+def run_study(cfg: StudyConfig = StudyConfig(), seed: int = 2024, workers: int = 2) -> list[PointResult]:
+    """Fig. 7 (speed limits at 10 % deployment error) and Fig. 8 (errors at 70 mph)."""
+    jobs = [(cfg, limit, 0.1, seed, (limit, 1)) for limit in SPEED_LIMITS_MPH]
+    jobs += [(cfg, 70, fraction, seed, (70, int(fraction * 100))) for fraction in ERROR_FRACTIONS]
+    if workers <= 1:
+        return [r for job in jobs for r in _point(job)]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return [r for point in pool.map(_point, jobs) for r in point]

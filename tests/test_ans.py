@@ -58,6 +58,9 @@ def test_study_point_and_the_better_scheduler():
     assert paper.tags_read > 0.97 and 0.5 < paper.attempts_successful < 0.9
     assert ours.tags_read >= 0.99 and ours.attempts_successful >= 0.9
     assert ours.position_error_mean_ft < paper.position_error_mean_ft
+    bayes = run_point(cfg, 70, 0.1, "bayes", np.random.default_rng(1))
+    assert bayes.tags_read >= 0.99 and bayes.attempts_successful >= 0.9
+    assert bayes.steady_error_p95_ft < 0.3 < paper.steady_error_p95_ft
     worse = run_point(cfg, 70, 0.6, "paper", np.random.default_rng(1))
     assert worse.tags_read < paper.tags_read  # deployment error costs reads (Fig. 8)
     again = run_point(cfg, 70, 0.1, "paper", np.random.default_rng(1))
@@ -67,9 +70,9 @@ def test_study_point_and_the_better_scheduler():
 def test_outputs_include_both_figures(tmp_path):
     cfg = StudyConfig(tags=60, runs=3)
     results = [run_point(cfg, limit, 0.1, s, np.random.default_rng(0)) for limit in (50, 60, 70, 80, 90, 100)
-               for s in ("paper", "interval")]
+               for s in ("paper", "interval", "bayes")]
     results += [run_point(cfg, 70, e, s, np.random.default_rng(0)) for e in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
-                for s in ("paper", "interval")]
+                for s in ("paper", "interval", "bayes")]
     paths = write_outputs(results, tmp_path, 0.1)
     names = {p.name for p in paths}
     assert {"fig7_speed_limit.png", "fig8_deployment_error.png", "ans_study.md", "ans_study.csv"} <= names
