@@ -195,7 +195,7 @@ class World:
                 channel = link.channel_at(t_read)
                 horizontal = math.hypot(s_read - antenna.s_m, v.lateral_m - antenna.lateral_m)
                 phase_error, gain_db = link.multipath(channel, horizontal, antenna.height_m, v.spec.tag_height_m)
-                rssi = link.rssi_dbm(r, angle, math.radians(antenna.beamwidth_deg) / 2) + gain_db
+                rssi = link.rssi_dbm(r, angle, math.radians(antenna.beamwidth_deg)) + gain_db
                 if self.rng.random() >= link.read_probability(rssi, dt):
                     continue
                 radial = v.speed_mps * direction * (s_read - antenna.s_m) / max(r, 1e-3)

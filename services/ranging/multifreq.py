@@ -467,10 +467,11 @@ class MultiFreqEstimator:
             return self.static.update(time_s, frequency_hz, phase_rad, rssi_dbm, motion, range_limits)
         if self.tracker is None:
             self.tracker = PhaseTracker(motion.lane_offsets_m, motion.radial_sign < 0, range_limits,
-                                        TrackerParams(offset_slope_rad_per_hz=self.params.offset_slope_rad_per_hz))
+                                        TrackerParams(offset_slope_rad_per_hz=self.params.offset_slope_rad_per_hz,
+                                                      rssi_at_1m_dbm=self.params.rssi_at_1m_dbm))
         speed = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
         result = self.tracker.update(time_s, frequency_hz, phase_rad, self.static.phase_sigma(rssi_dbm), speed,
-                                     motion.speed_time_s)
+                                     motion.speed_time_s, rssi_dbm)
         if result is None:
             return None
         channels = len(self.tracker.channels)

@@ -36,6 +36,9 @@ class TrackerParams:
     prune_log_likelihood: float = 25.0
     max_hypotheses: int = 4000
     merge_u_m: float = 0.03
+    diversity_bin_m: float = 1.0
+    rssi_at_1m_dbm: float = -16.0  # coarse RSSI ranging, a weak per-read prior
+    rssi_sigma_db: float = 12.0
     merge_v_mps: float = 0.03
     max_gap_s: float = 1.5
     offset_slope_rad_per_hz: float = 0.0
@@ -135,6 +138,15 @@ class PhaseTracker:
     def _prune(self) -> None:
         p = self.params
         keep = self.ll > self.ll.max() - p.prune_log_likelihood
+        # Keep one hypothesis per range bin even when it is behind: a lobe that wins early at long
+        # range (few, noisy channels) can be overturned near the antenna, where the geometry
+        # separates ranges strongly, but only if the true one is still there.
+        r = np.hypot(self.x[:, 0], np.asarray(self.lane_offsets_m)[self.lane])
+        bins = self.lane * 1000 + np.round(r / p.diversity_bin_m).astype(int)
+        order = np.lexsort((-self.ll, bins))
+        first_of_bin = np.ones(order.size, dtype=bool)
+        first_of_bin[1:] = bins[order][1:] != bins[order][:-1]
+        keep[order[first_of_bin]] = True
         keep &= (self.x[:, 0] > -5.0) & (self.x[:, 1] > -1.0) & (self.x[:, 1] < p.max_speed_mps + 5)
         if not keep.any():
             keep = self.ll >= self.ll.max()  # nothing plausible left: keep the best and let it recover
@@ -153,7 +165,8 @@ class PhaseTracker:
 
     # -- public ----------------------------------------------------------------------------
     def update(self, t: float, f: float, phase_rad: float, sigma_phase_rad: float,
-               speed: tuple[float, float] | None, speed_time_s: float | None = None) -> TrackerResult | None:
+               speed: tuple[float, float] | None, speed_time_s: float | None = None,
+               rssi_dbm: float | None = None) -> TrackerResult | None:
         """One read. ``speed`` (m/s, sigma) is applied once per report (``speed_time_s``): applying
         the same report at every read would count its scale error many times over."""
         psi = (2.0 * phase_rad) % TWO_PI
@@ -188,6 +201,9 @@ class PhaseTracker:
         H[:, 0] = -K * f * u / np.maximum(r, 1e-3)
         H[:, 3] = 1.0
         self._update(H, innovation, r_var, score=True)
+        if rssi_dbm is not None:
+            p = self.params
+            self.ll -= 0.5 * ((rssi_dbm - (p.rssi_at_1m_dbm - 40 * np.log10(np.maximum(r, 0.5)))) / p.rssi_sigma_db) ** 2
         self.x[:, 3] %= TWO_PI
         self.reads += 1
         self.channels.add(round(f / 1e5))
@@ -218,7 +234,7 @@ class PhaseTracker:
         self._spawn(t0, f0, (2.0 * phase0) % TWO_PI, None, peaks)
         result = None
         for tn, fn, phn, sn in pending[1:]:
-            result = self.update(tn, fn, phn, sn, None)
+            result = self.update(tn, fn, phn, sn, None)  # (RSSI of the replayed reads is not kept)
         return result
 
     def _result(self) -> TrackerResult:
