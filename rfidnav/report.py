@@ -70,7 +70,9 @@ class _Truth:
             self.by_vehicle[sample["vehicle_id"]].append(sample)
         self._times = {id(v): [x["time_s"] for x in v] for d in (self.by_epc, self.by_vehicle) for v in d.values()}
 
-    def _around(self, series: list[dict[str, Any]], t: float) -> tuple[dict, dict, float] | None:
+    def _around(self, series: list[dict[str, Any]] | None, t: float) -> tuple[dict, dict, float] | None:
+        if not series:
+            return None
         times = self._times[id(series)]
         i = bisect_left(times, t)
         if i == 0 or i >= len(series):
@@ -80,8 +82,6 @@ class _Truth:
         return a, b, w
 
     def value(self, series: list[dict[str, Any]] | None, t: float, pick) -> float | None:
-        if not series:
-            return None
         around = self._around(series, t)
         if around is None:
             return None
@@ -92,8 +92,6 @@ class _Truth:
         return va + (vb - va) * w
 
     def nearest(self, series: list[dict[str, Any]] | None, t: float) -> dict[str, Any] | None:
-        if not series:
-            return None
         around = self._around(series, t)
         if around is None:
             return None

@@ -36,39 +36,39 @@ class CsvRead:
     doppler_hz: float | None = None
 
 
-def read_reads_csv(path: str | Path) -> list[CsvRead]:
-    rows = []
+def _rows(path: str | Path, header: tuple[str, ...]):
+    """(line number, row) of a CSV file that has at least the given columns."""
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
-        missing = set(READS_HEADER) - set(reader.fieldnames or ())
+        missing = set(header) - set(reader.fieldnames or ())
         if missing:
-            raise CsvFormatError(f"{path}: missing columns {sorted(missing)}; expected {','.join(READS_HEADER)}")
-        for line, row in enumerate(reader, start=2):
-            try:
-                doppler = row.get("doppler_hz")
-                values = CsvRead(float(row["time_s"]), int(row["antenna"]), row["epc"].strip().lower(),
-                                 float(row["frequency_hz"]), float(row["phase_rad"]), float(row["rssi_dbm"]),
-                                 float(doppler) if doppler not in (None, "") else None)
-            except (TypeError, ValueError) as exc:
-                raise CsvFormatError(f"{path}:{line}: {exc}") from None
-            if not all(math.isfinite(v) for v in (values.time_s, values.frequency_hz, values.phase_rad)):
-                raise CsvFormatError(f"{path}:{line}: non-finite value")
-            rows.append(values)
+            raise CsvFormatError(f"{path}: missing columns {sorted(missing)}; expected {','.join(header)}")
+        yield from enumerate(reader, start=2)
+
+
+def read_reads_csv(path: str | Path) -> list[CsvRead]:
+    rows = []
+    for line, row in _rows(path, READS_HEADER):
+        try:
+            doppler = row.get("doppler_hz")
+            values = CsvRead(float(row["time_s"]), int(row["antenna"]), row["epc"].strip().lower(),
+                             float(row["frequency_hz"]), float(row["phase_rad"]), float(row["rssi_dbm"]),
+                             float(doppler) if doppler not in (None, "") else None)
+        except (TypeError, ValueError) as exc:
+            raise CsvFormatError(f"{path}:{line}: {exc}") from None
+        if not all(math.isfinite(v) for v in (values.time_s, values.frequency_hz, values.phase_rad)):
+            raise CsvFormatError(f"{path}:{line}: non-finite value")
+        rows.append(values)
     return sorted(rows, key=lambda r: r.time_s)
 
 
 def read_velocity_csv(path: str | Path) -> list[tuple[float, str, float]]:
     rows = []
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        missing = set(VELOCITY_HEADER) - set(reader.fieldnames or ())
-        if missing:
-            raise CsvFormatError(f"{path}: missing columns {sorted(missing)}; expected {','.join(VELOCITY_HEADER)}")
-        for line, row in enumerate(reader, start=2):
-            try:
-                rows.append((float(row["time_s"]), row["epc"].strip().lower(), float(row["speed_mps"])))
-            except (TypeError, ValueError) as exc:
-                raise CsvFormatError(f"{path}:{line}: {exc}") from None
+    for line, row in _rows(path, VELOCITY_HEADER):
+        try:
+            rows.append((float(row["time_s"]), row["epc"].strip().lower(), float(row["speed_mps"])))
+        except (TypeError, ValueError) as exc:
+            raise CsvFormatError(f"{path}:{line}: {exc}") from None
     return sorted(rows)
 
 
