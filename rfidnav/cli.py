@@ -158,6 +158,19 @@ def _cmd_range(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from rfidnav.replay import mcap_records, replay
+    from services.common.config import load_profile
+
+    profile = load_profile(args.profile)
+    result = replay(mcap_records(args.mcap), profile, args.service, args.tolerance)
+    print(f"{args.service}: {result.inputs} inputs replayed, {result.produced} outputs produced, "
+          f"{result.matched} of {result.recorded} recorded outputs reproduced ({100 * result.match_ratio:.1f} %)")
+    for line in result.mismatches:
+        print("  " + line)
+    return 0 if result.match_ratio >= args.min_ratio else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rfidnav", description="UHF RFID vehicle localization over Zenoh")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -256,6 +269,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="multifreq", choices=["multifreq", "thesis"])
     p.add_argument("--out", required=True)
     p.set_defaults(func=_cmd_range)
+
+    p = sub.add_parser("replay", help="feed a recording's inputs through a service core and compare its outputs")
+    p.add_argument("mcap")
+    p.add_argument("--service", required=True, choices=["reader_gateway", "velocity_injection", "ranging", "fusion",
+                                                         "lane_positioning"])
+    p.add_argument("--profile", default="sim")
+    p.add_argument("--tolerance", type=float, default=1e-6)
+    p.add_argument("--min-ratio", type=float, default=1.0, help="exit 1 below this share reproduced")
+    p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("recover", help="rewrite a crashed recording (.mcap.part) as a complete file")
     p.add_argument("damaged")

@@ -1,0 +1,94 @@
+"""Deterministic replay: a recording's inputs fed through a service core, outputs compared.
+
+The recorder keeps every logged topic with its receive time, so the inputs a service saw can be
+played back, in that order, through the same pure core (no zenoh, no clock). Where the core is
+deterministic its outputs come out again; comparing them field by field against the recorded
+outputs turns any recording into a regression test, and an edited recording (a sensor dropped,
+spikes injected, a clock shifted) into a scenario test.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+from schemas.topics import TOPICS_BY_NAME, match_key
+from services.common.config import LoadedProfile
+from services.registry import SERVICES
+
+# which recorded topics are a service's outputs (what replay compares)
+OUTPUTS = {"ranging": ("range",), "fusion": ("track",), "lane_positioning": ("lane_position",),
+           "velocity_injection": ("velocity", "tag_memory_write"), "reader_gateway": ("rsu_tag_read", "bumper_tag_read")}
+
+
+@dataclass
+class ReplayResult:
+    service: str
+    inputs: int = 0
+    recorded: int = 0
+    produced: int = 0
+    matched: int = 0
+    mismatches: list[str] = field(default_factory=list)
+
+    @property
+    def match_ratio(self) -> float:
+        return self.matched / self.recorded if self.recorded else 1.0
+
+
+def _close(a: Any, b: Any, tolerance: float) -> bool:
+    if isinstance(a, float) or isinstance(b, float):
+        try:
+            return math.isclose(float(a), float(b), rel_tol=tolerance, abs_tol=tolerance)
+        except (TypeError, ValueError):
+            return False
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k], tolerance) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_close(x, y, tolerance) for x, y in zip(a, b))
+    return a == b
+
+
+def replay(records: Iterable[tuple[str, str, bytes]], profile: LoadedProfile, service: str,
+           tolerance: float = 1e-6) -> ReplayResult:
+    """records: (key, topic name, payload) in receive order."""
+    entry = SERVICES[service]
+    core = entry.build_core(profile, None)
+    result = ReplayResult(service)
+    expected: dict[tuple[str, float], list[dict]] = {}
+    produced: list[tuple[str, dict]] = []
+    for key, name, payload in records:
+        if name in OUTPUTS.get(service, ()):
+            message = json.loads(payload)
+            expected.setdefault((key, round(message.get("time_s", 0.0), 9)), []).append(message)
+            result.recorded += 1
+        if name not in entry.inputs:
+            continue
+        topic = TOPICS_BY_NAME[name]
+        fields = topic.parse_key(key) or {}
+        result.inputs += 1
+        for output in core.handle(name, fields, topic.model.model_validate_json(payload)):
+            if output.topic in OUTPUTS.get(service, ()):
+                out_key = TOPICS_BY_NAME[output.topic].key(site=profile.site.site_id, **output.fields)
+                produced.append((out_key, json.loads(output.message.model_dump_json(exclude_none=True))))
+    result.produced = len(produced)
+    for out_key, message in produced:
+        candidates = expected.get((out_key, round(message.get("time_s", 0.0), 9)), [])
+        hit = next((i for i, c in enumerate(candidates) if _close(c, message, tolerance)), None)
+        if hit is not None:
+            candidates.pop(hit)
+            result.matched += 1
+        elif len(result.mismatches) < 5:
+            result.mismatches.append(f"{out_key} t={message.get('time_s')}: no recorded output matches")
+    return result
+
+
+def mcap_records(path: str | Path) -> Iterable[tuple[str, str, bytes]]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            matched = match_key(channel.topic)
+            if matched:
+                yield channel.topic, matched[0].name, message.data

@@ -1,0 +1,36 @@
+"""Deterministic replay: a recording's inputs through a core reproduce the recorded outputs."""
+import pytest
+
+from rfidnav.pipeline import run_scenario
+from rfidnav.replay import mcap_records, replay
+from schemas.topics import topic
+from services.common.bus import encode
+from services.recorder.core import McapRecorder
+
+
+@pytest.fixture(scope="module")
+def recording(sim_profile, tmp_path_factory):
+    """The in-process pipeline's messages, in the order they were produced, as an MCAP file."""
+    path = tmp_path_factory.mktemp("replay") / "run.mcap"
+    pipeline = run_scenario(sim_profile, duration_s=20.0)
+    with open(path, "wb") as f:
+        recorder = McapRecorder(stream=f)
+        for n, output in enumerate(pipeline.log):
+            key = topic(output.topic).key(site=sim_profile.site.site_id, **output.fields)
+            recorder.record(key, encode(output.message), n)
+        recorder.finish()
+    return path
+
+
+@pytest.mark.parametrize("service", ["velocity_injection", "ranging", "fusion", "lane_positioning"])
+def test_replay_reproduces_every_recorded_output(recording, sim_profile, service):
+    result = replay(mcap_records(recording), sim_profile, service)
+    assert result.recorded > 50 and result.inputs > 0
+    assert result.matched == result.recorded == result.produced, result.mismatches
+
+
+def test_an_edited_recording_changes_the_outputs(recording, sim_profile, tmp_path):
+    """Scenario testing by editing a recording: without velocity reports ranging runs phase-only."""
+    records = [r for r in mcap_records(recording) if r[1] != "velocity"]
+    result = replay(records, sim_profile, "ranging")
+    assert result.recorded > 0 and result.matched < result.recorded
