@@ -1,6 +1,8 @@
 """``rfidnav status``: who is alive (liveliness tokens) and at what rates (health messages)."""
 from __future__ import annotations
 
+import sys
+
 import json
 import threading
 import time
@@ -48,5 +50,5 @@ def status(settings: ZenohSettings, site_id: str = "*", seconds: float = 2.5) ->
         table.add_row(who, "yes" if who in alive else "no", last.get("state", "-"), f"{last.get('uptime_s', 0):.0f}",
                       f"{rin:.0f}", f"{rout:.0f}", str(sum(last.get("rejected", {}).values())),
                       str(last.get("dropped", 0)))
-    Console().print(table)
+    Console(width=None if sys.stdout.isatty() else 140).print(table)
     return 0 if alive else 1

@@ -1,6 +1,8 @@
 """The end-of-run summary table, computed from the MCAP file the run left behind."""
 from __future__ import annotations
 
+import sys
+
 from pathlib import Path
 
 from rich.console import Console
@@ -56,5 +58,5 @@ def render(report: RunReport, console: Console) -> None:
 
 def print_summary(path: str | Path) -> RunReport:
     report = summarize(read_mcap(path))
-    render(report, Console())
+    render(report, Console(width=None if sys.stdout.isatty() else 140))
     return report

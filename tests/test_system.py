@@ -1,6 +1,7 @@
 """Real processes over a real zenoh router on loopback: the launcher, every service, a user's script."""
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -70,6 +71,10 @@ def test_demo_runs_end_to_end_and_a_user_script_receives_tracks(endpoint, tmp_pa
     script.write_text(readme_snippet(endpoint, seconds=20))
     wait_for_port(endpoint)  # a user starts the script while the demo runs
     user = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    echo = subprocess.run([sys.executable, "-m", "rfidnav", "echo", "rfidnav/v1/demo/vehicle/*/odometry", "--count", "3",
+                           "--duration", "20", "--connect", endpoint], cwd=REPO, capture_output=True, text=True, timeout=40)
+    status = subprocess.run([sys.executable, "-m", "rfidnav", "status", "--connect", endpoint, "--seconds", "2.5"],
+                            cwd=REPO, capture_output=True, text=True, timeout=40)
     try:
         out, _ = launcher.communicate(timeout=120)
         user_out, _ = user.communicate(timeout=40)
@@ -78,6 +83,10 @@ def test_demo_runs_end_to_end_and_a_user_script_receives_tracks(endpoint, tmp_pa
             if p.poll() is None:
                 p.kill()
     assert launcher.returncode == 0, out
+    lines = [json.loads(line) for line in echo.stdout.splitlines() if line.startswith("{")]
+    assert len(lines) == 3 and all(x["encoding"].startswith("application/json;rfidnav.VehicleOdometry") for x in lines)
+    for service in ("ranging", "fusion", "reader_gateway", "recorder", "sim"):
+        assert service in status.stdout, status.stdout
     track_lines = [line for line in user_out.splitlines() if " lane " in line and " s=" in line]
     assert len(track_lines) > 10, user_out
     assert "messages per topic" in out and "lane-correct rate" in out
