@@ -147,9 +147,11 @@ class PhaseTracker:
         first_of_bin = np.ones(order.size, dtype=bool)
         first_of_bin[1:] = bins[order][1:] != bins[order][:-1]
         keep[order[first_of_bin]] = True
-        keep &= (self.x[:, 0] > -5.0) & (self.x[:, 1] > -1.0) & (self.x[:, 1] < p.max_speed_mps + 5)
+        keep &= (self.x[:, 0] > -5.0) & (self.x[:, 0] < self.range_limits[1] + 10.0)
+        keep &= (self.x[:, 1] > -1.0) & (self.x[:, 1] < p.max_speed_mps + 5)
         if not keep.any():
-            keep = self.ll >= self.ll.max()  # nothing plausible left: keep the best and let it recover
+            self.x = None  # nothing physically possible is left: acquire again
+            return
         if keep.sum() > p.max_hypotheses:
             keep &= self.ll >= np.sort(self.ll)[-p.max_hypotheses]
         self.x, self.P, self.lane, self.ll = self.x[keep], self.P[keep], self.lane[keep], self.ll[keep]
@@ -208,6 +210,8 @@ class PhaseTracker:
         self.reads += 1
         self.channels.add(round(f / 1e5))
         self._prune()
+        if self.x is None:
+            return None
         return self._result()
 
     def _acquire(self, t: float, f: float, phase_rad: float, sigma: float) -> TrackerResult | None:
