@@ -22,7 +22,7 @@ import numpy as np
 
 from services.common.config import load_profile
 from services.ranging.core import RangingCore
-from services.ranging.multifreq import MultiFreqRanger, crlb_range_variance
+from services.ranging.multifreq import StaticRanger, crlb_range_variance
 from sim.ranging_scenarios import Recording, as_outputs, moving_recording, static_recording
 
 
@@ -51,7 +51,7 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     if err.size == 0:
         return None
     # Cramer-Rao bound for a static tag from every read up to each estimate
-    sigma = MultiFreqRanger().phase_sigma
+    sigma = StaticRanger().phase_sigma
     freqs = np.array([r.frequency_hz for r in recording.reads])
     sig = np.array([sigma(r.peak_rssi_dbm) for r in recording.reads])
     read_t = np.array([r.time_s for r in recording.reads])

@@ -5,23 +5,21 @@ import numpy as np
 import pytest
 
 from schemas.rf_bands import FCC_HOP_TABLE_HZ, SPEED_OF_LIGHT_MPS
-from services.ranging.multifreq import MotionPrior, MultiFreqRanger, crlb_range_variance, periodogram_peak, K
+from services.ranging.multifreq import StaticRanger, crlb_range_variance, periodogram_peak, K
 from sim.rf import RfParams, RoadsideLink
-
-STOPPED = MotionPrior(0.0, 0.005, -1.0, (0.0,))
 
 
 def static_run(distance, seed, seconds=12.0, rf=RfParams()):
     rng = np.random.default_rng(seed)
     link = RoadsideLink(rf, rng)
-    ranger = MultiFreqRanger()
+    ranger = StaticRanger()
     t, errors, bounds = 0.0, [], []
     while t < seconds:
         t += rng.exponential(1 / 30)
         channel = link.channel_at(t)
         rssi = link.rssi_dbm(distance, 0.0, 0.55)
         raw, _ = link.measure("e", channel, distance, 0.0, rssi)
-        result = ranger.update(t, FCC_HOP_TABLE_HZ[channel - 1], raw * 2 * math.pi / 4096, rssi, STOPPED)
+        result = ranger.update(t, FCC_HOP_TABLE_HZ[channel - 1], raw * 2 * math.pi / 4096, rssi)
         if result is not None and t > 2.0 and not result.warming_up:
             errors.append(result.range_m - distance)
             bounds.append(result.crlb_sigma_m)
@@ -53,12 +51,12 @@ def test_static_range_is_centimetric_and_near_the_bound(distance):
 
 def test_scrambled_phases_do_not_give_the_range():
     rng = np.random.default_rng(0)
-    ranger = MultiFreqRanger()
+    ranger = StaticRanger()
     t, errors = 0.0, []
     while t < 8:
         t += rng.exponential(1 / 30)
         f = FCC_HOP_TABLE_HZ[int(t / 0.2) * 17 % 50]
-        result = ranger.update(t, f, float(rng.uniform(0, 2 * math.pi)), -50.0, STOPPED)
+        result = ranger.update(t, f, float(rng.uniform(0, 2 * math.pi)), -50.0)
         if result is not None and t > 2:
             errors.append(result.range_m - 10.0)
     assert float(np.sqrt(np.mean(np.square(errors)))) > 1.0

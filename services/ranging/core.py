@@ -72,41 +72,38 @@ class RangingCore(CoreBase):
         except KeyError:
             return None
 
-    def _geometry(self, rsu_id: str, antenna: Antenna) -> tuple[float, float, float]:
-        """(closest-approach offset, sign of v_r for traffic in the beam, minimum possible range)."""
-        road = self.site.road(self.site.rsu(rsu_id).road_id)
-        offsets = [perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
-                   for lane in road.lanes]
-        facing_oncoming = math.cos(math.radians(antenna.yaw_deg)) * road.lanes[0].direction < 0
-        return sum(offsets) / len(offsets), (-1.0 if facing_oncoming else 1.0), min(offsets)
+    def _recent_velocity(self, epc: str, time_s: float) -> _Velocity | None:
+        velocity = self._velocity.get(epc)
+        if not self.use_velocity or velocity is None or time_s - velocity.time_s > VELOCITY_MAX_AGE_S:
+            return None
+        return velocity
 
     def _motion_prior(self, rsu_id: str, antenna: Antenna, epc: str, time_s: float) -> MotionPrior:
+        """The site geometry (each lane's closest-approach offset, whether traffic in the beam
+        approaches) and the latest injected speed, if recent."""
         road = self.site.road(self.site.rsu(rsu_id).road_id)
         offsets = tuple(perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
                         for lane in road.lanes)
         facing_oncoming = math.cos(math.radians(antenna.yaw_deg)) * road.lanes[0].direction < 0
         sign = -1.0 if facing_oncoming else 1.0
-        velocity = self._velocity.get(epc)
-        if not self.use_velocity or velocity is None or time_s - velocity.time_s > VELOCITY_MAX_AGE_S:
+        velocity = self._recent_velocity(epc, time_s)
+        if velocity is None:
             return MotionPrior(None, 0.0, sign, offsets)
-        if velocity.speed_mps == 0.0:
-            return MotionPrior(0.0, velocity.sigma_mps, sign, offsets, velocity.time_s)  # standstill until it moves
         return MotionPrior(velocity.speed_mps, velocity.sigma_mps, sign, offsets, velocity.time_s)
 
-    def _radial_velocity(self, rsu_id: str, antenna: Antenna, epc: str, time_s: float,
+    def _radial_velocity(self, motion: MotionPrior, antenna: Antenna, time_s: float,
                          range_m: float | None) -> tuple[float, float] | None:
-        """(v_r, sigma) from the latest velocity report, or None when there is none recent."""
-        velocity = self._velocity.get(epc)
-        if not self.use_velocity or velocity is None or time_s - velocity.time_s > VELOCITY_MAX_AGE_S:
+        """Thesis method: (v_r, sigma) projected from the injected road speed, or None."""
+        if motion.speed_mps is None:
             return None
-        d_perp, sign, _ = self._geometry(rsu_id, antenna)
+        if motion.speed_mps == 0.0:
+            return 0.0, motion.speed_sigma_mps  # standstill is reported until the vehicle moves again
+        d_perp = sum(motion.lane_offsets_m) / len(motion.lane_offsets_m)
         r = range_m if range_m is not None else antenna.max_range_m
         along = math.sqrt(max(0.0, 1.0 - (d_perp / max(r, d_perp)) ** 2))
-        age = max(time_s - velocity.time_s, 0.0)
-        if velocity.speed_mps == 0.0:
-            return 0.0, velocity.sigma_mps  # standstill is reported until the vehicle moves again
-        sigma = math.hypot(velocity.sigma_mps * along, 2.0 * age)  # up to 2 m/s^2 since the report
-        return sign * velocity.speed_mps * along, sigma
+        age = max(time_s - (motion.speed_time_s or time_s), 0.0)
+        sigma = math.hypot(motion.speed_sigma_mps * along, 2.0 * age)  # up to 2 m/s^2 since the report
+        return motion.radial_sign * motion.speed_mps * along, sigma
 
     def _on_read(self, rsu_id: str, read: TagRead) -> list[Output]:
         antenna = self._antenna(rsu_id, read.antenna_id)
@@ -119,8 +116,9 @@ class RangingCore(CoreBase):
         ranger = self._rangers.get(key)
         if ranger is None:
             ranger = self._rangers[key] = self._new_ranger(antenna, read.epc)
+        motion = self._motion_prior(rsu_id, antenna, read.epc, read.time_s)
         if isinstance(ranger, ThesisRanger):
-            radial = self._radial_velocity(rsu_id, antenna, read.epc, read.time_s, ranger.current_range_m)
+            radial = self._radial_velocity(motion, antenna, read.time_s, ranger.current_range_m)
             result = ranger.update(read.time_s, read.frequency_hz, read.phase_rad, radial[0] if radial else 0.0)
             if result is None:
                 return []
@@ -130,7 +128,6 @@ class RangingCore(CoreBase):
             estimate = dict(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
                             raw_range_m=result.raw_range_m, reads_used=result.pairs_used)
         else:
-            motion = self._motion_prior(rsu_id, antenna, read.epc, read.time_s)
             radial = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
             limits = (max(min(motion.lane_offsets_m) - 0.5, 0.0), antenna.max_range_m + 10.0)
             result = ranger.update(read.time_s, read.frequency_hz, read.phase_rad, read.peak_rssi_dbm, motion, limits)
