@@ -79,7 +79,6 @@ class Road(_Strict):
 
 
 class ReaderConnection(_Strict):
-    mode: Literal["sim", "llrp"] = "sim"
     host: str = "127.0.0.1"
     port: int = Field(5084, ge=1, le=65535)
     tx_power_dbm: float = 30.0

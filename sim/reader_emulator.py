@@ -235,9 +235,15 @@ class TagFieldSource:
             self.epcs = tuple(f"300833b2ddd90140000e{i:04x}" for i in range(len(self.distances_m)))
         for i, epc in enumerate(self.epcs):
             self._memory[epc] = [0] * velocity_block.WORDS
-        self._memory[self.epcs[0]] = velocity_block.encode(1, 0.0, 0.005, 0.0)
+        self._memory[self.epcs[0]] = velocity_block.encode(0, 0.0, 0.005, 0.0)
+        self._sequence = 0
+        self._last_write_us = -10 ** 12
 
     def take(self, now_us: int) -> list:
+        if now_us - self._last_write_us >= 100_000:  # the first tag's vehicle rewrites its record at 10 Hz
+            self._last_write_us = now_us
+            self._sequence += 1
+            self._memory[self.epcs[0]] = velocity_block.encode(self._sequence, 0.0, 0.005, now_us / 1e6)
         if self._last_us is None:
             self._last_us = now_us
             return []
