@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from services.common.config import load_profile
+from services.fusion.core import FusionCore
 from services.ranging.core import RangingCore
 from services.ranging.multifreq import StaticRanger, crlb_range_variance
 from sim.ranging_scenarios import Recording, as_outputs, moving_recording, static_recording
@@ -28,12 +29,19 @@ from sim.ranging_scenarios import Recording, as_outputs, moving_recording, stati
 
 def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: float, max_range: float):
     core = RangingCore(site=recording.site, method=method, use_velocity=use_velocity)
-    estimates = []
-    started = time.perf_counter()
+    fusion = FusionCore(site=recording.site)
+    estimates, tracks = [], []
+    cost = 0.0  # ranging only: fusion is not part of the per-read cost
     for output in as_outputs(recording):
         fields = {k: str(v) for k, v in output.fields.items()}
-        estimates += [o.message for o in core.handle(output.topic, fields, output.message)]
-    cost = time.perf_counter() - started
+        tick = time.perf_counter()
+        produced = [o.message for o in core.handle(output.topic, fields, output.message)]
+        cost += time.perf_counter() - tick
+        estimates += produced
+        if output.topic == "velocity" and use_velocity:
+            fusion.handle("velocity", {}, output.message)
+        for estimate in produced:
+            tracks += [o.message for o in fusion.handle("range", {}, estimate) if o.topic == "track"]
     if not recording.reads:
         return None
     t0 = recording.reads[0].time_s
@@ -57,21 +65,32 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     read_t = np.array([r.time_s for r in recording.reads])
     bounds = [crlb_range_variance(freqs[read_t <= t], sig[read_t <= t]) for t in times[keep]]
     finite = [b for b in bounds if np.isfinite(b)]
+    truth_t = np.array([x.time_s for x in recording.truth])
+    truth_s = np.array([x.s_m for x in recording.truth])
+    moving_tracks = [t for t in tracks if not t.coasting and t.time_s - t0 >= after_s]
+    fused = np.array([t.s_m - np.interp(t.time_s, truth_t, truth_s) for t in moving_tracks])
     return dict(rmse=float(np.sqrt(np.mean(err ** 2))), p95=float(np.percentile(np.abs(err), 95)),
                 max=float(np.abs(err).max()), first=first_valid, outliers=float(np.mean(np.abs(err) > 1.0)),
                 us_per_read=cost / len(recording.reads) * 1e6, n=int(err.size),
-                coverage=err.size / max(len(in_zone), 1), crlb=float(np.sqrt(np.mean(finite))) if finite else float("nan"))
+                coverage=err.size / max(len(in_zone), 1), crlb=float(np.sqrt(np.mean(finite))) if finite else float("nan"),
+                fused=float(np.sqrt(np.mean(fused ** 2))) if fused.size else float("nan"),
+                fused_outliers=float(np.mean(np.abs(fused) > 1.0)) if fused.size else float("nan"))
 
 
 def row(label: str, results: list[dict | None]) -> str:
     good = [r for r in results if r]
     if not good:
-        return f"| {label} | - | - | - | - | - | - | - | - |"
+        return f"| {label} | - | - | - | - | - | - | - | - | - | - |"
     mean = lambda k: float(np.mean([r[k] for r in good]))  # noqa: E731
     rmse = float(np.sqrt(np.mean([r["rmse"] ** 2 for r in good])))
     crlb = float(np.sqrt(np.mean([r["crlb"] ** 2 for r in good])))
+    fused = [r["fused"] for r in good if np.isfinite(r["fused"])]
+    fused_rmse = f"{float(np.sqrt(np.mean(np.square(fused)))):.3f}" if fused else "-"
+    fused_out = [r["fused_outliers"] for r in good if np.isfinite(r["fused_outliers"])]
+    fused_outliers = f"{100 * float(np.mean(fused_out)):.1f} %" if fused_out else "-"
     return (f"| {label} | {rmse:.3f} | {mean('p95'):.3f} | {max(r['max'] for r in good):.2f} | {mean('first'):.2f} | "
-            f"{100 * mean('outliers'):.1f} % | {100 * mean('coverage'):.0f} % | {rmse / crlb:.2f} | {mean('us_per_read'):.0f} |")
+            f"{100 * mean('outliers'):.1f} % | {100 * mean('coverage'):.0f} % | {rmse / crlb:.2f} | {fused_rmse} | "
+            f"{fused_outliers} | {mean('us_per_read'):.0f} |")
 
 
 def main() -> None:
@@ -84,8 +103,8 @@ def main() -> None:
     site = load_profile("sim").site
     seeds = range(args.seeds)
     print("| case / method | RMSE m | p95 m | max m | first valid s | outliers >1 m | valid estimates "
-          "| RMSE / sqrt(CRLB) | us/read |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| RMSE / sqrt(CRLB) | fused s RMSE m | fused outliers >1 m | us/read |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for distance in [float(d) for d in args.distances.split(",") if d]:
         recordings = [static_recording(site, distance, seed) for seed in seeds]
         for method in ("thesis", "multifreq"):

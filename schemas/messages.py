@@ -114,6 +114,7 @@ class RangeEstimate(Message):
     method: str
     reads_used: int = Field(ge=0)
     quality: list[RangeQuality] = Field(default_factory=list)
+    lane: int | None = Field(default=None, description="the lane the estimator's best hypothesis is in, if it has one")
 
 
 class GeodeticPosition(BaseModel):

@@ -25,6 +25,7 @@ from services.common.core import CoreBase, Output
 GATE_CHI2 = 9.0  # 3 sigma on a 1-D innovation
 MIN_RANGE_SIGMA_M = 0.03
 LANE_FORGETTING = 0.97  # lets the lane weights follow a lane change
+LANE_HINT_WEIGHT = 0.5
 REINIT_AFTER_GATED = 15
 COAST_PUBLISH_INTERVAL_S = 0.1
 DROP_AFTER_S = 120.0
@@ -122,6 +123,9 @@ class FusionCore(CoreBase):
             innovation = estimate.range_m - predicted
             nis = innovation ** 2 / innovation_var
             h.log_weight = LANE_FORGETTING * h.log_weight - 0.5 * (min(nis, 25.0) + math.log(innovation_var))
+            if estimate.lane is not None:
+                # the ranging tracker saw the phase rate, which separates lanes far better than range
+                h.log_weight += LANE_HINT_WEIGHT if h.lane.index == estimate.lane else -LANE_HINT_WEIGHT
             if nis > GATE_CHI2:
                 continue
             h.ekf.update(np.array([[estimate.range_m]]), jacobian, hx, R=r_var)

@@ -91,6 +91,7 @@ class MultiFreqResult:
     warming_up: bool
     ambiguous: bool
     crlb_sigma_m: float
+    lane_index: int | None = None  # index into the motion prior's lane offsets
 
 
 @dataclass
@@ -234,4 +235,5 @@ class MultiFreqEstimator:
         channels = len(self.tracker.channels)
         return MultiFreqResult(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
                                reads_used=self.tracker.reads, channels=channels, warming_up=channels < 3,
-                               ambiguous=result.ambiguous, crlb_sigma_m=result.sigma_m)
+                               ambiguous=result.ambiguous, crlb_sigma_m=result.sigma_m,
+                               lane_index=result.lane_index)

@@ -37,6 +37,7 @@ class TrackerParams:
     max_hypotheses: int = 4000
     merge_u_m: float = 0.03
     diversity_bin_m: float = 1.0
+    systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
     rssi_at_1m_dbm: float = -16.0  # coarse RSSI ranging, a weak per-read prior
     rssi_sigma_db: float = 12.0
     merge_v_mps: float = 0.03
@@ -249,7 +250,12 @@ class PhaseTracker:
         var_u = float(self.P[best, 0, 0])
         rivals = self.ll > -3.0  # within 3 log-likelihood units of the best
         spread = float(np.max(np.abs(np.hypot(self.x[rivals, 0], np.asarray(self.lane_offsets_m)[self.lane[rivals]]) - r)))
-        sigma = math.sqrt(var_u * (u / max(r, 1e-3)) ** 2 + spread ** 2)
+        # The filter's covariance knows only the phase noise; per-channel offsets, an uncalibrated
+        # slope and multipath bias the absolute range the way a static periodogram sees them.
+        freqs = np.array(sorted(self.channels), dtype=float) * 1e5
+        floor = (C / (4 * math.pi) * self.params.systematic_phase_rad
+                 / max(float(np.std(freqs)) * math.sqrt(freqs.size), 1e5))
+        sigma = math.sqrt(var_u * (u / max(r, 1e-3)) ** 2 + spread ** 2 + floor ** 2)
         sign = -1.0 if self.approaching else 1.0
         return TrackerResult(range_m=r, sigma_m=max(sigma, 1e-4), range_rate_mps=sign * v * u / max(r, 1e-3),
                              along_m=float(u), speed_mps=float(v), lane_index=int(self.lane[best]),
