@@ -173,9 +173,9 @@ class _Display:
                 table.add_row(name, h.get("state", "starting"), f"{rin:7.0f}", f"{rout:7.0f}",
                               str(sum(h.get("rejected", {}).values())), str(h.get("dropped", 0)))
             total = max(s.sim_duration_s, 1e-9)
-            bar = ProgressBar(total=total, completed=min(s.sim_time_s, total), width=40)
+            bar = ProgressBar(total=total, completed=min(s.sim_time_s, total), width=50)
             label = Text(f"sim time {s.sim_time_s:5.1f} / {s.sim_duration_s:.0f} s")
-        return Group(label, bar, table)
+        return Group(label, bar, Text(""), table)
 
     def tick(self) -> None:
         if self._live is not None:
