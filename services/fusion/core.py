@@ -26,6 +26,7 @@ GATE_CHI2 = 9.0  # 3 sigma on a 1-D innovation
 MIN_RANGE_SIGMA_M = 0.03
 LANE_FORGETTING = 0.97  # lets the lane weights follow a lane change
 LANE_HINT_WEIGHT = 0.5
+STOPPED_SPEED_MPS = 0.5
 REINIT_AFTER_GATED = 15
 COAST_PUBLISH_INTERVAL_S = 0.1
 DROP_AFTER_S = 120.0
@@ -107,6 +108,7 @@ class FusionCore(CoreBase):
         sigma = max(estimate.sigma_m, MIN_RANGE_SIGMA_M)
         r_var = np.array([[sigma ** 2]])
         accepted = False
+        moving = abs(float(track.best()[0].ekf.x[1, 0])) > STOPPED_SPEED_MPS
         for h in track.hypotheses:
             d_perp = perpendicular_offset(antenna, h.lane.center_offset_m, self.site.vehicle_tag_height_m)
 
@@ -122,7 +124,10 @@ class FusionCore(CoreBase):
             innovation_var = float((jac @ h.ekf.P @ jac.T + r_var)[0, 0])
             innovation = estimate.range_m - predicted
             nis = innovation ** 2 / innovation_var
-            h.log_weight = LANE_FORGETTING * h.log_weight - 0.5 * (min(nis, 25.0) + math.log(innovation_var))
+            # A stopped vehicle's ranges fit every lane equally (each filter just slides s): they
+            # carry no lane information, so they must not wash out what the approach told us.
+            if moving:
+                h.log_weight = LANE_FORGETTING * h.log_weight - 0.5 * (min(nis, 25.0) + math.log(innovation_var))
             if estimate.lane is not None:
                 # the ranging tracker saw the phase rate, which separates lanes far better than range
                 h.log_weight += LANE_HINT_WEIGHT if h.lane.index == estimate.lane else -LANE_HINT_WEIGHT
