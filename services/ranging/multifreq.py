@@ -52,6 +52,7 @@ class MultiFreqParams:
     good_signal_dbm: float = -65.0  # below it phase noise grows as 1/amplitude
     max_phase_sigma_rad: float = 1.0
     max_window_s: float = 20.0  # a stopped tag's reads kept for the periodogram
+    min_interval_s: float = 0.05  # a stopped tag is solved again at most at 20 Hz
     min_channels: int = 3
     offset_slope_rad_per_hz: float = 0.0  # calibrated m of phi_o(f) = m f + b
     rssi_at_1m_dbm: float = -16.0  # coarse RSSI ranging prior: P(r) = P1 - 40 log10 r
@@ -102,6 +103,8 @@ class StaticRanger:
     reads: deque = field(default_factory=deque, init=False)  # (time, frequency, doubled phase, weight)
     _rssi: deque = field(default_factory=lambda: deque(maxlen=50), init=False)
     last_range_m: float | None = field(default=None, init=False)
+    _last: "MultiFreqResult | None" = field(default=None, init=False)
+    _last_time: float = field(default=-math.inf, init=False)
 
     def phase_sigma(self, rssi_dbm: float | None) -> float:
         return phase_sigma(self.params, rssi_dbm)
@@ -109,6 +112,7 @@ class StaticRanger:
     def reset(self) -> None:
         self.reads.clear()
         self._rssi.clear()
+        self._last = None
 
     def update(self, time_s: float, frequency_hz: float, phase_rad: float, rssi_dbm: float | None,
                range_limits: tuple[float, float] = (0.0, 80.0)) -> MultiFreqResult | None:
@@ -118,6 +122,15 @@ class StaticRanger:
             self._rssi.append(rssi_dbm)
         while self.reads and time_s - self.reads[0][0] > self.params.max_window_s:
             self.reads.popleft()
+        last = self._last
+        if last is not None and time_s - self._last_time < self.params.min_interval_s:
+            # a stopped tag's range does not change between solves: report it at >= 20 Hz
+            return MultiFreqResult(**{**last.__dict__, "reads_used": len(self.reads)})
+        result = self._solve(range_limits)
+        self._last, self._last_time = result, time_s
+        return result
+
+    def _solve(self, range_limits: tuple[float, float]) -> MultiFreqResult | None:
         f = np.array([r[1] for r in self.reads])
         w = np.array([r[3] for r in self.reads])
         residual = np.array([r[2] for r in self.reads]) - 2 * self.params.offset_slope_rad_per_hz * f
@@ -156,7 +169,10 @@ def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: flo
     lo = max(lo, -5.0)
     if hi <= lo:
         return None, True
-    z = w * np.exp(1j * residual)
+    # one phasor per channel: every later step costs O(channels), not O(reads)
+    f, inverse = np.unique(f, return_inverse=True)
+    z = np.zeros(f.size, dtype=complex)
+    np.add.at(z, inverse, w * np.exp(1j * residual))
     f0 = float(f.min())
     step = 0.5e6
     index = np.round((f - f0) / step)

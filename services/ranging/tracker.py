@@ -156,13 +156,13 @@ class PhaseTracker:
         if keep.sum() > p.max_hypotheses:
             keep &= self.ll >= np.sort(self.ll)[-p.max_hypotheses]
         self.x, self.P, self.lane, self.ll = self.x[keep], self.P[keep], self.lane[keep], self.ll[keep]
-        if self.x.shape[0] > 1:  # hypotheses that converged onto each other are one
+        if self.x.shape[0] > 1:  # hypotheses that converged onto each other are one: keep the best
             order = np.argsort(-self.ll)
-            cells = {}
-            for i in order:
-                key = (int(self.lane[i]), round(self.x[i, 0] / p.merge_u_m), round(self.x[i, 1] / p.merge_v_mps))
-                cells.setdefault(key, i)
-            chosen = np.array(sorted(cells.values()))
+            u_cell = np.round(self.x[order, 0] / p.merge_u_m).astype(np.int64) + 100_000
+            v_cell = np.round(self.x[order, 1] / p.merge_v_mps).astype(np.int64) + 100_000
+            keys = (self.lane[order].astype(np.int64) * 1_000_000 + u_cell) * 1_000_000 + v_cell
+            _, first = np.unique(keys, return_index=True)
+            chosen = np.sort(order[first])
             self.x, self.P, self.lane, self.ll = self.x[chosen], self.P[chosen], self.lane[chosen], self.ll[chosen]
         self.ll -= self.ll.max()
 

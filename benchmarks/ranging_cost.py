@@ -1,0 +1,62 @@
+"""Ranging cost: reads per second one core keeps up with, many tags at once.
+
+    python -m benchmarks.ranging_cost [--tags 50] [--seconds 10]
+
+Interleaves the reads of many tags (stopped tags from the static scenario, moving tags from
+30 m/s passes, each tag with its own EPC) into one stream and times the ranging core alone
+(no zenoh), for the multifreq method and the thesis baseline in the same process.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+from services.common.config import load_profile
+from services.common.core import Output
+from services.ranging.core import RangingCore
+from sim.ranging_scenarios import as_outputs, moving_recording, static_recording
+
+
+def stream(recordings, tags: int) -> list[Output]:
+    items = []
+    for n in range(tags):
+        recording = recordings[n % len(recordings)]
+        epc = f"300833b2ddd9014000{n:06x}"
+        for output in as_outputs(recording):
+            message = output.message.model_copy(update={"epc": epc})
+            items.append((message.time_s + 0.001 * n, Output(output.topic, output.fields, message)))
+    items.sort(key=lambda x: x[0])
+    return [o for _, o in items]
+
+
+def measure(outputs: list[Output], site, method: str) -> tuple[float, int, float]:
+    core = RangingCore(site=site, method=method)
+    reads = sum(1 for o in outputs if o.topic == "rsu_tag_read")
+    started = time.process_time()
+    estimates = 0
+    for output in outputs:
+        estimates += len(core.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message))
+    cpu = time.process_time() - started
+    duration = max(o.message.time_s for o in outputs) - min(o.message.time_s for o in outputs)
+    return reads / cpu, estimates, estimates / max(duration, 1e-9)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tags", type=int, default=50)
+    args = parser.parse_args()
+    site = load_profile("sim").site
+    cases = {"stopped tags": [static_recording(site, d, seed, duration_s=10.0) for seed, d in enumerate((8, 15, 25, 35))],
+             "moving tags (30 m/s passes)": [moving_recording(site, 30.0, seed) for seed in range(4)]}
+    print("| tags in view | method | reads/s on one core | estimates/s per tag |")
+    print("| --- | --- | --- | --- |")
+    for label, recordings in cases.items():
+        outputs = stream(recordings, args.tags)
+        site_used = recordings[0].site
+        for method in ("multifreq", "thesis"):
+            rate, estimates, per_second = measure(outputs, site_used, method)
+            print(f"| {args.tags} {label} | {method} | {rate:,.0f} | {per_second / args.tags:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
