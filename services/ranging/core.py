@@ -130,7 +130,8 @@ class RangingCore(CoreBase):
         else:
             radial = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
             limits = (max(min(motion.lane_offsets_m) - 0.5, 0.0), antenna.max_range_m + 10.0)
-            result = ranger.update(read.time_s, read.frequency_hz, read.phase_rad, read.peak_rssi_dbm, motion, limits)
+            result = ranger.update(read.time_s, read.frequency_hz, read.phase_rad, read.peak_rssi_dbm, motion, limits,
+                                   read.doppler_hz)
             if result is None:
                 return []
             quality = [RangeQuality.WARMING_UP] if result.warming_up else []

@@ -232,7 +232,8 @@ class MultiFreqEstimator:
         return self.static.last_range_m
 
     def update(self, time_s: float, frequency_hz: float, phase_rad: float, rssi_dbm: float | None,
-               motion: MotionPrior, range_limits: tuple[float, float]) -> MultiFreqResult | None:
+               motion: MotionPrior, range_limits: tuple[float, float],
+               doppler_hz: float | None = None) -> MultiFreqResult | None:
         from services.ranging.tracker import PhaseTracker, TrackerParams
 
         if motion.stopped:
@@ -245,7 +246,7 @@ class MultiFreqEstimator:
                                                       rssi_at_1m_dbm=self.params.rssi_at_1m_dbm))
         speed = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
         result = self.tracker.update(time_s, frequency_hz, phase_rad, self.static.phase_sigma(rssi_dbm), speed,
-                                     motion.speed_time_s, rssi_dbm)
+                                     motion.speed_time_s, rssi_dbm, doppler_hz)
         if result is None:
             return None
         channels = len(self.tracker.channels)

@@ -38,6 +38,7 @@ class TrackerParams:
     merge_u_m: float = 0.03
     diversity_bin_m: float = 1.0
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
+    doppler_sigma_hz: float = 3.0  # reader Doppler noise (Impinj reports it in 1/16 Hz; it is noisy)
     rssi_at_1m_dbm: float = -16.0  # coarse RSSI ranging, a weak per-read prior
     rssi_sigma_db: float = 12.0
     merge_v_mps: float = 0.03
@@ -169,7 +170,7 @@ class PhaseTracker:
     # -- public ----------------------------------------------------------------------------
     def update(self, t: float, f: float, phase_rad: float, sigma_phase_rad: float,
                speed: tuple[float, float] | None, speed_time_s: float | None = None,
-               rssi_dbm: float | None = None) -> TrackerResult | None:
+               rssi_dbm: float | None = None, doppler_hz: float | None = None) -> TrackerResult | None:
         """One read. ``speed`` (m/s, sigma) is applied once per report (``speed_time_s``): applying
         the same report at every read would count its scale error many times over."""
         psi = (2.0 * phase_rad) % TWO_PI
@@ -207,6 +208,17 @@ class PhaseTracker:
         if rssi_dbm is not None:
             p = self.params
             self.ll -= 0.5 * ((rssi_dbm - (p.rssi_at_1m_dbm - 40 * np.log10(np.maximum(r, 0.5)))) / p.rssi_sigma_db) ** 2
+        if doppler_hz is not None and self.params.doppler_sigma_hz > 0:
+            # the reader's Doppler measures the radial speed directly, coarsely: f_D = -2 v_r f / c
+            sign = -1.0 if self.approaching else 1.0
+            u, v = self.x[:, 0], self.x[:, 1]
+            r = np.hypot(u, d)
+            radial = sign * v * u / np.maximum(r, 1e-3)
+            H = np.zeros((self.x.shape[0], 4))
+            H[:, 0] = sign * v * d ** 2 / np.maximum(r, 1e-3) ** 3
+            H[:, 1] = sign * u / np.maximum(r, 1e-3)
+            measured = -doppler_hz * C / (2 * f)
+            self._update(H, measured - radial, (self.params.doppler_sigma_hz * C / (2 * f)) ** 2, score=True)
         self.x[:, 3] %= TWO_PI
         self.reads += 1
         self.channels.add(round(f / 1e5))
