@@ -31,7 +31,7 @@ from schemas.site import FEET
 from services.lane_positioning.design import MPH
 
 MS = 0.001
-SETTLE_READS = 20
+SETTLE_READS = 30
 PROBE_SUCCESS = 0.95
 
 
