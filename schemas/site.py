@@ -81,7 +81,7 @@ class Road(_Strict):
 class ReaderConnection(_Strict):
     host: str = "127.0.0.1"
     port: int = Field(5084, ge=1, le=65535)
-    tx_power_dbm: float = 30.0
+    report_every_n: int = Field(64, ge=1, le=65535, description="tag reports batched per RO_ACCESS_REPORT")
     user_memory_words: int = Field(5, ge=0, le=32, description="EM4325 words read per singulation")
 
 

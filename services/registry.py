@@ -113,6 +113,18 @@ def reader_link(profile: LoadedProfile) -> str:
     return str(profile.options("reader_gateway").get("link", "llrp"))
 
 
+def reader_settings(profile: LoadedProfile, vehicle: str | None = None) -> dict[str, tuple[tuple[int, ...], int]]:
+    """reader id -> (antenna ids to inventory, reports per RO_ACCESS_REPORT), from the site file."""
+    from schemas.site import bumper_reader_id
+
+    settings: dict[str, tuple[tuple[int, ...], int]] = {}
+    for rsu in profile.site.rsus:
+        settings[rsu.reader_id] = (tuple(a.antenna_id for a in rsu.antennas), rsu.reader.report_every_n)
+    for vehicle_id in _vehicles(profile, vehicle):
+        settings[bumper_reader_id(vehicle_id)] = ((1,), 1)  # one bumper antenna; each read matters at once
+    return settings
+
+
 def reader_endpoints(profile: LoadedProfile, port_base: int | None = None,
                      vehicle: str | None = None) -> dict[str, tuple[str, int, int]]:
     """reader id -> (host, port, user-memory words) for every reader this host's gateway serves.

@@ -19,7 +19,7 @@ from services.common.cli import add_service_arguments, context_from_args
 from services.common.runner import log, publish_outputs, run_message_service
 from services.reader_gateway.core import ReaderGatewayCore
 from services.reader_gateway.llrp_client import ClientConfig, LLRPClient
-from services.registry import SERVICES, reader_endpoints, reader_link
+from services.registry import SERVICES, reader_endpoints, reader_link, reader_settings
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -34,11 +34,13 @@ def main(argv: list[str] | None = None) -> int:
     if (args.link or reader_link(profile)) == "zenoh":
         run_message_service(ctx, core, entry.inputs)
         return 0
-    run_llrp(ctx, core, reader_endpoints(profile, args.llrp_port_base, args.vehicle))
+    run_llrp(ctx, core, reader_endpoints(profile, args.llrp_port_base, args.vehicle),
+             reader_settings(profile, args.vehicle))
     return 0
 
 
-def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, int]]) -> None:
+def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, int]],
+             settings: dict[str, tuple[tuple[int, ...], int]]) -> None:
     inbox: queue.Queue = queue.Queue(maxsize=1_000_000)
     dropped = [0]
     clients: dict[str, LLRPClient] = {}
@@ -51,7 +53,9 @@ def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, 
             except queue.Full:
                 dropped[0] += len(reports)
 
-        return LLRPClient(ClientConfig(host=host, port=port, user_memory_words=words, report_every_n=64),
+        antennas, every_n = settings.get(reader_id, ((0,), 64))
+        return LLRPClient(ClientConfig(host=host, port=port, antennas=antennas, user_memory_words=words,
+                                       report_every_n=every_n),
                           on_reports, lambda table: hop_tables.put((reader_id, table)))
 
     for reader_id, (host, port, words) in endpoints.items():
