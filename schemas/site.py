@@ -82,6 +82,7 @@ class ReaderConnection(_Strict):
     host: str = "127.0.0.1"
     port: int = Field(5084, ge=1, le=65535)
     report_every_n: int = Field(64, ge=1, le=65535, description="tag reports batched per RO_ACCESS_REPORT")
+    tx_power_dbm: float | None = Field(None, description="transmit power; None leaves the reader's own setting")
     user_memory_words: int = Field(5, ge=0, le=32, description="EM4325 words read per singulation")
 
 

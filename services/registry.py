@@ -113,15 +113,19 @@ def reader_link(profile: LoadedProfile) -> str:
     return str(profile.options("reader_gateway").get("link", "llrp"))
 
 
-def reader_settings(profile: LoadedProfile, vehicle: str | None = None) -> dict[str, tuple[tuple[int, ...], int]]:
-    """reader id -> (antenna ids to inventory, reports per RO_ACCESS_REPORT), from the site file."""
+def reader_settings(profile: LoadedProfile, vehicle: str | None = None
+                    ) -> dict[str, tuple[tuple[int, ...], int, float | None]]:
+    """reader id -> (antenna ids to inventory, reports per RO_ACCESS_REPORT, transmit power dBm)."""
     from schemas.site import bumper_reader_id
 
-    settings: dict[str, tuple[tuple[int, ...], int]] = {}
+    settings: dict[str, tuple[tuple[int, ...], int, float | None]] = {}
     for rsu in profile.site.rsus:
-        settings[rsu.reader_id] = (tuple(a.antenna_id for a in rsu.antennas), rsu.reader.report_every_n)
+        settings[rsu.reader_id] = (tuple(a.antenna_id for a in rsu.antennas), rsu.reader.report_every_n,
+                                   rsu.reader.tx_power_dbm)
+    bumper = profile.options("reader_gateway").get("bumper_reader", {})
     for vehicle_id in _vehicles(profile, vehicle):
-        settings[bumper_reader_id(vehicle_id)] = ((1,), 1)  # one bumper antenna; each read matters at once
+        # one bumper antenna, and each read matters at once
+        settings[bumper_reader_id(vehicle_id)] = ((1,), 1, bumper.get("tx_power_dbm"))
     return settings
 
 

@@ -49,6 +49,9 @@ class _AccessConfig:
 class EmulatedReader:
     hop_table_hz: tuple[float, ...] = FCC_HOP_TABLE_HZ
     refuse_delete_all: bool = False  # a quirk some readers have: DELETE_ROSPEC 0 is refused
+    refuse_rf_transmitter: bool = False  # another: an RFTransmitter in the ROSpec is refused
+    power_table_dbm: tuple[float, ...] = tuple(10.0 + 0.25 * i for i in range(91))  # 10 .. 32.5 dBm
+    transmit_power_dbm: dict[int, float] = field(default_factory=dict)  # antenna -> set power
     extensions: bool = False
     rospecs: dict[int, tuple[_ReportConfig, bool]] = field(default_factory=dict)  # id -> (config, enabled)
     running: int | None = None
@@ -76,7 +79,7 @@ class EmulatedReader:
             self.extensions = True
             return llrp.response(m)
         if m.type == Msg.GET_READER_CAPABILITIES:
-            return llrp.capabilities_response(m, self.hop_table_hz)
+            return llrp.capabilities_response(m, self.hop_table_hz, self.power_table_dbm)
         if m.type == Msg.SET_READER_CONFIG:
             if m.fields and m.fields[0] & 0x80:
                 self.rospecs.clear()
@@ -90,6 +93,12 @@ class EmulatedReader:
             spec = m.find(P.ROSPEC)
             if not isinstance(spec, Param):
                 return llrp.response(m, 101, "ADD_ROSPEC without a ROSpec")
+            powers = self._transmit_powers(spec)
+            if powers and self.refuse_rf_transmitter:
+                return llrp.response(m, 101, "RFTransmitter not supported")
+            if any(not 1 <= index <= len(self.power_table_dbm) for index in powers.values()):
+                return llrp.response(m, 101, "TransmitPower index out of the table")
+            self.transmit_power_dbm.update({a: self.power_table_dbm[i - 1] for a, i in powers.items()})
             self.rospecs[spec.fields[0]] = (self._report_config(spec), False)
             return llrp.response(m)
         if m.type in (Msg.ENABLE_ROSPEC, Msg.START_ROSPEC, Msg.DISABLE_ROSPEC, Msg.STOP_ROSPEC, Msg.DELETE_ROSPEC):
@@ -145,6 +154,19 @@ class EmulatedReader:
             self.running = None
             return llrp.response(m)
         return Message(Msg.ERROR_MESSAGE, m.id, (), (llrp.status(108, f"message type {m.type} unsupported"),))
+
+    @staticmethod
+    def _transmit_powers(spec: Param) -> dict[int, int]:
+        """antenna -> power table index, from the ROSpec's AntennaConfiguration parameters."""
+        powers = {}
+        ai = spec.find(P.AISPEC)
+        inventory = ai.find(P.INVENTORY_PARAMETER_SPEC) if isinstance(ai, Param) else None
+        for config in (inventory.children if isinstance(inventory, Param) else ()):
+            if isinstance(config, Param) and config.type == P.ANTENNA_CONFIGURATION:
+                transmitter = config.find(P.RF_TRANSMITTER)
+                if isinstance(transmitter, Param):
+                    powers[config.fields[0]] = transmitter.fields[2]
+        return powers
 
     def _report_config(self, spec: Param) -> _ReportConfig:
         config = _ReportConfig()

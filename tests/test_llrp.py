@@ -296,3 +296,38 @@ def test_a_malformed_frame_from_the_reader_resets_the_connection(unused_port):
 
     client, connections = asyncio.run(scenario())
     assert client.stats.decode_errors >= 1 and len(connections) >= 2 and client.stats.connections >= 2
+
+
+def _run_with_power(port: int, reader_factory, power_dbm: float):
+    async def scenario():
+        states = []
+
+        def factory():
+            states.append(reader_factory())
+            return states[-1]
+
+        server = await serve("127.0.0.1", port, TagFieldSource(rate_hz=60), reader_factory=factory)
+        got = []
+        client = LLRPClient(ClientConfig(host="127.0.0.1", port=port, antennas=(1,), tx_power_dbm=power_dbm),
+                            lambda reports, host_time: got.extend(reports))
+        stop = asyncio.Event()
+        task = asyncio.create_task(client.run(stop))
+        await asyncio.sleep(1.0)
+        stop.set()
+        await asyncio.wait_for(task, 5)
+        server.kill()
+        return client, states, got
+
+    return asyncio.run(scenario())
+
+
+def test_transmit_power_from_the_reader_table(unused_port):
+    client, states, got = _run_with_power(unused_port, EmulatedReader, 27.1)
+    assert states[-1].transmit_power_dbm == {1: 27.0}  # the highest table entry not above 27.1 dBm
+    assert client.stats.power_index is not None and got
+
+
+def test_a_reader_refusing_rf_transmitter_still_inventories(unused_port):
+    client, states, got = _run_with_power(unused_port, lambda: EmulatedReader(refuse_rf_transmitter=True), 27.0)
+    assert states[-1].transmit_power_dbm == {} and client.stats.power_index is None
+    assert client.stats.refused_steps >= 1 and got

@@ -90,6 +90,7 @@ class P:
     REGULATORY_CAPABILITIES = 143
     UHF_BAND_CAPABILITIES = 144
     FREQUENCY_INFORMATION = 146
+    TRANSMIT_POWER_LEVEL_TABLE_ENTRY = 145
     FREQUENCY_HOP_TABLE = 147
     ROSPEC = 177
     RO_BOUNDARY_SPEC = 178
@@ -141,6 +142,7 @@ _TV_FORMATS = {2: "H", 8: "Q", 1: "b", 4: "I", 12: "12s"}
 # count + bytes | rest: all remaining bytes (leaf parameters whose body we keep opaque)
 FIELDS: dict[int, tuple[str, ...]] = {
     P.UTC_TIMESTAMP: ("u64",), P.REGULATORY_CAPABILITIES: ("u16", "u16"), P.UHF_BAND_CAPABILITIES: (),
+    P.TRANSMIT_POWER_LEVEL_TABLE_ENTRY: ("u16", "s16"),
     P.FREQUENCY_INFORMATION: ("u8",), P.FREQUENCY_HOP_TABLE: ("u8", "u8", "u32v"),
     P.GENERAL_DEVICE_CAPABILITIES: ("rest",),
     P.ROSPEC: ("u32", "u8", "u8"), P.RO_BOUNDARY_SPEC: (), P.ROSPEC_START_TRIGGER: ("u8",),
@@ -440,14 +442,19 @@ def simple(kind: int, msg_id: int, spec_id: int | None = None) -> Message:
 
 
 def rospec(rospec_id: int, antennas: tuple[int, ...] = (0,), report_every_n: int = 1, phase: bool = True,
-           peak_rssi: bool = True, doppler: bool = True) -> Param:
+           peak_rssi: bool = True, doppler: bool = True, power_index: int | None = None) -> Param:
     """A ROSpec that inventories until stopped and reports every read with what ranging needs.
 
     Start trigger Null (0) and START_ROSPEC sent explicitly: some readers ignore Immediate.
+    ``power_index`` (an index of the reader's transmit power table) adds an AntennaConfiguration
+    with an RFTransmitter for each antenna (0: all of them).
     """
     boundary = Param(P.RO_BOUNDARY_SPEC, children=(Param(P.ROSPEC_START_TRIGGER, (0,)),
                                                   Param(P.ROSPEC_STOP_TRIGGER, (0, 0))))
-    inventory = Param(P.INVENTORY_PARAMETER_SPEC, (1, 1))  # protocol 1: EPCglobal C1G2
+    configs = () if power_index is None else tuple(
+        Param(P.ANTENNA_CONFIGURATION, (antenna,), (Param(P.RF_TRANSMITTER, (1, 1, power_index)),))
+        for antenna in antennas)
+    inventory = Param(P.INVENTORY_PARAMETER_SPEC, (1, 1), configs)  # protocol 1: EPCglobal C1G2
     aispec = Param(P.AISPEC, (tuple(antennas),), (Param(P.AISPEC_STOP_TRIGGER, (0, 0)), inventory))
     # AntennaID, ChannelIndex, PeakRSSI, FirstSeenTimestamp, AccessSpecID: bits of the u16 selector
     selector_bits = (1 << 12) | (1 << 11) | (1 << 10) | (1 << 9) | (1 << 6)
@@ -494,9 +501,12 @@ def response(request: Message, code: int = 0, text: str = "") -> Message:
     return Message(kind, request.id, (), (status(code, text),))
 
 
-def capabilities_response(request: Message, hop_table_hz: tuple[float, ...]) -> Message:
+def capabilities_response(request: Message, hop_table_hz: tuple[float, ...],
+                          power_table_dbm: tuple[float, ...] = ()) -> Message:
     table = Param(P.FREQUENCY_HOP_TABLE, (1, 0, tuple(int(round(f / 1000)) for f in hop_table_hz)))
-    band = Param(P.UHF_BAND_CAPABILITIES, (), (Param(P.FREQUENCY_INFORMATION, (0x80,), (table,)),))
+    powers = tuple(Param(P.TRANSMIT_POWER_LEVEL_TABLE_ENTRY, (i + 1, int(round(dbm * 100))))
+                   for i, dbm in enumerate(power_table_dbm))
+    band = Param(P.UHF_BAND_CAPABILITIES, (), powers + (Param(P.FREQUENCY_INFORMATION, (0x80,), (table,)),))
     regulatory = Param(P.REGULATORY_CAPABILITIES, (840, 1), (band,))  # USA, FCC part 15
     return Message(Msg.GET_READER_CAPABILITIES_RESPONSE, request.id, (), (status(), regulatory))
 
@@ -513,6 +523,21 @@ def hop_table_hz(m: Message) -> tuple[float, ...]:
                     return found
         return ()
     return walk(m.params)
+
+
+def power_table_dbm(m: Message) -> dict[int, float]:
+    """Transmit power table of a GET_READER_CAPABILITIES_RESPONSE: index -> dBm."""
+    table: dict[int, float] = {}
+
+    def walk(params) -> None:
+        for p in params:
+            if isinstance(p, Param):
+                if p.type == P.TRANSMIT_POWER_LEVEL_TABLE_ENTRY:
+                    table[p.fields[0]] = p.fields[1] / 100
+                walk(p.children)
+
+    walk(m.params)
+    return table
 
 
 def connection_event(msg_id: int, utc_us: int, status_code: int = 0) -> Message:

@@ -29,6 +29,7 @@ class ClientConfig:
     port: int = 5084
     antennas: tuple[int, ...] = (0,)  # 0: all antennas
     user_memory_words: int = 0
+    tx_power_dbm: float | None = None  # None: leave the reader's own setting
     report_every_n: int = 1
     rospec_id: int = 14
     accessspec_id: int = 15
@@ -46,6 +47,7 @@ class ClientStats:
     reconnects: int = 0
     decode_errors: int = 0
     refused_steps: int = 0
+    power_index: int | None = None  # the transmit power table entry in use, if one was set
     reports: int = 0
     last_gap_s: float = 0.0
     disconnected_at: float | None = None
@@ -168,7 +170,20 @@ class LLRPClient:
         answer = await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), 0), optional=True)
         if answer is None or llrp.status_of(answer)[0] != 0:  # some readers refuse "all": delete ours
             await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), c.rospec_id), optional=True)
-        await self._request(llrp.add_rospec(self._id(), llrp.rospec(c.rospec_id, c.antennas, c.report_every_n)))
+        power_index = None
+        if c.tx_power_dbm is not None and caps is not None:
+            table = llrp.power_table_dbm(caps)
+            if table:  # the highest entry not above the request (the lowest if all are above)
+                below = [i for i, dbm in table.items() if dbm <= c.tx_power_dbm + 1e-6]
+                power_index = max(below, key=table.get) if below else min(table, key=table.get)
+        answer = await self._request(llrp.add_rospec(self._id(), llrp.rospec(
+            c.rospec_id, c.antennas, c.report_every_n, power_index=power_index)), optional=power_index is not None)
+        refused = power_index is not None and (answer is None or llrp.status_of(answer)[0] != 0)
+        if refused:
+            log.warning("LLRP: reader refused the ROSpec with a transmit power; using the reader's own power")
+            power_index = None
+            await self._request(llrp.add_rospec(self._id(), llrp.rospec(c.rospec_id, c.antennas, c.report_every_n)))
+        self.stats.power_index = power_index
         await self._request(llrp.simple(Msg.ENABLE_ROSPEC, self._id(), c.rospec_id))
         if c.user_memory_words:
             await self._request(llrp.add_accessspec(self._id(), llrp.accessspec(

@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, int]],
-             settings: dict[str, tuple[tuple[int, ...], int]]) -> None:
+             settings: dict[str, tuple[tuple[int, ...], int, float | None]]) -> None:
     inbox: queue.Queue = queue.Queue(maxsize=1_000_000)
     dropped = [0]
     clients: dict[str, LLRPClient] = {}
@@ -53,9 +53,9 @@ def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, 
             except queue.Full:
                 dropped[0] += len(reports)
 
-        antennas, every_n = settings.get(reader_id, ((0,), 64))
+        antennas, every_n, power = settings.get(reader_id, ((0,), 64, None))
         return LLRPClient(ClientConfig(host=host, port=port, antennas=antennas, user_memory_words=words,
-                                       report_every_n=every_n),
+                                       report_every_n=every_n, tx_power_dbm=power),
                           on_reports, lambda table: hop_tables.put((reader_id, table)))
 
     for reader_id, (host, port, words) in endpoints.items():
@@ -104,6 +104,8 @@ def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, 
                         detail[f"{reader_id}.decode_errors"] = s.decode_errors
                         detail[f"{reader_id}.refused_steps"] = s.refused_steps
                         detail[f"{reader_id}.last_gap_s"] = round(s.last_gap_s, 3)
+                        if s.power_index is not None:
+                            detail[f"{reader_id}.power_index"] = s.power_index
                     state = "running" if all(c.stats.connected for c in clients.values()) else "degraded"
                     bus.put("health", health.model_copy(update={"detail": detail, "state": state,
                                                                 "dropped": dropped[0]}),
