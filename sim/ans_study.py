@@ -32,7 +32,7 @@ from services.lane_positioning.design import MPH
 
 MS = 0.001
 SETTLE_READS = 30
-PROBE_SUCCESS = 0.95
+PROBE_SUCCESS = 0.90
 
 
 @dataclass(frozen=True)
@@ -259,7 +259,7 @@ class _PositionPosterior:
     """
 
     def __init__(self, runs: int, true_error: np.ndarray, l_read: float, half_width_ft: float = 12.0,
-                 cell_ft: float = 0.05):
+                 cell_ft: float = 0.08):
         self.l_read = l_read
         self.grid = np.arange(-half_width_ft, half_width_ft + cell_ft / 2, cell_ft)
         self.cell = cell_ft
