@@ -33,6 +33,7 @@ from services.lane_positioning.design import MPH
 MS = 0.001
 SETTLE_READS = 30
 PROBE_SUCCESS = 0.90
+UNEXPLAINED_MISS = 0.01
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,11 @@ class StudyConfig:
     loss_ratio: float = 0.01
     accel_mph_s: float = 20.0
     attempt_spacing_fraction: float = 0.9  # D' = 0.9 L_success
+    lane_width_ft: float = 12.0  # a second lane of tags beside the vehicle's, at the same spacing
+    lateral_sigma_ft: float = 1.0  # lane-keeping wander of the bumper reader about the lane centre
+
+    def read_width_ft(self) -> float:
+        return 2 * self.height_ft * math.tan(math.radians(self.read_angle_deg) / 2)
 
     def read_area_ft(self) -> tuple[float, float]:
         half_gap = (math.pi - math.radians(self.read_angle_deg)) / 2
@@ -73,6 +79,7 @@ class PointResult:
     attempts_per_tag: float
     steady_error_max_ft: float  # after each run's first SETTLE_READS reads (locating the vehicle)
     steady_error_p95_ft: float
+    lane_correct: float  # share of successful reads whose tag is in the vehicle's own lane
 
 
 def speed_on_grid(cfg: StudyConfig, limit_mph: float, length_ft: float, rng: np.random.Generator,
@@ -113,6 +120,15 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
         speeds = speed_on_grid(cfg, limit_mph, float(nominal[-1]) + 20.0, rng)
     e_max = error_fraction * l_read
     deployment = rng.uniform(-e_max, e_max, (runs, cfg.tags))
+    # Where the reader is across the lane at each tag (its own rng: the other streams stay as they
+    # were). Its own lane's tag is under it within W_read / 2; the next lane's tag is W_lane away.
+    lateral_rng = np.random.default_rng(rng.integers(2 ** 63))
+    lateral = np.clip(lateral_rng.normal(0.0, cfg.lateral_sigma_ft, (runs, cfg.tags)),
+                      -cfg.lane_width_ft / 2, cfg.lane_width_ft / 2)
+    half_width = cfg.read_width_ft() / 2
+    own_lane_visible = np.abs(lateral) <= half_width
+    other_lane_visible = np.abs(cfg.lane_width_ft - np.abs(lateral)) <= half_width
+    wrong_lane_reads = 0
     start = rng.uniform(0.0, 18.0, runs)
     rows = np.arange(runs)
 
@@ -132,7 +148,8 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
         l_min = speeds[rows, index] * cfg.attempt_time_s  # eq. (17), from the vehicle's own speed
         l_success = np.maximum(l_read - l_min, 1e-6)
         if scheduler == "bayes":
-            success_k, attempts_k, errs = bayes.read_tag(d, l_success, e_max, k)
+            success_k, attempts_k, errs = bayes.read_tag(d, l_success, e_max, k, own_lane_visible[:, k])
+            wrong_lane_reads += int(np.sum(other_lane_visible[:, k] & success_k))
             reads += success_k
             attempts += attempts_k
             position_errors.append(errs[success_k])
@@ -151,13 +168,16 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
             count = np.maximum(1, np.ceil((u_hi - u_lo - l_success) / step).astype(int) + 1)
             base = u_lo + l_success
         done = np.zeros(runs, dtype=bool)
+        lo_before, hi_before = lo.copy(), hi.copy()
         for i in range(int(count.max())):
             active = ~done & (i < count)
             if not active.any():
                 break
             o = base + i * step
             u = d + error - o
-            success = active & (u >= -l_success) & (u <= 0.0)
+            in_strip = (u >= -l_success) & (u <= 0.0)
+            success = active & in_strip & own_lane_visible[:, k]
+            wrong_lane_reads += int(np.sum(active & in_strip & other_lane_visible[:, k]))
             attempts += active
             if scheduler == "paper":
                 new_error = error + l_success / 2 - o  # eq. (18): the centre of the success strip
@@ -181,6 +201,12 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
             read_count += success
             done |= success
             reads += success
+        if scheduler == "interval":
+            # a tag missed entirely may have been missed for a reason the interval does not know
+            # (the reader off to the side): undo what its failures cut, widened by the survey error
+            missed = ~done
+            lo = np.where(missed, lo_before - e_max, lo)
+            hi = np.where(missed, hi_before + e_max, hi)
         first &= ~done
     all_errors = np.concatenate(position_errors + [np.zeros(1)])
     steady = np.concatenate(steady_errors + [np.zeros(1)])
@@ -188,7 +214,8 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
     return PointResult(scheduler, limit_mph, error_fraction, float(reads.sum() / total),
                        float(reads.sum() / max(attempts.sum(), 1)), float(all_errors.max()),
                        float(np.percentile(all_errors, 95)), float(all_errors.mean()),
-                       float(attempts.sum() / total), float(steady.max()), float(np.percentile(steady, 95)))
+                       float(attempts.sum() / total), float(steady.max()), float(np.percentile(steady, 95)),
+                       float(reads.sum() / max(reads.sum() + wrong_lane_reads, 1)))
 
 
 def write_outputs(results: list[PointResult], out: Path, elapsed_s: float) -> list[Path]:
@@ -216,13 +243,14 @@ def write_outputs(results: list[PointResult], out: Path, elapsed_s: float) -> li
                              ("Fig. 8: 70 mph", fig8, "error_fraction")):
         lines += [f"### {title}", "",
                   "| scheduler | speed limit mph | deployment error (x L_read) | tags read | attempts successful "
-                  f"| attempts/tag | position error max ft | p95 ft | mean ft | after {SETTLE_READS} reads: max ft | p95 ft |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+                  f"| attempts/tag | position error max ft | p95 ft | mean ft | after {SETTLE_READS} reads: max ft | p95 ft "
+                  "| reads in own lane |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in rows:
             lines.append(f"| {r.scheduler} | {r.speed_limit_mph:g} | {r.error_fraction:.0%} | {r.tags_read:.2%} | "
                          f"{r.attempts_successful:.2%} | {r.attempts_per_tag:.2f} | {r.position_error_max_ft:.2f} | "
                          f"{r.position_error_p95_ft:.2f} | {r.position_error_mean_ft:.2f} | {r.steady_error_max_ft:.2f} | "
-                         f"{r.steady_error_p95_ft:.2f} |")
+                         f"{r.steady_error_p95_ft:.2f} | {r.lane_correct:.3%} |")
         lines.append("")
         fig, ax = plt.subplots(figsize=(6, 4))
         for scheduler, style in (("paper", "-"), ("interval", "--"), ("bayes", ":")):
@@ -299,9 +327,13 @@ class _PositionPosterior:
         lo = o[:, None] - l_success[:, None] - self.grid[None, :]
         hi = o[:, None] - self.grid[None, :]
         overlap = np.clip(np.minimum(hi, e) - np.maximum(lo, -e), 0.0, None) / (2 * e)
-        return np.where(success[:, None], overlap, 1.0 - overlap)
+        # an attempt can also fail for reasons the position does not explain (the reader off to
+        # the side, interference): without this floor one such miss would wreck the posterior
+        p_success = (1.0 - UNEXPLAINED_MISS) * overlap
+        return np.where(success[:, None], p_success, 1.0 - p_success)
 
-    def read_tag(self, d: np.ndarray, l_success: np.ndarray, e_max: float, k: int):
+    def read_tag(self, d: np.ndarray, l_success: np.ndarray, e_max: float, k: int,
+                 visible: np.ndarray | None = None):
         """Attempts at one tag for every run: (read?, attempts made, |position error| after it)."""
         runs = d.size
         done = np.zeros(runs, dtype=bool)
@@ -329,6 +361,8 @@ class _PositionPosterior:
             o = candidates[idx]
             u = d + self.error - o
             success = active & (u >= -l_success) & (u <= 0.0)
+            if visible is not None:
+                success &= visible
             attempts += active
             like = self._likelihood(o, l_success, e_max, success)
             post = np.where(active[:, None], self.post * like, self.post)

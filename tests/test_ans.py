@@ -61,6 +61,7 @@ def test_study_point_and_the_better_scheduler():
     bayes = run_point(cfg, 70, 0.1, "bayes", np.random.default_rng(1))
     assert bayes.tags_read >= 0.99 and bayes.attempts_successful >= 0.9
     assert bayes.steady_error_p95_ft < 0.3 < paper.steady_error_p95_ft
+    assert paper.lane_correct == ours.lane_correct == bayes.lane_correct == 1.0  # eq. 11: only own-lane tags
     worse = run_point(cfg, 70, 0.6, "paper", np.random.default_rng(1))
     assert worse.tags_read < paper.tags_read  # deployment error costs reads (Fig. 8)
     again = run_point(cfg, 70, 0.1, "paper", np.random.default_rng(1))
