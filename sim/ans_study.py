@@ -17,6 +17,11 @@ Assumptions where the supplement is silent (its main paper is not available):
 - Ours ("interval"): the vehicle keeps the set of positions consistent with everything it knows
   (eq. (18)'s strip, the tag survey error E, and the attempts that failed), places each attempt so
   the attempts cover that set with as few as possible, and reports the set's centre.
+- Ours ("bayes"): a grid posterior over the position error, see ``_PositionPosterior``.
+- Beyond the supplement: the bumper reader wanders across its lane (lane keeping, 1 ft sigma)
+  past a second lane of tags 12 ft away; a tag is read only when it is within W_read / 2 of the
+  reader sideways, so reads can miss for a reason no scheduler models, and each read's lane is
+  checked against the vehicle's.
 Position error is the estimate's error at each successful read.
 """
 from __future__ import annotations
