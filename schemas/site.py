@@ -13,6 +13,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from schemas.messages import GeodeticPosition
@@ -125,6 +126,17 @@ class RoadTagLayout(_Strict):
         return positions
 
 
+def read_area_edges(height, read_angle_rad, pitch_rad):
+    """RFID-ANS read area of a reader antenna at height h, read angle alpha, pitch theta (floats
+    or numpy arrays, any length unit): (rear edge, front edge, width), the edges along the road
+    relative to the antenna's foot point. Eq. (1) is front - rear, eq. (2) the width."""
+    half_gap = (np.pi - read_angle_rad) / 2
+    rear = -height / np.tan(half_gap + pitch_rad)
+    front = height / np.tan(half_gap - pitch_rad)
+    width = 2 * height * np.tan(read_angle_rad / 2)
+    return rear, front, width
+
+
 class BumperReaderDesign(_Strict):
     """The RFID-ANS reader geometry and link budget (supplement section 5 defaults)."""
 
@@ -137,14 +149,8 @@ class BumperReaderDesign(_Strict):
 
     @cached_property
     def read_area(self) -> tuple[float, float, float]:
-        """(rear edge, front edge, width): read area along the road relative to the antenna foot
-        point (eq. 1 split into its two terms) and its width (eq. 2)."""
-        half_gap = (math.pi - math.radians(self.read_angle_deg)) / 2
-        theta = math.radians(self.pitch_deg)
-        rear = -self.height_m / math.tan(half_gap + theta)
-        front = self.height_m / math.tan(half_gap - theta)
-        width = 2 * self.height_m * math.tan(math.radians(self.read_angle_deg) / 2)
-        return rear, front, width
+        """(rear edge, front edge, width) of the read area, metres (``read_area_edges``)."""
+        return read_area_edges(self.height_m, math.radians(self.read_angle_deg), math.radians(self.pitch_deg))
 
     @property
     def attempt_time_s(self) -> float:

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.site import FEET
+from schemas.site import FEET, read_area_edges
 from services.lane_positioning.design import MPH
 
 MS = 0.001
@@ -58,13 +58,15 @@ class StudyConfig:
     lane_width_ft: float = 12.0  # a second lane of tags beside the vehicle's, at the same spacing
     lateral_sigma_ft: float = 1.0  # lane-keeping wander of the bumper reader about the lane centre
 
+    def _edges(self) -> tuple[float, float, float]:
+        return read_area_edges(self.height_ft, math.radians(self.read_angle_deg), math.radians(self.pitch_deg))
+
     def read_width_ft(self) -> float:
-        return 2 * self.height_ft * math.tan(math.radians(self.read_angle_deg) / 2)
+        return float(self._edges()[2])
 
     def read_area_ft(self) -> tuple[float, float]:
-        half_gap = (math.pi - math.radians(self.read_angle_deg)) / 2
-        theta = math.radians(self.pitch_deg)
-        return -self.height_ft / math.tan(half_gap + theta), self.height_ft / math.tan(half_gap - theta)
+        rear, front, _ = self._edges()
+        return float(rear), float(front)
 
     @property
     def attempt_time_s(self) -> float:

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from schemas.rf_bands import FCC_HOP_TABLE_HZ
 from services.reader_gateway import llrp
-from services.reader_gateway.llrp import IMPINJ, Impinj, LLRPError, Message, Msg, P, Param, TagReport
+from services.reader_gateway.llrp import Impinj, LLRPError, Message, Msg, P, Param, TagReport
 from services.reader_gateway.llrp_client import ClientConfig, LLRPClient
 from sim.reader_emulator import EmulatedReader, TagFieldSource, serve
 

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from schemas.site import FEET
+from schemas.site import FEET, read_area_edges
 
 MPH = 0.44704
 
@@ -61,9 +61,8 @@ def read_area(height_m: float, read_angle_rad: float, pitch_rad: float) -> tuple
     half_gap = (math.pi - read_angle_rad) / 2
     if not -half_gap < pitch_rad < half_gap:
         raise ValueError("pitch out of range: |theta| < (pi - alpha) / 2")
-    length = height_m * (1 / math.tan(half_gap + pitch_rad) + 1 / math.tan(half_gap - pitch_rad))
-    width = 2 * height_m * math.tan(read_angle_rad / 2)
-    return length, width
+    rear, front, width = read_area_edges(height_m, read_angle_rad, pitch_rad)
+    return float(front - rear), float(width)
 
 
 def check(b: Bounds, length_m: float, width_m: float) -> dict[str, bool]:
@@ -95,8 +94,9 @@ def search(b: Bounds, heights_m=np.linspace(0.15, 1.5, 136), angles_deg=np.linsp
     half_gap = (np.pi - alpha) / 2
     fraction = np.linspace(-0.95, 0.95, pitches)[None, None, :]
     theta = fraction * half_gap
-    length = h * (1 / np.tan(half_gap + theta) + 1 / np.tan(half_gap - theta))
-    width = np.broadcast_to(2 * h * np.tan(alpha / 2), length.shape)
+    rear, front, width = read_area_edges(h, alpha, theta)
+    length = front - rear
+    width = np.broadcast_to(width, length.shape)
     ok = ((width > b.w_min_m * (1 + margin)) & (width < b.w_max_m * (1 - margin))
           & (length > b.l_min_m * (1 + margin)) & (length < b.l_max_m * (1 - margin))
           & (width ** 2 + length ** 2 < (b.diagonal_max_m * (1 - margin)) ** 2)

@@ -20,10 +20,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+
+if TYPE_CHECKING:
+    from services.ranging.tracker import PhaseTracker
 
 K = 8 * math.pi / C  # doubled phase per metre per hertz
 TWO_PI = 2 * math.pi
