@@ -66,12 +66,24 @@ class Track:
     last_range_time_s: float = -math.inf
     last_publish_time_s: float = -math.inf
 
-    def best(self) -> tuple[_Hypothesis, float]:
+    def probabilities(self) -> np.ndarray:
         logs = np.array([h.log_weight for h in self.hypotheses])
         probs = np.exp(logs - logs.max())
-        probs /= probs.sum()
+        return probs / probs.sum()
+
+    def best(self) -> tuple[_Hypothesis, float]:
+        probs = self.probabilities()
         index = int(np.argmax(probs))
         return self.hypotheses[index], float(probs[index])
+
+    def mixture(self) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and covariance of [s, v] over the lane hypotheses: while the lane is undecided
+        the along-road estimate sits between them, with their spread in its covariance."""
+        probs = self.probabilities()
+        states = [h.ekf.x[:, 0] for h in self.hypotheses]
+        mean = sum(p * x for p, x in zip(probs, states))
+        cov = sum(p * (h.ekf.P + np.outer(x - mean, x - mean)) for p, h, x in zip(probs, self.hypotheses, states))
+        return mean, cov
 
 
 @dataclass
@@ -214,8 +226,8 @@ class FusionCore(CoreBase):
 
     def _publish(self, track: Track, coasting: bool) -> list[Output]:
         best, probability = track.best()
-        s, v = float(best.ekf.x[0, 0]), float(best.ekf.x[1, 0])
-        cov = best.ekf.P
+        mean, cov = track.mixture()
+        s, v = float(mean[0]), float(mean[1])
         position = track.road.to_geodetic(s, best.lane.center_offset_m, self.site.vehicle_tag_height_m)
         track.last_publish_time_s = track.time_s
         fused = FusedTrack(
