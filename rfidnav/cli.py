@@ -121,7 +121,7 @@ def _cmd_ans_study(args: argparse.Namespace) -> int:
     from sim.ans_study import StudyConfig, run_study, write_outputs
 
     started = time.perf_counter()
-    results = run_study(StudyConfig(runs=args.runs), seed=args.seed)
+    results = run_study(StudyConfig(runs=args.runs, lane_changes_per_mile=args.lane_changes_per_mile), seed=args.seed)
     elapsed = time.perf_counter() - started
     for path in write_outputs(results, Path(args.out), elapsed):
         print(path)
@@ -236,10 +236,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pitch", type=float, default=6.7, help="theta, degrees")
     p.set_defaults(func=_cmd_design)
 
-    p = sub.add_parser("ans-study", help="the RFID-ANS simulation study (supplement section 5), both schedulers")
+    p = sub.add_parser("ans-study", help="the RFID-ANS simulation study (supplement section 5), the paper's rule and two better schedulers")
     p.add_argument("--out", default="runs/ans-study")
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--seed", type=int, default=2024)
+    p.add_argument("--lane-changes-per-mile", type=float, default=0.0,
+                   help="beyond the supplement: vehicles change lanes at this rate (Poisson, 3 s each)")
     p.set_defaults(func=_cmd_ans_study)
 
     p = sub.add_parser("sim", help="simulator tools")

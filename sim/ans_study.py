@@ -21,7 +21,8 @@ Assumptions where the supplement is silent (its main paper is not available):
 - Beyond the supplement: the bumper reader wanders across its lane (lane keeping, 1 ft sigma)
   past a second lane of tags 12 ft away; a tag is read only when it is within W_read / 2 of the
   reader sideways, so reads can miss for a reason no scheduler models, and each read's lane is
-  checked against the vehicle's.
+  checked against the vehicle's. Optionally (``lane_changes_per_mile``) vehicles change lanes,
+  see ``_LaneTraffic``.
 Position error is the estimate's error at each successful read.
 """
 from __future__ import annotations
@@ -38,6 +39,12 @@ from services.lane_positioning.design import MPH
 MS = 0.001
 SETTLE_READS = 30
 PROBE_SUCCESS = 0.90
+# While the posterior is wide (its 1-sigma above WIDE_POSTERIOR_FT) the first attempt at a tag
+# probes deeper into it: a failure costs an attempt (the tag is still ahead), but the outcome
+# cuts the posterior harder. Without this a run whose first attempts all succeed keeps a wide
+# posterior for tens of tags (measured: up to 2 ft after 30 reads).
+PROBE_SUCCESS_WIDE = 0.70
+WIDE_POSTERIOR_FT = 0.25
 UNEXPLAINED_MISS = 0.01
 
 
@@ -55,8 +62,11 @@ class StudyConfig:
     loss_ratio: float = 0.01
     accel_mph_s: float = 20.0
     attempt_spacing_fraction: float = 0.9  # D' = 0.9 L_success
+    paper_attempts_per_tag: int = 2  # the paper's rule: attempts D' apart while the tag is in the read area
     lane_width_ft: float = 12.0  # a second lane of tags beside the vehicle's, at the same spacing
     lateral_sigma_ft: float = 1.0  # lane-keeping wander of the bumper reader about the lane centre
+    lane_changes_per_mile: float = 0.0  # the supplement's study is single-lane; `--lane-changes-per-mile`
+    lane_change_s: float = 3.0  # from one lane centre to the next
 
     def _edges(self) -> tuple[float, float, float]:
         return read_area_edges(self.height_ft, math.radians(self.read_angle_deg), math.radians(self.pitch_deg))
@@ -86,7 +96,10 @@ class PointResult:
     attempts_per_tag: float
     steady_error_max_ft: float  # after each run's first SETTLE_READS reads (locating the vehicle)
     steady_error_p95_ft: float
-    lane_correct: float  # share of successful reads whose tag is in the vehicle's own lane
+    lane_correct: float  # share of successful reads whose tag is in the lane the vehicle is in
+    lane_estimate_correct: float  # share of tag passages with the vehicle's lane estimate right
+    lane_estimate_correct_steered: float  # the same, switching lanes mid-manoeuvre as the vehicle steers
+    lane_changes: float  # per run, on average
 
 
 def speed_on_grid(cfg: StudyConfig, limit_mph: float, length_ft: float, rng: np.random.Generator,
@@ -112,7 +125,7 @@ def tag_layout(cfg: StudyConfig) -> np.ndarray:
 
 def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, scheduler: str,
               rng: np.random.Generator, speeds: np.ndarray | None = None) -> PointResult:
-    """One point of Fig. 7/8 for one scheduler ("paper" or "interval"), all runs vectorized.
+    """One point of Fig. 7/8 for one scheduler ("paper", "interval" or "bayes"), all runs vectorized.
 
     Notation: error = estimated - true vehicle position (exact odometry keeps it constant between
     reads); an attempt at offset o starts when the expected tag is at front - o of the estimate,
@@ -127,15 +140,7 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
         speeds = speed_on_grid(cfg, limit_mph, float(nominal[-1]) + 20.0, rng)
     e_max = error_fraction * l_read
     deployment = rng.uniform(-e_max, e_max, (runs, cfg.tags))
-    # Where the reader is across the lane at each tag (its own rng: the other streams stay as they
-    # were). Its own lane's tag is under it within W_read / 2; the next lane's tag is W_lane away.
-    lateral_rng = np.random.default_rng(rng.integers(2 ** 63))
-    lateral = np.clip(lateral_rng.normal(0.0, cfg.lateral_sigma_ft, (runs, cfg.tags)),
-                      -cfg.lane_width_ft / 2, cfg.lane_width_ft / 2)
-    half_width = cfg.read_width_ft() / 2
-    own_lane_visible = np.abs(lateral) <= half_width
-    other_lane_visible = np.abs(cfg.lane_width_ft - np.abs(lateral)) <= half_width
-    wrong_lane_reads = 0
+    lanes = _LaneTraffic.draw(cfg, limit_mph, nominal, np.random.default_rng(rng.integers(2 ** 63)), e_max)
     start = rng.uniform(0.0, 18.0, runs)
     rows = np.arange(runs)
 
@@ -150,13 +155,16 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
     position_errors: list[np.ndarray] = []
     steady_errors: list[np.ndarray] = []
     for k in range(cfg.tags):
-        n, d = nominal[k], deployment[:, k]
+        n = nominal[k]
+        visible, seen_lane = lanes.visible[:, k], lanes.seen_lane[:, k]
+        # the tag in reach is the one of the lane the reader is over, with that tag's survey error
+        d = np.where(seen_lane == 1, lanes.other_deployment[:, k], deployment[:, k])
         index = np.clip((n - front - error).astype(int), 0, speeds.shape[1] - 1)
         l_min = speeds[rows, index] * cfg.attempt_time_s  # eq. (17), from the vehicle's own speed
         l_success = np.maximum(l_read - l_min, 1e-6)
         if scheduler == "bayes":
-            success_k, attempts_k, errs = bayes.read_tag(d, l_success, e_max, k, own_lane_visible[:, k])
-            wrong_lane_reads += int(np.sum(other_lane_visible[:, k] & success_k))
+            success_k, attempts_k, errs = bayes.read_tag(d, l_success, e_max, k, visible, lanes.manoeuvre[:, k])
+            lanes.after_tag(k, success_k)
             reads += success_k
             attempts += attempts_k
             position_errors.append(errs[success_k])
@@ -166,7 +174,7 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
         if scheduler == "paper":
             d_prime = cfg.attempt_spacing_fraction * l_success
             searching = np.ceil((18.0 + 2 * e_max) / d_prime).astype(int) + 1
-            count = np.where(first, searching, 2)
+            count = np.where(first, searching, cfg.paper_attempts_per_tag)
             base = np.where(first, -9.0 - e_max, 0.0)
             step = d_prime
         else:
@@ -183,8 +191,7 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
             o = base + i * step
             u = d + error - o
             in_strip = (u >= -l_success) & (u <= 0.0)
-            success = active & in_strip & own_lane_visible[:, k]
-            wrong_lane_reads += int(np.sum(active & in_strip & other_lane_visible[:, k]))
+            success = active & in_strip & visible
             attempts += active
             if scheduler == "paper":
                 new_error = error + l_success / 2 - o  # eq. (18): the centre of the success strip
@@ -214,6 +221,7 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
             missed = ~done
             lo = np.where(missed, lo_before - e_max, lo)
             hi = np.where(missed, hi_before + e_max, hi)
+        lanes.after_tag(k, done)
         first &= ~done
     all_errors = np.concatenate(position_errors + [np.zeros(1)])
     steady = np.concatenate(steady_errors + [np.zeros(1)])
@@ -222,7 +230,87 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
                        float(reads.sum() / max(attempts.sum(), 1)), float(all_errors.max()),
                        float(np.percentile(all_errors, 95)), float(all_errors.mean()),
                        float(attempts.sum() / total), float(steady.max()), float(np.percentile(steady, 95)),
-                       float(reads.sum() / max(reads.sum() + wrong_lane_reads, 1)))
+                       lanes.read_lane_correct(), lanes.estimate_lane_correct(), lanes.steered_lane_correct(),
+                       lanes.changes)
+
+
+@dataclass
+class _LaneTraffic:
+    """Where the bumper reader is across the road at each tag, and what that lets it read.
+
+    Lane 0's tags lie on y = 0, lane 1's on y = W_lane (the same nominal stations, their own
+    survey errors). The reader keeps its lane with a wander of lateral_sigma and changes lanes
+    at lane_changes_per_mile (Poisson), moving across at a constant rate over lane_change_s.
+    A tag is in reach only within W_read / 2 sideways, so while the reader straddles the line it
+    reads nothing. The vehicle's lane is the lane of its last read tag (the supplement's 2.3).
+    """
+
+    visible: np.ndarray  # (runs, tags): some tag is in reach sideways
+    seen_lane: np.ndarray  # (runs, tags): the lane of the tag in reach
+    true_lane: np.ndarray  # (runs, tags): the lane whose centre the reader is nearer
+    other_deployment: np.ndarray  # survey error of lane 1's tags
+    changes: float  # lane changes per run, on average
+    manoeuvre: np.ndarray = None  # (runs, tags): mid lane change, which the vehicle knows (it steers)
+    steered_lane: np.ndarray = None  # (runs, tags): the lane nearer the path the vehicle steers
+    estimate: np.ndarray = None  # the vehicle's lane after each tag (-1: no read yet)
+    reads_right: int = 0
+    reads_total: int = 0
+    passages_right: int = 0
+    passages_total: int = 0
+    steered_right: int = 0
+
+    @classmethod
+    def draw(cfg_cls, cfg: "StudyConfig", limit_mph: float, nominal: np.ndarray, rng: np.random.Generator,
+             e_max: float) -> "_LaneTraffic":
+        runs, width = cfg.runs, cfg.lane_width_ft
+        wander = np.clip(rng.normal(0.0, cfg.lateral_sigma_ft, (runs, nominal.size)), -width / 2, width / 2)
+        crossing_ft = cfg.lane_change_s * limit_mph * MPH / FEET
+        miles = (nominal[-1] - nominal[0]) / 5280.0
+        centre = np.zeros((runs, nominal.size))
+        manoeuvre = np.zeros((runs, nominal.size), dtype=bool)
+        changes = 0
+        for run in range(runs):
+            count = rng.poisson(cfg.lane_changes_per_mile * miles)
+            starts = np.sort(rng.uniform(nominal[0], nominal[-1], count))
+            # keep changes at least two crossings apart, so each one completes
+            kept = [x for i, x in enumerate(starts) if i == 0 or x - starts[i - 1] > 2 * crossing_ft]
+            changes += len(kept)
+            lane = 0
+            for start in kept:
+                target = 1 - lane
+                progress = np.clip((nominal - start) / crossing_ft, 0.0, 1.0)
+                centre[run] = np.where(nominal >= start, (lane + (target - lane) * progress) * width, centre[run])
+                manoeuvre[run] |= (progress > 0.0) & (progress < 1.0)
+                lane = target
+        y = centre + wander
+        half = cfg.read_width_ft() / 2
+        on_lane1 = np.abs(y - width) <= half
+        return cfg_cls(visible=(np.abs(y) <= half) | on_lane1, seen_lane=on_lane1.astype(int),
+                       true_lane=(y > width / 2).astype(int),
+                       other_deployment=rng.uniform(-e_max, e_max, (runs, nominal.size)),
+                       changes=changes / runs, manoeuvre=manoeuvre, steered_lane=(centre > width / 2).astype(int),
+                       estimate=np.full(runs, -1))
+
+    def after_tag(self, k: int, read: np.ndarray) -> None:
+        seen, truth = self.seen_lane[:, k], self.true_lane[:, k]
+        self.reads_right += int(np.sum(read & (seen == truth)))
+        self.reads_total += int(np.sum(read))
+        self.estimate = np.where(read, seen, self.estimate)
+        known = self.estimate >= 0
+        self.passages_right += int(np.sum(known & (self.estimate == truth)))
+        self.passages_total += int(np.sum(known))
+        # a vehicle that knows its own manoeuvre can switch lanes when its path crosses the line
+        steered = np.where(self.manoeuvre[:, k], self.steered_lane[:, k], self.estimate)
+        self.steered_right += int(np.sum(known & (steered == truth)))
+
+    def read_lane_correct(self) -> float:
+        return self.reads_right / max(self.reads_total, 1)
+
+    def estimate_lane_correct(self) -> float:
+        return self.passages_right / max(self.passages_total, 1)
+
+    def steered_lane_correct(self) -> float:
+        return self.steered_right / max(self.passages_total, 1)
 
 
 def write_outputs(results: list[PointResult], out: Path, elapsed_s: float) -> list[Path]:
@@ -251,13 +339,14 @@ def write_outputs(results: list[PointResult], out: Path, elapsed_s: float) -> li
         lines += [f"### {title}", "",
                   "| scheduler | speed limit mph | deployment error (x L_read) | tags read | attempts successful "
                   f"| attempts/tag | position error max ft | p95 ft | mean ft | after {SETTLE_READS} reads: max ft | p95 ft "
-                  "| reads in own lane |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+                  "| reads in own lane | lane estimate right | with the manoeuvre known | lane changes/run |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in rows:
             lines.append(f"| {r.scheduler} | {r.speed_limit_mph:g} | {r.error_fraction:.0%} | {r.tags_read:.2%} | "
                          f"{r.attempts_successful:.2%} | {r.attempts_per_tag:.2f} | {r.position_error_max_ft:.2f} | "
                          f"{r.position_error_p95_ft:.2f} | {r.position_error_mean_ft:.2f} | {r.steady_error_max_ft:.2f} | "
-                         f"{r.steady_error_p95_ft:.2f} | {r.lane_correct:.3%} |")
+                         f"{r.steady_error_p95_ft:.2f} | {r.lane_correct:.3%} | {r.lane_estimate_correct:.3%} | "
+                         f"{r.lane_estimate_correct_steered:.3%} | {r.lane_changes:.1f} |")
         lines.append("")
         fig, ax = plt.subplots(figsize=(6, 4))
         for scheduler, style in (("paper", "-"), ("interval", "--"), ("bayes", ":")):
@@ -288,9 +377,9 @@ class _PositionPosterior:
     With a tag's deployment error d uniform in +-E, an attempt at offset o succeeds with
     probability P(d + error in [o - L_success, o]); the posterior of U = error + d is the error's
     posterior convolved with that box, so every candidate o is scored with two cumulative sums.
-    The first attempt at each tag is placed where it succeeds with ~93 % probability, alternately
-    at the low and the high edge, so its outcome cuts the posterior (information), and a failure
-    is followed by the attempt most likely to succeed (so the tag is still read).
+    The first attempt at each tag is the earliest that succeeds with PROBE_SUCCESS probability
+    (PROBE_SUCCESS_WIDE while the posterior is wide), so its outcome cuts the posterior and a
+    failure leaves the tag ahead, where a later attempt still reads it.
     """
 
     def __init__(self, runs: int, true_error: np.ndarray, l_read: float, half_width_ft: float = 12.0,
@@ -340,16 +429,22 @@ class _PositionPosterior:
         return np.where(success[:, None], p_success, 1.0 - p_success)
 
     def read_tag(self, d: np.ndarray, l_success: np.ndarray, e_max: float, k: int,
-                 visible: np.ndarray | None = None):
-        """Attempts at one tag for every run: (read?, attempts made, |position error| after it)."""
+                 visible: np.ndarray | None = None, manoeuvre: np.ndarray | None = None):
+        """Attempts at one tag for every run: (read?, attempts made, |position error| after it).
+
+        During a lane change (``manoeuvre``) the reader may straddle the lanes, out of reach of
+        every tag: the vehicle still tries (twice, as the paper's rule), but a failure then says
+        nothing about its position.
+        """
         runs = d.size
         done = np.zeros(runs, dtype=bool)
         attempts = np.zeros(runs)
         candidates = np.linspace(-12.0, 12.0, 161)
         earliest = np.full(runs, -np.inf)  # the vehicle only moves forward: later attempts, larger o
         l_min = np.maximum(self.l_read - l_success, 0.0)
+        limit = np.full(runs, 12) if manoeuvre is None else np.where(manoeuvre, 2, 12)
         for i in range(12):
-            active = ~done
+            active = ~done & (i < limit)
             if not active.any():
                 break
             prob = self._success_probability(np.broadcast_to(candidates, (runs, candidates.size)), l_success, e_max)
@@ -359,7 +454,10 @@ class _PositionPosterior:
             # still ahead (U > o) and a later attempt can read it; its outcome cuts the posterior
             # from above (success) or below (failure). When no attempt is that likely, start
             # where the uncertain region starts, so nothing is skipped.
-            good = prob >= PROBE_SUCCESS
+            mean = self.post @ self.grid
+            spread = np.sqrt(np.maximum(self.post @ self.grid ** 2 - mean ** 2, 0.0))
+            threshold = np.where(spread > WIDE_POSTERIOR_FT, PROBE_SUCCESS_WIDE, PROBE_SUCCESS)
+            good = prob >= threshold[:, None]
             earliest_good = good.argmax(axis=1)
             below = self._u_cdf_at(candidates, l_success, e_max)
             start_cover = np.where(allowed & (below > 0.005), 1, 0).argmax(axis=1) - 1
@@ -372,7 +470,8 @@ class _PositionPosterior:
                 success &= visible
             attempts += active
             like = self._likelihood(o, l_success, e_max, success)
-            post = np.where(active[:, None], self.post * like, self.post)
+            learn = active if manoeuvre is None else active & (success | ~manoeuvre)
+            post = np.where(learn[:, None], self.post * like, self.post)
             total = post.sum(axis=1, keepdims=True)
             self.post = np.where(total > 0, post / np.maximum(total, 1e-300), self.post)
             earliest = np.where(active, o + l_min + 1e-6, earliest)

@@ -66,6 +66,20 @@ def test_study_point_and_the_better_scheduler():
     assert worse.tags_read < paper.tags_read  # deployment error costs reads (Fig. 8)
     again = run_point(cfg, 70, 0.1, "paper", np.random.default_rng(1))
     assert again == paper
+    assert paper.lane_changes == 0 and paper.lane_estimate_correct == 1.0
+
+
+def test_lane_changes_cost_reads_while_straddling_but_every_read_names_the_right_lane():
+    cfg = StudyConfig(tags=300, runs=20, lane_changes_per_mile=3.0)
+    single = run_point(StudyConfig(tags=300, runs=20), 70, 0.1, "bayes", np.random.default_rng(2))
+    changing = run_point(cfg, 70, 0.1, "bayes", np.random.default_rng(2))
+    assert changing.lane_changes > 1.0
+    assert changing.lane_correct == 1.0  # W_read / 2 < W_lane / 2: a read is always of the nearer lane
+    # between crossing the line and the first read in the new lane, the last read's lane is wrong
+    assert 0.9 < changing.lane_estimate_correct < 1.0
+    assert changing.lane_estimate_correct < changing.lane_estimate_correct_steered
+    assert changing.tags_read < single.tags_read  # nothing is in reach while the reader straddles
+    assert changing.steady_error_p95_ft < 0.3  # misses during a known manoeuvre do not move the posterior
 
 
 def test_outputs_include_both_figures(tmp_path):
