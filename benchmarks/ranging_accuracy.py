@@ -2,16 +2,20 @@
 
     python -m benchmarks.ranging_accuracy [--seeds N] [--distances 2,10,20,30,40] [--speeds 1,5,15,30]
 
-Static: thesis layout (antenna and tag at one height on a line), 20 s per distance, optional
-off-axis antenna. Moving: a pass through a 45 m zone with accelerations up to 2 m/s^2, injected
-speed through the tag's user memory (1 % scale error, 0.1 m/s noise, 50 ms latency), and without
-it. Impairments: phase noise growing at weak signal, pi flips, per-channel offset jitter
-(0.05 rad), an uncalibrated offset slope (2e-9 rad/Hz, ~5 cm bias), two-ray ground multipath,
-the read-rate model and 12-bit quantization. Error statistics use estimates made after the
-first 2 s of reads (static) or all estimates within 40 m (moving) that are neither warming up
-nor flagged ambiguous; "valid estimates" is that share of all estimates. The bound column
-compares with the static Cramer-Rao bound of the reads so far (for a moving tag it is the bound
-with the motion known, so a lower bound).
+First, as a deployment would once per site, a calibration from static recordings at 3, 5, 7 and
+12 m (their own seeds) fits the offset slope m and the ground reflection Gamma; the thesis method
+gets the slope (its own eq. 3.2), multifreq both. Static: thesis layout (antenna and tag at one
+height on a line), 20 s per distance, optional off-axis antenna; also multifreq with only the
+slope (free-space model) to show what the two-ray model buys. Moving: a pass through a 45 m zone
+with accelerations up to 2 m/s^2, injected speed through the tag's user memory (1 % scale error,
+0.1 m/s noise, 50 ms latency), and without it. Impairments: phase noise growing at weak signal,
+pi flips, per-channel offset jitter (0.05 rad), an offset slope (2e-9 rad/Hz, ~5 cm bias),
+two-ray ground multipath (Gamma = -0.3), the read-rate model and 12-bit quantization. Error
+statistics use estimates made after the first 2 s of reads (static) or all estimates within
+40 m (moving) that are neither warming up nor flagged ambiguous; "valid estimates" is that share
+of all estimates. The bound column compares with the Cramer-Rao bound of the reads so far under
+the simulated two-ray physics, for a static tag (for a moving tag it is the bound with the motion
+known, so a lower bound).
 """
 from __future__ import annotations
 
@@ -23,12 +27,37 @@ import numpy as np
 from services.common.config import load_profile
 from services.fusion.core import FusionCore
 from services.ranging.core import RangingCore
+from services.ranging.calibration import AntennaCalibration, CsvRead, calibrate
 from services.ranging.multifreq import StaticRanger, crlb_range_variance
-from sim.ranging_scenarios import Recording, as_outputs, moving_recording, static_recording
+from services.ranging.multipath import GroundPath
+from sim.ranging_scenarios import REALISTIC_RF, Recording, as_outputs, bench_site, moving_recording, static_recording
+
+CALIBRATION_DISTANCES_M = (3.0, 3.5, 4.0, 4.5, 5.0, 6.0, 7.0, 8.0, 10.0, 12.0)
 
 
-def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: float, max_range: float):
-    core = RangingCore(site=recording.site, method=method, use_velocity=use_velocity)
+def as_csv_reads(recording: Recording) -> list[CsvRead]:
+    return [CsvRead(r.time_s, r.antenna_id, r.epc, r.frequency_hz, r.phase_rad, r.peak_rssi_dbm) for r in recording.reads]
+
+
+def site_calibration(site, seed: int = 1000) -> AntennaCalibration:
+    """What a deployment does once per site: static recordings at known distances (other seeds
+    than the benchmark's), fitted with the antenna and tag heights: offset slope m and Gamma."""
+    recordings = [(as_csv_reads(static_recording(site, distance, seed + i, duration_s=20.0)), distance)
+                  for i, distance in enumerate(CALIBRATION_DISTANCES_M)]
+    antenna = bench_site(site).rsus[0].antennas[0]
+    cal = calibrate(recordings[0][0], recordings[0][1], (antenna.height_m, site.vehicle_tag_height_m),
+                    tuple(recordings[1:]))
+    print(f"site calibration from {', '.join(f'{d:g}' for d in CALIBRATION_DISTANCES_M)} m: "
+          f"m = {cal.slope_rad_per_hz:.2e} +- {cal.slope_sigma_rad_per_hz:.1e} rad/Hz (simulated "
+          f"{REALISTIC_RF.offset_slope_rad_per_hz:.1e}), Gamma = {cal.ground_reflection:+.2f} +- "
+          f"{cal.ground_reflection_sigma:.2f} (simulated {REALISTIC_RF.two_ray_reflection:+.2f})\n", flush=True)
+    return AntennaCalibration(cal.slope_rad_per_hz, cal.ground_reflection)
+
+
+def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: float, max_range: float,
+             calibration: AntennaCalibration | None = None):
+    cals = {} if calibration is None else {str(recording.site.rsus[0].antennas[0].antenna_id): calibration}
+    core = RangingCore(site=recording.site, method=method, use_velocity=use_velocity, calibration=cals)
     fusion = FusionCore(site=recording.site)
     estimates, tracks = [], []
     cost = 0.0  # ranging only: fusion is not part of the per-read cost
@@ -58,12 +87,16 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     err = np.array([e.range_m for e in chosen])[keep] - truth[keep]
     if err.size == 0:
         return None
-    # Cramer-Rao bound for a static tag from every read up to each estimate
+    # Cramer-Rao bound for a static tag from every read up to each estimate, for the simulated
+    # physics (the true two-ray reflection at the true range)
     sigma = StaticRanger().phase_sigma
     freqs = np.array([r.frequency_hz for r in recording.reads])
     sig = np.array([sigma(r.peak_rssi_dbm) for r in recording.reads])
     read_t = np.array([r.time_s for r in recording.reads])
-    bounds = [crlb_range_variance(freqs[read_t <= t], sig[read_t <= t]) for t in times[keep]]
+    antenna = recording.site.rsus[0].antennas[0]
+    ground = GroundPath(antenna.height_m, recording.site.vehicle_tag_height_m, REALISTIC_RF.two_ray_reflection)
+    bounds = [crlb_range_variance(freqs[read_t <= t], sig[read_t <= t], ground, float(r_true))
+              for t, r_true in zip(times[keep], truth[keep])]
     finite = [b for b in bounds if np.isfinite(b)]
     truth_t = np.array([x.time_s for x in recording.truth])
     truth_s = np.array([x.s_m for x in recording.truth])
@@ -102,25 +135,29 @@ def main() -> None:
     args = parser.parse_args()
     site = load_profile("sim").site
     seeds = range(args.seeds)
+    cal = site_calibration(site)
+    slope_only = AntennaCalibration(cal.slope_rad_per_hz, 0.0)
     print("| case / method | RMSE m | p95 m | max m | first valid s | outliers >1 m | valid estimates "
           "| RMSE / sqrt(CRLB) | fused s RMSE m | fused outliers >1 m | us/read |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    static_methods = (("thesis", "thesis", slope_only), ("multifreq", "multifreq", cal),
+                      ("multifreq, free-space model", "multifreq", slope_only))
     for distance in [float(d) for d in args.distances.split(",") if d]:
         recordings = [static_recording(site, distance, seed) for seed in seeds]
-        for method in ("thesis", "multifreq"):
-            print(row(f"static {distance:g} m, {method}", [evaluate(r, method, True, 2.0, 1e9) for r in recordings]),
-                  flush=True)
+        for label, method, calibration in static_methods:
+            print(row(f"static {distance:g} m, {label}",
+                      [evaluate(r, method, True, 2.0, 1e9, calibration) for r in recordings]), flush=True)
     for angle in [float(a) for a in args.angles.split(",") if a]:
         recordings = [static_recording(site, 30.0, seed, yaw_offset_deg=angle) for seed in seeds]
-        for method in ("thesis", "multifreq"):
-            print(row(f"static 30 m, {angle:g} deg off-axis, {method}",
-                      [evaluate(r, method, True, 2.0, 1e9) for r in recordings]), flush=True)
+        for label, method, calibration in static_methods[:2]:
+            print(row(f"static 30 m, {angle:g} deg off-axis, {label}",
+                      [evaluate(r, method, True, 2.0, 1e9, calibration) for r in recordings]), flush=True)
     for speed in [float(s) for s in args.speeds.split(",") if s]:
         recordings = [moving_recording(site, speed, seed) for seed in seeds]
         for method, injected in (("thesis", True), ("multifreq", True), ("multifreq", False)):
             label = f"moving {speed:g} m/s, {method}{'' if injected else ', no injected speed'}"
-            print(row(label, [evaluate(r, method, injected, 0.0, 40.0) for r in recordings]), flush=True)
-
+            calibration = slope_only if method == "thesis" else cal
+            print(row(label, [evaluate(r, method, injected, 0.0, 40.0, calibration) for r in recordings]), flush=True)
 
 if __name__ == "__main__":
     main()

@@ -138,11 +138,23 @@ def _cmd_sim_reader(args: argparse.Namespace) -> int:
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from rfidnav.offline import run_calibrate
+    from schemas.site import load_site
 
-    result = run_calibrate(args.reads, args.distance, args.out, args.per_tag)
+    if len(args.distance) != len(args.reads):
+        print("give one --distance per reads CSV", file=sys.stderr)
+        return 2
+    heights = None
+    if args.site:
+        site = load_site(args.site)
+        rsu = site.rsu(args.rsu) if args.rsu else site.rsus[0]
+        heights = {a.antenna_id: (a.height_m, site.vehicle_tag_height_m) for a in rsu.antennas}
+    result = run_calibrate(list(zip(args.reads, args.distance)), args.out, args.per_tag, heights)
     for antenna, cal in result["antennas"].items():
-        print(f"antenna {antenna}: m = {cal['slope_rad_per_hz'] * 1e6:.5f} +- {cal['slope_sigma_rad_per_hz'] * 1e6:.5f} "
-              f"rad/MHz (range bias {cal['range_bias_m'] * 100:.1f} cm), {cal['channels']} channels, {cal['reads']} reads")
+        line = (f"antenna {antenna}: m = {cal['slope_rad_per_hz'] * 1e6:.5f} +- {cal['slope_sigma_rad_per_hz'] * 1e6:.5f} "
+                f"rad/MHz (range bias {cal['range_bias_m'] * 100:.1f} cm)")
+        if heights:
+            line += f", ground reflection {cal['ground_reflection']:+.2f} +- {cal['ground_reflection_sigma']:.2f}"
+        print(f"{line}, {cal['channels']} channels, {cal['reads']} reads, residual {cal['residual_rad']:.3f} rad")
     print(f"wrote {args.out}")
     return 0
 
@@ -254,10 +266,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--flood", type=float, default=0.0, help="instead: this many reads/s in total (benchmarks)")
     r.set_defaults(func=_cmd_sim_reader)
 
-    p = sub.add_parser("calibrate", help="phase-offset slope from a static recording at a known distance")
-    p.add_argument("reads", help="CSV: time_s,antenna,epc,frequency_hz,phase_rad,rssi_dbm")
-    p.add_argument("--distance", type=float, required=True, help="true antenna-to-tag distance, metres")
-    p.add_argument("--site", help="site file (unused by the fit; accepted for symmetry with `range`)")
+    p = sub.add_parser("calibrate", help="phase-offset slope (and ground reflection) from static recordings at "
+                                         "known distances")
+    p.add_argument("reads", nargs="+", help="CSV: time_s,antenna,epc,frequency_hz,phase_rad,rssi_dbm")
+    p.add_argument("--distance", type=float, nargs="+", required=True,
+                   help="true antenna-to-tag distance of each CSV, metres")
+    p.add_argument("--site", help="site file: with it the two-ray ground reflection is fitted too (antenna and "
+                                  "tag heights from the site; use recordings at 2+ distances, e.g. 3, 5, 7, 12 m)")
+    p.add_argument("--rsu", help="which RSU of the site the antenna ids belong to (default: the first)")
     p.add_argument("--per-tag", action="store_true", help="also fit each tag separately")
     p.add_argument("--out", required=True, help="calibration JSON")
     p.set_defaults(func=_cmd_calibrate)

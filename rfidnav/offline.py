@@ -9,33 +9,46 @@ from pathlib import Path
 from schemas.messages import RangeEstimate, TagRead, VelocityReport, VelocitySource
 from schemas.site import Site
 from services.fusion.core import FusionCore
-from services.ranging.calibration import calibrate, read_reads_csv, read_velocity_csv
+from services.ranging.calibration import AntennaCalibration, calibrate, read_reads_csv, read_velocity_csv
 from services.ranging.core import RangingCore
 
 OUT_HEADER = ("time_s", "antenna", "epc", "range_m", "sigma_m", "s_m", "lane", "quality", "method")
 
 
-def run_calibrate(reads_csv: str, distance_m: float, out: str, per_tag: bool = False) -> dict:
-    reads = read_reads_csv(reads_csv)
-    result: dict[str, dict] = {"distance_m": distance_m, "source": str(reads_csv), "antennas": {}, "tags": {}}
-    for antenna in sorted({r.antenna for r in reads}):
-        result["antennas"][str(antenna)] = asdict(calibrate([r for r in reads if r.antenna == antenna], distance_m))
+def run_calibrate(recordings: list[tuple[str, float]], out: str, per_tag: bool = False,
+                  heights: dict[int, tuple[float, float]] | None = None) -> dict:
+    """Calibrate every antenna in the CSVs (static recordings at known distances). With
+    ``heights`` (antenna id -> antenna and tag height, from the site) the ground reflection is
+    fitted too."""
+    data = [(read_reads_csv(path), distance) for path, distance in recordings]
+    result: dict[str, dict] = {"recordings": [{"source": str(p), "distance_m": d} for p, d in recordings],
+                               "antennas": {}, "tags": {}}
+
+    def fit(select) -> dict:
+        parts = [([r for r in reads if select(r)], distance) for reads, distance in data]
+        parts = [(rows, distance) for rows, distance in parts if rows]
+        antenna = next(r.antenna for rows, _ in parts for r in rows)
+        cal = calibrate(parts[0][0], parts[0][1], (heights or {}).get(antenna), tuple(parts[1:]))
+        return asdict(cal)
+
+    antennas = sorted({r.antenna for reads, _ in data for r in reads})
+    for antenna in antennas:
+        result["antennas"][str(antenna)] = fit(lambda r, a=antenna: r.antenna == a)
         if per_tag:
-            for epc in sorted({r.epc for r in reads if r.antenna == antenna}):
-                rows = [r for r in reads if r.antenna == antenna and r.epc == epc]
-                result["tags"][f"{antenna}/{epc}"] = asdict(calibrate(rows, distance_m))
+            for epc in sorted({r.epc for reads, _ in data for r in reads if r.antenna == antenna}):
+                result["tags"][f"{antenna}/{epc}"] = fit(lambda r, a=antenna, e=epc: r.antenna == a and r.epc == e)
     Path(out).write_text(json.dumps(result, indent=2) + "\n")
     return result
 
 
-def load_calibration(path: str | None) -> dict[str, float]:
-    """antenna id (or 'antenna/epc') -> calibrated slope m, rad/Hz."""
+def load_calibration(path: str | None) -> dict[str, AntennaCalibration]:
+    """antenna id (or 'antenna/epc') -> calibrated offset slope m and ground reflection."""
     if not path:
         return {}
     data = json.loads(Path(path).read_text())
-    slopes = {k: v["slope_rad_per_hz"] for k, v in data.get("antennas", {}).items()}
-    slopes.update({k: v["slope_rad_per_hz"] for k, v in data.get("tags", {}).items()})
-    return slopes
+    entries = {**data.get("antennas", {}), **data.get("tags", {})}
+    return {key: AntennaCalibration(value["slope_rad_per_hz"], value.get("ground_reflection", 0.0))
+            for key, value in entries.items()}
 
 
 def run_range(reads_csv: str, site: Site, out: str, velocity_csv: str | None = None, calibration: str | None = None,

@@ -96,6 +96,8 @@ class Antenna(_Strict):
     beamwidth_deg: float = Field(63.0, gt=0, le=180)
     max_range_m: float = Field(50.0, gt=0)
     phase_offset_slope_rad_per_hz: float = Field(0.0, description="calibrated slope m of thesis eq. 2.7")
+    ground_reflection: float = Field(0.0, ge=-1, le=1, description="calibrated two-ray ground reflection "
+                                     "coefficient Gamma (`rfidnav calibrate --site`); 0: free space")
 
 
 class Rsu(_Strict):

@@ -37,7 +37,7 @@ def test_crlb_matches_the_closed_form_for_equal_noise():
 def test_periodogram_finds_the_range_of_clean_phases():
     f = np.array([FCC_HOP_TABLE_HZ[i] for i in (0, 3, 4, 11, 19, 20, 33, 41, 49)])
     psi = (-K * f * 23.456 + 1.0) % (2 * math.pi)
-    r, ambiguous = periodogram_peak(f, psi, np.full(f.size, 1 / 0.2 ** 2), 0.0, 80.0)  # sigma_psi 0.2 rad
+    r, ambiguous, _ = periodogram_peak(f, psi, np.full(f.size, 1 / 0.2 ** 2), 0.0, 80.0)  # sigma_psi 0.2 rad
     assert r == pytest.approx(23.456, abs=2e-3) and not ambiguous
 
 

@@ -51,3 +51,43 @@ def test_csv_format_errors_are_clear(tmp_path):
     bad.write_text("time_s,antenna,epc,frequency_hz,phase_rad,rssi_dbm\n1,1,abcd,nan,1,2\n")
     with pytest.raises(CsvFormatError, match="non-finite"):
         read_reads_csv(bad)
+
+
+def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them(sim_profile, tmp_path):
+    rf = RfParams(offset_slope_rad_per_hz=SLOPE, two_ray_reflection=-0.3, channel_jitter_rad=0.05)
+    paths, distances = [], (3.0, 4.0, 5.0, 7.0, 10.0)
+    for i, distance in enumerate(distances):
+        write_csvs(static_recording(sim_profile.site, distance, seed=10 + i, duration_s=15.0, rf=rf),
+                   tmp_path / f"static{distance:g}.csv")
+        paths.append(str(tmp_path / f"static{distance:g}.csv"))
+    site_file = REPO / "deploy" / "sites" / "demo.toml"
+    subprocess.run([sys.executable, "-m", "rfidnav", "calibrate", *paths, "--distance", *map(str, distances),
+                    "--site", str(site_file), "--out", str(tmp_path / "cal.json")], cwd=REPO, check=True,
+                   capture_output=True)
+    from rfidnav.offline import load_calibration
+
+    loaded = load_calibration(str(tmp_path / "cal.json"))["1"]
+    assert loaded.ground_reflection != 0.0 and loaded.slope_rad_per_hz != 0.0
+    # the demo site's antenna is not the bench layout's: fit with the bench heights directly
+    reads = [(read_reads_csv(p), d) for p, d in zip(paths, distances)]
+    cal = calibrate(reads[0][0], reads[0][1], (1.2, 1.2), tuple(reads[1:]))
+    assert cal.ground_reflection == pytest.approx(-0.3, abs=0.08)
+    assert cal.slope_rad_per_hz == pytest.approx(SLOPE, abs=1.5e-9)
+    free = calibrate(reads[0][0], reads[0][1])  # no heights: Gamma is not fitted
+    assert free.ground_reflection == 0.0
+
+    # at 4 m the reflection biases a free-space fit by ~0.2 m; with the calibration it is gone
+    from services.ranging.calibration import AntennaCalibration
+    from services.ranging.core import RangingCore
+    from sim.ranging_scenarios import as_outputs
+
+    recording = static_recording(sim_profile.site, 4.0, seed=99, duration_s=10.0, rf=rf)
+
+    def final_error(calibration):
+        core = RangingCore(site=recording.site, calibration={"1": calibration})
+        estimates = [o.message for out in as_outputs(recording)
+                     for o in core.handle(out.topic, {k: str(v) for k, v in out.fields.items()}, out.message)]
+        return abs(estimates[-1].range_m - 4.0)
+
+    assert final_error(AntennaCalibration(cal.slope_rad_per_hz, cal.ground_reflection)) < 0.08
+    assert final_error(AntennaCalibration(cal.slope_rad_per_hz, 0.0)) > 0.12

@@ -5,6 +5,8 @@ From a static recording at a known distance D, every read gives the offset
 phi_o = phi + 4 pi D / lambda (mod pi, eq. 3.1). Doubling removes the mod-pi ambiguity; the
 per-channel circular mean of the doubled offset, unwrapped across frequency, is regressed on
 frequency: its slope is 2m (eq. 3.2: phi_o = m f + b), equivalent to a range bias m c / (4 pi).
+Beyond the thesis: with the antenna and tag heights, recordings at several distances also give
+the road's two-ray reflection coefficient (``multipath.py``), which ranging then models.
 """
 from __future__ import annotations
 
@@ -16,6 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from services.ranging.multipath import doubled_phase
+
+K = 8 * math.pi / C  # doubled phase per metre per hertz
 
 READS_HEADER = ("time_s", "antenna", "epc", "frequency_hz", "phase_rad", "rssi_dbm")
 VELOCITY_HEADER = ("time_s", "epc", "speed_mps")
@@ -73,6 +78,14 @@ def read_velocity_csv(path: str | Path) -> list[tuple[float, str, float]]:
 
 
 @dataclass(frozen=True)
+class AntennaCalibration:
+    """What ranging takes from a calibration file, per antenna (or per antenna and tag)."""
+
+    slope_rad_per_hz: float = 0.0
+    ground_reflection: float = 0.0
+
+
+@dataclass(frozen=True)
 class OffsetCalibration:
     slope_rad_per_hz: float
     slope_sigma_rad_per_hz: float
@@ -80,27 +93,73 @@ class OffsetCalibration:
     range_bias_m: float
     channels: int
     reads: int
+    ground_reflection: float = 0.0  # two-ray Gamma, fitted when the heights are known
+    ground_reflection_sigma: float = 0.0
+    residual_rad: float = 0.0  # rms of the per-channel offsets about the fitted model
 
 
-def calibrate(reads: list[CsvRead], distance_m: float) -> OffsetCalibration:
-    if len(reads) < 10:
-        raise ValueError("need at least 10 reads to calibrate")
-    by_channel: dict[float, list[float]] = {}
-    for r in reads:
-        doubled = (2 * r.phase_rad + 8 * math.pi * r.frequency_hz * distance_m / C) % (2 * math.pi)  # eq. 3.1 x 2
-        by_channel.setdefault(r.frequency_hz, []).append(doubled)
-    if len(by_channel) < 3:
-        raise ValueError("need reads on at least 3 channels")
-    freqs = np.array(sorted(by_channel))
-    means = np.array([np.angle(np.mean(np.exp(1j * np.array(by_channel[f])))) for f in freqs])
-    counts = np.array([len(by_channel[f]) for f in freqs])
-    unwrapped = np.unwrap(means)
-    centred = freqs - np.average(freqs, weights=counts)
-    slope2, intercept2 = np.polyfit(centred, unwrapped, 1, w=np.sqrt(counts))
-    residual = unwrapped - (slope2 * centred + intercept2)
-    dof = max(len(freqs) - 2, 1)
-    slope2_sigma = math.sqrt(float(np.sum(counts * residual ** 2)) / dof / float(np.sum(counts * centred ** 2)))
+def _channel_offsets(reads: list[CsvRead], distance_m: float, heights, reflection: float):
+    """Per-channel circular mean of the doubled offset once the range (and the two-ray term)
+    is removed: (frequencies, unwrapped offsets, read counts)."""
+    f = np.array([r.frequency_hz for r in reads])
+    doubled = 2 * np.array([r.phase_rad for r in reads]) + K * f * distance_m  # eq. 3.1 x 2
+    if reflection:
+        doubled -= doubled_phase(f, distance_m, heights[0], heights[1], reflection)
+    freqs, inverse = np.unique(f, return_inverse=True)
+    phasor = np.zeros(freqs.size, dtype=complex)
+    np.add.at(phasor, inverse, np.exp(1j * doubled))
+    counts = np.bincount(inverse, minlength=freqs.size).astype(float)
+    return freqs, np.unwrap(np.angle(phasor)), counts
+
+
+def _fit_slope(recordings, heights, reflection: float):
+    """One slope 2m for every recording, an intercept each: (slope2, weighted RSS, dof, parts)."""
+    parts = [_channel_offsets(reads, d, heights, reflection) for reads, d in recordings]
+    num = den = 0.0
+    centred = []
+    for freqs, offsets, counts in parts:
+        fc = freqs - np.average(freqs, weights=counts)
+        yc = offsets - np.average(offsets, weights=counts)
+        centred.append((fc, yc, counts))
+        num += float(np.sum(counts * fc * yc))
+        den += float(np.sum(counts * fc * fc))
+    slope2 = num / den if den > 0 else 0.0
+    rss = sum(float(np.sum(w * (y - slope2 * x) ** 2)) for x, y, w in centred)
+    channels = sum(len(x) for x, _, _ in centred)
+    return slope2, rss, max(channels - len(parts) - 1, 1), den, channels
+
+
+def calibrate(reads: list[CsvRead], distance_m: float, heights: tuple[float, float] | None = None,
+              more: tuple[tuple[list[CsvRead], float], ...] = ()) -> OffsetCalibration:
+    """Fit the offset slope m (thesis eq. 3.2) from static recordings at known distances.
+
+    With ``heights`` (antenna, tag, metres, from the site) the two-ray ground reflection Gamma is
+    fitted too: both tilt the phase with frequency, but Gamma's tilt depends on the distance
+    (``multipath.py``) and m's does not, so recordings at two or more distances (``more``)
+    separate them; Gamma is searched on a grid, m solved in closed form for each.
+    """
+    recordings = ((reads, distance_m), *more)
+    for rows, _ in recordings:
+        if len(rows) < 10:
+            raise ValueError("need at least 10 reads to calibrate")
+        if len({r.frequency_hz for r in rows}) < 3:
+            raise ValueError("need reads on at least 3 channels")
+    grid = np.round(np.arange(-0.95, 0.951, 0.01), 2) if heights is not None else np.zeros(1)
+    fits = [_fit_slope(recordings, heights, float(g)) for g in grid]
+    rss = np.array([fit[1] for fit in fits])
+    best = int(np.argmin(rss))
+    slope2, rss_best, dof, den, channels = fits[best]
+    sigma2 = rss_best / dof
+    gamma_sigma = 0.0
+    if 0 < best < grid.size - 1:
+        curvature = (rss[best - 1] - 2 * rss[best] + rss[best + 1]) / (grid[1] - grid[0]) ** 2
+        gamma_sigma = math.sqrt(2 * sigma2 / curvature) if curvature > 0 else float("inf")
     slope = slope2 / 2  # the doubled offset has slope 2m
-    return OffsetCalibration(slope_rad_per_hz=float(slope), slope_sigma_rad_per_hz=slope2_sigma / 2,
-                             intercept_rad=float(intercept2 / 2), range_bias_m=float(slope * C / (4 * math.pi)),
-                             channels=len(freqs), reads=len(reads))
+    first = _channel_offsets(reads, distance_m, heights, float(grid[best]))
+    intercept2 = float(np.average(first[1] - slope2 * (first[0] - np.average(first[0], weights=first[2])),
+                                  weights=first[2]))
+    return OffsetCalibration(slope_rad_per_hz=float(slope), slope_sigma_rad_per_hz=math.sqrt(sigma2 / den) / 2,
+                             intercept_rad=intercept2 / 2, range_bias_m=float(slope * C / (4 * math.pi)),
+                             channels=channels, reads=sum(len(r) for r, _ in recordings),
+                             ground_reflection=float(grid[best]), ground_reflection_sigma=gamma_sigma,
+                             residual_rad=math.sqrt(rss_best / sum(len(rows) for rows, _ in recordings)))

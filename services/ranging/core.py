@@ -17,7 +17,9 @@ from pydantic import BaseModel
 from schemas.messages import RangeEstimate, RangeQuality, TagRead, VelocityReport
 from schemas.site import Antenna, Site, perpendicular_offset
 from services.common.core import CoreBase, Output
+from services.ranging.calibration import AntennaCalibration
 from services.ranging.multifreq import MotionPrior, MultiFreqEstimator, MultiFreqParams
+from services.ranging.multipath import GroundPath
 from services.ranging.thesis import ThesisParams, ThesisRanger
 
 VELOCITY_MAX_AGE_S = 1.0
@@ -39,7 +41,7 @@ class RangingCore(CoreBase):
     thesis: ThesisParams = field(default_factory=ThesisParams)
     multifreq: MultiFreqParams = field(default_factory=MultiFreqParams)
     use_velocity: bool = True  # False: phase-only ranging even when velocity reports arrive
-    calibration: dict[str, float] = field(default_factory=dict)  # 'antenna' or 'antenna/epc' -> slope m
+    calibration: dict[str, AntennaCalibration] = field(default_factory=dict)  # key 'antenna' or 'antenna/epc'
     estimates: int = 0
     _rangers: dict[tuple[str, int, str], ThesisRanger | MultiFreqEstimator] = field(default_factory=dict, init=False)
     _last_read_time: dict[tuple[str, int, str], float] = field(default_factory=dict, init=False)
@@ -151,13 +153,17 @@ class RangingCore(CoreBase):
             quality=quality, **estimate))]
 
     def _new_ranger(self, antenna: Antenna, epc: str) -> ThesisRanger | MultiFreqEstimator:
-        slope = self.calibration.get(f"{antenna.antenna_id}/{epc}",
-                                     self.calibration.get(str(antenna.antenna_id), antenna.phase_offset_slope_rad_per_hz))
+        site_default = AntennaCalibration(antenna.phase_offset_slope_rad_per_hz, antenna.ground_reflection)
+        cal = self.calibration.get(f"{antenna.antenna_id}/{epc}",
+                                   self.calibration.get(str(antenna.antenna_id), site_default))
+        slope = cal.slope_rad_per_hz
         if self.method == "thesis":
             params = self.thesis if not slope else replace(self.thesis, offset_slope_rad_per_hz=slope)
             return ThesisRanger(params)
-        params = self.multifreq if not slope else replace(self.multifreq, offset_slope_rad_per_hz=slope)
-        return MultiFreqEstimator(params)
+        ground = GroundPath(antenna.height_m, self.site.vehicle_tag_height_m, cal.ground_reflection) \
+            if cal.ground_reflection else None
+        return MultiFreqEstimator(replace(self.multifreq, offset_slope_rad_per_hz=slope or
+                                          self.multifreq.offset_slope_rad_per_hz, ground=ground or self.multifreq.ground))
 
     def diagnostics(self) -> dict[str, float | int | str]:
         return {"estimates": self.estimates, "tags_tracked": len(self._rangers), "method": self.method}

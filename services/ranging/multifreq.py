@@ -20,11 +20,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from services.ranging.multipath import GroundPath
 
 if TYPE_CHECKING:
     from services.ranging.tracker import PhaseTracker
@@ -34,17 +35,28 @@ TWO_PI = 2 * math.pi
 FFT_SIZE = 4096
 
 
-def crlb_range_variance(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray) -> float:
+def crlb_range_variance(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray,
+                        ground: GroundPath | None = None, range_m: float | None = None) -> float:
     """Cramer-Rao bound on range variance from reads at these frequencies, given each read's
     reported-phase noise sigma_phi (radians, not doubled).
 
     For psi = -K f R + phi0 + noise (doubled phase, sigma 2*sigma_phi) with phi0 unknown:
     var(R) >= (c / (4 pi))^2 / sum_n (f_n - fbar_w)^2 / sigma_n^2   (fbar_w: 1/sigma^2-weighted mean).
+    With a two-ray ``ground`` path (and the true ``range_m``), the derivative of the model phase
+    d psi_n / dR = -K f_n + d mp(f_n, R) / dR replaces -K f_n: the bound then shows where the
+    reflection makes the range unidentifiable (the derivative's spread across frequency vanishes).
     """
     f = np.asarray(frequencies_hz, dtype=float)
     w = 1.0 / np.square(np.asarray(phase_sigmas_rad, dtype=float))
     if f.size < 2:
         return math.inf
+    if ground is not None and ground.active and range_m is not None:
+        step = 1e-4
+        slope = -K * f + (ground.doubled_phase(f, range_m + step) - ground.doubled_phase(f, range_m - step)) / (2 * step)
+        w_psi = w / 4.0  # doubled phase: sigma 2 * sigma_phi
+        mean = float(np.sum(w_psi * slope) / np.sum(w_psi))
+        info = float(np.sum(w_psi * (slope - mean) ** 2))
+        return math.inf if info <= 0 else 1.0 / info
     fbar = float(np.sum(w * f) / np.sum(w))
     spread = float(np.sum(w * (f - fbar) ** 2))
     return math.inf if spread <= 0 else (C / (4 * math.pi)) ** 2 / spread
@@ -61,6 +73,7 @@ class MultiFreqParams:
     offset_slope_rad_per_hz: float = 0.0  # calibrated m of phi_o(f) = m f + b
     rssi_at_1m_dbm: float = -16.0  # coarse RSSI ranging prior: P(r) = P1 - 40 log10 r
     rssi_sigma_db: float = 6.0
+    ground: GroundPath | None = None  # calibrated two-ray ground reflection (None: free space)
 
 
 def phase_sigma(params: MultiFreqParams, rssi_dbm: float | None) -> float:
@@ -139,16 +152,20 @@ class StaticRanger:
         w = np.array([r[3] for r in self.reads])
         residual = np.array([r[2] for r in self.reads]) - 2 * self.params.offset_slope_rad_per_hz * f
         channels = np.unique(np.round(f / 1e5)).size
-        r0, ambiguous = periodogram_peak(f, residual, w, range_limits[0], range_limits[1], self._log_prior)
+        r0, ambiguous, plateau_m = periodogram_peak(f, residual, w, range_limits[0], range_limits[1], self._log_prior,
+                                                 self.params.ground)
         if r0 is None:
             return None
         self.last_range_m = r0
-        crlb = crlb_range_variance(f, 1.0 / np.sqrt(w) / 2.0)
+        crlb = crlb_range_variance(f, 1.0 / np.sqrt(w) / 2.0, self.params.ground, r0)
         # Honest sigma: the bound, scaled by how well the residuals fit the one range.
         fit = residual + K * f * r0
+        if self.params.ground is not None:
+            fit = fit - self.params.ground.doubled_phase(f, r0)
         spread = np.angle(np.exp(1j * (fit - np.angle(np.sum(w * np.exp(1j * fit))))))
         chi2 = float(np.sum(w * spread ** 2) / max(len(f) - 2, 1))
         var = crlb * max(chi2, 1.0) if math.isfinite(crlb) else 1e4  # one channel: no range yet
+        var = max(var, plateau_m ** 2)  # a two-ray plateau is wider than the local bound
         warming = channels < self.params.min_channels
         if warming or ambiguous:
             var = max(var, 1.0)
@@ -165,14 +182,22 @@ class StaticRanger:
         return -0.5 * ((mean - model) / self.params.rssi_sigma_db) ** 2
 
 
+class Peak(NamedTuple):
+    range_m: float | None
+    ambiguous: bool
+    spread_m: float = 0.0  # posterior 1-sigma over the refinement window (two-ray model only)
+
+
 def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: float, hi: float,
-                     log_prior=None) -> tuple[float | None, bool]:
+                     log_prior=None, ground: GroundPath | None = None) -> Peak:
     """argmax over R in [lo, hi] of |sum w exp(j(residual + K f R))| + log_prior(R), and whether
     it is ambiguous. With w = 1/sigma^2, the modulus is the phase log-likelihood profiled over
-    the common offset phi0, so a log-prior adds to it directly."""
+    the common offset phi0, so a log-prior adds to it directly. With a ``ground`` path the final
+    refinement fits the two-ray model (the reflection's phase subtracted at each candidate R):
+    the coarse peak is then biased by up to ~0.3 m, so the refinement looks further."""
     lo = max(lo, -5.0)
     if hi <= lo:
-        return None, True
+        return Peak(None, True)
     # one phasor per channel: every later step costs O(channels), not O(reads)
     f, inverse = np.unique(f, return_inverse=True)
     z = np.zeros(f.size, dtype=complex)
@@ -194,7 +219,7 @@ def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: flo
         spectrum = np.abs(np.exp(1j * K * np.outer(r_bins, f)) @ z)
     inside = (r_bins >= lo) & (r_bins <= hi)
     if not np.any(inside):
-        return None, True
+        return Peak(None, True)
     rb, sp = r_bins[inside], spectrum[inside]
     if log_prior is not None:
         sp = sp + log_prior(rb)
@@ -206,6 +231,18 @@ def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: flo
     outside = np.abs(rb - coarse) > lobe
     # ambiguous when another lobe is within 3 log-likelihood units of the best
     ambiguous = bool(np.any(outside) and sp[outside].max() > sp[best] - 3.0)
+    if ground is not None and ground.active:
+        # Near the antenna the reflection's phase turns with range fast enough that the apparent
+        # range R + b(R) folds (db/dR ~ 1.6 at 2 m for Gamma = -0.3, 1.2 m heights): a plateau of
+        # ranges ~0.5 m wide explains the phases almost equally. The posterior mean over the
+        # plateau (flat prior) is then the estimate that errs least; on a sharp peak it is the ML.
+        fine = np.linspace(coarse - 0.4, coarse + 0.4, 161)
+        model = K * np.outer(fine, f) - ground.doubled_phase(f[None, :], fine[:, None])
+        log_like = np.abs(np.exp(1j * model) @ z)
+        weight = np.exp(log_like - log_like.max())
+        weight /= weight.sum()
+        mean = float(weight @ fine)
+        return Peak(mean, ambiguous, math.sqrt(max(float(weight @ (fine - mean) ** 2), 0.0)))
     fine = np.linspace(coarse - 0.05, coarse + 0.05, 41)
     fine_power = np.abs(np.exp(1j * K * np.outer(fine, f)) @ z)
     i = int(np.argmax(fine_power))
@@ -213,8 +250,8 @@ def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: flo
         a, b, c = fine_power[i - 1], fine_power[i], fine_power[i + 1]
         denom = a - 2 * b + c
         offset = 0.5 * (a - c) / denom if denom != 0 else 0.0
-        return float(fine[i] + offset * (fine[1] - fine[0])), ambiguous
-    return float(fine[i]), ambiguous
+        return Peak(float(fine[i] + offset * (fine[1] - fine[0])), ambiguous)
+    return Peak(float(fine[i]), ambiguous)
 
 
 @dataclass
@@ -247,7 +284,8 @@ class MultiFreqEstimator:
         if self.tracker is None:
             self.tracker = PhaseTracker(motion.lane_offsets_m, motion.radial_sign < 0, range_limits,
                                         TrackerParams(offset_slope_rad_per_hz=self.params.offset_slope_rad_per_hz,
-                                                      rssi_at_1m_dbm=self.params.rssi_at_1m_dbm))
+                                                      rssi_at_1m_dbm=self.params.rssi_at_1m_dbm,
+                                                      ground=self.params.ground))
         speed = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
         result = self.tracker.update(time_s, frequency_hz, phase_rad, self.static.phase_sigma(rssi_dbm), speed,
                                      motion.speed_time_s, rssi_dbm, doppler_hz)

@@ -3,7 +3,7 @@
 State per hypothesis x = [u, v, a, phi0]: u the tag's along-road distance from the antenna's foot
 (upstream positive), v its speed, a its acceleration, phi0 the common phase offset (doubled
 domain). The site geometry gives r = sqrt(u^2 + d^2) with d the lane's closest-approach offset,
-so the measurement is psi = wrap(-K f r + phi0 + 2 m f), with H = [-K f u / r, 0, 0, 1]. No
+so the measurement is psi = wrap(-K f r + phi0 + 2 m f [+ two-ray term]), with H = [-K f u / r, 0, 0, 1]. No
 per-hop phase reset is needed: phi0 is common to all channels, so each hop tests the absolute
 range (a range error dr shows as K * delta_f * dr of phase) and the filter converges on it.
 
@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from services.ranging.multipath import GroundPath
 
 K = 8 * math.pi / C
 TWO_PI = 2 * math.pi
@@ -44,6 +45,15 @@ class TrackerParams:
     merge_v_mps: float = 0.03
     max_gap_s: float = 1.5
     offset_slope_rad_per_hz: float = 0.0
+    ground: GroundPath | None = None  # calibrated two-ray ground reflection (None: free space)
+
+    def model_offset(self, f: float, r: np.ndarray) -> np.ndarray | float:
+        """Doubled phase the model adds to -K f r: the offset slope and the ground reflection
+        (whose range derivative is small next to K f and is left out of H)."""
+        offset = 2 * self.offset_slope_rad_per_hz * f
+        if self.ground is not None and self.ground.active:
+            return offset + self.ground.doubled_phase(f, r)
+        return offset
 
 
 @dataclass
@@ -101,7 +111,7 @@ class PhaseTracker:
             speed_var = 0.15 ** 2
         n = u.size
         r = np.hypot(u, d)
-        phi0 = (psi + K * f * r - 2 * p.offset_slope_rad_per_hz * f) % TWO_PI  # explains this first read
+        phi0 = (psi + K * f * r - p.model_offset(f, r)) % TWO_PI  # explains this first read
         self.x = np.stack([u, v, np.zeros(n), phi0], axis=1)
         self.P = np.zeros((n, 4, 4))
         self.P[:, 0, 0] = (p.range_step_m / 2) ** 2
@@ -199,7 +209,7 @@ class PhaseTracker:
         d = np.asarray(self.lane_offsets_m)[self.lane]
         u = self.x[:, 0]
         r = np.hypot(u, d)
-        predicted = -K * f * r + self.x[:, 3] + 2 * self.params.offset_slope_rad_per_hz * f
+        predicted = -K * f * r + self.x[:, 3] + self.params.model_offset(f, r)
         innovation = (psi - predicted + math.pi) % TWO_PI - math.pi
         H = np.zeros((self.x.shape[0], 4))
         H[:, 0] = -K * f * u / np.maximum(r, 1e-3)

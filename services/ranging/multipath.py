@@ -1,0 +1,48 @@
+"""Two-ray ground multipath: the phase the ground reflection adds to a roadside read.
+
+The one-way channel from an antenna at height h_a to a tag at height h_t is the direct path
+plus one reflected off the road, H = e^{-j k d1} (1 + g e^{-j k (d2 - d1)}), k = 2 pi f / c,
+with g = Gamma d1 / d2 (Gamma: the ground's reflection coefficient). A backscatter read sees
+H^2, so the doubled phase the ranging works on carries 4 arg(1 + g e^{-j k (d2 - d1)}) on top
+of -K f d1. For a range R = d1, the reflected path is d2 = sqrt(R^2 + 4 h_a h_t) whatever the
+lateral offset (the image antenna is 2 h_a below the direct one).
+
+Why it matters: near the antenna the path difference d2 - d1 is ~0.5-1 m, so across the 24.5 MHz
+band the term is a slowly turning phase that the periodogram reads as range: at Gamma = -0.3
+and 1.2 m heights it biases ranges at 2-10 m by 0.1-0.3 m, ten times the noise floor. Gamma
+is a property of the site (the road surface, the antenna height), so calibration estimates it
+once, with the offset slope, and ranging subtracts the term.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+
+
+@dataclass(frozen=True)
+class GroundPath:
+    """What the two-ray model needs to know about one antenna's view of the tags."""
+
+    antenna_height_m: float
+    tag_height_m: float
+    reflection: float  # Gamma, real, in [-1, 1]; 0 switches the model off
+
+    @property
+    def active(self) -> bool:
+        return self.reflection != 0.0
+
+    def doubled_phase(self, frequency_hz, range_m):
+        """The reflection's contribution to the doubled phase (radians), broadcasting numpy arrays."""
+        return doubled_phase(frequency_hz, range_m, self.antenna_height_m, self.tag_height_m, self.reflection)
+
+
+def doubled_phase(frequency_hz, range_m, antenna_height_m: float, tag_height_m: float, reflection: float):
+    r = np.maximum(np.asarray(range_m, dtype=float), 1e-3)
+    reflected = np.sqrt(r * r + 4.0 * antenna_height_m * tag_height_m)
+    g = reflection * r / reflected
+    turn = 2.0 * math.pi * np.asarray(frequency_hz, dtype=float) * (reflected - r) / C
+    return 4.0 * np.arctan2(-g * np.sin(turn), 1.0 + g * np.cos(turn))
