@@ -14,8 +14,8 @@ two-ray ground multipath (Gamma = -0.3), the read-rate model and 12-bit quantiza
 statistics use estimates made after the first 2 s of reads (static) or all estimates within
 40 m (moving) that are neither warming up nor flagged ambiguous; "valid estimates" is that share
 of all estimates. The bound column compares with the Cramer-Rao bound of the reads so far under
-the simulated two-ray physics, for a static tag (for a moving tag it is the bound with the motion
-known, so a lower bound).
+the simulated physics (two-ray reflection, per-channel offset jitter), for a static tag (for a
+moving tag it is the bound with the motion known, so a lower bound).
 """
 from __future__ import annotations
 
@@ -95,7 +95,8 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     read_t = np.array([r.time_s for r in recording.reads])
     antenna = recording.site.rsus[0].antennas[0]
     ground = GroundPath(antenna.height_m, recording.site.vehicle_tag_height_m, REALISTIC_RF.two_ray_reflection)
-    bounds = [crlb_range_variance(freqs[read_t <= t], sig[read_t <= t], ground, float(r_true))
+    bounds = [crlb_range_variance(freqs[read_t <= t], sig[read_t <= t], ground, float(r_true),
+                                  REALISTIC_RF.channel_jitter_rad)
               for t, r_true in zip(times[keep], truth[keep])]
     finite = [b for b in bounds if np.isfinite(b)]
     truth_t = np.array([x.time_s for x in recording.truth])

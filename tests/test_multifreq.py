@@ -34,6 +34,38 @@ def test_crlb_matches_the_closed_form_for_equal_noise():
     assert crlb_range_variance(f[:1], np.array([0.2])) == math.inf
 
 
+def test_crlb_with_channel_jitter_stops_improving_with_more_reads():
+    f = np.array(FCC_HOP_TABLE_HZ)
+    few, many = np.repeat(f, 2), np.repeat(f, 200)
+    no_jitter = crlb_range_variance(many, np.full(many.size, 0.1))
+    jitter = crlb_range_variance(many, np.full(many.size, 0.1), channel_jitter_rad=0.05)
+    floor = crlb_range_variance(f, np.full(f.size, 0.05))  # one read per channel with the jitter's sigma
+    assert jitter > 10 * no_jitter and jitter == pytest.approx(floor, rel=0.03)
+    assert crlb_range_variance(few, np.full(few.size, 0.1), channel_jitter_rad=0.05) > jitter
+
+
+def test_two_ray_model_matches_the_simulator_and_folds_near_the_antenna():
+    from services.ranging.multipath import doubled_phase
+    from sim.rf import RfParams, RoadsideLink
+
+    link = RoadsideLink(RfParams(two_ray_reflection=-0.3), np.random.default_rng(0))
+    for distance in (2.0, 5.0, 20.0):
+        for channel in (1, 25, 50):
+            simulated, _ = link.multipath(channel, distance, 1.2, 1.2)  # horizontal = slant at equal heights
+            assert 2 * simulated == pytest.approx(float(doubled_phase(FCC_HOP_TABLE_HZ[channel - 1], distance,
+                                                                      1.2, 1.2, -0.3)), abs=1e-9)
+    # apparent range R + b(R) from the band-average phase slope: non-monotonic at 2 m, not at 8 m
+    f = np.array(FCC_HOP_TABLE_HZ)
+
+    def apparent(r):
+        psi = -K * f * r + doubled_phase(f, r, 1.2, 1.2, -0.3)
+        return -np.polyfit(f, psi, 1)[0] / K
+
+    near = [apparent(r) for r in np.arange(1.8, 2.6, 0.05)]
+    far = [apparent(r) for r in np.arange(7.8, 8.6, 0.05)]
+    assert np.any(np.diff(near) < 0) and np.all(np.diff(far) > 0)
+
+
 def test_periodogram_finds_the_range_of_clean_phases():
     f = np.array([FCC_HOP_TABLE_HZ[i] for i in (0, 3, 4, 11, 19, 20, 33, 41, 49)])
     psi = (-K * f * 23.456 + 1.0) % (2 * math.pi)

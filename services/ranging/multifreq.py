@@ -36,30 +36,35 @@ FFT_SIZE = 4096
 
 
 def crlb_range_variance(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray,
-                        ground: GroundPath | None = None, range_m: float | None = None) -> float:
+                        ground: GroundPath | None = None, range_m: float | None = None,
+                        channel_jitter_rad: float = 0.0) -> float:
     """Cramer-Rao bound on range variance from reads at these frequencies, given each read's
     reported-phase noise sigma_phi (radians, not doubled).
 
     For psi = -K f R + phi0 + noise (doubled phase, sigma 2*sigma_phi) with phi0 unknown:
     var(R) >= (c / (4 pi))^2 / sum_n (f_n - fbar_w)^2 / sigma_n^2   (fbar_w: 1/sigma^2-weighted mean).
     With a two-ray ``ground`` path (and the true ``range_m``), the derivative of the model phase
-    d psi_n / dR = -K f_n + d mp(f_n, R) / dR replaces -K f_n: the bound then shows where the
-    reflection makes the range unidentifiable (the derivative's spread across frequency vanishes).
+    d psi_n / dR = -K f_n + d mp(f_n, R) / dR replaces -K f_n. With ``channel_jitter_rad``, each
+    channel also carries a random offset of that sigma that repeated reads on the channel do not
+    average away: the reads of a channel then count as one measurement of variance
+    4 (jitter^2 + 1 / sum 1/sigma_n^2).
     """
     f = np.asarray(frequencies_hz, dtype=float)
     w = 1.0 / np.square(np.asarray(phase_sigmas_rad, dtype=float))
     if f.size < 2:
         return math.inf
+    channels, inverse = np.unique(f, return_inverse=True)
+    info_per_channel = np.bincount(inverse, weights=w, minlength=channels.size)  # sum 1/sigma^2 (reported)
+    w_psi = 1.0 / (4.0 * (channel_jitter_rad ** 2 + 1.0 / info_per_channel))
     if ground is not None and ground.active and range_m is not None:
         step = 1e-4
-        slope = -K * f + (ground.doubled_phase(f, range_m + step) - ground.doubled_phase(f, range_m - step)) / (2 * step)
-        w_psi = w / 4.0  # doubled phase: sigma 2 * sigma_phi
-        mean = float(np.sum(w_psi * slope) / np.sum(w_psi))
-        info = float(np.sum(w_psi * (slope - mean) ** 2))
-        return math.inf if info <= 0 else 1.0 / info
-    fbar = float(np.sum(w * f) / np.sum(w))
-    spread = float(np.sum(w * (f - fbar) ** 2))
-    return math.inf if spread <= 0 else (C / (4 * math.pi)) ** 2 / spread
+        slope = -K * channels + (ground.doubled_phase(channels, range_m + step)
+                                 - ground.doubled_phase(channels, range_m - step)) / (2 * step)
+    else:
+        slope = -K * channels
+    mean = float(np.sum(w_psi * slope) / np.sum(w_psi))
+    info = float(np.sum(w_psi * (slope - mean) ** 2))
+    return math.inf if info <= 0 else 1.0 / info
 
 
 @dataclass(frozen=True)
@@ -236,7 +241,7 @@ def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: flo
         # range R + b(R) folds (db/dR ~ 1.6 at 2 m for Gamma = -0.3, 1.2 m heights): a plateau of
         # ranges ~0.5 m wide explains the phases almost equally. The posterior mean over the
         # plateau (flat prior) is then the estimate that errs least; on a sharp peak it is the ML.
-        fine = np.linspace(coarse - 0.4, coarse + 0.4, 161)
+        fine = np.linspace(coarse - 0.4, coarse + 0.4, 81)
         model = K * np.outer(fine, f) - ground.doubled_phase(f[None, :], fine[:, None])
         log_like = np.abs(np.exp(1j * model) @ z)
         weight = np.exp(log_like - log_like.max())

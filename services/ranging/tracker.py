@@ -39,6 +39,7 @@ class TrackerParams:
     merge_u_m: float = 0.03
     diversity_bin_m: float = 1.0
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
+    channel_offset_sigma_rad: float = 0.05  # random per-channel offset (reported phase), see update()
     doppler_sigma_hz: float = 3.0  # reader Doppler noise (Impinj reports it in 1/16 Hz; it is noisy)
     rssi_at_1m_dbm: float = -16.0  # coarse RSSI ranging, a weak per-read prior
     rssi_sigma_db: float = 12.0
@@ -84,6 +85,7 @@ class PhaseTracker:
     channels: set = field(default_factory=set, init=False)
     _speed_time: float | None = field(default=None, init=False)
     _pending: list = field(default_factory=list, init=False)
+    _last_channel: int | None = field(default=None, init=False)
 
     # -- hypotheses ------------------------------------------------------------------------
     def _spawn(self, t: float, f: float, psi: float, speed: tuple[float, float] | None,
@@ -121,6 +123,7 @@ class PhaseTracker:
         self.lane, self.ll = lane, np.zeros(n)
         self.time_s = t
         self.channels = {round(f / 1e5)}
+        self._last_channel = round(f / 1e5)
         self.reads = 1
 
     def _predict(self, dt: float) -> None:
@@ -206,6 +209,13 @@ class PhaseTracker:
             H[:, 1] = 1.0
             H[:, 2] = -age
             self._update(H, speed[0] - (self.x[:, 1] - age * self.x[:, 2]), speed[1] ** 2, score=True)
+        channel = round(f / 1e5)
+        if channel != self._last_channel and self.params.channel_offset_sigma_rad > 0:
+            # Each channel carries its own small offset, the same for all of its reads: phi0
+            # absorbs the current channel's, so at a hop it moves by the difference of two. Without
+            # this the dwell's reads, all offset alike, count as independent evidence of range.
+            self.P[:, 3, 3] += 2 * (2 * self.params.channel_offset_sigma_rad) ** 2
+        self._last_channel = channel
         d = np.asarray(self.lane_offsets_m)[self.lane]
         u = self.x[:, 0]
         r = np.hypot(u, d)
@@ -270,7 +280,7 @@ class PhaseTracker:
         d = self.lane_offsets_m[int(self.lane[best])]
         r = math.hypot(u, d)
         var_u = float(self.P[best, 0, 0])
-        rivals = self.ll > -3.0  # within 3 log-likelihood units of the best
+        rivals = self.ll > self.ll[best] - 3.0  # within 3 log-likelihood units of the best
         spread = float(np.max(np.abs(np.hypot(self.x[rivals, 0], np.asarray(self.lane_offsets_m)[self.lane[rivals]]) - r)))
         # The filter's covariance knows only the phase noise; per-channel offsets, an uncalibrated
         # slope and multipath bias the absolute range the way a static periodogram sees them.
