@@ -13,7 +13,8 @@ pi flips, per-channel offset jitter (0.05 rad), an offset slope (2e-9 rad/Hz, ~5
 two-ray ground multipath (Gamma = -0.3), the read-rate model and 12-bit quantization. Error
 statistics use estimates made after the first 2 s of reads (static) or all estimates within
 40 m (moving) that are neither warming up nor flagged ambiguous; "valid estimates" is that share
-of all estimates. The bound column compares with the Cramer-Rao bound of the reads so far under
+of all estimates. "Error within 2 sigma" checks each estimate's stated 1-sigma: an honest sigma
+puts ~95 % of the errors inside two of it. The bound column compares with the Cramer-Rao bound of the reads so far under
 the simulated physics (two-ray reflection, per-channel offset jitter), for a static tag (for a
 moving tag it is the bound with the motion known, so a lower bound).
 """
@@ -85,6 +86,7 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     truth = recording.true_range(times)
     keep = truth <= max_range
     err = np.array([e.range_m for e in chosen])[keep] - truth[keep]
+    sigma_m = np.array([e.sigma_m for e in chosen])[keep]
     if err.size == 0:
         return None
     # Cramer-Rao bound for a static tag from every read up to each estimate, for the simulated
@@ -106,7 +108,8 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     return dict(rmse=float(np.sqrt(np.mean(err ** 2))), p95=float(np.percentile(np.abs(err), 95)),
                 max=float(np.abs(err).max()), first=first_valid, outliers=float(np.mean(np.abs(err) > 1.0)),
                 us_per_read=cost / len(recording.reads) * 1e6, n=int(err.size),
-                coverage=err.size / max(len(in_zone), 1), crlb=float(np.sqrt(np.mean(finite))) if finite else float("nan"),
+                coverage=err.size / max(len(in_zone), 1), honest=float(np.mean(np.abs(err) <= 2 * sigma_m)),
+                crlb=float(np.sqrt(np.mean(finite))) if finite else float("nan"),
                 fused=float(np.sqrt(np.mean(fused ** 2))) if fused.size else float("nan"),
                 fused_outliers=float(np.mean(np.abs(fused) > 1.0)) if fused.size else float("nan"))
 
@@ -114,7 +117,7 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
 def row(label: str, results: list[dict | None]) -> str:
     good = [r for r in results if r]
     if not good:
-        return f"| {label} | - | - | - | - | - | - | - | - | - | - |"
+        return f"| {label} | - | - | - | - | - | - | - | - | - | - | - |"
     mean = lambda k: float(np.mean([r[k] for r in good]))  # noqa: E731
     rmse = float(np.sqrt(np.mean([r["rmse"] ** 2 for r in good])))
     crlb = float(np.sqrt(np.mean([r["crlb"] ** 2 for r in good])))
@@ -123,7 +126,8 @@ def row(label: str, results: list[dict | None]) -> str:
     fused_out = [r["fused_outliers"] for r in good if np.isfinite(r["fused_outliers"])]
     fused_outliers = f"{100 * float(np.mean(fused_out)):.1f} %" if fused_out else "-"
     return (f"| {label} | {rmse:.3f} | {mean('p95'):.3f} | {max(r['max'] for r in good):.2f} | {mean('first'):.2f} | "
-            f"{100 * mean('outliers'):.1f} % | {100 * mean('coverage'):.0f} % | {rmse / crlb:.2f} | {fused_rmse} | "
+            f"{100 * mean('outliers'):.1f} % | {100 * mean('coverage'):.0f} % | {100 * mean('honest'):.0f} % | "
+            f"{rmse / crlb:.2f} | {fused_rmse} | "
             f"{fused_outliers} | {mean('us_per_read'):.0f} |")
 
 
@@ -139,8 +143,8 @@ def main() -> None:
     cal = site_calibration(site)
     slope_only = AntennaCalibration(cal.slope_rad_per_hz, 0.0)
     print("| case / method | RMSE m | p95 m | max m | first valid s | outliers >1 m | valid estimates "
-          "| RMSE / sqrt(CRLB) | fused s RMSE m | fused outliers >1 m | us/read |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| error within 2 sigma | RMSE / sqrt(CRLB) | fused s RMSE m | fused outliers >1 m | us/read |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     static_methods = (("thesis", "thesis", slope_only), ("multifreq", "multifreq", cal),
                       ("multifreq, free-space model", "multifreq", slope_only))
     for distance in [float(d) for d in args.distances.split(",") if d]:

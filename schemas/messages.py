@@ -115,6 +115,8 @@ class RangeEstimate(Message):
     reads_used: int = Field(ge=0)
     quality: list[RangeQuality] = Field(default_factory=list)
     lane: int | None = Field(default=None, description="the lane the estimator's best hypothesis is in, if it has one")
+    lane_probability: float | None = Field(default=None, ge=0.0, le=1.0,
+                                           description="the estimator's posterior probability of that lane")
 
 
 class GeodeticPosition(BaseModel):

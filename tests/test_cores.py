@@ -182,6 +182,27 @@ def test_fusion_tracks_a_pass_and_finds_the_lane(site):
         assert any(o.topic == "location_fix" for o in outs)
 
 
+def test_fusion_takes_the_estimators_lane_posterior_without_counting_it_twice(site):
+    antenna = site.antenna("rsu1", 1)
+    road = site.road(101)
+    s_true = antenna.s_m - 6.0  # close to the antenna, where the lanes' s for one range differ most
+    r = slant_range(antenna, s_true, road.lane(1).center_offset_m, site.vehicle_tag_height_m)
+
+    def estimate(t, probability):
+        return RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=t, range_m=r, sigma_m=0.05,
+                             method="test", reads_used=30, quality=[RangeQuality.OK], lane=1,
+                             lane_probability=probability)
+
+    core = FusionCore(site=site)
+    first = next(o.message for o in core.handle("range", {}, estimate(0.0, 0.999)) if o.topic == "track")
+    assert first.lane == 1 and first.lane_probability == pytest.approx(0.98)  # clipped: never certain
+    assert abs(first.s_m - s_true) < 0.2  # not the midpoint of the two lanes' s
+    # the estimator grows unsure: its latest posterior replaces the earlier one (added up, the two
+    # would make lane 1 more certain, ~0.99); what is left above 0.6 is fusion's own range fit
+    core.handle("range", {}, estimate(0.001, 0.6))
+    assert 0.6 <= core.tracks[EPC].probabilities()[1] < 0.8
+
+
 def test_fusion_coasts_through_a_gap_and_gates_outliers(site):
     core = FusionCore(site=site)
     antenna = site.antenna("rsu1", 1)

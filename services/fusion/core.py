@@ -25,7 +25,8 @@ from services.common.core import CoreBase, Output
 GATE_CHI2 = 9.0  # 3 sigma on a 1-D innovation
 MIN_RANGE_SIGMA_M = 0.03
 LANE_FORGETTING = 0.97  # lets the lane weights follow a lane change
-LANE_HINT_WEIGHT = 0.5
+LANE_HINT_WEIGHT = 0.5  # per estimate that names a lane without a probability
+LANE_PROBABILITY_RANGE = (0.02, 0.98)  # the estimator's lane posterior is trusted this far, no further
 STOPPED_SPEED_MPS = 0.5
 REINIT_AFTER_GATED = 15
 COAST_PUBLISH_INTERVAL_S = 0.1
@@ -51,7 +52,10 @@ def _ekf(s: float, v: float, var_s: float, var_v: float) -> ExtendedKalmanFilter
 class _Hypothesis:
     lane: Lane
     ekf: ExtendedKalmanFilter
-    log_weight: float = 0.0
+    log_weight: float = 0.0  # fusion's own evidence: the fit of the range curve r(s)
+    # the ranging estimator's latest lane posterior: it integrates every read of the pass already,
+    # so it replaces the previous one instead of adding up (its estimates are not independent)
+    estimator_log_weight: float = 0.0
 
 
 @dataclass
@@ -67,7 +71,7 @@ class Track:
     last_publish_time_s: float = -math.inf
 
     def probabilities(self) -> np.ndarray:
-        logs = np.array([h.log_weight for h in self.hypotheses])
+        logs = np.array([h.log_weight + h.estimator_log_weight for h in self.hypotheses])
         probs = np.exp(logs - logs.max())
         return probs / probs.sum()
 
@@ -116,7 +120,23 @@ class FusionCore(CoreBase):
             h.ekf.predict()
         track.time_s = time_s
 
+    @staticmethod
+    def _apply_lane_hint(track: Track, estimate: RangeEstimate) -> None:
+        """The ranging tracker saw the phase history, which separates lanes far better than the
+        range curve alone: its lane (and, when given, its posterior probability) weighs in."""
+        if estimate.lane is None:
+            return
+        if estimate.lane_probability is None:
+            for h in track.hypotheses:
+                h.log_weight += LANE_HINT_WEIGHT if h.lane.index == estimate.lane else -LANE_HINT_WEIGHT
+            return
+        p = min(max(estimate.lane_probability, LANE_PROBABILITY_RANGE[0]), LANE_PROBABILITY_RANGE[1])
+        others = max(len(track.hypotheses) - 1, 1)
+        for h in track.hypotheses:
+            h.estimator_log_weight = math.log(p) if h.lane.index == estimate.lane else math.log((1 - p) / others)
+
     def _range_update(self, track: Track, antenna: Antenna, estimate: RangeEstimate) -> bool:
+        self._apply_lane_hint(track, estimate)
         sigma = max(estimate.sigma_m, MIN_RANGE_SIGMA_M)
         r_var = np.array([[sigma ** 2]])
         accepted = False
@@ -140,9 +160,6 @@ class FusionCore(CoreBase):
             # carry no lane information, so they must not wash out what the approach told us.
             if moving:
                 h.log_weight = LANE_FORGETTING * h.log_weight - 0.5 * (min(nis, 25.0) + math.log(innovation_var))
-            if estimate.lane is not None:
-                # the ranging tracker saw the phase rate, which separates lanes far better than range
-                h.log_weight += LANE_HINT_WEIGHT if h.lane.index == estimate.lane else -LANE_HINT_WEIGHT
             if nis > GATE_CHI2:
                 continue
             h.ekf.update(np.array([[estimate.range_m]]), jacobian, hx, R=r_var)
@@ -185,6 +202,7 @@ class FusionCore(CoreBase):
                 self.reinitialized += 1
             track = self.tracks[estimate.epc] = self._new_track(estimate, antenna, road)
             track.vehicle_id = self._vehicle_ids.get(estimate.epc)
+            self._apply_lane_hint(track, estimate)
         else:
             self._predict(track, estimate.time_s)
             if not self._range_update(track, antenna, estimate):

@@ -142,7 +142,8 @@ class RangingCore(CoreBase):
             road = self.site.road(self.site.rsu(rsu_id).road_id)
             lane = None if result.lane_index is None else road.lanes[result.lane_index].index
             estimate = dict(range_m=result.range_m, sigma_m=max(result.sigma_m, 1e-4),
-                            range_rate_mps=result.range_rate_mps, reads_used=result.reads_used, lane=lane)
+                            range_rate_mps=result.range_rate_mps, reads_used=result.reads_used, lane=lane,
+                            lane_probability=None if lane is None else result.lane_probability)
         if radial is None:
             quality.append(RangeQuality.NO_VELOCITY)
         if not quality or quality == [RangeQuality.NO_VELOCITY] and self.method == "multifreq":

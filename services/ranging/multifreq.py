@@ -72,6 +72,9 @@ class MultiFreqParams:
     phase_sigma_rad: float = 0.1  # at good signal
     good_signal_dbm: float = -65.0  # below it phase noise grows as 1/amplitude
     max_phase_sigma_rad: float = 1.0
+    # random per-channel offset (reported phase) that repeated reads on a channel share; Impinj-class
+    # readers show a few hundredths of a radian between channels after calibration
+    channel_offset_sigma_rad: float = 0.05
     max_window_s: float = 20.0  # a stopped tag's reads kept for the periodogram
     min_interval_s: float = 0.05  # a stopped tag is solved again at most at 20 Hz
     min_channels: int = 3
@@ -115,6 +118,7 @@ class MultiFreqResult:
     ambiguous: bool
     crlb_sigma_m: float
     lane_index: int | None = None  # index into the motion prior's lane offsets
+    lane_probability: float | None = None
 
 
 @dataclass
@@ -162,13 +166,16 @@ class StaticRanger:
         if r0 is None:
             return None
         self.last_range_m = r0
-        crlb = crlb_range_variance(f, 1.0 / np.sqrt(w) / 2.0, self.params.ground, r0)
-        # Honest sigma: the bound, scaled by how well the residuals fit the one range.
+        jitter = self.params.channel_offset_sigma_rad
+        crlb = crlb_range_variance(f, 1.0 / np.sqrt(w) / 2.0, self.params.ground, r0, jitter)
+        # Honest sigma: the bound, scaled by how well the residuals fit the one range (each read
+        # weighted with its channel's offset jitter added, as the bound counts it).
         fit = residual + K * f * r0
         if self.params.ground is not None:
             fit = fit - self.params.ground.doubled_phase(f, r0)
         spread = np.angle(np.exp(1j * (fit - np.angle(np.sum(w * np.exp(1j * fit))))))
-        chi2 = float(np.sum(w * spread ** 2) / max(len(f) - 2, 1))
+        w_fit = 1.0 / (1.0 / w + 4.0 * jitter ** 2)
+        chi2 = float(np.sum(w_fit * spread ** 2) / max(len(f) - 2, 1))
         var = crlb * max(chi2, 1.0) if math.isfinite(crlb) else 1e4  # one channel: no range yet
         var = max(var, plateau_m ** 2)  # a two-ray plateau is wider than the local bound
         warming = channels < self.params.min_channels
@@ -290,6 +297,7 @@ class MultiFreqEstimator:
             self.tracker = PhaseTracker(motion.lane_offsets_m, motion.radial_sign < 0, range_limits,
                                         TrackerParams(offset_slope_rad_per_hz=self.params.offset_slope_rad_per_hz,
                                                       rssi_at_1m_dbm=self.params.rssi_at_1m_dbm,
+                                                      channel_offset_sigma_rad=self.params.channel_offset_sigma_rad,
                                                       ground=self.params.ground))
         speed = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
         result = self.tracker.update(time_s, frequency_hz, phase_rad, self.static.phase_sigma(rssi_dbm), speed,
@@ -300,4 +308,4 @@ class MultiFreqEstimator:
         return MultiFreqResult(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
                                reads_used=self.tracker.reads, channels=channels, warming_up=channels < 3,
                                ambiguous=result.ambiguous, crlb_sigma_m=result.sigma_m,
-                               lane_index=result.lane_index)
+                               lane_index=result.lane_index, lane_probability=result.lane_probability)

@@ -27,6 +27,16 @@ K = 8 * math.pi / C
 TWO_PI = 2 * math.pi
 
 
+def _best_of_each(keys: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """Indices of the highest-scoring row of each distinct key (one sort)."""
+    order = np.lexsort((-score, keys))
+    sorted_keys = keys[order]
+    first = np.empty(order.size, dtype=bool)
+    first[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+    return order[first]
+
+
 @dataclass(frozen=True)
 class TrackerParams:
     range_step_m: float = 0.4  # initial hypotheses along the road
@@ -65,6 +75,7 @@ class TrackerResult:
     along_m: float
     speed_mps: float
     lane_index: int
+    lane_probability: float  # posterior weight of the best hypothesis' lane over all hypotheses
     hypotheses: int
     ambiguous: bool
     converged: bool
@@ -86,6 +97,11 @@ class PhaseTracker:
     _speed_time: float | None = field(default=None, init=False)
     _pending: list = field(default_factory=list, init=False)
     _last_channel: int | None = field(default=None, init=False)
+    _lane_offsets: np.ndarray = field(init=False)
+    _floor: tuple[int, float] = field(default=(0, 0.0), init=False)  # (channels seen, range floor)
+
+    def __post_init__(self) -> None:
+        self._lane_offsets = np.asarray(self.lane_offsets_m, dtype=float)
 
     # -- hypotheses ------------------------------------------------------------------------
     def _spawn(self, t: float, f: float, psi: float, speed: tuple[float, float] | None,
@@ -99,7 +115,7 @@ class PhaseTracker:
             lanes.append(np.full(r.size, index))
         u = np.concatenate(us)
         lane = np.concatenate(lanes)
-        d = np.asarray(self.lane_offsets_m)[lane]
+        d = self._lane_offsets[lane]
         if speed is not None:
             v = np.full(u.size, max(speed[0], 0.0))
             speed_var = speed[1] ** 2
@@ -135,7 +151,12 @@ class PhaseTracker:
         G = np.array([sign * dt ** 3 / 6, dt ** 2 / 2, dt, 0.0])
         Q = np.outer(G, G) * self.params.jerk_mps3 ** 2
         self.x = self.x @ F.T
-        self.P = F @ self.P @ F.T + Q
+        # F P F^T as two plain matrix products over the stacked rows (one BLAS call each, about
+        # twice as fast as a batched matmul for ~100 hypotheses): B = P F^T, and since P is
+        # symmetric, F B = (B^T F^T)^T = B^T F^T.
+        n = self.P.shape[0]
+        B = (self.P.reshape(-1, 4) @ F.T).reshape(n, 4, 4)
+        self.P = (np.swapaxes(B, 1, 2).reshape(-1, 4) @ F.T).reshape(n, 4, 4) + Q
 
     def _update(self, H: np.ndarray, innovation: np.ndarray, r_var: float, score: bool) -> None:
         """Batched scalar update; H is (n, 4)."""
@@ -147,38 +168,39 @@ class PhaseTracker:
             self.ll += np.log((1 - eps) * gauss + eps / TWO_PI)
         gate = innovation ** 2 < 16.0 * S  # a 4-sigma outlier moves nothing
         Kg = PH / S[:, None] * gate[:, None]
-        self.x = self.x + Kg * innovation[:, None]
-        self.P = self.P - np.einsum("ni,nj->nij", Kg, PH)
+        self.x += Kg * innovation[:, None]
+        self.P -= np.einsum("ni,nj->nij", Kg, PH)
 
     def _prune(self) -> None:
         p = self.params
         keep = self.ll > self.ll.max() - p.prune_log_likelihood
-        # Keep one hypothesis per range bin even when it is behind: a lobe that wins early at long
-        # range (few, noisy channels) can be overturned near the antenna, where the geometry
-        # separates ranges strongly, but only if the true one is still there.
-        r = np.hypot(self.x[:, 0], np.asarray(self.lane_offsets_m)[self.lane])
-        bins = self.lane * 1000 + np.round(r / p.diversity_bin_m).astype(int)
-        order = np.lexsort((-self.ll, bins))
-        first_of_bin = np.ones(order.size, dtype=bool)
-        first_of_bin[1:] = bins[order][1:] != bins[order][:-1]
-        keep[order[first_of_bin]] = True
-        keep &= (self.x[:, 0] > -5.0) & (self.x[:, 0] < self.range_limits[1] + 10.0)
-        keep &= (self.x[:, 1] > -1.0) & (self.x[:, 1] < p.max_speed_mps + 5)
+        if not keep.all():
+            # Keep one hypothesis per range bin even when it is behind: a lobe that wins early at
+            # long range (few, noisy channels) can be overturned near the antenna, where the
+            # geometry separates ranges strongly, but only if the true one is still there.
+            r = np.hypot(self.x[:, 0], self._lane_offsets[self.lane])
+            bins = self.lane * 1000 + np.round(r / p.diversity_bin_m).astype(np.int64)
+            keep[_best_of_each(bins, self.ll)] = True
+        u, v = self.x[:, 0], self.x[:, 1]
+        keep &= (u > -5.0) & (u < self.range_limits[1] + 10.0) & (v > -1.0) & (v < p.max_speed_mps + 5)
         if not keep.any():
             self.x = None  # nothing physically possible is left: acquire again
             return
         if keep.sum() > p.max_hypotheses:
             keep &= self.ll >= np.sort(self.ll)[-p.max_hypotheses]
-        self.x, self.P, self.lane, self.ll = self.x[keep], self.P[keep], self.lane[keep], self.ll[keep]
+        if not keep.all():
+            self._select(keep)
         if self.x.shape[0] > 1:  # hypotheses that converged onto each other are one: keep the best
-            order = np.argsort(-self.ll)
-            u_cell = np.round(self.x[order, 0] / p.merge_u_m).astype(np.int64) + 100_000
-            v_cell = np.round(self.x[order, 1] / p.merge_v_mps).astype(np.int64) + 100_000
-            keys = (self.lane[order].astype(np.int64) * 1_000_000 + u_cell) * 1_000_000 + v_cell
-            _, first = np.unique(keys, return_index=True)
-            chosen = np.sort(order[first])
-            self.x, self.P, self.lane, self.ll = self.x[chosen], self.P[chosen], self.lane[chosen], self.ll[chosen]
+            u_cell = np.round(self.x[:, 0] / p.merge_u_m).astype(np.int64) + 100_000
+            v_cell = np.round(self.x[:, 1] / p.merge_v_mps).astype(np.int64) + 100_000
+            keys = (self.lane.astype(np.int64) * 1_000_000 + u_cell) * 1_000_000 + v_cell
+            chosen = _best_of_each(keys, self.ll)
+            if chosen.size < keys.size:
+                self._select(np.sort(chosen))
         self.ll -= self.ll.max()
+
+    def _select(self, rows: np.ndarray) -> None:
+        self.x, self.P, self.lane, self.ll = self.x[rows], self.P[rows], self.lane[rows], self.ll[rows]
 
     # -- public ----------------------------------------------------------------------------
     def update(self, t: float, f: float, phase_rad: float, sigma_phase_rad: float,
@@ -216,7 +238,7 @@ class PhaseTracker:
             # this the dwell's reads, all offset alike, count as independent evidence of range.
             self.P[:, 3, 3] += 2 * (2 * self.params.channel_offset_sigma_rad) ** 2
         self._last_channel = channel
-        d = np.asarray(self.lane_offsets_m)[self.lane]
+        d = self._lane_offsets[self.lane]
         u = self.x[:, 0]
         r = np.hypot(u, d)
         predicted = -K * f * r + self.x[:, 3] + self.params.model_offset(f, r)
@@ -274,6 +296,17 @@ class PhaseTracker:
             result = self.update(tn, fn, phn, sn, None)  # (RSSI of the replayed reads is not kept)
         return result
 
+    def _systematic_floor(self) -> float:
+        """The filter's covariance knows only the phase noise; per-channel offsets, an uncalibrated
+        slope and multipath bias the absolute range the way a static periodogram sees them: a
+        floor from the spread of the channels seen (recomputed only when a new channel appears)."""
+        if self._floor[0] != len(self.channels):
+            freqs = np.array(sorted(self.channels), dtype=float) * 1e5
+            floor = (C / (4 * math.pi) * self.params.systematic_phase_rad
+                     / max(float(np.std(freqs)) * math.sqrt(freqs.size), 1e5))
+            self._floor = (len(self.channels), floor)
+        return self._floor[1]
+
     def _result(self) -> TrackerResult:
         best = int(np.argmax(self.ll))
         u, v, _, _ = self.x[best]
@@ -281,15 +314,13 @@ class PhaseTracker:
         r = math.hypot(u, d)
         var_u = float(self.P[best, 0, 0])
         rivals = self.ll > self.ll[best] - 3.0  # within 3 log-likelihood units of the best
-        spread = float(np.max(np.abs(np.hypot(self.x[rivals, 0], np.asarray(self.lane_offsets_m)[self.lane[rivals]]) - r)))
-        # The filter's covariance knows only the phase noise; per-channel offsets, an uncalibrated
-        # slope and multipath bias the absolute range the way a static periodogram sees them.
-        freqs = np.array(sorted(self.channels), dtype=float) * 1e5
-        floor = (C / (4 * math.pi) * self.params.systematic_phase_rad
-                 / max(float(np.std(freqs)) * math.sqrt(freqs.size), 1e5))
-        sigma = math.sqrt(var_u * (u / max(r, 1e-3)) ** 2 + spread ** 2 + floor ** 2)
+        spread = float(np.max(np.abs(np.hypot(self.x[rivals, 0], self._lane_offsets[self.lane[rivals]]) - r)))
+        sigma = math.sqrt(var_u * (u / max(r, 1e-3)) ** 2 + spread ** 2 + self._systematic_floor() ** 2)
+        weight = np.exp(self.ll - self.ll[best])
+        lane_probability = min(float(weight[self.lane == self.lane[best]].sum() / weight.sum()), 1.0)
         sign = -1.0 if self.approaching else 1.0
         return TrackerResult(range_m=r, sigma_m=max(sigma, 1e-4), range_rate_mps=sign * v * u / max(r, 1e-3),
                              along_m=float(u), speed_mps=float(v), lane_index=int(self.lane[best]),
+                             lane_probability=lane_probability,
                              hypotheses=int(self.x.shape[0]), ambiguous=spread > 0.5,
                              converged=len(self.channels) >= 3 and spread <= 0.5)
