@@ -92,3 +92,29 @@ def test_scrambled_phases_do_not_give_the_range():
         if result is not None and t > 2:
             errors.append(result.range_m - 10.0)
     assert float(np.sqrt(np.mean(np.square(errors)))) > 1.0
+
+
+def test_moving_tracker_converges_between_its_spawn_grid_points():
+    """A pass whose true range falls halfway between two spawn hypotheses (0.4 m apart): the
+    hops must pull a hypothesis onto the truth, not leave the best one 0.2 m off."""
+    from services.ranging.tracker import PhaseTracker, TrackerParams
+
+    rng = np.random.default_rng(3)
+    d, speed, lo = 3.67, 5.0, 3.0
+    params = TrackerParams()
+    grid = np.arange(max(lo, d + 0.05), 60.0, params.range_step_m)
+    r0 = float(grid[np.argmin(np.abs(grid - 30.0))] + params.range_step_m / 2)
+    u0 = math.sqrt(r0 ** 2 - d ** 2)
+    tracker = PhaseTracker((d, 7.33), approaching=True, range_limits=(lo, 60.0), params=params)
+    offset = 1.3
+    hops = rng.permutation(len(FCC_HOP_TABLE_HZ))
+    errors = []
+    for n in range(int(6.0 * 30)):
+        t = n / 30
+        f = FCC_HOP_TABLE_HZ[hops[int(t / 0.2) % len(hops)]]
+        r = math.hypot(u0 - speed * t, d)
+        phase = ((-K * f * r + offset) / 2 + rng.normal(0, 0.05)) % math.pi  # reported modulo pi
+        result = tracker.update(t, f, phase, 0.05, (speed, 0.05), speed_time_s=t)
+        if result is not None and t > 4.0:
+            errors.append(result.range_m - r)
+    assert len(errors) > 20 and np.sqrt(np.mean(np.square(errors))) < 0.05, np.sqrt(np.mean(np.square(errors)))

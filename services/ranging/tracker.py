@@ -1,9 +1,10 @@
 """Moving tags: a bank of extended Kalman filters in road coordinates on the wrapped phase itself.
 
-State per hypothesis x = [u, v, a, phi0]: u the tag's along-road distance from the antenna's foot
-(upstream positive), v its speed, a its acceleration, phi0 the common phase offset (doubled
-domain). The site geometry gives r = sqrt(u^2 + d^2) with d the lane's closest-approach offset,
-so the measurement is psi = wrap(-K f r + phi0 + 2 m f [+ two-ray term]), with H = [-K f u / r, 0, 0, 1]. No
+State per hypothesis x = [u, v, a, phi0, e]: u the tag's along-road distance from the antenna's
+foot (upstream positive), v its speed, a its acceleration, phi0 the common phase offset and e the
+current channel's own small offset (both doubled domain; e is drawn afresh at each hop). The site
+geometry gives r = sqrt(u^2 + d^2) with d the lane's closest-approach offset, so the measurement
+is psi = wrap(-K f r + phi0 + e + 2 m f [+ two-ray term]), with H = [-K f u / r, 0, 0, 1, 1]. No
 per-hop phase reset is needed: phi0 is common to all channels, so each hop tests the absolute
 range (a range error dr shows as K * delta_f * dr of phase) and the filter converges on it.
 
@@ -25,6 +26,7 @@ from services.ranging.multipath import GroundPath
 
 K = 8 * math.pi / C
 TWO_PI = 2 * math.pi
+N_STATE = 5  # u, v, a, phi0, e
 
 
 def _best_of_each(keys: np.ndarray, score: np.ndarray) -> np.ndarray:
@@ -87,8 +89,8 @@ class PhaseTracker:
     approaching: bool = True
     range_limits: tuple[float, float] = (0.0, 60.0)
     params: TrackerParams = field(default_factory=TrackerParams)
-    x: np.ndarray | None = field(default=None, init=False)  # (H, 4)
-    P: np.ndarray | None = field(default=None, init=False)  # (H, 4, 4)
+    x: np.ndarray | None = field(default=None, init=False)  # (H, N_STATE)
+    P: np.ndarray | None = field(default=None, init=False)  # (H, N_STATE, N_STATE)
     lane: np.ndarray | None = field(default=None, init=False)  # (H,) lane index into lane_offsets_m
     ll: np.ndarray | None = field(default=None, init=False)
     time_s: float = field(default=0.0, init=False)
@@ -99,9 +101,11 @@ class PhaseTracker:
     _last_channel: int | None = field(default=None, init=False)
     _lane_offsets: np.ndarray = field(init=False)
     _floor: tuple[int, float] = field(default=(0, 0.0), init=False)  # (channels seen, range floor)
+    _channel_offset_var: float = field(default=0.0, init=False)
 
     def __post_init__(self) -> None:
         self._lane_offsets = np.asarray(self.lane_offsets_m, dtype=float)
+        self._channel_offset_var = max((2 * self.params.channel_offset_sigma_rad) ** 2, 1e-12)  # doubled phase
 
     # -- hypotheses ------------------------------------------------------------------------
     def _spawn(self, t: float, f: float, psi: float, speed: tuple[float, float] | None,
@@ -130,12 +134,21 @@ class PhaseTracker:
         n = u.size
         r = np.hypot(u, d)
         phi0 = (psi + K * f * r - p.model_offset(f, r)) % TWO_PI  # explains this first read
-        self.x = np.stack([u, v, np.zeros(n), phi0], axis=1)
-        self.P = np.zeros((n, 4, 4))
-        self.P[:, 0, 0] = (p.range_step_m / 2) ** 2
+        self.x = np.stack([u, v, np.zeros(n), phi0, np.zeros(n)], axis=1)
+        self.P = np.zeros((n, N_STATE, N_STATE))
+        # phi0 is set from this read, phi0 = psi + K f r(u): it inherits u's uncertainty through
+        # d phi0 / du = K f u / r (~77 rad per metre), fully correlated, so that only the
+        # combination -K f r + phi0 that one read measures is known. An independent phi0 prior
+        # would pin u to within millimetres of its spawn grid point (0.4 m apart) for good: the
+        # hops, which measure the absolute range, could then never pull a hypothesis onto it.
+        var_u = (p.range_step_m / 2) ** 2
+        gain = K * f * u / np.maximum(r, 1e-3)
+        self.P[:, 0, 0] = var_u
+        self.P[:, 0, 3] = self.P[:, 3, 0] = gain * var_u
+        self.P[:, 3, 3] = gain ** 2 * var_u + 0.3 ** 2
         self.P[:, 1, 1] = speed_var
         self.P[:, 2, 2] = 1.5 ** 2
-        self.P[:, 3, 3] = 0.3 ** 2
+        self.P[:, 4, 4] = self._channel_offset_var
         self.lane, self.ll = lane, np.zeros(n)
         self.time_s = t
         self.channels = {round(f / 1e5)}
@@ -146,20 +159,20 @@ class PhaseTracker:
         if dt <= 0:
             return
         sign = -1.0 if self.approaching else 1.0
-        F = np.array([[1.0, sign * dt, sign * dt * dt / 2, 0.0], [0.0, 1.0, dt, 0.0],
-                      [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
-        G = np.array([sign * dt ** 3 / 6, dt ** 2 / 2, dt, 0.0])
+        F = np.eye(N_STATE)
+        F[0, 1], F[0, 2], F[1, 2] = sign * dt, sign * dt * dt / 2, dt
+        G = np.array([sign * dt ** 3 / 6, dt ** 2 / 2, dt, 0.0, 0.0])
         Q = np.outer(G, G) * self.params.jerk_mps3 ** 2
         self.x = self.x @ F.T
         # F P F^T as two plain matrix products over the stacked rows (one BLAS call each, about
         # twice as fast as a batched matmul for ~100 hypotheses): B = P F^T, and since P is
         # symmetric, F B = (B^T F^T)^T = B^T F^T.
         n = self.P.shape[0]
-        B = (self.P.reshape(-1, 4) @ F.T).reshape(n, 4, 4)
-        self.P = (np.swapaxes(B, 1, 2).reshape(-1, 4) @ F.T).reshape(n, 4, 4) + Q
+        B = (self.P.reshape(-1, N_STATE) @ F.T).reshape(n, N_STATE, N_STATE)
+        self.P = (np.swapaxes(B, 1, 2).reshape(-1, N_STATE) @ F.T).reshape(n, N_STATE, N_STATE) + Q
 
     def _update(self, H: np.ndarray, innovation: np.ndarray, r_var: float, score: bool) -> None:
-        """Batched scalar update; H is (n, 4)."""
+        """Batched scalar update; H is (n, N_STATE)."""
         PH = np.einsum("nij,nj->ni", self.P, H)
         S = np.einsum("ni,ni->n", H, PH) + r_var
         if score:
@@ -227,25 +240,31 @@ class PhaseTracker:
             # the report measured v at its own time: v(t - age) = v - a * age
             age = 0.0 if speed_time_s is None else max(t - speed_time_s, 0.0)
             n = self.x.shape[0]
-            H = np.zeros((n, 4))
+            H = np.zeros((n, N_STATE))
             H[:, 1] = 1.0
             H[:, 2] = -age
             self._update(H, speed[0] - (self.x[:, 1] - age * self.x[:, 2]), speed[1] ** 2, score=True)
         channel = round(f / 1e5)
-        if channel != self._last_channel and self.params.channel_offset_sigma_rad > 0:
-            # Each channel carries its own small offset, the same for all of its reads: phi0
-            # absorbs the current channel's, so at a hop it moves by the difference of two. Without
-            # this the dwell's reads, all offset alike, count as independent evidence of range.
-            self.P[:, 3, 3] += 2 * (2 * self.params.channel_offset_sigma_rad) ** 2
+        if channel != self._last_channel:
+            # Each channel carries its own small random offset e, the same for all of its reads
+            # (state 4). At a hop the new channel's e is a fresh draw, independent of all else:
+            # without it a dwell's reads, all offset alike, would count as independent evidence of
+            # range; letting phi0 random-walk at each hop instead would let it drift without
+            # bound and absorb a range error of a few decimetres.
+            self.x[:, 4] = 0.0
+            self.P[:, 4, :] = 0.0
+            self.P[:, :, 4] = 0.0
+            self.P[:, 4, 4] = self._channel_offset_var
         self._last_channel = channel
         d = self._lane_offsets[self.lane]
         u = self.x[:, 0]
         r = np.hypot(u, d)
-        predicted = -K * f * r + self.x[:, 3] + self.params.model_offset(f, r)
+        predicted = -K * f * r + self.x[:, 3] + self.x[:, 4] + self.params.model_offset(f, r)
         innovation = (psi - predicted + math.pi) % TWO_PI - math.pi
-        H = np.zeros((self.x.shape[0], 4))
+        H = np.zeros((self.x.shape[0], N_STATE))
         H[:, 0] = -K * f * u / np.maximum(r, 1e-3)
         H[:, 3] = 1.0
+        H[:, 4] = 1.0
         self._update(H, innovation, r_var, score=True)
         if rssi_dbm is not None:
             p = self.params
@@ -256,7 +275,7 @@ class PhaseTracker:
             u, v = self.x[:, 0], self.x[:, 1]
             r = np.hypot(u, d)
             radial = sign * v * u / np.maximum(r, 1e-3)
-            H = np.zeros((self.x.shape[0], 4))
+            H = np.zeros((self.x.shape[0], N_STATE))
             H[:, 0] = sign * v * d ** 2 / np.maximum(r, 1e-3) ** 3
             H[:, 1] = sign * u / np.maximum(r, 1e-3)
             measured = -doppler_hz * C / (2 * f)
@@ -309,7 +328,7 @@ class PhaseTracker:
 
     def _result(self) -> TrackerResult:
         best = int(np.argmax(self.ll))
-        u, v, _, _ = self.x[best]
+        u, v = self.x[best, 0], self.x[best, 1]
         d = self.lane_offsets_m[int(self.lane[best])]
         r = math.hypot(u, d)
         var_u = float(self.P[best, 0, 0])
