@@ -94,27 +94,53 @@ def test_scrambled_phases_do_not_give_the_range():
     assert float(np.sqrt(np.mean(np.square(errors)))) > 1.0
 
 
+def _synthetic_pass(tracker, u0, d, speed, seconds, rng, inject_speed=True, doppler_sigma_hz=None):
+    """Reads of a constant-speed approach at 30 reads/s, 0.2 s dwells on random channels, phase
+    reported modulo pi with 0.05 rad noise; returns (time, range error) of the estimates."""
+    from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+
+    hops = rng.permutation(len(FCC_HOP_TABLE_HZ))
+    out = []
+    for n in range(int(seconds * 30)):
+        t = n / 30
+        f = FCC_HOP_TABLE_HZ[hops[int(t / 0.2) % len(hops)]]
+        u = u0 - speed * t
+        r = math.hypot(u, d)
+        phase = ((-K * f * r + 1.3) / 2 + rng.normal(0, 0.05)) % math.pi
+        doppler = None
+        if doppler_sigma_hz is not None:  # approaching: range rate -speed u / r, f_D = -2 rdot f / c
+            doppler = 2 * speed * u / r * f / C + rng.normal(0, doppler_sigma_hz)
+        result = tracker.update(t, f, phase, 0.05, (speed, 0.05) if inject_speed else None,
+                                speed_time_s=t if inject_speed else None, doppler_hz=doppler)
+        if result is not None:
+            out.append((t, result.range_m - r))
+    return out
+
+
 def test_moving_tracker_converges_between_its_spawn_grid_points():
     """A pass whose true range falls halfway between two spawn hypotheses (0.4 m apart): the
     hops must pull a hypothesis onto the truth, not leave the best one 0.2 m off."""
     from services.ranging.tracker import PhaseTracker, TrackerParams
 
-    rng = np.random.default_rng(3)
-    d, speed, lo = 3.67, 5.0, 3.0
+    d, lo = 3.67, 3.0
     params = TrackerParams()
     grid = np.arange(max(lo, d + 0.05), 60.0, params.range_step_m)
     r0 = float(grid[np.argmin(np.abs(grid - 30.0))] + params.range_step_m / 2)
-    u0 = math.sqrt(r0 ** 2 - d ** 2)
     tracker = PhaseTracker((d, 7.33), approaching=True, range_limits=(lo, 60.0), params=params)
-    offset = 1.3
-    hops = rng.permutation(len(FCC_HOP_TABLE_HZ))
-    errors = []
-    for n in range(int(6.0 * 30)):
-        t = n / 30
-        f = FCC_HOP_TABLE_HZ[hops[int(t / 0.2) % len(hops)]]
-        r = math.hypot(u0 - speed * t, d)
-        phase = ((-K * f * r + offset) / 2 + rng.normal(0, 0.05)) % math.pi  # reported modulo pi
-        result = tracker.update(t, f, phase, 0.05, (speed, 0.05), speed_time_s=t)
-        if result is not None and t > 4.0:
-            errors.append(result.range_m - r)
+    errors = [e for t, e in _synthetic_pass(tracker, math.sqrt(r0 ** 2 - d ** 2), d, 5.0, 6.0,
+                                            np.random.default_rng(3)) if t > 4.0]
     assert len(errors) > 20 and np.sqrt(np.mean(np.square(errors))) < 0.05, np.sqrt(np.mean(np.square(errors)))
+
+
+def test_phase_only_acquisition_uses_the_readers_doppler_at_highway_speed():
+    """No injected speed at 30 m/s: the first dwell's periodogram alone resolves radial speed to
+    ~1 m/s with side lobes; the reader's Doppler of the same reads picks the right one."""
+    from services.ranging.tracker import PhaseTracker
+
+    rms = []
+    for seed in range(4):
+        tracker = PhaseTracker((3.67, 7.33), approaching=True, range_limits=(3.0, 60.0))
+        out = _synthetic_pass(tracker, 40.0, 3.67, 30.0, 1.2, np.random.default_rng(seed), inject_speed=False,
+                              doppler_sigma_hz=2.0)
+        rms.append(np.sqrt(np.mean(np.square([e for t, e in out if t > 0.8]))))
+    assert max(rms) < 0.5, rms

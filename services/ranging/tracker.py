@@ -230,7 +230,7 @@ class PhaseTracker:
                 self._spawn(t, f, psi, speed)
                 self._speed_time = speed_time_s
                 return None
-            return self._acquire(t, f, phase_rad, sigma_phase_rad)
+            return self._acquire(t, f, phase_rad, sigma_phase_rad, rssi_dbm, doppler_hz)
         self._predict(t - self.time_s)
         self.time_s = t
         fresh = speed is not None and (speed_time_s is None or self._speed_time is None
@@ -288,31 +288,41 @@ class PhaseTracker:
             return None
         return self._result()
 
-    def _acquire(self, t: float, f: float, phase_rad: float, sigma: float) -> TrackerResult | None:
+    def _acquire(self, t: float, f: float, phase_rad: float, sigma: float, rssi_dbm: float | None,
+                 doppler_hz: float | None) -> TrackerResult | None:
         """Phase only: wait for a few reads on one channel, find the radial speeds they cohere at
-        (a Doppler periodogram over the random read times), then spawn and replay them."""
+        (a periodogram over the random read times, plus the reader's Doppler of those reads when
+        it reports one), then spawn and replay them."""
         if self._pending and abs(self._pending[0][1] - f) > 1.0:
             self._pending = []
-        self._pending.append((t, f, phase_rad, sigma))
+        self._pending.append((t, f, phase_rad, sigma, rssi_dbm, doppler_hz))
         if len(self._pending) < 5 or t - self._pending[0][0] < 0.08:
             return None
         times = np.array([x[0] for x in self._pending]) - self._pending[0][0]
         psis = (2.0 * np.array([x[2] for x in self._pending])) % TWO_PI
         weights = 1.0 / np.square([2 * x[3] for x in self._pending])
         grid = np.arange(0.0, self.params.max_speed_mps, 0.05) * (-1.0 if self.approaching else 1.0)
-        power = np.abs((weights * np.exp(1j * (psis[None, :] + K * f * grid[:, None] * times[None, :]))).sum(axis=1))
+        # |sum w e^{j theta}| is the phase log-likelihood profiled over the unknown offset, so the
+        # Doppler reads' Gaussian log-likelihood adds to it directly. The periodogram alone, over
+        # 0.1 s, resolves radial speed only to ~1 m/s and has side lobes of nearly equal height.
+        log_like = np.abs((weights * np.exp(1j * (psis[None, :] + K * f * grid[:, None] * times[None, :]))).sum(axis=1))
+        dopplers = np.array([x[5] for x in self._pending if x[5] is not None], dtype=float)
+        if dopplers.size and self.params.doppler_sigma_hz > 0:
+            measured = -dopplers * C / (2 * f)  # radial speed, the sign convention of update()
+            sigma_radial = self.params.doppler_sigma_hz * C / (2 * f)
+            log_like = log_like - 0.5 * np.sum(np.square(grid[:, None] - measured[None, :]), axis=1) / sigma_radial ** 2
         peaks = []
-        for i in np.argsort(-power):
+        for i in np.argsort(-log_like):
             if all(abs(grid[i] - q) > 0.6 for q in peaks):
                 peaks.append(float(grid[i]))
             if len(peaks) == 4:
                 break
         pending, self._pending = self._pending, []
-        t0, f0, phase0, _ = pending[0]
+        t0, f0, phase0, _, _, _ = pending[0]
         self._spawn(t0, f0, (2.0 * phase0) % TWO_PI, None, peaks)
         result = None
-        for tn, fn, phn, sn in pending[1:]:
-            result = self.update(tn, fn, phn, sn, None)  # (RSSI of the replayed reads is not kept)
+        for tn, fn, phn, sn, rssi, doppler in pending[1:]:
+            result = self.update(tn, fn, phn, sn, None, rssi_dbm=rssi, doppler_hz=doppler)
         return result
 
     def _systematic_floor(self) -> float:
