@@ -1,6 +1,6 @@
 """Ranging accuracy benchmark: thesis method vs multifreq, same recordings, printed as a table.
 
-    python -m benchmarks.ranging_accuracy [--seeds N] [--distances 2,10,20,30,40] [--speeds 1,5,15,30]
+    python -m benchmarks.ranging_accuracy [--seeds N] [--moving-seeds N] [--distances 2,10,20,30,40] [--speeds 1,5,15,30]
 
 First, as a deployment would once per site, a calibration from static recordings at 3, 5, 7 and
 12 m (their own seeds) fits the offset slope m and the ground reflection Gamma; the thesis method
@@ -137,6 +137,8 @@ def main() -> None:
     parser.add_argument("--distances", default="2,4,6,8,10,15,20,25,30,35,40")
     parser.add_argument("--angles", default="22,45")
     parser.add_argument("--speeds", default="1,5,15,30")
+    parser.add_argument("--moving-seeds", type=int, default=None,
+                        help="passes per moving case (default: --seeds); a pass's outcome varies more than a static run's")
     args = parser.parse_args()
     site = load_profile("sim").site
     seeds = range(args.seeds)
@@ -158,7 +160,7 @@ def main() -> None:
             print(row(f"static 30 m, {angle:g} deg off-axis, {label}",
                       [evaluate(r, method, True, 2.0, 1e9, calibration) for r in recordings]), flush=True)
     for speed in [float(s) for s in args.speeds.split(",") if s]:
-        recordings = [moving_recording(site, speed, seed) for seed in seeds]
+        recordings = [moving_recording(site, speed, seed) for seed in range(args.moving_seeds or args.seeds)]
         for method, injected in (("thesis", True), ("multifreq", True), ("multifreq", False)):
             label = f"moving {speed:g} m/s, {method}{'' if injected else ', no injected speed'}"
             calibration = slope_only if method == "thesis" else cal
