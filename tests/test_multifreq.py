@@ -144,3 +144,23 @@ def test_phase_only_acquisition_uses_the_readers_doppler_at_highway_speed():
                               doppler_sigma_hz=2.0)
         rms.append(np.sqrt(np.mean(np.square([e for t, e in out if t > 0.8]))))
     assert max(rms) < 0.5, rms
+
+
+def test_a_slow_pass_that_nearly_stops_keeps_its_lock():
+    """1 m/s with +-2 m/s^2 swings: the vehicle slows to a crawl and the speed stops falling at
+    once. A constant-acceleration prediction overshoots into reversing; clipped at rest, the
+    tracker keeps the true range (this pass was 9 m off before)."""
+    from services.common.config import load_profile
+    from services.ranging.core import RangingCore
+    from sim.ranging_scenarios import as_outputs, moving_recording
+
+    recording = moving_recording(load_profile("sim").site, 1.0, seed=10)
+    core = RangingCore(site=recording.site, method="multifreq")
+    errors = []
+    for output in as_outputs(recording):
+        for produced in core.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message):
+            estimate = produced.message
+            truth = float(recording.true_range(np.array([estimate.time_s]))[0])
+            if "ambiguous" not in estimate.quality and "warming_up" not in estimate.quality and truth <= 40.0:
+                errors.append(estimate.range_m - truth)
+    assert len(errors) > 300 and np.sqrt(np.mean(np.square(errors))) < 0.5

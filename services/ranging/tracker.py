@@ -158,18 +158,26 @@ class PhaseTracker:
     def _predict(self, dt: float) -> None:
         if dt <= 0:
             return
+        # x' = F x and P' = F P F^T + Q for the constant-acceleration block of F (u, v, a; the
+        # offsets are constant), written out: F is the identity but for three entries, and on
+        # ~100 hypotheses a handful of row and column operations beat general matrix products.
         sign = -1.0 if self.approaching else 1.0
-        F = np.eye(N_STATE)
-        F[0, 1], F[0, 2], F[1, 2] = sign * dt, sign * dt * dt / 2, dt
-        G = np.array([sign * dt ** 3 / 6, dt ** 2 / 2, dt, 0.0, 0.0])
-        Q = np.outer(G, G) * self.params.jerk_mps3 ** 2
-        self.x = self.x @ F.T
-        # F P F^T as two plain matrix products over the stacked rows (one BLAS call each, about
-        # twice as fast as a batched matmul for ~100 hypotheses): B = P F^T, and since P is
-        # symmetric, F B = (B^T F^T)^T = B^T F^T.
-        n = self.P.shape[0]
-        B = (self.P.reshape(-1, N_STATE) @ F.T).reshape(n, N_STATE, N_STATE)
-        self.P = (np.swapaxes(B, 1, 2).reshape(-1, N_STATE) @ F.T).reshape(n, N_STATE, N_STATE) + Q
+        u_v, u_a, v_a = sign * dt, sign * dt * dt / 2, dt
+        x, P = self.x, self.P
+        x[:, 0] += u_v * x[:, 1] + u_a * x[:, 2]
+        x[:, 1] += v_a * x[:, 2]
+        P[:, 0, :] += u_v * P[:, 1, :] + u_a * P[:, 2, :]
+        P[:, 1, :] += v_a * P[:, 2, :]
+        P[:, :, 0] += u_v * P[:, :, 1] + u_a * P[:, :, 2]
+        P[:, :, 1] += v_a * P[:, :, 2]
+        G = np.array([sign * dt ** 3 / 6, dt ** 2 / 2, dt])
+        P[:, :3, :3] += np.outer(G, G) * self.params.jerk_mps3 ** 2
+        # A vehicle does not reverse through the zone: a constant-acceleration prediction that
+        # overshoots a hard stop (speed falling to zero and staying there) is clipped at rest.
+        stopped = x[:, 1] < 0.0
+        if stopped.any():
+            x[stopped, 1] = 0.0
+            x[stopped, 2] = np.maximum(x[stopped, 2], 0.0)
 
     def _update(self, H: np.ndarray, innovation: np.ndarray, r_var: float, score: bool) -> None:
         """Batched scalar update; H is (n, N_STATE)."""
@@ -338,18 +346,17 @@ class PhaseTracker:
 
     def _result(self) -> TrackerResult:
         best = int(np.argmax(self.ll))
-        u, v = self.x[best, 0], self.x[best, 1]
-        d = self.lane_offsets_m[int(self.lane[best])]
-        r = math.hypot(u, d)
+        u, v = float(self.x[best, 0]), float(self.x[best, 1])
+        lane_index = int(self.lane[best])
+        r = math.hypot(u, self.lane_offsets_m[lane_index])
         var_u = float(self.P[best, 0, 0])
         rivals = self.ll > self.ll[best] - 3.0  # within 3 log-likelihood units of the best
         spread = float(np.max(np.abs(np.hypot(self.x[rivals, 0], self._lane_offsets[self.lane[rivals]]) - r)))
         sigma = math.sqrt(var_u * (u / max(r, 1e-3)) ** 2 + spread ** 2 + self._systematic_floor() ** 2)
         weight = np.exp(self.ll - self.ll[best])
-        lane_probability = min(float(weight[self.lane == self.lane[best]].sum() / weight.sum()), 1.0)
+        lane_probability = min(float(weight[self.lane == lane_index].sum() / weight.sum()), 1.0)
         sign = -1.0 if self.approaching else 1.0
         return TrackerResult(range_m=r, sigma_m=max(sigma, 1e-4), range_rate_mps=sign * v * u / max(r, 1e-3),
-                             along_m=float(u), speed_mps=float(v), lane_index=int(self.lane[best]),
-                             lane_probability=lane_probability,
+                             along_m=u, speed_mps=v, lane_index=lane_index, lane_probability=lane_probability,
                              hypotheses=int(self.x.shape[0]), ambiguous=spread > 0.5,
                              converged=len(self.channels) >= 3 and spread <= 0.5)
