@@ -164,3 +164,32 @@ def test_a_slow_pass_that_nearly_stops_keeps_its_lock():
             if "ambiguous" not in estimate.quality and "warming_up" not in estimate.quality and truth <= 40.0:
                 errors.append(estimate.range_m - truth)
     assert len(errors) > 300 and np.sqrt(np.mean(np.square(errors))) < 0.5
+
+
+def test_sparse_far_reads_do_not_scramble_the_speed():
+    """Reads 0.15 s apart at first (weak signal far out), then dense; the injected speed is 1 %
+    off with a stated sigma of 0.4 m/s. Between the sparse reads a hypothesis cannot know which
+    turn the phase made; updating u and v on that wrapped innovation would throw them off."""
+    from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+    from services.ranging.tracker import PhaseTracker
+
+    rms = []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        tracker = PhaseTracker((3.67, 7.33), approaching=True, range_limits=(3.0, 60.0))
+        speed, d, u0 = 30.0, 3.67, 42.0
+        hops = rng.permutation(len(FCC_HOP_TABLE_HZ))
+        times = list(np.arange(0.0, 0.6, 0.15)) + list(np.arange(0.6, 1.3, 1 / 30))
+        errors = []
+        for t in times:
+            f = FCC_HOP_TABLE_HZ[hops[int(t / 0.2) % len(hops)]]
+            u = u0 - speed * t
+            r = math.hypot(u, d)
+            phase = ((-K * f * r + 0.4) / 2 + rng.normal(0, 0.05)) % math.pi
+            doppler = 2 * speed * u / r * f / C + rng.normal(0, 2.0)
+            result = tracker.update(t, f, phase, 0.05, (speed * 1.01, 0.4), speed_time_s=t, doppler_hz=doppler)
+            if result is not None and t > 1.0:
+                errors.append(result.range_m - r)
+        rms.append(float(np.sqrt(np.mean(np.square(errors)))))
+    # a 1.3 s pass sees ~7 channels: some passes still lock on a side lobe, most must not
+    assert float(np.median(rms)) < 0.15 and sum(r < 0.3 for r in rms) >= 6, rms

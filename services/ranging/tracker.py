@@ -27,6 +27,7 @@ from services.ranging.multipath import GroundPath
 K = 8 * math.pi / C
 TWO_PI = 2 * math.pi
 N_STATE = 5  # u, v, a, phi0, e
+WRAPS = TWO_PI * np.arange(-2, 3)  # the turns a wrapped innovation may hide
 
 
 def _best_of_each(keys: np.ndarray, score: np.ndarray) -> np.ndarray:
@@ -51,6 +52,7 @@ class TrackerParams:
     merge_u_m: float = 0.03
     diversity_bin_m: float = 1.0
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
+    max_predicted_phase_sigma_rad: float = 1.0  # doubled phase; beyond it a read cannot be unwrapped
     channel_offset_sigma_rad: float = 0.05  # random per-channel offset (reported phase), see update()
     doppler_sigma_hz: float = 3.0  # reader Doppler noise (Impinj reports it in 1/16 Hz; it is noisy)
     rssi_at_1m_dbm: float = -16.0  # coarse RSSI ranging, a weak per-read prior
@@ -179,18 +181,47 @@ class PhaseTracker:
             x[stopped, 1] = 0.0
             x[stopped, 2] = np.maximum(x[stopped, 2], 0.0)
 
-    def _update(self, H: np.ndarray, innovation: np.ndarray, r_var: float, score: bool) -> None:
-        """Batched scalar update; H is (n, N_STATE)."""
+    def _update(self, H: np.ndarray, innovation: np.ndarray, r_var: float, score: bool,
+                wrapped: bool = False) -> None:
+        """Batched scalar update; H is (n, N_STATE). ``wrapped``: the measurement is a phase."""
         PH = np.einsum("nij,nj->ni", self.P, H)
         S = np.einsum("ni,ni->n", H, PH) + r_var
         if score:
             eps = self.params.outlier_probability
-            gauss = np.exp(-0.5 * innovation ** 2 / S) / np.sqrt(TWO_PI * S)
-            self.ll += np.log((1 - eps) * gauss + eps / TWO_PI)
+            if wrapped:
+                # the wrapped normal: with a predicted sigma near a radian or more (weak far reads,
+                # or a hypothesis whose speed is still loose) the plain Gaussian would call a read
+                # less likely than a uniform one, and reward hypotheses for knowing nothing
+                turns = innovation[:, None] + WRAPS[None, :]
+                density = np.exp(-0.5 * turns ** 2 / S[:, None]).sum(axis=1) / np.sqrt(TWO_PI * S)
+            else:
+                density = np.exp(-0.5 * innovation ** 2 / S) / np.sqrt(TWO_PI * S)
+            self.ll += np.log((1 - eps) * density + eps / TWO_PI)
         gate = innovation ** 2 < 16.0 * S  # a 4-sigma outlier moves nothing
+        lost = None
+        if wrapped:
+            # A hypothesis that predicts the phase no better than to ~a radian (early, with its
+            # speed still loose, or after a sparse stretch of reads) cannot tell which turn the
+            # phase made: an update on the wrapped innovation would move u and v at random.
+            lost = S - r_var > self.params.max_predicted_phase_sigma_rad ** 2
+            gate &= ~lost
         Kg = PH / S[:, None] * gate[:, None]
         self.x += Kg * innovation[:, None]
         self.P -= np.einsum("ni,nj->nij", Kg, PH)
+        if lost is not None and lost.any():
+            self._reanchor(lost, -H[lost, 0], innovation[lost], r_var)
+
+    def _reanchor(self, rows: np.ndarray, gain: np.ndarray, innovation: np.ndarray, r_var: float) -> None:
+        """Take this read as a new first read for ``rows``: phi0 absorbs the innovation, and as at
+        spawn it inherits u's uncertainty (phi0 = psi + K f r(u), d phi0 / du = ``gain``), so
+        only the combination -K f r + phi0 this read measures becomes known; u and v keep what
+        they knew."""
+        x, P = self.x, self.P
+        x[rows, 3] += innovation
+        cross = gain[:, None] * P[rows, 0, :]
+        cross[:, 3] = gain ** 2 * P[rows, 0, 0] + r_var
+        P[rows, 3, :] = cross
+        P[rows, :, 3] = cross
 
     def _prune(self) -> None:
         p = self.params
@@ -273,7 +304,7 @@ class PhaseTracker:
         H[:, 0] = -K * f * u / np.maximum(r, 1e-3)
         H[:, 3] = 1.0
         H[:, 4] = 1.0
-        self._update(H, innovation, r_var, score=True)
+        self._update(H, innovation, r_var, score=True, wrapped=True)
         if rssi_dbm is not None:
             p = self.params
             self.ll -= 0.5 * ((rssi_dbm - (p.rssi_at_1m_dbm - 40 * np.log10(np.maximum(r, 0.5)))) / p.rssi_sigma_db) ** 2
