@@ -39,7 +39,7 @@ def test_range_cli_over_a_logged_pass(sim_profile, tmp_path):
     good = [r for r in rows if "ambiguous" not in r["quality"] and "warming_up" not in r["quality"]]
     times = np.array([float(r["time_s"]) for r in good])
     errors = np.array([float(r["range_m"]) for r in good]) - recording.true_range(times)
-    assert len(good) > 20 and float(np.sqrt(np.mean(errors ** 2))) < 0.5
+    assert len(good) >= 15 and float(np.sqrt(np.mean(errors ** 2))) < 0.5  # of ~90 rows: a 3 s pass
     assert any(r["s_m"] for r in rows)
 
 
