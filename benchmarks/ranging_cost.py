@@ -4,7 +4,9 @@
 
 Interleaves the reads of many tags (stopped tags from the static scenario, moving tags from
 30 m/s passes, each tag with its own EPC) into one stream and times the ranging core alone
-(no zenoh), for the multifreq method and the thesis baseline in the same process.
+(no zenoh), for the multifreq method and the thesis baseline in the same process. Each method
+first runs a few hundred outputs untimed: a service pays numba's kernel loading (~0.3 s, or a
+compile of ~10 s on a fresh install) once at start, not per read.
 """
 from __future__ import annotations
 
@@ -30,6 +32,9 @@ def stream(recordings, tags: int) -> list[Output]:
 
 
 def measure(outputs: list[Output], site, method: str) -> tuple[float, int, float]:
+    warm_up = RangingCore(site=site, method=method)  # loads the compiled tracker kernels once
+    for output in outputs[:200]:
+        warm_up.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message)
     core = RangingCore(site=site, method=method)
     reads = sum(1 for o in outputs if o.topic == "rsu_tag_read")
     started = time.process_time()

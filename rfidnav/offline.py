@@ -9,7 +9,7 @@ from pathlib import Path
 from schemas.messages import RangeEstimate, TagRead, VelocityReport, VelocitySource
 from schemas.site import Site
 from services.fusion.core import FusionCore
-from services.ranging.calibration import AntennaCalibration, calibrate, read_reads_csv, read_velocity_csv
+from services.ranging.calibration import calibrate, load_calibration, read_reads_csv, read_velocity_csv
 from services.ranging.core import RangingCore
 
 OUT_HEADER = ("time_s", "antenna", "epc", "range_m", "sigma_m", "s_m", "lane", "quality", "method")
@@ -39,16 +39,6 @@ def run_calibrate(recordings: list[tuple[str, float]], out: str, per_tag: bool =
                 result["tags"][f"{antenna}/{epc}"] = fit(lambda r, a=antenna, e=epc: r.antenna == a and r.epc == e)
     Path(out).write_text(json.dumps(result, indent=2) + "\n")
     return result
-
-
-def load_calibration(path: str | None) -> dict[str, AntennaCalibration]:
-    """antenna id (or 'antenna/epc') -> calibrated offset slope m and ground reflection."""
-    if not path:
-        return {}
-    data = json.loads(Path(path).read_text())
-    entries = {**data.get("antennas", {}), **data.get("tags", {})}
-    return {key: AntennaCalibration(value["slope_rad_per_hz"], value.get("ground_reflection", 0.0))
-            for key, value in entries.items()}
 
 
 def run_range(reads_csv: str, site: Site, out: str, velocity_csv: str | None = None, calibration: str | None = None,

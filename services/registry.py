@@ -67,9 +67,15 @@ def _velocity(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
 
 
 def _ranging(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
+    from services.ranging.calibration import load_calibration
     from services.ranging.core import RangingCore
+    from services.ranging.tracker_kernels import warm_up
 
-    return RangingCore(site=profile.site, method=profile.options("ranging").get("method", "multifreq"))
+    options = profile.options("ranging")
+    calibration = options.get("calibration")
+    warm_up()  # load (or on a fresh install compile) the tracker kernels now, not at the first read
+    return RangingCore(site=profile.site, method=options.get("method", "multifreq"),
+                       calibration=load_calibration(profile.resolve(calibration) if calibration else None))
 
 
 def _fusion(profile: LoadedProfile, vehicle: str | None) -> CoreBase:

@@ -11,6 +11,7 @@ the road's two-ray reflection coefficient (``multipath.py``), which ranging then
 from __future__ import annotations
 
 import csv
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -163,3 +164,14 @@ def calibrate(reads: list[CsvRead], distance_m: float, heights: tuple[float, flo
                              channels=channels, reads=sum(len(r) for r, _ in recordings),
                              ground_reflection=float(grid[best]), ground_reflection_sigma=gamma_sigma,
                              residual_rad=math.sqrt(rss_best / sum(len(rows) for rows, _ in recordings)))
+
+
+def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
+    """A file of `rfidnav calibrate`: antenna id (or 'antenna/epc') -> offset slope m and
+    ground reflection Gamma."""
+    if not path:
+        return {}
+    data = json.loads(Path(path).read_text())
+    entries = {**data.get("antennas", {}), **data.get("tags", {})}
+    return {key: AntennaCalibration(value["slope_rad_per_hz"], value.get("ground_reflection", 0.0))
+            for key, value in entries.items()}

@@ -22,22 +22,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from services.ranging import tracker_kernels as kernels
 from services.ranging.multipath import GroundPath
 
 K = 8 * math.pi / C
 TWO_PI = 2 * math.pi
-N_STATE = 5  # u, v, a, phi0, e
-WRAPS = TWO_PI * np.arange(-2, 3)  # the turns a wrapped innovation may hide
-
-
-def _best_of_each(keys: np.ndarray, score: np.ndarray) -> np.ndarray:
-    """Indices of the highest-scoring row of each distinct key (one sort)."""
-    order = np.lexsort((-score, keys))
-    sorted_keys = keys[order]
-    first = np.empty(order.size, dtype=bool)
-    first[0] = True
-    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
-    return order[first]
+N_STATE = kernels.N_STATE  # u, v, a, phi0, e
 
 
 @dataclass(frozen=True)
@@ -107,7 +97,7 @@ class PhaseTracker:
 
     def __post_init__(self) -> None:
         self._lane_offsets = np.asarray(self.lane_offsets_m, dtype=float)
-        self._channel_offset_var = max((2 * self.params.channel_offset_sigma_rad) ** 2, 1e-12)  # doubled phase
+        self._channel_offset_var = float(max((2 * self.params.channel_offset_sigma_rad) ** 2, 1e-12))  # doubled
 
     # -- hypotheses ------------------------------------------------------------------------
     def _spawn(self, t: float, f: float, psi: float, speed: tuple[float, float] | None,
@@ -120,7 +110,7 @@ class PhaseTracker:
             us.append(np.sqrt(np.maximum(r ** 2 - d ** 2, 0.0)))
             lanes.append(np.full(r.size, index))
         u = np.concatenate(us)
-        lane = np.concatenate(lanes)
+        lane = np.concatenate(lanes).astype(np.int64)
         d = self._lane_offsets[lane]
         if speed is not None:
             v = np.full(u.size, max(speed[0], 0.0))
@@ -157,98 +147,17 @@ class PhaseTracker:
         self._last_channel = round(f / 1e5)
         self.reads = 1
 
-    def _predict(self, dt: float) -> None:
-        if dt <= 0:
-            return
-        # x' = F x and P' = F P F^T + Q for the constant-acceleration block of F (u, v, a; the
-        # offsets are constant), written out: F is the identity but for three entries, and on
-        # ~100 hypotheses a handful of row and column operations beat general matrix products.
-        sign = -1.0 if self.approaching else 1.0
-        u_v, u_a, v_a = sign * dt, sign * dt * dt / 2, dt
-        x, P = self.x, self.P
-        x[:, 0] += u_v * x[:, 1] + u_a * x[:, 2]
-        x[:, 1] += v_a * x[:, 2]
-        P[:, 0, :] += u_v * P[:, 1, :] + u_a * P[:, 2, :]
-        P[:, 1, :] += v_a * P[:, 2, :]
-        P[:, :, 0] += u_v * P[:, :, 1] + u_a * P[:, :, 2]
-        P[:, :, 1] += v_a * P[:, :, 2]
-        G = np.array([sign * dt ** 3 / 6, dt ** 2 / 2, dt])
-        P[:, :3, :3] += np.outer(G, G) * self.params.jerk_mps3 ** 2
-        # A vehicle does not reverse through the zone: a constant-acceleration prediction that
-        # overshoots a hard stop (speed falling to zero and staying there) is clipped at rest.
-        stopped = x[:, 1] < 0.0
-        if stopped.any():
-            x[stopped, 1] = 0.0
-            x[stopped, 2] = np.maximum(x[stopped, 2], 0.0)
-
-    def _update(self, H: np.ndarray, innovation: np.ndarray, r_var: float, score: bool,
-                wrapped: bool = False) -> None:
-        """Batched scalar update; H is (n, N_STATE). ``wrapped``: the measurement is a phase."""
-        PH = np.einsum("nij,nj->ni", self.P, H)
-        S = np.einsum("ni,ni->n", H, PH) + r_var
-        if score:
-            eps = self.params.outlier_probability
-            if wrapped:
-                # the wrapped normal: with a predicted sigma near a radian or more (weak far reads,
-                # or a hypothesis whose speed is still loose) the plain Gaussian would call a read
-                # less likely than a uniform one, and reward hypotheses for knowing nothing
-                turns = innovation[:, None] + WRAPS[None, :]
-                density = np.exp(-0.5 * turns ** 2 / S[:, None]).sum(axis=1) / np.sqrt(TWO_PI * S)
-            else:
-                density = np.exp(-0.5 * innovation ** 2 / S) / np.sqrt(TWO_PI * S)
-            self.ll += np.log((1 - eps) * density + eps / TWO_PI)
-        gate = innovation ** 2 < 16.0 * S  # a 4-sigma outlier moves nothing
-        lost = None
-        if wrapped:
-            # A hypothesis that predicts the phase no better than to ~a radian (early, with its
-            # speed still loose, or after a sparse stretch of reads) cannot tell which turn the
-            # phase made: an update on the wrapped innovation would move u and v at random.
-            lost = S - r_var > self.params.max_predicted_phase_sigma_rad ** 2
-            gate &= ~lost
-        Kg = PH / S[:, None] * gate[:, None]
-        self.x += Kg * innovation[:, None]
-        self.P -= np.einsum("ni,nj->nij", Kg, PH)
-        if lost is not None and lost.any():
-            self._reanchor(lost, -H[lost, 0], innovation[lost], r_var)
-
-    def _reanchor(self, rows: np.ndarray, gain: np.ndarray, innovation: np.ndarray, r_var: float) -> None:
-        """Take this read as a new first read for ``rows``: phi0 absorbs the innovation, and as at
-        spawn it inherits u's uncertainty (phi0 = psi + K f r(u), d phi0 / du = ``gain``), so
-        only the combination -K f r + phi0 this read measures becomes known; u and v keep what
-        they knew."""
-        x, P = self.x, self.P
-        x[rows, 3] += innovation
-        cross = gain[:, None] * P[rows, 0, :]
-        cross[:, 3] = gain ** 2 * P[rows, 0, 0] + r_var
-        P[rows, 3, :] = cross
-        P[rows, :, 3] = cross
-
     def _prune(self) -> None:
         p = self.params
-        keep = self.ll > self.ll.max() - p.prune_log_likelihood
-        if not keep.all():
-            # Keep one hypothesis per range bin even when it is behind: a lobe that wins early at
-            # long range (few, noisy channels) can be overturned near the antenna, where the
-            # geometry separates ranges strongly, but only if the true one is still there.
-            r = np.hypot(self.x[:, 0], self._lane_offsets[self.lane])
-            bins = self.lane * 1000 + np.round(r / p.diversity_bin_m).astype(np.int64)
-            keep[_best_of_each(bins, self.ll)] = True
-        u, v = self.x[:, 0], self.x[:, 1]
-        keep &= (u > -5.0) & (u < self.range_limits[1] + 10.0) & (v > -1.0) & (v < p.max_speed_mps + 5)
-        if not keep.any():
+        rows = kernels.prune_rows(self.x, self.ll, self.lane, self._lane_offsets, float(p.prune_log_likelihood),
+                                  float(p.diversity_bin_m), float(self.range_limits[1]) + 10.0,
+                                  float(p.max_speed_mps) + 5, int(p.max_hypotheses), float(p.merge_u_m),
+                                  float(p.merge_v_mps))
+        if rows.size == 0:
             self.x = None  # nothing physically possible is left: acquire again
             return
-        if keep.sum() > p.max_hypotheses:
-            keep &= self.ll >= np.sort(self.ll)[-p.max_hypotheses]
-        if not keep.all():
-            self._select(keep)
-        if self.x.shape[0] > 1:  # hypotheses that converged onto each other are one: keep the best
-            u_cell = np.round(self.x[:, 0] / p.merge_u_m).astype(np.int64) + 100_000
-            v_cell = np.round(self.x[:, 1] / p.merge_v_mps).astype(np.int64) + 100_000
-            keys = (self.lane.astype(np.int64) * 1_000_000 + u_cell) * 1_000_000 + v_cell
-            chosen = _best_of_each(keys, self.ll)
-            if chosen.size < keys.size:
-                self._select(np.sort(chosen))
+        if rows.size < self.x.shape[0]:
+            self._select(rows)
         self.ll -= self.ll.max()
 
     def _select(self, rows: np.ndarray) -> None:
@@ -270,56 +179,37 @@ class PhaseTracker:
                 self._speed_time = speed_time_s
                 return None
             return self._acquire(t, f, phase_rad, sigma_phase_rad, rssi_dbm, doppler_hz)
-        self._predict(t - self.time_s)
+        dt = t - self.time_s
         self.time_s = t
         fresh = speed is not None and (speed_time_s is None or self._speed_time is None
                                        or speed_time_s > self._speed_time)
+        age = 0.0
         if fresh:
             self._speed_time = speed_time_s
             # the report measured v at its own time: v(t - age) = v - a * age
             age = 0.0 if speed_time_s is None else max(t - speed_time_s, 0.0)
-            n = self.x.shape[0]
-            H = np.zeros((n, N_STATE))
-            H[:, 1] = 1.0
-            H[:, 2] = -age
-            self._update(H, speed[0] - (self.x[:, 1] - age * self.x[:, 2]), speed[1] ** 2, score=True)
         channel = round(f / 1e5)
-        if channel != self._last_channel:
-            # Each channel carries its own small random offset e, the same for all of its reads
-            # (state 4). At a hop the new channel's e is a fresh draw, independent of all else:
-            # without it a dwell's reads, all offset alike, would count as independent evidence of
-            # range; letting phi0 random-walk at each hop instead would let it drift without
-            # bound and absorb a range error of a few decimetres.
-            self.x[:, 4] = 0.0
-            self.P[:, 4, :] = 0.0
-            self.P[:, :, 4] = 0.0
-            self.P[:, 4, 4] = self._channel_offset_var
+        # Each channel carries its own small random offset e, the same for all of its reads
+        # (state 4). At a hop the new channel's e is a fresh draw, independent of all else:
+        # without it a dwell's reads, all offset alike, would count as independent evidence of
+        # range; letting phi0 random-walk at each hop instead would let it drift without bound
+        # and absorb a range error of a few decimetres.
+        hop = channel != self._last_channel
         self._last_channel = channel
+        p = self.params
+        sign = -1.0 if self.approaching else 1.0
+        # (every argument as the kernels were compiled for: float64 scalars, C-contiguous arrays)
+        kernels.predict_and_report(self.x, self.P, self.ll, float(dt), sign, float(p.jerk_mps3), fresh,
+                                   float(speed[0]) if fresh else 0.0, float(speed[1]) ** 2 if fresh else 1.0,
+                                   float(age), hop, self._channel_offset_var, float(p.outlier_probability))
         d = self._lane_offsets[self.lane]
-        u = self.x[:, 0]
-        r = np.hypot(u, d)
-        predicted = -K * f * r + self.x[:, 3] + self.x[:, 4] + self.params.model_offset(f, r)
-        innovation = (psi - predicted + math.pi) % TWO_PI - math.pi
-        H = np.zeros((self.x.shape[0], N_STATE))
-        H[:, 0] = -K * f * u / np.maximum(r, 1e-3)
-        H[:, 3] = 1.0
-        H[:, 4] = 1.0
-        self._update(H, innovation, r_var, score=True, wrapped=True)
-        if rssi_dbm is not None:
-            p = self.params
-            self.ll -= 0.5 * ((rssi_dbm - (p.rssi_at_1m_dbm - 40 * np.log10(np.maximum(r, 0.5)))) / p.rssi_sigma_db) ** 2
-        if doppler_hz is not None and self.params.doppler_sigma_hz > 0:
-            # the reader's Doppler measures the radial speed directly, coarsely: f_D = -2 v_r f / c
-            sign = -1.0 if self.approaching else 1.0
-            u, v = self.x[:, 0], self.x[:, 1]
-            r = np.hypot(u, d)
-            radial = sign * v * u / np.maximum(r, 1e-3)
-            H = np.zeros((self.x.shape[0], N_STATE))
-            H[:, 0] = sign * v * d ** 2 / np.maximum(r, 1e-3) ** 3
-            H[:, 1] = sign * u / np.maximum(r, 1e-3)
-            measured = -doppler_hz * C / (2 * f)
-            self._update(H, measured - radial, (self.params.doppler_sigma_hz * C / (2 * f)) ** 2, score=True)
-        self.x[:, 3] %= TWO_PI
+        offset = np.full(d.shape, 0.0) + p.model_offset(f, np.hypot(self.x[:, 0], d))
+        use_doppler = doppler_hz is not None and p.doppler_sigma_hz > 0
+        kernels.phase_read(self.x, self.P, self.ll, d, offset, K * f, psi, r_var,
+                           float(p.max_predicted_phase_sigma_rad) ** 2, float(p.outlier_probability),
+                           rssi_dbm is not None, float(rssi_dbm or 0.0), float(p.rssi_at_1m_dbm),
+                           float(p.rssi_sigma_db), use_doppler, sign, -float(doppler_hz or 0.0) * C / (2 * f),
+                           (float(p.doppler_sigma_hz) * C / (2 * f)) ** 2)
         self.reads += 1
         self.channels.add(round(f / 1e5))
         self._prune()

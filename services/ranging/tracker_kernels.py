@@ -1,0 +1,225 @@
+"""Compiled per-read steps of the moving-tag tracker (``tracker.PhaseTracker``).
+
+One read updates every hypothesis of the bank with the same few small-matrix operations. As numpy
+calls over ~100 hypotheses each operation cost more in call overhead than in arithmetic (about
+60 calls a read); compiled with numba, the loop over hypotheses does the same arithmetic once,
+in one call per step. The maths is that of the tracker's docstring, state
+x = [u, v, a, phi0, e]; every function works in place on the bank's arrays.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+TWO_PI = 2.0 * math.pi
+N_STATE = 5
+
+
+@njit(cache=True)
+def _log_read_likelihood(innovation: float, S: float, outlier_probability: float, wrapped: bool) -> float:
+    if wrapped:
+        # the wrapped normal (innovation already in [-pi, pi]): with a predicted sigma near a
+        # radian or more the plain Gaussian would call a read less likely than a uniform one
+        density = 0.0
+        for turn in range(-2, 3):
+            z = innovation + TWO_PI * turn
+            density += math.exp(-0.5 * z * z / S)
+        density /= math.sqrt(TWO_PI * S)
+    else:
+        density = math.exp(-0.5 * innovation * innovation / S) / math.sqrt(TWO_PI * S)
+    return math.log((1.0 - outlier_probability) * density + outlier_probability / TWO_PI)
+
+
+@njit(cache=True)
+def _innovation_variance(P, i: int, H, r_var: float, PH) -> float:
+    """S = H P H^T + r_var for hypothesis i, leaving P H^T in PH."""
+    for j in range(N_STATE):
+        acc = 0.0
+        for k in range(N_STATE):
+            acc += P[i, j, k] * H[k]
+        PH[j] = acc
+    S = r_var
+    for j in range(N_STATE):
+        S += H[j] * PH[j]
+    return S
+
+
+@njit(cache=True)
+def _apply_gain(x, P, i: int, PH, S: float, innovation: float) -> None:
+    """x += K innovation, P -= K (P H^T)^T with K = P H^T / S."""
+    for j in range(N_STATE):
+        x[i, j] += PH[j] / S * innovation
+    for j in range(N_STATE):
+        gain = PH[j] / S
+        for k in range(N_STATE):
+            P[i, j, k] -= gain * PH[k]
+
+
+@njit(cache=True)
+def predict_and_report(x, P, ll, dt: float, sign: float, jerk: float, speed_report: bool, speed: float,
+                       speed_var: float, age: float, hop: bool, channel_offset_var: float,
+                       outlier_probability: float) -> None:
+    """Constant-acceleration prediction over dt (clipped at rest: a vehicle does not reverse
+    through the zone), then an injected speed report (a measurement of v at its own time,
+    v - a * age), then, at a channel hop, a fresh draw of the channel's own offset e."""
+    n = x.shape[0]
+    u_v, u_a, v_a = sign * dt, sign * dt * dt / 2.0, dt
+    g0, g1, g2 = sign * dt ** 3 / 6.0, dt * dt / 2.0, dt
+    q = jerk * jerk
+    H = np.zeros(N_STATE)
+    H[1], H[2] = 1.0, -age
+    PH = np.zeros(N_STATE)
+    for i in range(n):
+        if dt > 0.0:
+            x[i, 0] += u_v * x[i, 1] + u_a * x[i, 2]
+            x[i, 1] += v_a * x[i, 2]
+            for k in range(N_STATE):  # F P, then (F P) F^T: F is the identity but for three entries
+                P[i, 0, k] += u_v * P[i, 1, k] + u_a * P[i, 2, k]
+                P[i, 1, k] += v_a * P[i, 2, k]
+            for j in range(N_STATE):
+                P[i, j, 0] += u_v * P[i, j, 1] + u_a * P[i, j, 2]
+                P[i, j, 1] += v_a * P[i, j, 2]
+            G = (g0, g1, g2)
+            for j in range(3):
+                for k in range(3):
+                    P[i, j, k] += G[j] * G[k] * q
+            if x[i, 1] < 0.0:
+                x[i, 1] = 0.0
+                x[i, 2] = max(x[i, 2], 0.0)
+        if speed_report:
+            innovation = speed - (x[i, 1] - age * x[i, 2])
+            S = _innovation_variance(P, i, H, speed_var, PH)
+            ll[i] += _log_read_likelihood(innovation, S, outlier_probability, False)
+            if innovation * innovation < 16.0 * S:
+                _apply_gain(x, P, i, PH, S, innovation)
+        if hop:
+            x[i, 4] = 0.0
+            for k in range(N_STATE):
+                P[i, 4, k] = 0.0
+                P[i, k, 4] = 0.0
+            P[i, 4, 4] = channel_offset_var
+
+
+@njit(cache=True)
+def phase_read(x, P, ll, d, offset, K_f: float, psi: float, r_var: float, max_state_var: float,
+               outlier_probability: float, has_rssi: bool, rssi: float, rssi_at_1m: float, rssi_sigma: float,
+               has_doppler: bool, sign: float, measured_radial: float, doppler_var: float) -> None:
+    """The read's phase (psi = -K f r + phi0 + e + offset), its RSSI (weak ranging evidence) and
+    its Doppler (a coarse radial-speed measurement), for every hypothesis."""
+    n = x.shape[0]
+    H = np.zeros(N_STATE)
+    PH = np.zeros(N_STATE)
+    for i in range(n):
+        u = x[i, 0]
+        r = math.sqrt(u * u + d[i] * d[i])
+        predicted = -K_f * r + x[i, 3] + x[i, 4] + offset[i]
+        innovation = (psi - predicted + math.pi) % TWO_PI - math.pi
+        H[:] = 0.0
+        H[0], H[3], H[4] = -K_f * u / max(r, 1e-3), 1.0, 1.0
+        S = _innovation_variance(P, i, H, r_var, PH)
+        ll[i] += _log_read_likelihood(innovation, S, outlier_probability, True)
+        if S - r_var > max_state_var:
+            # No better than ~a radian of predicted phase: which turn the phase made is unknown,
+            # so u and v learn nothing; phi0 re-anchors on this read and, as at spawn, inherits
+            # u's uncertainty (phi0 = psi + K f r(u), d phi0 / du = gain).
+            gain = -H[0]
+            x[i, 3] += innovation
+            for k in range(N_STATE):
+                PH[k] = gain * P[i, 0, k]
+            PH[3] = gain * gain * P[i, 0, 0] + r_var
+            for k in range(N_STATE):
+                P[i, 3, k] = PH[k]
+                P[i, k, 3] = PH[k]
+        elif innovation * innovation < 16.0 * S:
+            _apply_gain(x, P, i, PH, S, innovation)
+        if has_rssi:
+            z = (rssi - (rssi_at_1m - 40.0 * math.log10(max(r, 0.5)))) / rssi_sigma
+            ll[i] -= 0.5 * z * z
+        if has_doppler:
+            u, v = x[i, 0], x[i, 1]
+            rr = max(math.sqrt(u * u + d[i] * d[i]), 1e-3)
+            H[:] = 0.0
+            H[0], H[1] = sign * v * d[i] * d[i] / rr ** 3, sign * u / rr
+            innovation = measured_radial - sign * v * u / rr
+            S = _innovation_variance(P, i, H, doppler_var, PH)
+            ll[i] += _log_read_likelihood(innovation, S, outlier_probability, False)
+            if innovation * innovation < 16.0 * S:
+                _apply_gain(x, P, i, PH, S, innovation)
+        x[i, 3] %= TWO_PI
+
+
+@njit(cache=True)
+def _best_of_each(keys, score, rows):
+    """Of ``rows``, the highest-scoring row of each distinct key (ties: the first), in row order."""
+    order = np.argsort(keys[rows], kind="mergesort")
+    chosen = np.empty(rows.size, dtype=np.int64)
+    count = 0
+    start = 0
+    while start < order.size:
+        best = rows[order[start]]
+        key = keys[best]
+        stop = start + 1
+        while stop < order.size and keys[rows[order[stop]]] == key:
+            row = rows[order[stop]]
+            if score[row] > score[best]:
+                best = row
+            stop += 1
+        chosen[count] = best
+        count += 1
+        start = stop
+    return np.sort(chosen[:count])
+
+
+@njit(cache=True)
+def prune_rows(x, ll, lane, lane_offsets, prune_log_likelihood: float, diversity_bin_m: float,
+               u_limit: float, v_limit: float, max_hypotheses: int, merge_u_m: float, merge_v_mps: float):
+    """The hypotheses to keep, in order: those within ``prune_log_likelihood`` of the best, plus
+    the best of each (lane, range bin) however far behind, inside the physical limits, at most
+    ``max_hypotheses``; then of those that converged onto the same (lane, u, v) cell, the best."""
+    n = x.shape[0]
+    best = ll.max()
+    keep = ll > best - prune_log_likelihood
+    if not keep.all():
+        # Keep one hypothesis per range bin even when it is behind: a lobe that wins early at long
+        # range (few, noisy channels) can be overturned near the antenna, where the geometry
+        # separates ranges strongly, but only if the true one is still there.
+        bins = np.empty(n, dtype=np.int64)
+        for i in range(n):
+            d = lane_offsets[lane[i]]
+            bins[i] = lane[i] * 1000 + int(math.floor(math.sqrt(x[i, 0] ** 2 + d * d) / diversity_bin_m + 0.5))
+        for i in _best_of_each(bins, ll, np.arange(n)):
+            keep[i] = True
+    for i in range(n):
+        if not (-5.0 < x[i, 0] < u_limit and -1.0 < x[i, 1] < v_limit):
+            keep[i] = False
+    rows = np.nonzero(keep)[0]
+    if rows.size > max_hypotheses:
+        rows = np.sort(rows[np.argsort(-ll[rows], kind="mergesort")[:max_hypotheses]])
+    if rows.size > 1:  # hypotheses that converged onto each other are one: keep the best
+        keys = np.empty(n, dtype=np.int64)
+        for i in rows:
+            u_cell = int(math.floor(x[i, 0] / merge_u_m + 0.5)) + 100_000
+            v_cell = int(math.floor(x[i, 1] / merge_v_mps + 0.5)) + 100_000
+            keys[i] = (lane[i] * 1_000_000 + u_cell) * 1_000_000 + v_cell
+        rows = _best_of_each(keys, ll, rows)
+    return rows
+
+
+def warm_up() -> None:
+    """Run every kernel once on a tiny bank, with the argument types the tracker passes: numba
+    compiles on first call (~10 s on a fresh install, then loads its cache in well under a
+    second), and a service should pay that at start rather than stall on its first read."""
+    n = 2
+    x = np.zeros((n, N_STATE))
+    x[:, 0], x[:, 1] = 10.0, 5.0
+    P = np.tile(np.eye(N_STATE), (n, 1, 1))
+    ll = np.zeros(n)
+    lane = np.zeros(n, dtype=np.int64)
+    offsets = np.array([3.0])
+    d = offsets[lane]
+    predict_and_report(x, P, ll, 0.03, -1.0, 8.0, True, 5.0, 0.04, 0.01, True, 0.01, 0.02)
+    phase_read(x, P, ll, d, np.zeros(n), 150.0, 1.0, 0.04, 1.0, 0.02, True, -60.0, -16.0, 12.0, True, -1.0,
+               -4.0, 0.25)
+    prune_rows(x, ll, lane, offsets, 25.0, 1.0, 70.0, 50.0, 4000, 0.03, 0.03)
