@@ -1,10 +1,13 @@
 """Moving tags: a bank of extended Kalman filters in road coordinates on the wrapped phase itself.
 
-State per hypothesis x = [u, v, a, phi0, e]: u the tag's along-road distance from the antenna's
+State per hypothesis x = [u, v, a, phi0, e, b]: u the tag's along-road distance from the antenna's
 foot (upstream positive), v its speed, a its acceleration, phi0 the common phase offset and e the
-current channel's own small offset (both doubled domain; e is drawn afresh at each hop). The site
+current channel's own small offset (both doubled domain; e is drawn afresh at each hop), b the
+injected speed's persistent error (a speedometer's scale error repeats in every report of a
+pass: counted as independent, 20 reports a second would make the filter sure of a speed that is
+1 % off, and sure of the lane that speed implies far from the antenna). The site
 geometry gives r = sqrt(u^2 + d^2) with d the lane's closest-approach offset, so the measurement
-is psi = wrap(-K f r + phi0 + e + 2 m f [+ two-ray term]), with H = [-K f u / r, 0, 0, 1, 1]. No
+is psi = wrap(-K f r + phi0 + e + 2 m f [+ two-ray term]), with H = [-K f u / r, 0, 0, 1, 1, 0]. No
 per-hop phase reset is needed: phi0 is common to all channels, so each hop tests the absolute
 range (a range error dr shows as K * delta_f * dr of phase) and the filter converges on it.
 
@@ -27,7 +30,7 @@ from services.ranging.multipath import GroundPath
 
 K = 8 * math.pi / C
 TWO_PI = 2 * math.pi
-N_STATE = kernels.N_STATE  # u, v, a, phi0, e
+N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,7 @@ class TrackerParams:
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
     max_predicted_phase_sigma_rad: float = 1.0  # doubled phase; beyond it a read cannot be unwrapped
     channel_offset_sigma_rad: float = 0.05  # random per-channel offset (reported phase), see update()
+    speed_scale_sigma: float = 0.01  # persistent share of the injected speed's error (odometry scale)
     doppler_sigma_hz: float = 3.0  # reader Doppler noise (Impinj reports it in 1/16 Hz; it is noisy)
     rssi_at_1m_dbm: float = -16.0  # coarse RSSI ranging, a weak per-read prior
     rssi_sigma_db: float = 12.0
@@ -115,6 +119,7 @@ class PhaseTracker:
         if speed is not None:
             v = np.full(u.size, max(speed[0], 0.0))
             speed_var = speed[1] ** 2
+            bias_var = np.full(u.size, self._speed_bias_var(speed))
         else:
             # phase only: the radial speeds the first dwell's phases cohere at, turned into road
             # speed through each hypothesis' geometry (v = |v_r| r / u)
@@ -123,10 +128,11 @@ class PhaseTracker:
             u, lane, d, r_all = (np.repeat(x, candidates.size) for x in (u, lane, d, r_all))
             v = np.tile(candidates, u.size // candidates.size) * r_all / np.maximum(u, 0.5)
             speed_var = 0.15 ** 2
+            bias_var = (p.speed_scale_sigma * v) ** 2  # for injected speed that may arrive later
         n = u.size
         r = np.hypot(u, d)
         phi0 = (psi + K * f * r - p.model_offset(f, r)) % TWO_PI  # explains this first read
-        self.x = np.stack([u, v, np.zeros(n), phi0, np.zeros(n)], axis=1)
+        self.x = np.stack([u, v, np.zeros(n), phi0, np.zeros(n), np.zeros(n)], axis=1)
         self.P = np.zeros((n, N_STATE, N_STATE))
         # phi0 is set from this read, phi0 = psi + K f r(u): it inherits u's uncertainty through
         # d phi0 / du = K f u / r (~77 rad per metre), fully correlated, so that only the
@@ -139,6 +145,9 @@ class PhaseTracker:
         self.P[:, 0, 3] = self.P[:, 3, 0] = gain * var_u
         self.P[:, 3, 3] = gain ** 2 * var_u + 0.3 ** 2
         self.P[:, 1, 1] = speed_var
+        self.P[:, 5, 5] = bias_var
+        if speed is not None:  # v = report - b - noise: v and b start anti-correlated
+            self.P[:, 1, 5] = self.P[:, 5, 1] = -bias_var
         self.P[:, 2, 2] = 1.5 ** 2
         self.P[:, 4, 4] = self._channel_offset_var
         self.lane, self.ll = lane, np.zeros(n)
@@ -146,6 +155,13 @@ class PhaseTracker:
         self.channels = {round(f / 1e5)}
         self._last_channel = round(f / 1e5)
         self.reads = 1
+
+    def _speed_bias_var(self, speed: tuple[float, float]) -> float:
+        """Of a report's stated variance, the part that repeats in every report of the pass."""
+        return float(min((self.params.speed_scale_sigma * speed[0]) ** 2, 0.8 * speed[1] ** 2))
+
+    def _speed_white_var(self, speed: tuple[float, float]) -> float:
+        return float(max(speed[1] ** 2 - self._speed_bias_var(speed), 0.02 ** 2))
 
     def _prune(self) -> None:
         p = self.params
@@ -200,7 +216,7 @@ class PhaseTracker:
         sign = -1.0 if self.approaching else 1.0
         # (every argument as the kernels were compiled for: float64 scalars, C-contiguous arrays)
         kernels.predict_and_report(self.x, self.P, self.ll, float(dt), sign, float(p.jerk_mps3), fresh,
-                                   float(speed[0]) if fresh else 0.0, float(speed[1]) ** 2 if fresh else 1.0,
+                                   float(speed[0]) if fresh else 0.0, self._speed_white_var(speed) if fresh else 1.0,
                                    float(age), hop, self._channel_offset_var, float(p.outlier_probability))
         d = self._lane_offsets[self.lane]
         offset = np.full(d.shape, 0.0) + p.model_offset(f, np.hypot(self.x[:, 0], d))

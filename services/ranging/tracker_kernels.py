@@ -4,7 +4,7 @@ One read updates every hypothesis of the bank with the same few small-matrix ope
 calls over ~100 hypotheses each operation cost more in call overhead than in arithmetic (about
 60 calls a read); compiled with numba, the loop over hypotheses does the same arithmetic once,
 in one call per step. The maths is that of the tracker's docstring, state
-x = [u, v, a, phi0, e]; every function works in place on the bank's arrays.
+x = [u, v, a, phi0, e, b]; every function works in place on the bank's arrays.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit
 
 TWO_PI = 2.0 * math.pi
-N_STATE = 5
+N_STATE = 6
 
 
 @njit(cache=True)
@@ -62,14 +62,15 @@ def predict_and_report(x, P, ll, dt: float, sign: float, jerk: float, speed_repo
                        speed_var: float, age: float, hop: bool, channel_offset_var: float,
                        outlier_probability: float) -> None:
     """Constant-acceleration prediction over dt (clipped at rest: a vehicle does not reverse
-    through the zone), then an injected speed report (a measurement of v at its own time,
-    v - a * age), then, at a channel hop, a fresh draw of the channel's own offset e."""
+    through the zone), then an injected speed report (a measurement of v at its own time plus
+    the reports' persistent error, v - a * age + b; ``speed_var`` its white part only), then, at
+    a channel hop, a fresh draw of the channel's own offset e."""
     n = x.shape[0]
     u_v, u_a, v_a = sign * dt, sign * dt * dt / 2.0, dt
     g0, g1, g2 = sign * dt ** 3 / 6.0, dt * dt / 2.0, dt
     q = jerk * jerk
     H = np.zeros(N_STATE)
-    H[1], H[2] = 1.0, -age
+    H[1], H[2], H[5] = 1.0, -age, 1.0
     PH = np.zeros(N_STATE)
     for i in range(n):
         if dt > 0.0:
@@ -89,7 +90,7 @@ def predict_and_report(x, P, ll, dt: float, sign: float, jerk: float, speed_repo
                 x[i, 1] = 0.0
                 x[i, 2] = max(x[i, 2], 0.0)
         if speed_report:
-            innovation = speed - (x[i, 1] - age * x[i, 2])
+            innovation = speed - (x[i, 1] - age * x[i, 2] + x[i, 5])
             S = _innovation_variance(P, i, H, speed_var, PH)
             ll[i] += _log_read_likelihood(innovation, S, outlier_probability, False)
             if innovation * innovation < 16.0 * S:
