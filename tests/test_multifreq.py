@@ -193,3 +193,33 @@ def test_sparse_far_reads_do_not_scramble_the_speed():
         rms.append(float(np.sqrt(np.mean(np.square(errors)))))
     # a 1.3 s pass sees ~7 channels: some passes still lock on a side lobe, most must not
     assert float(np.median(rms)) < 0.15 and sum(r < 0.3 for r in rms) >= 6, rms
+
+
+def test_static_window_sums_match_the_reads_still_in_the_window():
+    """The stopped-tag ranger keeps per-channel running sums; after reads have left its window
+    they must equal sums over the reads still in it, and its range the per-read periodogram's."""
+    from services.ranging.multifreq import MultiFreqParams, periodogram_peak
+
+    rng = np.random.default_rng(8)
+    link = RoadsideLink(RfParams(), rng)
+    ranger = StaticRanger(MultiFreqParams(max_window_s=3.0, min_interval_s=0.0))
+    log, t, result = [], 0.0, None
+    while t < 9.0:
+        t += rng.exponential(1 / 30)
+        channel = link.channel_at(t)
+        rssi = link.rssi_dbm(17.0, 0.0, 0.55)
+        raw, _ = link.measure("e", channel, 17.0, 0.0, rssi)
+        phase = raw * 2 * math.pi / 4096
+        log.append((t, FCC_HOP_TABLE_HZ[channel - 1], phase, rssi))
+        result = ranger.update(t, FCC_HOP_TABLE_HZ[channel - 1], phase, rssi)
+    window = [r for r in log if t - r[0] <= 3.0]
+    assert result.reads_used == len(window) < len(log) / 2
+    f = np.array([r[1] for r in window])
+    w = np.array([1 / (2 * ranger.phase_sigma(r[3])) ** 2 for r in window])
+    psi = np.array([(2 * r[2]) % (2 * math.pi) for r in window])
+    for key, sums in ranger._channels.items():
+        on = np.round(f / 1e5) == key
+        assert sums[5] == on.sum() and sums[2] == pytest.approx(w[on].sum(), rel=1e-9)
+        assert abs(sums[1] - np.sum(w[on] * np.exp(1j * psi[on]))) < 1e-9 * w[on].sum()
+    assert len(ranger._channels) == np.unique(np.round(f / 1e5)).size
+    assert result.range_m == pytest.approx(periodogram_peak(f, psi, w, 0.0, 80.0, ranger._log_prior).range_m, abs=1e-9)

@@ -126,7 +126,12 @@ class StaticRanger:
     """A stopped tag: one frequency periodogram over every read of the window."""
 
     params: MultiFreqParams = field(default_factory=MultiFreqParams)
-    reads: deque = field(default_factory=deque, init=False)  # (time, frequency, doubled phase, weight)
+    # the window's reads, each as (time, channel, its terms of the channel sums below)
+    reads: deque = field(default_factory=deque, init=False)
+    # per channel: [frequency, sum w e^{j psi}, sum w, sum w' e^{j psi}, sum w', reads] with w the
+    # read's weight 1/sigma^2 and w' that weight with the channel's offset jitter added: the
+    # periodogram, the bound and the fit need only these, so a solve costs O(channels), not O(reads)
+    _channels: dict = field(default_factory=dict, init=False)
     _rssi: deque = field(default_factory=lambda: deque(maxlen=50), init=False)
     last_range_m: float | None = field(default=None, init=False)
     _last: "MultiFreqResult | None" = field(default=None, init=False)
@@ -137,17 +142,34 @@ class StaticRanger:
 
     def reset(self) -> None:
         self.reads.clear()
+        self._channels.clear()
         self._rssi.clear()
         self._last = None
 
     def update(self, time_s: float, frequency_hz: float, phase_rad: float, rssi_dbm: float | None,
                range_limits: tuple[float, float] = (0.0, 80.0)) -> MultiFreqResult | None:
         sigma_psi = 2.0 * self.phase_sigma(rssi_dbm)
-        self.reads.append((time_s, frequency_hz, (2.0 * phase_rad) % TWO_PI, 1.0 / sigma_psi ** 2))
+        w = 1.0 / sigma_psi ** 2
+        w_jitter = 1.0 / (sigma_psi ** 2 + 4.0 * self.params.channel_offset_sigma_rad ** 2)
+        phasor = complex(math.cos(2.0 * phase_rad), math.sin(2.0 * phase_rad))
+        terms = (w * phasor, w, w_jitter * phasor, w_jitter)
+        channel = round(frequency_hz / 1e5)
+        sums = self._channels.setdefault(channel, [frequency_hz, 0j, 0.0, 0j, 0.0, 0])
+        for k, term in enumerate(terms):
+            sums[1 + k] += term
+        sums[5] += 1
+        self.reads.append((time_s, channel, terms))
         if rssi_dbm is not None:
             self._rssi.append(rssi_dbm)
         while self.reads and time_s - self.reads[0][0] > self.params.max_window_s:
-            self.reads.popleft()
+            _, old_channel, old_terms = self.reads.popleft()
+            sums = self._channels[old_channel]
+            sums[5] -= 1
+            if sums[5] == 0:
+                del self._channels[old_channel]  # (no rounding residue left behind)
+            else:
+                for k, term in enumerate(old_terms):
+                    sums[1 + k] -= term
         last = self._last
         if last is not None and time_s - self._last_time < self.params.min_interval_s:
             # a stopped tag's range does not change between solves: report it at >= 20 Hz
@@ -157,32 +179,36 @@ class StaticRanger:
         return result
 
     def _solve(self, range_limits: tuple[float, float]) -> MultiFreqResult | None:
-        f = np.array([r[1] for r in self.reads])
-        w = np.array([r[3] for r in self.reads])
-        residual = np.array([r[2] for r in self.reads]) - 2 * self.params.offset_slope_rad_per_hz * f
-        channels = np.unique(np.round(f / 1e5)).size
-        r0, ambiguous, plateau_m = periodogram_peak(f, residual, w, range_limits[0], range_limits[1], self._log_prior,
-                                                 self.params.ground)
+        sums = [self._channels[key] for key in sorted(self._channels)]
+        f = np.array([c[0] for c in sums])
+        slope = np.exp(-2j * self.params.offset_slope_rad_per_hz * f)  # the calibrated offset slope
+        z = np.array([c[1] for c in sums]) * slope
+        w = np.array([c[2] for c in sums])
+        z_jitter = np.array([c[3] for c in sums]) * slope
+        w_jitter = float(sum(c[4] for c in sums))
+        reads = len(self.reads)
+        peak = channel_periodogram_peak(f, z, range_limits[0], range_limits[1], self._log_prior, self.params.ground)
+        r0, ambiguous, plateau_m = peak
         if r0 is None:
             return None
         self.last_range_m = r0
-        jitter = self.params.channel_offset_sigma_rad
-        crlb = crlb_range_variance(f, 1.0 / np.sqrt(w) / 2.0, self.params.ground, r0, jitter)
-        # Honest sigma: the bound, scaled by how well the residuals fit the one range (each read
-        # weighted with its channel's offset jitter added, as the bound counts it).
-        fit = residual + K * f * r0
+        crlb = crlb_range_variance(f, 1.0 / np.sqrt(w) / 2.0, self.params.ground, r0,
+                                   self.params.channel_offset_sigma_rad)
+        # Honest sigma: the bound, scaled by how well the reads fit the one range: chi-square of
+        # the residual angles (2 - 2 cos, ~angle^2, from the channel sums), each read weighted
+        # with its channel's offset jitter added, as the bound counts it.
+        model = K * f * r0
         if self.params.ground is not None:
-            fit = fit - self.params.ground.doubled_phase(f, r0)
-        spread = np.angle(np.exp(1j * (fit - np.angle(np.sum(w * np.exp(1j * fit))))))
-        w_fit = 1.0 / (1.0 / w + 4.0 * jitter ** 2)
-        chi2 = float(np.sum(w_fit * spread ** 2) / max(len(f) - 2, 1))
+            model = model - self.params.ground.doubled_phase(f, r0)
+        coherent = abs(complex(np.sum(z_jitter * np.exp(1j * model))))
+        chi2 = 2.0 * max(w_jitter - coherent, 0.0) / max(reads - 2, 1)
         var = crlb * max(chi2, 1.0) if math.isfinite(crlb) else 1e4  # one channel: no range yet
         var = max(var, plateau_m ** 2)  # a two-ray plateau is wider than the local bound
-        warming = channels < self.params.min_channels
+        warming = f.size < self.params.min_channels
         if warming or ambiguous:
             var = max(var, 1.0)
         return MultiFreqResult(range_m=max(r0, 0.0), sigma_m=math.sqrt(var), range_rate_mps=0.0,
-                               reads_used=len(f), channels=channels, warming_up=warming, ambiguous=ambiguous,
+                               reads_used=reads, channels=f.size, warming_up=warming, ambiguous=ambiguous,
                                crlb_sigma_m=math.sqrt(crlb) if math.isfinite(crlb) else 100.0)
 
     def _log_prior(self, ranges: np.ndarray) -> np.ndarray:
@@ -207,13 +233,20 @@ def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: flo
     the common offset phi0, so a log-prior adds to it directly. With a ``ground`` path the final
     refinement fits the two-ray model (the reflection's phase subtracted at each candidate R):
     the coarse peak is then biased by up to ~0.3 m, so the refinement looks further."""
-    lo = max(lo, -5.0)
-    if hi <= lo:
-        return Peak(None, True)
     # one phasor per channel: every later step costs O(channels), not O(reads)
     f, inverse = np.unique(f, return_inverse=True)
     z = np.zeros(f.size, dtype=complex)
     np.add.at(z, inverse, w * np.exp(1j * residual))
+    return channel_periodogram_peak(f, z, lo, hi, log_prior, ground)
+
+
+def channel_periodogram_peak(f: np.ndarray, z: np.ndarray, lo: float, hi: float, log_prior=None,
+                             ground: GroundPath | None = None) -> Peak:
+    """``periodogram_peak`` from per-channel sums: ``f`` the distinct channel frequencies, ``z``
+    each channel's sum of w exp(j residual)."""
+    lo = max(lo, -5.0)
+    if hi <= lo or f.size == 0:
+        return Peak(None, True)
     f0 = float(f.min())
     step = 0.5e6
     index = np.round((f - f0) / step)
