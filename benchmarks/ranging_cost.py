@@ -1,6 +1,6 @@
 """Ranging cost: reads per second one core keeps up with, many tags at once.
 
-    python -m benchmarks.ranging_cost [--tags 50] [--seconds 10]
+    python -m benchmarks.ranging_cost [--tags 50] [--repeat 5]
 
 Interleaves the reads of many tags (stopped tags from the static scenario, moving tags from
 30 m/s passes, each tag with its own EPC) into one stream and times the ranging core alone
@@ -49,18 +49,24 @@ def measure(outputs: list[Output], site, method: str) -> tuple[float, int, float
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tags", type=int, default=50)
+    parser.add_argument("--repeat", type=int, default=5)
     args = parser.parse_args()
     site = load_profile("sim").site
     cases = {"stopped tags": [static_recording(site, d, seed, duration_s=10.0) for seed, d in enumerate((8, 15, 25, 35))],
              "moving tags (30 m/s passes)": [moving_recording(site, 30.0, seed) for seed in range(4)]}
-    print("| tags in view | method | reads/s on one core | estimates/s per tag |")
-    print("| --- | --- | --- | --- |")
+    print("| tags in view | method | reads/s on one core (best of runs) | median | estimates/s per tag |")
+    print("| --- | --- | --- | --- | --- |")
     for label, recordings in cases.items():
         outputs = stream(recordings, args.tags)
         site_used = recordings[0].site
         for method in ("multifreq", "thesis"):
-            rate, estimates, per_second = measure(outputs, site_used, method)
-            print(f"| {args.tags} {label} | {method} | {rate:,.0f} | {per_second / args.tags:.1f} |", flush=True)
+            # the best of a few runs: on a shared (virtual) machine the slow runs measure the
+            # neighbours; the median is printed too
+            runs = [measure(outputs, site_used, method) for _ in range(args.repeat)]
+            rates = sorted(run[0] for run in runs)
+            per_second = runs[0][2]
+            print(f"| {args.tags} {label} | {method} | {rates[-1]:,.0f} | {rates[len(rates) // 2]:,.0f} | "
+                  f"{per_second / args.tags:.1f} |", flush=True)
 
 
 if __name__ == "__main__":
