@@ -393,30 +393,29 @@ class _PositionPosterior:
         self.error = true_error  # estimate - truth, before correction; the estimate is p_hat - mean
         self.rows = np.arange(runs)
 
-    def _u_cdf(self, e_max: float) -> np.ndarray:
+    def _u_cdf(self, e_max: float, post: np.ndarray) -> np.ndarray:
         width = max(int(round(2 * e_max / self.cell)), 1)
-        cdf = np.cumsum(self.post, axis=1)
+        cdf = np.cumsum(post, axis=1)
         shifted = np.concatenate([np.zeros((cdf.shape[0], width)), cdf[:, :-width]], axis=1)
         return (cdf - shifted) / width  # density of U = error + d on the grid (shifted by -E)
 
-    def _success_probability(self, offsets: np.ndarray, l_success: np.ndarray, e_max: float) -> np.ndarray:
-        """P(success) for each run (rows) and candidate offset (columns)."""
-        cdf = np.cumsum(self._u_cdf(e_max), axis=1)
-        start = self.grid[0] - e_max
+    def _u_cumulative(self, e_max: float, post: np.ndarray) -> np.ndarray:
+        """P(U < x) on the grid (shifted by -E), for each run of ``post``: what both questions
+        below need, computed once per attempt."""
+        return np.cumsum(self._u_cdf(e_max, post), axis=1)
 
-        def at(x: np.ndarray) -> np.ndarray:
-            index = np.clip(((x - start) / self.cell).astype(int), 0, self.grid.size - 1)
-            return np.take_along_axis(cdf, index, axis=1)
-
-        return at(offsets) - at(offsets - l_success[:, None])
-
-    def _u_cdf_at(self, candidates: np.ndarray, l_success: np.ndarray, e_max: float) -> np.ndarray:
-        """P(U < o - L_success) for each run and candidate o: mass an attempt at o would skip."""
-        cdf = np.cumsum(self._u_cdf(e_max), axis=1)
-        start = self.grid[0] - e_max
-        x = candidates[None, :] - l_success[:, None]
-        index = np.clip(((x - start) / self.cell).astype(int), 0, self.grid.size - 1)
+    def _cdf_at(self, cdf: np.ndarray, x: np.ndarray, e_max: float) -> np.ndarray:
+        index = np.clip(((x - (self.grid[0] - e_max)) / self.cell).astype(int), 0, self.grid.size - 1)
         return np.take_along_axis(cdf, index, axis=1)
+
+    def _success_probability(self, cdf: np.ndarray, offsets: np.ndarray, l_success: np.ndarray,
+                             e_max: float) -> np.ndarray:
+        """P(success) for each run (rows) and candidate offset (columns)."""
+        return self._cdf_at(cdf, offsets, e_max) - self._cdf_at(cdf, offsets - l_success[:, None], e_max)
+
+    def _u_cdf_at(self, cdf: np.ndarray, candidates: np.ndarray, l_success: np.ndarray, e_max: float) -> np.ndarray:
+        """P(U < o - L_success) for each run and candidate o: mass an attempt at o would skip."""
+        return self._cdf_at(cdf, candidates[None, :] - l_success[:, None], e_max)
 
     def _likelihood(self, o: np.ndarray, l_success: np.ndarray, e_max: float, success: np.ndarray) -> np.ndarray:
         e = max(e_max, self.cell / 2)
@@ -444,38 +443,42 @@ class _PositionPosterior:
         l_min = np.maximum(self.l_read - l_success, 0.0)
         limit = np.full(runs, 12) if manoeuvre is None else np.where(manoeuvre, 2, 12)
         for i in range(12):
-            active = ~done & (i < limit)
-            if not active.any():
+            # only the runs still trying at this tag are computed (after the first attempt, few)
+            rows = np.nonzero(~done & (i < limit))[0]
+            if rows.size == 0:
                 break
-            prob = self._success_probability(np.broadcast_to(candidates, (runs, candidates.size)), l_success, e_max)
-            allowed = candidates[None, :] >= earliest[:, None]
+            post, ls = self.post[rows], l_success[rows]
+            cdf = self._u_cumulative(e_max, post)
+            prob = self._success_probability(cdf, np.broadcast_to(candidates, (rows.size, candidates.size)), ls, e_max)
+            allowed = candidates[None, :] >= earliest[rows, None]
             prob = np.where(allowed, prob, -1.0)
             # Only the earliest attempt that is likely to succeed is safe: if it fails the tag is
             # still ahead (U > o) and a later attempt can read it; its outcome cuts the posterior
             # from above (success) or below (failure). When no attempt is that likely, start
             # where the uncertain region starts, so nothing is skipped.
-            mean = self.post @ self.grid
-            spread = np.sqrt(np.maximum(self.post @ self.grid ** 2 - mean ** 2, 0.0))
+            mean = post @ self.grid
+            spread = np.sqrt(np.maximum(post @ self.grid ** 2 - mean ** 2, 0.0))
             threshold = np.where(spread > WIDE_POSTERIOR_FT, PROBE_SUCCESS_WIDE, PROBE_SUCCESS)
             good = prob >= threshold[:, None]
             earliest_good = good.argmax(axis=1)
-            below = self._u_cdf_at(candidates, l_success, e_max)
+            below = self._u_cdf_at(cdf, candidates, ls, e_max)
             start_cover = np.where(allowed & (below > 0.005), 1, 0).argmax(axis=1) - 1
             start_cover = np.clip(np.maximum(start_cover, allowed.argmax(axis=1)), 0, candidates.size - 1)
             idx = np.where(good.any(axis=1), earliest_good, start_cover)
             o = candidates[idx]
-            u = d + self.error - o
-            success = active & (u >= -l_success) & (u <= 0.0)
+            u = d[rows] + self.error[rows] - o
+            success = (u >= -ls) & (u <= 0.0)
             if visible is not None:
-                success &= visible
-            attempts += active
-            like = self._likelihood(o, l_success, e_max, success)
-            learn = active if manoeuvre is None else active & (success | ~manoeuvre)
-            post = np.where(learn[:, None], self.post * like, self.post)
-            total = post.sum(axis=1, keepdims=True)
-            self.post = np.where(total > 0, post / np.maximum(total, 1e-300), self.post)
-            earliest = np.where(active, o + l_min + 1e-6, earliest)
-            done |= success
+                success &= visible[rows]
+            attempts[rows] += 1
+            like = self._likelihood(o, ls, e_max, success)
+            learn = slice(None) if manoeuvre is None else success | ~manoeuvre[rows]
+            updated = post.copy()
+            updated[learn] = post[learn] * like[learn]
+            total = updated.sum(axis=1, keepdims=True)
+            self.post[rows] = np.where(total > 0, updated / np.maximum(total, 1e-300), post)
+            earliest[rows] = o + l_min[rows] + 1e-6
+            done[rows] |= success
         mean = self.post @ self.grid
         return done, attempts, np.abs(self.error - mean)
 
