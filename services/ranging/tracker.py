@@ -12,10 +12,11 @@ per-hop phase reset is needed: phi0 is common to all channels, so each hop tests
 range (a range error dr shows as K * delta_f * dr of phase) and the filter converges on it.
 
 The unknowns that are not locally observable (which lane, the absolute range before a few hops,
-and without an injected speed the speed itself) are covered by many hypotheses at once, run as
-one batch of numpy arrays and scored by their innovation likelihood with an outlier floor.
-Hypotheses far behind the best are pruned. The injected speed enters as a measurement of v
-with its stated sigma (scale error and latency included), never as truth.
+and without an injected speed the speed itself) are covered by many hypotheses at once, held as
+one batch of arrays, updated by the compiled per-read steps of ``tracker_kernels`` and scored by
+their wrapped-normal innovation likelihood with an outlier floor. Hypotheses far behind the best
+are pruned, but one per range bin is kept. The injected speed enters as a measurement of v at its
+own time (its white part as noise, its persistent part as b), never as truth.
 """
 from __future__ import annotations
 
