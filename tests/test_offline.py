@@ -64,7 +64,7 @@ def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them
     subprocess.run([sys.executable, "-m", "rfidnav", "calibrate", *paths, "--distance", *map(str, distances),
                     "--site", str(site_file), "--out", str(tmp_path / "cal.json")], cwd=REPO, check=True,
                    capture_output=True)
-    from rfidnav.offline import load_calibration
+    from services.ranging.calibration import load_calibration
 
     loaded = load_calibration(str(tmp_path / "cal.json"))["1"]
     assert loaded.ground_reflection != 0.0 and loaded.slope_rad_per_hz != 0.0
@@ -91,3 +91,27 @@ def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them
 
     assert final_error(AntennaCalibration(cal.slope_rad_per_hz, cal.ground_reflection)) < 0.08
     assert final_error(AntennaCalibration(cal.slope_rad_per_hz, 0.0)) > 0.12
+
+
+def test_the_ranging_service_loads_the_profiles_calibration(sim_profile, tmp_path):
+    """`[options.ranging] calibration = "CAL.json"` (relative to the profile) reaches the core."""
+    import json
+
+    from services.registry import SERVICES
+
+    (tmp_path / "cal.json").write_text(json.dumps(
+        {"antennas": {"1": {"slope_rad_per_hz": 2.5e-9, "ground_reflection": -0.3}}}))
+
+    class Profile:  # the three things the service's builder asks of a loaded profile
+        site = sim_profile.site
+
+        @staticmethod
+        def options(service):
+            return {"method": "multifreq", "calibration": "cal.json"} if service == "ranging" else {}
+
+        @staticmethod
+        def resolve(relative):
+            return tmp_path / relative
+
+    core = SERVICES["ranging"].build_core(Profile(), None)
+    assert core.calibration["1"].slope_rad_per_hz == 2.5e-9 and core.calibration["1"].ground_reflection == -0.3
