@@ -15,8 +15,10 @@ statistics use estimates made after the first 2 s of reads (static) or all estim
 40 m (moving) that are neither warming up nor flagged ambiguous; "valid estimates" is that share
 of all estimates. "Error within 2 sigma" checks each estimate's stated 1-sigma: an honest sigma
 puts ~95 % of the errors inside two of it. The bound column compares with the Cramer-Rao bound of the reads so far under
-the simulated physics (two-ray reflection, per-channel offset jitter), for a static tag (for a
-moving tag it is the bound with the motion known, so a lower bound).
+the simulated physics (two-ray reflection, per-channel offset jitter): for a static tag with its
+offset unknown; for a pass with position, speed and offset unknown and the speed known a priori
+to its reports' persistent 1 % (or not at all without injected speed), at constant speed, so a
+lower bound for the accelerating passes.
 """
 from __future__ import annotations
 
@@ -29,7 +31,7 @@ from services.common.config import load_profile
 from services.fusion.core import FusionCore
 from services.ranging.core import RangingCore
 from services.ranging.calibration import AntennaCalibration, CsvRead, calibrate
-from services.ranging.multifreq import StaticRanger, crlb_range_variance
+from services.ranging.multifreq import StaticRanger, crlb_moving_range_variance, crlb_range_variance
 from services.ranging.multipath import GroundPath
 from sim.ranging_scenarios import REALISTIC_RF, Recording, as_outputs, bench_site, moving_recording, static_recording
 
@@ -89,20 +91,31 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     sigma_m = np.array([e.sigma_m for e in chosen])[keep]
     if err.size == 0:
         return None
-    # Cramer-Rao bound for a static tag from every read up to each estimate, for the simulated
-    # physics (the true two-ray reflection at the true range)
+    # Cramer-Rao bound from every read up to each estimate, for the simulated physics (the true
+    # two-ray reflection at the true range, the channel offset jitter)
     sigma = StaticRanger().phase_sigma
     freqs = np.array([r.frequency_hz for r in recording.reads])
     sig = np.array([sigma(r.peak_rssi_dbm) for r in recording.reads])
     read_t = np.array([r.time_s for r in recording.reads])
     antenna = recording.site.rsus[0].antennas[0]
     ground = GroundPath(antenna.height_m, recording.site.vehicle_tag_height_m, REALISTIC_RF.two_ray_reflection)
-    bounds = [crlb_range_variance(freqs[read_t <= t], sig[read_t <= t], ground, float(r_true),
-                                  REALISTIC_RF.channel_jitter_rad)
-              for t, r_true in zip(times[keep], truth[keep])]
-    finite = [b for b in bounds if np.isfinite(b)]
     truth_t = np.array([x.time_s for x in recording.truth])
     truth_s = np.array([x.s_m for x in recording.truth])
+    if max_range < 1e9:
+        # a pass: position, speed and offset unknown (speed with the prior the reports can give at
+        # best, their persistent 1 % scale error), along the true track
+        along = antenna.s_m - np.interp(read_t, truth_t, truth_s)
+        ranges = recording.true_range(read_t)
+        offset = float(np.median(np.sqrt(np.maximum(ranges ** 2 - along ** 2, 0.0))))
+        speed = float(np.mean(np.abs(np.diff(along))) / max(np.mean(np.diff(read_t)), 1e-6))
+        bounds = list(crlb_moving_range_variance(read_t, freqs, sig, along, offset, times[keep],
+                                                 0.01 * speed + 0.02 if use_velocity else None,
+                                                 REALISTIC_RF.channel_jitter_rad, ground))
+    else:
+        bounds = [crlb_range_variance(freqs[read_t <= t], sig[read_t <= t], ground, float(r_true),
+                                      REALISTIC_RF.channel_jitter_rad)
+                  for t, r_true in zip(times[keep], truth[keep])]
+    finite = [b for b in bounds if np.isfinite(b)]
     moving_tracks = [t for t in tracks if not t.coasting and t.time_s - t0 >= after_s]
     fused = np.array([t.s_m - np.interp(t.time_s, truth_t, truth_s) for t in moving_tracks])
     return dict(rmse=float(np.sqrt(np.mean(err ** 2))), p95=float(np.percentile(np.abs(err), 95)),

@@ -223,3 +223,26 @@ def test_static_window_sums_match_the_reads_still_in_the_window():
         assert abs(sums[1] - np.sum(w[on] * np.exp(1j * psi[on]))) < 1e-9 * w[on].sum()
     assert len(ranger._channels) == np.unique(np.round(f / 1e5)).size
     assert result.range_m == pytest.approx(periodogram_peak(f, psi, w, 0.0, 80.0, ranger._log_prior).range_m, abs=1e-9)
+
+
+def test_moving_bound_reduces_to_the_static_one_and_grows_without_the_speed():
+    """A 'pass' at zero speed with the speed known exactly is the static case; a real pass with
+    the speed unknown carries less range information than with it known."""
+    from services.ranging.multifreq import crlb_moving_range_variance
+
+    rng = np.random.default_rng(2)
+    n = 400
+    t = np.sort(rng.uniform(0.0, 8.0, n))
+    f = np.array(FCC_HOP_TABLE_HZ)[rng.integers(0, 50, n)]
+    sigma = np.full(n, 0.1)
+    d = 3.67
+    still = np.full(n, 20.0)
+    static = crlb_range_variance(f, sigma, channel_jitter_rad=0.05)
+    moving_still = crlb_moving_range_variance(t, f, sigma, still, d, np.array([8.0]), 1e-9, 0.05)[0]
+    # psi depends on r only through u: the range bound at u = 20 is the static one
+    assert moving_still == pytest.approx(static, rel=1e-3)
+    passing = 40.0 - 5.0 * t
+    known = crlb_moving_range_variance(t, f, sigma, passing, d, np.array([7.9]), 1e-6, 0.05)[0]
+    prior = crlb_moving_range_variance(t, f, sigma, passing, d, np.array([7.9]), 0.05, 0.05)[0]
+    unknown = crlb_moving_range_variance(t, f, sigma, passing, d, np.array([7.9]), None, 0.05)[0]
+    assert known <= prior <= unknown and unknown > 1.5 * known

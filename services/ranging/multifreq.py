@@ -67,6 +67,70 @@ def crlb_range_variance(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray
     return math.inf if info <= 0 else 1.0 / info
 
 
+def crlb_moving_range_variance(times_s: np.ndarray, frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray,
+                               along_m: np.ndarray, lane_offset_m: float, at_s: np.ndarray,
+                               speed_prior_sigma_mps: float | None, channel_jitter_rad: float = 0.0,
+                               ground: GroundPath | None = None) -> np.ndarray:
+    """Cramer-Rao bound on the range variance of a tag passing at constant speed, at each time of
+    ``at_s`` from the reads before it, with position, speed and the common offset all unknown.
+
+    Model: psi_n = -K f_n r(u_n) + phi0 + e_c(n) + noise, u_n = u_0 + (du/dt) v (t_n - t_0) along the
+    true track ``along_m`` (metres from the antenna's foot at each read; its direction of travel
+    gives du/dt), r = sqrt(u^2 + d^2) with d = ``lane_offset_m`` known; e_c the channel's random
+    offset (prior sigma ``channel_jitter_rad``), v with a prior of ``speed_prior_sigma_mps``
+    (None: phase only). The bound for the range at time t_k is grad^T J^-1 grad with
+    grad = (u_k / r_k) [1, (du/dt)(t_k - t_0)] over (u_0, v). Accelerations are taken as known
+    (zero), so on a real, accelerating pass this is a lower bound.
+    """
+    t = np.asarray(times_s, dtype=float)
+    f = np.asarray(frequencies_hz, dtype=float)
+    u = np.asarray(along_m, dtype=float)
+    w = 1.0 / (4.0 * np.square(np.asarray(phase_sigmas_rad, dtype=float)))  # doubled phase
+    out = np.full(len(at_s), math.inf)
+    if t.size < 3:
+        return out
+    direction = 1.0 if u[-1] >= u[0] else -1.0
+    r = np.hypot(u, lane_offset_m)
+    dpsi_dr = -K * f
+    if ground is not None and ground.active:
+        step = 1e-4
+        dpsi_dr = dpsi_dr + (ground.doubled_phase(f, r + step) - ground.doubled_phase(f, r - step)) / (2 * step)
+    dpsi_du = dpsi_dr * u / np.maximum(r, 1e-3)
+    channels, channel_of = np.unique(np.round(f / 1e5), return_inverse=True)
+    jittered = channel_jitter_rad > 0
+    n_par = 3 + (channels.size if jittered else 0)
+    G = np.zeros((t.size, n_par))
+    G[:, 0] = dpsi_du
+    G[:, 1] = dpsi_du * direction * (t - t[0])
+    G[:, 2] = 1.0
+    if jittered:
+        G[np.arange(t.size), 3 + channel_of] = 1.0
+    prior = np.zeros(n_par)
+    if speed_prior_sigma_mps is not None and speed_prior_sigma_mps > 0:
+        prior[1] = 1.0 / speed_prior_sigma_mps ** 2
+    if jittered:
+        prior[3:] = 1.0 / (4.0 * channel_jitter_rad ** 2)
+    order = np.argsort(at_s)
+    J = np.diag(prior)
+    n = 0
+    for k in order:
+        while n < t.size and t[n] <= at_s[k]:
+            J += w[n] * np.outer(G[n], G[n])
+            n += 1
+        if n < 3:
+            continue
+        u_k = float(np.interp(at_s[k], t, u))
+        r_k = math.hypot(u_k, lane_offset_m)
+        grad = np.zeros(n_par)
+        grad[0], grad[1] = 1.0, direction * (at_s[k] - t[0])
+        try:
+            var_u = float(grad @ np.linalg.solve(J, grad))
+        except np.linalg.LinAlgError:
+            continue
+        out[k] = (u_k / max(r_k, 1e-3)) ** 2 * var_u
+    return out
+
+
 @dataclass(frozen=True)
 class MultiFreqParams:
     phase_sigma_rad: float = 0.1  # at good signal
