@@ -57,9 +57,7 @@ def crlb_range_variance(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray
     info_per_channel = np.bincount(inverse, weights=w, minlength=channels.size)  # sum 1/sigma^2 (reported)
     w_psi = 1.0 / (4.0 * (channel_jitter_rad ** 2 + 1.0 / info_per_channel))
     if ground is not None and ground.active and range_m is not None:
-        step = 1e-4
-        slope = -K * channels + (ground.doubled_phase(channels, range_m + step)
-                                 - ground.doubled_phase(channels, range_m - step)) / (2 * step)
+        slope = -K * channels + ground.doubled_phase_slope(channels, range_m)
     else:
         slope = -K * channels
     mean = float(np.sum(w_psi * slope) / np.sum(w_psi))
@@ -93,8 +91,7 @@ def crlb_moving_range_variance(times_s: np.ndarray, frequencies_hz: np.ndarray, 
     r = np.hypot(u, lane_offset_m)
     dpsi_dr = -K * f
     if ground is not None and ground.active:
-        step = 1e-4
-        dpsi_dr = dpsi_dr + (ground.doubled_phase(f, r + step) - ground.doubled_phase(f, r - step)) / (2 * step)
+        dpsi_dr = dpsi_dr + ground.doubled_phase_slope(f, r)
     dpsi_du = dpsi_dr * u / np.maximum(r, 1e-3)
     channels, channel_of = np.unique(np.round(f / 1e5), return_inverse=True)
     jittered = channel_jitter_rad > 0

@@ -39,6 +39,11 @@ class GroundPath:
         """The reflection's contribution to the doubled phase (radians), broadcasting numpy arrays."""
         return doubled_phase(frequency_hz, range_m, self.antenna_height_m, self.tag_height_m, self.reflection)
 
+    def doubled_phase_slope(self, frequency_hz, range_m, step_m: float = 1e-4):
+        """d doubled_phase / d range (radians per metre), by a central difference."""
+        return (self.doubled_phase(frequency_hz, np.asarray(range_m) + step_m)
+                - self.doubled_phase(frequency_hz, np.asarray(range_m) - step_m)) / (2 * step_m)
+
 
 def doubled_phase(frequency_hz, range_m, antenna_height_m: float, tag_height_m: float, reflection: float):
     r = np.maximum(np.asarray(range_m, dtype=float), 1e-3)

@@ -31,6 +31,11 @@ from services.ranging.multipath import GroundPath
 
 K = 8 * math.pi / C
 TWO_PI = 2 * math.pi
+
+
+def doppler_to_radial_mps(doppler_hz, frequency_hz: float):
+    """Radial speed (positive: receding) from the reader's Doppler, f_D = -2 v_r f / c."""
+    return -np.asarray(doppler_hz, dtype=float) * C / (2 * frequency_hz)
 N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b
 
 
@@ -225,10 +230,10 @@ class PhaseTracker:
         kernels.phase_read(self.x, self.P, self.ll, d, offset, K * f, psi, r_var,
                            float(p.max_predicted_phase_sigma_rad) ** 2, float(p.outlier_probability),
                            rssi_dbm is not None, float(rssi_dbm or 0.0), float(p.rssi_at_1m_dbm),
-                           float(p.rssi_sigma_db), use_doppler, sign, -float(doppler_hz or 0.0) * C / (2 * f),
-                           (float(p.doppler_sigma_hz) * C / (2 * f)) ** 2)
+                           float(p.rssi_sigma_db), use_doppler, sign, float(doppler_to_radial_mps(doppler_hz or 0.0, f)),
+                           float(doppler_to_radial_mps(p.doppler_sigma_hz, f)) ** 2)
         self.reads += 1
-        self.channels.add(round(f / 1e5))
+        self.channels.add(channel)
         self._prune()
         if self.x is None:
             return None
@@ -254,8 +259,8 @@ class PhaseTracker:
         log_like = np.abs((weights * np.exp(1j * (psis[None, :] + K * f * grid[:, None] * times[None, :]))).sum(axis=1))
         dopplers = np.array([x[5] for x in self._pending if x[5] is not None], dtype=float)
         if dopplers.size and self.params.doppler_sigma_hz > 0:
-            measured = -dopplers * C / (2 * f)  # radial speed, the sign convention of update()
-            sigma_radial = self.params.doppler_sigma_hz * C / (2 * f)
+            measured = doppler_to_radial_mps(dopplers, f)
+            sigma_radial = abs(float(doppler_to_radial_mps(self.params.doppler_sigma_hz, f)))
             log_like = log_like - 0.5 * np.sum(np.square(grid[:, None] - measured[None, :]), axis=1) / sigma_radial ** 2
         peaks = []
         for i in np.argsort(-log_like):
