@@ -4,9 +4,9 @@
 
 Interleaves the reads of many tags (stopped tags from the static scenario, moving tags from
 30 m/s passes, each tag with its own EPC) into one stream and times the ranging core alone
-(no zenoh), for the multifreq method and the thesis baseline in the same process. Each method
-first runs a few hundred outputs untimed: a service pays numba's kernel loading (~0.3 s, or a
-compile of ~10 s on a fresh install) once at start, not per read.
+(no zenoh), for the multifreq method and the thesis baseline in the same process. The tracker
+kernels are loaded before timing, as the service does at start (numba: ~0.3 s, or a compile of
+~10 s on a fresh install).
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ import time
 from services.common.config import load_profile
 from services.common.core import Output
 from services.ranging.core import RangingCore
+from services.ranging.tracker_kernels import warm_up
 from sim.ranging_scenarios import as_outputs, moving_recording, static_recording
 
 
@@ -32,9 +33,6 @@ def stream(recordings, tags: int) -> list[Output]:
 
 
 def measure(outputs: list[Output], site, method: str) -> tuple[float, int, float]:
-    warm_up = RangingCore(site=site, method=method)  # loads the compiled tracker kernels once
-    for output in outputs[:200]:
-        warm_up.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message)
     core = RangingCore(site=site, method=method)
     reads = sum(1 for o in outputs if o.topic == "rsu_tag_read")
     started = time.process_time()
@@ -51,6 +49,7 @@ def main() -> None:
     parser.add_argument("--tags", type=int, default=50)
     parser.add_argument("--repeat", type=int, default=5)
     args = parser.parse_args()
+    warm_up()  # numba's kernel loading (or compile) is a start-up cost, not a per-read one
     site = load_profile("sim").site
     cases = {"stopped tags": [static_recording(site, d, seed, duration_s=10.0) for seed, d in enumerate((8, 15, 25, 35))],
              "moving tags (30 m/s passes)": [moving_recording(site, 30.0, seed) for seed in range(4)]}
