@@ -16,9 +16,10 @@ statistics use estimates made after the first 2 s of reads (static) or all estim
 of all estimates. "Error within 2 sigma" checks each estimate's stated 1-sigma: an honest sigma
 puts ~95 % of the errors inside two of it. The bound column compares with the Cramer-Rao bound of the reads so far under
 the simulated physics (two-ray reflection, per-channel offset jitter): for a static tag with its
-offset unknown; for a pass with position, speed and offset unknown and the speed known a priori
-to its reports' persistent 1 % (or not at all without injected speed), at constant speed, so a
-lower bound for the accelerating passes.
+offset unknown; for a pass with position, speed, offset and acceleration unknown (acceleration
+piecewise linear between knots 0.5 s apart, 1.5 m/s^2 RMS prior, as smooth as the simulated
+driving), the injected speed reports counted as what they are (20 Hz, 0.1 m/s white noise, one
+1 % scale error for the pass), or no reports at all without injected speed.
 """
 from __future__ import annotations
 
@@ -31,11 +32,17 @@ from services.common.config import load_profile
 from services.fusion.core import FusionCore
 from services.ranging.core import RangingCore
 from services.ranging.calibration import AntennaCalibration, CsvRead, calibrate
-from services.ranging.multifreq import StaticRanger, crlb_moving_range_variance, crlb_range_variance
+from services.ranging.multifreq import SpeedReports, StaticRanger, crlb_moving_range_variance, crlb_range_variance
 from services.ranging.multipath import GroundPath
+from sim.scenario import OdometryParams
 from sim.ranging_scenarios import REALISTIC_RF, Recording, as_outputs, bench_site, moving_recording, static_recording
 
 CALIBRATION_DISTANCES_M = (3.0, 3.5, 4.0, 4.5, 5.0, 6.0, 7.0, 8.0, 10.0, 12.0)
+# The pass bound's acceleration model: piecewise linear between knots 0.5 s apart, each knot
+# unknown with this prior. The simulated passes accelerate as a sinusoid of amplitude 2 m/s^2
+# (RMS 1.4) and period 2-6 s, which knots 0.5 s apart follow closely.
+PASS_ACCELERATION_RMS_MPS2 = 1.5
+PASS_ACCELERATION_KNOT_S = 0.5
 
 
 def as_csv_reads(recording: Recording) -> list[CsvRead]:
@@ -102,15 +109,19 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     truth_t = np.array([x.time_s for x in recording.truth])
     truth_s = np.array([x.s_m for x in recording.truth])
     if max_range < 1e9:
-        # a pass: position, speed and offset unknown (speed with the prior the reports can give at
-        # best, their persistent 1 % scale error), along the true track
+        # a pass: position, speed, offset and a smooth acceleration unknown (the tracker knows
+        # none of them), the injected speed reports as what they are, along the true track
         along = antenna.s_m - np.interp(read_t, truth_t, truth_s)
         ranges = recording.true_range(read_t)
         offset = float(np.median(np.sqrt(np.maximum(ranges ** 2 - along ** 2, 0.0))))
-        speed = float(np.mean(np.abs(np.diff(along))) / max(np.mean(np.diff(read_t)), 1e-6))
-        bounds = list(crlb_moving_range_variance(read_t, freqs, sig, along, offset, times[keep],
-                                                 0.01 * speed + 0.02 if use_velocity else None,
-                                                 REALISTIC_RF.channel_jitter_rad, ground))
+        odometry = OdometryParams()
+        reports = SpeedReports(np.array([v.time_s for v in recording.velocities]), odometry.noise_mps,
+                               odometry.scale_error) if use_velocity and recording.velocities else None
+        bounds = list(crlb_moving_range_variance(read_t, freqs, sig, along, offset, times[keep], None,
+                                                 REALISTIC_RF.channel_jitter_rad, ground,
+                                                 acceleration_sigma_mps2=PASS_ACCELERATION_RMS_MPS2,
+                                                 acceleration_knot_s=PASS_ACCELERATION_KNOT_S,
+                                                 speed_reports=reports))
     else:
         bounds = [crlb_range_variance(freqs[read_t <= t], sig[read_t <= t], ground, float(r_true),
                                       REALISTIC_RF.channel_jitter_rad)

@@ -225,16 +225,20 @@ def test_static_window_sums_match_the_reads_still_in_the_window():
     assert result.range_m == pytest.approx(periodogram_peak(f, psi, w, 0.0, 80.0, ranger._log_prior).range_m, abs=1e-9)
 
 
+def _pass_reads(seed: int, n: int, duration_s: float = 8.0):
+    """Read times, random FCC channels and phase sigmas of a pass, for the bound tests."""
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0.0, duration_s, n))
+    return t, np.array(FCC_HOP_TABLE_HZ)[rng.integers(0, 50, n)], np.full(n, 0.1)
+
+
 def test_moving_bound_reduces_to_the_static_one_and_grows_without_the_speed():
     """A 'pass' at zero speed with the speed known exactly is the static case; a real pass with
     the speed unknown carries less range information than with it known."""
     from services.ranging.multifreq import crlb_moving_range_variance
 
-    rng = np.random.default_rng(2)
     n = 400
-    t = np.sort(rng.uniform(0.0, 8.0, n))
-    f = np.array(FCC_HOP_TABLE_HZ)[rng.integers(0, 50, n)]
-    sigma = np.full(n, 0.1)
+    t, f, sigma = _pass_reads(2, n)
     d = 3.67
     still = np.full(n, 20.0)
     static = crlb_range_variance(f, sigma, channel_jitter_rad=0.05)
@@ -246,3 +250,27 @@ def test_moving_bound_reduces_to_the_static_one_and_grows_without_the_speed():
     prior = crlb_moving_range_variance(t, f, sigma, passing, d, np.array([7.9]), 0.05, 0.05)[0]
     unknown = crlb_moving_range_variance(t, f, sigma, passing, d, np.array([7.9]), None, 0.05)[0]
     assert known <= prior <= unknown and unknown > 1.5 * known
+
+
+def test_pass_bound_with_unknown_acceleration_and_speed_reports():
+    """Letting the pass accelerate costs range information, most near the antenna after a long
+    approach (a constant-speed history pins u there); an acceleration prior that allows none gives
+    the constant-speed bound back; speed reports give some of the information back."""
+    from services.ranging.multifreq import SpeedReports, crlb_moving_range_variance
+
+    t, f, sigma = _pass_reads(3, 300)
+    d = 3.67
+    passing = 42.0 - 5.0 * t
+    at = np.array([2.0, 7.9])
+    constant = crlb_moving_range_variance(t, f, sigma, passing, d, at, 0.07, 0.05)
+    stiff = crlb_moving_range_variance(t, f, sigma, passing, d, at, 0.07, 0.05, acceleration_sigma_mps2=1e-6)
+    assert stiff == pytest.approx(constant, rel=1e-3)
+    free = crlb_moving_range_variance(t, f, sigma, passing, d, at, 0.07, 0.05, acceleration_sigma_mps2=1.5)
+    assert np.all(free > constant)
+    assert free[1] / constant[1] > 2 * free[0] / constant[0]  # the long history near the antenna is what it loses
+    reports = SpeedReports(np.arange(0.0, 8.0, 0.05), 0.1, 0.01)
+    reported = crlb_moving_range_variance(t, f, sigma, passing, d, at, None, 0.05, acceleration_sigma_mps2=1.5,
+                                          speed_reports=reports)
+    phase_only = crlb_moving_range_variance(t, f, sigma, passing, d, at, None, 0.05, acceleration_sigma_mps2=1.5)
+    assert np.all(reported < phase_only)
+    assert np.all(np.isfinite(reported))

@@ -27,16 +27,15 @@ import numpy as np
 
 from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 from services.ranging import tracker_kernels as kernels
+from services.ranging.multifreq import CHANNEL_OFFSET_SIGMA_RAD, K, RSSI_AT_1M_DBM, TWO_PI
 from services.ranging.multipath import GroundPath
 
-K = 8 * math.pi / C
-TWO_PI = 2 * math.pi
+N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b
 
 
 def doppler_to_radial_mps(doppler_hz, frequency_hz: float):
     """Radial speed (positive: receding) from the reader's Doppler, f_D = -2 v_r f / c."""
     return -np.asarray(doppler_hz, dtype=float) * C / (2 * frequency_hz)
-N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b
 
 
 @dataclass(frozen=True)
@@ -52,10 +51,10 @@ class TrackerParams:
     diversity_bin_m: float = 1.0
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
     max_predicted_phase_sigma_rad: float = 1.0  # doubled phase; beyond it a read cannot be unwrapped
-    channel_offset_sigma_rad: float = 0.05  # random per-channel offset (reported phase), see update()
+    channel_offset_sigma_rad: float = CHANNEL_OFFSET_SIGMA_RAD  # see update()
     speed_scale_sigma: float = 0.01  # persistent share of the injected speed's error (odometry scale)
     doppler_sigma_hz: float = 3.0  # reader Doppler noise (Impinj reports it in 1/16 Hz; it is noisy)
-    rssi_at_1m_dbm: float = -16.0  # coarse RSSI ranging, a weak per-read prior
+    rssi_at_1m_dbm: float = RSSI_AT_1M_DBM  # coarse RSSI ranging, a weak per-read prior
     rssi_sigma_db: float = 12.0
     merge_v_mps: float = 0.03
     max_gap_s: float = 1.5
@@ -288,18 +287,30 @@ class PhaseTracker:
         return self._floor[1]
 
     def _result(self) -> TrackerResult:
+        """The range is the posterior mean over all hypotheses, each weighted by its likelihood
+        (the minimum-mean-square-error estimate): early and far out, rival hypotheses a few tenths
+        of a metre apart score within a unit or two of each other, and picking the best alone
+        throws that away (5 m/s passes: 0.108 -> 0.102 m RMSE). Its sigma is the mixture's spread
+        (each hypothesis' own variance plus its distance from the mean) with the systematic floor.
+        The lane, speed and along-road position are the best hypothesis': they label one
+        consistent explanation, and the lane posterior says how sure it is."""
         best = int(np.argmax(self.ll))
         u, v = float(self.x[best, 0]), float(self.x[best, 1])
         lane_index = int(self.lane[best])
-        r = math.hypot(u, self.lane_offsets_m[lane_index])
-        var_u = float(self.P[best, 0, 0])
-        rivals = self.ll > self.ll[best] - 3.0  # within 3 log-likelihood units of the best
-        spread = float(np.max(np.abs(np.hypot(self.x[rivals, 0], self._lane_offsets[self.lane[rivals]]) - r)))
-        sigma = math.sqrt(var_u * (u / max(r, 1e-3)) ** 2 + spread ** 2 + self._systematic_floor() ** 2)
+        r_best = math.hypot(u, self.lane_offsets_m[lane_index])
+        ranges = np.hypot(self.x[:, 0], self._lane_offsets[self.lane])
         weight = np.exp(self.ll - self.ll[best])
-        lane_probability = min(float(weight[self.lane == lane_index].sum() / weight.sum()), 1.0)
+        weight /= weight.sum()
+        r = float(weight @ ranges)
+        # var(r) of each hypothesis through r = sqrt(u^2 + d^2): (u / r)^2 var(u)
+        own_var = self.P[:, 0, 0] * np.square(self.x[:, 0] / np.maximum(ranges, 1e-3))
+        mixture_var = float(weight @ (own_var + np.square(ranges - r)))
+        rivals = self.ll > self.ll[best] - 3.0  # within 3 log-likelihood units of the best
+        spread = float(np.max(np.abs(ranges[rivals] - r_best)))
+        sigma = math.sqrt(mixture_var + self._systematic_floor() ** 2)
+        lane_probability = min(float(weight[self.lane == lane_index].sum()), 1.0)
         sign = -1.0 if self.approaching else 1.0
-        return TrackerResult(range_m=r, sigma_m=max(sigma, 1e-4), range_rate_mps=sign * v * u / max(r, 1e-3),
+        return TrackerResult(range_m=r, sigma_m=max(sigma, 1e-4), range_rate_mps=sign * v * u / max(r_best, 1e-3),
                              along_m=u, speed_mps=v, lane_index=lane_index, lane_probability=lane_probability,
                              hypotheses=int(self.x.shape[0]), ambiguous=spread > 0.5,
                              converged=len(self.channels) >= 3 and spread <= 0.5)
