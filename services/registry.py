@@ -101,7 +101,7 @@ SERVICES: dict[str, ServiceEntry] = {e.name: e for e in (
                  "vehicle speed -> EM4325 user memory / V2X; decoded again at the RSU", _velocity),
     ServiceEntry("ranging", ("rsu_tag_read", "velocity"), ("rsu",),
                  "RF phase -> antenna-to-tag range (thesis phase-difference algorithm)", _ranging),
-    ServiceEntry("fusion", ("range", "velocity"), ("rsu",),
+    ServiceEntry("fusion", ("range", "velocity", "lane_position"), ("rsu",),
                  "Kalman-filter tracks per vehicle in road coordinates", _fusion),
     ServiceEntry("lane_positioning", ("bumper_tag_read", "odometry", "track"), ("vehicle",),
                  "RFID-ANS lane-level position on the vehicle", _lane),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from schemas import velocity_block
-from schemas.messages import (RangeEstimate, RangeQuality, RawTagReport, SimReaderReport, TagRead,
+from schemas.messages import (LanePosition, RangeEstimate, RangeQuality, RawTagReport, SimReaderReport, TagRead,
                               VehicleOdometry, VelocityReport, VelocitySource)
 from schemas.rf_bands import FCC_HOP_TABLE_HZ
 from schemas.site import perpendicular_offset, road_tag_map, slant_range
@@ -201,6 +201,46 @@ def test_fusion_takes_the_estimators_lane_posterior_without_counting_it_twice(si
     # would make lane 1 more certain, ~0.99); what is left above 0.6 is fusion's own range fit
     core.handle("range", {}, estimate(0.001, 0.6))
     assert 0.6 <= core.tracks[EPC].probabilities()[1] < 0.8
+
+
+def test_fusion_takes_the_vehicles_own_lane_while_it_is_fresh(site):
+    """A vehicle stopped 28 m from the antenna gives ranges that fit both lanes equally; its own
+    RFID-ANS lane, reported over V2X, decides it, until the report is too old to say so."""
+    antenna = site.antenna("rsu1", 1)
+    road = site.road(101)
+    s_true = antenna.s_m - 28.0
+    r = slant_range(antenna, s_true, road.lane(1).center_offset_m, site.vehicle_tag_height_m)
+    core = FusionCore(site=site)
+
+    def lane_report(t, lane, road_id=101):
+        return LanePosition(vehicle_id="veh7", time_s=t, road_id=road_id, lane=lane, direction=1, s_m=s_true,
+                            error_bound_m=0.6, speed_mps=0.0)
+
+    # the lane arrives before the RSU has a track or knows which EPC is veh7: it waits
+    assert core.handle("lane_position", {"vehicle": "veh7"}, lane_report(0.0, 1)) == []
+    core.handle("velocity", {}, VelocityReport(vehicle_id="veh7", epc=EPC, time_s=0.0, speed_mps=0.0,
+                                               speed_sigma_mps=0.1, source=VelocitySource.V2X, sequence=1))
+    track = None
+    for i in range(30):
+        outs = core.handle("range", {}, RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=0.1 + i / 30,
+                                                      range_m=r, sigma_m=0.05, method="test", reads_used=30,
+                                                      quality=[RangeQuality.OK]))
+        track = next((o.message for o in outs if o.topic == "track"), track)
+    assert track.lane == 1 and track.lane_probability > 0.95
+    assert abs(track.s_m - s_true) < 0.3  # not between the two lanes' s
+    # the vehicle now says lane 0 (a newer report replaces the older one)
+    core.handle("lane_position", {"vehicle": "veh7"}, lane_report(1.0, 0))
+    assert core.tracks[EPC].best()[0].lane.index == 0
+    # older than the newest report, an unknown road or lane: counted rejections, nothing changes
+    core.handle("lane_position", {"vehicle": "veh7"}, lane_report(0.5, 1))
+    core.handle("lane_position", {"vehicle": "veh7"}, lane_report(2.0, 1, road_id=999))
+    core.handle("lane_position", {"vehicle": "veh7"}, lane_report(2.0, 7))
+    assert (core.rejected["out_of_order"], core.rejected["unknown_road"], core.rejected["unknown_lane"]) == (1, 1, 1)
+    assert core.tracks[EPC].best()[0].lane.index == 0
+    # 2 s after its time the report no longer holds: the ranges alone cannot tell the lanes apart
+    core.handle("range", {}, RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=3.5, range_m=r, sigma_m=0.05,
+                                           method="test", reads_used=30, quality=[RangeQuality.OK]))
+    assert 0.3 < core.tracks[EPC].probabilities()[0] < 0.7
 
 
 def test_fusion_coasts_through_a_gap_and_gates_outliers(site):

@@ -26,6 +26,9 @@ def test_full_scenario_through_every_core(sim_profile):
     assert report.ranging["multifreq static"].median_abs < 0.2
     # ... RFID-ANS keeps every vehicle in its lane, inside the eq. (18) bound
     assert report.lane_correct > 0.98
+    # ... and, its RFID-ANS lane reaching fusion, so do the fused tracks (the stopped vehicle's
+    # lane is not observable from the roadside: without it, its track's lane is a coin toss)
+    assert report.fused_lane_correct > 0.97
     assert report.lane_within_bound > 0.95
     assert report.lane_s.max_abs < 2 * 0.3048 * 8  # never worse than one read length
     assert report.sim_finished

@@ -8,6 +8,11 @@ antennas and RSUs feed one track. The lane is not observable from one range, but
 shape of r(s) along a pass: each track runs one extended Kalman filter per lane hypothesis and
 weights them by their innovation likelihoods. Innovations beyond a chi-square gate are
 rejected and counted; a track coasts through gaps with growing covariance.
+
+A vehicle that runs RFID-ANS knows its own lane from the road tags under it (right at ~99 % of
+tag passages in the lane-positioning study), and its ``lane_position`` reaches the RSU over V2X
+(the Zenoh link): its lane weighs in while it is fresh. From the roadside alone the lane can be
+unobservable: a vehicle stopped 28 m from the antenna gives ranges that fit both lanes.
 """
 from __future__ import annotations
 
@@ -18,7 +23,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import BaseModel
 
-from schemas.messages import FusedTrack, LocationFix, RangeEstimate, RangeQuality, VelocityReport
+from schemas.messages import FusedTrack, LanePosition, LocationFix, RangeEstimate, RangeQuality, VelocityReport
 from schemas.site import Antenna, Lane, Road, Site, perpendicular_offset
 from services.common.core import CoreBase, Output
 
@@ -39,6 +44,10 @@ class FusionParams:
     initial_speed_mps: float = 25.0
     initial_speed_sigma_mps: float = 15.0
     velocity_latency_s: float = 0.0
+    # how often the vehicle's own RFID-ANS lane is right (the study: 98.6-99.3 % of tag passages
+    # with lane changes), and for how long after its time a report still says where it is
+    vehicle_lane_reliability: float = 0.98
+    vehicle_lane_max_age_s: float = 2.0
 
 
 def _ekf(s: float, v: float, var_s: float, var_v: float) -> ExtendedKalmanFilter:
@@ -69,9 +78,14 @@ class Track:
     consecutive_gated: int = 0
     last_range_time_s: float = -math.inf
     last_publish_time_s: float = -math.inf
+    # the vehicle's own lane report (RFID-ANS over V2X): its log weight per hypothesis, and until when
+    vehicle_lane_log_weights: tuple[float, ...] = ()
+    vehicle_lane_until_s: float = -math.inf
 
     def probabilities(self) -> np.ndarray:
         logs = np.array([h.log_weight + h.estimator_log_weight for h in self.hypotheses])
+        if self.vehicle_lane_log_weights and self.time_s <= self.vehicle_lane_until_s:
+            logs = logs + np.array(self.vehicle_lane_log_weights)
         probs = np.exp(logs - logs.max())
         return probs / probs.sum()
 
@@ -100,12 +114,15 @@ class FusionCore(CoreBase):
     _speed_hint: dict[str, tuple[float, float]] = field(default_factory=dict, init=False)
     _vehicle_ids: dict[str, str] = field(default_factory=dict, init=False)  # EPC -> vehicle id (from V2X)
     _last_velocity_sequence: dict[str, int] = field(default_factory=dict, init=False)
+    _vehicle_lanes: dict[str, LanePosition] = field(default_factory=dict, init=False)  # vehicle id -> latest
 
     def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
         if isinstance(message, RangeEstimate):
             return self._on_range(message)
         if isinstance(message, VelocityReport):
             return self._on_velocity(message)
+        if isinstance(message, LanePosition):
+            return self._on_lane_position(message)
         return self.reject("unexpected_topic", topic)
 
     # -- model --------------------------------------------------------------------------------
@@ -203,6 +220,7 @@ class FusionCore(CoreBase):
             track = self.tracks[estimate.epc] = self._new_track(estimate, antenna, road)
             track.vehicle_id = self._vehicle_ids.get(estimate.epc)
             self._apply_lane_hint(track, estimate)
+            self._apply_vehicle_lane(track)
         else:
             self._predict(track, estimate.time_s)
             if not self._range_update(track, antenna, estimate):
@@ -227,6 +245,7 @@ class FusionCore(CoreBase):
             return []
         if track.vehicle_id is None and report.epc in self._vehicle_ids:
             track.vehicle_id = self._vehicle_ids[report.epc]
+            self._apply_vehicle_lane(track)
         measured_at = report.time_s + self.params.velocity_latency_s
         if measured_at < track.time_s - 0.3:
             return self.reject("stale_velocity", f"{report.epc} {track.time_s - measured_at:.2f}s old")
@@ -236,6 +255,34 @@ class FusionCore(CoreBase):
         self._predict(track, max(measured_at, track.time_s))
         self._speed_update(track, report.speed_mps * track.best()[0].lane.direction, report.speed_sigma_mps)
         return self._maybe_publish(track, coasting=report.time_s - track.last_range_time_s > 0.5)
+
+    def _on_lane_position(self, position: LanePosition) -> list[Output]:
+        try:
+            road = self.site.road(position.road_id)
+        except KeyError:
+            return self.reject("unknown_road", f"{position.vehicle_id} road {position.road_id}")
+        if position.lane not in {lane.index for lane in road.lanes}:
+            return self.reject("unknown_lane", f"{position.vehicle_id} lane {position.lane} of road {road.road_id}")
+        latest = self._vehicle_lanes.get(position.vehicle_id)
+        if latest is not None and position.time_s < latest.time_s:
+            return self.reject("out_of_order", f"lane_position {position.vehicle_id} t={position.time_s}")
+        self._vehicle_lanes[position.vehicle_id] = position
+        for track in self.tracks.values():
+            if track.vehicle_id == position.vehicle_id:
+                self._apply_vehicle_lane(track)
+        return []  # the track's next range or velocity update publishes it
+
+    def _apply_vehicle_lane(self, track: Track) -> None:
+        """The vehicle's latest RFID-ANS lane, as evidence that holds until it is too old: it
+        replaces the previous report (each is the vehicle's whole belief, not a new measurement)."""
+        position = self._vehicle_lanes.get(track.vehicle_id) if track.vehicle_id else None
+        if position is None or position.road_id != track.road.road_id:
+            return
+        p = self.params.vehicle_lane_reliability
+        others = max(len(track.hypotheses) - 1, 1)
+        track.vehicle_lane_log_weights = tuple(
+            math.log(p) if h.lane.index == position.lane else math.log((1 - p) / others) for h in track.hypotheses)
+        track.vehicle_lane_until_s = position.time_s + self.params.vehicle_lane_max_age_s
 
     def _maybe_publish(self, track: Track, coasting: bool) -> list[Output]:
         if track.time_s - track.last_publish_time_s < COAST_PUBLISH_INTERVAL_S:
