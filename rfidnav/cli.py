@@ -175,9 +175,13 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from services.common.config import load_profile
 
     profile = load_profile(args.profile)
-    result = replay(mcap_records(args.mcap), profile, args.service, args.tolerance)
-    print(f"{args.service}: {result.inputs} inputs replayed, {result.produced} outputs produced, "
-          f"{result.matched} of {result.recorded} recorded outputs reproduced ({100 * result.match_ratio:.1f} %)")
+    result = replay(mcap_records(args.mcap), profile, args.service, args.tolerance, args.instance)
+    print(f"{args.service}: {result.inputs} inputs replayed in {result.order} order, {result.produced} outputs "
+          f"produced, {result.matched} of {result.recorded} recorded outputs reproduced "
+          f"({100 * result.match_ratio:.1f} %)")
+    if result.missing_inputs or result.invalid_inputs:
+        print(f"  {result.missing_inputs} journalled inputs missing from the recording, "
+              f"{result.invalid_inputs} invalid inputs skipped")
     for line in result.mismatches:
         print("  " + line)
     return 0 if result.match_ratio >= args.min_ratio else 1
@@ -294,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "lane_positioning"])
     p.add_argument("--profile", default="sim")
     p.add_argument("--tolerance", type=float, default=1e-6)
+    p.add_argument("--instance", default=None,
+                   help="whose input journal to follow when several instances of the service ran (default: the first)")
     p.add_argument("--min-ratio", type=float, default=1.0, help="exit 1 below this share reproduced")
     p.set_defaults(func=_cmd_replay)
 

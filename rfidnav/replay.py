@@ -1,19 +1,29 @@
 """Deterministic replay: a recording's inputs fed through a service core, outputs compared.
 
 The recorder keeps every logged topic with its receive time, so the inputs a service saw can be
-played back, in that order, through the same pure core (no zenoh, no clock). Where the core is
-deterministic its outputs come out again; comparing them field by field against the recorded
-outputs turns any recording into a regression test, and an edited recording (a sensor dropped,
-spikes injected, a clock shifted) into a scenario test.
+played back through the same pure core (no zenoh, no clock). Where the core is deterministic its
+outputs come out again; comparing them field by field against the recorded outputs turns any
+recording into a regression test, and an edited recording (a sensor dropped, spikes injected, a
+clock shifted) into a scenario test.
+
+The order matters for a core with two inputs, and the recorder receives interleaved topics in a
+slightly different order than the service did. Every service shell publishes the order it
+consumed its inputs in (``input_journal``: digests of key and payload); when the recording
+holds one for the service, replay follows it, else the recorder's receive order (an in-process
+pipeline's log is already in processing order).
 """
 from __future__ import annotations
 
 import json
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from pydantic import ValidationError
+
+from schemas.messages import InputJournal, input_digest
 from schemas.topics import TOPICS_BY_NAME, match_key
 from services.common.config import LoadedProfile
 from services.registry import SERVICES
@@ -31,6 +41,9 @@ class ReplayResult:
     produced: int = 0
     matched: int = 0
     mismatches: list[str] = field(default_factory=list)
+    order: str = "receive"  # or "input journal (INSTANCE)"
+    missing_inputs: int = 0  # journalled inputs the recording does not hold (the recorder missed them)
+    invalid_inputs: int = 0  # recorded inputs the service would have rejected as invalid
 
     @property
     def match_ratio(self) -> float:
@@ -50,25 +63,61 @@ def _close(a: Any, b: Any, tolerance: float) -> bool:
     return a == b
 
 
+def _journal_order(records: list[tuple[str, str, bytes]], inputs: list[tuple[str, str, bytes]], service: str,
+                   instance: str | None, result: ReplayResult) -> list[tuple[str, str, bytes]]:
+    """The service's inputs in the order its journal gives (its first instance's, or
+    ``instance``'s), or ``inputs`` unchanged when the recording holds no journal for it."""
+    batches: dict[str, list[InputJournal]] = {}
+    for key, name, payload in records:
+        if name == "input_journal":
+            journal = InputJournal.model_validate_json(payload)
+            if journal.service == service:
+                batches.setdefault(journal.instance, []).append(journal)
+    if not batches:
+        return inputs
+    chosen = instance if instance is not None else next(iter(batches))
+    by_digest: dict[str, deque] = {}
+    for record in inputs:
+        by_digest.setdefault(input_digest(record[0], record[2]), deque()).append(record)
+    ordered = []
+    for journal in sorted(batches.get(chosen, []), key=lambda j: j.first_index):
+        for digest in journal.entries:
+            queue = by_digest.get(digest)
+            if queue:
+                ordered.append(queue.popleft())
+            else:
+                result.missing_inputs += 1
+    result.order = f"input journal ({chosen})"
+    return ordered
+
+
 def replay(records: Iterable[tuple[str, str, bytes]], profile: LoadedProfile, service: str,
-           tolerance: float = 1e-6) -> ReplayResult:
-    """records: (key, topic name, payload) in receive order."""
+           tolerance: float = 1e-6, instance: str | None = None) -> ReplayResult:
+    """records: (key, topic name, payload) in receive order. The service's inputs are fed in its
+    input journal's order when the records hold one (``instance``: whose, when several
+    instances of the service ran), else in receive order."""
     entry = SERVICES[service]
     core = entry.build_core(profile, None)
     result = ReplayResult(service)
     expected: dict[tuple[str, float], list[dict]] = {}
     produced: list[tuple[str, dict]] = []
+    records = list(records)
     for key, name, payload in records:
         if name in OUTPUTS.get(service, ()):
             message = json.loads(payload)
             expected.setdefault((key, round(message.get("time_s", 0.0), 9)), []).append(message)
             result.recorded += 1
-        if name not in entry.inputs:
-            continue
+    inputs = _journal_order(records, [r for r in records if r[1] in entry.inputs], service, instance, result)
+    for key, name, payload in inputs:
         topic = TOPICS_BY_NAME[name]
         fields = topic.parse_key(key) or {}
+        try:
+            message = topic.model.model_validate_json(payload)
+        except ValidationError:
+            result.invalid_inputs += 1  # the live service rejected it too, and its core never saw it
+            continue
         result.inputs += 1
-        for output in core.handle(name, fields, topic.model.model_validate_json(payload)):
+        for output in core.handle(name, fields, message):
             if output.topic in OUTPUTS.get(service, ()):
                 out_key = TOPICS_BY_NAME[output.topic].key(site=profile.site.site_id, **output.fields)
                 produced.append((out_key, json.loads(output.message.model_dump_json(exclude_none=True))))

@@ -6,6 +6,7 @@ Non-finite floats are refused at validation: NaN never crosses a service boundar
 """
 from __future__ import annotations
 
+import hashlib
 import math
 from enum import Enum
 from typing import ClassVar, Literal
@@ -187,6 +188,24 @@ class ServiceHealth(Message):
     detail: dict[str, float | int | str] = Field(default_factory=dict)
 
 
+class InputJournal(Message):
+    """The order in which one service instance handed its inputs to its core, for deterministic
+    replay: the recorder and the service receive interleaved topics in slightly different
+    orders, and a core with two inputs (reads and speeds, ranges and speeds) depends on theirs."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.InputJournal"
+    service: str
+    instance: str
+    first_index: int = Field(ge=0, description="position of entries[0] in the instance's whole input sequence")
+    entries: list[str] = Field(description="input_digest(key, payload) of each input, in the order consumed")
+
+
+def input_digest(key: str, payload: bytes) -> str:
+    """What identifies one bus message in a journal and in a recording: 64 bits of BLAKE2b over
+    its key and payload (messages carry their time and sequence, so distinct ones differ)."""
+    return hashlib.blake2b(key.encode() + b"\0" + payload, digest_size=8).hexdigest()
+
+
 class VehicleTruth(Message):
     """Simulator ground truth for one vehicle, so accuracy can be computed from a recording alone."""
 
@@ -258,5 +277,5 @@ class LocationFix(BaseModel):
 
 ALL_MODELS: tuple[type[BaseModel], ...] = (
     TagRead, VehicleOdometry, TagMemoryWrite, VelocityReport, RangeEstimate, FusedTrack,
-    LanePosition, ReadCommand, ServiceHealth, VehicleTruth, SimStatus, SimReaderReport, LocationFix,
+    LanePosition, ReadCommand, ServiceHealth, InputJournal, VehicleTruth, SimStatus, SimReaderReport, LocationFix,
 )

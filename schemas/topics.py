@@ -92,6 +92,8 @@ TOPICS: tuple[Topic, ...] = (
           "the same track as foxglove.LocationFix for map panels"),
     Topic("health", _P + "/health/{service}/{instance}", m.ServiceHealth, 1.0, True,
           "per-service counters, rates and rejections"),
+    Topic("input_journal", _P + "/journal/{service}/{instance}", m.InputJournal, 2.0, True,
+          "the order a service instance consumed its inputs in (digests), for deterministic replay"),
     Topic("truth", _P + "/sim/truth/{vehicle}", m.VehicleTruth, 10.0, True,
           "simulator ground truth"),
     Topic("sim_status", _P + "/sim/status", m.SimStatus, 1.0, True,

@@ -14,7 +14,9 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from rfidnav.replay import mcap_records, replay
 from schemas.topics import TOPICS, match_key
+from services.common.config import load_profile
 from tests.conftest import REPO
 
 pytestmark = pytest.mark.slow
@@ -107,6 +109,14 @@ def test_demo_runs_end_to_end_and_a_user_script_receives_tracks(endpoint, tmp_pa
         else:
             assert t.name not in seen
     assert not run_processes(run_dir, launcher.pid)
+    # Deterministic replay of the live run: each service's core, fed the recorded inputs in the
+    # order its input journal gives, reproduces every output it published (the recorder's own
+    # receive order interleaves a two-input service's topics differently)
+    profile = load_profile("sim")
+    for service in ("velocity_injection", "ranging", "fusion", "lane_positioning"):
+        result = replay(mcap_records(mcap_path), profile, service)
+        assert result.order.startswith("input journal") and result.missing_inputs == 0, (service, result)
+        assert result.recorded > 0 and result.matched == result.recorded, (service, result.mismatches)
 
 
 def test_ctrl_c_stops_every_process_within_3_s_and_finishes_the_recording(endpoint, tmp_path):

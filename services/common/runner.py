@@ -2,7 +2,9 @@
 
 Open a session, declare a liveliness token, subscribe to the core's input topics, hand each
 valid message to the core, publish what it returns, and publish health once a second. Invalid
-payloads become counted, logged rejections; the loop never dies on bad input. SIGINT/SIGTERM
+payloads become counted, logged rejections; the loop never dies on bad input. The order the
+core got its inputs in goes out as an input journal (digests, in batches) so that a recording
+can be replayed through the core in exactly that order. SIGINT/SIGTERM
 (or the parent launcher disappearing) end it cleanly, closing the session.
 """
 from __future__ import annotations
@@ -19,7 +21,7 @@ from typing import Callable
 
 from pydantic import ValidationError
 
-from schemas.messages import ServiceHealth
+from schemas.messages import InputJournal, ServiceHealth, input_digest
 from schemas.topics import liveliness_key, topic
 from services.common.bus import Bus, Inbox, Received, ZenohSettings, open_session
 from services.common.core import CoreBase, Output
@@ -27,6 +29,7 @@ from services.common.core import CoreBase, Output
 log = logging.getLogger("rfidnav")
 HEALTH_PERIOD_S = 1.0
 LOG_FIRST_REJECTIONS = 10
+JOURNAL_BATCH = 500  # digests per input_journal message at most (~10 kB of JSON)
 
 
 @dataclass
@@ -40,6 +43,16 @@ class ServiceContext:
     started: float = field(default_factory=time.monotonic)
     received: Counter = field(default_factory=Counter)
     rejected_logged: Counter = field(default_factory=Counter)
+    journal: list[str] = field(default_factory=list)  # digests of inputs handed to the core, not yet published
+    journal_published: int = 0
+
+    def publish_journal(self, bus: Bus) -> None:
+        while self.journal:
+            batch, self.journal = self.journal[:JOURNAL_BATCH], self.journal[JOURNAL_BATCH:]
+            bus.put("input_journal", InputJournal(service=self.name, instance=self.instance,
+                                                  first_index=self.journal_published, entries=batch),
+                    service=self.name, instance=self.instance)
+            self.journal_published += len(batch)
 
     def install_signal_handlers(self) -> None:
         def on_signal(signum, _frame):
@@ -107,11 +120,15 @@ def run_message_service(ctx: ServiceContext, core: CoreBase, inputs: tuple[str, 
                 if on_idle is not None:
                     on_idle(bus)
                 ctx.log_rejections(core)
+                if len(ctx.journal) >= JOURNAL_BATCH:
+                    ctx.publish_journal(bus)
                 if time.monotonic() >= next_health:
                     next_health += HEALTH_PERIOD_S
+                    ctx.publish_journal(bus)
                     bus.put("health", ctx.health(core, bus, inbox, "running", last_input),
                             service=ctx.name, instance=ctx.instance)
         finally:
+            ctx.publish_journal(bus)
             bus.put("health", ctx.health(core, bus, inbox, "stopping", last_input),
                     service=ctx.name, instance=ctx.instance)
             inbox.close()
@@ -131,6 +148,7 @@ def _dispatch(ctx: ServiceContext, core: CoreBase, bus: Bus, item: Received) -> 
         first = exc.errors()[0]
         core.reject("invalid_payload", f"{item.key}: {first.get('loc')} {first.get('msg')}")
         return None
+    ctx.journal.append(input_digest(item.key, item.payload))
     try:
         outputs = core.handle(item.topic.name, fields, message)
     except Exception as exc:  # a core bug must not take the service down with it
