@@ -274,3 +274,23 @@ def test_pass_bound_with_unknown_acceleration_and_speed_reports():
     phase_only = crlb_moving_range_variance(t, f, sigma, passing, d, at, None, 0.05, acceleration_sigma_mps2=1.5)
     assert np.all(reported < phase_only)
     assert np.all(np.isfinite(reported))
+
+
+def test_two_ray_fold_makes_2_m_unidentifiable_whatever_the_estimator(sim_profile):
+    """The README's claim that 0.10 m at 2 m is out of reach: with the ground reflection the range
+    posterior of 20 s of reads is several times wider there than the local bound, and as narrow
+    as the bound at 10 m."""
+    from benchmarks.static_posterior import range_posterior
+    from services.ranging.multipath import GroundPath
+    from sim.ranging_scenarios import REALISTIC_RF, static_recording
+
+    widths = {}
+    for distance in (2.0, 10.0):
+        recording = static_recording(sim_profile.site, distance, seed=0)
+        antenna = recording.site.rsus[0].antennas[0]
+        ground = GroundPath(antenna.height_m, recording.site.vehicle_tag_height_m, REALISTIC_RF.two_ray_reflection)
+        ranges = np.linspace(distance - 1.0, distance + 1.0, 801)
+        posterior = range_posterior(recording, REALISTIC_RF.offset_slope_rad_per_hz, ground, ranges)
+        mean = posterior @ ranges
+        widths[distance] = float(np.sqrt(posterior @ (ranges - mean) ** 2))
+    assert widths[2.0] > 0.10 and widths[10.0] < 0.05
