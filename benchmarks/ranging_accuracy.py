@@ -20,6 +20,12 @@ offset unknown; for a pass with position, speed, offset and acceleration unknown
 piecewise linear between knots 0.5 s apart, 1.5 m/s^2 RMS prior, as smooth as the simulated
 driving), the injected speed reports counted as what they are (20 Hz, 0.1 m/s white noise, one
 1 % scale error for the pass), or no reports at all without injected speed.
+
+A second table takes every estimate of the moving multifreq cases, flagged ones too, by true
+range: what a reader of "all reads within 40 m" would count, with the bound at each estimate's
+time. Early in a fast pass too few channels have been visited to range at all (the bound is
+metres, or infinite on one channel), which is why the first table counts valid estimates and
+says what share they are.
 """
 from __future__ import annotations
 
@@ -84,20 +90,21 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     if not recording.reads:
         return None
     t0 = recording.reads[0].time_s
-    valid = [e for e in estimates if "warming_up" not in e.quality and "ambiguous" not in e.quality]
-    first_valid = (valid[0].time_s - t0) if valid else float("nan")
-    in_zone = [e for e in estimates if e.time_s - t0 >= after_s
-               and recording.true_range(np.array([e.time_s]))[0] <= max_range]
-    chosen = [e for e in valid if e.time_s - t0 >= after_s]
-    if not chosen:
+    valid_flags = np.array([("warming_up" not in e.quality and "ambiguous" not in e.quality) for e in estimates],
+                           dtype=bool)
+    first_valid = (estimates[int(np.argmax(valid_flags))].time_s - t0) if valid_flags.any() else float("nan")
+    # every estimate in the zone (after after_s, within max_range), valid or flagged
+    if not estimates:
         return None
-    times = np.array([e.time_s for e in chosen])
+    times = np.array([e.time_s for e in estimates])
     truth = recording.true_range(times)
-    keep = truth <= max_range
-    err = np.array([e.range_m for e in chosen])[keep] - truth[keep]
-    sigma_m = np.array([e.sigma_m for e in chosen])[keep]
-    if err.size == 0:
+    zone = (times - t0 >= after_s) & (truth <= max_range)
+    if not np.any(zone & valid_flags):
         return None
+    times, truth, valid = times[zone], truth[zone], valid_flags[zone]
+    err_all = np.array([e.range_m for e, z in zip(estimates, zone) if z]) - truth
+    sigma_all = np.array([e.sigma_m for e, z in zip(estimates, zone) if z])
+    err, sigma_m = err_all[valid], sigma_all[valid]
     # Cramer-Rao bound from every read up to each estimate, for the simulated physics (the true
     # two-ray reflection at the true range, the channel offset jitter)
     sigma = StaticRanger().phase_sigma
@@ -117,25 +124,51 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
         odometry = OdometryParams()
         reports = SpeedReports(np.array([v.time_s for v in recording.velocities]), odometry.noise_mps,
                                odometry.scale_error) if use_velocity and recording.velocities else None
-        bounds = list(crlb_moving_range_variance(read_t, freqs, sig, along, offset, times[keep], None,
-                                                 REALISTIC_RF.channel_jitter_rad, ground,
-                                                 acceleration_sigma_mps2=PASS_ACCELERATION_RMS_MPS2,
-                                                 acceleration_knot_s=PASS_ACCELERATION_KNOT_S,
-                                                 speed_reports=reports))
+        bounds = crlb_moving_range_variance(read_t, freqs, sig, along, offset, times, None,
+                                            REALISTIC_RF.channel_jitter_rad, ground,
+                                            acceleration_sigma_mps2=PASS_ACCELERATION_RMS_MPS2,
+                                            acceleration_knot_s=PASS_ACCELERATION_KNOT_S, speed_reports=reports)
     else:
-        bounds = [crlb_range_variance(freqs[read_t <= t], sig[read_t <= t], ground, float(r_true),
-                                      REALISTIC_RF.channel_jitter_rad)
-                  for t, r_true in zip(times[keep], truth[keep])]
-    finite = [b for b in bounds if np.isfinite(b)]
+        bounds = np.array([crlb_range_variance(freqs[read_t <= t], sig[read_t <= t], ground, float(r_true),
+                                               REALISTIC_RF.channel_jitter_rad) for t, r_true in zip(times, truth)])
+    finite = bounds[valid][np.isfinite(bounds[valid])]
     moving_tracks = [t for t in tracks if not t.coasting and t.time_s - t0 >= after_s]
     fused = np.array([t.s_m - np.interp(t.time_s, truth_t, truth_s) for t in moving_tracks])
     return dict(rmse=float(np.sqrt(np.mean(err ** 2))), p95=float(np.percentile(np.abs(err), 95)),
                 max=float(np.abs(err).max()), first=first_valid, outliers=float(np.mean(np.abs(err) > 1.0)),
                 us_per_read=cost / len(recording.reads) * 1e6, n=int(err.size),
-                coverage=err.size / max(len(in_zone), 1), honest=float(np.mean(np.abs(err) <= 2 * sigma_m)),
-                crlb=float(np.sqrt(np.mean(finite))) if finite else float("nan"),
+                coverage=err.size / max(err_all.size, 1), honest=float(np.mean(np.abs(err) <= 2 * sigma_m)),
+                crlb=float(np.sqrt(np.mean(finite))) if finite.size else float("nan"),
                 fused=float(np.sqrt(np.mean(fused ** 2))) if fused.size else float("nan"),
-                fused_outliers=float(np.mean(np.abs(fused) > 1.0)) if fused.size else float("nan"))
+                fused_outliers=float(np.mean(np.abs(fused) > 1.0)) if fused.size else float("nan"),
+                every=dict(truth=truth, err=err_all, valid=valid, bound=bounds))
+
+
+DISTANCE_BINS_M = ((0.0, 10.0), (10.0, 20.0), (20.0, 30.0), (30.0, 40.0))
+
+
+def by_distance_rows(label: str, results: list[dict | None]) -> list[str]:
+    """Every estimate of a moving case by true range: the flagged ones too, with the bound."""
+    good = [r["every"] for r in results if r]
+    if not good:
+        return []
+    truth = np.concatenate([g["truth"] for g in good])
+    err = np.concatenate([g["err"] for g in good])
+    valid = np.concatenate([g["valid"] for g in good])
+    bound = np.concatenate([g["bound"] for g in good])
+    rows = []
+    for lo, hi in DISTANCE_BINS_M:
+        inside = (truth >= lo) & (truth < hi)
+        if not inside.any():
+            continue
+        b = bound[inside]
+        finite = b[np.isfinite(b)]
+        rmse = lambda mask: f"{float(np.sqrt(np.mean(err[mask] ** 2))):.3f}" if mask.any() else "-"  # noqa: E731
+        rows.append(f"| {label} | {lo:g}-{hi:g} m | {int(inside.sum())} | {100 * float(valid[inside].mean()):.0f} % | "
+                    f"{rmse(inside & valid)} | {rmse(inside)} | "
+                    f"{float(np.sqrt(np.mean(finite))) if finite.size else float('nan'):.3f} | "
+                    f"{100 * float(np.mean(~np.isfinite(b))):.0f} % |")
+    return rows
 
 
 def row(label: str, results: list[dict | None]) -> str:
@@ -183,12 +216,24 @@ def main() -> None:
         for label, method, calibration in static_methods[:2]:
             print(row(f"static 30 m, {angle:g} deg off-axis, {label}",
                       [evaluate(r, method, True, 2.0, 1e9, calibration) for r in recordings]), flush=True)
+    distance_rows = []
     for speed in [float(s) for s in args.speeds.split(",") if s]:
         recordings = [moving_recording(site, speed, seed) for seed in range(args.moving_seeds or args.seeds)]
         for method, injected in (("thesis", True), ("multifreq", True), ("multifreq", False)):
             label = f"moving {speed:g} m/s, {method}{'' if injected else ', no injected speed'}"
             calibration = slope_only if method == "thesis" else cal
-            print(row(label, [evaluate(r, method, injected, 0.0, 40.0, calibration) for r in recordings]), flush=True)
+            results = [evaluate(r, method, injected, 0.0, 40.0, calibration) for r in recordings]
+            print(row(label, results), flush=True)
+            if method == "multifreq":
+                distance_rows += by_distance_rows(label, results)
+    if distance_rows:
+        print("\nEvery estimate of the moving cases by true range, flagged ones too (the table above counts the "
+              "valid ones); the bound's RMS over the bin's finite values, and the share where it is infinite "
+              "(too few channels yet to range at all):\n")
+        print("| case | true range | estimates | valid | RMSE valid m | RMSE every estimate m | sqrt(CRLB) m | "
+              "bound infinite |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+        print("\n".join(distance_rows))
 
 if __name__ == "__main__":
     main()

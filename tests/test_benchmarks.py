@@ -1,0 +1,29 @@
+"""The benchmark scripts run and print their tables (their figures are in the README)."""
+import sys
+
+import pytest
+
+
+def test_accuracy_benchmark_prints_both_tables(monkeypatch, capsys):
+    from benchmarks import ranging_accuracy
+
+    monkeypatch.setattr(sys, "argv", ["ranging_accuracy", "--distances", "10", "--angles", "", "--speeds", "30",
+                                      "--seeds", "1"])
+    ranging_accuracy.main()
+    out = capsys.readouterr().out
+    static = next(line for line in out.splitlines() if line.startswith("| static 10 m, multifreq |"))
+    assert float(static.split("|")[2]) < 0.2  # RMSE column
+    assert "| moving 30 m/s, multifreq |" in out and "| moving 30 m/s, thesis |" in out
+    near = next(line for line in out.splitlines() if line.startswith("| moving 30 m/s, multifreq | 0-10 m |"))
+    assert float(near.split("|")[5]) < 0.3  # RMSE of the valid estimates within 10 m
+
+
+@pytest.mark.parametrize("distance, wide", [(2.0, True), (10.0, False)])
+def test_static_posterior_benchmark_prints_its_table(monkeypatch, capsys, distance, wide):
+    from benchmarks import static_posterior
+
+    monkeypatch.setattr(sys, "argv", ["static_posterior", "--seeds", "1", "--distances", str(distance)])
+    static_posterior.main()
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {distance:g} |"))
+    spread = float(row.split("|")[2])
+    assert (spread > 0.1) == wide
