@@ -195,6 +195,31 @@ def test_sparse_far_reads_do_not_scramble_the_speed():
     assert float(np.median(rms)) < 0.15 and sum(r < 0.3 for r in rms) >= 6, rms
 
 
+def test_tracker_learns_the_speedometers_lag_from_an_accelerating_pass():
+    """Speed reports that trail their time stamps by 80 ms while the vehicle swings +-2 m/s^2:
+    the phase's own speed shows the lag, and the tracker's lag state finds it (prior 0 +- 50 ms)."""
+    from services.ranging.tracker import PhaseTracker
+
+    rng = np.random.default_rng(4)
+    tracker = PhaseTracker((3.67, 7.33), approaching=True, range_limits=(3.0, 60.0))
+    hops = rng.permutation(len(FCC_HOP_TABLE_HZ))
+    dt, lag, d = 1 / 30, 0.08, 3.67
+    times = np.arange(0.0, 7.0, dt / 10)
+    speed = 5.0 + 2.0 * 3.0 / (2 * math.pi) * (1 - np.cos(2 * math.pi * times / 3.0))  # a = 2 sin(2 pi t / 3)
+    along = 40.0 - np.concatenate([[0.0], np.cumsum((speed[1:] + speed[:-1]) / 2 * dt / 10)])
+    result = None
+    for n in range(int(7.0 / dt) - 3):
+        t = n * dt
+        f = FCC_HOP_TABLE_HZ[hops[int(t / 0.2) % len(hops)]]
+        r = math.hypot(float(np.interp(t, times, along)), d)
+        phase = ((-K * f * r + 1.3) / 2 + rng.normal(0, 0.05)) % math.pi
+        report = (float(np.interp(t - lag, times, speed)) + rng.normal(0, 0.02), 0.1)
+        result = tracker.update(t, f, phase, 0.05, report, speed_time_s=t)
+    best = int(np.argmax(tracker.ll))
+    assert result is not None and result.lane_index == 0
+    assert abs(tracker.x[best, 6] - lag) < 0.03, tracker.x[best, 6]
+
+
 def test_static_window_sums_match_the_reads_still_in_the_window():
     """The stopped-tag ranger keeps per-channel running sums; after reads have left its window
     they must equal sums over the reads still in it, and its range the per-read periodogram's."""

@@ -1,11 +1,14 @@
 """Moving tags: a bank of extended Kalman filters in road coordinates on the wrapped phase itself.
 
-State per hypothesis x = [u, v, a, phi0, e, b]: u the tag's along-road distance from the antenna's
-foot (upstream positive), v its speed, a its acceleration, phi0 the common phase offset and e the
-current channel's own small offset (both doubled domain; e is drawn afresh at each hop), b the
-injected speed's persistent error (a speedometer's scale error repeats in every report of a
-pass: counted as independent, 20 reports a second would make the filter sure of a speed that is
-1 % off, and sure of the lane that speed implies far from the antenna). The site
+State per hypothesis x = [u, v, a, phi0, e, b, tau]: u the tag's along-road distance from the
+antenna's foot (upstream positive), v its speed, a its acceleration, phi0 the common phase offset
+and e the current channel's own small offset (both doubled domain; e is drawn afresh at each
+hop), b the injected speed's persistent error (a speedometer's scale error repeats in every
+report of a pass: counted as independent, 20 reports a second would make the filter sure of a
+speed that is 1 % off, and sure of the lane that speed implies far from the antenna), and tau
+the speedometer's lag behind the time its reports carry (wheel-speed and CAN filtering: a
+report stamped t says v(t - tau); unmodelled, 50 ms of it reads as +-0.1 m/s of error at
+2 m/s^2, 2 % at 5 m/s, which b then chases and the lane inference with it). The site
 geometry gives r = sqrt(u^2 + d^2) with d the lane's closest-approach offset, so the measurement
 is psi = wrap(-K f r + phi0 + e + 2 m f [+ two-ray term]), with H = [-K f u / r, 0, 0, 1, 1, 0]. No
 per-hop phase reset is needed: phi0 is common to all channels, so each hop tests the absolute
@@ -30,7 +33,7 @@ from services.ranging import tracker_kernels as kernels
 from services.ranging.multifreq import CHANNEL_OFFSET_SIGMA_RAD, K, RSSI_AT_1M_DBM, TWO_PI
 from services.ranging.multipath import GroundPath
 
-N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b
+N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b, tau
 
 
 def doppler_to_radial_mps(doppler_hz, frequency_hz: float):
@@ -53,6 +56,10 @@ class TrackerParams:
     max_predicted_phase_sigma_rad: float = 1.0  # doubled phase; beyond it a read cannot be unwrapped
     channel_offset_sigma_rad: float = CHANNEL_OFFSET_SIGMA_RAD  # see update()
     speed_scale_sigma: float = 0.01  # persistent share of the injected speed's error (odometry scale)
+    # the speedometer's lag tau behind its reports' time stamps: a prior of 0 +- 50 ms, learnt
+    # from how the reports trail the phase's own speed while the vehicle accelerates
+    speed_lag_s: float = 0.0
+    speed_lag_sigma_s: float = 0.05
     doppler_sigma_hz: float = 3.0  # reader Doppler noise (Impinj reports it in 1/16 Hz; it is noisy)
     rssi_at_1m_dbm: float = RSSI_AT_1M_DBM  # coarse RSSI ranging, a weak per-read prior
     rssi_sigma_db: float = 12.0
@@ -137,7 +144,7 @@ class PhaseTracker:
         n = u.size
         r = np.hypot(u, d)
         phi0 = (psi + K * f * r - p.model_offset(f, r)) % TWO_PI  # explains this first read
-        self.x = np.stack([u, v, np.zeros(n), phi0, np.zeros(n), np.zeros(n)], axis=1)
+        self.x = np.stack([u, v, np.zeros(n), phi0, np.zeros(n), np.zeros(n), np.full(n, p.speed_lag_s)], axis=1)
         self.P = np.zeros((n, N_STATE, N_STATE))
         # phi0 is set from this read, phi0 = psi + K f r(u): it inherits u's uncertainty through
         # d phi0 / du = K f u / r (~77 rad per metre), fully correlated, so that only the
@@ -155,6 +162,7 @@ class PhaseTracker:
             self.P[:, 1, 5] = self.P[:, 5, 1] = -bias_var
         self.P[:, 2, 2] = 1.5 ** 2
         self.P[:, 4, 4] = self._channel_offset_var
+        self.P[:, 6, 6] = p.speed_lag_sigma_s ** 2
         self.lane, self.ll = lane, np.zeros(n)
         self.time_s = t
         self.channels = {round(f / 1e5)}
@@ -298,17 +306,11 @@ class PhaseTracker:
         u, v = float(self.x[best, 0]), float(self.x[best, 1])
         lane_index = int(self.lane[best])
         r_best = math.hypot(u, self.lane_offsets_m[lane_index])
-        ranges = np.hypot(self.x[:, 0], self._lane_offsets[self.lane])
-        weight = np.exp(self.ll - self.ll[best])
-        weight /= weight.sum()
-        r = float(weight @ ranges)
-        # var(r) of each hypothesis through r = sqrt(u^2 + d^2): (u / r)^2 var(u)
-        own_var = self.P[:, 0, 0] * np.square(self.x[:, 0] / np.maximum(ranges, 1e-3))
-        mixture_var = float(weight @ (own_var + np.square(ranges - r)))
-        rivals = self.ll > self.ll[best] - 3.0  # within 3 log-likelihood units of the best
-        spread = float(np.max(np.abs(ranges[rivals] - r_best)))
+        # rivals: hypotheses within 3 log-likelihood units of the best
+        r, mixture_var, lane_weight, spread = kernels.bank_summary(self.x, self.P, self.ll, self.lane,
+                                                                   self._lane_offsets, best, 3.0)
         sigma = math.sqrt(mixture_var + self._systematic_floor() ** 2)
-        lane_probability = min(float(weight[self.lane == lane_index].sum()), 1.0)
+        lane_probability = min(float(lane_weight), 1.0)
         sign = -1.0 if self.approaching else 1.0
         return TrackerResult(range_m=r, sigma_m=max(sigma, 1e-4), range_rate_mps=sign * v * u / max(r_best, 1e-3),
                              along_m=u, speed_mps=v, lane_index=lane_index, lane_probability=lane_probability,

@@ -4,7 +4,7 @@ One read updates every hypothesis of the bank with the same few small-matrix ope
 calls over ~100 hypotheses each operation cost more in call overhead than in arithmetic (about
 60 calls a read); compiled with numba, the loop over hypotheses does the same arithmetic once,
 in one call per step. The maths is that of the tracker's docstring, state
-x = [u, v, a, phi0, e, b]; every function works in place on the bank's arrays.
+x = [u, v, a, phi0, e, b, tau]; every function works in place on the bank's arrays.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit
 
 TWO_PI = 2.0 * math.pi
-N_STATE = 6
+N_STATE = 7
 
 
 @njit(cache=True)
@@ -62,15 +62,16 @@ def predict_and_report(x, P, ll, dt: float, sign: float, jerk: float, speed_repo
                        speed_var: float, age: float, hop: bool, channel_offset_var: float,
                        outlier_probability: float) -> None:
     """Constant-acceleration prediction over dt (clipped at rest: a vehicle does not reverse
-    through the zone), then an injected speed report (a measurement of v at its own time plus
-    the reports' persistent error, v - a * age + b; ``speed_var`` its white part only), then, at
-    a channel hop, a fresh draw of the channel's own offset e."""
+    through the zone), then an injected speed report (a measurement of v at its own time, less
+    the speedometer's unknown lag tau, plus the reports' persistent error: v - a (age + tau) + b;
+    ``speed_var`` its white part only), then, at a channel hop, a fresh draw of the channel's own
+    offset e."""
     n = x.shape[0]
     u_v, u_a, v_a = sign * dt, sign * dt * dt / 2.0, dt
     g0, g1, g2 = sign * dt ** 3 / 6.0, dt * dt / 2.0, dt
     q = jerk * jerk
     H = np.zeros(N_STATE)
-    H[1], H[2], H[5] = 1.0, -age, 1.0
+    H[1], H[5] = 1.0, 1.0
     PH = np.zeros(N_STATE)
     for i in range(n):
         if dt > 0.0:
@@ -90,7 +91,9 @@ def predict_and_report(x, P, ll, dt: float, sign: float, jerk: float, speed_repo
                 x[i, 1] = 0.0
                 x[i, 2] = max(x[i, 2], 0.0)
         if speed_report:
-            innovation = speed - (x[i, 1] - age * x[i, 2] + x[i, 5])
+            lag = age + x[i, 6]
+            H[2], H[6] = -lag, -x[i, 2]
+            innovation = speed - (x[i, 1] - lag * x[i, 2] + x[i, 5])
             S = _innovation_variance(P, i, H, speed_var, PH)
             ll[i] += _log_read_likelihood(innovation, S, outlier_probability, False)
             if innovation * innovation < 16.0 * S:
@@ -208,6 +211,39 @@ def prune_rows(x, ll, lane, lane_offsets, prune_log_likelihood: float, diversity
     return rows
 
 
+@njit(cache=True)
+def bank_summary(x, P, ll, lane, lane_offsets, best: int, rival_log_likelihood: float):
+    """What an estimate reports of the whole bank, in one pass: the posterior-mean range over
+    the hypotheses (weights exp(ll - ll[best])), the mixture's range variance (each one's own,
+    (u / r)^2 var(u), plus its distance from the mean), the posterior weight of the best
+    hypothesis' lane, and how far in range the rivals within ``rival_log_likelihood`` of the
+    best lie from it."""
+    n = x.shape[0]
+    r_best = math.sqrt(x[best, 0] ** 2 + lane_offsets[lane[best]] ** 2)
+    total = 0.0
+    mean = 0.0
+    same_lane = 0.0
+    spread = 0.0
+    ranges = np.empty(n)
+    weights = np.empty(n)
+    for i in range(n):
+        r = math.sqrt(x[i, 0] ** 2 + lane_offsets[lane[i]] ** 2)
+        w = math.exp(ll[i] - ll[best])
+        ranges[i], weights[i] = r, w
+        total += w
+        mean += w * r
+        if lane[i] == lane[best]:
+            same_lane += w
+        if ll[i] > ll[best] - rival_log_likelihood:
+            spread = max(spread, abs(r - r_best))
+    mean /= total
+    variance = 0.0
+    for i in range(n):
+        ratio = x[i, 0] / max(ranges[i], 1e-3)
+        variance += weights[i] * (P[i, 0, 0] * ratio * ratio + (ranges[i] - mean) ** 2)
+    return mean, variance / total, same_lane / total, spread
+
+
 def warm_up() -> None:
     """Run every kernel once on a tiny bank, with the argument types the tracker passes: numba
     compiles on first call (~10 s on a fresh install, then loads its cache in well under a
@@ -224,3 +260,4 @@ def warm_up() -> None:
     phase_read(x, P, ll, d, np.zeros(n), 150.0, 1.0, 0.04, 1.0, 0.02, True, -60.0, -16.0, 12.0, True, -1.0,
                -4.0, 0.25)
     prune_rows(x, ll, lane, offsets, 25.0, 1.0, 70.0, 50.0, 4000, 0.03, 0.03)
+    bank_summary(x, P, ll, lane, offsets, 0, 3.0)
