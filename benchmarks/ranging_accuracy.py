@@ -30,6 +30,7 @@ says what share they are.
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
@@ -134,6 +135,7 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     finite = bounds[valid][np.isfinite(bounds[valid])]
     moving_tracks = [t for t in tracks if not t.coasting and t.time_s - t0 >= after_s]
     fused = np.array([t.s_m - np.interp(t.time_s, truth_t, truth_s) for t in moving_tracks])
+    fused_sigma = np.array([math.sqrt(max(t.covariance[0][0], 0.0)) for t in moving_tracks])
     return dict(rmse=float(np.sqrt(np.mean(err ** 2))), p95=float(np.percentile(np.abs(err), 95)),
                 max=float(np.abs(err).max()), first=first_valid, outliers=float(np.mean(np.abs(err) > 1.0)),
                 us_per_read=cost / len(recording.reads) * 1e6, n=int(err.size),
@@ -141,6 +143,7 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
                 crlb=float(np.sqrt(np.mean(finite))) if finite.size else float("nan"),
                 fused=float(np.sqrt(np.mean(fused ** 2))) if fused.size else float("nan"),
                 fused_outliers=float(np.mean(np.abs(fused) > 1.0)) if fused.size else float("nan"),
+                fused_honest=float(np.mean(np.abs(fused) <= 2 * fused_sigma)) if fused.size else float("nan"),
                 every=dict(truth=truth, err=err_all, valid=valid, bound=bounds))
 
 
@@ -174,7 +177,7 @@ def by_distance_rows(label: str, results: list[dict | None]) -> list[str]:
 def row(label: str, results: list[dict | None]) -> str:
     good = [r for r in results if r]
     if not good:
-        return f"| {label} | - | - | - | - | - | - | - | - | - | - | - |"
+        return f"| {label} | - | - | - | - | - | - | - | - | - | - | - | - |"
     mean = lambda k: float(np.mean([r[k] for r in good]))  # noqa: E731
     rmse = float(np.sqrt(np.mean([r["rmse"] ** 2 for r in good])))
     crlb = float(np.sqrt(np.mean([r["crlb"] ** 2 for r in good])))
@@ -182,10 +185,12 @@ def row(label: str, results: list[dict | None]) -> str:
     fused_rmse = f"{float(np.sqrt(np.mean(np.square(fused)))):.3f}" if fused else "-"
     fused_out = [r["fused_outliers"] for r in good if np.isfinite(r["fused_outliers"])]
     fused_outliers = f"{100 * float(np.mean(fused_out)):.1f} %" if fused_out else "-"
+    fused_in = [r["fused_honest"] for r in good if np.isfinite(r["fused_honest"])]
+    fused_honest = f"{100 * float(np.mean(fused_in)):.0f} %" if fused_in else "-"
     return (f"| {label} | {rmse:.3f} | {mean('p95'):.3f} | {max(r['max'] for r in good):.2f} | {mean('first'):.2f} | "
             f"{100 * mean('outliers'):.1f} % | {100 * mean('coverage'):.0f} % | {100 * mean('honest'):.0f} % | "
             f"{rmse / crlb:.2f} | {fused_rmse} | "
-            f"{fused_outliers} | {mean('us_per_read'):.0f} |")
+            f"{fused_outliers} | {fused_honest} | {mean('us_per_read'):.0f} |")
 
 
 def main() -> None:
@@ -202,8 +207,9 @@ def main() -> None:
     cal = site_calibration(site)
     slope_only = AntennaCalibration(cal.slope_rad_per_hz, 0.0)
     print("| case / method | RMSE m | p95 m | max m | first valid s | outliers >1 m | valid estimates "
-          "| error within 2 sigma | RMSE / sqrt(CRLB) | fused s RMSE m | fused outliers >1 m | us/read |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "| error within 2 sigma | RMSE / sqrt(CRLB) | fused s RMSE m | fused outliers >1 m | fused s within 2 sigma "
+          "| us/read |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     static_methods = (("thesis", "thesis", slope_only), ("multifreq", "multifreq", cal),
                       ("multifreq, free-space model", "multifreq", slope_only))
     for distance in [float(d) for d in args.distances.split(",") if d]:
