@@ -14,7 +14,8 @@ two-ray ground multipath (Gamma = -0.3), the read-rate model and 12-bit quantiza
 statistics use estimates made after the first 2 s of reads (static) or all estimates within
 40 m (moving) that are neither warming up nor flagged ambiguous; "valid estimates" is that share
 of all estimates. "Error within 2 sigma" checks each estimate's stated 1-sigma: an honest sigma
-puts ~95 % of the errors inside two of it. The bound column compares with the Cramer-Rao bound of the reads so far under
+puts ~95 % of the errors inside two of it ("fused s within 2 sigma": the same for the fused
+track's published covariance). The bound column compares with the Cramer-Rao bound of the reads so far under
 the simulated physics (two-ray reflection, per-channel offset jitter): for a static tag with its
 offset unknown; for a pass with position, speed, offset and acceleration unknown (acceleration
 piecewise linear between knots 0.5 s apart, 1.5 m/s^2 RMS prior, as smooth as the simulated

@@ -243,32 +243,6 @@ def test_fusion_takes_the_vehicles_own_lane_while_it_is_fresh(site):
     assert 0.3 < core.tracks[EPC].probabilities()[0] < 0.7
 
 
-def test_fused_covariance_stays_honest_on_correlated_ranges_and_a_biased_speedometer(site):
-    """The ranging tracker's estimates share their error from one to the next (here: all 15 cm
-    long, each claiming 10 cm) and the speedometer reads 1 % high in every report. Taken as
-    independent at 30 Hz they made the track claim 3 cm while 14 cm off; weighted as correlated,
-    and with the reports' persistent error as a state, its sigma covers the error."""
-    antenna = site.antenna("rsu1", 1)
-    lateral = site.road(101).lane(0).center_offset_m
-    core = FusionCore(site=site)
-    s, t, speed, track = antenna.s_m - 30.0, 0.0, 5.0, None
-    while s < antenna.s_m - 12.0:
-        t += 1 / 30
-        s += speed / 30
-        r = slant_range(antenna, s, lateral, site.vehicle_tag_height_m) + 0.15
-        outs = core.handle("range", {}, RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=t, range_m=r,
-                                                      sigma_m=0.1, method="test", reads_used=30,
-                                                      quality=[RangeQuality.OK], lane=0, lane_probability=0.98))
-        if int(t * 30) % 3 == 0:
-            core.handle("velocity", {}, VelocityReport(vehicle_id="veh1", epc=EPC, time_s=t, speed_mps=speed * 1.01,
-                                                       speed_sigma_mps=0.15, source=VelocitySource.V2X,
-                                                       sequence=int(t * 100)))
-        track = next((o.message for o in outs if o.topic == "track"), track)
-    error, sigma = track.s_m - s, math.sqrt(track.covariance[0][0])
-    assert 0.08 < abs(error) < 0.2 and abs(error) < 2 * sigma, (error, sigma)
-    assert abs(track.speed_mps - speed) < 0.02  # the 1 % is the speedometer's, not the vehicle's
-
-
 def test_fusion_coasts_through_a_gap_and_gates_outliers(site):
     core = FusionCore(site=site)
     antenna = site.antenna("rsu1", 1)

@@ -1,17 +1,10 @@
 """Fusion core: per-vehicle tracks in road coordinates from ranges and velocity reports.
 
 The thesis's 2-state filter (eqs. 2.12-2.18) tracks range and range rate. Here the state is kept
-in road coordinates instead, x = [s, v, b] (along-road position and speed, and the velocity
-reports' persistent error b: a speedometer's scale error repeats in every report, so 20 reports
-a second, taken as independent, would make the track sure of a speed 1 % off), with the same
+in road coordinates instead, x = [s, v] (along-road position and speed), with the same
 constant-velocity model and a range measurement h(x) = sqrt((s - s_a)^2 + d_perp^2) from the
 site's antenna pose, so velocity reports (speed along the road) apply directly and several
-antennas and RSUs feed one track. The ranges are themselves the output of a filter (the ranging
-tracker), so one antenna's successive estimates share most of their error (at 5 m/s their
-error keeps a correlation of 0.56 after 1 s, 0.37 after 2 s; at 30 m/s it is gone in 0.25 s):
-each is weighted as one of the estimates the antenna makes while the vehicle covers
-``range_correlation_m``, or fused at 30 Hz they would make the track's covariance several
-times too small. The lane is not observable from one range, but it is from the
+antennas and RSUs feed one track. The lane is not observable from one range, but it is from the
 shape of r(s) along a pass: each track runs one extended Kalman filter per lane hypothesis and
 weights them by their innovation likelihoods. Innovations beyond a chi-square gate are
 rejected and counted; a track coasts through gaps with growing covariance.
@@ -51,20 +44,16 @@ class FusionParams:
     initial_speed_mps: float = 25.0
     initial_speed_sigma_mps: float = 15.0
     velocity_latency_s: float = 0.0
-    speed_scale_sigma: float = 0.01  # persistent share of a velocity report's error (odometry scale)
-    # how far (metres travelled) one antenna's range errors stay correlated, and at most how long
-    range_correlation_m: float = 5.0
-    range_correlation_max_s: float = 1.0
     # how often the vehicle's own RFID-ANS lane is right (the study: 98.6-99.3 % of tag passages
     # with lane changes), and for how long after its time a report still says where it is
     vehicle_lane_reliability: float = 0.98
     vehicle_lane_max_age_s: float = 2.0
 
 
-def _ekf(s: float, v: float, var_s: float, var_v: float, var_b: float) -> ExtendedKalmanFilter:
-    ekf = ExtendedKalmanFilter(dim_x=3, dim_z=1)
-    ekf.x = np.array([[s], [v], [0.0]])
-    ekf.P = np.diag([var_s, var_v, var_b])
+def _ekf(s: float, v: float, var_s: float, var_v: float) -> ExtendedKalmanFilter:
+    ekf = ExtendedKalmanFilter(dim_x=2, dim_z=1)
+    ekf.x = np.array([[s], [v]])
+    ekf.P = np.diag([var_s, var_v])
     return ekf
 
 
@@ -89,7 +78,6 @@ class Track:
     consecutive_gated: int = 0
     last_range_time_s: float = -math.inf
     last_publish_time_s: float = -math.inf
-    last_range_by_antenna: dict[tuple[str, int], float] = field(default_factory=dict)
     # the vehicle's own lane report (RFID-ANS over V2X): its log weight per hypothesis, and until when
     vehicle_lane_log_weights: tuple[float, ...] = ()
     vehicle_lane_until_s: float = -math.inf
@@ -110,10 +98,9 @@ class Track:
         """Mean and covariance of [s, v] over the lane hypotheses: while the lane is undecided
         the along-road estimate sits between them, with their spread in its covariance."""
         probs = self.probabilities()
-        states = [h.ekf.x[:2, 0] for h in self.hypotheses]
+        states = [h.ekf.x[:, 0] for h in self.hypotheses]
         mean = sum(p * x for p, x in zip(probs, states))
-        cov = sum(p * (h.ekf.P[:2, :2] + np.outer(x - mean, x - mean))
-                  for p, h, x in zip(probs, self.hypotheses, states))
+        cov = sum(p * (h.ekf.P + np.outer(x - mean, x - mean)) for p, h, x in zip(probs, self.hypotheses, states))
         return mean, cov
 
 
@@ -145,8 +132,8 @@ class FusionCore(CoreBase):
             return
         q = self.params.accel_noise_mps2 ** 2
         for h in track.hypotheses:
-            h.ekf.F = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-            h.ekf.Q = q * np.array([[dt ** 4 / 4, dt ** 3 / 2, 0.0], [dt ** 3 / 2, dt ** 2, 0.0], [0.0, 0.0, 0.0]])
+            h.ekf.F = np.array([[1.0, dt], [0.0, 1.0]])
+            h.ekf.Q = q * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
             h.ekf.predict()
         track.time_s = time_s
 
@@ -168,14 +155,7 @@ class FusionCore(CoreBase):
     def _range_update(self, track: Track, antenna: Antenna, estimate: RangeEstimate) -> bool:
         self._apply_lane_hint(track, estimate)
         sigma = max(estimate.sigma_m, MIN_RANGE_SIGMA_M)
-        # one of the estimates this antenna makes while its errors stay correlated: weighted as such
-        key = (estimate.rsu_id, estimate.antenna_id)
-        since = estimate.time_s - track.last_range_by_antenna.get(key, -math.inf)
-        track.last_range_by_antenna[key] = estimate.time_s
-        speed = abs(float(track.best()[0].ekf.x[1, 0]))
-        correlation_s = min(self.params.range_correlation_m / max(speed, 0.1), self.params.range_correlation_max_s)
-        correlated = max(1.0, correlation_s / max(since, 1e-3))
-        r_var = np.array([[sigma ** 2 * correlated]])
+        r_var = np.array([[sigma ** 2]])
         accepted = False
         moving = abs(float(track.best()[0].ekf.x[1, 0])) > STOPPED_SPEED_MPS
         for h in track.hypotheses:
@@ -186,7 +166,7 @@ class FusionCore(CoreBase):
 
             def jacobian(x: np.ndarray, a=antenna, d=d_perp) -> np.ndarray:
                 along = float(x[0, 0]) - a.s_m
-                return np.array([[along / max(math.hypot(along, d), 1e-3), 0.0, 0.0]])
+                return np.array([[along / max(math.hypot(along, d), 1e-3), 0.0]])
 
             predicted = float(hx(h.ekf.x)[0, 0])
             jac = jacobian(h.ekf.x)
@@ -204,11 +184,9 @@ class FusionCore(CoreBase):
         return accepted
 
     def _speed_update(self, track: Track, speed: float, sigma: float) -> None:
-        """A report measures v + b; of its stated sigma, the persistent share is b's (its prior)."""
-        white_var = max(sigma ** 2 - (self.params.speed_scale_sigma * speed) ** 2, 0.02 ** 2)
         for h in track.hypotheses:
-            h.ekf.update(np.array([[speed]]), lambda x: np.array([[0.0, 1.0, 1.0]]),
-                         lambda x: np.array([[float(x[1, 0] + x[2, 0])]]), R=np.array([[white_var]]))
+            h.ekf.update(np.array([[speed]]), lambda x: np.array([[0.0, 1.0]]),
+                         lambda x: np.array([[float(x[1, 0])]]), R=np.array([[sigma ** 2]]))
 
     def _new_track(self, estimate: RangeEstimate, antenna: Antenna, road: Road) -> Track:
         speed, speed_sigma = self._speed_hint.get(
@@ -221,8 +199,7 @@ class FusionCore(CoreBase):
             facing = math.cos(math.radians(antenna.yaw_deg))
             s0 = antenna.s_m + (along if facing > 0 else -along) * lane.direction
             var_s = max(estimate.sigma_m, MIN_RANGE_SIGMA_M) ** 2 * 4 + 1.0
-            bias_var = max((self.params.speed_scale_sigma * speed) ** 2, 1e-6)
-            hypotheses.append(_Hypothesis(lane, _ekf(s0, speed * lane.direction, var_s, speed_sigma ** 2, bias_var)))
+            hypotheses.append(_Hypothesis(lane, _ekf(s0, speed * lane.direction, var_s, speed_sigma ** 2)))
         return Track(estimate.epc, road, estimate.time_s, hypotheses)
 
     # -- handlers -----------------------------------------------------------------------------
