@@ -175,7 +175,11 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from services.common.config import load_profile
 
     profile = load_profile(args.profile)
-    result = replay(mcap_records(args.mcap), profile, args.service, args.tolerance, args.instance)
+    try:
+        result = replay(mcap_records(args.mcap), profile, args.service, args.tolerance, args.instance)
+    except ValueError as exc:  # an --instance the recording has no journal of
+        print(f"rfidnav replay: {exc}", file=sys.stderr)
+        return 2
     print(f"{args.service}: {result.inputs} inputs replayed in {result.order} order, {result.produced} outputs "
           f"produced, {result.matched} of {result.recorded} recorded outputs reproduced "
           f"({100 * result.match_ratio:.1f} %)")

@@ -76,6 +76,9 @@ def _journal_order(records: list[tuple[str, str, bytes]], inputs: list[tuple[str
     if not batches:
         return inputs
     chosen = instance if instance is not None else next(iter(batches))
+    if chosen not in batches:
+        raise ValueError(f"no input journal of {service} instance {chosen!r} in the recording "
+                         f"(it has: {', '.join(sorted(batches))})")
     by_digest: dict[str, deque] = {}
     for record in inputs:
         by_digest.setdefault(input_digest(record[0], record[2]), deque()).append(record)

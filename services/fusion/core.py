@@ -148,9 +148,8 @@ class FusionCore(CoreBase):
                 h.log_weight += LANE_HINT_WEIGHT if h.lane.index == estimate.lane else -LANE_HINT_WEIGHT
             return
         p = min(max(estimate.lane_probability, LANE_PROBABILITY_RANGE[0]), LANE_PROBABILITY_RANGE[1])
-        others = max(len(track.hypotheses) - 1, 1)
-        for h in track.hypotheses:
-            h.estimator_log_weight = math.log(p) if h.lane.index == estimate.lane else math.log((1 - p) / others)
+        for h, weight in zip(track.hypotheses, _lane_log_weights(track.hypotheses, estimate.lane, p)):
+            h.estimator_log_weight = weight
 
     def _range_update(self, track: Track, antenna: Antenna, estimate: RangeEstimate) -> bool:
         self._apply_lane_hint(track, estimate)
@@ -278,10 +277,8 @@ class FusionCore(CoreBase):
         position = self._vehicle_lanes.get(track.vehicle_id) if track.vehicle_id else None
         if position is None or position.road_id != track.road.road_id:
             return
-        p = self.params.vehicle_lane_reliability
-        others = max(len(track.hypotheses) - 1, 1)
-        track.vehicle_lane_log_weights = tuple(
-            math.log(p) if h.lane.index == position.lane else math.log((1 - p) / others) for h in track.hypotheses)
+        track.vehicle_lane_log_weights = _lane_log_weights(track.hypotheses, position.lane,
+                                                           self.params.vehicle_lane_reliability)
         track.vehicle_lane_until_s = position.time_s + self.params.vehicle_lane_max_age_s
 
     def _maybe_publish(self, track: Track, coasting: bool) -> list[Output]:
@@ -305,6 +302,13 @@ class FusionCore(CoreBase):
 
     def diagnostics(self) -> dict[str, float | int | str]:
         return {"tracks": len(self.tracks), "gated": self.gated, "reinitialized": self.reinitialized}
+
+
+def _lane_log_weights(hypotheses: list[_Hypothesis], lane: int, probability: float) -> tuple[float, ...]:
+    """Log weights that give ``lane`` this probability and share the rest among the others."""
+    others = max(len(hypotheses) - 1, 1)
+    return tuple(math.log(probability) if h.lane.index == lane else math.log((1 - probability) / others)
+                 for h in hypotheses)
 
 
 def location_fix(track: FusedTrack, road: Road, lane: Lane) -> LocationFix:
