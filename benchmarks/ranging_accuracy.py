@@ -57,6 +57,19 @@ def as_csv_reads(recording: Recording) -> list[CsvRead]:
     return [CsvRead(r.time_s, r.antenna_id, r.epc, r.frequency_hz, r.phase_rad, r.peak_rssi_dbm) for r in recording.reads]
 
 
+def read_channels_and_sigmas(recording: Recording) -> tuple[np.ndarray, np.ndarray]:
+    """Each read's frequency and reported-phase sigma (the estimator's noise model of its RSSI)."""
+    phase_sigma = StaticRanger().phase_sigma
+    return (np.array([r.frequency_hz for r in recording.reads]),
+            np.array([phase_sigma(r.peak_rssi_dbm) for r in recording.reads]))
+
+
+def ground_path(recording: Recording, reflection: float = REALISTIC_RF.two_ray_reflection) -> GroundPath:
+    """The recording's antenna's view of the ground (default: the simulated reflection)."""
+    antenna = recording.site.rsus[0].antennas[0]
+    return GroundPath(antenna.height_m, recording.site.vehicle_tag_height_m, reflection)
+
+
 def site_calibration(site, seed: int = 1000) -> AntennaCalibration:
     """What a deployment does once per site: static recordings at known distances (other seeds
     than the benchmark's), fitted with the antenna and tag heights: offset slope m and Gamma."""
@@ -109,12 +122,10 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     err, sigma_m = err_all[valid], sigma_all[valid]
     # Cramer-Rao bound from every read up to each estimate, for the simulated physics (the true
     # two-ray reflection at the true range, the channel offset jitter)
-    sigma = StaticRanger().phase_sigma
-    freqs = np.array([r.frequency_hz for r in recording.reads])
-    sig = np.array([sigma(r.peak_rssi_dbm) for r in recording.reads])
+    freqs, sig = read_channels_and_sigmas(recording)
     read_t = np.array([r.time_s for r in recording.reads])
     antenna = recording.site.rsus[0].antennas[0]
-    ground = GroundPath(antenna.height_m, recording.site.vehicle_tag_height_m, REALISTIC_RF.two_ray_reflection)
+    ground = ground_path(recording)
     truth_t = np.array([x.time_s for x in recording.truth])
     truth_s = np.array([x.s_m for x in recording.truth])
     if max_range < 1e9:

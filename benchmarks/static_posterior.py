@@ -20,9 +20,9 @@ import argparse
 
 import numpy as np
 
-from benchmarks.ranging_accuracy import site_calibration
+from benchmarks.ranging_accuracy import ground_path, read_channels_and_sigmas, site_calibration
 from services.common.config import load_profile
-from services.ranging.multifreq import K, StaticRanger, crlb_range_variance
+from services.ranging.multifreq import K, crlb_range_variance
 from services.ranging.multipath import GroundPath
 from sim.ranging_scenarios import REALISTIC_RF, Recording, static_recording
 
@@ -30,10 +30,9 @@ from sim.ranging_scenarios import REALISTIC_RF, Recording, static_recording
 def range_posterior(recording: Recording, slope_rad_per_hz: float, ground: GroundPath,
                     ranges: np.ndarray) -> np.ndarray:
     """Posterior over ``ranges`` (flat prior) from every read of the recording."""
-    phase_sigma = StaticRanger().phase_sigma
-    f = np.array([r.frequency_hz for r in recording.reads])
+    f, phase_sigmas = read_channels_and_sigmas(recording)
     psi = (2 * np.array([r.phase_rad for r in recording.reads]) - 2 * slope_rad_per_hz * f) % (2 * np.pi)
-    weights = 1.0 / np.square(2 * np.array([phase_sigma(r.peak_rssi_dbm) for r in recording.reads]))
+    weights = 1.0 / np.square(2 * phase_sigmas)
     channels, channel_of = np.unique(f, return_inverse=True)
     phasors = np.zeros(channels.size, dtype=complex)
     np.add.at(phasors, channel_of, weights * np.exp(1j * psi))
@@ -53,7 +52,6 @@ def main() -> None:
     args = parser.parse_args()
     site = load_profile("sim").site
     cal = site_calibration(site)
-    sigma = StaticRanger().phase_sigma
     print("| distance m | posterior 1-sigma m (RMS over runs) | posterior-mean error RMSE m | sqrt(CRLB) m |")
     print("| --- | --- | --- | --- |")
     for distance in [float(d) for d in args.distances.split(",") if d]:
@@ -61,18 +59,14 @@ def main() -> None:
         for seed in range(args.seeds):
             recording = static_recording(site, distance, seed)
             true_range = float(recording.true_range(np.array([recording.reads[-1].time_s]))[0])
-            antenna = recording.site.rsus[0].antennas[0]
-            ground = GroundPath(antenna.height_m, recording.site.vehicle_tag_height_m, cal.ground_reflection)
             ranges = np.linspace(max(distance - 1.5, 0.5), distance + 1.5, 1201)
-            posterior = range_posterior(recording, cal.slope_rad_per_hz, ground, ranges)
+            posterior = range_posterior(recording, cal.slope_rad_per_hz, ground_path(recording, cal.ground_reflection),
+                                        ranges)
             mean = float(posterior @ ranges)
             spreads.append(float(posterior @ np.square(ranges - mean)))
             errors.append((mean - true_range) ** 2)
-            f = np.array([r.frequency_hz for r in recording.reads])
-            s = np.array([sigma(r.peak_rssi_dbm) for r in recording.reads])
-            true_ground = GroundPath(antenna.height_m, recording.site.vehicle_tag_height_m,
-                                     REALISTIC_RF.two_ray_reflection)
-            bounds.append(crlb_range_variance(f, s, true_ground, true_range, REALISTIC_RF.channel_jitter_rad))
+            f, s = read_channels_and_sigmas(recording)
+            bounds.append(crlb_range_variance(f, s, ground_path(recording), true_range, REALISTIC_RF.channel_jitter_rad))
         print(f"| {distance:g} | {np.sqrt(np.mean(spreads)):.3f} | {np.sqrt(np.mean(errors)):.3f} | "
               f"{np.sqrt(np.mean(bounds)):.3f} |", flush=True)
 
