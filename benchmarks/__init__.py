@@ -1,1 +1,1 @@
-"""Benchmarks that print their figures: `python -m benchmarks.<name> --help`."""
+"""Benchmarks that print their figures: `python -m rfidnav.benchmarks.<name> --help`."""

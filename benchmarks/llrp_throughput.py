@@ -1,6 +1,6 @@
 """Reader-gateway throughput: LLRP bytes over TCP -> decode -> TagRead -> zenoh, end to end.
 
-    python -m benchmarks.llrp_throughput [--offered 30000] [--seconds 10]
+    python -m rfidnav.benchmarks.llrp_throughput [--offered 30000] [--seconds 10]
 
 Three processes on this machine: an emulated reader flooding RO_ACCESS_REPORTs
 (`rfidnav sim reader --flood`), the real reader-gateway service connected to it over LLRP, and
@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 
-from services.common.bus import ZenohSettings, open_session
+from rfidnav.services.shell.bus import ZenohSettings, open_session
 
 
 def free_port() -> int:
@@ -25,11 +25,11 @@ def free_port() -> int:
 
 
 def baseline(reports_per_frame: int = 64, frames: int = 300) -> float:
-    from schemas.rf_bands import FCC_HOP_TABLE_HZ
-    from services.common.bus import encode
-    from services.reader_gateway import llrp
-    from services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
-    from sim.reader_emulator import FloodSource
+    from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+    from rfidnav.services.shell.bus import encode
+    from rfidnav.services.reader_gateway import llrp
+    from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
+    from rfidnav.sim.reader_emulator import FloodSource
 
     source = FloodSource(1e6)
     source.take(0)

@@ -1,6 +1,6 @@
 """Ranging accuracy benchmark: thesis method vs multifreq, same recordings, printed as a table.
 
-    python -m benchmarks.ranging_accuracy [--seeds N] [--moving-seeds N] [--distances 2,10,20,30,40] [--speeds 1,5,15,30]
+    python -m rfidnav.benchmarks.ranging_accuracy [--seeds N] [--moving-seeds N] [--distances 2,10,20,30,40] [--speeds 1,5,15,30]
 
 First, as a deployment would once per site, a calibration from static recordings at 3, 5, 7 and
 12 m (their own seeds) fits the offset slope m and the ground reflection Gamma; the thesis method
@@ -36,14 +36,15 @@ import time
 
 import numpy as np
 
-from services.common.config import load_profile
-from services.fusion.core import FusionCore
-from services.ranging.core import RangingCore
-from services.ranging.calibration import AntennaCalibration, CsvRead, calibrate
-from services.ranging.multifreq import SpeedReports, StaticRanger, crlb_moving_range_variance, crlb_range_variance
-from services.ranging.multipath import GroundPath
-from sim.scenario import OdometryParams
-from sim.ranging_scenarios import REALISTIC_RF, Recording, as_outputs, bench_site, moving_recording, static_recording
+from rfidnav.services.common.config import load_profile
+from rfidnav.services.fusion.core import FusionCore
+from rfidnav.services.ranging.core import RangingCore
+from rfidnav.services.ranging.calibration import AntennaCalibration, CsvRead, calibrate
+from rfidnav.services.ranging.bounds import SpeedReports, crlb_moving_range_variance, crlb_range_variance
+from rfidnav.services.ranging.static_solver import StaticRanger
+from rfidnav.services.ranging.multipath import GroundPath
+from rfidnav.schemas.scenario import OdometryParams
+from rfidnav.sim.ranging_scenarios import REALISTIC_RF, Recording, as_outputs, bench_site, moving_recording, static_recording
 
 CALIBRATION_DISTANCES_M = (3.0, 3.5, 4.0, 4.5, 5.0, 6.0, 7.0, 8.0, 10.0, 12.0)
 # The pass bound's acceleration model: piecewise linear between knots 0.5 s apart, each knot

@@ -1,6 +1,6 @@
 """Ranging cost: reads per second one core keeps up with, many tags at once.
 
-    python -m benchmarks.ranging_cost [--tags 50] [--repeat 5]
+    python -m rfidnav.benchmarks.ranging_cost [--tags 50] [--repeat 5]
 
 Interleaves the reads of many tags (stopped tags from the static scenario, moving tags from
 30 m/s passes, each tag with its own EPC) into one stream and times the ranging core alone
@@ -13,11 +13,11 @@ from __future__ import annotations
 import argparse
 import time
 
-from services.common.config import load_profile
-from services.common.core import Output
-from services.ranging.core import RangingCore
-from services.ranging.tracker_kernels import warm_up
-from sim.ranging_scenarios import as_outputs, moving_recording, static_recording
+from rfidnav.services.common.config import load_profile
+from rfidnav.services.common.core import Output
+from rfidnav.services.ranging.core import RangingCore
+from rfidnav.services.ranging.tracker_kernels import warm_up
+from rfidnav.sim.ranging_scenarios import as_outputs, moving_recording, static_recording
 
 
 def stream(recordings, tags: int) -> list[Output]:

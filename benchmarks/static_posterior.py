@@ -1,6 +1,6 @@
 """How well a static tag's reads can place it at all: the range posterior, next to the local bound.
 
-    python -m benchmarks.static_posterior [--seeds 10] [--distances 2,2.5,3,4,10,40]
+    python -m rfidnav.benchmarks.static_posterior [--seeds 10] [--distances 2,2.5,3,4,10,40]
 
 The Cramer-Rao bound is local (a derivative at the true range) and cannot see a likelihood that
 is flat over a stretch of ranges. Near the antenna the two-ray ground reflection makes one: the
@@ -20,11 +20,12 @@ import argparse
 
 import numpy as np
 
-from benchmarks.ranging_accuracy import ground_path, read_channels_and_sigmas, site_calibration
-from services.common.config import load_profile
-from services.ranging.multifreq import K, crlb_range_variance
-from services.ranging.multipath import GroundPath
-from sim.ranging_scenarios import REALISTIC_RF, Recording, static_recording
+from rfidnav.benchmarks.ranging_accuracy import ground_path, read_channels_and_sigmas, site_calibration
+from rfidnav.services.common.config import load_profile
+from rfidnav.services.ranging.bounds import crlb_range_variance
+from rfidnav.services.ranging.model import K
+from rfidnav.services.ranging.multipath import GroundPath
+from rfidnav.sim.ranging_scenarios import REALISTIC_RF, Recording, static_recording
 
 
 def range_posterior(recording: Recording, slope_rad_per_hz: float, ground: GroundPath,

@@ -8,15 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-SERVICE_MODULES = {
-    "sim": "sim.main",
-    "reader_gateway": "services.reader_gateway.main",
-    "velocity_injection": "services.velocity_injection.main",
-    "ranging": "services.ranging.main",
-    "fusion": "services.fusion.main",
-    "lane_positioning": "services.lane_positioning.main",
-    "recorder": "services.recorder.main",
-}
+from rfidnav.services.registry import SERVICES, ProfileError
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
@@ -28,7 +20,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
 
 
 def _connect_settings(args: argparse.Namespace):
-    from services.common.bus import ZenohSettings
+    from rfidnav.services.shell.bus import ZenohSettings
 
     return ZenohSettings(mode=args.mode, connect=args.connect or ["tcp/127.0.0.1:7447"])
 
@@ -36,7 +28,7 @@ def _connect_settings(args: argparse.Namespace):
 def _cmd_echo(args: argparse.Namespace) -> int:
     import queue
 
-    from services.common.bus import open_session
+    from rfidnav.services.shell.bus import open_session
 
     received: queue.Queue = queue.Queue()
     with open_session(_connect_settings(args)) as session:
@@ -67,7 +59,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
 
 
 def _cmd_schema(args: argparse.Namespace) -> int:
-    from schemas.export import export_json_schemas
+    from rfidnav.schemas.export import export_json_schemas
 
     for path in export_json_schemas(Path(args.directory)):
         print(path)
@@ -75,7 +67,7 @@ def _cmd_schema(args: argparse.Namespace) -> int:
 
 
 def _cmd_topics(args: argparse.Namespace) -> int:
-    from schemas.topics import markdown_table
+    from rfidnav.schemas.topics import markdown_table
 
     print(markdown_table())
     return 0
@@ -94,7 +86,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_recover(args: argparse.Namespace) -> int:
-    from services.recorder.recover import recover
+    from rfidnav.services.recorder.recover import recover
 
     out = args.out or str(args.damaged).removesuffix(".part").removesuffix(".mcap") + ".recovered.mcap"
     print(f"{recover(args.damaged, out)} messages recovered into {out}")
@@ -102,7 +94,7 @@ def _cmd_recover(args: argparse.Namespace) -> int:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
-    from services.lane_positioning.design import DesignInputs, parse_length, parse_speed, report
+    from rfidnav.services.lane_positioning.design import DesignInputs, parse_length, parse_speed, report
 
     defaults = DesignInputs()
     inputs = DesignInputs(
@@ -118,7 +110,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
 
 
 def _cmd_ans_study(args: argparse.Namespace) -> int:
-    from sim.ans_study import StudyConfig, run_study, write_outputs
+    from rfidnav.sim.ans_study import StudyConfig, run_study, write_outputs
 
     started = time.perf_counter()
     results = run_study(StudyConfig(runs=args.runs, lane_changes_per_mile=args.lane_changes_per_mile), seed=args.seed)
@@ -130,7 +122,7 @@ def _cmd_ans_study(args: argparse.Namespace) -> int:
 
 
 def _cmd_sim_reader(args: argparse.Namespace) -> int:
-    from sim.reader_emulator import run_standalone
+    from rfidnav.sim.reader_emulator import run_standalone
 
     run_standalone(args.host, args.port, args.tags, args.rate, args.flood)
     return 0
@@ -138,7 +130,7 @@ def _cmd_sim_reader(args: argparse.Namespace) -> int:
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from rfidnav.offline import run_calibrate
-    from schemas.site import load_site
+    from rfidnav.schemas.site import load_site
 
     if len(args.distance) != len(args.reads):
         print("give one --distance per reads CSV", file=sys.stderr)
@@ -161,8 +153,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 def _cmd_range(args: argparse.Namespace) -> int:
     from rfidnav.offline import run_range
-    from schemas.site import load_site
-    from services.common.config import load_profile
+    from rfidnav.schemas.site import load_site
+    from rfidnav.services.registry import load_profile
 
     site = load_site(args.site) if args.site else load_profile("sim").site
     count = run_range(args.reads, site, args.out, args.velocity, args.calibration, args.method, args.rsu)
@@ -172,7 +164,7 @@ def _cmd_range(args: argparse.Namespace) -> int:
 
 def _cmd_replay(args: argparse.Namespace) -> int:
     from rfidnav.replay import mcap_records, replay
-    from services.common.config import load_profile
+    from rfidnav.services.registry import load_profile
 
     profile = load_profile(args.profile)
     try:
@@ -210,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_up)
 
     p = sub.add_parser("run", help="run one service (rfidnav run <service> --help)", add_help=False)
-    p.add_argument("service", choices=sorted(SERVICE_MODULES))
+    p.add_argument("service", choices=list(SERVICES))
     p.set_defaults(func=None)
 
     for name, helptext in (("echo", "print every message on a key expression as JSON lines"),
@@ -298,8 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("replay", help="feed a recording's inputs through a service core and compare its outputs")
     p.add_argument("mcap")
-    p.add_argument("--service", required=True, choices=["reader_gateway", "velocity_injection", "ranging", "fusion",
-                                                         "lane_positioning"])
+    p.add_argument("--service", required=True, choices=[n for n, e in SERVICES.items() if e.replayable])
     p.add_argument("--profile", default="sim")
     p.add_argument("--tolerance", type=float, default=1e-6)
     p.add_argument("--instance", default=None,
@@ -316,11 +307,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["run"] and len(argv) >= 2 and argv[1] in SERVICE_MODULES:
-        module = importlib.import_module(SERVICE_MODULES[argv[1]])
-        return module.main(argv[2:])
+    if argv[:1] == ["run"] and len(argv) >= 2 and argv[1] in SERVICES:
+        module = importlib.import_module(SERVICES[argv[1]].module)
+        return int(module.main(argv[2:]))
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return int(args.func(args))
+    except ProfileError as exc:
+        print(f"rfidnav: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

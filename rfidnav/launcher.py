@@ -19,10 +19,10 @@ from typing import Any
 
 import zenoh
 
-from schemas.topics import LIVELINESS_TEMPLATE, topic
-from services.common.bus import ZenohSettings, open_session
-from services.common.config import LoadedProfile, load_profile
-from services.registry import START_ORDER, reader_endpoints, reader_link
+from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, topic
+from rfidnav.services.shell.bus import ZenohSettings, open_session
+from rfidnav.services.common.config import LoadedProfile
+from rfidnav.services.registry import START_ORDER, load_profile, reader_endpoints, reader_link
 
 READY_TIMEOUT_S = 60.0
 STOP_GRACE_S = 1.0
@@ -195,7 +195,7 @@ def up(profile_name: str = "sim", name: str | None = None, speed: float | None =
     profile = load_profile(profile_name, site_override=site, scenario_override=scenario)
     endpoint = listen or (profile.profile.router_listen or ["tcp/127.0.0.1:7447"])[0]
     run_name = name or time.strftime("run-%Y%m%dT%H%M%S", time.gmtime())
-    runs_dir = Path(runs_dir).resolve() if runs_dir else profile.resolve(profile.profile.runs_dir)
+    runs_dir = Path(runs_dir).resolve() if runs_dir else profile.runs_path()
     log_dir = runs_dir / f"{run_name}.logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     out = runs_dir / f"{run_name}.mcap"

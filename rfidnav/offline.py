@@ -6,11 +6,11 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from schemas.messages import RangeEstimate, TagRead, VelocityReport, VelocitySource
-from schemas.site import Site
-from services.fusion.core import FusionCore
-from services.ranging.calibration import calibrate, load_calibration, read_reads_csv, read_velocity_csv
-from services.ranging.core import RangingCore
+from rfidnav.schemas.messages import RangeEstimate, TagRead, VelocityReport, VelocitySource
+from rfidnav.schemas.site import Site
+from rfidnav.services.fusion.core import FusionCore
+from rfidnav.services.ranging.calibration import calibrate, load_calibration, read_reads_csv, read_velocity_csv
+from rfidnav.services.ranging.core import RangingCore
 
 OUT_HEADER = ("time_s", "antenna", "epc", "range_m", "sigma_m", "s_m", "lane", "quality", "method")
 

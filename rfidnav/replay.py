@@ -23,14 +23,11 @@ from typing import Any, Iterable
 
 from pydantic import ValidationError
 
-from schemas.messages import InputJournal, input_digest
-from schemas.topics import TOPICS_BY_NAME, match_key
-from services.common.config import LoadedProfile
-from services.registry import SERVICES
+from rfidnav.schemas.messages import InputJournal, input_digest
+from rfidnav.schemas.topics import TOPICS_BY_NAME, match_key
+from rfidnav.services.common.config import LoadedProfile
+from rfidnav.services.registry import SERVICES
 
-# which recorded topics are a service's outputs (what replay compares)
-OUTPUTS = {"ranging": ("range",), "fusion": ("track",), "lane_positioning": ("lane_position",),
-           "velocity_injection": ("velocity", "tag_memory_write"), "reader_gateway": ("rsu_tag_read", "bumper_tag_read")}
 
 
 @dataclass
@@ -106,7 +103,7 @@ def replay(records: Iterable[tuple[str, str, bytes]], profile: LoadedProfile, se
     produced: list[tuple[str, dict]] = []
     records = list(records)
     for key, name, payload in records:
-        if name in OUTPUTS.get(service, ()):
+        if name in SERVICES[service].outputs:
             message = json.loads(payload)
             expected.setdefault((key, round(message.get("time_s", 0.0), 9)), []).append(message)
             result.recorded += 1
@@ -121,7 +118,7 @@ def replay(records: Iterable[tuple[str, str, bytes]], profile: LoadedProfile, se
             continue
         result.inputs += 1
         for output in core.handle(name, fields, message):
-            if output.topic in OUTPUTS.get(service, ()):
+            if output.topic in SERVICES[service].outputs:
                 out_key = TOPICS_BY_NAME[output.topic].key(site=profile.site.site_id, **output.fields)
                 produced.append((out_key, json.loads(output.message.model_dump_json(exclude_none=True))))
     result.produced = len(produced)

@@ -15,7 +15,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from schemas.topics import match_key
+from rfidnav.schemas.topics import match_key
 
 
 @dataclass

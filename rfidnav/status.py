@@ -10,8 +10,8 @@ import time
 from rich.console import Console
 from rich.table import Table
 
-from schemas.topics import LIVELINESS_TEMPLATE, topic
-from services.common.bus import ZenohSettings, open_session
+from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, topic
+from rfidnav.services.shell.bus import ZenohSettings, open_session
 
 
 def status(settings: ZenohSettings, site_id: str = "*", seconds: float = 2.5) -> int:

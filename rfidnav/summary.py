@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.table import Table
 
 from rfidnav.report import ErrorStats, RunReport, read_mcap, summarize
-from schemas.topics import TOPICS
+from rfidnav.schemas.topics import TOPICS
 
 
 def _stats_row(table: Table, label: str, stats: ErrorStats | None) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from schemas.messages import ALL_MODELS
+from rfidnav.schemas.messages import ALL_MODELS
 
 
 def export_json_schemas(directory: Path) -> list[Path]:

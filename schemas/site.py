@@ -16,8 +16,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from schemas.messages import GeodeticPosition
-from schemas.road_tag import RoadTag
+from rfidnav.schemas.messages import GeodeticPosition
+from rfidnav.schemas.road_tag import RoadTag
 
 EARTH_RADIUS_M = 6_378_137.0
 FEET = 0.3048

@@ -14,7 +14,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
-from schemas import messages as m
+from rfidnav.schemas import messages as m
 
 ROOT = "rfidnav"
 VERSION = "v1"

@@ -1,26 +1,84 @@
-"""The flat registry of rfidnav services: name, what it consumes, which hosts run it, its core."""
+"""The one registry of rfidnav services: name, entry module, what each consumes and produces,
+which hosts run it, its typed profile options and how to build its core.
+
+The CLI (``rfidnav run``), the launcher's start order, replay and the topic checks all derive
+from ``SERVICES``; a profile naming an unknown service or option is refused by ``load_profile``.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Literal, TypeVar
 
-from services.common.config import LoadedProfile
-from services.common.core import CoreBase
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from rfidnav.schemas.topics import TOPICS_BY_NAME
+from rfidnav.services.common import config
+from rfidnav.services.common.config import LoadedProfile
+from rfidnav.services.common.core import CoreBase
+
+
+class _Options(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class BumperReaderOptions(_Options):
+    host: str = "127.0.0.1"
+    port: int = Field(5084, ge=1, le=65535)
+    tx_power_dbm: float | None = None
+
+
+class ReaderGatewayOptions(_Options):
+    link: Literal["llrp", "zenoh"] = Field(
+        "llrp", description='"llrp": TCP to real or emulated readers; "zenoh": the simulator\'s air interface on the bus')
+    bumper_reader: BumperReaderOptions = BumperReaderOptions()
+
+
+class VelocityInjectionOptions(_Options):
+    tag_memory: bool = Field(True, description="write the velocity block into the tag's EM4325 user memory")
+    v2x: bool = Field(True, description="also publish the velocity over V2X")
+
+
+class RangingOptions(_Options):
+    method: Literal["multifreq", "thesis"] = "multifreq"
+    calibration: str | None = Field(None, description="calibration JSON from `rfidnav calibrate`, relative to the profile")
+
+
+class LanePositioningOptions(_Options):
+    combine_rsu_tracks: bool = False
+
+
+class SimOptions(_Options):
+    speed: float = Field(1.0, ge=0, description="simulated seconds per wall-clock second (0: unpaced)")
+
+
+class NoOptions(_Options):
+    pass
+
+
+_O = TypeVar("_O", bound=_Options)
 
 
 @dataclass(frozen=True)
 class ServiceEntry:
     name: str
+    module: str  # the entry module; its main(argv) runs the service
     inputs: tuple[str, ...]  # topic-table names the core consumes
+    outputs: tuple[str, ...]  # topic-table names the core produces (what replay compares)
     roles: tuple[str, ...]
     description: str
+    options: type[_Options]
     build_core: Callable[[LoadedProfile, str | None], CoreBase] | None  # None: a custom shell
+
+    @property
+    def replayable(self) -> bool:
+        """Replay needs a core and every input of it in the recording."""
+        return self.build_core is not None and all(TOPICS_BY_NAME[t].logged for t in self.inputs)
 
 
 def _gateway(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
-    from schemas.rf_bands import FCC_HOP_TABLE_HZ
-    from schemas.site import bumper_reader_id
-    from services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
+    from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+    from rfidnav.schemas.site import bumper_reader_id
+    from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
 
     readers: dict[str, ReaderBinding] = {}
     site = profile.site
@@ -51,87 +109,130 @@ def _vehicles(profile: LoadedProfile, vehicle: str | None) -> list[str]:
 
 
 def _velocity(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
-    from services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore, VelocityInjectionCore
+    from rfidnav.services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore, VelocityInjectionCore
 
-    options = profile.options("velocity_injection")
+    options = service_options(profile, "velocity_injection", VelocityInjectionOptions)
     fleet = profile.fleet()
     roles = _host_roles(profile)
     vehicle_core = rsu_core = None
     if "vehicle" in roles:
         mine = {v: fleet[v] for v in _vehicles(profile, vehicle) if v in fleet}
-        vehicle_core = VehicleVelocityCore(vehicle_epcs=mine, tag_memory=options.get("tag_memory", True),
-                                           v2x=options.get("v2x", True))
+        vehicle_core = VehicleVelocityCore(vehicle_epcs=mine, tag_memory=options.tag_memory, v2x=options.v2x)
     if "rsu" in roles:
         rsu_core = RsuVelocityCore(fleet={epc: v for v, epc in fleet.items()})
     return VelocityInjectionCore(vehicle=vehicle_core, rsu=rsu_core)
 
 
 def _ranging(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
-    from services.ranging.calibration import load_calibration
-    from services.ranging.core import RangingCore
-    from services.ranging.tracker_kernels import warm_up
+    from rfidnav.services.ranging.calibration import load_calibration
+    from rfidnav.services.ranging.core import RangingCore
+    from rfidnav.services.ranging.tracker_kernels import warm_up
 
-    options = profile.options("ranging")
-    calibration = options.get("calibration")
+    options = service_options(profile, "ranging", RangingOptions)
     warm_up()  # load (or on a fresh install compile) the tracker kernels now, not at the first read
-    return RangingCore(site=profile.site, method=options.get("method", "multifreq"),
-                       calibration=load_calibration(profile.resolve(calibration) if calibration else None))
+    return RangingCore(site=profile.site, method=options.method, calibration=load_calibration(
+        profile.resolve(options.calibration) if options.calibration else None))
 
 
 def _fusion(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
-    from services.fusion.core import FusionCore
+    from rfidnav.services.fusion.core import FusionCore
 
     return FusionCore(site=profile.site)
 
 
 def _lane(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
-    from services.lane_positioning.core import LanePositioningCore
+    from rfidnav.services.lane_positioning.core import LanePositioningCore
 
-    options = profile.options("lane_positioning")
+    options = service_options(profile, "lane_positioning", LanePositioningOptions)
     return LanePositioningCore(site=profile.site, vehicles=set(_vehicles(profile, vehicle)),
-                               combine_rsu_tracks=bool(options.get("combine_rsu_tracks", False)))
+                               combine_rsu_tracks=options.combine_rsu_tracks)
 
 
+# Declared in start order: the recorder first so it misses nothing, the simulator last so
+# everything listens.
 SERVICES: dict[str, ServiceEntry] = {e.name: e for e in (
-    ServiceEntry("sim", ("tag_memory_write", "read_command"), ("sim",),
-                 "simulated world: vehicles, tags, readers' air interface, ground truth", None),
-    ServiceEntry("reader_gateway", ("sim_reader_raw",), ("rsu", "vehicle"),
-                 "reader link (sim air interface) -> tag reads in physical units", _gateway),
-    ServiceEntry("velocity_injection", ("odometry", "rsu_tag_read"), ("rsu", "vehicle"),
-                 "vehicle speed -> EM4325 user memory / V2X; decoded again at the RSU", _velocity),
-    ServiceEntry("ranging", ("rsu_tag_read", "velocity"), ("rsu",),
-                 "RF phase -> antenna-to-tag range (thesis phase-difference algorithm)", _ranging),
-    ServiceEntry("fusion", ("range", "velocity", "lane_position"), ("rsu",),
-                 "Kalman-filter tracks per vehicle in road coordinates", _fusion),
-    ServiceEntry("lane_positioning", ("bumper_tag_read", "odometry", "track"), ("vehicle",),
-                 "RFID-ANS lane-level position on the vehicle", _lane),
-    ServiceEntry("recorder", (), ("rsu", "vehicle", "sim"),
-                 "writes every logged topic to MCAP", None),
+    ServiceEntry("recorder", "rfidnav.services.recorder.main", (), (), ("rsu", "vehicle", "sim"),
+                 "writes every logged topic to MCAP", NoOptions, None),
+    ServiceEntry("reader_gateway", "rfidnav.services.reader_gateway.main", ("sim_reader_raw",),
+                 ("rsu_tag_read", "bumper_tag_read"), ("rsu", "vehicle"),
+                 "reader link (LLRP, or the sim air interface) -> tag reads in physical units",
+                 ReaderGatewayOptions, _gateway),
+    ServiceEntry("velocity_injection", "rfidnav.services.velocity_injection.main", ("odometry", "rsu_tag_read"),
+                 ("velocity", "tag_memory_write"), ("rsu", "vehicle"),
+                 "vehicle speed -> EM4325 user memory / V2X; decoded again at the RSU",
+                 VelocityInjectionOptions, _velocity),
+    ServiceEntry("ranging", "rfidnav.services.ranging.main", ("rsu_tag_read", "velocity"), ("range",), ("rsu",),
+                 "RF phase -> antenna-to-tag range (multi-frequency phase tracker; the thesis method selectable)",
+                 RangingOptions, _ranging),
+    ServiceEntry("fusion", "rfidnav.services.fusion.main", ("range", "velocity", "lane_position"),
+                 ("track", "location_fix"), ("rsu",),
+                 "Kalman-filter tracks per vehicle in road coordinates", NoOptions, _fusion),
+    ServiceEntry("lane_positioning", "rfidnav.services.lane_positioning.main",
+                 ("bumper_tag_read", "odometry", "track"), ("lane_position", "read_command"), ("vehicle",),
+                 "RFID-ANS lane-level position on the vehicle", LanePositioningOptions, _lane),
+    ServiceEntry("sim", "rfidnav.sim.main", ("tag_memory_write", "read_command"),
+                 ("odometry", "truth", "sim_status", "sim_reader_raw"), ("sim",),
+                 "simulated world: vehicles, tags, readers' air interface, ground truth", SimOptions, None),
 )}
 
-# Start order: the recorder first so it misses nothing, the simulator last so everything listens.
-START_ORDER = ("recorder", "reader_gateway", "velocity_injection", "ranging", "fusion", "lane_positioning", "sim")
+START_ORDER = tuple(SERVICES)
+
+
+class ProfileError(ValueError):
+    """A profile that names an unknown service or option, or an option of the wrong type."""
+
+
+def check_profile(profile: LoadedProfile) -> LoadedProfile:
+    """Every service the profile runs and every option section it sets must be known to the
+    registry, and every option valid for its service; a typo is an error, not silently ignored."""
+    where = str(profile.path)
+    unknown = [name for name in profile.profile.services if name not in SERVICES]
+    if unknown:
+        raise ProfileError(f"{where}: unknown service(s) {', '.join(unknown)}; known: {', '.join(SERVICES)}")
+    for name, section in profile.profile.options.items():
+        if name not in SERVICES:
+            raise ProfileError(f"{where}: [options.{name}] names no service; known: {', '.join(SERVICES)}")
+        try:
+            SERVICES[name].options.model_validate(section)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            loc = ".".join(str(part) for part in first["loc"])
+            raise ProfileError(f"{where}: [options.{name}] {loc}: {first['msg']}") from None
+    return profile
+
+
+def load_profile(name_or_path: str, site_override: str | None = None,
+                 scenario_override: str | None = None) -> LoadedProfile:
+    """A host profile, checked against the registry (see ``check_profile``)."""
+    return check_profile(config.load_profile(name_or_path, site_override, scenario_override))
+
+
+def service_options(profile: LoadedProfile, name: str, kind: type[_O]) -> _O:
+    """The typed options of one service (its defaults where the profile sets none)."""
+    options = SERVICES[name].options.model_validate(profile.options(name))
+    assert isinstance(options, kind)
+    return options
 
 
 def reader_link(profile: LoadedProfile) -> str:
     """How the gateway reaches its readers: "llrp" (TCP, real or emulated) or "zenoh" (the
     simulator's air interface published on the bus; no LLRP)."""
-    return str(profile.options("reader_gateway").get("link", "llrp"))
+    return service_options(profile, "reader_gateway", ReaderGatewayOptions).link
 
 
 def reader_settings(profile: LoadedProfile, vehicle: str | None = None
                     ) -> dict[str, tuple[tuple[int, ...], int, float | None]]:
     """reader id -> (antenna ids to inventory, reports per RO_ACCESS_REPORT, transmit power dBm)."""
-    from schemas.site import bumper_reader_id
+    from rfidnav.schemas.site import bumper_reader_id
 
     settings: dict[str, tuple[tuple[int, ...], int, float | None]] = {}
     for rsu in profile.site.rsus:
         settings[rsu.reader_id] = (tuple(a.antenna_id for a in rsu.antennas), rsu.reader.report_every_n,
                                    rsu.reader.tx_power_dbm)
-    bumper = profile.options("reader_gateway").get("bumper_reader", {})
+    bumper = service_options(profile, "reader_gateway", ReaderGatewayOptions).bumper_reader
     for vehicle_id in _vehicles(profile, vehicle):
         # one bumper antenna, and each read matters at once
-        settings[bumper_reader_id(vehicle_id)] = ((1,), 1, bumper.get("tx_power_dbm"))
+        settings[bumper_reader_id(vehicle_id)] = ((1,), 1, bumper.tx_power_dbm)
     return settings
 
 
@@ -142,7 +243,7 @@ def reader_endpoints(profile: LoadedProfile, port_base: int | None = None,
     With ``port_base`` (the sim profile) every reader, in reader-id order, listens on
     127.0.0.1:port_base+i, so the simulator's emulators and the gateway agree without config.
     """
-    from schemas.site import bumper_reader_id
+    from rfidnav.schemas.site import bumper_reader_id
 
     readers: dict[str, tuple[str, int, int]] = {}
     roles = _host_roles(profile)
@@ -151,9 +252,9 @@ def reader_endpoints(profile: LoadedProfile, port_base: int | None = None,
             if not profile.profile.rsu_id or rsu.rsu_id == profile.profile.rsu_id:
                 readers[rsu.reader_id] = (rsu.reader.host, rsu.reader.port, rsu.reader.user_memory_words)
     if "vehicle" in roles:
-        bumper = profile.options("reader_gateway").get("bumper_reader", {})
+        bumper = service_options(profile, "reader_gateway", ReaderGatewayOptions).bumper_reader
         for vehicle_id in _vehicles(profile, vehicle):
-            readers[bumper_reader_id(vehicle_id)] = (bumper.get("host", "127.0.0.1"), int(bumper.get("port", 5084)), 0)
+            readers[bumper_reader_id(vehicle_id)] = (bumper.host, bumper.port, 0)
     if port_base is not None:
         readers = {rid: ("127.0.0.1", port_base + i, words) for i, (rid, (_, _, words)) in enumerate(sorted(readers.items()))}
     return readers

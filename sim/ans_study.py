@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.site import FEET, read_area_edges
-from services.lane_positioning.design import MPH
+from rfidnav.schemas.site import FEET, read_area_edges
+from rfidnav.services.lane_positioning.design import MPH
 
 MS = 0.001
 SETTLE_READS = 30

@@ -12,14 +12,14 @@ import time
 
 from pydantic import ValidationError
 
-from schemas.topics import liveliness_key, topic
-from services.common.bus import Bus, Inbox, open_session
-from services.common.cli import add_service_arguments, context_from_args
-from services.common.core import CoreBase
-from services.common.runner import log, publish_outputs
-from services.registry import SERVICES, reader_endpoints, reader_link
-from sim.scenario import load_scenario
-from sim.world import World
+from rfidnav.schemas.topics import liveliness_key, topic
+from rfidnav.services.shell.bus import Bus, Inbox, open_session
+from rfidnav.services.shell.cli import add_service_arguments, context_from_args
+from rfidnav.services.common.core import CoreBase
+from rfidnav.services.shell.service import log, publish_outputs
+from rfidnav.services.registry import SERVICES, SimOptions, reader_endpoints, reader_link, service_options
+from rfidnav.schemas.scenario import load_scenario
+from rfidnav.sim.world import World
 
 
 class _SimCounters(CoreBase):
@@ -40,9 +40,9 @@ class Emulators:
         import asyncio
         import threading
 
-        from sim.reader_emulator import QueueTagSource, serve
+        from rfidnav.sim.reader_emulator import QueueTagSource, serve
 
-        from sim.reader_emulator import EmulatedReader
+        from rfidnav.sim.reader_emulator import EmulatedReader
 
         self.sources = {reader_id: QueueTagSource() for reader_id in endpoints}
         self.states: dict[str, list[EmulatedReader]] = {reader_id: [] for reader_id in endpoints}
@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     scenario, _ = load_scenario(profile.scenario_path)
     if args.duration:
         scenario = scenario.model_copy(update={"duration_s": args.duration})
-    speed = args.speed if args.speed is not None else float(profile.options("sim").get("speed", 1.0))
+    speed = args.speed if args.speed is not None else service_options(profile, "sim", SimOptions).speed
     world = World(profile.site, scenario, args.seed)
     counters = _SimCounters(world)
     emulators = start_emulators(profile, args.llrp_port_base, world) if (args.link or reader_link(profile)) == "llrp" else None

@@ -12,16 +12,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rfidnav.pipeline import Pipeline
-from schemas.messages import TagMemoryWrite, TagRead, VehicleTruth, VelocityReport
-from schemas.site import Site, bumper_reader_id
-from services.common.core import Output
-from services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
-from services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore, VelocityInjectionCore
-from schemas.rf_bands import FCC_HOP_TABLE_HZ
-from sim.rf import RfParams
-from sim.scenario import OdometryParams, Scenario, SimVehicle
-from sim.world import World
+from rfidnav.services.pipeline import Pipeline
+from rfidnav.schemas.messages import TagMemoryWrite, TagRead, VehicleTruth, VelocityReport
+from rfidnav.schemas.site import Site, bumper_reader_id
+from rfidnav.services.common.core import Output
+from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
+from rfidnav.services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore, VelocityInjectionCore
+from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+from rfidnav.schemas.scenario import RfParams
+from rfidnav.schemas.scenario import OdometryParams, Scenario, SimVehicle
+from rfidnav.sim.world import World
 
 EPC = "300833b2ddd90140000000aa"
 REALISTIC_RF = RfParams(channel_jitter_rad=0.05, offset_slope_rad_per_hz=2e-9, two_ray_reflection=-0.3)

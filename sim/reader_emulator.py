@@ -17,11 +17,12 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from schemas import velocity_block
-from schemas.rf_bands import FCC_HOP_TABLE_HZ
-from services.reader_gateway import llrp
-from services.reader_gateway.llrp import IMPINJ, Impinj, Message, Msg, P, Param
-from sim.rf import RfParams, RoadsideLink
+from rfidnav.schemas import velocity_block
+from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+from rfidnav.services.reader_gateway import llrp
+from rfidnav.services.reader_gateway.llrp import IMPINJ, Impinj, Message, Msg, P, Param
+from rfidnav.schemas.scenario import RfParams
+from rfidnav.sim.rf import RoadsideLink
 
 log = logging.getLogger("rfidnav.emulator")
 KEEPALIVE_DEFAULT_MS = 5000

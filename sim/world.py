@@ -13,13 +13,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel
 
-from schemas import velocity_block
-from schemas.messages import (RawTagReport, ReadCommand, SimReaderReport, SimStatus, TagMemoryWrite,
+from rfidnav.schemas import velocity_block
+from rfidnav.schemas.messages import (RawTagReport, ReadCommand, SimReaderReport, SimStatus, TagMemoryWrite,
                               VehicleOdometry, VehicleTruth)
-from schemas.site import Antenna, Rsu, Site, bumper_reader_id, road_tag_map, slant_range
-from services.common.core import Output
-from sim.rf import RoadsideLink
-from sim.scenario import Scenario, SimVehicle
+from rfidnav.schemas.site import Antenna, Rsu, Site, bumper_reader_id, road_tag_map, slant_range
+from rfidnav.services.common.core import Output
+from rfidnav.sim.rf import RoadsideLink
+from rfidnav.schemas.scenario import Scenario, SimVehicle
 
 BUMPER_RSSI_DBM = -48.0
 

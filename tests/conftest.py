@@ -1,28 +1,25 @@
 from __future__ import annotations
 
 import socket
-import sys
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+REPO = Path(__file__).resolve().parents[1]  # the checkout: README, deploy files as a user sees them
 
 
 @pytest.fixture(scope="session", autouse=True)
 def compiled_tracker_kernels():
     """Compile (or load) the numba kernels once, in this process: the services the system tests
     start as subprocesses then load the cache instead of each compiling for ~10 s at start."""
-    from services.ranging.tracker_kernels import warm_up
+    from rfidnav.services.ranging.tracker_kernels import warm_up
 
     warm_up()
 
 
 @pytest.fixture(scope="session")
 def sim_profile():
-    from services.common.config import load_profile
+    from rfidnav.services.common.config import load_profile
 
     return load_profile("sim")
 

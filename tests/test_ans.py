@@ -6,9 +6,9 @@ import sys
 import numpy as np
 import pytest
 
-from schemas.site import FEET
-from services.lane_positioning.design import DesignInputs, bounds, check, parse_length, parse_speed, read_area, search
-from sim.ans_study import StudyConfig, run_point, tag_layout, write_outputs
+from rfidnav.schemas.site import FEET
+from rfidnav.services.lane_positioning.design import DesignInputs, bounds, check, parse_length, parse_speed, read_area, search
+from rfidnav.sim.ans_study import StudyConfig, run_point, tag_layout, write_outputs
 from tests.conftest import REPO
 
 

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from services.common.bus import ZenohSettings, open_session
+from rfidnav.services.shell.bus import ZenohSettings, open_session
 from tests.conftest import REPO
 
 pytestmark = pytest.mark.slow

@@ -5,7 +5,7 @@ import pytest
 
 
 def test_accuracy_benchmark_prints_both_tables(monkeypatch, capsys):
-    from benchmarks import ranging_accuracy
+    from rfidnav.benchmarks import ranging_accuracy
 
     monkeypatch.setattr(sys, "argv", ["ranging_accuracy", "--distances", "10", "--angles", "", "--speeds", "30",
                                       "--seeds", "1"])
@@ -20,7 +20,7 @@ def test_accuracy_benchmark_prints_both_tables(monkeypatch, capsys):
 
 @pytest.mark.parametrize("distance, wide", [(2.0, True), (10.0, False)])
 def test_static_posterior_benchmark_prints_its_table(monkeypatch, capsys, distance, wide):
-    from benchmarks import static_posterior
+    from rfidnav.benchmarks import static_posterior
 
     monkeypatch.setattr(sys, "argv", ["static_posterior", "--seeds", "1", "--distances", str(distance)])
     static_posterior.main()

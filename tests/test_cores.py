@@ -5,18 +5,19 @@ import math
 import numpy as np
 import pytest
 
-from schemas import velocity_block
-from schemas.messages import (LanePosition, RangeEstimate, RangeQuality, RawTagReport, SimReaderReport, TagRead,
+from rfidnav.schemas import velocity_block
+from rfidnav.schemas.messages import (LanePosition, RangeEstimate, RangeQuality, RawTagReport, SimReaderReport, TagRead,
                               VehicleOdometry, VelocityReport, VelocitySource)
-from schemas.rf_bands import FCC_HOP_TABLE_HZ
-from schemas.site import perpendicular_offset, road_tag_map, slant_range
-from services.fusion.core import FusionCore
-from services.lane_positioning.core import LanePositioningCore, success_strip
-from services.ranging.core import RangingCore
-from services.ranging.thesis import ThesisRanger
-from services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
-from services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore
-from sim.rf import RfParams, RoadsideLink
+from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+from rfidnav.schemas.site import perpendicular_offset, road_tag_map, slant_range
+from rfidnav.services.fusion.core import FusionCore
+from rfidnav.services.lane_positioning.core import LanePositioningCore, success_strip
+from rfidnav.services.ranging.core import RangingCore
+from rfidnav.services.ranging.thesis import ThesisRanger
+from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
+from rfidnav.services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore
+from rfidnav.schemas.scenario import RfParams
+from rfidnav.sim.rf import RoadsideLink
 from tests.conftest import REPO
 
 EPC = "300833b2ddd9014000000001"

@@ -10,11 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from schemas.rf_bands import FCC_HOP_TABLE_HZ
-from services.reader_gateway import llrp
-from services.reader_gateway.llrp import Impinj, LLRPError, Message, Msg, P, Param, TagReport
-from services.reader_gateway.llrp_client import ClientConfig, LLRPClient
-from sim.reader_emulator import EmulatedReader, TagFieldSource, serve
+from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+from rfidnav.services.reader_gateway import llrp
+from rfidnav.services.reader_gateway.llrp import Impinj, LLRPError, Message, Msg, P, Param, TagReport
+from rfidnav.services.reader_gateway.llrp_client import ClientConfig, LLRPClient
+from rfidnav.sim.reader_emulator import EmulatedReader, TagFieldSource, serve
 
 EPC = "300833b2ddd9014000000001"
 

@@ -4,9 +4,12 @@ import math
 import numpy as np
 import pytest
 
-from schemas.rf_bands import FCC_HOP_TABLE_HZ, SPEED_OF_LIGHT_MPS
-from services.ranging.multifreq import StaticRanger, crlb_range_variance, periodogram_peak, K
-from sim.rf import RfParams, RoadsideLink
+from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ, SPEED_OF_LIGHT_MPS
+from rfidnav.services.ranging.bounds import crlb_range_variance
+from rfidnav.services.ranging.model import K
+from rfidnav.services.ranging.static_solver import StaticRanger, periodogram_peak
+from rfidnav.schemas.scenario import RfParams
+from rfidnav.sim.rf import RoadsideLink
 
 
 def static_run(distance, seed, seconds=12.0, rf=RfParams()):
@@ -45,8 +48,9 @@ def test_crlb_with_channel_jitter_stops_improving_with_more_reads():
 
 
 def test_two_ray_model_matches_the_simulator_and_folds_near_the_antenna():
-    from services.ranging.multipath import doubled_phase
-    from sim.rf import RfParams, RoadsideLink
+    from rfidnav.services.ranging.multipath import doubled_phase
+    from rfidnav.schemas.scenario import RfParams
+    from rfidnav.sim.rf import RoadsideLink
 
     link = RoadsideLink(RfParams(two_ray_reflection=-0.3), np.random.default_rng(0))
     for distance in (2.0, 5.0, 20.0):
@@ -97,7 +101,7 @@ def test_scrambled_phases_do_not_give_the_range():
 def _synthetic_pass(tracker, u0, d, speed, seconds, rng, inject_speed=True, doppler_sigma_hz=None):
     """Reads of a constant-speed approach at 30 reads/s, 0.2 s dwells on random channels, phase
     reported modulo pi with 0.05 rad noise; returns (time, range error) of the estimates."""
-    from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+    from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 
     hops = rng.permutation(len(FCC_HOP_TABLE_HZ))
     out = []
@@ -120,7 +124,7 @@ def _synthetic_pass(tracker, u0, d, speed, seconds, rng, inject_speed=True, dopp
 def test_moving_tracker_converges_between_its_spawn_grid_points():
     """A pass whose true range falls halfway between two spawn hypotheses (0.4 m apart): the
     hops must pull a hypothesis onto the truth, not leave the best one 0.2 m off."""
-    from services.ranging.tracker import PhaseTracker, TrackerParams
+    from rfidnav.services.ranging.tracker import PhaseTracker, TrackerParams
 
     d, lo = 3.67, 3.0
     params = TrackerParams()
@@ -135,7 +139,7 @@ def test_moving_tracker_converges_between_its_spawn_grid_points():
 def test_phase_only_acquisition_uses_the_readers_doppler_at_highway_speed():
     """No injected speed at 30 m/s: the first dwell's periodogram alone resolves radial speed to
     ~1 m/s with side lobes; the reader's Doppler of the same reads picks the right one."""
-    from services.ranging.tracker import PhaseTracker
+    from rfidnav.services.ranging.tracker import PhaseTracker
 
     rms = []
     for seed in range(4):
@@ -150,9 +154,9 @@ def test_a_slow_pass_that_nearly_stops_keeps_its_lock():
     """1 m/s with +-2 m/s^2 swings: the vehicle slows to a crawl and the speed stops falling at
     once. A constant-acceleration prediction overshoots into reversing; clipped at rest, the
     tracker keeps the true range (this pass was 9 m off before)."""
-    from services.common.config import load_profile
-    from services.ranging.core import RangingCore
-    from sim.ranging_scenarios import as_outputs, moving_recording
+    from rfidnav.services.common.config import load_profile
+    from rfidnav.services.ranging.core import RangingCore
+    from rfidnav.sim.ranging_scenarios import as_outputs, moving_recording
 
     recording = moving_recording(load_profile("sim").site, 1.0, seed=10)
     core = RangingCore(site=recording.site, method="multifreq")
@@ -170,8 +174,8 @@ def test_sparse_far_reads_do_not_scramble_the_speed():
     """Reads 0.15 s apart at first (weak signal far out), then dense; the injected speed is 1 %
     off with a stated sigma of 0.4 m/s. Between the sparse reads a hypothesis cannot know which
     turn the phase made; updating u and v on that wrapped innovation would throw them off."""
-    from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
-    from services.ranging.tracker import PhaseTracker
+    from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+    from rfidnav.services.ranging.tracker import PhaseTracker
 
     rms = []
     for seed in range(8):
@@ -198,7 +202,7 @@ def test_sparse_far_reads_do_not_scramble_the_speed():
 def test_tracker_learns_the_speedometers_lag_from_an_accelerating_pass():
     """Speed reports that trail their time stamps by 80 ms while the vehicle swings +-2 m/s^2:
     the phase's own speed shows the lag, and the tracker's lag state finds it (prior 0 +- 50 ms)."""
-    from services.ranging.tracker import PhaseTracker
+    from rfidnav.services.ranging.tracker import PhaseTracker
 
     rng = np.random.default_rng(4)
     tracker = PhaseTracker((3.67, 7.33), approaching=True, range_limits=(3.0, 60.0))
@@ -223,7 +227,8 @@ def test_tracker_learns_the_speedometers_lag_from_an_accelerating_pass():
 def test_static_window_sums_match_the_reads_still_in_the_window():
     """The stopped-tag ranger keeps per-channel running sums; after reads have left its window
     they must equal sums over the reads still in it, and its range the per-read periodogram's."""
-    from services.ranging.multifreq import MultiFreqParams, periodogram_peak
+    from rfidnav.services.ranging.model import MultiFreqParams
+    from rfidnav.services.ranging.static_solver import periodogram_peak
 
     rng = np.random.default_rng(8)
     link = RoadsideLink(RfParams(), rng)
@@ -260,7 +265,7 @@ def _pass_reads(seed: int, n: int, duration_s: float = 8.0):
 def test_moving_bound_reduces_to_the_static_one_and_grows_without_the_speed():
     """A 'pass' at zero speed with the speed known exactly is the static case; a real pass with
     the speed unknown carries less range information than with it known."""
-    from services.ranging.multifreq import crlb_moving_range_variance
+    from rfidnav.services.ranging.bounds import crlb_moving_range_variance
 
     n = 400
     t, f, sigma = _pass_reads(2, n)
@@ -281,7 +286,7 @@ def test_pass_bound_with_unknown_acceleration_and_speed_reports():
     """Letting the pass accelerate costs range information, most near the antenna after a long
     approach (a constant-speed history pins u there); an acceleration prior that allows none gives
     the constant-speed bound back; speed reports give some of the information back."""
-    from services.ranging.multifreq import SpeedReports, crlb_moving_range_variance
+    from rfidnav.services.ranging.bounds import SpeedReports, crlb_moving_range_variance
 
     t, f, sigma = _pass_reads(3, 300)
     d = 3.67
@@ -305,9 +310,9 @@ def test_two_ray_fold_makes_2_m_unidentifiable_whatever_the_estimator(sim_profil
     """The README's claim that 0.10 m at 2 m is out of reach: with the ground reflection the range
     posterior of 20 s of reads is several times wider there than the local bound, and as narrow
     as the bound at 10 m."""
-    from benchmarks.static_posterior import range_posterior
-    from services.ranging.multipath import GroundPath
-    from sim.ranging_scenarios import REALISTIC_RF, static_recording
+    from rfidnav.benchmarks.static_posterior import range_posterior
+    from rfidnav.services.ranging.multipath import GroundPath
+    from rfidnav.sim.ranging_scenarios import REALISTIC_RF, static_recording
 
     widths = {}
     for distance in (2.0, 10.0):

@@ -6,9 +6,9 @@ import sys
 import numpy as np
 import pytest
 
-from services.ranging.calibration import CsvFormatError, calibrate, read_reads_csv
-from sim.rf import RfParams
-from sim.ranging_scenarios import moving_recording, static_recording, write_csvs
+from rfidnav.services.ranging.calibration import CsvFormatError, calibrate, read_reads_csv
+from rfidnav.schemas.scenario import RfParams
+from rfidnav.sim.ranging_scenarios import moving_recording, static_recording, write_csvs
 from tests.conftest import REPO
 
 SLOPE = 5e-9  # rad/Hz: ~12 cm of range bias if uncalibrated
@@ -64,7 +64,7 @@ def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them
     subprocess.run([sys.executable, "-m", "rfidnav", "calibrate", *paths, "--distance", *map(str, distances),
                     "--site", str(site_file), "--out", str(tmp_path / "cal.json")], cwd=REPO, check=True,
                    capture_output=True)
-    from services.ranging.calibration import load_calibration
+    from rfidnav.services.ranging.calibration import load_calibration
 
     loaded = load_calibration(str(tmp_path / "cal.json"))["1"]
     assert loaded.ground_reflection != 0.0 and loaded.slope_rad_per_hz != 0.0
@@ -77,9 +77,9 @@ def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them
     assert free.ground_reflection == 0.0
 
     # at 4 m the reflection biases a free-space fit by ~0.2 m; with the calibration it is gone
-    from services.ranging.calibration import AntennaCalibration
-    from services.ranging.core import RangingCore
-    from sim.ranging_scenarios import as_outputs
+    from rfidnav.services.ranging.calibration import AntennaCalibration
+    from rfidnav.services.ranging.core import RangingCore
+    from rfidnav.sim.ranging_scenarios import as_outputs
 
     recording = static_recording(sim_profile.site, 4.0, seed=99, duration_s=10.0, rf=rf)
 
@@ -97,7 +97,7 @@ def test_the_ranging_service_loads_the_profiles_calibration(sim_profile, tmp_pat
     """`[options.ranging] calibration = "CAL.json"` (relative to the profile) reaches the core."""
     import json
 
-    from services.registry import SERVICES
+    from rfidnav.services.registry import SERVICES
 
     (tmp_path / "cal.json").write_text(json.dumps(
         {"antennas": {"1": {"slope_rad_per_hz": 2.5e-9, "ground_reflection": -0.3}}}))

@@ -1,7 +1,7 @@
 """The whole graph of cores in one process: deterministic, and accurate where it should be."""
 import json
 
-from rfidnav.pipeline import run_scenario
+from rfidnav.sim.in_process import run_scenario
 from rfidnav.report import records_from_pipeline, summarize
 
 

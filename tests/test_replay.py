@@ -1,11 +1,11 @@
 """Deterministic replay: a recording's inputs through a core reproduce the recorded outputs."""
 import pytest
 
-from rfidnav.pipeline import run_scenario
+from rfidnav.sim.in_process import run_scenario
 from rfidnav.replay import mcap_records, replay
-from schemas.topics import topic
-from services.common.bus import encode
-from services.recorder.core import McapRecorder
+from rfidnav.schemas.topics import topic
+from rfidnav.services.shell.bus import encode
+from rfidnav.services.recorder.core import McapRecorder
 
 
 @pytest.fixture(scope="module")

@@ -4,10 +4,10 @@ import math
 import pytest
 from pydantic import ValidationError
 
-from schemas import road_tag, velocity_block
-from schemas.export import export_json_schemas
-from schemas.messages import ALL_MODELS, TagRead
-from schemas.site import FEET, Site, load_site
+from rfidnav.schemas import road_tag, velocity_block
+from rfidnav.schemas.export import export_json_schemas
+from rfidnav.schemas.messages import ALL_MODELS, TagRead
+from rfidnav.schemas.site import FEET, Site, load_site
 from tests.conftest import REPO
 
 READ = dict(reader_id="r", antenna_id=1, epc="300833b2ddd9014000000001", reader_time_us=1, host_time_s=0.0,

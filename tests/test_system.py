@@ -15,8 +15,8 @@ import pytest
 from mcap.reader import make_reader
 
 from rfidnav.replay import mcap_records, replay
-from schemas.topics import TOPICS, match_key
-from services.common.config import load_profile
+from rfidnav.schemas.topics import TOPICS, match_key
+from rfidnav.services.common.config import load_profile
 from tests.conftest import REPO
 
 pytestmark = pytest.mark.slow

@@ -2,8 +2,8 @@ import re
 
 import pytest
 
-from schemas import messages
-from schemas.topics import JSON_ENCODING, TOPICS, TOPICS_BY_NAME, match_key, markdown_table, topic
+from rfidnav.schemas import messages
+from rfidnav.schemas.topics import JSON_ENCODING, TOPICS, TOPICS_BY_NAME, match_key, markdown_table, topic
 from tests.conftest import REPO
 
 

@@ -3,15 +3,18 @@ from __future__ import annotations
 
 import tomllib
 from dataclasses import dataclass, field
+from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from schemas.site import Site, load_site
+from rfidnav.schemas.site import Site, load_site
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-PROFILE_DIR = REPO_ROOT / "deploy" / "profiles"
+# The shipped deployment files are package data of ``rfidnav.deploy`` (``deploy/`` in a checkout,
+# ``site-packages/rfidnav/deploy`` in a wheel): found the same way wherever rfidnav is installed.
+DEPLOY_DIR = Path(str(files("rfidnav.deploy")))
+PROFILE_DIR = DEPLOY_DIR / "profiles"
 
 
 class _Strict(BaseModel):
@@ -42,7 +45,7 @@ class Profile(_Strict):
     vehicle_id: str | None = Field(None, description="this host's vehicle (vehicle profile)")
     rsu_id: str | None = Field(None, description="this host's RSU (rsu profile)")
     fleet: list[FleetVehicle] = Field(default_factory=list, description="enrolled vehicles and their tag EPCs")
-    runs_dir: str = "runs"
+    runs_dir: str = Field("runs", description="where recordings go; a relative path is taken from the current directory")
     options: dict[str, dict[str, Any]] = Field(default_factory=dict, description="per-service options")
 
 
@@ -58,6 +61,11 @@ class LoadedProfile:
     def resolve(self, relative: str) -> Path:
         return (self.path.parent / relative).resolve()
 
+    def runs_path(self) -> Path:
+        """Relative to the working directory, not the profile: a profile shipped inside the installed
+        package must not send recordings into site-packages."""
+        return Path(self.profile.runs_dir).expanduser().resolve()
+
     def options(self, service: str) -> dict[str, Any]:
         return dict(self.profile.options.get(service, {}))
 
@@ -65,7 +73,7 @@ class LoadedProfile:
         """vehicle id -> EPC: from the profile, and in the sim from the scenario's vehicles."""
         fleet = {v.vehicle_id: v.epc for v in self.profile.fleet}
         if self.scenario_path is not None:
-            from sim.scenario import load_scenario
+            from rfidnav.schemas.scenario import load_scenario
 
             scenario, _ = load_scenario(self.scenario_path)
             fleet.update({v.vehicle_id: v.epc for v in scenario.vehicles})
@@ -96,7 +104,7 @@ def load_profile(name_or_path: str, site_override: str | None = None,
     if site_override:
         site_path = Path(site_override).resolve()
     elif scenario_path is not None and not profile.site:
-        from sim.scenario import load_scenario
+        from rfidnav.schemas.scenario import load_scenario
 
         site_path = load_scenario(scenario_path)[1]
     else:

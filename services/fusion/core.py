@@ -23,9 +23,9 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import BaseModel
 
-from schemas.messages import FusedTrack, LanePosition, LocationFix, RangeEstimate, RangeQuality, VelocityReport
-from schemas.site import Antenna, Lane, Road, Site, perpendicular_offset
-from services.common.core import CoreBase, Output
+from rfidnav.schemas.messages import FusedTrack, LanePosition, LocationFix, RangeEstimate, RangeQuality, VelocityReport
+from rfidnav.schemas.site import Antenna, Lane, Road, Site, perpendicular_offset
+from rfidnav.services.common.core import CoreBase, Output
 
 GATE_CHI2 = 9.0  # 3 sigma on a 1-D innovation
 MIN_RANGE_SIGMA_M = 0.03

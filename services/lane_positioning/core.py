@@ -21,10 +21,10 @@ from dataclasses import dataclass, field
 
 from pydantic import BaseModel
 
-from schemas.messages import FusedTrack, LanePosition, ReadCommand, TagRead, VehicleOdometry
-from schemas.road_tag import RoadTagError, decode_epc
-from schemas.site import Site, road_tag_map
-from services.common.core import CoreBase, Output
+from rfidnav.schemas.messages import FusedTrack, LanePosition, ReadCommand, TagRead, VehicleOdometry
+from rfidnav.schemas.road_tag import RoadTagError, decode_epc
+from rfidnav.schemas.site import Site, road_tag_map
+from rfidnav.services.common.core import CoreBase, Output
 
 STOPPED_SPEED_MPS = 0.2
 DEAD_RECKONING_SCALE_ERROR = 0.02

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from schemas.site import FEET, read_area_edges
+from rfidnav.schemas.site import FEET, read_area_edges
 
 MPH = 0.44704
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import sys
 
-from services.common.generic_main import main as _run
+from rfidnav.services.shell.generic_main import main as _run
 
 
 def main(argv: list[str] | None = None) -> int:

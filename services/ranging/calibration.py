@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
-from services.ranging.multipath import doubled_phase
+from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.services.ranging.model import K
+from rfidnav.services.ranging.multipath import doubled_phase
 
-K = 8 * math.pi / C  # doubled phase per metre per hertz
 
 READS_HEADER = ("time_s", "antenna", "epc", "frequency_hz", "phase_rad", "rssi_dbm")
 VELOCITY_HEADER = ("time_s", "epc", "speed_mps")

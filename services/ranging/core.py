@@ -14,13 +14,15 @@ from dataclasses import dataclass, field, replace
 
 from pydantic import BaseModel
 
-from schemas.messages import RangeEstimate, RangeQuality, TagRead, VelocityReport
-from schemas.site import Antenna, Site, perpendicular_offset
-from services.common.core import CoreBase, Output
-from services.ranging.calibration import AntennaCalibration
-from services.ranging.multifreq import MotionPrior, MultiFreqEstimator, MultiFreqParams
-from services.ranging.multipath import GroundPath
-from services.ranging.thesis import ThesisParams, ThesisRanger
+from rfidnav.schemas.messages import RangeEstimate, RangeQuality, TagRead, VelocityReport
+from rfidnav.schemas.site import Antenna, Site, perpendicular_offset
+from rfidnav.services.common.core import CoreBase, Output
+from rfidnav.services.ranging.calibration import AntennaCalibration
+from rfidnav.services.ranging.model import MotionPrior, MultiFreqParams
+from rfidnav.services.ranging.multifreq import MultiFreqEstimator
+from rfidnav.services.ranging.multipath import GroundPath
+from rfidnav.services.ranging.ranger import PhaseRead, Ranger, ReadContext
+from rfidnav.services.ranging.thesis import ThesisParams, ThesisRanger
 
 VELOCITY_MAX_AGE_S = 1.0
 METHODS = ("multifreq", "thesis")
@@ -43,7 +45,7 @@ class RangingCore(CoreBase):
     use_velocity: bool = True  # False: phase-only ranging even when velocity reports arrive
     calibration: dict[str, AntennaCalibration] = field(default_factory=dict)  # key 'antenna' or 'antenna/epc'
     estimates: int = 0
-    _rangers: dict[tuple[str, int, str], ThesisRanger | MultiFreqEstimator] = field(default_factory=dict, init=False)
+    _rangers: dict[tuple[str, int, str], Ranger] = field(default_factory=dict, init=False)
     _last_read_time: dict[tuple[str, int, str], float] = field(default_factory=dict, init=False)
     _velocity: dict[str, _Velocity] = field(default_factory=dict, init=False)
 
@@ -93,20 +95,6 @@ class RangingCore(CoreBase):
             return MotionPrior(None, 0.0, sign, offsets)
         return MotionPrior(velocity.speed_mps, velocity.sigma_mps, sign, offsets, velocity.time_s)
 
-    def _radial_velocity(self, motion: MotionPrior, antenna: Antenna, time_s: float,
-                         range_m: float | None) -> tuple[float, float] | None:
-        """Thesis method: (v_r, sigma) projected from the injected road speed, or None."""
-        if motion.speed_mps is None:
-            return None
-        if motion.speed_mps == 0.0:
-            return 0.0, motion.speed_sigma_mps  # standstill is reported until the vehicle moves again
-        d_perp = sum(motion.lane_offsets_m) / len(motion.lane_offsets_m)
-        r = range_m if range_m is not None else antenna.max_range_m
-        along = math.sqrt(max(0.0, 1.0 - (d_perp / max(r, d_perp)) ** 2))
-        age = max(time_s - (motion.speed_time_s or time_s), 0.0)
-        sigma = math.hypot(motion.speed_sigma_mps * along, 2.0 * age)  # up to 2 m/s^2 since the report
-        return motion.radial_sign * motion.speed_mps * along, sigma
-
     def _on_read(self, rsu_id: str, read: TagRead) -> list[Output]:
         antenna = self._antenna(rsu_id, read.antenna_id)
         if antenna is None:
@@ -119,41 +107,27 @@ class RangingCore(CoreBase):
         if ranger is None:
             ranger = self._rangers[key] = self._new_ranger(antenna, read.epc)
         motion = self._motion_prior(rsu_id, antenna, read.epc, read.time_s)
-        if isinstance(ranger, ThesisRanger):
-            radial = self._radial_velocity(motion, antenna, read.time_s, ranger.current_range_m)
-            result = ranger.update(read.time_s, read.frequency_hz, read.phase_rad, radial[0] if radial else 0.0)
-            if result is None:
-                return []
-            quality = [RangeQuality.WARMING_UP] if result.warming_up else []
-            if result.raw_range_m is None:
-                quality.append(RangeQuality.COASTING)
-            estimate = dict(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
-                            raw_range_m=result.raw_range_m, reads_used=result.pairs_used)
-        else:
-            radial = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
-            limits = (max(min(motion.lane_offsets_m) - 0.5, 0.0), antenna.max_range_m + 10.0)
-            result = ranger.update(read.time_s, read.frequency_hz, read.phase_rad, read.peak_rssi_dbm, motion, limits,
-                                   read.doppler_hz)
-            if result is None:
-                return []
-            quality = [RangeQuality.WARMING_UP] if result.warming_up else []
-            if result.ambiguous:
-                quality.append(RangeQuality.AMBIGUOUS)
-            road = self.site.road(self.site.rsu(rsu_id).road_id)
-            lane = None if result.lane_index is None else road.lanes[result.lane_index].index
-            estimate = dict(range_m=result.range_m, sigma_m=max(result.sigma_m, 1e-4),
-                            range_rate_mps=result.range_rate_mps, reads_used=result.reads_used, lane=lane,
-                            lane_probability=None if lane is None else result.lane_probability)
-        if radial is None:
+        limits = (max(min(motion.lane_offsets_m) - 0.5, 0.0), antenna.max_range_m + 10.0)
+        result = ranger.estimate(PhaseRead(read.time_s, read.frequency_hz, read.phase_rad, read.peak_rssi_dbm,
+                                           read.doppler_hz), ReadContext(motion, limits, antenna.max_range_m))
+        if result is None:
+            return []
+        quality = list(result.flags)
+        if not result.used_velocity:
             quality.append(RangeQuality.NO_VELOCITY)
-        if not quality or quality == [RangeQuality.NO_VELOCITY] and self.method == "multifreq":
+        if not result.flags and (result.used_velocity or ranger.ok_without_velocity):
             quality.insert(0, RangeQuality.OK)
+        road = self.site.road(self.site.rsu(rsu_id).road_id)
+        lane = None if result.lane_index is None else road.lanes[result.lane_index].index
+        estimate = dict(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
+                        reads_used=result.reads_used, raw_range_m=result.raw_range_m, lane=lane,
+                        lane_probability=None if lane is None else result.lane_probability)
         self.estimates += 1
         return [Output("range", {"rsu": rsu_id, "antenna": read.antenna_id, "epc": read.epc}, RangeEstimate(
             rsu_id=rsu_id, antenna_id=read.antenna_id, epc=read.epc, time_s=read.time_s, method=self.method,
             quality=quality, **estimate))]
 
-    def _new_ranger(self, antenna: Antenna, epc: str) -> ThesisRanger | MultiFreqEstimator:
+    def _new_ranger(self, antenna: Antenna, epc: str) -> Ranger:
         site_default = AntennaCalibration(antenna.phase_offset_slope_rad_per_hz, antenna.ground_reflection)
         cal = self.calibration.get(f"{antenna.antenna_id}/{epc}",
                                    self.calibration.get(str(antenna.antenna_id), site_default))

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 
 
 @dataclass(frozen=True)

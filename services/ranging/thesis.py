@@ -26,7 +26,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.schemas.messages import RangeQuality
+from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.services.ranging.model import MotionPrior
+from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
 
 PHASE_PERIOD = math.pi
 
@@ -70,9 +73,26 @@ class ThesisResult:
     warming_up: bool
 
 
+def radial_velocity(motion: MotionPrior, time_s: float, range_m: float | None,
+                    max_range_m: float) -> tuple[float, float] | None:
+    """(v_r, sigma) projected from the injected road speed, or None without one: the thesis
+    needs the radial velocity itself, v_r = -v * sqrt(1 - d_perp^2 / r^2) on the approach."""
+    if motion.speed_mps is None:
+        return None
+    if motion.speed_mps == 0.0:
+        return 0.0, motion.speed_sigma_mps  # standstill is reported until the vehicle moves again
+    d_perp = sum(motion.lane_offsets_m) / len(motion.lane_offsets_m)
+    r = range_m if range_m is not None else max_range_m
+    along = math.sqrt(max(0.0, 1.0 - (d_perp / max(r, d_perp)) ** 2))
+    age = max(time_s - (motion.speed_time_s or time_s), 0.0)
+    sigma = math.hypot(motion.speed_sigma_mps * along, 2.0 * age)  # up to 2 m/s^2 since the report
+    return motion.radial_sign * motion.speed_mps * along, sigma
+
+
 @dataclass
 class ThesisRanger:
     params: ThesisParams = field(default_factory=ThesisParams)
+    ok_without_velocity = False  # without the injected velocity the displacement chain is a guess
     _history: deque = field(default_factory=deque, init=False)
     _recent: deque = field(default_factory=deque, init=False)
     _kf: KalmanFilter | None = field(default=None, init=False)
@@ -80,8 +100,19 @@ class ThesisRanger:
     _kf_time: float = field(default=0.0, init=False)
 
     @property
-    def current_range_m(self) -> float | None:
+    def last_range_m(self) -> float | None:
         return None if self._kf is None else float(self._kf.x[0])
+
+    def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
+        radial = radial_velocity(context.motion, read.time_s, self.last_range_m, context.max_range_m)
+        result = self.update(read.time_s, read.frequency_hz, read.phase_rad, radial[0] if radial else 0.0)
+        if result is None:
+            return None
+        flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + \
+            ((RangeQuality.COASTING,) if result.raw_range_m is None else ())
+        return Estimate(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
+                        reads_used=result.pairs_used, flags=flags, used_velocity=radial is not None,
+                        raw_range_m=result.raw_range_m)
 
     def update(self, time_s: float, frequency_hz: float, phase_rad: float,
                radial_velocity_mps: float) -> ThesisResult | None:

@@ -28,10 +28,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
-from services.ranging import tracker_kernels as kernels
-from services.ranging.multifreq import CHANNEL_OFFSET_SIGMA_RAD, K, RSSI_AT_1M_DBM, TWO_PI
-from services.ranging.multipath import GroundPath
+from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.services.ranging import tracker_kernels as kernels
+from rfidnav.services.ranging.model import CHANNEL_OFFSET_SIGMA_RAD, RSSI_AT_1M_DBM, TWO_PI, K
+from rfidnav.services.ranging.multipath import GroundPath
 
 N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b, tau
 
@@ -244,7 +244,7 @@ class PhaseTracker:
         self._prune()
         if self.x is None:
             return None
-        return self._result()
+        return self.result()
 
     def _acquire(self, t: float, f: float, phase_rad: float, sigma: float, rssi_dbm: float | None,
                  doppler_hz: float | None) -> TrackerResult | None:
@@ -294,7 +294,7 @@ class PhaseTracker:
             self._floor = (len(self.channels), floor)
         return self._floor[1]
 
-    def _result(self) -> TrackerResult:
+    def result(self) -> TrackerResult:
         """The range is the posterior mean over all hypotheses, each weighted by its likelihood
         (the minimum-mean-square-error estimate): early and far out, rival hypotheses a few tenths
         of a metre apart score within a unit or two of each other, and picking the best alone

@@ -13,9 +13,9 @@ from typing import Literal
 
 from pydantic import BaseModel
 
-from schemas.messages import RawTagReport, SimReaderReport, TagRead
-from schemas.rf_bands import PHASE_RAW_FULL_SCALE
-from services.common.core import CoreBase, Output
+from rfidnav.schemas.messages import RawTagReport, SimReaderReport, TagRead
+from rfidnav.schemas.rf_bands import PHASE_RAW_FULL_SCALE
+from rfidnav.services.common.core import CoreBase, Output
 
 _HEX = re.compile(r"^[0-9a-f]{4,64}$")
 

@@ -17,8 +17,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from services.reader_gateway import llrp
-from services.reader_gateway.llrp import Message, Msg
+from rfidnav.services.reader_gateway import llrp
+from rfidnav.services.reader_gateway.llrp import Message, Msg
 
 log = logging.getLogger("rfidnav.llrp")
 

@@ -13,13 +13,13 @@ import sys
 import threading
 import time
 
-from schemas.topics import liveliness_key
-from services.common.bus import Bus, open_session
-from services.common.cli import add_service_arguments, context_from_args
-from services.common.runner import log, publish_outputs, run_message_service
-from services.reader_gateway.core import ReaderGatewayCore
-from services.reader_gateway.llrp_client import ClientConfig, LLRPClient
-from services.registry import SERVICES, reader_endpoints, reader_link, reader_settings
+from rfidnav.schemas.topics import liveliness_key
+from rfidnav.services.shell.bus import Bus, open_session
+from rfidnav.services.shell.cli import add_service_arguments, context_from_args
+from rfidnav.services.shell.service import log, publish_outputs, run_message_service
+from rfidnav.services.reader_gateway.core import ReaderGatewayCore
+from rfidnav.services.reader_gateway.llrp_client import ClientConfig, LLRPClient
+from rfidnav.services.registry import SERVICES, reader_endpoints, reader_link, reader_settings
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,8 +12,8 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
-from schemas.topics import TOPICS, Topic, match_key
-from services.common.core import CoreBase
+from rfidnav.schemas.topics import TOPICS, Topic, match_key
+from rfidnav.services.common.core import CoreBase
 
 PROFILE = "rfidnav"
 

@@ -13,11 +13,11 @@ import sys
 import time
 from pathlib import Path
 
-from schemas.topics import ROOT, VERSION, liveliness_key
-from services.common.bus import Bus, open_session
-from services.common.cli import add_service_arguments, context_from_args
-from services.recorder.core import McapRecorder
-from services.common.runner import log
+from rfidnav.schemas.topics import ROOT, VERSION, liveliness_key
+from rfidnav.services.shell.bus import Bus, open_session
+from rfidnav.services.shell.cli import add_service_arguments, context_from_args
+from rfidnav.services.recorder.core import McapRecorder
+from rfidnav.services.shell.service import log
 
 FLUSH_PERIOD_S = 1.0
 
@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     ctx, profile = context_from_args("recorder", args)
     out = Path(args.out) if args.out else (
-        profile.resolve(profile.profile.runs_dir) / time.strftime("%Y%m%dT%H%M%SZ.mcap", time.gmtime()))
+        profile.runs_path() / time.strftime("%Y%m%dT%H%M%SZ.mcap", time.gmtime()))
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(out.name + ".part")
     metadata = {"rfidnav": {"profile": profile.profile.profile, "site_id": profile.site.site_id},

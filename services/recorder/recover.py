@@ -11,7 +11,7 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.writer import CompressionType, Writer
 
-from services.recorder.core import PROFILE
+from rfidnav.services.recorder.core import PROFILE
 
 
 def recover(damaged: str | Path, out: str | Path) -> int:

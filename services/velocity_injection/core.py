@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 
 from pydantic import BaseModel
 
-from schemas import velocity_block
-from schemas.messages import TagMemoryWrite, TagRead, VehicleOdometry, VelocityReport, VelocitySource
-from services.common.core import CoreBase, Output
+from rfidnav.schemas import velocity_block
+from rfidnav.schemas.messages import TagMemoryWrite, TagRead, VehicleOdometry, VelocityReport, VelocitySource
+from rfidnav.services.common.core import CoreBase, Output
 
 VELOCITY_BLOCK_WORD_OFFSET = 0
 MAX_BLOCK_AGE_S = 2.0

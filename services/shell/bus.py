@@ -8,13 +8,12 @@ import json
 import logging
 import queue
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import zenoh
 from pydantic import BaseModel
 
-from schemas.topics import Topic, topic
+from rfidnav.schemas.topics import Topic, topic
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +115,3 @@ class Inbox:
                 pass
         self._subscribers.clear()
 
-
-def default_config_dir() -> Path:
-    return Path(__file__).resolve().parents[2] / "deploy" / "zenoh"

@@ -6,9 +6,10 @@ import logging
 import os
 import sys
 
-from services.common.bus import ZenohSettings
-from services.common.config import LoadedProfile, load_profile
-from services.common.runner import ServiceContext
+from rfidnav.services.shell.bus import ZenohSettings
+from rfidnav.services.common.config import LoadedProfile
+from rfidnav.services.registry import load_profile
+from rfidnav.services.shell.service import ServiceContext
 
 
 def add_service_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,7 +1,8 @@
 """Every service core wired together in one process, without zenoh.
 
 The same cores and the same registry of inputs as the deployed services, routed by topic name:
-the fast way to run a scenario in tests and benchmarks, and the engine of deterministic replay.
+the fast way to run a scenario in tests and benchmarks (``sim.in_process``), and the engine of
+deterministic replay.
 """
 from __future__ import annotations
 
@@ -10,10 +11,9 @@ from dataclasses import dataclass, field
 
 from pydantic import BaseModel
 
-from schemas.messages import ReadCommand, TagMemoryWrite
-from services.common.config import LoadedProfile
-from services.common.core import CoreBase, Output
-from services.registry import SERVICES
+from rfidnav.services.common.config import LoadedProfile
+from rfidnav.services.common.core import CoreBase, Output
+from rfidnav.services.registry import SERVICES
 
 
 @dataclass
@@ -43,25 +43,6 @@ class Pipeline:
                 queue.extend(self.cores[name].handle(item.topic, fields, item.message))
         self.log.extend(produced)
         return produced
-
-
-def run_scenario(profile: LoadedProfile, seed: int | None = None, duration_s: float | None = None) -> Pipeline:
-    """The sim profile's whole graph in-process: world -> gateway -> ... -> lane positioning."""
-    from sim.scenario import load_scenario
-    from sim.world import World
-
-    assert profile.scenario_path is not None, "the profile names no scenario"
-    scenario, _ = load_scenario(profile.scenario_path)
-    if duration_s is not None:
-        scenario = scenario.model_copy(update={"duration_s": duration_s})
-    world = World(profile.site, scenario, seed)
-    pipeline = Pipeline.from_profile(profile)
-    while not world.finished:
-        for output in world.step():
-            for item in pipeline.feed(output):
-                if isinstance(item.message, (TagMemoryWrite, ReadCommand)):
-                    world.apply(item.message)
-    return pipeline
 
 
 def messages(pipeline: Pipeline, topic: str) -> list[BaseModel]:

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import argparse
 
-from services.common.cli import add_service_arguments, context_from_args
-from services.common.runner import run_message_service
-from services.registry import SERVICES
+from rfidnav.services.shell.cli import add_service_arguments, context_from_args
+from rfidnav.services.shell.service import run_message_service
+from rfidnav.services.registry import SERVICES
 
 
 def main(name: str, argv: list[str] | None = None) -> int:

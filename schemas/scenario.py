@@ -7,12 +7,30 @@ from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from schemas.messages import EPC_PATTERN
-from sim.rf import RfParams
+from rfidnav.schemas.messages import EPC_PATTERN
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class RfParams(_Strict):
+    """The simulated reader/tag link's hidden truths (``sim.rf`` applies them)."""
+    dwell_s: float = Field(0.2, gt=0, le=0.4)
+    read_rate_hz: float = Field(30.0, gt=0)
+    rssi_at_1m_dbm: float = -16.0
+    sensitivity_dbm: float = -84.0
+    rate_falloff_db: float = Field(6.0, gt=0, description="read rate ramps up over this margin")
+    shadowing_db: float = Field(1.5, ge=0)
+    phase_noise_rad: float = Field(0.1, ge=0, description="at good signal")
+    good_signal_dbm: float = -65.0
+    max_phase_noise_rad: float = 1.0
+    pi_flip_probability: float = Field(0.5, ge=0, le=1)
+    offset_slope_rad_per_hz: float = Field(0.0, description="hardware slope m of phi_o(f) (cable/group delay)")
+    channel_jitter_rad: float = Field(0.0, ge=0, description="per-channel offset jitter (1-sigma)")
+    doppler_noise_hz: float = Field(2.0, ge=0)
+    two_ray_reflection: float = Field(0.0, ge=-1, le=1, description="ground reflection coefficient (0: free space)")
+    quantize: bool = True
 
 
 class LaneChange(_Strict):

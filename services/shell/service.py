@@ -21,10 +21,10 @@ from typing import Callable
 
 from pydantic import ValidationError
 
-from schemas.messages import InputJournal, ServiceHealth, input_digest
-from schemas.topics import liveliness_key, topic
-from services.common.bus import Bus, Inbox, Received, ZenohSettings, open_session
-from services.common.core import CoreBase, Output
+from rfidnav.schemas.messages import InputJournal, ServiceHealth, input_digest
+from rfidnav.schemas.topics import liveliness_key, topic
+from rfidnav.services.shell.bus import Bus, Inbox, Received, ZenohSettings, open_session
+from rfidnav.services.common.core import CoreBase, Output
 
 log = logging.getLogger("rfidnav")
 HEALTH_PERIOD_S = 1.0

@@ -1,0 +1,172 @@
+"""Cramer-Rao bounds on range: a stopped tag (offset unknown) and a passing tag (position, speed,
+offset and a smooth acceleration unknown). The benchmark's bound column and the stopped-tag
+solver's honest sigma rest on these."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from rfidnav.services.ranging.model import K
+from rfidnav.services.ranging.multipath import GroundPath
+
+
+def crlb_range_variance(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray,
+                        ground: GroundPath | None = None, range_m: float | None = None,
+                        channel_jitter_rad: float = 0.0) -> float:
+    """Cramer-Rao bound on range variance from reads at these frequencies, given each read's
+    reported-phase noise sigma_phi (radians, not doubled).
+
+    For psi = -K f R + phi0 + noise (doubled phase, sigma 2*sigma_phi) with phi0 unknown:
+    var(R) >= (c / (4 pi))^2 / sum_n (f_n - fbar_w)^2 / sigma_n^2   (fbar_w: 1/sigma^2-weighted mean).
+    With a two-ray ``ground`` path (and the true ``range_m``), the derivative of the model phase
+    d psi_n / dR = -K f_n + d mp(f_n, R) / dR replaces -K f_n. With ``channel_jitter_rad``, each
+    channel also carries a random offset of that sigma that repeated reads on the channel do not
+    average away: the reads of a channel then count as one measurement of variance
+    4 (jitter^2 + 1 / sum 1/sigma_n^2).
+    """
+    f = np.asarray(frequencies_hz, dtype=float)
+    w = 1.0 / np.square(np.asarray(phase_sigmas_rad, dtype=float))
+    if f.size < 2:
+        return math.inf
+    channels, inverse = np.unique(f, return_inverse=True)
+    info_per_channel = np.bincount(inverse, weights=w, minlength=channels.size)  # sum 1/sigma^2 (reported)
+    w_psi = 1.0 / (4.0 * (channel_jitter_rad ** 2 + 1.0 / info_per_channel))
+    if ground is not None and ground.active and range_m is not None:
+        slope = -K * channels + ground.doubled_phase_slope(channels, range_m)
+    else:
+        slope = -K * channels
+    mean = float(np.sum(w_psi * slope) / np.sum(w_psi))
+    info = float(np.sum(w_psi * (slope - mean) ** 2))
+    return math.inf if info <= 0 else 1.0 / info
+
+
+@dataclass(frozen=True)
+class SpeedReports:
+    """Injected speed reports as the pass bound sees them: each measures v(t) (1 + s) plus white
+    noise, with s the speedometer's scale error, one value for the whole pass."""
+
+    times_s: np.ndarray
+    white_sigma_mps: float
+    scale_sigma: float
+
+
+def crlb_moving_range_variance(times_s: np.ndarray, frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray,
+                               along_m: np.ndarray, lane_offset_m: float, at_s: np.ndarray,
+                               speed_prior_sigma_mps: float | None, channel_jitter_rad: float = 0.0,
+                               ground: GroundPath | None = None, *, acceleration_sigma_mps2: float | None = None,
+                               acceleration_knot_s: float = 0.5,
+                               speed_reports: SpeedReports | None = None) -> np.ndarray:
+    """Cramer-Rao bound on the range variance of a passing tag, at each time of ``at_s`` from
+    the reads (and speed reports) before it, with position, speed and the common offset unknown.
+
+    Model: psi_n = -K f_n r(u_n) + phi0 + e_c(n) + noise along the true track ``along_m`` (metres
+    from the antenna's foot at each read; its direction of travel gives du/dt), r = sqrt(u^2 + d^2)
+    with d = ``lane_offset_m`` known; e_c the channel's random offset (prior sigma
+    ``channel_jitter_rad``). The trajectory is u(t) = u_0 + (du/dt) (v_0 (t - t_0) + double
+    integral of a), with:
+
+    - ``acceleration_sigma_mps2`` None: a = 0 (constant speed), v_0 with a prior of
+      ``speed_prior_sigma_mps`` (None: phase only). Real passes accelerate, so for them this is
+      optimistic, most of all near the antenna, where a long constant-speed history pins u;
+    - otherwise a unknown, piecewise linear between knots ``acceleration_knot_s`` apart, each knot
+      with a prior of ``acceleration_sigma_mps2``: the smooth accelerations of real driving;
+      ``speed_reports`` then measure v(t_k) (1 + s) each (else ``speed_prior_sigma_mps`` is a
+      prior on v_0 as above).
+
+    The bound for the range at time t_k is grad^T J^-1 grad with grad = (u_k / r_k) du(t_k)/dtheta.
+    """
+    t = np.asarray(times_s, dtype=float)
+    f = np.asarray(frequencies_hz, dtype=float)
+    u = np.asarray(along_m, dtype=float)
+    w = 1.0 / (4.0 * np.square(np.asarray(phase_sigmas_rad, dtype=float)))  # doubled phase
+    out = np.full(len(at_s), math.inf)
+    if t.size < 3:
+        return out
+    direction = 1.0 if u[-1] >= u[0] else -1.0
+    r = np.hypot(u, lane_offset_m)
+    dpsi_dr = -K * f
+    if ground is not None and ground.active:
+        dpsi_dr = dpsi_dr + ground.doubled_phase_slope(f, r)
+    dpsi_du = dpsi_dr * u / np.maximum(r, 1e-3)
+    channels, channel_of = np.unique(np.round(f / 1e5), return_inverse=True)
+    jittered = channel_jitter_rad > 0
+    # parameters: u_0, v_0, phi0, [acceleration knots], [scale s], [channel offsets]
+    t_end = max(float(t[-1]), float(np.max(at_s)))
+    knots = (np.arange(t[0], t_end + acceleration_knot_s, acceleration_knot_s)
+             if acceleration_sigma_mps2 is not None else np.zeros(0))
+    use_reports = acceleration_sigma_mps2 is not None and speed_reports is not None
+    first_knot = 3
+    scale_index = first_knot + knots.size
+    first_channel = scale_index + (1 if use_reports else 0)
+    n_par = first_channel + (channels.size if jittered else 0)
+
+    def displacement_gradient(at: np.ndarray) -> np.ndarray:
+        """d(along-road displacement)/d(v_0, knots) at times ``at``, and d(speed)/d(...) as well."""
+        grad_u = np.zeros((at.size, n_par))
+        grad_v = np.zeros((at.size, n_par))
+        grad_u[:, 1] = direction * (at - t[0])
+        grad_v[:, 1] = 1.0
+        if knots.size:
+            # hat function j's first and second integrals from t_0, on a fine grid
+            step = min(acceleration_knot_s / 20.0, 0.01)
+            grid = np.arange(t[0], t_end + 2 * step, step)
+            for j, knot in enumerate(knots):
+                hat = np.maximum(1.0 - np.abs(grid - knot) / acceleration_knot_s, 0.0)
+                first = np.concatenate([[0.0], np.cumsum((hat[1:] + hat[:-1]) / 2 * step)])
+                second = np.concatenate([[0.0], np.cumsum((first[1:] + first[:-1]) / 2 * step)])
+                grad_v[:, first_knot + j] = np.interp(at, grid, first)
+                grad_u[:, first_knot + j] = direction * np.interp(at, grid, second)
+        return grad_u, grad_v
+
+    grad_u_reads, _ = displacement_gradient(t)
+    G = dpsi_du[:, None] * grad_u_reads
+    G[:, 0] = dpsi_du
+    G[:, 2] = 1.0
+    if jittered:
+        G[np.arange(t.size), first_channel + channel_of] = 1.0
+    prior = np.zeros(n_par)
+    if not use_reports and speed_prior_sigma_mps is not None and speed_prior_sigma_mps > 0:
+        prior[1] = 1.0 / speed_prior_sigma_mps ** 2
+    if knots.size:
+        prior[first_knot:scale_index] = 1.0 / acceleration_sigma_mps2 ** 2
+    if use_reports:
+        prior[scale_index] = 1.0 / speed_reports.scale_sigma ** 2
+    if jittered:
+        prior[first_channel:] = 1.0 / (4.0 * channel_jitter_rad ** 2)
+    events = [(float(x), 0, i) for i, x in enumerate(t)]
+    if use_reports:
+        report_t = np.asarray(speed_reports.times_s, dtype=float)
+        report_t = report_t[(report_t >= t[0]) & (report_t <= t_end)]
+        _, grad_v_reports = displacement_gradient(report_t)
+        # v(t) (1 + s): d/ds = v(t), the speed along the true track
+        speed_true = np.abs(np.gradient(u, t))
+        grad_v_reports[:, scale_index] = np.interp(report_t, t, speed_true)
+        events += [(float(x), 1, i) for i, x in enumerate(report_t)]
+    events.sort()
+    grad_u_at, _ = displacement_gradient(np.asarray(at_s, dtype=float))
+    order = np.argsort(at_s)
+    J = np.diag(prior)
+    n = reads = 0
+    for k in order:
+        while n < len(events) and events[n][0] <= at_s[k]:
+            _, kind, i = events[n]
+            if kind == 0:
+                J += w[i] * np.outer(G[i], G[i])
+                reads += 1
+            else:
+                J += np.outer(grad_v_reports[i], grad_v_reports[i]) / speed_reports.white_sigma_mps ** 2
+            n += 1
+        if reads < 3:
+            continue
+        u_k = float(np.interp(at_s[k], t, u))
+        r_k = math.hypot(u_k, lane_offset_m)
+        grad = grad_u_at[k].copy()
+        grad[0] = 1.0
+        try:
+            var_u = float(grad @ np.linalg.solve(J, grad))
+        except np.linalg.LinAlgError:
+            continue
+        out[k] = (u_k / max(r_k, 1e-3)) ** 2 * var_u
+    return out

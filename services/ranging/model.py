@@ -1,0 +1,73 @@
+"""The measurement model the multi-frequency estimators share: constants, reader/tag parameters,
+per-read phase noise, what the site and the injected speed say about a tag's motion, and the
+result both estimators return."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.services.ranging.multipath import GroundPath
+
+K = 8 * math.pi / C  # doubled phase per metre per hertz
+TWO_PI = 2 * math.pi
+
+
+# What the stopped-tag ranger and the moving-tag tracker both assume of reader and tag (the
+# ranger hands its own values on to the tracker it builds):
+# the random per-channel offset (reported phase) that repeated reads on a channel share;
+# Impinj-class readers show a few hundredths of a radian between channels after calibration
+CHANNEL_OFFSET_SIGMA_RAD = 0.05
+RSSI_AT_1M_DBM = -16.0  # coarse RSSI ranging: P(r) = P1 - 40 log10 r
+
+
+@dataclass(frozen=True)
+class MultiFreqParams:
+    phase_sigma_rad: float = 0.1  # at good signal
+    good_signal_dbm: float = -65.0  # below it phase noise grows as 1/amplitude
+    max_phase_sigma_rad: float = 1.0
+    channel_offset_sigma_rad: float = CHANNEL_OFFSET_SIGMA_RAD
+    max_window_s: float = 20.0  # a stopped tag's reads kept for the periodogram
+    min_interval_s: float = 0.05  # a stopped tag is solved again at most at 20 Hz
+    min_channels: int = 3
+    offset_slope_rad_per_hz: float = 0.0  # calibrated m of phi_o(f) = m f + b
+    rssi_at_1m_dbm: float = RSSI_AT_1M_DBM
+    rssi_sigma_db: float = 6.0
+    ground: GroundPath | None = None  # calibrated two-ray ground reflection (None: free space)
+
+
+def phase_sigma(params: MultiFreqParams, rssi_dbm: float | None) -> float:
+    """Reported-phase noise for a read of this RSSI (grows as 1/amplitude below good signal)."""
+    if rssi_dbm is None:
+        return params.phase_sigma_rad
+    sigma = params.phase_sigma_rad * 10 ** ((params.good_signal_dbm - rssi_dbm) / 20)
+    return min(max(sigma, params.phase_sigma_rad), params.max_phase_sigma_rad)
+
+
+@dataclass(frozen=True)
+class MotionPrior:
+    """What the site and an injected speed say about the tag's motion."""
+
+    speed_mps: float | None  # along-road speed magnitude (None: phase only)
+    speed_sigma_mps: float
+    radial_sign: float  # -1: approaching the antenna (it faces oncoming traffic)
+    lane_offsets_m: tuple[float, ...]  # closest-approach distance for each lane
+    speed_time_s: float | None = None  # when the injected speed was measured
+
+    @property
+    def stopped(self) -> bool:
+        return self.speed_mps == 0.0 and self.speed_sigma_mps <= 0.02
+
+
+@dataclass
+class MultiFreqResult:
+    range_m: float
+    sigma_m: float
+    range_rate_mps: float
+    reads_used: int
+    channels: int
+    warming_up: bool
+    ambiguous: bool
+    crlb_sigma_m: float
+    lane_index: int | None = None  # index into the motion prior's lane offsets
+    lane_probability: float | None = None

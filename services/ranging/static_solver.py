@@ -1,0 +1,198 @@
+"""The stopped-tag solver: every read gives psi_n - 2*m*f_n = -K*f_n*R + phi0 (mod 2*pi), with
+phi0 common to all channels, and R is the maximum of the frequency periodogram
+|sum_n w_n exp(j(psi'_n + K f_n R))| (an FFT over the channel grid, refined locally): the
+maximum-likelihood estimate, which reaches the Cramer-Rao bound at good SNR. No chain, nothing
+to drift (a zero-velocity update)."""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.services.ranging.bounds import crlb_range_variance
+from rfidnav.services.ranging.model import K, MultiFreqParams, MultiFreqResult, phase_sigma
+from rfidnav.services.ranging.multipath import GroundPath
+
+FFT_SIZE = 4096
+
+
+@dataclass
+class StaticRanger:
+    """A stopped tag: one frequency periodogram over every read of the window."""
+
+    params: MultiFreqParams = field(default_factory=MultiFreqParams)
+    # the window's reads, each as (time, channel, its terms of the channel sums below)
+    reads: deque = field(default_factory=deque, init=False)
+    # per channel: [frequency, sum w e^{j psi}, sum w, sum w' e^{j psi}, sum w', reads] with w the
+    # read's weight 1/sigma^2 and w' that weight with the channel's offset jitter added: the
+    # periodogram, the bound and the fit need only these, so a solve costs O(channels), not O(reads)
+    _channels: dict = field(default_factory=dict, init=False)
+    _rssi: deque = field(default_factory=lambda: deque(maxlen=50), init=False)
+    last_range_m: float | None = field(default=None, init=False)
+    _last: "MultiFreqResult | None" = field(default=None, init=False)
+    _last_time: float = field(default=-math.inf, init=False)
+
+    def phase_sigma(self, rssi_dbm: float | None) -> float:
+        return phase_sigma(self.params, rssi_dbm)
+
+    def reset(self) -> None:
+        self.reads.clear()
+        self._channels.clear()
+        self._rssi.clear()
+        self._last = None
+
+    def update(self, time_s: float, frequency_hz: float, phase_rad: float, rssi_dbm: float | None,
+               range_limits: tuple[float, float] = (0.0, 80.0)) -> MultiFreqResult | None:
+        sigma_psi = 2.0 * self.phase_sigma(rssi_dbm)
+        w = 1.0 / sigma_psi ** 2
+        w_jitter = 1.0 / (sigma_psi ** 2 + 4.0 * self.params.channel_offset_sigma_rad ** 2)
+        phasor = complex(math.cos(2.0 * phase_rad), math.sin(2.0 * phase_rad))
+        terms = (w * phasor, w, w_jitter * phasor, w_jitter)
+        channel = round(frequency_hz / 1e5)
+        sums = self._channels.setdefault(channel, [frequency_hz, 0j, 0.0, 0j, 0.0, 0])
+        for k, term in enumerate(terms):
+            sums[1 + k] += term
+        sums[5] += 1
+        self.reads.append((time_s, channel, terms))
+        if rssi_dbm is not None:
+            self._rssi.append(rssi_dbm)
+        while self.reads and time_s - self.reads[0][0] > self.params.max_window_s:
+            _, old_channel, old_terms = self.reads.popleft()
+            sums = self._channels[old_channel]
+            sums[5] -= 1
+            if sums[5] == 0:
+                del self._channels[old_channel]  # (no rounding residue left behind)
+            else:
+                for k, term in enumerate(old_terms):
+                    sums[1 + k] -= term
+        last = self._last
+        if last is not None and time_s - self._last_time < self.params.min_interval_s:
+            # a stopped tag's range does not change between solves: report it at >= 20 Hz
+            return MultiFreqResult(**{**last.__dict__, "reads_used": len(self.reads)})
+        result = self._solve(range_limits)
+        self._last, self._last_time = result, time_s
+        return result
+
+    def _solve(self, range_limits: tuple[float, float]) -> MultiFreqResult | None:
+        sums = [self._channels[key] for key in sorted(self._channels)]
+        f = np.array([c[0] for c in sums])
+        slope = np.exp(-2j * self.params.offset_slope_rad_per_hz * f)  # the calibrated offset slope
+        z = np.array([c[1] for c in sums]) * slope
+        w = np.array([c[2] for c in sums])
+        z_jitter = np.array([c[3] for c in sums]) * slope
+        w_jitter = float(sum(c[4] for c in sums))
+        reads = len(self.reads)
+        peak = channel_periodogram_peak(f, z, range_limits[0], range_limits[1], self._log_prior, self.params.ground)
+        r0, ambiguous, plateau_m = peak
+        if r0 is None:
+            return None
+        self.last_range_m = r0
+        crlb = crlb_range_variance(f, 1.0 / np.sqrt(w) / 2.0, self.params.ground, r0,
+                                   self.params.channel_offset_sigma_rad)
+        # Honest sigma: the bound, scaled by how well the reads fit the one range: chi-square of
+        # the residual angles (2 - 2 cos, ~angle^2, from the channel sums), each read weighted
+        # with its channel's offset jitter added, as the bound counts it.
+        model = K * f * r0
+        if self.params.ground is not None:
+            model = model - self.params.ground.doubled_phase(f, r0)
+        coherent = abs(complex(np.sum(z_jitter * np.exp(1j * model))))
+        chi2 = 2.0 * max(w_jitter - coherent, 0.0) / max(reads - 2, 1)
+        var = crlb * max(chi2, 1.0) if math.isfinite(crlb) else 1e4  # one channel: no range yet
+        var = max(var, plateau_m ** 2)  # a two-ray plateau is wider than the local bound
+        warming = f.size < self.params.min_channels
+        if warming or ambiguous:
+            var = max(var, 1.0)
+        return MultiFreqResult(range_m=max(r0, 0.0), sigma_m=math.sqrt(var), range_rate_mps=0.0,
+                               reads_used=reads, channels=f.size, warming_up=warming, ambiguous=ambiguous,
+                               crlb_sigma_m=math.sqrt(crlb) if math.isfinite(crlb) else 100.0)
+
+    def _log_prior(self, ranges: np.ndarray) -> np.ndarray:
+        """Coarse RSSI ranging as soft evidence, to break near-ties between periodogram lobes."""
+        if not self._rssi:
+            return np.zeros_like(ranges)
+        mean = sum(self._rssi) / len(self._rssi)
+        model = self.params.rssi_at_1m_dbm - 40 * np.log10(np.maximum(ranges, 0.5))
+        return -0.5 * ((mean - model) / self.params.rssi_sigma_db) ** 2
+
+
+class Peak(NamedTuple):
+    range_m: float | None
+    ambiguous: bool
+    spread_m: float = 0.0  # posterior 1-sigma over the refinement window (two-ray model only)
+
+
+def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: float, hi: float,
+                     log_prior=None, ground: GroundPath | None = None) -> Peak:
+    """argmax over R in [lo, hi] of |sum w exp(j(residual + K f R))| + log_prior(R), and whether
+    it is ambiguous. With w = 1/sigma^2, the modulus is the phase log-likelihood profiled over
+    the common offset phi0, so a log-prior adds to it directly. With a ``ground`` path the final
+    refinement fits the two-ray model (the reflection's phase subtracted at each candidate R):
+    the coarse peak is then biased by up to ~0.3 m, so the refinement looks further."""
+    # one phasor per channel: every later step costs O(channels), not O(reads)
+    f, inverse = np.unique(f, return_inverse=True)
+    z = np.zeros(f.size, dtype=complex)
+    np.add.at(z, inverse, w * np.exp(1j * residual))
+    return channel_periodogram_peak(f, z, lo, hi, log_prior, ground)
+
+
+def channel_periodogram_peak(f: np.ndarray, z: np.ndarray, lo: float, hi: float, log_prior=None,
+                             ground: GroundPath | None = None) -> Peak:
+    """``periodogram_peak`` from per-channel sums: ``f`` the distinct channel frequencies, ``z``
+    each channel's sum of w exp(j residual)."""
+    lo = max(lo, -5.0)
+    if hi <= lo or f.size == 0:
+        return Peak(None, True)
+    f0 = float(f.min())
+    step = 0.5e6
+    index = np.round((f - f0) / step)
+    if np.all(np.abs((f - f0) / step - index) < 1e-3) and index.max() < FFT_SIZE // 4:
+        grid_z = np.zeros(FFT_SIZE, dtype=complex)
+        np.add.at(grid_z, index.astype(int), z)
+        spectrum = np.abs(np.fft.ifft(grid_z)) * FFT_SIZE
+        # bin m <-> u = m / N cycles per channel index, R = u * c / (4 * step)
+        r_bins = np.arange(FFT_SIZE) * C / (4 * step * FFT_SIZE)
+        unambiguous = C / (4 * step)
+        r_bins = np.concatenate([r_bins - unambiguous, r_bins])
+        spectrum = np.concatenate([spectrum, spectrum])
+    else:
+        r_bins = np.arange(lo, hi, 0.02)
+        spectrum = np.abs(np.exp(1j * K * np.outer(r_bins, f)) @ z)
+    inside = (r_bins >= lo) & (r_bins <= hi)
+    if not np.any(inside):
+        return Peak(None, True)
+    rb, sp = r_bins[inside], spectrum[inside]
+    if log_prior is not None:
+        sp = sp + log_prior(rb)
+    best = int(np.argmax(sp))
+    coarse = float(rb[best])
+    # main lobe half-width ~ c / (4 * frequency span); second peak outside it signals ambiguity
+    span = max(float(f.max() - f.min()), step)
+    lobe = C / (4 * span)
+    outside = np.abs(rb - coarse) > lobe
+    # ambiguous when another lobe is within 3 log-likelihood units of the best
+    ambiguous = bool(np.any(outside) and sp[outside].max() > sp[best] - 3.0)
+    if ground is not None and ground.active:
+        # Near the antenna the reflection's phase turns with range fast enough that the apparent
+        # range R + b(R) folds (db/dR ~ 1.6 at 2 m for Gamma = -0.3, 1.2 m heights): a plateau of
+        # ranges ~0.5 m wide explains the phases almost equally. The posterior mean over the
+        # plateau (flat prior) is then the estimate that errs least; on a sharp peak it is the ML.
+        fine = np.linspace(coarse - 0.4, coarse + 0.4, 81)
+        model = K * np.outer(fine, f) - ground.doubled_phase(f[None, :], fine[:, None])
+        log_like = np.abs(np.exp(1j * model) @ z)
+        weight = np.exp(log_like - log_like.max())
+        weight /= weight.sum()
+        mean = float(weight @ fine)
+        return Peak(mean, ambiguous, math.sqrt(max(float(weight @ (fine - mean) ** 2), 0.0)))
+    fine = np.linspace(coarse - 0.05, coarse + 0.05, 41)
+    fine_power = np.abs(np.exp(1j * K * np.outer(fine, f)) @ z)
+    i = int(np.argmax(fine_power))
+    if 0 < i < len(fine) - 1:
+        a, b, c = fine_power[i - 1], fine_power[i], fine_power[i + 1]
+        denom = a - 2 * b + c
+        offset = 0.5 * (a - c) / denom if denom != 0 else 0.0
+        return Peak(float(fine[i] + offset * (fine[1] - fine[0])), ambiguous)
+    return Peak(float(fine[i]), ambiguous)

@@ -1,0 +1,1 @@
+"""The zenoh side of every service: bus helper, the one service shell, argument handling."""
