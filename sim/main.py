@@ -6,17 +6,13 @@ to hardware (tag-memory writes, read commands) is applied between steps.
 from __future__ import annotations
 
 import argparse
-import queue
 import sys
 import time
 
-from pydantic import ValidationError
-
-from rfidnav.schemas.topics import liveliness_key, topic
-from rfidnav.services.shell.bus import Bus, Inbox, open_session
-from rfidnav.services.shell.cli import add_service_arguments, context_from_args
+from rfidnav.schemas.messages import SimReaderReport
 from rfidnav.services.common.core import CoreBase
-from rfidnav.services.shell.service import log, publish_outputs
+from rfidnav.services.shell.cli import add_service_arguments, context_from_args
+from rfidnav.services.shell.service import ServiceShell, log
 from rfidnav.services.registry import SERVICES, SimOptions, reader_endpoints, reader_link, service_options
 from rfidnav.schemas.scenario import load_scenario
 from rfidnav.sim.world import World
@@ -123,55 +119,38 @@ def main(argv: list[str] | None = None) -> int:
     counters = _SimCounters(world)
     emulators = start_emulators(profile, args.llrp_port_base, world) if (args.link or reader_link(profile)) == "llrp" else None
 
-    with open_session(ctx.zenoh) as session:
-        bus = Bus(session, ctx.site_id)
-        inbox = Inbox(session)
-        for name in SERVICES["sim"].inputs:
-            inbox.subscribe(topic(name), topic(name).selector(site=ctx.site_id))
-        token = session.liveliness().declare_token(liveliness_key(ctx.site_id, "sim", ctx.instance))
-        time.sleep(args.start_delay)
-        if emulators is not None and not emulators.wait_until_inventorying(args.wait_for_readers):
-            log.warning("sim: not every reader has an LLRP client after %.0f s; starting anyway", args.wait_for_readers)
-        log.info("sim: scenario %s, %.0f s at %sx", scenario.name, scenario.duration_s, speed or "max")
-        wall_start = time.monotonic()
-        next_health = wall_start
-        try:
-            while not world.finished and not ctx.stop.is_set() and not ctx.parent_gone():
-                while True:
-                    try:
-                        item = inbox.queue.get_nowait()
-                    except queue.Empty:
-                        break
-                    ctx.received[item.topic.name] += 1
-                    try:
-                        world.apply(item.topic.model.model_validate_json(item.payload))
-                    except ValidationError:
-                        counters.reject("invalid_payload", item.key)
+    try:
+        with ServiceShell(ctx, counters, SERVICES["sim"].inputs) as shell:
+            time.sleep(args.start_delay)
+            if emulators is not None and not emulators.wait_until_inventorying(args.wait_for_readers):
+                log.warning("sim: not every reader has an LLRP client after %.0f s; starting anyway",
+                            args.wait_for_readers)
+            log.info("sim: scenario %s, %.0f s at %sx", scenario.name, scenario.duration_s, speed or "max")
+            wall_start = time.monotonic()
+            while not world.finished and shell.running():
+                # what the services sent to hardware (tag-memory writes, read commands) since the last step
+                item = shell.next_input()
+                while item is not None:
+                    accepted = shell.accept(item)
+                    if accepted is not None:
+                        shell.guarded(item.key, world.apply, accepted[1])
+                    item = shell.next_input()
                 outputs = world.step()
                 if emulators is not None:  # the readers' air interface goes out as LLRP over TCP
                     for output in outputs:
-                        if output.topic == "sim_reader_raw":
+                        if isinstance(output.message, SimReaderReport):
                             emulators.sources[output.message.reader_id].push(output.message.reports)
                     outputs = [o for o in outputs if o.topic != "sim_reader_raw"]
-                publish_outputs(bus, outputs)
-                now = time.monotonic()
+                shell.publish(outputs)
+                shell.last_input = world.time_s
                 if speed > 0:
-                    ahead = world.time_s / speed - (now - wall_start)
+                    ahead = world.time_s / speed - (time.monotonic() - wall_start)
                     if ahead > 0:
                         time.sleep(ahead)
-                if now >= next_health:
-                    next_health += 1.0
-                    ctx.log_rejections(counters)
-                    bus.put("health", ctx.health(counters, bus, inbox, "running", world.time_s),
-                            service="sim", instance=ctx.instance)
-            state = "stopping"
-            bus.put("health", ctx.health(counters, bus, inbox, state, world.time_s), service="sim", instance=ctx.instance)
-        finally:
-            inbox.close()
-            token.undeclare()
-            bus.close()
-            if emulators is not None:
-                emulators.stop()
+                shell.tick()
+    finally:
+        if emulators is not None:
+            emulators.stop()
     log.info("sim finished at t=%.2f s, %d reads", world.time_s, world.reads_generated)
     return 0
 

@@ -11,12 +11,10 @@ import asyncio
 import queue
 import sys
 import threading
-import time
 
-from rfidnav.schemas.topics import liveliness_key
-from rfidnav.services.shell.bus import Bus, open_session
+from rfidnav.schemas.messages import ServiceHealth
 from rfidnav.services.shell.cli import add_service_arguments, context_from_args
-from rfidnav.services.shell.service import log, publish_outputs, run_message_service
+from rfidnav.services.shell.service import ServiceShell, log, run_message_service
 from rfidnav.services.reader_gateway.core import ReaderGatewayCore
 from rfidnav.services.reader_gateway.llrp_client import ClientConfig, LLRPClient
 from rfidnav.services.registry import SERVICES, reader_endpoints, reader_link, reader_settings
@@ -70,17 +68,31 @@ def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, 
 
     thread = threading.Thread(target=network, name="llrp", daemon=True)
     thread.start()
-    with open_session(ctx.zenoh) as session:
-        bus = Bus(session, ctx.site_id)
-        token = session.liveliness().declare_token(liveliness_key(ctx.site_id, ctx.name, ctx.instance))
-        log.info("reader_gateway: LLRP to %s", ", ".join(f"{r}@{h}:{p}" for r, (h, p, _) in endpoints.items()))
-        next_health = time.monotonic()
-        last_input = None
-        try:
-            while not ctx.stop.is_set() and not ctx.parent_gone():
+
+    def link_health(health: ServiceHealth) -> ServiceHealth:
+        detail = dict(health.detail)
+        for reader_id, client in clients.items():
+            stats = client.stats
+            detail[f"{reader_id}.connected"] = int(stats.connected)
+            detail[f"{reader_id}.reconnects"] = stats.reconnects
+            detail[f"{reader_id}.decode_errors"] = stats.decode_errors
+            detail[f"{reader_id}.refused_steps"] = stats.refused_steps
+            detail[f"{reader_id}.last_gap_s"] = round(stats.last_gap_s, 3)
+            if stats.power_index is not None:
+                detail[f"{reader_id}.power_index"] = stats.power_index
+        state = health.state
+        if state == "running" and not all(c.stats.connected for c in clients.values()):
+            state = "degraded"
+        return health.model_copy(update={"detail": detail, "state": state, "dropped": dropped[0]})
+
+    # The LLRP reports are not bus messages a recording holds, so there is nothing to journal.
+    try:
+        with ServiceShell(ctx, core, journal=False, health_hook=link_health) as shell:
+            log.info("reader_gateway: LLRP to %s", ", ".join(f"{r}@{h}:{p}" for r, (h, p, _) in endpoints.items()))
+            while shell.running():
                 while not hop_tables.empty():
                     reader_id, table = hop_tables.get_nowait()
-                    core.set_hop_table(reader_id, table)
+                    shell.guarded(f"{reader_id} hop table", core.set_hop_table, reader_id, table)
                 batch = []
                 try:
                     batch.append(inbox.get(timeout=0.05))
@@ -90,32 +102,14 @@ def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, 
                     pass
                 for reader_id, reports, host_time in batch:
                     ctx.received["llrp_tag_report"] += len(reports)
-                    publish_outputs(bus, core.convert(reader_id, reports, host_time))
-                    last_input = host_time
-                ctx.log_rejections(core)
-                if time.monotonic() >= next_health:
-                    next_health += 1.0
-                    health = ctx.health(core, bus, None, "running", last_input)
-                    detail = dict(health.detail)
-                    for reader_id, client in clients.items():
-                        s = client.stats
-                        detail[f"{reader_id}.connected"] = int(s.connected)
-                        detail[f"{reader_id}.reconnects"] = s.reconnects
-                        detail[f"{reader_id}.decode_errors"] = s.decode_errors
-                        detail[f"{reader_id}.refused_steps"] = s.refused_steps
-                        detail[f"{reader_id}.last_gap_s"] = round(s.last_gap_s, 3)
-                        if s.power_index is not None:
-                            detail[f"{reader_id}.power_index"] = s.power_index
-                    state = "running" if all(c.stats.connected for c in clients.values()) else "degraded"
-                    bus.put("health", health.model_copy(update={"detail": detail, "state": state,
-                                                                "dropped": dropped[0]}),
-                            service=ctx.name, instance=ctx.instance)
-        finally:
-            loop.call_soon_threadsafe(stop_async.set)
-            thread.join(timeout=2.0)
-            token.undeclare()
-            bus.close()
-
+                    outputs = shell.guarded(f"{reader_id} reports", core.convert, reader_id, reports, host_time)
+                    if outputs is not None:
+                        shell.publish(outputs)
+                        shell.last_input = host_time
+                shell.tick()
+    finally:
+        loop.call_soon_threadsafe(stop_async.set)
+        thread.join(timeout=2.0)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -13,11 +13,12 @@ import sys
 import time
 from pathlib import Path
 
-from rfidnav.schemas.topics import ROOT, VERSION, liveliness_key
-from rfidnav.services.shell.bus import Bus, open_session
-from rfidnav.services.shell.cli import add_service_arguments, context_from_args
+import zenoh
+
+from rfidnav.schemas.topics import ROOT, VERSION
 from rfidnav.services.recorder.core import McapRecorder
-from rfidnav.services.shell.service import log
+from rfidnav.services.shell.cli import add_service_arguments, context_from_args
+from rfidnav.services.shell.service import ServiceShell, log
 
 FLUSH_PERIOD_S = 1.0
 
@@ -38,45 +39,38 @@ def main(argv: list[str] | None = None) -> int:
         metadata["scenario"] = {"path": str(profile.scenario_path), "toml": profile.scenario_path.read_text()}
     samples: queue.Queue = queue.Queue()
 
-    with open(partial, "wb") as stream, open_session(ctx.zenoh) as session:
+    with open(partial, "wb") as stream:
         recorder = McapRecorder(stream=stream, metadata=metadata)
-        bus = Bus(session, ctx.site_id)
+        # What the recorder writes is the recording itself: no input journal of it.
+        with ServiceShell(ctx, recorder, journal=False) as shell:
 
-        def on_sample(sample) -> None:
-            samples.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+            def on_sample(sample: zenoh.Sample) -> None:
+                samples.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
-        subscriber = session.declare_subscriber(f"{ROOT}/{VERSION}/{ctx.site_id}/**", on_sample)
-        token = session.liveliness().declare_token(liveliness_key(ctx.site_id, "recorder", ctx.instance))
-        log.info("recorder writing %s", out)
-        next_flush = next_health = time.monotonic()
-        try:
-            while not ctx.stop.is_set() and not ctx.parent_gone():
-                try:
-                    key, payload, received_ns = samples.get(timeout=0.05)
-                    recorder.record(key, payload, received_ns)
-                    ctx.received["all"] += 1
-                except queue.Empty:
-                    pass
-                now = time.monotonic()
-                if now >= next_flush:
-                    next_flush = now + FLUSH_PERIOD_S
-                    recorder.flush()
-                if now >= next_health:
-                    next_health = now + 1.0
-                    ctx.log_rejections(recorder)
-                    bus.put("health", ctx.health(recorder, bus, None, "running", None),
-                            service="recorder", instance=ctx.instance)
-        finally:
-            subscriber.undeclare()
-            token.undeclare()
-            while True:  # what already arrived still belongs in the file
-                try:
-                    key, payload, received_ns = samples.get_nowait()
-                except queue.Empty:
-                    break
-                recorder.record(key, payload, received_ns)
-            recorder.finish()
-            bus.close()
+            subscriber = shell.session.declare_subscriber(f"{ROOT}/{VERSION}/{ctx.site_id}/**", on_sample)
+            log.info("recorder writing %s", out)
+            next_flush = time.monotonic()
+            try:
+                while shell.running():
+                    try:
+                        key, payload, received_ns = samples.get(timeout=0.05)
+                        ctx.received["all"] += 1
+                        shell.guarded(key, recorder.record, key, payload, received_ns)
+                    except queue.Empty:
+                        pass
+                    if time.monotonic() >= next_flush:
+                        next_flush = time.monotonic() + FLUSH_PERIOD_S
+                        shell.guarded("flush", recorder.flush)
+                    shell.tick()
+            finally:
+                subscriber.undeclare()
+                while True:  # what already arrived still belongs in the file
+                    try:
+                        key, payload, received_ns = samples.get_nowait()
+                    except queue.Empty:
+                        break
+                    shell.guarded(key, recorder.record, key, payload, received_ns)
+        recorder.finish()
     os.replace(partial, out)
     log.info("recorder finished %s (%d messages)", out, sum(recorder.messages.values()))
     print(out, flush=True)

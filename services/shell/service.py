@@ -1,14 +1,15 @@
-"""The thin shell every message-driven service shares.
+"""The thin shell every service shares (``ServiceShell``).
 
 Open a session, declare a liveliness token, subscribe to the core's input topics, hand each
 valid message to the core, publish what it returns, and publish health once a second. Invalid
 payloads become counted, logged rejections; the loop never dies on bad input. The order the
 core got its inputs in goes out as an input journal (digests, in batches) so that a recording
 can be replayed through the core in exactly that order. SIGINT/SIGTERM
-(or the parent launcher disappearing) end it cleanly, closing the session.
+(or the parent launcher disappearing) end it cleanly, with a final health and the session closed.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -17,9 +18,9 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable, TypeVar
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from rfidnav.schemas.messages import InputJournal, ServiceHealth, input_digest
 from rfidnav.schemas.topics import liveliness_key, topic
@@ -30,6 +31,7 @@ log = logging.getLogger("rfidnav")
 HEALTH_PERIOD_S = 1.0
 LOG_FIRST_REJECTIONS = 10
 JOURNAL_BATCH = 500  # digests per input_journal message at most (~10 kB of JSON)
+_T = TypeVar("_T")
 
 
 @dataclass
@@ -82,78 +84,148 @@ class ServiceContext:
             detail=core.diagnostics())
 
 
-def publish_outputs(bus: Bus, outputs: list[Output]) -> None:
-    for output in outputs:
-        bus.put(output.topic, output.message, **output.fields)
+class ServiceShell:
+    """The one shell every service runs in: it owns the zenoh session, the liveliness token, the
+    health cadence (and a final health on stop), the input journal and exception isolation (a
+    core error is a counted rejection, never the end of the service). Each service adds only its
+    own input source on top: bus subscriptions (``pump``), an LLRP link, the recorder's wildcard
+    subscriber or the simulator's clock.
+
+    ``health_hook`` lets a service add what only it knows (per-reader link state, say) to every
+    health message, the final one included.
+    """
+
+    def __init__(self, ctx: ServiceContext, core: CoreBase, inputs: tuple[str, ...] = (), *,
+                 journal: bool = True, health_hook: Callable[[ServiceHealth], ServiceHealth] | None = None):
+        self.ctx, self.core, self.inputs = ctx, core, inputs
+        self.journal = journal
+        self.health_hook = health_hook
+        self.last_input: float | None = None
+        self._next_health = time.monotonic()
+        self._stack = contextlib.ExitStack()
+
+    # -- lifetime --------------------------------------------------------------------------
+    def __enter__(self) -> "ServiceShell":
+        ctx = self.ctx
+        with contextlib.ExitStack() as stack:
+            self.session = stack.enter_context(open_session(ctx.zenoh))
+            self.bus = Bus(self.session, ctx.site_id)
+            stack.callback(self.bus.close)
+            self.inbox = Inbox(self.session)
+            stack.callback(self.inbox.close)
+            token = self.session.liveliness().declare_token(liveliness_key(ctx.site_id, ctx.name, ctx.instance))
+            stack.callback(token.undeclare)
+            for name in self.inputs:
+                self.inbox.subscribe(topic(name), topic(name).selector(site=ctx.site_id))
+            self._stack = stack.pop_all()
+        log.info("%s/%s running, inputs %s", ctx.name, ctx.instance, ", ".join(self.inputs) or "none")
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        try:
+            self.ctx.log_rejections(self.core)
+            if self.journal:
+                self.ctx.publish_journal(self.bus)
+            self.publish_health("stopping")
+        finally:
+            self._stack.close()  # token, subscriptions, publishers, session: in reverse order
+
+    def running(self) -> bool:
+        """False once asked to stop (signal) or when the launcher that started it is gone."""
+        if self.ctx.stop.is_set():
+            return False
+        if self.ctx.parent_gone():
+            log.warning("%s: launcher is gone, stopping", self.ctx.name)
+            self.ctx.stop.set()
+            return False
+        return True
+
+    # -- inputs ----------------------------------------------------------------------------
+    def next_input(self, timeout_s: float | None = None) -> Received | None:
+        try:
+            if timeout_s is None:
+                return self.inbox.queue.get_nowait()
+            return self.inbox.queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def accept(self, item: Received) -> tuple[dict[str, str], BaseModel] | None:
+        """The key's fields and the validated message, journalled; or None, counted as rejected."""
+        self.ctx.received[item.topic.name] += 1
+        fields = item.topic.parse_key(item.key)
+        if fields is None:
+            self.core.reject("unexpected_key", item.key)
+            return None
+        try:
+            message = item.topic.model.model_validate_json(item.payload)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            self.core.reject("invalid_payload", f"{item.key}: {first.get('loc')} {first.get('msg')}")
+            return None
+        if self.journal:
+            self.ctx.journal.append(input_digest(item.key, item.payload))
+        return fields, message
+
+    def dispatch(self, item: Received) -> None:
+        """One bus message through the core, its outputs published."""
+        accepted = self.accept(item)
+        if accepted is None:
+            return
+        fields, message = accepted
+        outputs = self.guarded(item.key, self.core.handle, item.topic.name, fields, message)
+        if outputs is not None:
+            self.publish(outputs)
+            self.last_input = getattr(message, "time_s", None) or self.last_input
+
+    def pump(self, timeout_s: float = 0.05, batch: int = 1000) -> None:
+        """Wait up to ``timeout_s`` for a message, then handle what is already queued (at most
+        ``batch``) before the caller looks at the clock again."""
+        item = self.next_input(timeout_s)
+        handled = 0
+        while item is not None:
+            self.dispatch(item)
+            handled += 1
+            item = self.next_input() if handled < batch else None
+
+    def guarded(self, what: str, call: Callable[..., _T], *args: Any) -> _T | None:
+        """``call(*args)``, or None when it raises: a bug in a core must not take the service down."""
+        try:
+            return call(*args)
+        except Exception as exc:
+            log.exception("%s: core failed on %s", self.ctx.name, what)
+            self.core.reject("core_error", f"{type(exc).__name__}: {exc}")
+            return None
+
+    # -- outputs ---------------------------------------------------------------------------
+    def publish(self, outputs: list[Output]) -> None:
+        for output in outputs:
+            self.bus.put(output.topic, output.message, **output.fields)
+
+    def publish_health(self, state: str) -> None:
+        health = self.ctx.health(self.core, self.bus, self.inbox, state, self.last_input)
+        if self.health_hook is not None:
+            health = self.health_hook(health)
+        self.bus.put("health", health, service=self.ctx.name, instance=self.ctx.instance)
+
+    def tick(self) -> None:
+        """Housekeeping between inputs: rejections logged, the journal sent in batches, health once
+        per ``HEALTH_PERIOD_S``."""
+        self.ctx.log_rejections(self.core)
+        if self.journal and len(self.ctx.journal) >= JOURNAL_BATCH:
+            self.ctx.publish_journal(self.bus)
+        if time.monotonic() >= self._next_health:
+            self._next_health += HEALTH_PERIOD_S
+            if self.journal:
+                self.ctx.publish_journal(self.bus)
+            self.publish_health("running")
 
 
 def run_message_service(ctx: ServiceContext, core: CoreBase, inputs: tuple[str, ...],
                         on_idle: Callable[[Bus], None] | None = None) -> None:
     """Drive a message-driven core from the bus until asked to stop."""
-    with open_session(ctx.zenoh) as session:
-        bus = Bus(session, ctx.site_id)
-        inbox = Inbox(session)
-        token = session.liveliness().declare_token(liveliness_key(ctx.site_id, ctx.name, ctx.instance))
-        for name in inputs:
-            inbox.subscribe(topic(name), topic(name).selector(site=ctx.site_id))
-        last_input: float | None = None
-        next_health = time.monotonic()
-        log.info("%s/%s running, inputs %s", ctx.name, ctx.instance, ", ".join(inputs) or "none")
-        try:
-            while not ctx.stop.is_set():
-                if ctx.parent_gone():
-                    log.warning("%s: launcher is gone, stopping", ctx.name)
-                    break
-                try:
-                    item = inbox.queue.get(timeout=0.05)
-                except queue.Empty:
-                    item = None
-                if item is not None:
-                    last_input = _dispatch(ctx, core, bus, item) or last_input
-                    # Drain what is already queued before looking at the clock again.
-                    for _ in range(1000):
-                        try:
-                            item = inbox.queue.get_nowait()
-                        except queue.Empty:
-                            break
-                        last_input = _dispatch(ctx, core, bus, item) or last_input
-                if on_idle is not None:
-                    on_idle(bus)
-                ctx.log_rejections(core)
-                if len(ctx.journal) >= JOURNAL_BATCH:
-                    ctx.publish_journal(bus)
-                if time.monotonic() >= next_health:
-                    next_health += HEALTH_PERIOD_S
-                    ctx.publish_journal(bus)
-                    bus.put("health", ctx.health(core, bus, inbox, "running", last_input),
-                            service=ctx.name, instance=ctx.instance)
-        finally:
-            ctx.publish_journal(bus)
-            bus.put("health", ctx.health(core, bus, inbox, "stopping", last_input),
-                    service=ctx.name, instance=ctx.instance)
-            inbox.close()
-            token.undeclare()
-            bus.close()
-
-
-def _dispatch(ctx: ServiceContext, core: CoreBase, bus: Bus, item: Received) -> float | None:
-    ctx.received[item.topic.name] += 1
-    fields = item.topic.parse_key(item.key)
-    if fields is None:
-        core.reject("unexpected_key", item.key)
-        return None
-    try:
-        message = item.topic.model.model_validate_json(item.payload)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        core.reject("invalid_payload", f"{item.key}: {first.get('loc')} {first.get('msg')}")
-        return None
-    ctx.journal.append(input_digest(item.key, item.payload))
-    try:
-        outputs = core.handle(item.topic.name, fields, message)
-    except Exception as exc:  # a core bug must not take the service down with it
-        log.exception("%s: core failed on %s", ctx.name, item.key)
-        core.reject("core_error", f"{type(exc).__name__}: {exc}")
-        return None
-    publish_outputs(bus, outputs)
-    return getattr(message, "time_s", None)
+    with ServiceShell(ctx, core, inputs) as shell:
+        while shell.running():
+            shell.pump()
+            if on_idle is not None:
+                on_idle(shell.bus)
+            shell.tick()
