@@ -1,10 +1,10 @@
-# The two commands of the README: `make demo` (the sim profile) and `make test`.
-# Each bootstraps .venv from pyproject.toml on first use; nothing else needs installing.
+# The two commands of the README: `make demo` (the sim profile) and `make test`; `make check`
+# runs the style and type gates. Each bootstraps .venv from pyproject.toml on first use.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: demo test test-fast bench clean
+.PHONY: demo test test-fast check format references clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "rfidnav needs Python >= 3.11"; exit 1; }
@@ -22,5 +22,18 @@ test: $(BIN)/.installed
 test-fast: $(BIN)/.installed
 	$(BIN)/python -m pytest -m 'not slow'
 
+check: $(BIN)/.installed
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	PYTHON=$(BIN)/python tools/typecheck.sh
+
+format: $(BIN)/.installed
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
+
+# Regenerate the stored replay references on purpose (after a deliberate change to a core's maths).
+references: $(BIN)/.installed
+	$(BIN)/python -m tests.replay_references
+
 clean:
-	rm -rf $(VENV) runs .pytest_cache .hypothesis
+	rm -rf $(VENV) runs .pytest_cache .hypothesis .mypy_cache .ruff_cache build

@@ -7,6 +7,7 @@ Three processes on this machine: an emulated reader flooding RO_ACCESS_REPORTs
 this process, a zenoh router that counts the TagRead messages it receives. The same-process
 baseline decodes and converts the same reports without any I/O, for the ratio.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,9 +27,9 @@ def free_port() -> int:
 
 def baseline(reports_per_frame: int = 64, frames: int = 300) -> float:
     from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
-    from rfidnav.services.shell.bus import encode
     from rfidnav.services.reader_gateway import llrp
     from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
+    from rfidnav.services.shell.bus import encode
     from rfidnav.sim.reader_emulator import FloodSource
 
     source = FloodSource(1e6)
@@ -52,11 +53,30 @@ def main() -> None:
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"
     count = [0]
     with open_session(ZenohSettings(mode="router", listen=[endpoint])) as session:
-        session.declare_subscriber("rfidnav/v1/demo/rsu/*/antenna/*/tag_read", lambda s: count.__setitem__(0, count[0] + 1))
-        reader = subprocess.Popen([sys.executable, "-m", "rfidnav", "sim", "reader", "--port", str(llrp_base),
-                                   "--flood", str(args.offered)], stdout=subprocess.DEVNULL)
-        gateway = subprocess.Popen([sys.executable, "-m", "rfidnav", "run", "reader_gateway", "--profile", "rsu",
-                                    "--llrp-port-base", str(llrp_base), "--connect", endpoint, "--log-level", "WARNING"])
+        session.declare_subscriber(
+            "rfidnav/v1/demo/rsu/*/antenna/*/tag_read", lambda s: count.__setitem__(0, count[0] + 1)
+        )
+        reader = subprocess.Popen(
+            [sys.executable, "-m", "rfidnav", "sim", "reader", "--port", str(llrp_base), "--flood", str(args.offered)],
+            stdout=subprocess.DEVNULL,
+        )
+        gateway = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "rfidnav",
+                "run",
+                "reader_gateway",
+                "--profile",
+                "rsu",
+                "--llrp-port-base",
+                str(llrp_base),
+                "--connect",
+                endpoint,
+                "--log-level",
+                "WARNING",
+            ]
+        )
         try:
             deadline = time.monotonic() + 30
             while count[0] == 0 and time.monotonic() < deadline:

@@ -1,6 +1,7 @@
 """Ranging accuracy benchmark: thesis method vs multifreq, same recordings, printed as a table.
 
-    python -m rfidnav.benchmarks.ranging_accuracy [--seeds N] [--moving-seeds N] [--distances 2,10,20,30,40] [--speeds 1,5,15,30]
+    python -m rfidnav.benchmarks.ranging_accuracy [--seeds N] [--moving-seeds N]
+        [--distances 2,10,20,30,40] [--speeds 1,5,15,30]
 
 First, as a deployment would once per site, a calibration from static recordings at 3, 5, 7 and
 12 m (their own seeds) fits the offset slope m and the ground reflection Gamma; the thesis method
@@ -28,6 +29,7 @@ time. Early in a fast pass too few channels have been visited to range at all (t
 metres, or infinite on one channel), which is why the first table counts valid estimates and
 says what share they are.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,15 +38,22 @@ import time
 
 import numpy as np
 
+from rfidnav.schemas.scenario import OdometryParams
 from rfidnav.services.common.config import load_profile
 from rfidnav.services.fusion.core import FusionCore
-from rfidnav.services.ranging.core import RangingCore
-from rfidnav.services.ranging.calibration import AntennaCalibration, CsvRead, calibrate
 from rfidnav.services.ranging.bounds import SpeedReports, crlb_moving_range_variance, crlb_range_variance
-from rfidnav.services.ranging.static_solver import StaticRanger
+from rfidnav.services.ranging.calibration import AntennaCalibration, CsvRead, calibrate
+from rfidnav.services.ranging.core import RangingCore
 from rfidnav.services.ranging.multipath import GroundPath
-from rfidnav.schemas.scenario import OdometryParams
-from rfidnav.sim.ranging_scenarios import REALISTIC_RF, Recording, as_outputs, bench_site, moving_recording, static_recording
+from rfidnav.services.ranging.static_solver import StaticRanger
+from rfidnav.sim.ranging_scenarios import (
+    REALISTIC_RF,
+    Recording,
+    as_outputs,
+    bench_site,
+    moving_recording,
+    static_recording,
+)
 
 CALIBRATION_DISTANCES_M = (3.0, 3.5, 4.0, 4.5, 5.0, 6.0, 7.0, 8.0, 10.0, 12.0)
 # The pass bound's acceleration model: piecewise linear between knots 0.5 s apart, each knot
@@ -55,14 +64,18 @@ PASS_ACCELERATION_KNOT_S = 0.5
 
 
 def as_csv_reads(recording: Recording) -> list[CsvRead]:
-    return [CsvRead(r.time_s, r.antenna_id, r.epc, r.frequency_hz, r.phase_rad, r.peak_rssi_dbm) for r in recording.reads]
+    return [
+        CsvRead(r.time_s, r.antenna_id, r.epc, r.frequency_hz, r.phase_rad, r.peak_rssi_dbm) for r in recording.reads
+    ]
 
 
 def read_channels_and_sigmas(recording: Recording) -> tuple[np.ndarray, np.ndarray]:
     """Each read's frequency and reported-phase sigma (the estimator's noise model of its RSSI)."""
     phase_sigma = StaticRanger().phase_sigma
-    return (np.array([r.frequency_hz for r in recording.reads]),
-            np.array([phase_sigma(r.peak_rssi_dbm) for r in recording.reads]))
+    return (
+        np.array([r.frequency_hz for r in recording.reads]),
+        np.array([phase_sigma(r.peak_rssi_dbm) for r in recording.reads]),
+    )
 
 
 def ground_path(recording: Recording, reflection: float = REALISTIC_RF.two_ray_reflection) -> GroundPath:
@@ -74,20 +87,32 @@ def ground_path(recording: Recording, reflection: float = REALISTIC_RF.two_ray_r
 def site_calibration(site, seed: int = 1000) -> AntennaCalibration:
     """What a deployment does once per site: static recordings at known distances (other seeds
     than the benchmark's), fitted with the antenna and tag heights: offset slope m and Gamma."""
-    recordings = [(as_csv_reads(static_recording(site, distance, seed + i, duration_s=20.0)), distance)
-                  for i, distance in enumerate(CALIBRATION_DISTANCES_M)]
+    recordings = [
+        (as_csv_reads(static_recording(site, distance, seed + i, duration_s=20.0)), distance)
+        for i, distance in enumerate(CALIBRATION_DISTANCES_M)
+    ]
     antenna = bench_site(site).rsus[0].antennas[0]
-    cal = calibrate(recordings[0][0], recordings[0][1], (antenna.height_m, site.vehicle_tag_height_m),
-                    tuple(recordings[1:]))
-    print(f"site calibration from {', '.join(f'{d:g}' for d in CALIBRATION_DISTANCES_M)} m: "
-          f"m = {cal.slope_rad_per_hz:.2e} +- {cal.slope_sigma_rad_per_hz:.1e} rad/Hz (simulated "
-          f"{REALISTIC_RF.offset_slope_rad_per_hz:.1e}), Gamma = {cal.ground_reflection:+.2f} +- "
-          f"{cal.ground_reflection_sigma:.2f} (simulated {REALISTIC_RF.two_ray_reflection:+.2f})\n", flush=True)
+    cal = calibrate(
+        recordings[0][0], recordings[0][1], (antenna.height_m, site.vehicle_tag_height_m), tuple(recordings[1:])
+    )
+    print(
+        f"site calibration from {', '.join(f'{d:g}' for d in CALIBRATION_DISTANCES_M)} m: "
+        f"m = {cal.slope_rad_per_hz:.2e} +- {cal.slope_sigma_rad_per_hz:.1e} rad/Hz (simulated "
+        f"{REALISTIC_RF.offset_slope_rad_per_hz:.1e}), Gamma = {cal.ground_reflection:+.2f} +- "
+        f"{cal.ground_reflection_sigma:.2f} (simulated {REALISTIC_RF.two_ray_reflection:+.2f})\n",
+        flush=True,
+    )
     return AntennaCalibration(cal.slope_rad_per_hz, cal.ground_reflection)
 
 
-def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: float, max_range: float,
-             calibration: AntennaCalibration | None = None):
+def evaluate(
+    recording: Recording,
+    method: str,
+    use_velocity: bool,
+    after_s: float,
+    max_range: float,
+    calibration: AntennaCalibration | None = None,
+):
     cals = {} if calibration is None else {str(recording.site.rsus[0].antennas[0].antenna_id): calibration}
     core = RangingCore(site=recording.site, method=method, use_velocity=use_velocity, calibration=cals)
     fusion = FusionCore(site=recording.site)
@@ -106,8 +131,9 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
     if not recording.reads:
         return None
     t0 = recording.reads[0].time_s
-    valid_flags = np.array([("warming_up" not in e.quality and "ambiguous" not in e.quality) for e in estimates],
-                           dtype=bool)
+    valid_flags = np.array(
+        [("warming_up" not in e.quality and "ambiguous" not in e.quality) for e in estimates], dtype=bool
+    )
     first_valid = (estimates[int(np.argmax(valid_flags))].time_s - t0) if valid_flags.any() else float("nan")
     # every estimate in the zone (after after_s, within max_range), valid or flagged
     if not estimates:
@@ -134,30 +160,56 @@ def evaluate(recording: Recording, method: str, use_velocity: bool, after_s: flo
         # none of them), the injected speed reports as what they are, along the true track
         along = antenna.s_m - np.interp(read_t, truth_t, truth_s)
         ranges = recording.true_range(read_t)
-        offset = float(np.median(np.sqrt(np.maximum(ranges ** 2 - along ** 2, 0.0))))
+        offset = float(np.median(np.sqrt(np.maximum(ranges**2 - along**2, 0.0))))
         odometry = OdometryParams()
-        reports = SpeedReports(np.array([v.time_s for v in recording.velocities]), odometry.noise_mps,
-                               odometry.scale_error) if use_velocity and recording.velocities else None
-        bounds = crlb_moving_range_variance(read_t, freqs, sig, along, offset, times, None,
-                                            REALISTIC_RF.channel_jitter_rad, ground,
-                                            acceleration_sigma_mps2=PASS_ACCELERATION_RMS_MPS2,
-                                            acceleration_knot_s=PASS_ACCELERATION_KNOT_S, speed_reports=reports)
+        reports = (
+            SpeedReports(np.array([v.time_s for v in recording.velocities]), odometry.noise_mps, odometry.scale_error)
+            if use_velocity and recording.velocities
+            else None
+        )
+        bounds = crlb_moving_range_variance(
+            read_t,
+            freqs,
+            sig,
+            along,
+            offset,
+            times,
+            None,
+            REALISTIC_RF.channel_jitter_rad,
+            ground,
+            acceleration_sigma_mps2=PASS_ACCELERATION_RMS_MPS2,
+            acceleration_knot_s=PASS_ACCELERATION_KNOT_S,
+            speed_reports=reports,
+        )
     else:
-        bounds = np.array([crlb_range_variance(freqs[read_t <= t], sig[read_t <= t], ground, float(r_true),
-                                               REALISTIC_RF.channel_jitter_rad) for t, r_true in zip(times, truth)])
+        bounds = np.array(
+            [
+                crlb_range_variance(
+                    freqs[read_t <= t], sig[read_t <= t], ground, float(r_true), REALISTIC_RF.channel_jitter_rad
+                )
+                for t, r_true in zip(times, truth)
+            ]
+        )
     finite = bounds[valid][np.isfinite(bounds[valid])]
     moving_tracks = [t for t in tracks if not t.coasting and t.time_s - t0 >= after_s]
     fused = np.array([t.s_m - np.interp(t.time_s, truth_t, truth_s) for t in moving_tracks])
     fused_sigma = np.array([math.sqrt(max(t.covariance[0][0], 0.0)) for t in moving_tracks])
-    return dict(rmse=float(np.sqrt(np.mean(err ** 2))), p95=float(np.percentile(np.abs(err), 95)),
-                max=float(np.abs(err).max()), first=first_valid, outliers=float(np.mean(np.abs(err) > 1.0)),
-                us_per_read=cost / len(recording.reads) * 1e6, n=int(err.size),
-                coverage=err.size / max(err_all.size, 1), honest=float(np.mean(np.abs(err) <= 2 * sigma_m)),
-                crlb=float(np.sqrt(np.mean(finite))) if finite.size else float("nan"),
-                fused=float(np.sqrt(np.mean(fused ** 2))) if fused.size else float("nan"),
-                fused_outliers=float(np.mean(np.abs(fused) > 1.0)) if fused.size else float("nan"),
-                fused_honest=float(np.mean(np.abs(fused) <= 2 * fused_sigma)) if fused.size else float("nan"),
-                every=dict(truth=truth, err=err_all, valid=valid, bound=bounds))
+    return dict(
+        rmse=float(np.sqrt(np.mean(err**2))),
+        p95=float(np.percentile(np.abs(err), 95)),
+        max=float(np.abs(err).max()),
+        first=first_valid,
+        outliers=float(np.mean(np.abs(err) > 1.0)),
+        us_per_read=cost / len(recording.reads) * 1e6,
+        n=int(err.size),
+        coverage=err.size / max(err_all.size, 1),
+        honest=float(np.mean(np.abs(err) <= 2 * sigma_m)),
+        crlb=float(np.sqrt(np.mean(finite))) if finite.size else float("nan"),
+        fused=float(np.sqrt(np.mean(fused**2))) if fused.size else float("nan"),
+        fused_outliers=float(np.mean(np.abs(fused) > 1.0)) if fused.size else float("nan"),
+        fused_honest=float(np.mean(np.abs(fused) <= 2 * fused_sigma)) if fused.size else float("nan"),
+        every=dict(truth=truth, err=err_all, valid=valid, bound=bounds),
+    )
 
 
 DISTANCE_BINS_M = ((0.0, 10.0), (10.0, 20.0), (20.0, 30.0), (30.0, 40.0))
@@ -180,10 +232,12 @@ def by_distance_rows(label: str, results: list[dict | None]) -> list[str]:
         b = bound[inside]
         finite = b[np.isfinite(b)]
         rmse = lambda mask: f"{float(np.sqrt(np.mean(err[mask] ** 2))):.3f}" if mask.any() else "-"  # noqa: E731
-        rows.append(f"| {label} | {lo:g}-{hi:g} m | {int(inside.sum())} | {100 * float(valid[inside].mean()):.0f} % | "
-                    f"{rmse(inside & valid)} | {rmse(inside)} | "
-                    f"{float(np.sqrt(np.mean(finite))) if finite.size else float('nan'):.3f} | "
-                    f"{100 * float(np.mean(~np.isfinite(b))):.0f} % |")
+        rows.append(
+            f"| {label} | {lo:g}-{hi:g} m | {int(inside.sum())} | {100 * float(valid[inside].mean()):.0f} % | "
+            f"{rmse(inside & valid)} | {rmse(inside)} | "
+            f"{float(np.sqrt(np.mean(finite))) if finite.size else float('nan'):.3f} | "
+            f"{100 * float(np.mean(~np.isfinite(b))):.0f} % |"
+        )
     return rows
 
 
@@ -200,10 +254,12 @@ def row(label: str, results: list[dict | None]) -> str:
     fused_outliers = f"{100 * float(np.mean(fused_out)):.1f} %" if fused_out else "-"
     fused_in = [r["fused_honest"] for r in good if np.isfinite(r["fused_honest"])]
     fused_honest = f"{100 * float(np.mean(fused_in)):.0f} %" if fused_in else "-"
-    return (f"| {label} | {rmse:.3f} | {mean('p95'):.3f} | {max(r['max'] for r in good):.2f} | {mean('first'):.2f} | "
-            f"{100 * mean('outliers'):.1f} % | {100 * mean('coverage'):.0f} % | {100 * mean('honest'):.0f} % | "
-            f"{rmse / crlb:.2f} | {fused_rmse} | "
-            f"{fused_outliers} | {fused_honest} | {mean('us_per_read'):.0f} |")
+    return (
+        f"| {label} | {rmse:.3f} | {mean('p95'):.3f} | {max(r['max'] for r in good):.2f} | {mean('first'):.2f} | "
+        f"{100 * mean('outliers'):.1f} % | {100 * mean('coverage'):.0f} % | {100 * mean('honest'):.0f} % | "
+        f"{rmse / crlb:.2f} | {fused_rmse} | "
+        f"{fused_outliers} | {fused_honest} | {mean('us_per_read'):.0f} |"
+    )
 
 
 def main() -> None:
@@ -212,29 +268,48 @@ def main() -> None:
     parser.add_argument("--distances", default="2,4,6,8,10,15,20,25,30,35,40")
     parser.add_argument("--angles", default="22,45")
     parser.add_argument("--speeds", default="1,5,15,30")
-    parser.add_argument("--moving-seeds", type=int, default=None,
-                        help="passes per moving case (default: --seeds); a pass's outcome varies more than a static run's")
+    parser.add_argument(
+        "--moving-seeds",
+        type=int,
+        default=None,
+        help="passes per moving case (default: --seeds); a pass's outcome varies more than a static run's",
+    )
     args = parser.parse_args()
     site = load_profile("sim").site
     seeds = range(args.seeds)
     cal = site_calibration(site)
     slope_only = AntennaCalibration(cal.slope_rad_per_hz, 0.0)
-    print("| case / method | RMSE m | p95 m | max m | first valid s | outliers >1 m | valid estimates "
-          "| error within 2 sigma | RMSE / sqrt(CRLB) | fused s RMSE m | fused outliers >1 m | fused s within 2 sigma "
-          "| us/read |")
+    print(
+        "| case / method | RMSE m | p95 m | max m | first valid s | outliers >1 m | valid estimates "
+        "| error within 2 sigma | RMSE / sqrt(CRLB) | fused s RMSE m | fused outliers >1 m | fused s within 2 sigma "
+        "| us/read |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    static_methods = (("thesis", "thesis", slope_only), ("multifreq", "multifreq", cal),
-                      ("multifreq, free-space model", "multifreq", slope_only))
+    static_methods = (
+        ("thesis", "thesis", slope_only),
+        ("multifreq", "multifreq", cal),
+        ("multifreq, free-space model", "multifreq", slope_only),
+    )
     for distance in [float(d) for d in args.distances.split(",") if d]:
         recordings = [static_recording(site, distance, seed) for seed in seeds]
         for label, method, calibration in static_methods:
-            print(row(f"static {distance:g} m, {label}",
-                      [evaluate(r, method, True, 2.0, 1e9, calibration) for r in recordings]), flush=True)
+            print(
+                row(
+                    f"static {distance:g} m, {label}",
+                    [evaluate(r, method, True, 2.0, 1e9, calibration) for r in recordings],
+                ),
+                flush=True,
+            )
     for angle in [float(a) for a in args.angles.split(",") if a]:
         recordings = [static_recording(site, 30.0, seed, yaw_offset_deg=angle) for seed in seeds]
         for label, method, calibration in static_methods[:2]:
-            print(row(f"static 30 m, {angle:g} deg off-axis, {label}",
-                      [evaluate(r, method, True, 2.0, 1e9, calibration) for r in recordings]), flush=True)
+            print(
+                row(
+                    f"static 30 m, {angle:g} deg off-axis, {label}",
+                    [evaluate(r, method, True, 2.0, 1e9, calibration) for r in recordings],
+                ),
+                flush=True,
+            )
     distance_rows = []
     for speed in [float(s) for s in args.speeds.split(",") if s]:
         recordings = [moving_recording(site, speed, seed) for seed in range(args.moving_seeds or args.seeds)]
@@ -246,13 +321,18 @@ def main() -> None:
             if method == "multifreq":
                 distance_rows += by_distance_rows(label, results)
     if distance_rows:
-        print("\nEvery estimate of the moving cases by true range, flagged ones too (the table above counts the "
-              "valid ones); the bound's RMS over the bin's finite values, and the share where it is infinite "
-              "(too few channels yet to range at all):\n")
-        print("| case | true range | estimates | valid | RMSE valid m | RMSE every estimate m | sqrt(CRLB) m | "
-              "bound infinite |")
+        print(
+            "\nEvery estimate of the moving cases by true range, flagged ones too (the table above counts the "
+            "valid ones); the bound's RMS over the bin's finite values, and the share where it is infinite "
+            "(too few channels yet to range at all):\n"
+        )
+        print(
+            "| case | true range | estimates | valid | RMSE valid m | RMSE every estimate m | sqrt(CRLB) m | "
+            "bound infinite |"
+        )
         print("| --- | --- | --- | --- | --- | --- | --- | --- |")
         print("\n".join(distance_rows))
+
 
 if __name__ == "__main__":
     main()

@@ -8,6 +8,7 @@ Interleaves the reads of many tags (stopped tags from the static scenario, movin
 kernels are loaded before timing, as the service does at start (numba: ~0.3 s, or a compile of
 ~10 s on a fresh install).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,8 +52,10 @@ def main() -> None:
     args = parser.parse_args()
     warm_up()  # numba's kernel loading (or compile) is a start-up cost, not a per-read one
     site = load_profile("sim").site
-    cases = {"stopped tags": [static_recording(site, d, seed, duration_s=10.0) for seed, d in enumerate((8, 15, 25, 35))],
-             "moving tags (30 m/s passes)": [moving_recording(site, 30.0, seed) for seed in range(4)]}
+    cases = {
+        "stopped tags": [static_recording(site, d, seed, duration_s=10.0) for seed, d in enumerate((8, 15, 25, 35))],
+        "moving tags (30 m/s passes)": [moving_recording(site, 30.0, seed) for seed in range(4)],
+    }
     print("| tags in view | method | reads/s on one core (best of runs) | median | estimates/s per tag |")
     print("| --- | --- | --- | --- | --- |")
     for label, recordings in cases.items():
@@ -64,8 +67,11 @@ def main() -> None:
             runs = [measure(outputs, site_used, method) for _ in range(args.repeat)]
             rates = sorted(run[0] for run in runs)
             per_second = runs[0][2]
-            print(f"| {args.tags} {label} | {method} | {rates[-1]:,.0f} | {rates[len(rates) // 2]:,.0f} | "
-                  f"{per_second / args.tags:.1f} |", flush=True)
+            print(
+                f"| {args.tags} {label} | {method} | {rates[-1]:,.0f} | {rates[len(rates) // 2]:,.0f} | "
+                f"{per_second / args.tags:.1f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ the common offset profiled out, the calibrated two-ray term in the model. The po
 risk of the posterior mean), however it is built; when it exceeds a target, the target is out
 of reach on these reads.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,9 @@ from rfidnav.services.ranging.multipath import GroundPath
 from rfidnav.sim.ranging_scenarios import REALISTIC_RF, Recording, static_recording
 
 
-def range_posterior(recording: Recording, slope_rad_per_hz: float, ground: GroundPath,
-                    ranges: np.ndarray) -> np.ndarray:
+def range_posterior(
+    recording: Recording, slope_rad_per_hz: float, ground: GroundPath, ranges: np.ndarray
+) -> np.ndarray:
     """Posterior over ``ranges`` (flat prior) from every read of the recording."""
     f, phase_sigmas = read_channels_and_sigmas(recording)
     psi = (2 * np.array([r.phase_rad for r in recording.reads]) - 2 * slope_rad_per_hz * f) % (2 * np.pi)
@@ -38,7 +40,7 @@ def range_posterior(recording: Recording, slope_rad_per_hz: float, ground: Groun
     phasors = np.zeros(channels.size, dtype=complex)
     np.add.at(phasors, channel_of, weights * np.exp(1j * psi))
     information = np.bincount(channel_of, weights=weights)
-    channel_weight = 1.0 / (4 * REALISTIC_RF.channel_jitter_rad ** 2 + 1.0 / information)
+    channel_weight = 1.0 / (4 * REALISTIC_RF.channel_jitter_rad**2 + 1.0 / information)
     unit = channel_weight * phasors / np.abs(phasors)
     model = K * np.outer(ranges, channels) - ground.doubled_phase(channels[None, :], ranges[:, None])
     log_like = np.abs(np.exp(1j * model) @ unit)  # von Mises, the common offset profiled out
@@ -61,15 +63,21 @@ def main() -> None:
             recording = static_recording(site, distance, seed)
             true_range = float(recording.true_range(np.array([recording.reads[-1].time_s]))[0])
             ranges = np.linspace(max(distance - 1.5, 0.5), distance + 1.5, 1201)
-            posterior = range_posterior(recording, cal.slope_rad_per_hz, ground_path(recording, cal.ground_reflection),
-                                        ranges)
+            posterior = range_posterior(
+                recording, cal.slope_rad_per_hz, ground_path(recording, cal.ground_reflection), ranges
+            )
             mean = float(posterior @ ranges)
             spreads.append(float(posterior @ np.square(ranges - mean)))
             errors.append((mean - true_range) ** 2)
             f, s = read_channels_and_sigmas(recording)
-            bounds.append(crlb_range_variance(f, s, ground_path(recording), true_range, REALISTIC_RF.channel_jitter_rad))
-        print(f"| {distance:g} | {np.sqrt(np.mean(spreads)):.3f} | {np.sqrt(np.mean(errors)):.3f} | "
-              f"{np.sqrt(np.mean(bounds)):.3f} |", flush=True)
+            bounds.append(
+                crlb_range_variance(f, s, ground_path(recording), true_range, REALISTIC_RF.channel_jitter_rad)
+            )
+        print(
+            f"| {distance:g} | {np.sqrt(np.mean(spreads)):.3f} | {np.sqrt(np.mean(errors)):.3f} | "
+            f"{np.sqrt(np.mean(bounds)):.3f} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
 """The ``rfidnav`` command line."""
+
 from __future__ import annotations
 
 import argparse
@@ -14,9 +15,19 @@ from rfidnav.services.registry import SERVICES, ProfileError
 def _cmd_up(args: argparse.Namespace) -> int:
     from rfidnav.launcher import up
 
-    return up(args.profile, name=args.name, speed=args.speed, duration=args.duration, seed=args.seed,
-              listen=args.listen, quiet=args.quiet, site=args.site, scenario=args.scenario,
-              connect=args.connect, runs_dir=args.runs_dir)
+    return up(
+        args.profile,
+        name=args.name,
+        speed=args.speed,
+        duration=args.duration,
+        seed=args.seed,
+        listen=args.listen,
+        quiet=args.quiet,
+        site=args.site,
+        scenario=args.scenario,
+        connect=args.connect,
+        runs_dir=args.runs_dir,
+    )
 
 
 def _connect_settings(args: argparse.Namespace):
@@ -32,8 +43,9 @@ def _cmd_echo(args: argparse.Namespace) -> int:
 
     received: queue.Queue = queue.Queue()
     with open_session(_connect_settings(args)) as session:
-        session.declare_subscriber(args.key_expr, lambda s: received.put(
-            (str(s.key_expr), s.payload.to_bytes(), str(s.encoding))))
+        session.declare_subscriber(
+            args.key_expr, lambda s: received.put((str(s.key_expr), s.payload.to_bytes(), str(s.encoding)))
+        )
         count, deadline = 0, (time.monotonic() + args.duration) if args.duration else None
         try:
             while (args.count is None or count < args.count) and (deadline is None or time.monotonic() < deadline):
@@ -99,11 +111,16 @@ def _cmd_design(args: argparse.Namespace) -> int:
     defaults = DesignInputs()
     inputs = DesignInputs(
         lane_width_m=parse_length(args.lane_width) if args.lane_width else defaults.lane_width_m,
-        min_vehicle_length_m=parse_length(args.vehicle_length) if args.vehicle_length else defaults.min_vehicle_length_m,
+        min_vehicle_length_m=parse_length(args.vehicle_length)
+        if args.vehicle_length
+        else defaults.min_vehicle_length_m,
         min_vehicle_width_m=parse_length(args.vehicle_width) if args.vehicle_width else defaults.min_vehicle_width_m,
-        tag_data_bits=args.data_bits, tag_rate_bps=args.tag_rate, loss_ratio=args.loss_ratio,
+        tag_data_bits=args.data_bits,
+        tag_rate_bps=args.tag_rate,
+        loss_ratio=args.loss_ratio,
         speed_limit_mps=parse_speed(args.speed_limit) if args.speed_limit else defaults.speed_limit_mps,
-        read_interval_m=parse_length(args.read_interval) if args.read_interval else defaults.read_interval_m)
+        read_interval_m=parse_length(args.read_interval) if args.read_interval else defaults.read_interval_m,
+    )
     height = parse_length(args.height) if args.height else None
     print(report(inputs, height, args.read_angle, args.pitch))
     return 0
@@ -115,7 +132,7 @@ def _cmd_ans_study(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     results = run_study(StudyConfig(runs=args.runs, lane_changes_per_mile=args.lane_changes_per_mile), seed=args.seed)
     elapsed = time.perf_counter() - started
-    for path in write_outputs(results, Path(args.out), elapsed):
+    for path in write_outputs(results, Path(args.out), elapsed, args.runs):
         print(path)
     print((Path(args.out) / "ans_study.md").read_text())
     return 0
@@ -142,8 +159,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         heights = {a.antenna_id: (a.height_m, site.vehicle_tag_height_m) for a in rsu.antennas}
     result = run_calibrate(list(zip(args.reads, args.distance)), args.out, args.per_tag, heights)
     for antenna, cal in result["antennas"].items():
-        line = (f"antenna {antenna}: m = {cal['slope_rad_per_hz'] * 1e6:.5f} +- {cal['slope_sigma_rad_per_hz'] * 1e6:.5f} "
-                f"rad/MHz (range bias {cal['range_bias_m'] * 100:.1f} cm)")
+        line = (
+            f"antenna {antenna}: m = {cal['slope_rad_per_hz'] * 1e6:.5f} +- {cal['slope_sigma_rad_per_hz'] * 1e6:.5f} "
+            f"rad/MHz (range bias {cal['range_bias_m'] * 100:.1f} cm)"
+        )
         if heights:
             line += f", ground reflection {cal['ground_reflection']:+.2f} +- {cal['ground_reflection_sigma']:.2f}"
         print(f"{line}, {cal['channels']} channels, {cal['reads']} reads, residual {cal['residual_rad']:.3f} rad")
@@ -172,12 +191,16 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     except ValueError as exc:  # an --instance the recording has no journal of
         print(f"rfidnav replay: {exc}", file=sys.stderr)
         return 2
-    print(f"{args.service}: {result.inputs} inputs replayed in {result.order} order, {result.produced} outputs "
-          f"produced, {result.matched} of {result.recorded} recorded outputs reproduced "
-          f"({100 * result.match_ratio:.1f} %)")
+    print(
+        f"{args.service}: {result.inputs} inputs replayed in {result.order} order, {result.produced} outputs "
+        f"produced, {result.matched} of {result.recorded} recorded outputs reproduced "
+        f"({100 * result.match_ratio:.1f} %)"
+    )
     if result.missing_inputs or result.invalid_inputs:
-        print(f"  {result.missing_inputs} journalled inputs missing from the recording, "
-              f"{result.invalid_inputs} invalid inputs skipped")
+        print(
+            f"  {result.missing_inputs} journalled inputs missing from the recording, "
+            f"{result.invalid_inputs} invalid inputs skipped"
+        )
     for line in result.mismatches:
         print("  " + line)
     return 0 if result.match_ratio >= args.min_ratio else 1
@@ -205,8 +228,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("service", choices=list(SERVICES))
     p.set_defaults(func=None)
 
-    for name, helptext in (("echo", "print every message on a key expression as JSON lines"),
-                           ("status", "list running services and their rates")):
+    for name, helptext in (
+        ("echo", "print every message on a key expression as JSON lines"),
+        ("status", "list running services and their rates"),
+    ):
         p = sub.add_parser(name, help=helptext)
         if name == "echo":
             p.add_argument("key_expr")
@@ -248,12 +273,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pitch", type=float, default=6.7, help="theta, degrees")
     p.set_defaults(func=_cmd_design)
 
-    p = sub.add_parser("ans-study", help="the RFID-ANS simulation study (supplement section 5), the paper's rule and two better schedulers")
+    p = sub.add_parser(
+        "ans-study",
+        help="the RFID-ANS simulation study (supplement section 5), the paper's rule and two better schedulers",
+    )
     p.add_argument("--out", default="runs/ans-study")
     p.add_argument("--runs", type=int, default=100)
     p.add_argument("--seed", type=int, default=2024)
-    p.add_argument("--lane-changes-per-mile", type=float, default=0.0,
-                   help="beyond the supplement: vehicles change lanes at this rate (Poisson, 3 s each)")
+    p.add_argument(
+        "--lane-changes-per-mile",
+        type=float,
+        default=0.0,
+        help="beyond the supplement: vehicles change lanes at this rate (Poisson, 3 s each)",
+    )
     p.set_defaults(func=_cmd_ans_study)
 
     p = sub.add_parser("sim", help="simulator tools")
@@ -266,13 +298,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--flood", type=float, default=0.0, help="instead: this many reads/s in total (benchmarks)")
     r.set_defaults(func=_cmd_sim_reader)
 
-    p = sub.add_parser("calibrate", help="phase-offset slope (and ground reflection) from static recordings at "
-                                         "known distances")
+    p = sub.add_parser(
+        "calibrate", help="phase-offset slope (and ground reflection) from static recordings at known distances"
+    )
     p.add_argument("reads", nargs="+", help="CSV: time_s,antenna,epc,frequency_hz,phase_rad,rssi_dbm")
-    p.add_argument("--distance", type=float, nargs="+", required=True,
-                   help="true antenna-to-tag distance of each CSV, metres")
-    p.add_argument("--site", help="site file: with it the two-ray ground reflection is fitted too (antenna and "
-                                  "tag heights from the site; use recordings at 2+ distances, e.g. 3, 5, 7, 12 m)")
+    p.add_argument(
+        "--distance", type=float, nargs="+", required=True, help="true antenna-to-tag distance of each CSV, metres"
+    )
+    p.add_argument(
+        "--site",
+        help="site file: with it the two-ray ground reflection is fitted too (antenna and "
+        "tag heights from the site; use recordings at 2+ distances, e.g. 3, 5, 7, 12 m)",
+    )
     p.add_argument("--rsu", help="which RSU of the site the antenna ids belong to (default: the first)")
     p.add_argument("--per-tag", action="store_true", help="also fit each tag separately")
     p.add_argument("--out", required=True, help="calibration JSON")
@@ -293,8 +330,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--service", required=True, choices=[n for n, e in SERVICES.items() if e.replayable])
     p.add_argument("--profile", default="sim")
     p.add_argument("--tolerance", type=float, default=1e-6)
-    p.add_argument("--instance", default=None,
-                   help="whose input journal to follow when several instances of the service ran (default: the first)")
+    p.add_argument(
+        "--instance",
+        default=None,
+        help="whose input journal to follow when several instances of the service ran (default: the first)",
+    )
     p.add_argument("--min-ratio", type=float, default=1.0, help="exit 1 below this share reproduced")
     p.set_defaults(func=_cmd_replay)
 

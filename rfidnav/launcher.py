@@ -4,6 +4,7 @@ The launcher hosts the router (explicit loopback endpoint, no multicast), starts
 first and the simulator last, shows live progress from the services' health messages, and at the
 end (or on Ctrl-C) stops producers before the recorder so the MCAP file is always finished.
 """
+
 from __future__ import annotations
 
 import json
@@ -20,9 +21,9 @@ from typing import Any
 import zenoh
 
 from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, topic
-from rfidnav.services.shell.bus import ZenohSettings, open_session
 from rfidnav.services.common.config import LoadedProfile
 from rfidnav.services.registry import START_ORDER, load_profile, reader_endpoints, reader_link
+from rfidnav.services.shell.bus import ZenohSettings, open_session
 
 READY_TIMEOUT_S = 60.0
 STOP_GRACE_S = 1.0
@@ -94,14 +95,30 @@ def free_port_block(count: int, attempts: int = 50) -> int:
 
 
 def _child_command(name: str, profile: LoadedProfile, endpoint: str, extra: list[str]) -> list[str]:
-    return [sys.executable, "-m", "rfidnav", "run", name, "--profile", str(profile.path),
-            "--site", str(profile.site_path), *(["--scenario", str(profile.scenario_path)] if profile.scenario_path else []),
-            "--mode", "client", "--connect", endpoint, "--instance", "local",
-            "--parent-pid", str(os.getpid()), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "rfidnav",
+        "run",
+        name,
+        "--profile",
+        str(profile.path),
+        "--site",
+        str(profile.site_path),
+        *(["--scenario", str(profile.scenario_path)] if profile.scenario_path else []),
+        "--mode",
+        "client",
+        "--connect",
+        endpoint,
+        "--instance",
+        "local",
+        "--parent-pid",
+        str(os.getpid()),
+        *extra,
+    ]
 
 
-def _wait_alive(session: zenoh.Session, site: str, names: set[str], deadline: float,
-                children: list[Child]) -> set[str]:
+def _wait_alive(session: zenoh.Session, site: str, names: set[str], deadline: float, children: list[Child]) -> set[str]:
     selector = LIVELINESS_TEMPLATE.format(site=site, service="*", instance="*")
     alive: set[str] = set()
     while time.monotonic() < deadline:
@@ -143,7 +160,7 @@ class _Display:
         self._live = None
         self._last_line = 0.0
 
-    def __enter__(self) -> "_Display":
+    def __enter__(self) -> _Display:
         if self.tty:
             from rich.live import Live
 
@@ -170,8 +187,14 @@ class _Display:
             for name in self.services:
                 h = s.health.get(name, {})
                 rin, rout = s.rates.get(name, (0.0, 0.0))
-                table.add_row(name, h.get("state", "starting"), f"{rin:7.0f}", f"{rout:7.0f}",
-                              str(sum(h.get("rejected", {}).values())), str(h.get("dropped", 0)))
+                table.add_row(
+                    name,
+                    h.get("state", "starting"),
+                    f"{rin:7.0f}",
+                    f"{rout:7.0f}",
+                    str(sum(h.get("rejected", {}).values())),
+                    str(h.get("dropped", 0)),
+                )
             total = max(s.sim_duration_s, 1e-9)
             bar = ProgressBar(total=total, completed=min(s.sim_time_s, total), width=50)
             label = Text(f"sim time {s.sim_time_s:5.1f} / {s.sim_duration_s:.0f} s")
@@ -184,14 +207,25 @@ class _Display:
             self._last_line = time.monotonic()
             with self.state.lock:
                 parts = [f"{n}:{self.state.health.get(n, {}).get('state', 'starting')}" for n in self.services]
-                print(f"[rfidnav] sim {self.state.sim_time_s:5.1f}/{self.state.sim_duration_s:.0f} s  "
-                      + " ".join(parts), flush=True)
+                print(
+                    f"[rfidnav] sim {self.state.sim_time_s:5.1f}/{self.state.sim_duration_s:.0f} s  " + " ".join(parts),
+                    flush=True,
+                )
 
 
-def up(profile_name: str = "sim", name: str | None = None, speed: float | None = None,
-       duration: float | None = None, seed: int | None = None, listen: str | None = None,
-       quiet: bool = False, site: str | None = None, scenario: str | None = None,
-       connect: list[str] | None = None, runs_dir: str | None = None) -> int:
+def up(
+    profile_name: str = "sim",
+    name: str | None = None,
+    speed: float | None = None,
+    duration: float | None = None,
+    seed: int | None = None,
+    listen: str | None = None,
+    quiet: bool = False,
+    site: str | None = None,
+    scenario: str | None = None,
+    connect: list[str] | None = None,
+    runs_dir: str | None = None,
+) -> int:
     profile = load_profile(profile_name, site_override=site, scenario_override=scenario)
     endpoint = listen or (profile.profile.router_listen or ["tcp/127.0.0.1:7447"])[0]
     run_name = name or time.strftime("run-%Y%m%dT%H%M%S", time.gmtime())
@@ -208,12 +242,15 @@ def up(profile_name: str = "sim", name: str | None = None, speed: float | None =
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_sigterm)
-    router = open_session(ZenohSettings(mode="router", listen=[endpoint],
-                                        connect=list(connect or profile.profile.router_connect)))
+    router = open_session(
+        ZenohSettings(mode="router", listen=[endpoint], connect=list(connect or profile.profile.router_connect))
+    )
     try:
         site_id = profile.site.site_id
-        subs = [router.declare_subscriber(topic("health").selector(site=site_id), state.on_health),
-                router.declare_subscriber(topic("sim_status").selector(site=site_id), state.on_status)]
+        subs = [
+            router.declare_subscriber(topic("health").selector(site=site_id), state.on_health),
+            router.declare_subscriber(topic("sim_status").selector(site=site_id), state.on_status),
+        ]
         try:
             extras = {"recorder": ["--out", str(out)]}
             if "sim" in services and reader_link(profile) == "llrp":
@@ -233,9 +270,13 @@ def up(profile_name: str = "sim", name: str | None = None, speed: float | None =
                     _wait_alive(router, site_id, set(services) - {"sim"}, deadline, children)
                 log_path = log_dir / f"{service}.log"
                 with open(log_path, "wb") as log_file:
-                    process = subprocess.Popen(_child_command(service, profile, endpoint, extras.get(service, [])),
-                                               stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                               start_new_session=True)
+                    process = subprocess.Popen(
+                        _child_command(service, profile, endpoint, extras.get(service, [])),
+                        stdout=log_file,
+                        stderr=subprocess.STDOUT,
+                        stdin=subprocess.DEVNULL,
+                        start_new_session=True,
+                    )
                 children.append(Child(service, process, log_path))
                 if service == "recorder":  # nothing may be published before the recorder listens
                     _wait_alive(router, site_id, {"recorder"}, deadline, children)

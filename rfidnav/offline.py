@@ -1,4 +1,5 @@
 """``rfidnav calibrate`` and ``rfidnav range``: the service cores run over logged CSV data."""
+
 from __future__ import annotations
 
 import csv
@@ -15,14 +16,21 @@ from rfidnav.services.ranging.core import RangingCore
 OUT_HEADER = ("time_s", "antenna", "epc", "range_m", "sigma_m", "s_m", "lane", "quality", "method")
 
 
-def run_calibrate(recordings: list[tuple[str, float]], out: str, per_tag: bool = False,
-                  heights: dict[int, tuple[float, float]] | None = None) -> dict:
+def run_calibrate(
+    recordings: list[tuple[str, float]],
+    out: str,
+    per_tag: bool = False,
+    heights: dict[int, tuple[float, float]] | None = None,
+) -> dict:
     """Calibrate every antenna in the CSVs (static recordings at known distances). With
     ``heights`` (antenna id -> antenna and tag height, from the site) the ground reflection is
     fitted too."""
     data = [(read_reads_csv(path), distance) for path, distance in recordings]
-    result: dict[str, dict] = {"recordings": [{"source": str(p), "distance_m": d} for p, d in recordings],
-                               "antennas": {}, "tags": {}}
+    result: dict[str, dict] = {
+        "recordings": [{"source": str(p), "distance_m": d} for p, d in recordings],
+        "antennas": {},
+        "tags": {},
+    }
 
     def fit(select) -> dict:
         parts = [([r for r in reads if select(r)], distance) for reads, distance in data]
@@ -41,8 +49,16 @@ def run_calibrate(recordings: list[tuple[str, float]], out: str, per_tag: bool =
     return result
 
 
-def run_range(reads_csv: str, site: Site, out: str, velocity_csv: str | None = None, calibration: str | None = None,
-              method: str = "multifreq", rsu_id: str | None = None, speed_sigma_mps: float = 0.15) -> int:
+def run_range(
+    reads_csv: str,
+    site: Site,
+    out: str,
+    velocity_csv: str | None = None,
+    calibration: str | None = None,
+    method: str = "multifreq",
+    rsu_id: str | None = None,
+    speed_sigma_mps: float = 0.15,
+) -> int:
     rsu = site.rsu(rsu_id) if rsu_id else site.rsus[0]
     ranging = RangingCore(site=site, method=method, calibration=load_calibration(calibration))
     fusion = FusionCore(site=site)
@@ -59,23 +75,48 @@ def run_range(reads_csv: str, site: Site, out: str, velocity_csv: str | None = N
             if kind == 0:
                 t, epc, speed = item
                 sequence += 1
-                report = VelocityReport(vehicle_id=epc, epc=epc, time_s=t, speed_mps=speed,
-                                        speed_sigma_mps=speed_sigma_mps + 0.01 * abs(speed),
-                                        source=VelocitySource.V2X, sequence=sequence)
+                report = VelocityReport(
+                    vehicle_id=epc,
+                    epc=epc,
+                    time_s=t,
+                    speed_mps=speed,
+                    speed_sigma_mps=speed_sigma_mps + 0.01 * abs(speed),
+                    source=VelocitySource.V2X,
+                    sequence=sequence,
+                )
                 ranging.handle("velocity", {}, report)
                 fusion.handle("velocity", {}, report)
                 continue
-            read = TagRead(reader_id=rsu.reader_id, antenna_id=item.antenna, epc=item.epc,
-                           reader_time_us=int(round(item.time_s * 1e6)), host_time_s=item.time_s, time_s=item.time_s,
-                           channel_index=1, frequency_hz=item.frequency_hz, phase_rad=item.phase_rad % 6.283185307179586,
-                           peak_rssi_dbm=item.rssi_dbm, doppler_hz=item.doppler_hz)
+            read = TagRead(
+                reader_id=rsu.reader_id,
+                antenna_id=item.antenna,
+                epc=item.epc,
+                reader_time_us=int(round(item.time_s * 1e6)),
+                host_time_s=item.time_s,
+                time_s=item.time_s,
+                channel_index=1,
+                frequency_hz=item.frequency_hz,
+                phase_rad=item.phase_rad % 6.283185307179586,
+                peak_rssi_dbm=item.rssi_dbm,
+                doppler_hz=item.doppler_hz,
+            )
             for output in ranging.handle("rsu_tag_read", {"rsu": rsu.rsu_id, "antenna": str(item.antenna)}, read):
                 estimate: RangeEstimate = output.message
                 tracks = [o.message for o in fusion.handle("range", {}, estimate) if o.topic == "track"]
                 s_m = f"{tracks[-1].s_m:.4f}" if tracks else ""
                 lane = str(tracks[-1].lane) if tracks else ""
-                writer.writerow([f"{estimate.time_s:.6f}", estimate.antenna_id, estimate.epc, f"{estimate.range_m:.4f}",
-                                 f"{estimate.sigma_m:.4f}", s_m, lane, "|".join(q.value for q in estimate.quality),
-                                 estimate.method])
+                writer.writerow(
+                    [
+                        f"{estimate.time_s:.6f}",
+                        estimate.antenna_id,
+                        estimate.epc,
+                        f"{estimate.range_m:.4f}",
+                        f"{estimate.sigma_m:.4f}",
+                        s_m,
+                        lane,
+                        "|".join(q.value for q in estimate.quality),
+                        estimate.method,
+                    ]
+                )
                 written += 1
     return written

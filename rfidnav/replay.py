@@ -12,22 +12,23 @@ consumed its inputs in (``input_journal``: digests of key and payload); when the
 holds one for the service, replay follows it, else the recorder's receive order (an in-process
 pipeline's log is already in processing order).
 """
+
 from __future__ import annotations
 
 import json
 import math
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from pydantic import ValidationError
 
 from rfidnav.schemas.messages import InputJournal, input_digest
 from rfidnav.schemas.topics import TOPICS_BY_NAME, match_key
 from rfidnav.services.common.config import LoadedProfile
-from rfidnav.services.registry import SERVICES
-
+from rfidnav.services.registry import SERVICES, build_core
 
 
 @dataclass
@@ -60,12 +61,17 @@ def _close(a: Any, b: Any, tolerance: float) -> bool:
     return a == b
 
 
-def _journal_order(records: list[tuple[str, str, bytes]], inputs: list[tuple[str, str, bytes]], service: str,
-                   instance: str | None, result: ReplayResult) -> list[tuple[str, str, bytes]]:
+def _journal_order(
+    records: list[tuple[str, str, bytes]],
+    inputs: list[tuple[str, str, bytes]],
+    service: str,
+    instance: str | None,
+    result: ReplayResult,
+) -> list[tuple[str, str, bytes]]:
     """The service's inputs in the order its journal gives (its first instance's, or
     ``instance``'s), or ``inputs`` unchanged when the recording holds no journal for it."""
     batches: dict[str, list[InputJournal]] = {}
-    for key, name, payload in records:
+    for _key, name, payload in records:
         if name == "input_journal":
             journal = InputJournal.model_validate_json(payload)
             if journal.service == service:
@@ -74,8 +80,9 @@ def _journal_order(records: list[tuple[str, str, bytes]], inputs: list[tuple[str
         return inputs
     chosen = instance if instance is not None else next(iter(batches))
     if chosen not in batches:
-        raise ValueError(f"no input journal of {service} instance {chosen!r} in the recording "
-                         f"(it has: {', '.join(sorted(batches))})")
+        raise ValueError(
+            f"no input journal of {service} instance {chosen!r} in the recording (it has: {', '.join(sorted(batches))})"
+        )
     by_digest: dict[str, deque] = {}
     for record in inputs:
         by_digest.setdefault(input_digest(record[0], record[2]), deque()).append(record)
@@ -91,13 +98,20 @@ def _journal_order(records: list[tuple[str, str, bytes]], inputs: list[tuple[str
     return ordered
 
 
-def replay(records: Iterable[tuple[str, str, bytes]], profile: LoadedProfile, service: str,
-           tolerance: float = 1e-6, instance: str | None = None) -> ReplayResult:
+def replay(
+    records: Iterable[tuple[str, str, bytes]],
+    profile: LoadedProfile,
+    service: str,
+    tolerance: float = 1e-6,
+    instance: str | None = None,
+) -> ReplayResult:
     """records: (key, topic name, payload) in receive order. The service's inputs are fed in its
     input journal's order when the records hold one (``instance``: whose, when several
     instances of the service ran), else in receive order."""
     entry = SERVICES[service]
-    core = entry.build_core(profile, None)
+    if not entry.replayable:
+        raise ValueError(f"{service} cannot be replayed: its inputs are not in a recording")
+    core = build_core(service, profile)
     result = ReplayResult(service)
     expected: dict[tuple[str, float], list[dict]] = {}
     produced: list[tuple[str, dict]] = []

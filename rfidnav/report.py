@@ -4,14 +4,16 @@ Ground truth travels on the bus (``truth`` topic), so any MCAP file of a sim run
 needed to score it: ranging error against true antenna-to-tag range, fused along-road error,
 lane-positioning error and the lane-correct rate.
 """
+
 from __future__ import annotations
 
 import json
 from bisect import bisect_left
 from collections import Counter, defaultdict
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -27,12 +29,13 @@ class ErrorStats:
     max_abs: float
 
     @classmethod
-    def of(cls, errors: Iterable[float]) -> "ErrorStats | None":
+    def of(cls, errors: Iterable[float]) -> ErrorStats | None:
         e = np.abs(np.asarray(list(errors), dtype=float))
         if e.size == 0:
             return None
-        return cls(int(e.size), float(np.sqrt(np.mean(e ** 2))), float(np.median(e)),
-                   float(np.percentile(e, 95)), float(e.max()))
+        return cls(
+            int(e.size), float(np.sqrt(np.mean(e**2))), float(np.median(e)), float(np.percentile(e, 95)), float(e.max())
+        )
 
 
 @dataclass
@@ -52,11 +55,18 @@ class RunReport:
         def stats(s: ErrorStats | None) -> dict[str, float] | None:
             return None if s is None else s.__dict__
 
-        return {"messages": dict(self.messages), "rejected": self.rejected, "dropped": self.dropped,
-                "ranging": {k: stats(v) for k, v in self.ranging.items()}, "fused_s": stats(self.fused_s),
-                "fused_lane_correct": self.fused_lane_correct, "lane_s": stats(self.lane_s),
-                "lane_correct": self.lane_correct, "lane_within_bound": self.lane_within_bound,
-                "sim_finished": self.sim_finished}
+        return {
+            "messages": dict(self.messages),
+            "rejected": self.rejected,
+            "dropped": self.dropped,
+            "ranging": {k: stats(v) for k, v in self.ranging.items()},
+            "fused_s": stats(self.fused_s),
+            "fused_lane_correct": self.fused_lane_correct,
+            "lane_s": stats(self.lane_s),
+            "lane_correct": self.lane_correct,
+            "lane_within_bound": self.lane_within_bound,
+            "sim_finished": self.sim_finished,
+        }
 
 
 class _Truth:
@@ -123,7 +133,7 @@ def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
             continue
         series = truth.by_epc.get(est["epc"])
         key = f"{est['rsu_id']}/{est['antenna_id']}"
-        true_range = truth.value(series, est["time_s"], lambda m: m["ranges_m"].get(key))
+        true_range = truth.value(series, est["time_s"], lambda m, key=key: m["ranges_m"].get(key))
         if true_range is None:
             continue
         speed = truth.value(series, est["time_s"], lambda m: m["speed_mps"]) or 0.0

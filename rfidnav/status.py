@@ -1,9 +1,9 @@
 """``rfidnav status``: who is alive (liveliness tokens) and at what rates (health messages)."""
+
 from __future__ import annotations
 
-import sys
-
 import json
+import sys
 import threading
 import time
 
@@ -28,8 +28,9 @@ def status(settings: ZenohSettings, site_id: str = "*", seconds: float = 2.5) ->
 
     with open_session(settings) as session:
         alive = set()
-        for reply in session.liveliness().get(LIVELINESS_TEMPLATE.format(site=site_id, service="*", instance="*"),
-                                              timeout=2.0):
+        for reply in session.liveliness().get(
+            LIVELINESS_TEMPLATE.format(site=site_id, service="*", instance="*"), timeout=2.0
+        ):
             if reply.ok is not None:
                 parts = str(reply.ok.key_expr).split("/")
                 alive.add(f"{parts[-2]}/{parts[-1]}")
@@ -47,8 +48,15 @@ def status(settings: ZenohSettings, site_id: str = "*", seconds: float = 2.5) ->
             dt = hs[-1]["uptime_s"] - hs[0]["uptime_s"]
             rin = (sum(hs[-1]["received"].values()) - sum(hs[0]["received"].values())) / dt
             rout = (sum(hs[-1]["published"].values()) - sum(hs[0]["published"].values())) / dt
-        table.add_row(who, "yes" if who in alive else "no", last.get("state", "-"), f"{last.get('uptime_s', 0):.0f}",
-                      f"{rin:.0f}", f"{rout:.0f}", str(sum(last.get("rejected", {}).values())),
-                      str(last.get("dropped", 0)))
+        table.add_row(
+            who,
+            "yes" if who in alive else "no",
+            last.get("state", "-"),
+            f"{last.get('uptime_s', 0):.0f}",
+            f"{rin:.0f}",
+            f"{rout:.0f}",
+            str(sum(last.get("rejected", {}).values())),
+            str(last.get("dropped", 0)),
+        )
     Console(width=None if sys.stdout.isatty() else 140).print(table)
     return 0 if alive else 1

@@ -1,8 +1,8 @@
 """The end-of-run summary table, computed from the MCAP file the run left behind."""
+
 from __future__ import annotations
 
 import sys
-
 from pathlib import Path
 
 from rich.console import Console
@@ -16,8 +16,14 @@ def _stats_row(table: Table, label: str, stats: ErrorStats | None) -> None:
     if stats is None:
         table.add_row(label, "0", "-", "-", "-", "-")
     else:
-        table.add_row(label, str(stats.count), f"{stats.rmse:.3f}", f"{stats.median_abs:.3f}",
-                      f"{stats.p95_abs:.3f}", f"{stats.max_abs:.3f}")
+        table.add_row(
+            label,
+            str(stats.count),
+            f"{stats.rmse:.3f}",
+            f"{stats.median_abs:.3f}",
+            f"{stats.p95_abs:.3f}",
+            f"{stats.max_abs:.3f}",
+        )
 
 
 def render(report: RunReport, console: Console) -> None:
@@ -50,10 +56,12 @@ def render(report: RunReport, console: Console) -> None:
     def pct(x: float | None) -> str:
         return "-" if x is None else f"{100 * x:.1f} %"
 
-    console.print(f"lane-correct rate: lane positioning {pct(report.lane_correct)}, "
-                  f"fused tracks {pct(report.fused_lane_correct)}; "
-                  f"lane positions within their error bound {pct(report.lane_within_bound)}; "
-                  f"scenario finished: {'yes' if report.sim_finished else 'no'}")
+    console.print(
+        f"lane-correct rate: lane positioning {pct(report.lane_correct)}, "
+        f"fused tracks {pct(report.fused_lane_correct)}; "
+        f"lane positions within their error bound {pct(report.lane_within_bound)}; "
+        f"scenario finished: {'yes' if report.sim_finished else 'no'}"
+    )
 
 
 def print_summary(path: str | Path) -> RunReport:

@@ -1,4 +1,5 @@
 """JSON Schema export: one file per message type, named by its schema id."""
+
 from __future__ import annotations
 
 import json

@@ -4,6 +4,7 @@ Every model carries a stable schema name and version (``SCHEMA_NAME``); payloads
 (zenoh encoding ``application/json;schema=<name>``) so any tool in any language can read them.
 Non-finite floats are refused at validation: NaN never crosses a service boundary.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -116,8 +117,9 @@ class RangeEstimate(Message):
     reads_used: int = Field(ge=0)
     quality: list[RangeQuality] = Field(default_factory=list)
     lane: int | None = Field(default=None, description="the lane the estimator's best hypothesis is in, if it has one")
-    lane_probability: float | None = Field(default=None, ge=0.0, le=1.0,
-                                           description="the estimator's posterior probability of that lane")
+    lane_probability: float | None = Field(
+        default=None, ge=0.0, le=1.0, description="the estimator's posterior probability of that lane"
+    )
 
 
 class GeodeticPosition(BaseModel):
@@ -276,6 +278,18 @@ class LocationFix(BaseModel):
 
 
 ALL_MODELS: tuple[type[BaseModel], ...] = (
-    TagRead, VehicleOdometry, TagMemoryWrite, VelocityReport, RangeEstimate, FusedTrack,
-    LanePosition, ReadCommand, ServiceHealth, InputJournal, VehicleTruth, SimStatus, SimReaderReport, LocationFix,
+    TagRead,
+    VehicleOdometry,
+    TagMemoryWrite,
+    VelocityReport,
+    RangeEstimate,
+    FusedTrack,
+    LanePosition,
+    ReadCommand,
+    ServiceHealth,
+    InputJournal,
+    VehicleTruth,
+    SimStatus,
+    SimReaderReport,
+    LocationFix,
 )

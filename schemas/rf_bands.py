@@ -1,5 +1,6 @@
 """Regulatory hop tables. A real reader reports its own table in its capabilities; the simulated
 reader advertises this one, which is what an Impinj reader set to the FCC region uses."""
+
 from __future__ import annotations
 
 SPEED_OF_LIGHT_MPS = 299_792_458.0

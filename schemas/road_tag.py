@@ -10,6 +10,7 @@ also needs:
     bits 23..16  lane index
     bits 15..0   tag serial along the road
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -49,8 +50,12 @@ class RoadTag:
         """The supplement's 64-bit tag data word."""
         if not 0 <= self.direction < 8 or not 0 <= self.road_id < 2048:
             raise RoadTagError("direction needs 3 bits and road id 11 bits")
-        return ((_encode_coordinate(self.latitude_deg) << 39) | (_encode_coordinate(self.longitude_deg) << 14)
-                | (self.direction << 11) | self.road_id)
+        return (
+            (_encode_coordinate(self.latitude_deg) << 39)
+            | (_encode_coordinate(self.longitude_deg) << 14)
+            | (self.direction << 11)
+            | self.road_id
+        )
 
     def epc(self) -> str:
         if not 0 <= self.lane < 256 or not 0 <= self.serial < 65536:

@@ -1,5 +1,6 @@
 """Scenario files: the vehicles, their speed profiles and lane changes, and the hidden truths of
 the simulated hardware (RF impairments, odometry errors). Validated like every config file."""
+
 from __future__ import annotations
 
 import tomllib
@@ -16,6 +17,7 @@ class _Strict(BaseModel):
 
 class RfParams(_Strict):
     """The simulated reader/tag link's hidden truths (``sim.rf`` applies them)."""
+
     dwell_s: float = Field(0.2, gt=0, le=0.4)
     read_rate_hz: float = Field(30.0, gt=0)
     rssi_at_1m_dbm: float = -16.0
@@ -50,7 +52,7 @@ class SimVehicle(_Strict):
     lane_changes: list[LaneChange] = Field(default_factory=list)
 
     @model_validator(mode="after")
-    def _profile_is_sane(self) -> "SimVehicle":
+    def _profile_is_sane(self) -> SimVehicle:
         times = [t for t, _ in self.speed_profile]
         if times != sorted(times) or any(v < 0 for _, v in self.speed_profile):
             raise ValueError(f"{self.vehicle_id}: speed profile needs increasing times and speeds >= 0")

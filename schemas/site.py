@@ -4,6 +4,7 @@ One site file drives both the simulator and the services, so the world the simul
 exactly the one the estimators assume. Units are metres and degrees; lateral offsets are
 positive to the left of the road's +s direction.
 """
+
 from __future__ import annotations
 
 import math
@@ -11,7 +12,7 @@ import tomllib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -69,7 +70,6 @@ class Road(_Strict):
             altitude_m=self.origin.altitude_m + height_m,
         )
 
-
     def from_geodetic(self, latitude_deg: float, longitude_deg: float) -> tuple[float, float]:
         """(s, lateral) of a geodetic point, inverse of ``to_geodetic`` (flat earth, fine over km)."""
         lat0 = math.radians(self.origin.latitude_deg)
@@ -96,8 +96,13 @@ class Antenna(_Strict):
     beamwidth_deg: float = Field(63.0, gt=0, le=180)
     max_range_m: float = Field(50.0, gt=0)
     phase_offset_slope_rad_per_hz: float = Field(0.0, description="calibrated slope m of thesis eq. 2.7")
-    ground_reflection: float = Field(0.0, ge=-1, le=1, description="calibrated two-ray ground reflection "
-                                     "coefficient Gamma (`rfidnav calibrate --site`); 0: free space")
+    ground_reflection: float = Field(
+        0.0,
+        ge=-1,
+        le=1,
+        description="calibrated two-ray ground reflection "
+        "coefficient Gamma (`rfidnav calibrate --site`); 0: free space",
+    )
 
 
 class Rsu(_Strict):
@@ -128,7 +133,7 @@ class RoadTagLayout(_Strict):
         return positions
 
 
-def read_area_edges(height, read_angle_rad, pitch_rad):
+def read_area_edges(height: Any, read_angle_rad: Any, pitch_rad: Any) -> tuple[Any, Any, Any]:
     """RFID-ANS read area of a reader antenna at height h, read angle alpha, pitch theta (floats
     or numpy arrays, any length unit): (rear edge, front edge, width), the edges along the road
     relative to the antenna's foot point. Eq. (1) is front - rear, eq. (2) the width."""
@@ -152,7 +157,10 @@ class BumperReaderDesign(_Strict):
     @cached_property
     def read_area(self) -> tuple[float, float, float]:
         """(rear edge, front edge, width) of the read area, metres (``read_area_edges``)."""
-        return read_area_edges(self.height_m, math.radians(self.read_angle_deg), math.radians(self.pitch_deg))
+        rear, front, width = read_area_edges(
+            self.height_m, math.radians(self.read_angle_deg), math.radians(self.pitch_deg)
+        )
+        return float(rear), float(front), float(width)
 
     @property
     def attempt_time_s(self) -> float:
@@ -170,7 +178,7 @@ class Site(_Strict):
     bumper_reader: BumperReaderDesign = BumperReaderDesign()
 
     @model_validator(mode="after")
-    def _references_resolve(self) -> "Site":
+    def _references_resolve(self) -> Site:
         road_ids = {r.road_id for r in self.roads}
         if len(road_ids) != len(self.roads):
             raise ValueError("road ids must be unique")
@@ -227,10 +235,12 @@ def road_tag_map(site: Site) -> list[RoadTagPlacement]:
             lane = road.lane(lane_index)
             for serial, s_m in enumerate(layout.nominal_positions()):
                 where = road.to_geodetic(s_m, lane.center_offset_m)
-                tag = RoadTag(where.latitude_deg, where.longitude_deg, lane.direction_code,
-                              road.road_id, lane_index, serial)
-                placements.append(RoadTagPlacement(tag.epc(), road.road_id, lane_index, serial,
-                                                   s_m, lane.center_offset_m))
+                tag = RoadTag(
+                    where.latitude_deg, where.longitude_deg, lane.direction_code, road.road_id, lane_index, serial
+                )
+                placements.append(
+                    RoadTagPlacement(tag.epc(), road.road_id, lane_index, serial, s_m, lane.center_offset_m)
+                )
     return placements
 
 
@@ -246,8 +256,9 @@ def load_site(path: str | Path) -> Site:
 
 def slant_range(antenna: Antenna, s_m: float, lateral_m: float, tag_height_m: float) -> float:
     """Antenna-to-tag distance for a tag at road coordinates (s, lateral, height)."""
-    return math.sqrt((s_m - antenna.s_m) ** 2 + (lateral_m - antenna.lateral_m) ** 2
-                     + (tag_height_m - antenna.height_m) ** 2)
+    return math.sqrt(
+        (s_m - antenna.s_m) ** 2 + (lateral_m - antenna.lateral_m) ** 2 + (tag_height_m - antenna.height_m) ** 2
+    )
 
 
 def perpendicular_offset(antenna: Antenna, lateral_m: float, tag_height_m: float) -> float:

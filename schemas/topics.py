@@ -5,6 +5,7 @@ derive from ``TOPICS``. Keys are hierarchical, versioned (``v1``) and put the si
 and vehicle ids in chunks, so ``rfidnav/v1/demo/rsu/rsu1/**`` selects one RSU and
 ``rfidnav/v1/*/track/*`` every fused track on every site.
 """
+
 from __future__ import annotations
 
 import re
@@ -70,36 +71,112 @@ def _template_regex(template: str) -> re.Pattern[str]:
 _P = f"{ROOT}/{VERSION}/{{site}}"
 
 TOPICS: tuple[Topic, ...] = (
-    Topic("rsu_tag_read", _P + "/rsu/{rsu}/antenna/{antenna}/tag_read", m.TagRead, 100.0, True,
-          "every read of a vehicle tag by a roadside antenna"),
-    Topic("bumper_tag_read", _P + "/vehicle/{vehicle}/bumper/tag_read", m.TagRead, 20.0, True,
-          "every read of an RFID-ANS road tag by a vehicle's bumper reader"),
-    Topic("odometry", _P + "/vehicle/{vehicle}/odometry", m.VehicleOdometry, 20.0, True,
-          "the vehicle's own wheel/CAN speed"),
-    Topic("tag_memory_write", _P + "/vehicle/{vehicle}/tag_memory_write", m.TagMemoryWrite, 10.0, True,
-          "velocity block written into the vehicle tag's EM4325 user memory"),
-    Topic("velocity", _P + "/vehicle/{vehicle}/velocity/{source}", m.VelocityReport, 10.0, True,
-          "vehicle speed delivered via tag memory (decoded at the RSU) or V2X"),
-    Topic("read_command", _P + "/vehicle/{vehicle}/bumper/read_command", m.ReadCommand, 1.0, True,
-          "lane positioning's read schedule for the bumper reader"),
-    Topic("lane_position", _P + "/vehicle/{vehicle}/lane_position", m.LanePosition, 10.0, True,
-          "RFID-ANS lane-level position of the vehicle"),
-    Topic("range", _P + "/rsu/{rsu}/antenna/{antenna}/range/{epc}", m.RangeEstimate, 30.0, True,
-          "antenna-to-tag distance from RF phase"),
-    Topic("track", _P + "/track/{epc}", m.FusedTrack, 30.0, True,
-          "fused vehicle track in road coordinates with covariance and geodetic position"),
-    Topic("location_fix", _P + "/track/{epc}/location_fix", m.LocationFix, 30.0, True,
-          "the same track as foxglove.LocationFix for map panels"),
-    Topic("health", _P + "/health/{service}/{instance}", m.ServiceHealth, 1.0, True,
-          "per-service counters, rates and rejections"),
-    Topic("input_journal", _P + "/journal/{service}/{instance}", m.InputJournal, 2.0, True,
-          "the order a service instance consumed its inputs in (digests), for deterministic replay"),
-    Topic("truth", _P + "/sim/truth/{vehicle}", m.VehicleTruth, 10.0, True,
-          "simulator ground truth"),
-    Topic("sim_status", _P + "/sim/status", m.SimStatus, 1.0, True,
-          "simulator clock and end of scenario"),
-    Topic("sim_reader_raw", _P + "/sim/reader/{reader}/raw", m.SimReaderReport, 200.0, False,
-          "sim-mode air interface: what a simulated reader measured, in reader units"),
+    Topic(
+        "rsu_tag_read",
+        _P + "/rsu/{rsu}/antenna/{antenna}/tag_read",
+        m.TagRead,
+        100.0,
+        True,
+        "every read of a vehicle tag by a roadside antenna",
+    ),
+    Topic(
+        "bumper_tag_read",
+        _P + "/vehicle/{vehicle}/bumper/tag_read",
+        m.TagRead,
+        20.0,
+        True,
+        "every read of an RFID-ANS road tag by a vehicle's bumper reader",
+    ),
+    Topic(
+        "odometry",
+        _P + "/vehicle/{vehicle}/odometry",
+        m.VehicleOdometry,
+        20.0,
+        True,
+        "the vehicle's own wheel/CAN speed",
+    ),
+    Topic(
+        "tag_memory_write",
+        _P + "/vehicle/{vehicle}/tag_memory_write",
+        m.TagMemoryWrite,
+        10.0,
+        True,
+        "velocity block written into the vehicle tag's EM4325 user memory",
+    ),
+    Topic(
+        "velocity",
+        _P + "/vehicle/{vehicle}/velocity/{source}",
+        m.VelocityReport,
+        10.0,
+        True,
+        "vehicle speed delivered via tag memory (decoded at the RSU) or V2X",
+    ),
+    Topic(
+        "read_command",
+        _P + "/vehicle/{vehicle}/bumper/read_command",
+        m.ReadCommand,
+        1.0,
+        True,
+        "lane positioning's read schedule for the bumper reader",
+    ),
+    Topic(
+        "lane_position",
+        _P + "/vehicle/{vehicle}/lane_position",
+        m.LanePosition,
+        10.0,
+        True,
+        "RFID-ANS lane-level position of the vehicle",
+    ),
+    Topic(
+        "range",
+        _P + "/rsu/{rsu}/antenna/{antenna}/range/{epc}",
+        m.RangeEstimate,
+        30.0,
+        True,
+        "antenna-to-tag distance from RF phase",
+    ),
+    Topic(
+        "track",
+        _P + "/track/{epc}",
+        m.FusedTrack,
+        30.0,
+        True,
+        "fused vehicle track in road coordinates with covariance and geodetic position",
+    ),
+    Topic(
+        "location_fix",
+        _P + "/track/{epc}/location_fix",
+        m.LocationFix,
+        30.0,
+        True,
+        "the same track as foxglove.LocationFix for map panels",
+    ),
+    Topic(
+        "health",
+        _P + "/health/{service}/{instance}",
+        m.ServiceHealth,
+        1.0,
+        True,
+        "per-service counters, rates and rejections",
+    ),
+    Topic(
+        "input_journal",
+        _P + "/journal/{service}/{instance}",
+        m.InputJournal,
+        2.0,
+        True,
+        "the order a service instance consumed its inputs in (digests), for deterministic replay",
+    ),
+    Topic("truth", _P + "/sim/truth/{vehicle}", m.VehicleTruth, 10.0, True, "simulator ground truth"),
+    Topic("sim_status", _P + "/sim/status", m.SimStatus, 1.0, True, "simulator clock and end of scenario"),
+    Topic(
+        "sim_reader_raw",
+        _P + "/sim/reader/{reader}/raw",
+        m.SimReaderReport,
+        200.0,
+        False,
+        "sim-mode air interface: what a simulated reader measured, in reader units",
+    ),
 )
 
 TOPICS_BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
@@ -124,9 +201,10 @@ def match_key(key: str) -> tuple[Topic, dict[str, str]] | None:
 
 
 def markdown_table() -> str:
-    rows = ["| topic | key expression | message | rate (Hz) | logged | what |",
-            "| --- | --- | --- | --- | --- | --- |"]
+    rows = ["| topic | key expression | message | rate (Hz) | logged | what |", "| --- | --- | --- | --- | --- | --- |"]
     for t in TOPICS:
-        rows.append(f"| {t.name} | `{t.key_template}` | `{t.model.schema_id()}` | "  # type: ignore[attr-defined]
-                    f"{t.rate_hz:g} | {'yes' if t.logged else 'no'} | {t.description} |")
+        rows.append(
+            f"| {t.name} | `{t.key_template}` | `{t.model.schema_id()}` | "  # type: ignore[attr-defined]
+            f"{t.rate_hz:g} | {'yes' if t.logged else 'no'} | {t.description} |"
+        )
     return "\n".join(rows)

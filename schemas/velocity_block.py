@@ -10,6 +10,7 @@ Five 16-bit words, read back by the roadside reader's AccessSpec with every sing
 
 A partial write caught mid-read fails the CRC and is discarded rather than misread.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -48,8 +49,7 @@ class VelocityBlock:
 def encode(sequence: int, speed_mps: float, sigma_mps: float, time_s: float) -> list[int]:
     speed_cm = max(-32768, min(32767, round(speed_mps * 100)))
     sigma_mm = max(1, min(65535, round(sigma_mps * 1000)))
-    words = [(MAGIC << 8) | (sequence & 0xFF), speed_cm & 0xFFFF, sigma_mm,
-             round(time_s * 1000) % TIME_WRAP_MS]
+    words = [(MAGIC << 8) | (sequence & 0xFF), speed_cm & 0xFFFF, sigma_mm, round(time_s * 1000) % TIME_WRAP_MS]
     return words + [crc16_ccitt(_words_to_bytes(words))]
 
 

@@ -4,6 +4,7 @@ The same cores and the same registry of inputs as the deployed services, routed 
 the fast way to run a scenario in tests and benchmarks (``sim.in_process``), and the engine of
 deterministic replay.
 """
+
 from __future__ import annotations
 
 from collections import defaultdict, deque
@@ -13,7 +14,7 @@ from pydantic import BaseModel
 
 from rfidnav.services.common.config import LoadedProfile
 from rfidnav.services.common.core import CoreBase, Output
-from rfidnav.services.registry import SERVICES
+from rfidnav.services.registry import SERVICES, build_core
 
 
 @dataclass
@@ -28,9 +29,9 @@ class Pipeline:
                 self._consumers[topic].append(name)
 
     @classmethod
-    def from_profile(cls, profile: LoadedProfile, services: list[str] | None = None) -> "Pipeline":
+    def from_profile(cls, profile: LoadedProfile, services: list[str] | None = None) -> Pipeline:
         names = services or [n for n, e in SERVICES.items() if e.build_core is not None]
-        return cls({n: SERVICES[n].build_core(profile, None) for n in names})  # type: ignore[misc]
+        return cls({n: build_core(n, profile) for n in names})
 
     def feed(self, output: Output) -> list[Output]:
         """Deliver one message and everything it causes, breadth first; returns all of it."""

@@ -4,10 +4,12 @@ which hosts run it, its typed profile options and how to build its core.
 The CLI (``rfidnav run``), the launcher's start order, replay and the topic checks all derive
 from ``SERVICES``; a profile naming an unknown service or option is refused by ``load_profile``.
 """
+
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Literal, TypeVar
+from typing import Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -29,7 +31,9 @@ class BumperReaderOptions(_Options):
 
 class ReaderGatewayOptions(_Options):
     link: Literal["llrp", "zenoh"] = Field(
-        "llrp", description='"llrp": TCP to real or emulated readers; "zenoh": the simulator\'s air interface on the bus')
+        "llrp",
+        description='"llrp": TCP to real or emulated readers; "zenoh": the simulator\'s air interface on the bus',
+    )
     bumper_reader: BumperReaderOptions = BumperReaderOptions()
 
 
@@ -40,7 +44,9 @@ class VelocityInjectionOptions(_Options):
 
 class RangingOptions(_Options):
     method: Literal["multifreq", "thesis"] = "multifreq"
-    calibration: str | None = Field(None, description="calibration JSON from `rfidnav calibrate`, relative to the profile")
+    calibration: str | None = Field(
+        None, description="calibration JSON from `rfidnav calibrate`, relative to the profile"
+    )
 
 
 class LanePositioningOptions(_Options):
@@ -86,8 +92,9 @@ def _gateway(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
     if "rsu" in _host_roles(profile):
         for rsu in site.rsus:
             if rsu.rsu_id in rsu_ids:
-                readers[rsu.reader_id] = ReaderBinding(rsu.reader_id, "rsu", rsu.rsu_id, FCC_HOP_TABLE_HZ,
-                                                       frozenset(a.antenna_id for a in rsu.antennas))
+                readers[rsu.reader_id] = ReaderBinding(
+                    rsu.reader_id, "rsu", rsu.rsu_id, FCC_HOP_TABLE_HZ, frozenset(a.antenna_id for a in rsu.antennas)
+                )
     if "vehicle" in _host_roles(profile):
         for vehicle_id in _vehicles(profile, vehicle):
             reader = bumper_reader_id(vehicle_id)
@@ -130,8 +137,11 @@ def _ranging(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
 
     options = service_options(profile, "ranging", RangingOptions)
     warm_up()  # load (or on a fresh install compile) the tracker kernels now, not at the first read
-    return RangingCore(site=profile.site, method=options.method, calibration=load_calibration(
-        profile.resolve(options.calibration) if options.calibration else None))
+    return RangingCore(
+        site=profile.site,
+        method=options.method,
+        calibration=load_calibration(profile.resolve(options.calibration) if options.calibration else None),
+    )
 
 
 def _fusion(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
@@ -144,38 +154,98 @@ def _lane(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
     from rfidnav.services.lane_positioning.core import LanePositioningCore
 
     options = service_options(profile, "lane_positioning", LanePositioningOptions)
-    return LanePositioningCore(site=profile.site, vehicles=set(_vehicles(profile, vehicle)),
-                               combine_rsu_tracks=options.combine_rsu_tracks)
+    return LanePositioningCore(
+        site=profile.site, vehicles=set(_vehicles(profile, vehicle)), combine_rsu_tracks=options.combine_rsu_tracks
+    )
 
 
 # Declared in start order: the recorder first so it misses nothing, the simulator last so
 # everything listens.
-SERVICES: dict[str, ServiceEntry] = {e.name: e for e in (
-    ServiceEntry("recorder", "rfidnav.services.recorder.main", (), (), ("rsu", "vehicle", "sim"),
-                 "writes every logged topic to MCAP", NoOptions, None),
-    ServiceEntry("reader_gateway", "rfidnav.services.reader_gateway.main", ("sim_reader_raw",),
-                 ("rsu_tag_read", "bumper_tag_read"), ("rsu", "vehicle"),
-                 "reader link (LLRP, or the sim air interface) -> tag reads in physical units",
-                 ReaderGatewayOptions, _gateway),
-    ServiceEntry("velocity_injection", "rfidnav.services.velocity_injection.main", ("odometry", "rsu_tag_read"),
-                 ("velocity", "tag_memory_write"), ("rsu", "vehicle"),
-                 "vehicle speed -> EM4325 user memory / V2X; decoded again at the RSU",
-                 VelocityInjectionOptions, _velocity),
-    ServiceEntry("ranging", "rfidnav.services.ranging.main", ("rsu_tag_read", "velocity"), ("range",), ("rsu",),
-                 "RF phase -> antenna-to-tag range (multi-frequency phase tracker; the thesis method selectable)",
-                 RangingOptions, _ranging),
-    ServiceEntry("fusion", "rfidnav.services.fusion.main", ("range", "velocity", "lane_position"),
-                 ("track", "location_fix"), ("rsu",),
-                 "Kalman-filter tracks per vehicle in road coordinates", NoOptions, _fusion),
-    ServiceEntry("lane_positioning", "rfidnav.services.lane_positioning.main",
-                 ("bumper_tag_read", "odometry", "track"), ("lane_position", "read_command"), ("vehicle",),
-                 "RFID-ANS lane-level position on the vehicle", LanePositioningOptions, _lane),
-    ServiceEntry("sim", "rfidnav.sim.main", ("tag_memory_write", "read_command"),
-                 ("odometry", "truth", "sim_status", "sim_reader_raw"), ("sim",),
-                 "simulated world: vehicles, tags, readers' air interface, ground truth", SimOptions, None),
-)}
+SERVICES: dict[str, ServiceEntry] = {
+    e.name: e
+    for e in (
+        ServiceEntry(
+            "recorder",
+            "rfidnav.services.recorder.main",
+            (),
+            (),
+            ("rsu", "vehicle", "sim"),
+            "writes every logged topic to MCAP",
+            NoOptions,
+            None,
+        ),
+        ServiceEntry(
+            "reader_gateway",
+            "rfidnav.services.reader_gateway.main",
+            ("sim_reader_raw",),
+            ("rsu_tag_read", "bumper_tag_read"),
+            ("rsu", "vehicle"),
+            "reader link (LLRP, or the sim air interface) -> tag reads in physical units",
+            ReaderGatewayOptions,
+            _gateway,
+        ),
+        ServiceEntry(
+            "velocity_injection",
+            "rfidnav.services.velocity_injection.main",
+            ("odometry", "rsu_tag_read"),
+            ("velocity", "tag_memory_write"),
+            ("rsu", "vehicle"),
+            "vehicle speed -> EM4325 user memory / V2X; decoded again at the RSU",
+            VelocityInjectionOptions,
+            _velocity,
+        ),
+        ServiceEntry(
+            "ranging",
+            "rfidnav.services.ranging.main",
+            ("rsu_tag_read", "velocity"),
+            ("range",),
+            ("rsu",),
+            "RF phase -> antenna-to-tag range (multi-frequency phase tracker; the thesis method selectable)",
+            RangingOptions,
+            _ranging,
+        ),
+        ServiceEntry(
+            "fusion",
+            "rfidnav.services.fusion.main",
+            ("range", "velocity", "lane_position"),
+            ("track", "location_fix"),
+            ("rsu",),
+            "Kalman-filter tracks per vehicle in road coordinates",
+            NoOptions,
+            _fusion,
+        ),
+        ServiceEntry(
+            "lane_positioning",
+            "rfidnav.services.lane_positioning.main",
+            ("bumper_tag_read", "odometry", "track"),
+            ("lane_position", "read_command"),
+            ("vehicle",),
+            "RFID-ANS lane-level position on the vehicle",
+            LanePositioningOptions,
+            _lane,
+        ),
+        ServiceEntry(
+            "sim",
+            "rfidnav.sim.main",
+            ("tag_memory_write", "read_command"),
+            ("odometry", "truth", "sim_status", "sim_reader_raw"),
+            ("sim",),
+            "simulated world: vehicles, tags, readers' air interface, ground truth",
+            SimOptions,
+            None,
+        ),
+    )
+}
 
 START_ORDER = tuple(SERVICES)
+
+
+def build_core(name: str, profile: LoadedProfile, vehicle: str | None = None) -> CoreBase:
+    """The pure core of a message-driven service, configured from the profile."""
+    build = SERVICES[name].build_core
+    if build is None:
+        raise ValueError(f"{name} runs a shell of its own and has no core to build")
+    return build(profile, vehicle)
 
 
 class ProfileError(ValueError):
@@ -201,8 +271,9 @@ def check_profile(profile: LoadedProfile) -> LoadedProfile:
     return profile
 
 
-def load_profile(name_or_path: str, site_override: str | None = None,
-                 scenario_override: str | None = None) -> LoadedProfile:
+def load_profile(
+    name_or_path: str, site_override: str | None = None, scenario_override: str | None = None
+) -> LoadedProfile:
     """A host profile, checked against the registry (see ``check_profile``)."""
     return check_profile(config.load_profile(name_or_path, site_override, scenario_override))
 
@@ -220,15 +291,19 @@ def reader_link(profile: LoadedProfile) -> str:
     return service_options(profile, "reader_gateway", ReaderGatewayOptions).link
 
 
-def reader_settings(profile: LoadedProfile, vehicle: str | None = None
-                    ) -> dict[str, tuple[tuple[int, ...], int, float | None]]:
+def reader_settings(
+    profile: LoadedProfile, vehicle: str | None = None
+) -> dict[str, tuple[tuple[int, ...], int, float | None]]:
     """reader id -> (antenna ids to inventory, reports per RO_ACCESS_REPORT, transmit power dBm)."""
     from rfidnav.schemas.site import bumper_reader_id
 
     settings: dict[str, tuple[tuple[int, ...], int, float | None]] = {}
     for rsu in profile.site.rsus:
-        settings[rsu.reader_id] = (tuple(a.antenna_id for a in rsu.antennas), rsu.reader.report_every_n,
-                                   rsu.reader.tx_power_dbm)
+        settings[rsu.reader_id] = (
+            tuple(a.antenna_id for a in rsu.antennas),
+            rsu.reader.report_every_n,
+            rsu.reader.tx_power_dbm,
+        )
     bumper = service_options(profile, "reader_gateway", ReaderGatewayOptions).bumper_reader
     for vehicle_id in _vehicles(profile, vehicle):
         # one bumper antenna, and each read matters at once
@@ -236,8 +311,9 @@ def reader_settings(profile: LoadedProfile, vehicle: str | None = None
     return settings
 
 
-def reader_endpoints(profile: LoadedProfile, port_base: int | None = None,
-                     vehicle: str | None = None) -> dict[str, tuple[str, int, int]]:
+def reader_endpoints(
+    profile: LoadedProfile, port_base: int | None = None, vehicle: str | None = None
+) -> dict[str, tuple[str, int, int]]:
     """reader id -> (host, port, user-memory words) for every reader this host's gateway serves.
 
     With ``port_base`` (the sim profile) every reader, in reader-id order, listens on
@@ -256,5 +332,7 @@ def reader_endpoints(profile: LoadedProfile, port_base: int | None = None,
         for vehicle_id in _vehicles(profile, vehicle):
             readers[bumper_reader_id(vehicle_id)] = (bumper.host, bumper.port, 0)
     if port_base is not None:
-        readers = {rid: ("127.0.0.1", port_base + i, words) for i, (rid, (_, _, words)) in enumerate(sorted(readers.items()))}
+        readers = {
+            rid: ("127.0.0.1", port_base + i, words) for i, (rid, (_, _, words)) in enumerate(sorted(readers.items()))
+        }
     return readers

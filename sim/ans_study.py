@@ -25,6 +25,7 @@ Assumptions where the supplement is silent (its main paper is not available):
   see ``_LaneTraffic``.
 Position error is the estimate's error at each successful read.
 """
+
 from __future__ import annotations
 
 import math
@@ -102,8 +103,9 @@ class PointResult:
     lane_changes: float  # per run, on average
 
 
-def speed_on_grid(cfg: StudyConfig, limit_mph: float, length_ft: float, rng: np.random.Generator,
-                  grid_ft: float = 1.0) -> np.ndarray:
+def speed_on_grid(
+    cfg: StudyConfig, limit_mph: float, length_ft: float, rng: np.random.Generator, grid_ft: float = 1.0
+) -> np.ndarray:
     """Speed (ft/s) at every grid_ft of road for each run: a 1 ms random walk reflected at the limit."""
     limit = limit_mph * MPH / FEET
     steps = int(length_ft / (limit * 0.5) / MS) + 1000  # enough time even at half the limit
@@ -123,8 +125,14 @@ def tag_layout(cfg: StudyConfig) -> np.ndarray:
     return 18.0 + np.concatenate([[0.0], np.cumsum(gaps)])
 
 
-def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, scheduler: str,
-              rng: np.random.Generator, speeds: np.ndarray | None = None) -> PointResult:
+def run_point(
+    cfg: StudyConfig,
+    limit_mph: float,
+    error_fraction: float,
+    scheduler: str,
+    rng: np.random.Generator,
+    speeds: np.ndarray | None = None,
+) -> PointResult:
     """One point of Fig. 7/8 for one scheduler ("paper", "interval" or "bayes"), all runs vectorized.
 
     Notation: error = estimated - true vehicle position (exact odometry keeps it constant between
@@ -140,7 +148,7 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
         speeds = speed_on_grid(cfg, limit_mph, float(nominal[-1]) + 20.0, rng)
     e_max = error_fraction * l_read
     deployment = rng.uniform(-e_max, e_max, (runs, cfg.tags))
-    lanes = _LaneTraffic.draw(cfg, limit_mph, nominal, np.random.default_rng(rng.integers(2 ** 63)), e_max)
+    lanes = _LaneTraffic.draw(cfg, limit_mph, nominal, np.random.default_rng(rng.integers(2**63)), e_max)
     start = rng.uniform(0.0, 18.0, runs)
     rows = np.arange(runs)
 
@@ -226,12 +234,23 @@ def run_point(cfg: StudyConfig, limit_mph: float, error_fraction: float, schedul
     all_errors = np.concatenate(position_errors + [np.zeros(1)])
     steady = np.concatenate(steady_errors + [np.zeros(1)])
     total = runs * cfg.tags
-    return PointResult(scheduler, limit_mph, error_fraction, float(reads.sum() / total),
-                       float(reads.sum() / max(attempts.sum(), 1)), float(all_errors.max()),
-                       float(np.percentile(all_errors, 95)), float(all_errors.mean()),
-                       float(attempts.sum() / total), float(steady.max()), float(np.percentile(steady, 95)),
-                       lanes.read_lane_correct(), lanes.estimate_lane_correct(), lanes.steered_lane_correct(),
-                       lanes.changes)
+    return PointResult(
+        scheduler,
+        limit_mph,
+        error_fraction,
+        float(reads.sum() / total),
+        float(reads.sum() / max(attempts.sum(), 1)),
+        float(all_errors.max()),
+        float(np.percentile(all_errors, 95)),
+        float(all_errors.mean()),
+        float(attempts.sum() / total),
+        float(steady.max()),
+        float(np.percentile(steady, 95)),
+        lanes.read_lane_correct(),
+        lanes.estimate_lane_correct(),
+        lanes.steered_lane_correct(),
+        lanes.changes,
+    )
 
 
 @dataclass
@@ -260,8 +279,9 @@ class _LaneTraffic:
     steered_right: int = 0
 
     @classmethod
-    def draw(cfg_cls, cfg: "StudyConfig", limit_mph: float, nominal: np.ndarray, rng: np.random.Generator,
-             e_max: float) -> "_LaneTraffic":
+    def draw(
+        cfg_cls, cfg: StudyConfig, limit_mph: float, nominal: np.ndarray, rng: np.random.Generator, e_max: float
+    ) -> _LaneTraffic:
         runs, width = cfg.runs, cfg.lane_width_ft
         wander = np.clip(rng.normal(0.0, cfg.lateral_sigma_ft, (runs, nominal.size)), -width / 2, width / 2)
         crossing_ft = cfg.lane_change_s * limit_mph * MPH / FEET
@@ -285,11 +305,16 @@ class _LaneTraffic:
         y = centre + wander
         half = cfg.read_width_ft() / 2
         on_lane1 = np.abs(y - width) <= half
-        return cfg_cls(visible=(np.abs(y) <= half) | on_lane1, seen_lane=on_lane1.astype(int),
-                       true_lane=(y > width / 2).astype(int),
-                       other_deployment=rng.uniform(-e_max, e_max, (runs, nominal.size)),
-                       changes=changes / runs, manoeuvre=manoeuvre, steered_lane=(centre > width / 2).astype(int),
-                       estimate=np.full(runs, -1))
+        return cfg_cls(
+            visible=(np.abs(y) <= half) | on_lane1,
+            seen_lane=on_lane1.astype(int),
+            true_lane=(y > width / 2).astype(int),
+            other_deployment=rng.uniform(-e_max, e_max, (runs, nominal.size)),
+            changes=changes / runs,
+            manoeuvre=manoeuvre,
+            steered_lane=(centre > width / 2).astype(int),
+            estimate=np.full(runs, -1),
+        )
 
     def after_tag(self, k: int, read: np.ndarray) -> None:
         seen, truth = self.seen_lane[:, k], self.true_lane[:, k]
@@ -313,7 +338,7 @@ class _LaneTraffic:
         return self.steered_right / max(self.passages_total, 1)
 
 
-def write_outputs(results: list[PointResult], out: Path, elapsed_s: float) -> list[Path]:
+def write_outputs(results: list[PointResult], out: Path, elapsed_s: float, runs: int) -> list[Path]:
     """Tables (markdown, CSV) and PNG plots in the style of Figs. 7 and 8."""
     import csv
 
@@ -332,21 +357,28 @@ def write_outputs(results: list[PointResult], out: Path, elapsed_s: float) -> li
             writer.writerow([getattr(r, k) for k in fields])
     written.append(out / "ans_study.csv")
     fig7 = results[: len(SCHEDULERS) * len(SPEED_LIMITS_MPH)]
-    fig8 = results[len(SCHEDULERS) * len(SPEED_LIMITS_MPH):]
-    lines = [f"RFID-ANS study: {len(results)} points, 100 runs each, {elapsed_s:.1f} s", ""]
-    for title, rows, key in (("Fig. 7: 10 % deployment error", fig7, "speed_limit_mph"),
-                             ("Fig. 8: 70 mph", fig8, "error_fraction")):
-        lines += [f"### {title}", "",
-                  "| scheduler | speed limit mph | deployment error (x L_read) | tags read | attempts successful "
-                  f"| attempts/tag | position error max ft | p95 ft | mean ft | after {SETTLE_READS} reads: max ft | p95 ft "
-                  "| reads in own lane | lane estimate right | with the manoeuvre known | lane changes/run |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    fig8 = results[len(SCHEDULERS) * len(SPEED_LIMITS_MPH) :]
+    lines = [f"RFID-ANS study: {len(results)} points, {runs} runs each, {elapsed_s:.1f} s", ""]
+    for title, rows, key in (
+        ("Fig. 7: 10 % deployment error", fig7, "speed_limit_mph"),
+        ("Fig. 8: 70 mph", fig8, "error_fraction"),
+    ):
+        lines += [
+            f"### {title}",
+            "",
+            "| scheduler | speed limit mph | deployment error (x L_read) | tags read | attempts successful "
+            f"| attempts/tag | position error max ft | p95 ft | mean ft | after {SETTLE_READS} reads: max ft | p95 ft "
+            "| reads in own lane | lane estimate right | with the manoeuvre known | lane changes/run |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
         for r in rows:
-            lines.append(f"| {r.scheduler} | {r.speed_limit_mph:g} | {r.error_fraction:.0%} | {r.tags_read:.2%} | "
-                         f"{r.attempts_successful:.2%} | {r.attempts_per_tag:.2f} | {r.position_error_max_ft:.2f} | "
-                         f"{r.position_error_p95_ft:.2f} | {r.position_error_mean_ft:.2f} | {r.steady_error_max_ft:.2f} | "
-                         f"{r.steady_error_p95_ft:.2f} | {r.lane_correct:.3%} | {r.lane_estimate_correct:.3%} | "
-                         f"{r.lane_estimate_correct_steered:.3%} | {r.lane_changes:.1f} |")
+            lines.append(
+                f"| {r.scheduler} | {r.speed_limit_mph:g} | {r.error_fraction:.0%} | {r.tags_read:.2%} | "
+                f"{r.attempts_successful:.2%} | {r.attempts_per_tag:.2f} | {r.position_error_max_ft:.2f} | "
+                f"{r.position_error_p95_ft:.2f} | {r.position_error_mean_ft:.2f} | {r.steady_error_max_ft:.2f} | "
+                f"{r.steady_error_p95_ft:.2f} | {r.lane_correct:.3%} | {r.lane_estimate_correct:.3%} | "
+                f"{r.lane_estimate_correct_steered:.3%} | {r.lane_changes:.1f} |"
+            )
         lines.append("")
         fig, ax = plt.subplots(figsize=(6, 4))
         for scheduler, style in (("paper", "-"), ("interval", "--"), ("bayes", ":")):
@@ -382,8 +414,9 @@ class _PositionPosterior:
     failure leaves the tag ahead, where a later attempt still reads it.
     """
 
-    def __init__(self, runs: int, true_error: np.ndarray, l_read: float, half_width_ft: float = 12.0,
-                 cell_ft: float = 0.08):
+    def __init__(
+        self, runs: int, true_error: np.ndarray, l_read: float, half_width_ft: float = 12.0, cell_ft: float = 0.08
+    ):
         self.l_read = l_read
         self.grid = np.arange(-half_width_ft, half_width_ft + cell_ft / 2, cell_ft)
         self.cell = cell_ft
@@ -408,8 +441,9 @@ class _PositionPosterior:
         index = np.clip(((x - (self.grid[0] - e_max)) / self.cell).astype(int), 0, self.grid.size - 1)
         return np.take_along_axis(cdf, index, axis=1)
 
-    def _success_probability(self, cdf: np.ndarray, offsets: np.ndarray, l_success: np.ndarray,
-                             e_max: float) -> np.ndarray:
+    def _success_probability(
+        self, cdf: np.ndarray, offsets: np.ndarray, l_success: np.ndarray, e_max: float
+    ) -> np.ndarray:
         """P(success) for each run (rows) and candidate offset (columns)."""
         return self._cdf_at(cdf, offsets, e_max) - self._cdf_at(cdf, offsets - l_success[:, None], e_max)
 
@@ -427,8 +461,15 @@ class _PositionPosterior:
         p_success = (1.0 - UNEXPLAINED_MISS) * overlap
         return np.where(success[:, None], p_success, 1.0 - p_success)
 
-    def read_tag(self, d: np.ndarray, l_success: np.ndarray, e_max: float, k: int,
-                 visible: np.ndarray | None = None, manoeuvre: np.ndarray | None = None):
+    def read_tag(
+        self,
+        d: np.ndarray,
+        l_success: np.ndarray,
+        e_max: float,
+        k: int,
+        visible: np.ndarray | None = None,
+        manoeuvre: np.ndarray | None = None,
+    ):
         """Attempts at one tag for every run: (read?, attempts made, |position error| after it).
 
         During a lane change (``manoeuvre``) the reader may straddle the lanes, out of reach of
@@ -457,7 +498,7 @@ class _PositionPosterior:
             # from above (success) or below (failure). When no attempt is that likely, start
             # where the uncertain region starts, so nothing is skipped.
             mean = post @ self.grid
-            spread = np.sqrt(np.maximum(post @ self.grid ** 2 - mean ** 2, 0.0))
+            spread = np.sqrt(np.maximum(post @ self.grid**2 - mean**2, 0.0))
             threshold = np.where(spread > WIDE_POSTERIOR_FT, PROBE_SUCCESS_WIDE, PROBE_SUCCESS)
             good = prob >= threshold[:, None]
             earliest_good = good.argmax(axis=1)
@@ -493,8 +534,10 @@ def _point(args: tuple) -> list[PointResult]:
     cfg, limit, fraction, seed, key = args
     length = float(tag_layout(cfg)[-1]) + 20.0
     speeds = speed_on_grid(cfg, limit, length, np.random.default_rng([seed, limit]))
-    return [run_point(cfg, limit, fraction, scheduler, np.random.default_rng([seed, *key]), speeds)
-            for scheduler in SCHEDULERS]
+    return [
+        run_point(cfg, limit, fraction, scheduler, np.random.default_rng([seed, *key]), speeds)
+        for scheduler in SCHEDULERS
+    ]
 
 
 def run_study(cfg: StudyConfig = StudyConfig(), seed: int = 2024, workers: int = 2) -> list[PointResult]:

@@ -1,6 +1,7 @@
 """The sim profile's whole service graph in one process, without zenoh: the simulated world feeds
 the same cores the deployed services run (``services.pipeline``), and what the cores send to
 hardware (tag-memory writes, read commands) goes back into the world."""
+
 from __future__ import annotations
 
 from rfidnav.schemas.messages import ReadCommand, TagMemoryWrite

@@ -3,6 +3,7 @@
 ``--speed`` is simulated seconds per wall second (0: as fast as it can). What the services send
 to hardware (tag-memory writes, read commands) is applied between steps.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -10,11 +11,11 @@ import sys
 import time
 
 from rfidnav.schemas.messages import SimReaderReport
+from rfidnav.schemas.scenario import load_scenario
 from rfidnav.services.common.core import CoreBase
+from rfidnav.services.registry import SERVICES, SimOptions, reader_endpoints, reader_link, service_options
 from rfidnav.services.shell.cli import add_service_arguments, context_from_args
 from rfidnav.services.shell.service import ServiceShell, log
-from rfidnav.services.registry import SERVICES, SimOptions, reader_endpoints, reader_link, service_options
-from rfidnav.schemas.scenario import load_scenario
 from rfidnav.sim.world import World
 
 
@@ -24,8 +25,11 @@ class _SimCounters(CoreBase):
         self.world = world
 
     def diagnostics(self) -> dict[str, float | int | str]:
-        return {"sim_time_s": round(self.world.time_s, 3), "duration_s": self.world.scenario.duration_s,
-                "reads_generated": self.world.reads_generated}
+        return {
+            "sim_time_s": round(self.world.time_s, 3),
+            "duration_s": self.world.scenario.duration_s,
+            "reads_generated": self.world.reads_generated,
+        }
 
 
 class Emulators:
@@ -36,9 +40,7 @@ class Emulators:
         import asyncio
         import threading
 
-        from rfidnav.sim.reader_emulator import QueueTagSource, serve
-
-        from rfidnav.sim.reader_emulator import EmulatedReader
+        from rfidnav.sim.reader_emulator import EmulatedReader, QueueTagSource, serve
 
         self.sources = {reader_id: QueueTagSource() for reader_id in endpoints}
         self.states: dict[str, list[EmulatedReader]] = {reader_id: [] for reader_id in endpoints}
@@ -48,12 +50,20 @@ class Emulators:
 
         async def start() -> None:
             for reader_id, (host, port, _) in endpoints.items():
+
                 def factory(states=self.states[reader_id]) -> EmulatedReader:
                     states.append(EmulatedReader())
                     return states[-1]
 
-                self.servers.append(await serve(host, port, self.sources[reader_id],
-                                                clock_us=lambda: int(world.time_s * 1e6), reader_factory=factory))
+                self.servers.append(
+                    await serve(
+                        host,
+                        port,
+                        self.sources[reader_id],
+                        clock_us=lambda: int(world.time_s * 1e6),
+                        reader_factory=factory,
+                    )
+                )
             self.ready.set()
 
         def run() -> None:
@@ -105,8 +115,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start-delay", type=float, default=0.0, help="wait before the first step (s)")
     parser.add_argument("--link", choices=["llrp", "zenoh"], help="override the profile's reader link")
     parser.add_argument("--llrp-port-base", type=int, default=5084, help="emulated readers on 127.0.0.1:<base + i>")
-    parser.add_argument("--wait-for-readers", type=float, default=15.0,
-                        help="wait this long for gateways to start inventory before the first step (s)")
+    parser.add_argument(
+        "--wait-for-readers",
+        type=float,
+        default=15.0,
+        help="wait this long for gateways to start inventory before the first step (s)",
+    )
     args = parser.parse_args(argv)
     ctx, profile = context_from_args("sim", args)
     if profile.scenario_path is None:
@@ -117,14 +131,17 @@ def main(argv: list[str] | None = None) -> int:
     speed = args.speed if args.speed is not None else service_options(profile, "sim", SimOptions).speed
     world = World(profile.site, scenario, args.seed)
     counters = _SimCounters(world)
-    emulators = start_emulators(profile, args.llrp_port_base, world) if (args.link or reader_link(profile)) == "llrp" else None
+    emulators = (
+        start_emulators(profile, args.llrp_port_base, world) if (args.link or reader_link(profile)) == "llrp" else None
+    )
 
     try:
         with ServiceShell(ctx, counters, SERVICES["sim"].inputs) as shell:
             time.sleep(args.start_delay)
             if emulators is not None and not emulators.wait_until_inventorying(args.wait_for_readers):
-                log.warning("sim: not every reader has an LLRP client after %.0f s; starting anyway",
-                            args.wait_for_readers)
+                log.warning(
+                    "sim: not every reader has an LLRP client after %.0f s; starting anyway", args.wait_for_readers
+                )
             log.info("sim: scenario %s, %.0f s at %sx", scenario.name, scenario.duration_s, speed or "max")
             wall_start = time.monotonic()
             while not world.finished and shell.running():

@@ -6,21 +6,21 @@ zone at a given speed with a random acceleration profile. Both run the real simu
 gateway and velocity-injection cores, so the reads and the velocity reports are exactly what the
 services would see.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
-from rfidnav.services.pipeline import Pipeline
 from rfidnav.schemas.messages import TagMemoryWrite, TagRead, VehicleTruth, VelocityReport
+from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+from rfidnav.schemas.scenario import OdometryParams, RfParams, Scenario, SimVehicle
 from rfidnav.schemas.site import Site, bumper_reader_id
 from rfidnav.services.common.core import Output
+from rfidnav.services.pipeline import Pipeline
 from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
 from rfidnav.services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore, VelocityInjectionCore
-from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
-from rfidnav.schemas.scenario import RfParams
-from rfidnav.schemas.scenario import OdometryParams, Scenario, SimVehicle
 from rfidnav.sim.world import World
 
 EPC = "300833b2ddd90140000000aa"
@@ -44,24 +44,44 @@ def bench_site(base: Site, yaw_offset_deg: float = 0.0, in_lane: bool = True) ->
     """The demo road with one RSU antenna; ``in_lane`` puts it on the lane line (thesis layout)."""
     road = base.roads[0]
     lane = road.lane(0)
-    antenna = base.rsus[0].antennas[0].model_copy(update={
-        "lateral_m": lane.center_offset_m if in_lane else base.rsus[0].antennas[0].lateral_m,
-        "height_m": base.vehicle_tag_height_m if in_lane else base.rsus[0].antennas[0].height_m,
-        "yaw_deg": 180.0 + yaw_offset_deg, "max_range_m": 55.0})
+    antenna = (
+        base.rsus[0]
+        .antennas[0]
+        .model_copy(
+            update={
+                "lateral_m": lane.center_offset_m if in_lane else base.rsus[0].antennas[0].lateral_m,
+                "height_m": base.vehicle_tag_height_m if in_lane else base.rsus[0].antennas[0].height_m,
+                "yaw_deg": 180.0 + yaw_offset_deg,
+                "max_range_m": 55.0,
+            }
+        )
+    )
     rsu = base.rsus[0].model_copy(update={"antennas": [antenna]})
     return base.model_copy(update={"rsus": [rsu], "road_tags": []})
 
 
-def _record(site: Site, vehicle: SimVehicle, duration_s: float, seed: int, rf: RfParams,
-            inject_velocity: bool) -> Recording:
-    scenario = Scenario(name="bench", site="-", seed=seed, duration_s=duration_s, rf=rf,
-                        odometry=OdometryParams(), vehicles=[vehicle], road_tag_deployment_error=False)
+def _record(
+    site: Site, vehicle: SimVehicle, duration_s: float, seed: int, rf: RfParams, inject_velocity: bool
+) -> Recording:
+    scenario = Scenario(
+        name="bench",
+        site="-",
+        seed=seed,
+        duration_s=duration_s,
+        rf=rf,
+        odometry=OdometryParams(),
+        vehicles=[vehicle],
+        road_tag_deployment_error=False,
+    )
     world = World(site, scenario)
     rsu = site.rsus[0]
-    gateway = ReaderGatewayCore(readers={
-        rsu.reader_id: ReaderBinding(rsu.reader_id, "rsu", rsu.rsu_id, FCC_HOP_TABLE_HZ, frozenset({1}))})
-    velocity = VelocityInjectionCore(vehicle=VehicleVelocityCore(vehicle_epcs={vehicle.vehicle_id: vehicle.epc}),
-                                     rsu=RsuVelocityCore(fleet={vehicle.epc: vehicle.vehicle_id}))
+    gateway = ReaderGatewayCore(
+        readers={rsu.reader_id: ReaderBinding(rsu.reader_id, "rsu", rsu.rsu_id, FCC_HOP_TABLE_HZ, frozenset({1}))}
+    )
+    velocity = VelocityInjectionCore(
+        vehicle=VehicleVelocityCore(vehicle_epcs={vehicle.vehicle_id: vehicle.epc}),
+        rsu=RsuVelocityCore(fleet={vehicle.epc: vehicle.vehicle_id}),
+    )
     pipeline = Pipeline({"reader_gateway": gateway, "velocity_injection": velocity})
     reads, velocities, truth = [], [], []
     while not world.finished:
@@ -80,17 +100,36 @@ def _record(site: Site, vehicle: SimVehicle, duration_s: float, seed: int, rf: R
     return Recording(reads, velocities, truth, site)
 
 
-def static_recording(base: Site, distance_m: float, seed: int, duration_s: float = 20.0,
-                     yaw_offset_deg: float = 0.0, rf: RfParams = REALISTIC_RF) -> Recording:
+def static_recording(
+    base: Site,
+    distance_m: float,
+    seed: int,
+    duration_s: float = 20.0,
+    yaw_offset_deg: float = 0.0,
+    rf: RfParams = REALISTIC_RF,
+) -> Recording:
     site = bench_site(base, yaw_offset_deg)
     antenna = site.rsus[0].antennas[0]
-    vehicle = SimVehicle(vehicle_id="bench", epc=EPC, road_id=site.roads[0].road_id, lane=0,
-                         start_s_m=antenna.s_m - distance_m, speed_profile=[(0.0, 0.0)])
+    vehicle = SimVehicle(
+        vehicle_id="bench",
+        epc=EPC,
+        road_id=site.roads[0].road_id,
+        lane=0,
+        start_s_m=antenna.s_m - distance_m,
+        speed_profile=[(0.0, 0.0)],
+    )
     return _record(site, vehicle, duration_s, seed, rf, inject_velocity=True)
 
 
-def moving_recording(base: Site, speed_mps: float, seed: int, max_accel_mps2: float = 2.0,
-                     inject_velocity: bool = True, rf: RfParams = REALISTIC_RF, zone_m: float = 45.0) -> Recording:
+def moving_recording(
+    base: Site,
+    speed_mps: float,
+    seed: int,
+    max_accel_mps2: float = 2.0,
+    inject_velocity: bool = True,
+    rf: RfParams = REALISTIC_RF,
+    zone_m: float = 45.0,
+) -> Recording:
     site = bench_site(base, in_lane=False)
     antenna = site.rsus[0].antennas[0]
     rng = np.random.default_rng(seed + 1000)
@@ -103,16 +142,24 @@ def moving_recording(base: Site, speed_mps: float, seed: int, max_accel_mps2: fl
     accel = max_accel_mps2 * np.sin(2 * np.pi * times / period + phase)
     speeds = np.maximum(speed_mps + np.concatenate([[0.0], np.cumsum(accel[:-1] * 0.05)]), 0.3)
     knots = list(zip(times.tolist(), speeds.tolist()))
-    vehicle = SimVehicle(vehicle_id="bench", epc=EPC, road_id=site.roads[0].road_id, lane=0,
-                         start_s_m=antenna.s_m - zone_m - 2.0, speed_profile=knots)
+    vehicle = SimVehicle(
+        vehicle_id="bench",
+        epc=EPC,
+        road_id=site.roads[0].road_id,
+        lane=0,
+        start_s_m=antenna.s_m - zone_m - 2.0,
+        speed_profile=knots,
+    )
     return _record(site, vehicle, min(duration, 40.0), seed, rf, inject_velocity)
 
 
 def as_outputs(recording: Recording) -> list[Output]:
     """The recording as bus messages in time order, ready for a ranging core."""
     items = [(r.time_s, Output("rsu_tag_read", {"rsu": "rsu1", "antenna": "1"}, r)) for r in recording.reads]
-    items += [(v.time_s, Output("velocity", {"vehicle": v.vehicle_id, "source": v.source.value}, v))
-              for v in recording.velocities]
+    items += [
+        (v.time_s, Output("velocity", {"vehicle": v.vehicle_id, "source": v.source.value}, v))
+        for v in recording.velocities
+    ]
     items.sort(key=lambda x: x[0])
     return [o for _, o in items]
 
@@ -125,8 +172,17 @@ def write_csvs(recording: Recording, reads_path, velocity_path=None) -> None:
         writer = csv.writer(f)
         writer.writerow(["time_s", "antenna", "epc", "frequency_hz", "phase_rad", "rssi_dbm", "doppler_hz"])
         for r in recording.reads:
-            writer.writerow([f"{r.time_s:.6f}", r.antenna_id, r.epc, f"{r.frequency_hz:.0f}", f"{r.phase_rad:.6f}",
-                             f"{r.peak_rssi_dbm:.2f}", "" if r.doppler_hz is None else f"{r.doppler_hz:.4f}"])
+            writer.writerow(
+                [
+                    f"{r.time_s:.6f}",
+                    r.antenna_id,
+                    r.epc,
+                    f"{r.frequency_hz:.0f}",
+                    f"{r.phase_rad:.6f}",
+                    f"{r.peak_rssi_dbm:.2f}",
+                    "" if r.doppler_hz is None else f"{r.doppler_hz:.4f}",
+                ]
+            )
     if velocity_path is not None:
         with open(velocity_path, "w", newline="") as f:
             writer = csv.writer(f)

@@ -6,26 +6,27 @@ content selector, Impinj phase/RSSI/Doppler switches) and AccessSpec (which user
 read). ``serve`` is the asyncio TCP shell; tag reads come from a ``TagSource``: the simulator's
 RF model in the sim profile, or a small built-in field of tags for ``rfidnav sim reader``.
 """
+
 from __future__ import annotations
 
 import asyncio
 import logging
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 
 from rfidnav.schemas import velocity_block
 from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+from rfidnav.schemas.scenario import RfParams
 from rfidnav.services.reader_gateway import llrp
 from rfidnav.services.reader_gateway.llrp import IMPINJ, Impinj, Message, Msg, P, Param
-from rfidnav.schemas.scenario import RfParams
 from rfidnav.sim.rf import RoadsideLink
 
 log = logging.getLogger("rfidnav.emulator")
-KEEPALIVE_DEFAULT_MS = 5000
 
 
 @dataclass
@@ -162,7 +163,7 @@ class EmulatedReader:
         powers = {}
         ai = spec.find(P.AISPEC)
         inventory = ai.find(P.INVENTORY_PARAMETER_SPEC) if isinstance(ai, Param) else None
-        for config in (inventory.children if isinstance(inventory, Param) else ()):
+        for config in inventory.children if isinstance(inventory, Param) else ():
             if isinstance(config, Param) and config.type == P.ANTENNA_CONFIGURATION:
                 transmitter = config.find(P.RF_TRANSMITTER)
                 if isinstance(transmitter, Param):
@@ -203,16 +204,30 @@ class EmulatedReader:
                 continue
             memory = None
             if access is not None and r.user_memory is not None:
-                words = list(r.user_memory[access.word_pointer:access.word_pointer + access.word_count])
+                words = list(r.user_memory[access.word_pointer : access.word_pointer + access.word_count])
                 memory = words + [0] * (access.word_count - len(words))
-            view = llrp.TagReport(r.antenna_id, r.epc, r.first_seen_us, r.channel_index, r.phase_raw,
-                                  r.rssi_centi_dbm, r.doppler_raw, memory)
-            encoded.append(llrp.encode_tag_report(
-                view, phase=ext and config.phase, peak_rssi=ext and config.peak_rssi, doppler=ext and config.doppler,
-                access_spec_id=None if access is None else access.access_spec_id,
-                op_spec_id=1 if access is None else access.op_spec_id))
+            view = llrp.TagReport(
+                r.antenna_id,
+                r.epc,
+                r.first_seen_us,
+                r.channel_index,
+                r.phase_raw,
+                r.rssi_centi_dbm,
+                r.doppler_raw,
+                memory,
+            )
+            encoded.append(
+                llrp.encode_tag_report(
+                    view,
+                    phase=ext and config.phase,
+                    peak_rssi=ext and config.peak_rssi,
+                    doppler=ext and config.doppler,
+                    access_spec_id=None if access is None else access.access_spec_id,
+                    op_spec_id=1 if access is None else access.op_spec_id,
+                )
+            )
         n = config.every_n
-        return [llrp.ro_access_report(self._msg_id(), encoded[i:i + n]) for i in range(0, len(encoded), n)]
+        return [llrp.ro_access_report(self._msg_id(), encoded[i : i + n]) for i in range(0, len(encoded), n)]
 
     def keepalive(self) -> bytes:
         return llrp.encode_message(Message(Msg.KEEPALIVE, self._msg_id()))
@@ -256,11 +271,11 @@ class TagFieldSource:
         self._link = RoadsideLink(RfParams(read_rate_hz=self.rate_hz), self._rng)
         if not self.epcs:
             self.epcs = tuple(f"300833b2ddd90140000e{i:04x}" for i in range(len(self.distances_m)))
-        for i, epc in enumerate(self.epcs):
+        for epc in self.epcs:
             self._memory[epc] = [0] * velocity_block.WORDS
         self._memory[self.epcs[0]] = velocity_block.encode(0, 0.0, 0.005, 0.0)
         self._sequence = 0
-        self._last_write_us = -10 ** 12
+        self._last_write_us = -(10**12)
 
     def take(self, now_us: int) -> list:
         if now_us - self._last_write_us >= 100_000:  # the first tag's vehicle rewrites its record at 10 Hz
@@ -280,8 +295,9 @@ class TagFieldSource:
                 channel = self._link.channel_at(t_us / 1e6)
                 rssi = self._link.rssi_dbm(distance, 0.0, 0.55)
                 phase, doppler = self._link.measure(epc, channel, distance, 0.0, rssi)
-                reads.append(llrp.TagReport(1, epc, t_us, channel, phase, int(round(rssi * 100)), doppler,
-                                            self._memory[epc]))
+                reads.append(
+                    llrp.TagReport(1, epc, t_us, channel, phase, int(round(rssi * 100)), doppler, self._memory[epc])
+                )
         reads.sort(key=lambda r: r.first_seen_us)
         return reads
 
@@ -313,14 +329,30 @@ class FloodSource:
         n = len(self.template)
         for i in range(count):
             r = self.template[(self._index + i) % n]
-            out.append(llrp.TagReport(r.antenna_id, r.epc, now_us - (count - i), r.channel_index, r.phase_raw,
-                                      r.rssi_centi_dbm, r.doppler_raw, r.user_memory))
+            out.append(
+                llrp.TagReport(
+                    r.antenna_id,
+                    r.epc,
+                    now_us - (count - i),
+                    r.channel_index,
+                    r.phase_raw,
+                    r.rssi_centi_dbm,
+                    r.doppler_raw,
+                    r.user_memory,
+                )
+            )
         self._index = (self._index + count) % n
         return out
 
 
-async def serve_connection(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, state: EmulatedReader,
-                           source: TagSource, clock_us: Callable[[], int], report_period_s: float = 0.02) -> None:
+async def serve_connection(
+    reader: asyncio.StreamReader,
+    writer: asyncio.StreamWriter,
+    state: EmulatedReader,
+    source: TagSource,
+    clock_us: Callable[[], int],
+    report_period_s: float = 0.02,
+) -> None:
     frames = llrp.FrameBuffer()
     writer.write(state.connected(clock_us()))
     await writer.drain()
@@ -385,8 +417,13 @@ class EmulatorServer:
         await self.server.serve_forever()
 
 
-async def serve(host: str, port: int, source: TagSource, clock_us: Callable[[], int] | None = None,
-                reader_factory: Callable[[], EmulatedReader] = EmulatedReader) -> EmulatorServer:
+async def serve(
+    host: str,
+    port: int,
+    source: TagSource,
+    clock_us: Callable[[], int] | None = None,
+    reader_factory: Callable[[], EmulatedReader] = EmulatedReader,
+) -> EmulatorServer:
     """Listen like a reader on host:port (5084 is LLRP's port). One state machine per connection."""
     clock = clock_us or (lambda: int(time.time() * 1e6))
     writers: set = set()
@@ -403,17 +440,27 @@ async def serve(host: str, port: int, source: TagSource, clock_us: Callable[[], 
 
 def run_standalone(host: str, port: int, tags: int = 3, rate_hz: float = 30.0, flood_hz: float = 0.0) -> None:
     """``rfidnav sim reader``: a reader with static tags in view, for any LLRP client."""
-    distances = tuple([4.0, 12.0, 27.0, 35.0, 8.0, 18.0][:tags]) if tags <= 6 else tuple(
-        float(d) for d in np.linspace(3, 40, tags))
+    distances = (
+        tuple([4.0, 12.0, 27.0, 35.0, 8.0, 18.0][:tags])
+        if tags <= 6
+        else tuple(float(d) for d in np.linspace(3, 40, tags))
+    )
     source = TagFieldSource(distances_m=distances, rate_hz=rate_hz)
     if flood_hz:
         source = FloodSource(flood_hz)
 
     async def main() -> None:
         server = await serve(host, port, source)
-        print(f"LLRP reader emulator on {host}:{port}: "
-              + (f"{flood_hz:.0f} reads/s flood" if flood_hz else
-                 f"{len(distances)} tags, velocity record in {source.epcs[0]}") + "; Ctrl-C stops", flush=True)
+        print(
+            f"LLRP reader emulator on {host}:{port}: "
+            + (
+                f"{flood_hz:.0f} reads/s flood"
+                if flood_hz
+                else f"{len(distances)} tags, velocity record in {source.epcs[0]}"
+            )
+            + "; Ctrl-C stops",
+            flush=True,
+        )
         try:
             await server.serve_forever()
         finally:

@@ -4,6 +4,7 @@ Pure and seeded: ``World.step()`` advances time by one step and returns the mess
 hardware would have produced (reader reports in reader units, odometry, ground truth);
 ``World.apply()`` takes what the services send to hardware (tag-memory writes, read commands).
 """
+
 from __future__ import annotations
 
 import math
@@ -14,12 +15,19 @@ import numpy as np
 from pydantic import BaseModel
 
 from rfidnav.schemas import velocity_block
-from rfidnav.schemas.messages import (RawTagReport, ReadCommand, SimReaderReport, SimStatus, TagMemoryWrite,
-                              VehicleOdometry, VehicleTruth)
+from rfidnav.schemas.messages import (
+    RawTagReport,
+    ReadCommand,
+    SimReaderReport,
+    SimStatus,
+    TagMemoryWrite,
+    VehicleOdometry,
+    VehicleTruth,
+)
+from rfidnav.schemas.scenario import Scenario, SimVehicle
 from rfidnav.schemas.site import Antenna, Rsu, Site, bumper_reader_id, road_tag_map, slant_range
 from rfidnav.services.common.core import Output
 from rfidnav.sim.rf import RoadsideLink
-from rfidnav.schemas.scenario import Scenario, SimVehicle
 
 BUMPER_RSSI_DBM = -48.0
 
@@ -69,9 +77,14 @@ class World:
         self.vehicles: dict[str, VehicleState] = {}
         for spec in scenario.vehicles:
             road = site.road(spec.road_id)
-            state = VehicleState(spec=spec, s_m=spec.start_s_m, lateral_m=road.lane(spec.lane).center_offset_m,
-                                 lane=spec.lane, speed_mps=_interp_speed(spec.speed_profile, 0.0),
-                                 speed_scale=1.0 + float(self.rng.normal(0, scenario.odometry.scale_error)))
+            state = VehicleState(
+                spec=spec,
+                s_m=spec.start_s_m,
+                lateral_m=road.lane(spec.lane).center_offset_m,
+                lane=spec.lane,
+                speed_mps=_interp_speed(spec.speed_profile, 0.0),
+                speed_scale=1.0 + float(self.rng.normal(0, scenario.odometry.scale_error)),
+            )
             self.vehicles[spec.vehicle_id] = state
         self.links: dict[tuple[str, int], RoadsideLink] = {}
         for rsu in site.rsus:
@@ -82,8 +95,9 @@ class World:
         for placement in road_tag_map(site):
             error_max = layouts[placement.road_id].deployment_error_max_m if scenario.road_tag_deployment_error else 0
             error = float(self.rng.uniform(-error_max, error_max)) if error_max else 0.0
-            self.road_tags.append(_RoadTag(placement.epc, placement.road_id, placement.s_m + error,
-                                           placement.lateral_m))
+            self.road_tags.append(
+                _RoadTag(placement.epc, placement.road_id, placement.s_m + error, placement.lateral_m)
+            )
         self.road_tags.sort(key=lambda tag: tag.s_m)
         self._tag_s = np.array([t.s_m for t in self.road_tags])
         self._pending_rsu: dict[str, list[RawTagReport]] = {r.reader_id: [] for r in site.rsus}
@@ -100,7 +114,7 @@ class World:
                 end = message.word_offset + len(message.words)
                 if len(vehicle.tag_memory) < end:
                     vehicle.tag_memory.extend([0] * (end - len(vehicle.tag_memory)))
-                vehicle.tag_memory[message.word_offset:end] = message.words
+                vehicle.tag_memory[message.word_offset : end] = message.words
         elif isinstance(message, ReadCommand):
             vehicle = self.vehicles.get(message.vehicle_id)
             if vehicle is not None:
@@ -135,9 +149,20 @@ class World:
             if done:
                 outputs.extend(self._flush_reports(final=True))
                 self.finished = True
-            outputs.append(Output("sim_status", {}, SimStatus(
-                scenario=self.scenario.name, seed=self.seed, time_s=self.time_s,
-                duration_s=self.scenario.duration_s, finished=self.finished, reads_generated=self.reads_generated)))
+            outputs.append(
+                Output(
+                    "sim_status",
+                    {},
+                    SimStatus(
+                        scenario=self.scenario.name,
+                        seed=self.seed,
+                        time_s=self.time_s,
+                        duration_s=self.scenario.duration_s,
+                        finished=self.finished,
+                        reads_generated=self.reads_generated,
+                    ),
+                )
+            )
         return outputs
 
     def _move(self, v: VehicleState, dt: float) -> None:
@@ -200,10 +225,18 @@ class World:
                     continue
                 radial = v.speed_mps * direction * (s_read - antenna.s_m) / max(r, 1e-3)
                 phase_raw, doppler_raw = link.measure(v.spec.epc, channel, r, radial, rssi, phase_error)
-                self._pending_rsu[rsu.reader_id].append(RawTagReport(
-                    antenna_id=antenna.antenna_id, epc=v.spec.epc, first_seen_us=int(round(t_read * 1e6)),
-                    channel_index=channel, phase_raw=phase_raw, rssi_centi_dbm=int(round(rssi * 100)),
-                    doppler_raw=doppler_raw, user_memory=list(v.tag_memory) if rsu.reader.user_memory_words else None))
+                self._pending_rsu[rsu.reader_id].append(
+                    RawTagReport(
+                        antenna_id=antenna.antenna_id,
+                        epc=v.spec.epc,
+                        first_seen_us=int(round(t_read * 1e6)),
+                        channel_index=channel,
+                        phase_raw=phase_raw,
+                        rssi_centi_dbm=int(round(rssi * 100)),
+                        doppler_raw=doppler_raw,
+                        user_memory=list(v.tag_memory) if rsu.reader.user_memory_words else None,
+                    )
+                )
                 self.reads_generated += 1
 
     def _bumper_reads(self, v: VehicleState) -> None:
@@ -226,10 +259,14 @@ class World:
             if tag.road_id != v.spec.road_id or abs(tag.lateral_m - v.lateral_m) > width / 2:
                 continue
             if rear + travel_during_attempt <= x <= front:
-                report = RawTagReport(antenna_id=1, epc=tag.epc, first_seen_us=int(round(self.time_s * 1e6)),
-                                      channel_index=int(self.rng.integers(1, 51)),
-                                      phase_raw=int(self.rng.integers(0, 4096)),
-                                      rssi_centi_dbm=int(BUMPER_RSSI_DBM * 100))
+                report = RawTagReport(
+                    antenna_id=1,
+                    epc=tag.epc,
+                    first_seen_us=int(round(self.time_s * 1e6)),
+                    channel_index=int(self.rng.integers(1, 51)),
+                    phase_raw=int(self.rng.integers(0, 4096)),
+                    rssi_centi_dbm=int(BUMPER_RSSI_DBM * 100),
+                )
                 v.pending_reads.append((self.time_s + attempt_time, report))
                 self.reads_generated += 1
                 break  # the design guarantees at most one tag in the read area
@@ -238,16 +275,26 @@ class World:
         outputs = []
         for reader_id, reports in self._pending_rsu.items():
             if reports:
-                outputs.append(Output("sim_reader_raw", {"reader": reader_id},
-                                      SimReaderReport(reader_id=reader_id, time_s=self.time_s, reports=reports)))
+                outputs.append(
+                    Output(
+                        "sim_reader_raw",
+                        {"reader": reader_id},
+                        SimReaderReport(reader_id=reader_id, time_s=self.time_s, reports=reports),
+                    )
+                )
                 self._pending_rsu[reader_id] = []
         for v in self.vehicles.values():
             due = [r for t, r in v.pending_reads if t <= self.time_s or final]
             if due:
                 v.pending_reads = [(t, r) for t, r in v.pending_reads if not (t <= self.time_s or final)]
                 reader_id = bumper_reader_id(v.spec.vehicle_id)
-                outputs.append(Output("sim_reader_raw", {"reader": reader_id},
-                                      SimReaderReport(reader_id=reader_id, time_s=self.time_s, reports=due)))
+                outputs.append(
+                    Output(
+                        "sim_reader_raw",
+                        {"reader": reader_id},
+                        SimReaderReport(reader_id=reader_id, time_s=self.time_s, reports=due),
+                    )
+                )
         return outputs
 
     def _odometry(self, v: VehicleState) -> Output:
@@ -262,20 +309,35 @@ class World:
         if speed == 0.0:
             # Wheel-speed sensors see no ticks at standstill: zero, and certain of it.
             measured, sigma = 0.0, 0.005
-        return Output("odometry", {"vehicle": v.spec.vehicle_id}, VehicleOdometry(
-            vehicle_id=v.spec.vehicle_id, time_s=self.time_s, speed_mps=measured, speed_sigma_mps=sigma))
+        return Output(
+            "odometry",
+            {"vehicle": v.spec.vehicle_id},
+            VehicleOdometry(
+                vehicle_id=v.spec.vehicle_id, time_s=self.time_s, speed_mps=measured, speed_sigma_mps=sigma
+            ),
+        )
 
     def _truth(self, v: VehicleState) -> Output:
         road = self.site.road(v.spec.road_id)
-        ranges = {f"{rsu.rsu_id}/{a.antenna_id}": slant_range(a, v.s_m, v.lateral_m, v.spec.tag_height_m)
-                  for rsu in self.site.rsus for a in rsu.antennas}
-        return Output("truth", {"vehicle": v.spec.vehicle_id}, VehicleTruth(
-            vehicle_id=v.spec.vehicle_id, epc=v.spec.epc, time_s=self.time_s, road_id=road.road_id, lane=v.lane,
-            s_m=v.s_m, lateral_m=v.lateral_m, speed_mps=v.speed_mps, accel_mps2=v.accel_mps2, ranges_m=ranges,
-            position=road.to_geodetic(v.s_m, v.lateral_m, v.spec.tag_height_m)))
-
-    def reader_ids(self) -> dict[str, tuple[str, str]]:
-        """reader id -> (kind, owner) for every reader in the world."""
-        readers = {rsu.reader_id: ("rsu", rsu.rsu_id) for rsu in self.site.rsus}
-        readers.update({bumper_reader_id(v): ("vehicle", v) for v in self.vehicles})
-        return readers
+        ranges = {
+            f"{rsu.rsu_id}/{a.antenna_id}": slant_range(a, v.s_m, v.lateral_m, v.spec.tag_height_m)
+            for rsu in self.site.rsus
+            for a in rsu.antennas
+        }
+        return Output(
+            "truth",
+            {"vehicle": v.spec.vehicle_id},
+            VehicleTruth(
+                vehicle_id=v.spec.vehicle_id,
+                epc=v.spec.epc,
+                time_s=self.time_s,
+                road_id=road.road_id,
+                lane=v.lane,
+                s_m=v.s_m,
+                lateral_m=v.lateral_m,
+                speed_mps=v.speed_mps,
+                accel_mps2=v.accel_mps2,
+                ranges_m=ranges,
+                position=road.to_geodetic(v.s_m, v.lateral_m, v.spec.tag_height_m),
+            ),
+        )

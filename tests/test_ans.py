@@ -1,4 +1,5 @@
 """RFID-ANS: the design calculator reproduces the supplement; the study runs and compares schedulers."""
+
 import math
 import subprocess
 import sys
@@ -7,7 +8,15 @@ import numpy as np
 import pytest
 
 from rfidnav.schemas.site import FEET
-from rfidnav.services.lane_positioning.design import DesignInputs, bounds, check, parse_length, parse_speed, read_area, search
+from rfidnav.services.lane_positioning.design import (
+    DesignInputs,
+    bounds,
+    check,
+    parse_length,
+    parse_speed,
+    read_area,
+    search,
+)
 from rfidnav.sim.ans_study import StudyConfig, run_point, tag_layout, write_outputs
 from tests.conftest import REPO
 
@@ -84,17 +93,25 @@ def test_lane_changes_cost_reads_while_straddling_but_every_read_names_the_right
 
 def test_outputs_include_both_figures(tmp_path):
     cfg = StudyConfig(tags=60, runs=3)
-    results = [run_point(cfg, limit, 0.1, s, np.random.default_rng(0)) for limit in (50, 60, 70, 80, 90, 100)
-               for s in ("paper", "interval", "bayes")]
-    results += [run_point(cfg, 70, e, s, np.random.default_rng(0)) for e in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
-                for s in ("paper", "interval", "bayes")]
-    paths = write_outputs(results, tmp_path, 0.1)
+    results = [
+        run_point(cfg, limit, 0.1, s, np.random.default_rng(0))
+        for limit in (50, 60, 70, 80, 90, 100)
+        for s in ("paper", "interval", "bayes")
+    ]
+    results += [
+        run_point(cfg, 70, e, s, np.random.default_rng(0))
+        for e in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+        for s in ("paper", "interval", "bayes")
+    ]
+    paths = write_outputs(results, tmp_path, 0.1, cfg.runs)
     names = {p.name for p in paths}
+    assert f"{cfg.runs} runs each" in (tmp_path / "ans_study.md").read_text()
     assert {"fig7_speed_limit.png", "fig8_deployment_error.png", "ans_study.md", "ans_study.csv"} <= names
     assert (tmp_path / "fig7_speed_limit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_design_cli_prints_the_example():
-    out = subprocess.run([sys.executable, "-m", "rfidnav", "design"], cwd=REPO, capture_output=True, text=True,
-                         check=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-m", "rfidnav", "design"], cwd=REPO, capture_output=True, text=True, check=True
+    ).stdout
     assert "6.900" in out and "8.800" in out and "0.046" in out and "144.0" in out

@@ -1,5 +1,6 @@
 """A live service over zenoh: malformed, NaN, unknown and out-of-order input is rejected, counted
 and reported in health, and the service keeps serving good input."""
+
 from __future__ import annotations
 
 import json
@@ -24,13 +25,19 @@ def odometry(vehicle: str, t: float, speed) -> bytes:
 def test_bad_input_is_counted_and_the_service_keeps_running(endpoint):
     velocities, health = [], {}
     with open_session(ZenohSettings(mode="router", listen=[endpoint])) as session:
-        session.declare_subscriber("rfidnav/v1/demo/vehicle/*/velocity/v2x",
-                                   lambda s: velocities.append(json.loads(s.payload.to_bytes())))
-        session.declare_subscriber("rfidnav/v1/demo/health/velocity_injection/*",
-                                   lambda s: health.update(json.loads(s.payload.to_bytes())))
-        service = subprocess.Popen([sys.executable, "-m", "rfidnav", "run", "velocity_injection", "--profile", "sim",
-                                    "--connect", endpoint], cwd=REPO, stdout=subprocess.DEVNULL,
-                                   stderr=subprocess.PIPE, text=True)
+        session.declare_subscriber(
+            "rfidnav/v1/demo/vehicle/*/velocity/v2x", lambda s: velocities.append(json.loads(s.payload.to_bytes()))
+        )
+        session.declare_subscriber(
+            "rfidnav/v1/demo/health/velocity_injection/*", lambda s: health.update(json.loads(s.payload.to_bytes()))
+        )
+        service = subprocess.Popen(
+            [sys.executable, "-m", "rfidnav", "run", "velocity_injection", "--profile", "sim", "--connect", endpoint],
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         try:
             deadline = time.monotonic() + 30
             while not health and time.monotonic() < deadline:

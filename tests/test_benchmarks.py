@@ -1,4 +1,5 @@
 """The benchmark scripts run and print their tables (their figures are in the README)."""
+
 import sys
 
 import pytest
@@ -7,8 +8,9 @@ import pytest
 def test_accuracy_benchmark_prints_both_tables(monkeypatch, capsys):
     from rfidnav.benchmarks import ranging_accuracy
 
-    monkeypatch.setattr(sys, "argv", ["ranging_accuracy", "--distances", "10", "--angles", "", "--speeds", "30",
-                                      "--seeds", "1"])
+    monkeypatch.setattr(
+        sys, "argv", ["ranging_accuracy", "--distances", "10", "--angles", "", "--speeds", "30", "--seeds", "1"]
+    )
     ranging_accuracy.main()
     out = capsys.readouterr().out
     static = next(line for line in out.splitlines() if line.startswith("| static 10 m, multifreq |"))

@@ -1,4 +1,5 @@
 """Unit tests of each pure core: conversions, maths, and counted rejections of bad input."""
+
 import ast
 import math
 
@@ -6,9 +7,19 @@ import numpy as np
 import pytest
 
 from rfidnav.schemas import velocity_block
-from rfidnav.schemas.messages import (LanePosition, RangeEstimate, RangeQuality, RawTagReport, SimReaderReport, TagRead,
-                              VehicleOdometry, VelocityReport, VelocitySource)
+from rfidnav.schemas.messages import (
+    LanePosition,
+    RangeEstimate,
+    RangeQuality,
+    RawTagReport,
+    SimReaderReport,
+    TagRead,
+    VehicleOdometry,
+    VelocityReport,
+    VelocitySource,
+)
 from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+from rfidnav.schemas.scenario import RfParams
 from rfidnav.schemas.site import perpendicular_offset, road_tag_map, slant_range
 from rfidnav.services.fusion.core import FusionCore
 from rfidnav.services.lane_positioning.core import LanePositioningCore, success_strip
@@ -16,7 +27,6 @@ from rfidnav.services.ranging.core import RangingCore
 from rfidnav.services.ranging.thesis import ThesisRanger
 from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
 from rfidnav.services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore
-from rfidnav.schemas.scenario import RfParams
 from rfidnav.sim.rf import RoadsideLink
 from tests.conftest import REPO
 
@@ -24,8 +34,15 @@ EPC = "300833b2ddd9014000000001"
 
 
 def _raw(**kw):
-    base = dict(antenna_id=1, epc=EPC, first_seen_us=1_000_000, channel_index=3, phase_raw=1024,
-                rssi_centi_dbm=-6050, doppler_raw=-32)
+    base = dict(
+        antenna_id=1,
+        epc=EPC,
+        first_seen_us=1_000_000,
+        channel_index=3,
+        phase_raw=1024,
+        rssi_centi_dbm=-6050,
+        doppler_raw=-32,
+    )
     return RawTagReport(**{**base, **kw})
 
 
@@ -38,8 +55,9 @@ def test_cores_import_no_io():
 
 
 def test_gateway_scales_impinj_units_and_keys_by_owner():
-    core = ReaderGatewayCore(readers={"rsu1-reader": ReaderBinding("rsu1-reader", "rsu", "rsu1", FCC_HOP_TABLE_HZ,
-                                                                   frozenset({1}))})
+    core = ReaderGatewayCore(
+        readers={"rsu1-reader": ReaderBinding("rsu1-reader", "rsu", "rsu1", FCC_HOP_TABLE_HZ, frozenset({1}))}
+    )
     [out] = core.handle("sim_reader_raw", {}, SimReaderReport(reader_id="rsu1-reader", time_s=1.0, reports=[_raw()]))
     read = out.message
     assert out.topic == "rsu_tag_read" and out.fields == {"rsu": "rsu1", "antenna": 1}
@@ -51,8 +69,13 @@ def test_gateway_scales_impinj_units_and_keys_by_owner():
 
 def test_gateway_rejects_bad_reports_and_keeps_the_good_ones():
     core = ReaderGatewayCore(readers={"r": ReaderBinding("r", "rsu", "rsu1", FCC_HOP_TABLE_HZ, frozenset({1}))})
-    reports = [_raw(channel_index=51), _raw(antenna_id=9), _raw(phase_raw=4096), _raw(epc="zz"),
-               _raw(first_seen_us=2_000_000)]
+    reports = [
+        _raw(channel_index=51),
+        _raw(antenna_id=9),
+        _raw(phase_raw=4096),
+        _raw(epc="zz"),
+        _raw(first_seen_us=2_000_000),
+    ]
     outs = core.handle("sim_reader_raw", {}, SimReaderReport(reader_id="r", time_s=1.0, reports=reports))
     assert len(outs) == 1
     assert dict(core.rejected) == {"bad_channel_index": 1, "unknown_antenna": 1, "bad_phase": 1, "bad_epc": 1}
@@ -62,8 +85,12 @@ def test_gateway_rejects_bad_reports_and_keeps_the_good_ones():
 
 def test_gateway_keeps_reader_time_monotonic():
     core = ReaderGatewayCore(readers={"r": ReaderBinding("r", "rsu", "rsu1", FCC_HOP_TABLE_HZ)})
-    a = core.handle("sim_reader_raw", {}, SimReaderReport(reader_id="r", time_s=1, reports=[_raw(first_seen_us=5_000_000)]))
-    b = core.handle("sim_reader_raw", {}, SimReaderReport(reader_id="r", time_s=1, reports=[_raw(first_seen_us=4_000_000)]))
+    a = core.handle(
+        "sim_reader_raw", {}, SimReaderReport(reader_id="r", time_s=1, reports=[_raw(first_seen_us=5_000_000)])
+    )
+    b = core.handle(
+        "sim_reader_raw", {}, SimReaderReport(reader_id="r", time_s=1, reports=[_raw(first_seen_us=4_000_000)])
+    )
     assert b[0].message.time_s > a[0].message.time_s
     assert b[0].message.reader_time_us == 4_000_000 and core.clock_steps == 1
 
@@ -71,13 +98,25 @@ def test_gateway_keeps_reader_time_monotonic():
 def test_velocity_travels_through_tag_memory():
     vehicle = VehicleVelocityCore(vehicle_epcs={"veh1": EPC})
     rsu = RsuVelocityCore(fleet={EPC: "veh1"})
-    outs = vehicle.handle("odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=10.0, speed_mps=23.45,
-                                                           speed_sigma_mps=0.1))
+    outs = vehicle.handle(
+        "odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=10.0, speed_mps=23.45, speed_sigma_mps=0.1)
+    )
     write = next(o.message for o in outs if o.topic == "tag_memory_write")
     v2x = next(o.message for o in outs if o.topic == "velocity")
     assert v2x.source == VelocitySource.V2X and v2x.speed_mps == 23.45
-    read = TagRead(reader_id="r", antenna_id=1, epc=EPC, reader_time_us=10_030_000, host_time_s=10.03, time_s=10.03,
-                   channel_index=1, frequency_hz=9e8, phase_rad=0.1, peak_rssi_dbm=-50, user_memory=write.words)
+    read = TagRead(
+        reader_id="r",
+        antenna_id=1,
+        epc=EPC,
+        reader_time_us=10_030_000,
+        host_time_s=10.03,
+        time_s=10.03,
+        channel_index=1,
+        frequency_hz=9e8,
+        phase_rad=0.1,
+        peak_rssi_dbm=-50,
+        user_memory=write.words,
+    )
     [decoded] = rsu.handle("rsu_tag_read", {}, read)
     report = decoded.message
     assert report.source == VelocitySource.TAG_MEMORY and report.vehicle_id == "veh1"
@@ -86,18 +125,35 @@ def test_velocity_travels_through_tag_memory():
     corrupt = read.model_copy(update={"user_memory": [w ^ 1 for w in write.words], "time_s": 10.1})
     assert rsu.handle("rsu_tag_read", {}, corrupt) == [] and rsu.rejected["bad_velocity_block"] == 1
     # out-of-order odometry is refused, and writes are rate-limited to 10 Hz
-    assert vehicle.handle("odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=9.0, speed_mps=1,
-                                                          speed_sigma_mps=0.1)) == []
+    assert (
+        vehicle.handle("odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=9.0, speed_mps=1, speed_sigma_mps=0.1))
+        == []
+    )
     assert vehicle.rejected["out_of_order"] == 1
-    assert vehicle.handle("odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=10.05, speed_mps=1,
-                                                          speed_sigma_mps=0.1)) == []
+    assert (
+        vehicle.handle(
+            "odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=10.05, speed_mps=1, speed_sigma_mps=0.1)
+        )
+        == []
+    )
 
 
 def test_stale_velocity_block_is_rejected():
     rsu = RsuVelocityCore()
     words = velocity_block.encode(1, 10.0, 0.1, 5.0)
-    read = TagRead(reader_id="r", antenna_id=1, epc=EPC, reader_time_us=9_000_000, host_time_s=9, time_s=9.0,
-                   channel_index=1, frequency_hz=9e8, phase_rad=0.1, peak_rssi_dbm=-50, user_memory=words)
+    read = TagRead(
+        reader_id="r",
+        antenna_id=1,
+        epc=EPC,
+        reader_time_us=9_000_000,
+        host_time_s=9,
+        time_s=9.0,
+        channel_index=1,
+        frequency_hz=9e8,
+        phase_rad=0.1,
+        peak_rssi_dbm=-50,
+        user_memory=words,
+    )
     assert rsu.handle("rsu_tag_read", {}, read) == [] and rsu.rejected["stale_velocity_block"] == 1
 
 
@@ -140,19 +196,52 @@ def test_ranging_core_projects_road_speed_and_rejects_bad_input(site):
     core = RangingCore(site=site, method="thesis")
     outs = []
     for n, (t, f, phase) in enumerate(_static_reads(15.0, seconds=6)):
-        core.handle("velocity", {}, VelocityReport(vehicle_id="v", epc=EPC, time_s=t, speed_mps=0.0,
-                                                   speed_sigma_mps=0.1, source=VelocitySource.V2X, sequence=n))
-        read = TagRead(reader_id="rsu1-reader", antenna_id=1, epc=EPC, reader_time_us=int(t * 1e6), host_time_s=t,
-                       time_s=t, channel_index=1, frequency_hz=f, phase_rad=phase, peak_rssi_dbm=-60)
+        core.handle(
+            "velocity",
+            {},
+            VelocityReport(
+                vehicle_id="v",
+                epc=EPC,
+                time_s=t,
+                speed_mps=0.0,
+                speed_sigma_mps=0.1,
+                source=VelocitySource.V2X,
+                sequence=n,
+            ),
+        )
+        read = TagRead(
+            reader_id="rsu1-reader",
+            antenna_id=1,
+            epc=EPC,
+            reader_time_us=int(t * 1e6),
+            host_time_s=t,
+            time_s=t,
+            channel_index=1,
+            frequency_hz=f,
+            phase_rad=phase,
+            peak_rssi_dbm=-60,
+        )
         outs += core.handle("rsu_tag_read", {"rsu": "rsu1", "antenna": "1"}, read)
     last = outs[-1].message
     assert last.method == "thesis" and abs(last.range_m - 15.0) < 0.5 and RangeQuality.OK in last.quality
     assert outs[-1].fields == {"rsu": "rsu1", "antenna": 1, "epc": EPC}
-    stale = TagRead(reader_id="rsu1-reader", antenna_id=1, epc=EPC, reader_time_us=0, host_time_s=0, time_s=0.0,
-                    channel_index=1, frequency_hz=9e8, phase_rad=0.1, peak_rssi_dbm=-60)
+    stale = TagRead(
+        reader_id="rsu1-reader",
+        antenna_id=1,
+        epc=EPC,
+        reader_time_us=0,
+        host_time_s=0,
+        time_s=0.0,
+        channel_index=1,
+        frequency_hz=9e8,
+        phase_rad=0.1,
+        peak_rssi_dbm=-60,
+    )
     assert core.handle("rsu_tag_read", {"rsu": "rsu1", "antenna": "1"}, stale) == []
     assert core.rejected["out_of_order"] == 1
-    assert core.handle("rsu_tag_read", {"rsu": "rsu1", "antenna": "7"}, stale.model_copy(update={"antenna_id": 7})) == []
+    assert (
+        core.handle("rsu_tag_read", {"rsu": "rsu1", "antenna": "7"}, stale.model_copy(update={"antenna_id": 7})) == []
+    )
     assert core.rejected["unknown_antenna"] == 1
 
 
@@ -168,13 +257,35 @@ def test_fusion_tracks_a_pass_and_finds_the_lane(site):
             t += 1 / 30
             s += speed / 30
             r = slant_range(antenna, s, lateral, site.vehicle_tag_height_m) + rng.normal(0, 0.05)
-            outs += core.handle("range", {}, RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=t, range_m=r,
-                                                           sigma_m=0.05, method="test", reads_used=3,
-                                                           quality=[RangeQuality.OK]))
+            outs += core.handle(
+                "range",
+                {},
+                RangeEstimate(
+                    rsu_id="rsu1",
+                    antenna_id=1,
+                    epc=EPC,
+                    time_s=t,
+                    range_m=r,
+                    sigma_m=0.05,
+                    method="test",
+                    reads_used=3,
+                    quality=[RangeQuality.OK],
+                ),
+            )
             if int(t * 30) % 3 == 0:
-                outs += core.handle("velocity", {}, VelocityReport(
-                    vehicle_id="veh1", epc=EPC, time_s=t, speed_mps=speed + rng.normal(0, 0.1), speed_sigma_mps=0.1,
-                    source=VelocitySource.V2X, sequence=int(t * 100)))
+                outs += core.handle(
+                    "velocity",
+                    {},
+                    VelocityReport(
+                        vehicle_id="veh1",
+                        epc=EPC,
+                        time_s=t,
+                        speed_mps=speed + rng.normal(0, 0.1),
+                        speed_sigma_mps=0.1,
+                        source=VelocitySource.V2X,
+                        sequence=int(t * 100),
+                    ),
+                )
         track = [o.message for o in outs if o.topic == "track"][-1]
         assert abs(track.s_m - s) < 0.5, (true_lane, track.s_m, s)
         assert abs(track.speed_mps - speed) < 0.5
@@ -190,9 +301,19 @@ def test_fusion_takes_the_estimators_lane_posterior_without_counting_it_twice(si
     r = slant_range(antenna, s_true, road.lane(1).center_offset_m, site.vehicle_tag_height_m)
 
     def estimate(t, probability):
-        return RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=t, range_m=r, sigma_m=0.05,
-                             method="test", reads_used=30, quality=[RangeQuality.OK], lane=1,
-                             lane_probability=probability)
+        return RangeEstimate(
+            rsu_id="rsu1",
+            antenna_id=1,
+            epc=EPC,
+            time_s=t,
+            range_m=r,
+            sigma_m=0.05,
+            method="test",
+            reads_used=30,
+            quality=[RangeQuality.OK],
+            lane=1,
+            lane_probability=probability,
+        )
 
     core = FusionCore(site=site)
     first = next(o.message for o in core.handle("range", {}, estimate(0.0, 0.999)) if o.topic == "track")
@@ -214,18 +335,49 @@ def test_fusion_takes_the_vehicles_own_lane_while_it_is_fresh(site):
     core = FusionCore(site=site)
 
     def lane_report(t, lane, road_id=101):
-        return LanePosition(vehicle_id="veh7", time_s=t, road_id=road_id, lane=lane, direction=1, s_m=s_true,
-                            error_bound_m=0.6, speed_mps=0.0)
+        return LanePosition(
+            vehicle_id="veh7",
+            time_s=t,
+            road_id=road_id,
+            lane=lane,
+            direction=1,
+            s_m=s_true,
+            error_bound_m=0.6,
+            speed_mps=0.0,
+        )
 
     # the lane arrives before the RSU has a track or knows which EPC is veh7: it waits
     assert core.handle("lane_position", {"vehicle": "veh7"}, lane_report(0.0, 1)) == []
-    core.handle("velocity", {}, VelocityReport(vehicle_id="veh7", epc=EPC, time_s=0.0, speed_mps=0.0,
-                                               speed_sigma_mps=0.1, source=VelocitySource.V2X, sequence=1))
+    core.handle(
+        "velocity",
+        {},
+        VelocityReport(
+            vehicle_id="veh7",
+            epc=EPC,
+            time_s=0.0,
+            speed_mps=0.0,
+            speed_sigma_mps=0.1,
+            source=VelocitySource.V2X,
+            sequence=1,
+        ),
+    )
     track = None
     for i in range(30):
-        outs = core.handle("range", {}, RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=0.1 + i / 30,
-                                                      range_m=r, sigma_m=0.05, method="test", reads_used=30,
-                                                      quality=[RangeQuality.OK]))
+        outs = core.handle(
+            "range",
+            {},
+            RangeEstimate(
+                rsu_id="rsu1",
+                antenna_id=1,
+                epc=EPC,
+                time_s=0.1 + i / 30,
+                range_m=r,
+                sigma_m=0.05,
+                method="test",
+                reads_used=30,
+                quality=[RangeQuality.OK],
+            ),
+        )
         track = next((o.message for o in outs if o.topic == "track"), track)
     assert track.lane == 1 and track.lane_probability > 0.95
     assert abs(track.s_m - s_true) < 0.3  # not between the two lanes' s
@@ -239,8 +391,21 @@ def test_fusion_takes_the_vehicles_own_lane_while_it_is_fresh(site):
     assert (core.rejected["out_of_order"], core.rejected["unknown_road"], core.rejected["unknown_lane"]) == (1, 1, 1)
     assert core.tracks[EPC].best()[0].lane.index == 0
     # 2 s after its time the report no longer holds: the ranges alone cannot tell the lanes apart
-    core.handle("range", {}, RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=3.5, range_m=r, sigma_m=0.05,
-                                           method="test", reads_used=30, quality=[RangeQuality.OK]))
+    core.handle(
+        "range",
+        {},
+        RangeEstimate(
+            rsu_id="rsu1",
+            antenna_id=1,
+            epc=EPC,
+            time_s=3.5,
+            range_m=r,
+            sigma_m=0.05,
+            method="test",
+            reads_used=30,
+            quality=[RangeQuality.OK],
+        ),
+    )
     assert 0.3 < core.tracks[EPC].probabilities()[0] < 0.7
 
 
@@ -252,17 +417,49 @@ def test_fusion_coasts_through_a_gap_and_gates_outliers(site):
     for _ in range(40):
         t += 1 / 30
         s += 20 / 30
-        core.handle("range", {}, RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=t,
-                                               range_m=slant_range(antenna, s, lateral, 1.2), sigma_m=0.05,
-                                               method="t", reads_used=3, quality=[RangeQuality.OK]))
+        core.handle(
+            "range",
+            {},
+            RangeEstimate(
+                rsu_id="rsu1",
+                antenna_id=1,
+                epc=EPC,
+                time_s=t,
+                range_m=slant_range(antenna, s, lateral, 1.2),
+                sigma_m=0.05,
+                method="t",
+                reads_used=3,
+                quality=[RangeQuality.OK],
+            ),
+        )
     sigma_before = math.sqrt(core.tracks[EPC].best()[0].ekf.P[0, 0])
-    outs = core.handle("velocity", {}, VelocityReport(vehicle_id="v", epc=EPC, time_s=t + 3.0, speed_mps=20.0,
-                                                      speed_sigma_mps=0.1, source=VelocitySource.V2X, sequence=1))
+    outs = core.handle(
+        "velocity",
+        {},
+        VelocityReport(
+            vehicle_id="v",
+            epc=EPC,
+            time_s=t + 3.0,
+            speed_mps=20.0,
+            speed_sigma_mps=0.1,
+            source=VelocitySource.V2X,
+            sequence=1,
+        ),
+    )
     coast = next(o.message for o in outs if o.topic == "track")
     assert coast.coasting and math.sqrt(coast.covariance[0][0]) > sigma_before
     assert abs(coast.s_m - (s + 60.0)) < 2.0
-    outlier = RangeEstimate(rsu_id="rsu1", antenna_id=1, epc=EPC, time_s=t + 3.05, range_m=200.0, sigma_m=0.05,
-                            method="t", reads_used=3, quality=[RangeQuality.OK])
+    outlier = RangeEstimate(
+        rsu_id="rsu1",
+        antenna_id=1,
+        epc=EPC,
+        time_s=t + 3.05,
+        range_m=200.0,
+        sigma_m=0.05,
+        method="t",
+        reads_used=3,
+        quality=[RangeQuality.OK],
+    )
     core.handle("range", {}, outlier)
     assert core.rejected["gated_range"] == 1
 
@@ -271,14 +468,27 @@ def test_lane_positioning_eq18_and_lane_change(site):
     core = LanePositioningCore(site=site, vehicles={"veh1"})
     tags = [t for t in road_tag_map(site) if t.lane == 0][20:23] + [t for t in road_tag_map(site) if t.lane == 1][24:25]
     speed = 30.0
-    core.handle("odometry", {"vehicle": "veh1"}, VehicleOdometry(vehicle_id="veh1", time_s=0.0, speed_mps=speed,
-                                                                  speed_sigma_mps=0.1))
+    core.handle(
+        "odometry",
+        {"vehicle": "veh1"},
+        VehicleOdometry(vehicle_id="veh1", time_s=0.0, speed_mps=speed, speed_sigma_mps=0.1),
+    )
     l_success, centre = success_strip(site, speed)
     outs = []
     for tag in tags:
         t = 1.0 + tag.s_m / speed
-        read = TagRead(reader_id="veh1-bumper", antenna_id=1, epc=tag.epc, reader_time_us=int(t * 1e6), host_time_s=t,
-                       time_s=t, channel_index=1, frequency_hz=9e8, phase_rad=0.0, peak_rssi_dbm=-48)
+        read = TagRead(
+            reader_id="veh1-bumper",
+            antenna_id=1,
+            epc=tag.epc,
+            reader_time_us=int(t * 1e6),
+            host_time_s=t,
+            time_s=t,
+            channel_index=1,
+            frequency_hz=9e8,
+            phase_rad=0.0,
+            peak_rssi_dbm=-48,
+        )
         outs = core.handle("bumper_tag_read", {"vehicle": "veh1"}, read)
         pos = outs[0].message
         assert pos.s_m == pytest.approx(tag.s_m - centre)
@@ -287,19 +497,31 @@ def test_lane_positioning_eq18_and_lane_change(site):
     assert pos.lane_change and pos.lane == 1
     bogus = read.model_copy(update={"epc": EPC, "time_s": 99.0})
     assert core.handle("bumper_tag_read", {"vehicle": "veh1"}, bogus) == [] and core.rejected["not_road_tag"] == 1
-    assert core.handle("odometry", {"vehicle": "vehX"}, VehicleOdometry(vehicle_id="vehX", time_s=0.0, speed_mps=1,
-                                                                         speed_sigma_mps=0.1)) == []
+    assert (
+        core.handle(
+            "odometry",
+            {"vehicle": "vehX"},
+            VehicleOdometry(vehicle_id="vehX", time_s=0.0, speed_mps=1, speed_sigma_mps=0.1),
+        )
+        == []
+    )
     assert core.rejected["unknown_vehicle"] == 1
 
 
 def test_lane_positioning_stops_reading_when_stopped(site):
     core = LanePositioningCore(site=site, vehicles={"veh1"})
-    moving = core.handle("odometry", {"vehicle": "veh1"}, VehicleOdometry(vehicle_id="veh1", time_s=0.0, speed_mps=20,
-                                                                           speed_sigma_mps=0.1))
+    moving = core.handle(
+        "odometry",
+        {"vehicle": "veh1"},
+        VehicleOdometry(vehicle_id="veh1", time_s=0.0, speed_mps=20, speed_sigma_mps=0.1),
+    )
     command = next(o.message for o in moving if o.topic == "read_command")
     assert command.reading and command.attempt_spacing_m == pytest.approx(0.9 * success_strip(site, 20)[0])
-    stopped = core.handle("odometry", {"vehicle": "veh1"}, VehicleOdometry(vehicle_id="veh1", time_s=1.0, speed_mps=0,
-                                                                            speed_sigma_mps=0.1))
+    stopped = core.handle(
+        "odometry",
+        {"vehicle": "veh1"},
+        VehicleOdometry(vehicle_id="veh1", time_s=1.0, speed_mps=0, speed_sigma_mps=0.1),
+    )
     assert not next(o.message for o in stopped if o.topic == "read_command").reading
 
 

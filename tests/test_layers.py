@@ -6,6 +6,7 @@ A module may import only from its own layer or the ones below it; cores are pure
 sockets, no clock, no threads); and no chain of imports, at module level or inside a function,
 comes back to where it started. Every package directory is one the wheel installs.
 """
+
 from __future__ import annotations
 
 import ast
@@ -15,8 +16,14 @@ from pathlib import Path
 from tests.conftest import REPO
 
 # where each installed package's source lives in the checkout (pyproject's package-dir)
-SOURCE_ROOTS = {"rfidnav": "rfidnav", "rfidnav.benchmarks": "benchmarks", "rfidnav.deploy": "deploy",
-                "rfidnav.schemas": "schemas", "rfidnav.services": "services", "rfidnav.sim": "sim"}
+SOURCE_ROOTS = {
+    "rfidnav": "rfidnav",
+    "rfidnav.benchmarks": "benchmarks",
+    "rfidnav.deploy": "deploy",
+    "rfidnav.schemas": "schemas",
+    "rfidnav.services": "services",
+    "rfidnav.sim": "sim",
+}
 LAYERS = ("schemas", "cores", "wiring", "shells", "simulator", "top")
 SHELL_MODULES = {"rfidnav.services.reader_gateway.llrp_client"}  # the asyncio LLRP client is a shell over the codec
 IO_MODULES = {"zenoh", "socket", "asyncio", "time", "threading", "subprocess", "selectors"}
@@ -74,7 +81,9 @@ def imports(module: str, path: Path, known: set[str]) -> set[str]:
 def external_imports(path: Path) -> set[str]:
     tree = ast.parse(path.read_text())
     found = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-    found |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module and not n.level}
+    found |= {
+        n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module and not n.level
+    }
     return found
 
 
@@ -85,8 +94,12 @@ def graph() -> dict[str, set[str]]:
 
 
 def test_layers_point_down():
-    upward = [f"{m} ({layer(m)}) imports {d} ({layer(d)})" for m, deps in graph().items() for d in sorted(deps)
-              if LAYERS.index(layer(d)) > LAYERS.index(layer(m))]
+    upward = [
+        f"{m} ({layer(m)}) imports {d} ({layer(d)})"
+        for m, deps in graph().items()
+        for d in sorted(deps)
+        if LAYERS.index(layer(d)) > LAYERS.index(layer(m))
+    ]
     assert not upward, "\n".join(upward)
 
 
@@ -130,8 +143,9 @@ def test_no_import_cycles():
 
 
 def test_cores_do_no_io():
-    impure = {m: sorted(external_imports(p) & IO_MODULES) for m, p in modules().items()
-              if layer(m) in ("schemas", "cores")}
+    impure = {
+        m: sorted(external_imports(p) & IO_MODULES) for m, p in modules().items() if layer(m) in ("schemas", "cores")
+    }
     assert not {m: bad for m, bad in impure.items() if bad}
 
 
@@ -141,7 +155,7 @@ def test_the_wheel_installs_every_package_directory():
     assert on_disk <= declared, sorted(on_disk - declared)
     for package in declared - on_disk:  # data-only directories (profiles, sites, scenarios, ...)
         root = next(p for p in sorted(SOURCE_ROOTS, key=len, reverse=True) if package.startswith(p))
-        folder = REPO / SOURCE_ROOTS[root] / Path(*package[len(root) + 1:].split("."))
+        folder = REPO / SOURCE_ROOTS[root] / Path(*package[len(root) + 1 :].split("."))
         assert folder.is_dir() and not list(folder.glob("*.py")), package
 
 

@@ -1,4 +1,5 @@
 """The sans-I/O LLRP codec, the reader emulator and the asyncio client over real TCP."""
+
 from __future__ import annotations
 
 import asyncio
@@ -20,26 +21,47 @@ EPC = "300833b2ddd9014000000001"
 
 
 def client_messages() -> list[Message]:
-    return [llrp.impinj_enable_extensions(1), llrp.get_reader_capabilities(2), llrp.set_reader_config(3),
-            llrp.simple(Msg.DELETE_ACCESSSPEC, 4, 0), llrp.simple(Msg.DELETE_ROSPEC, 5, 0),
-            llrp.add_rospec(6, llrp.rospec(14, (1, 2), 64)), llrp.simple(Msg.ENABLE_ROSPEC, 7, 14),
-            llrp.add_accessspec(8, llrp.accessspec(15, 14, 5)), llrp.simple(Msg.ENABLE_ACCESSSPEC, 9, 15),
-            llrp.simple(Msg.ENABLE_EVENTS_AND_REPORTS, 10), llrp.simple(Msg.START_ROSPEC, 11, 14),
-            llrp.simple(Msg.STOP_ROSPEC, 12, 14), llrp.simple(Msg.KEEPALIVE_ACK, 13),
-            llrp.simple(Msg.CLOSE_CONNECTION, 14)]
+    return [
+        llrp.impinj_enable_extensions(1),
+        llrp.get_reader_capabilities(2),
+        llrp.set_reader_config(3),
+        llrp.simple(Msg.DELETE_ACCESSSPEC, 4, 0),
+        llrp.simple(Msg.DELETE_ROSPEC, 5, 0),
+        llrp.add_rospec(6, llrp.rospec(14, (1, 2), 64)),
+        llrp.simple(Msg.ENABLE_ROSPEC, 7, 14),
+        llrp.add_accessspec(8, llrp.accessspec(15, 14, 5)),
+        llrp.simple(Msg.ENABLE_ACCESSSPEC, 9, 15),
+        llrp.simple(Msg.ENABLE_EVENTS_AND_REPORTS, 10),
+        llrp.simple(Msg.START_ROSPEC, 11, 14),
+        llrp.simple(Msg.STOP_ROSPEC, 12, 14),
+        llrp.simple(Msg.KEEPALIVE_ACK, 13),
+        llrp.simple(Msg.CLOSE_CONNECTION, 14),
+    ]
 
 
 def reader_messages() -> list[Message]:
     requests = client_messages()
     out = [llrp.response(m) for m in requests] + [llrp.response(requests[4], 100, "ROSpec 0 not supported")]
-    out += [llrp.capabilities_response(requests[1], FCC_HOP_TABLE_HZ), llrp.connection_event(20, 123456),
-            Message(Msg.KEEPALIVE, 21), Message(Msg.ERROR_MESSAGE, 22, (), (llrp.status(108, "nope"),))]
+    out += [
+        llrp.capabilities_response(requests[1], FCC_HOP_TABLE_HZ),
+        llrp.connection_event(20, 123456),
+        Message(Msg.KEEPALIVE, 21),
+        Message(Msg.ERROR_MESSAGE, 22, (), (llrp.status(108, "nope"),)),
+    ]
     return out
 
 
 def report(**kw) -> TagReport:
-    base = dict(antenna_id=1, epc=EPC, first_seen_us=1_700_000_000_000_000, channel_index=7, phase_raw=1234,
-                rssi_centi_dbm=-6050, doppler_raw=-40, user_memory=[0x5601, 2, 3, 4, 5])
+    base = dict(
+        antenna_id=1,
+        epc=EPC,
+        first_seen_us=1_700_000_000_000_000,
+        channel_index=7,
+        phase_raw=1234,
+        rssi_centi_dbm=-6050,
+        doppler_raw=-40,
+        user_memory=[0x5601, 2, 3, 4, 5],
+    )
     base.update(kw)
     return TagReport(**base)
 
@@ -53,8 +75,13 @@ def test_every_message_round_trips_byte_for_byte(message):
 
 
 def test_report_round_trips_and_the_fast_parser_agrees_with_the_tree():
-    frame = llrp.ro_access_report(5, [llrp.encode_tag_report(report(), access_spec_id=15),
-                                      llrp.encode_tag_report(report(epc="e2" * 8, user_memory=None))])
+    frame = llrp.ro_access_report(
+        5,
+        [
+            llrp.encode_tag_report(report(), access_spec_id=15),
+            llrp.encode_tag_report(report(epc="e2" * 8, user_memory=None)),
+        ],
+    )
     tree = llrp.decode_message(frame)
     assert llrp.encode_message(tree) == frame
     fast = llrp.parse_tag_reports(frame)
@@ -72,7 +99,7 @@ def test_an_independent_decoder_reads_our_bytes_the_same():
             self.data, self.pos = data, 0
 
         def recv(self, n):
-            chunk = self.data[self.pos:self.pos + n]
+            chunk = self.data[self.pos : self.pos + n]
             self.pos += n
             return chunk
 
@@ -96,32 +123,50 @@ def test_an_independent_decoder_reads_our_bytes_the_same():
     assert access.getFirstParameterByClass(pyllrp.C1G2Read_Parameter).WordCount == 5
 
 
-reports = st.builds(TagReport, antenna_id=st.integers(1, 65535),
-                    epc=st.binary(min_size=2, max_size=32).map(bytes.hex),
-                    first_seen_us=st.integers(0, 2 ** 64 - 1), channel_index=st.integers(1, 65535),
-                    phase_raw=st.integers(0, 4095), rssi_centi_dbm=st.integers(-12800, 12700),
-                    doppler_raw=st.integers(-32768, 32767) | st.none(),
-                    user_memory=st.lists(st.integers(0, 65535), max_size=32) | st.none())
+reports = st.builds(
+    TagReport,
+    antenna_id=st.integers(1, 65535),
+    epc=st.binary(min_size=2, max_size=32).map(bytes.hex),
+    first_seen_us=st.integers(0, 2**64 - 1),
+    channel_index=st.integers(1, 65535),
+    phase_raw=st.integers(0, 4095),
+    rssi_centi_dbm=st.integers(-12800, 12700),
+    doppler_raw=st.integers(-32768, 32767) | st.none(),
+    user_memory=st.lists(st.integers(0, 65535), max_size=32) | st.none(),
+)
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.lists(reports, min_size=1, max_size=8), st.integers(0, 2 ** 32 - 1))
+@given(st.lists(reports, min_size=1, max_size=8), st.integers(0, 2**32 - 1))
 def test_property_reports_round_trip(batch, msg_id):
     frame = llrp.ro_access_report(msg_id, [llrp.encode_tag_report(r, access_spec_id=7) for r in batch])
     parsed = llrp.parse_tag_reports(frame)
     for got, want in zip(parsed, batch, strict=True):
-        assert got[:7] == (want.antenna_id, want.epc, want.first_seen_us, want.channel_index, want.phase_raw,
-                           want.rssi_centi_dbm, want.doppler_raw)
+        assert got[:7] == (
+            want.antenna_id,
+            want.epc,
+            want.first_seen_us,
+            want.channel_index,
+            want.phase_raw,
+            want.rssi_centi_dbm,
+            want.doppler_raw,
+        )
         assert got.user_memory == want.user_memory
     assert llrp.encode_message(llrp.decode_message(frame)) == frame
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.integers(1, 2 ** 32 - 1), st.lists(st.integers(0, 65535), min_size=1, max_size=8),
-       st.integers(0, 65535), st.integers(1, 32))
+@given(
+    st.integers(1, 2**32 - 1),
+    st.lists(st.integers(0, 65535), min_size=1, max_size=8),
+    st.integers(0, 65535),
+    st.integers(1, 32),
+)
 def test_property_client_messages_round_trip(spec_id, antennas, n, words):
-    for message in (llrp.add_rospec(spec_id, llrp.rospec(spec_id, tuple(antennas), n)),
-                    llrp.add_accessspec(spec_id, llrp.accessspec(spec_id, spec_id, words))):
+    for message in (
+        llrp.add_rospec(spec_id, llrp.rospec(spec_id, tuple(antennas), n)),
+        llrp.add_accessspec(spec_id, llrp.accessspec(spec_id, spec_id, words)),
+    ):
         data = llrp.encode_message(message)
         assert llrp.encode_message(llrp.decode_message(data)) == data
 
@@ -153,7 +198,7 @@ def test_fuzzed_frames_raise_only_the_codec_error():
                 base[rng.randrange(len(base))] = rng.getrandbits(8)
             data = bytes(base)
         elif kind < 0.7:
-            data = bytes(base[:rng.randrange(len(base))])
+            data = bytes(base[: rng.randrange(len(base))])
         else:
             pos = rng.randrange(10, len(base)) if len(base) > 10 else 0
             base[pos:pos] = bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 8)))
@@ -175,7 +220,7 @@ def test_frame_buffer_reassembles_any_chunking():
     buffer, got, pos = llrp.FrameBuffer(), [], 0
     while pos < len(stream):
         step = rng.randint(1, 40)
-        got += buffer.feed(stream[pos:pos + step])
+        got += buffer.feed(stream[pos : pos + step])
         pos += step
     assert got == frames
     with pytest.raises(LLRPError):
@@ -189,8 +234,12 @@ def test_emulator_honours_the_clients_rospec_and_accessspec():
             m = llrp.add_rospec(m.id, llrp.rospec(14, (2,), 2))
         reader.handle(m)
     assert reader.running == 14 and reader.extensions
-    reads = [report(antenna_id=1), report(antenna_id=2, user_memory=[9, 8, 7, 6, 5, 4]),
-             report(antenna_id=2), report(antenna_id=2)]
+    reads = [
+        report(antenna_id=1),
+        report(antenna_id=2, user_memory=[9, 8, 7, 6, 5, 4]),
+        report(antenna_id=2),
+        report(antenna_id=2),
+    ]
     frames = reader.reports(reads)
     assert len(frames) == 2  # three reads on antenna 2, two per report
     parsed = [r for f in frames for r in llrp.parse_tag_reports(f)]
@@ -210,9 +259,18 @@ def test_emulator_quirks_and_unsupported_messages():
 
 async def _run_client_against(port: int, seconds: float, quirky: bool = False):
     got = []
-    client = LLRPClient(ClientConfig(host="127.0.0.1", port=port, user_memory_words=5, backoff_initial_s=0.05,
-                                     backoff_max_s=0.4, silence_timeout_s=2.0, keepalive_ms=300),
-                        lambda reports, host_time: got.extend(reports))
+    client = LLRPClient(
+        ClientConfig(
+            host="127.0.0.1",
+            port=port,
+            user_memory_words=5,
+            backoff_initial_s=0.05,
+            backoff_max_s=0.4,
+            silence_timeout_s=2.0,
+            keepalive_ms=300,
+        ),
+        lambda reports, host_time: got.extend(reports),
+    )
     stop = asyncio.Event()
     task = asyncio.create_task(client.run(stop))
     await asyncio.sleep(seconds)
@@ -224,8 +282,9 @@ async def _run_client_against(port: int, seconds: float, quirky: bool = False):
 def test_client_and_emulator_over_tcp_with_quirks(unused_port):
     async def scenario():
         source = TagFieldSource(rate_hz=60)
-        server = await serve("127.0.0.1", unused_port, source,
-                             reader_factory=lambda: EmulatedReader(refuse_delete_all=True))
+        server = await serve(
+            "127.0.0.1", unused_port, source, reader_factory=lambda: EmulatedReader(refuse_delete_all=True)
+        )
         try:
             client, got = await _run_client_against(unused_port, 1.5)
         finally:
@@ -244,9 +303,12 @@ def test_client_reconnects_after_the_reader_dies_and_reports_the_gap(unused_port
     async def scenario():
         source = TagFieldSource(rate_hz=60)
         got = []
-        client = LLRPClient(ClientConfig(host="127.0.0.1", port=unused_port, backoff_initial_s=0.05,
-                                         backoff_max_s=0.2, silence_timeout_s=2.0),
-                            lambda reports, host_time: got.extend((time.monotonic(), r) for r in reports))
+        client = LLRPClient(
+            ClientConfig(
+                host="127.0.0.1", port=unused_port, backoff_initial_s=0.05, backoff_max_s=0.2, silence_timeout_s=2.0
+            ),
+            lambda reports, host_time: got.extend((time.monotonic(), r) for r in reports),
+        )
         stop = asyncio.Event()
         server = await serve("127.0.0.1", unused_port, source)
         task = asyncio.create_task(client.run(stop))
@@ -308,8 +370,10 @@ def _run_with_power(port: int, reader_factory, power_dbm: float):
 
         server = await serve("127.0.0.1", port, TagFieldSource(rate_hz=60), reader_factory=factory)
         got = []
-        client = LLRPClient(ClientConfig(host="127.0.0.1", port=port, antennas=(1,), tx_power_dbm=power_dbm),
-                            lambda reports, host_time: got.extend(reports))
+        client = LLRPClient(
+            ClientConfig(host="127.0.0.1", port=port, antennas=(1,), tx_power_dbm=power_dbm),
+            lambda reports, host_time: got.extend(reports),
+        )
         stop = asyncio.Event()
         task = asyncio.create_task(client.run(stop))
         await asyncio.sleep(1.0)

@@ -1,18 +1,20 @@
 """The motion-aware multi-frequency estimator: static accuracy against the Cramer-Rao bound."""
+
 import math
 
 import numpy as np
 import pytest
 
 from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ, SPEED_OF_LIGHT_MPS
+from rfidnav.schemas.scenario import RfParams
 from rfidnav.services.ranging.bounds import crlb_range_variance
 from rfidnav.services.ranging.model import K
 from rfidnav.services.ranging.static_solver import StaticRanger, periodogram_peak
-from rfidnav.schemas.scenario import RfParams
 from rfidnav.sim.rf import RoadsideLink
 
 
-def static_run(distance, seed, seconds=12.0, rf=RfParams()):
+def static_run(distance, seed, seconds=12.0, rf: RfParams | None = None):
+    rf = rf or RfParams()
     rng = np.random.default_rng(seed)
     link = RoadsideLink(rf, rng)
     ranger = StaticRanger()
@@ -48,16 +50,17 @@ def test_crlb_with_channel_jitter_stops_improving_with_more_reads():
 
 
 def test_two_ray_model_matches_the_simulator_and_folds_near_the_antenna():
-    from rfidnav.services.ranging.multipath import doubled_phase
     from rfidnav.schemas.scenario import RfParams
+    from rfidnav.services.ranging.multipath import doubled_phase
     from rfidnav.sim.rf import RoadsideLink
 
     link = RoadsideLink(RfParams(two_ray_reflection=-0.3), np.random.default_rng(0))
     for distance in (2.0, 5.0, 20.0):
         for channel in (1, 25, 50):
             simulated, _ = link.multipath(channel, distance, 1.2, 1.2)  # horizontal = slant at equal heights
-            assert 2 * simulated == pytest.approx(float(doubled_phase(FCC_HOP_TABLE_HZ[channel - 1], distance,
-                                                                      1.2, 1.2, -0.3)), abs=1e-9)
+            assert 2 * simulated == pytest.approx(
+                float(doubled_phase(FCC_HOP_TABLE_HZ[channel - 1], distance, 1.2, 1.2, -0.3)), abs=1e-9
+            )
     # apparent range R + b(R) from the band-average phase slope: non-monotonic at 2 m, not at 8 m
     f = np.array(FCC_HOP_TABLE_HZ)
 
@@ -73,16 +76,16 @@ def test_two_ray_model_matches_the_simulator_and_folds_near_the_antenna():
 def test_periodogram_finds_the_range_of_clean_phases():
     f = np.array([FCC_HOP_TABLE_HZ[i] for i in (0, 3, 4, 11, 19, 20, 33, 41, 49)])
     psi = (-K * f * 23.456 + 1.0) % (2 * math.pi)
-    r, ambiguous, _ = periodogram_peak(f, psi, np.full(f.size, 1 / 0.2 ** 2), 0.0, 80.0)  # sigma_psi 0.2 rad
+    r, ambiguous, _ = periodogram_peak(f, psi, np.full(f.size, 1 / 0.2**2), 0.0, 80.0)  # sigma_psi 0.2 rad
     assert r == pytest.approx(23.456, abs=2e-3) and not ambiguous
 
 
 @pytest.mark.parametrize("distance", [2.0, 10.0, 25.0])
 def test_static_range_is_centimetric_and_near_the_bound(distance):
     errors, bounds = static_run(distance, seed=4)
-    rmse = float(np.sqrt(np.mean(errors ** 2)))
+    rmse = float(np.sqrt(np.mean(errors**2)))
     assert rmse < 0.10, rmse  # the static target at every distance
-    assert rmse < 2.5 * float(np.sqrt(np.mean(bounds ** 2))), (rmse, bounds.mean())
+    assert rmse < 2.5 * float(np.sqrt(np.mean(bounds**2))), (rmse, bounds.mean())
 
 
 def test_scrambled_phases_do_not_give_the_range():
@@ -114,8 +117,15 @@ def _synthetic_pass(tracker, u0, d, speed, seconds, rng, inject_speed=True, dopp
         doppler = None
         if doppler_sigma_hz is not None:  # approaching: range rate -speed u / r, f_D = -2 rdot f / c
             doppler = 2 * speed * u / r * f / C + rng.normal(0, doppler_sigma_hz)
-        result = tracker.update(t, f, phase, 0.05, (speed, 0.05) if inject_speed else None,
-                                speed_time_s=t if inject_speed else None, doppler_hz=doppler)
+        result = tracker.update(
+            t,
+            f,
+            phase,
+            0.05,
+            (speed, 0.05) if inject_speed else None,
+            speed_time_s=t if inject_speed else None,
+            doppler_hz=doppler,
+        )
         if result is not None:
             out.append((t, result.range_m - r))
     return out
@@ -131,8 +141,11 @@ def test_moving_tracker_converges_between_its_spawn_grid_points():
     grid = np.arange(max(lo, d + 0.05), 60.0, params.range_step_m)
     r0 = float(grid[np.argmin(np.abs(grid - 30.0))] + params.range_step_m / 2)
     tracker = PhaseTracker((d, 7.33), approaching=True, range_limits=(lo, 60.0), params=params)
-    errors = [e for t, e in _synthetic_pass(tracker, math.sqrt(r0 ** 2 - d ** 2), d, 5.0, 6.0,
-                                            np.random.default_rng(3)) if t > 4.0]
+    errors = [
+        e
+        for t, e in _synthetic_pass(tracker, math.sqrt(r0**2 - d**2), d, 5.0, 6.0, np.random.default_rng(3))
+        if t > 4.0
+    ]
     assert len(errors) > 20 and np.sqrt(np.mean(np.square(errors))) < 0.05, np.sqrt(np.mean(np.square(errors)))
 
 
@@ -144,8 +157,9 @@ def test_phase_only_acquisition_uses_the_readers_doppler_at_highway_speed():
     rms = []
     for seed in range(4):
         tracker = PhaseTracker((3.67, 7.33), approaching=True, range_limits=(3.0, 60.0))
-        out = _synthetic_pass(tracker, 40.0, 3.67, 30.0, 1.2, np.random.default_rng(seed), inject_speed=False,
-                              doppler_sigma_hz=2.0)
+        out = _synthetic_pass(
+            tracker, 40.0, 3.67, 30.0, 1.2, np.random.default_rng(seed), inject_speed=False, doppler_sigma_hz=2.0
+        )
         rms.append(np.sqrt(np.mean(np.square([e for t, e in out if t > 0.8]))))
     assert max(rms) < 0.5, rms
 
@@ -299,8 +313,9 @@ def test_pass_bound_with_unknown_acceleration_and_speed_reports():
     assert np.all(free > constant)
     assert free[1] / constant[1] > 2 * free[0] / constant[0]  # the long history near the antenna is what it loses
     reports = SpeedReports(np.arange(0.0, 8.0, 0.05), 0.1, 0.01)
-    reported = crlb_moving_range_variance(t, f, sigma, passing, d, at, None, 0.05, acceleration_sigma_mps2=1.5,
-                                          speed_reports=reports)
+    reported = crlb_moving_range_variance(
+        t, f, sigma, passing, d, at, None, 0.05, acceleration_sigma_mps2=1.5, speed_reports=reports
+    )
     phase_only = crlb_moving_range_variance(t, f, sigma, passing, d, at, None, 0.05, acceleration_sigma_mps2=1.5)
     assert np.all(reported < phase_only)
     assert np.all(np.isfinite(reported))

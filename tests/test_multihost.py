@@ -1,5 +1,6 @@
 """Two hosts in network namespaces joined by a veth pair: the vehicle's velocity injection talks
 to an RSU's router across a real (virtual) network, as deployed with the vehicle/rsu profiles."""
+
 from __future__ import annotations
 
 import json
@@ -14,9 +15,12 @@ import pytest
 
 from tests.conftest import REPO
 
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
-                                 reason="needs root and iproute2 for network namespaces")]
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        os.geteuid() != 0 or shutil.which("ip") is None, reason="needs root and iproute2 for network namespaces"
+    ),
+]
 
 RSU_ADDR, VEH_ADDR = "10.231.7.1", "10.231.7.2"
 
@@ -81,14 +85,44 @@ LISTENER = textwrap.dedent("""
 def test_vehicle_velocity_reaches_the_rsu_across_hosts(hosts, tmp_path):
     rsu, veh = hosts
     endpoint = f"tcp/{RSU_ADDR}:7447"
-    listener = subprocess.Popen(["ip", "netns", "exec", rsu, sys.executable, "-c", LISTENER, endpoint, "40"],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    listener = subprocess.Popen(
+        ["ip", "netns", "exec", rsu, sys.executable, "-c", LISTENER, endpoint, "40"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
     time.sleep(1.5)
-    service = subprocess.Popen(["ip", "netns", "exec", veh, sys.executable, "-m", "rfidnav", "run", "velocity_injection",
-                                "--profile", "vehicle", "--mode", "peer", "--listen", f"tcp/{VEH_ADDR}:7448",
-                                "--connect", endpoint], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    source = subprocess.Popen(["ip", "netns", "exec", veh, sys.executable, "-c", ODOMETRY_SOURCE, f"tcp/{VEH_ADDR}:7448"],
-                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    service = subprocess.Popen(
+        [
+            "ip",
+            "netns",
+            "exec",
+            veh,
+            sys.executable,
+            "-m",
+            "rfidnav",
+            "run",
+            "velocity_injection",
+            "--profile",
+            "vehicle",
+            "--mode",
+            "peer",
+            "--listen",
+            f"tcp/{VEH_ADDR}:7448",
+            "--connect",
+            endpoint,
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    source = subprocess.Popen(
+        ["ip", "netns", "exec", veh, sys.executable, "-c", ODOMETRY_SOURCE, f"tcp/{VEH_ADDR}:7448"],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         out, err = listener.communicate(timeout=60)
     finally:

@@ -1,4 +1,5 @@
 """`rfidnav calibrate` and `rfidnav range`: the cores over logged CSV files."""
+
 import csv
 import subprocess
 import sys
@@ -6,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from rfidnav.services.ranging.calibration import CsvFormatError, calibrate, read_reads_csv
 from rfidnav.schemas.scenario import RfParams
+from rfidnav.services.ranging.calibration import CsvFormatError, calibrate, read_reads_csv
 from rfidnav.sim.ranging_scenarios import moving_recording, static_recording, write_csvs
 from tests.conftest import REPO
 
@@ -15,31 +16,60 @@ SLOPE = 5e-9  # rad/Hz: ~12 cm of range bias if uncalibrated
 
 
 def test_calibration_recovers_the_offset_slope(sim_profile, tmp_path):
-    recording = static_recording(sim_profile.site, 2.0, seed=1, duration_s=20.0,
-                                 rf=RfParams(offset_slope_rad_per_hz=SLOPE))
+    recording = static_recording(
+        sim_profile.site, 2.0, seed=1, duration_s=20.0, rf=RfParams(offset_slope_rad_per_hz=SLOPE)
+    )
     write_csvs(recording, tmp_path / "static.csv")
     cal = calibrate(read_reads_csv(tmp_path / "static.csv"), 2.0)
     # two-ray multipath at 2 m also tilts the phase with frequency, so allow its share
     assert cal.slope_rad_per_hz == pytest.approx(SLOPE, abs=3e-9)
     assert cal.channels >= 40 and cal.slope_sigma_rad_per_hz > 0
-    out = subprocess.run([sys.executable, "-m", "rfidnav", "calibrate", str(tmp_path / "static.csv"), "--distance", "2",
-                          "--out", str(tmp_path / "cal.json")], cwd=REPO, capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rfidnav",
+            "calibrate",
+            str(tmp_path / "static.csv"),
+            "--distance",
+            "2",
+            "--out",
+            str(tmp_path / "cal.json"),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert "rad/MHz" in out.stdout and (tmp_path / "cal.json").exists()
 
 
 def test_range_cli_over_a_logged_pass(sim_profile, tmp_path):
     recording = moving_recording(sim_profile.site, 15.0, seed=0)
     write_csvs(recording, tmp_path / "reads.csv", tmp_path / "vel.csv")
-    subprocess.run([sys.executable, "-m", "rfidnav", "range", str(tmp_path / "reads.csv"), "--velocity",
-                    str(tmp_path / "vel.csv"), "--out", str(tmp_path / "out.csv")], cwd=REPO, check=True,
-                   capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rfidnav",
+            "range",
+            str(tmp_path / "reads.csv"),
+            "--velocity",
+            str(tmp_path / "vel.csv"),
+            "--out",
+            str(tmp_path / "out.csv"),
+        ],
+        cwd=REPO,
+        check=True,
+        capture_output=True,
+    )
     with open(tmp_path / "out.csv") as f:
         rows = list(csv.DictReader(f))
     assert {"time_s", "antenna", "epc", "range_m", "sigma_m", "s_m"} <= set(rows[0])
     good = [r for r in rows if "ambiguous" not in r["quality"] and "warming_up" not in r["quality"]]
     times = np.array([float(r["time_s"]) for r in good])
     errors = np.array([float(r["range_m"]) for r in good]) - recording.true_range(times)
-    assert len(good) >= 15 and float(np.sqrt(np.mean(errors ** 2))) < 0.5  # of ~90 rows: a 3 s pass
+    assert len(good) >= 15 and float(np.sqrt(np.mean(errors**2))) < 0.5  # of ~90 rows: a 3 s pass
     assert any(r["s_m"] for r in rows)
 
 
@@ -57,13 +87,30 @@ def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them
     rf = RfParams(offset_slope_rad_per_hz=SLOPE, two_ray_reflection=-0.3, channel_jitter_rad=0.05)
     paths, distances = [], (3.0, 4.0, 5.0, 7.0, 10.0)
     for i, distance in enumerate(distances):
-        write_csvs(static_recording(sim_profile.site, distance, seed=10 + i, duration_s=15.0, rf=rf),
-                   tmp_path / f"static{distance:g}.csv")
+        write_csvs(
+            static_recording(sim_profile.site, distance, seed=10 + i, duration_s=15.0, rf=rf),
+            tmp_path / f"static{distance:g}.csv",
+        )
         paths.append(str(tmp_path / f"static{distance:g}.csv"))
     site_file = REPO / "deploy" / "sites" / "demo.toml"
-    subprocess.run([sys.executable, "-m", "rfidnav", "calibrate", *paths, "--distance", *map(str, distances),
-                    "--site", str(site_file), "--out", str(tmp_path / "cal.json")], cwd=REPO, check=True,
-                   capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rfidnav",
+            "calibrate",
+            *paths,
+            "--distance",
+            *map(str, distances),
+            "--site",
+            str(site_file),
+            "--out",
+            str(tmp_path / "cal.json"),
+        ],
+        cwd=REPO,
+        check=True,
+        capture_output=True,
+    )
     from rfidnav.services.ranging.calibration import load_calibration
 
     loaded = load_calibration(str(tmp_path / "cal.json"))["1"]
@@ -85,8 +132,11 @@ def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them
 
     def final_error(calibration):
         core = RangingCore(site=recording.site, calibration={"1": calibration})
-        estimates = [o.message for out in as_outputs(recording)
-                     for o in core.handle(out.topic, {k: str(v) for k, v in out.fields.items()}, out.message)]
+        estimates = [
+            o.message
+            for out in as_outputs(recording)
+            for o in core.handle(out.topic, {k: str(v) for k, v in out.fields.items()}, out.message)
+        ]
         return abs(estimates[-1].range_m - 4.0)
 
     assert final_error(AntennaCalibration(cal.slope_rad_per_hz, cal.ground_reflection)) < 0.08
@@ -99,8 +149,9 @@ def test_the_ranging_service_loads_the_profiles_calibration(sim_profile, tmp_pat
 
     from rfidnav.services.registry import SERVICES
 
-    (tmp_path / "cal.json").write_text(json.dumps(
-        {"antennas": {"1": {"slope_rad_per_hz": 2.5e-9, "ground_reflection": -0.3}}}))
+    (tmp_path / "cal.json").write_text(
+        json.dumps({"antennas": {"1": {"slope_rad_per_hz": 2.5e-9, "ground_reflection": -0.3}}})
+    )
 
     class Profile:  # the three things the service's builder asks of a loaded profile
         site = sim_profile.site

@@ -1,8 +1,9 @@
 """The whole graph of cores in one process: deterministic, and accurate where it should be."""
+
 import json
 
-from rfidnav.sim.in_process import run_scenario
 from rfidnav.report import records_from_pipeline, summarize
+from rfidnav.sim.in_process import run_scenario
 
 
 def test_sim_scenario_is_deterministic(sim_profile):
@@ -17,8 +18,18 @@ def test_sim_scenario_is_deterministic(sim_profile):
 def test_full_scenario_through_every_core(sim_profile):
     pipeline = run_scenario(sim_profile)
     report = summarize(records_from_pipeline(pipeline.log))
-    for name in ("rsu_tag_read", "bumper_tag_read", "velocity", "range", "track", "lane_position", "truth",
-                 "tag_memory_write", "read_command", "location_fix"):
+    for name in (
+        "rsu_tag_read",
+        "bumper_tag_read",
+        "velocity",
+        "range",
+        "track",
+        "lane_position",
+        "truth",
+        "tag_memory_write",
+        "read_command",
+        "location_fix",
+    ):
         assert report.messages[name] > 0, name
     sources = {json.loads(o.message.model_dump_json())["source"] for o in pipeline.log if o.topic == "velocity"}
     assert sources == {"v2x", "tag_memory"}

@@ -7,8 +7,18 @@ from rfidnav.schemas.topics import topic
 from rfidnav.services.recorder.core import McapRecorder
 from rfidnav.services.recorder.recover import recover
 
-READ = TagRead(reader_id="r", antenna_id=1, epc="300833b2ddd9014000000001", reader_time_us=1, host_time_s=0.0,
-               time_s=1.5, channel_index=1, frequency_hz=902.75e6, phase_rad=1.0, peak_rssi_dbm=-60.0)
+READ = TagRead(
+    reader_id="r",
+    antenna_id=1,
+    epc="300833b2ddd9014000000001",
+    reader_time_us=1,
+    host_time_s=0.0,
+    time_s=1.5,
+    channel_index=1,
+    frequency_hz=902.75e6,
+    phase_rad=1.0,
+    peak_rssi_dbm=-60.0,
+)
 
 
 def test_recorded_file_reads_back_with_schemas_and_times(tmp_path):
@@ -19,8 +29,13 @@ def test_recorded_file_reads_back_with_schemas_and_times(tmp_path):
         for i in range(100):
             assert rec.record(key, READ.model_copy(update={"time_s": i * 0.1}).model_dump_json().encode(), 10**9 + i)
         status_key = topic("sim_status").key(site="demo")
-        rec.record(status_key, SimStatus(scenario="s", seed=1, time_s=1, duration_s=2, finished=True,
-                                         reads_generated=3).model_dump_json().encode(), 2 * 10**9)
+        rec.record(
+            status_key,
+            SimStatus(scenario="s", seed=1, time_s=1, duration_s=2, finished=True, reads_generated=3)
+            .model_dump_json()
+            .encode(),
+            2 * 10**9,
+        )
         assert not rec.record("rfidnav/v1/demo/sim/reader/x/raw", b"{}", 1)  # not a logged topic
         assert not rec.record("somewhere/else", b"{}", 1) and rec.rejected["unknown_key"] == 1
         assert not rec.record(key, b"{not json", 1) and rec.rejected["invalid_json"] == 1

@@ -1,5 +1,6 @@
 """The one registry: every CLI command, the launcher's start order and replay derive from it, and
 a profile that names an unknown service or option is refused with a message that says where."""
+
 from __future__ import annotations
 
 import importlib
@@ -42,11 +43,13 @@ def test_cli_choices_come_from_the_registry():
 
 def test_unknown_service_option_or_value_is_an_error(tmp_path):
     assert load_profile(_edited_sim_profile(tmp_path)).profile.profile == "sim"
-    cases = [('method = "multifreq"', 'methd = "thesis"', r"\[options.ranging\] methd: Extra inputs"),
-             ('method = "multifreq"', 'method = "guess"', r"\[options.ranging\] method: Input should be"),
-             ("[options.sim]", "[options.simm]", r"\[options.simm\] names no service"),
-             ("speed = 2.0", "speed = -1", r"\[options.sim\] speed: Input should be greater"),
-             ('"lane_positioning", "sim"]', '"lane_positioning", "simm"]', r"unknown service\(s\) simm")]
+    cases = [
+        ('method = "multifreq"', 'methd = "thesis"', r"\[options.ranging\] methd: Extra inputs"),
+        ('method = "multifreq"', 'method = "guess"', r"\[options.ranging\] method: Input should be"),
+        ("[options.sim]", "[options.simm]", r"\[options.simm\] names no service"),
+        ("speed = 2.0", "speed = -1", r"\[options.sim\] speed: Input should be greater"),
+        ('"lane_positioning", "sim"]', '"lane_positioning", "simm"]', r"unknown service\(s\) simm"),
+    ]
     for old, new, message in cases:
         with pytest.raises(ProfileError, match=message):
             load_profile(_edited_sim_profile(tmp_path, old, new))

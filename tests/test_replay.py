@@ -1,11 +1,12 @@
 """Deterministic replay: a recording's inputs through a core reproduce the recorded outputs."""
+
 import pytest
 
-from rfidnav.sim.in_process import run_scenario
 from rfidnav.replay import mcap_records, replay
 from rfidnav.schemas.topics import topic
-from rfidnav.services.shell.bus import encode
 from rfidnav.services.recorder.core import McapRecorder
+from rfidnav.services.shell.bus import encode
+from rfidnav.sim.in_process import run_scenario
 
 
 @pytest.fixture(scope="module")

@@ -10,14 +10,29 @@ from rfidnav.schemas.messages import ALL_MODELS, TagRead
 from rfidnav.schemas.site import FEET, Site, load_site
 from tests.conftest import REPO
 
-READ = dict(reader_id="r", antenna_id=1, epc="300833b2ddd9014000000001", reader_time_us=1, host_time_s=0.0,
-            time_s=0.0, channel_index=1, frequency_hz=902.75e6, phase_rad=1.0, peak_rssi_dbm=-60.0)
+READ = dict(
+    reader_id="r",
+    antenna_id=1,
+    epc="300833b2ddd9014000000001",
+    reader_time_us=1,
+    host_time_s=0.0,
+    time_s=0.0,
+    channel_index=1,
+    frequency_hz=902.75e6,
+    phase_rad=1.0,
+    peak_rssi_dbm=-60.0,
+)
 
 
 def test_nan_and_out_of_range_values_are_refused():
     TagRead(**READ)
-    for field, value in (("phase_rad", math.nan), ("phase_rad", 7.0), ("frequency_hz", math.inf),
-                         ("epc", "XYZ"), ("antenna_id", 0)):
+    for field, value in (
+        ("phase_rad", math.nan),
+        ("phase_rad", 7.0),
+        ("frequency_hz", math.inf),
+        ("epc", "XYZ"),
+        ("antenna_id", 0),
+    ):
         with pytest.raises(ValidationError):
             TagRead(**{**READ, field: value})
     with pytest.raises(ValidationError):
@@ -52,7 +67,7 @@ def test_velocity_block_round_trip_and_corruption():
 def test_road_tag_64_bit_layout_round_trips():
     tag = road_tag.RoadTag(30.62798, -96.33435, direction=5, road_id=2047, lane=3, serial=65535)
     data = tag.tag_data()
-    assert data < 2 ** 64
+    assert data < 2**64
     assert data & 0x7FF == 2047 and (data >> 11) & 0x7 == 5  # 11 bits road, 3 bits direction
     decoded = road_tag.decode_epc(tag.epc())
     assert (decoded.direction, decoded.road_id, decoded.lane, decoded.serial) == (5, 2047, 3, 65535)

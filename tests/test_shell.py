@@ -1,5 +1,6 @@
 """The one service shell, in process over a real zenoh session: a core that raises is counted,
 not fatal; the input journal records what the core got; a final health goes out on stop."""
+
 from __future__ import annotations
 
 import json
@@ -46,11 +47,16 @@ def test_a_core_error_is_counted_and_the_shell_says_goodbye(endpoint):
     health: list[dict] = []
     journals: list[dict] = []
     core = _FragileCore()
-    ctx = ServiceContext(name="probe", instance="t", site_id="demo",
-                         zenoh=ZenohSettings(mode="client", connect=[endpoint]))
+    ctx = ServiceContext(
+        name="probe", instance="t", site_id="demo", zenoh=ZenohSettings(mode="client", connect=[endpoint])
+    )
     with open_session(ZenohSettings(mode="router", listen=[endpoint])) as session:
-        session.declare_subscriber("rfidnav/v1/demo/health/probe/t", lambda s: health.append(json.loads(s.payload.to_bytes())))
-        session.declare_subscriber("rfidnav/v1/demo/journal/probe/t", lambda s: journals.append(json.loads(s.payload.to_bytes())))
+        session.declare_subscriber(
+            "rfidnav/v1/demo/health/probe/t", lambda s: health.append(json.loads(s.payload.to_bytes()))
+        )
+        session.declare_subscriber(
+            "rfidnav/v1/demo/journal/probe/t", lambda s: journals.append(json.loads(s.payload.to_bytes()))
+        )
         service = threading.Thread(target=run_message_service, args=(ctx, core, ("odometry",)), daemon=True)
         service.start()
         try:
@@ -72,8 +78,9 @@ def test_a_core_error_is_counted_and_the_shell_says_goodbye(endpoint):
 
 def test_the_shell_closes_its_session_when_entering_fails(endpoint, monkeypatch):
     """A failure half-way through start-up (here: an unknown input topic) leaves nothing open."""
-    ctx = ServiceContext(name="probe", instance="t", site_id="demo",
-                         zenoh=ZenohSettings(mode="peer", listen=[endpoint]))
+    ctx = ServiceContext(
+        name="probe", instance="t", site_id="demo", zenoh=ZenohSettings(mode="peer", listen=[endpoint])
+    )
     try:
         with ServiceShell(ctx, _FragileCore(), ("no_such_topic",)):
             raise AssertionError("entered with an unknown topic")

@@ -1,4 +1,5 @@
 """Real processes over a real zenoh router on loopback: the launcher, every service, a user's script."""
+
 from __future__ import annotations
 
 import json
@@ -61,9 +62,30 @@ def wait_for_port(endpoint: str, timeout: float = 30.0) -> None:
 
 def launch(endpoint: str, run_dir: Path, duration: float, speed: float) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "rfidnav", "up", "--profile", "sim", "--name", "t", "--duration", str(duration),
-         "--speed", str(speed), "--listen", endpoint, "--runs-dir", str(run_dir), "--quiet"],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        [
+            sys.executable,
+            "-m",
+            "rfidnav",
+            "up",
+            "--profile",
+            "sim",
+            "--name",
+            "t",
+            "--duration",
+            str(duration),
+            "--speed",
+            str(speed),
+            "--listen",
+            endpoint,
+            "--runs-dir",
+            str(run_dir),
+            "--quiet",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 def test_demo_runs_end_to_end_and_a_user_script_receives_tracks(endpoint, tmp_path):
@@ -73,10 +95,32 @@ def test_demo_runs_end_to_end_and_a_user_script_receives_tracks(endpoint, tmp_pa
     script.write_text(readme_snippet(endpoint, seconds=20))
     wait_for_port(endpoint)  # a user starts the script while the demo runs
     user = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    echo = subprocess.run([sys.executable, "-m", "rfidnav", "echo", "rfidnav/v1/demo/vehicle/*/odometry", "--count", "3",
-                           "--duration", "20", "--connect", endpoint], cwd=REPO, capture_output=True, text=True, timeout=40)
-    status = subprocess.run([sys.executable, "-m", "rfidnav", "status", "--connect", endpoint, "--seconds", "2.5"],
-                            cwd=REPO, capture_output=True, text=True, timeout=40)
+    echo = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rfidnav",
+            "echo",
+            "rfidnav/v1/demo/vehicle/*/odometry",
+            "--count",
+            "3",
+            "--duration",
+            "20",
+            "--connect",
+            endpoint,
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=40,
+    )
+    status = subprocess.run(
+        [sys.executable, "-m", "rfidnav", "status", "--connect", endpoint, "--seconds", "2.5"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=40,
+    )
     try:
         out, _ = launcher.communicate(timeout=120)
         user_out, _ = user.communicate(timeout=40)

@@ -3,7 +3,7 @@ import re
 import pytest
 
 from rfidnav.schemas import messages
-from rfidnav.schemas.topics import JSON_ENCODING, TOPICS, TOPICS_BY_NAME, match_key, markdown_table, topic
+from rfidnav.schemas.topics import JSON_ENCODING, TOPICS, TOPICS_BY_NAME, markdown_table, match_key, topic
 from tests.conftest import REPO
 
 

@@ -1,4 +1,5 @@
 """Host profiles (sim, rsu, vehicle): which services run, how zenoh connects, which site."""
+
 from __future__ import annotations
 
 import tomllib
@@ -45,7 +46,9 @@ class Profile(_Strict):
     vehicle_id: str | None = Field(None, description="this host's vehicle (vehicle profile)")
     rsu_id: str | None = Field(None, description="this host's RSU (rsu profile)")
     fleet: list[FleetVehicle] = Field(default_factory=list, description="enrolled vehicles and their tag EPCs")
-    runs_dir: str = Field("runs", description="where recordings go; a relative path is taken from the current directory")
+    runs_dir: str = Field(
+        "runs", description="where recordings go; a relative path is taken from the current directory"
+    )
     options: dict[str, dict[str, Any]] = Field(default_factory=dict, description="per-service options")
 
 
@@ -91,8 +94,9 @@ def find_profile(name_or_path: str) -> Path:
     raise FileNotFoundError(f"no profile {name_or_path!r}; known profiles: {', '.join(known)}")
 
 
-def load_profile(name_or_path: str, site_override: str | None = None,
-                 scenario_override: str | None = None) -> LoadedProfile:
+def load_profile(
+    name_or_path: str, site_override: str | None = None, scenario_override: str | None = None
+) -> LoadedProfile:
     path = find_profile(name_or_path)
     with open(path, "rb") as f:
         profile = Profile.model_validate(tomllib.load(f))

@@ -1,4 +1,5 @@
 """What every service core shares: outputs as data, rejections as counted records, no I/O."""
+
 from __future__ import annotations
 
 from collections import Counter
@@ -27,7 +28,7 @@ class Rejection:
 class CoreBase:
     """Bad input never escapes a core as an exception: it becomes a counted rejection with a reason."""
 
-    rejected: Counter = field(default_factory=Counter, init=False)
+    rejected: Counter[str] = field(default_factory=Counter, init=False)
     _pending_rejections: list[Rejection] = field(default_factory=list, init=False, repr=False)
 
     def reject(self, reason: str, detail: str = "") -> list[Output]:

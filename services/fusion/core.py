@@ -14,6 +14,7 @@ tag passages in the lane-positioning study), and its ``lane_position`` reaches t
 (the Zenoh link): its lane weighs in while it is fresh. From the roadside alone the lane can be
 unobservable: a vehicle stopped 28 m from the antenna gives ranges that fit both lanes.
 """
+
 from __future__ import annotations
 
 import math
@@ -86,8 +87,9 @@ class Track:
         logs = np.array([h.log_weight + h.estimator_log_weight for h in self.hypotheses])
         if self.vehicle_lane_log_weights and self.time_s <= self.vehicle_lane_until_s:
             logs = logs + np.array(self.vehicle_lane_log_weights)
-        probs = np.exp(logs - logs.max())
-        return probs / probs.sum()
+        probs: np.ndarray = np.exp(logs - logs.max())
+        normalised: np.ndarray = probs / probs.sum()
+        return normalised
 
     def best(self) -> tuple[_Hypothesis, float]:
         probs = self.probabilities()
@@ -130,10 +132,10 @@ class FusionCore(CoreBase):
         dt = time_s - track.time_s
         if dt <= 0:
             return
-        q = self.params.accel_noise_mps2 ** 2
+        q = self.params.accel_noise_mps2**2
         for h in track.hypotheses:
             h.ekf.F = np.array([[1.0, dt], [0.0, 1.0]])
-            h.ekf.Q = q * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
+            h.ekf.Q = q * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
             h.ekf.predict()
         track.time_s = time_s
 
@@ -154,16 +156,16 @@ class FusionCore(CoreBase):
     def _range_update(self, track: Track, antenna: Antenna, estimate: RangeEstimate) -> bool:
         self._apply_lane_hint(track, estimate)
         sigma = max(estimate.sigma_m, MIN_RANGE_SIGMA_M)
-        r_var = np.array([[sigma ** 2]])
+        r_var = np.array([[sigma**2]])
         accepted = False
         moving = abs(float(track.best()[0].ekf.x[1, 0])) > STOPPED_SPEED_MPS
         for h in track.hypotheses:
             d_perp = perpendicular_offset(antenna, h.lane.center_offset_m, self.site.vehicle_tag_height_m)
 
-            def hx(x: np.ndarray, a=antenna, d=d_perp) -> np.ndarray:
+            def hx(x: np.ndarray, a: Antenna = antenna, d: float = d_perp) -> np.ndarray:
                 return np.array([[math.hypot(float(x[0, 0]) - a.s_m, d)]])
 
-            def jacobian(x: np.ndarray, a=antenna, d=d_perp) -> np.ndarray:
+            def jacobian(x: np.ndarray, a: Antenna = antenna, d: float = d_perp) -> np.ndarray:
                 along = float(x[0, 0]) - a.s_m
                 return np.array([[along / max(math.hypot(along, d), 1e-3), 0.0]])
 
@@ -171,7 +173,7 @@ class FusionCore(CoreBase):
             jac = jacobian(h.ekf.x)
             innovation_var = float((jac @ h.ekf.P @ jac.T + r_var)[0, 0])
             innovation = estimate.range_m - predicted
-            nis = innovation ** 2 / innovation_var
+            nis = innovation**2 / innovation_var
             # A stopped vehicle's ranges fit every lane equally (each filter just slides s): they
             # carry no lane information, so they must not wash out what the approach told us.
             if moving:
@@ -184,21 +186,26 @@ class FusionCore(CoreBase):
 
     def _speed_update(self, track: Track, speed: float, sigma: float) -> None:
         for h in track.hypotheses:
-            h.ekf.update(np.array([[speed]]), lambda x: np.array([[0.0, 1.0]]),
-                         lambda x: np.array([[float(x[1, 0])]]), R=np.array([[sigma ** 2]]))
+            h.ekf.update(
+                np.array([[speed]]),
+                lambda x: np.array([[0.0, 1.0]]),
+                lambda x: np.array([[float(x[1, 0])]]),
+                R=np.array([[sigma**2]]),
+            )
 
     def _new_track(self, estimate: RangeEstimate, antenna: Antenna, road: Road) -> Track:
         speed, speed_sigma = self._speed_hint.get(
-            estimate.epc, (self.params.initial_speed_mps, self.params.initial_speed_sigma_mps))
+            estimate.epc, (self.params.initial_speed_mps, self.params.initial_speed_sigma_mps)
+        )
         hypotheses = []
         for lane in road.lanes:
             d_perp = perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
-            along = math.sqrt(max(estimate.range_m ** 2 - d_perp ** 2, 0.0))
+            along = math.sqrt(max(estimate.range_m**2 - d_perp**2, 0.0))
             # The tag is in the antenna's beam: upstream of it when it faces oncoming traffic.
             facing = math.cos(math.radians(antenna.yaw_deg))
             s0 = antenna.s_m + (along if facing > 0 else -along) * lane.direction
             var_s = max(estimate.sigma_m, MIN_RANGE_SIGMA_M) ** 2 * 4 + 1.0
-            hypotheses.append(_Hypothesis(lane, _ekf(s0, speed * lane.direction, var_s, speed_sigma ** 2)))
+            hypotheses.append(_Hypothesis(lane, _ekf(s0, speed * lane.direction, var_s, speed_sigma**2)))
         return Track(estimate.epc, road, estimate.time_s, hypotheses)
 
     # -- handlers -----------------------------------------------------------------------------
@@ -277,8 +284,9 @@ class FusionCore(CoreBase):
         position = self._vehicle_lanes.get(track.vehicle_id) if track.vehicle_id else None
         if position is None or position.road_id != track.road.road_id:
             return
-        track.vehicle_lane_log_weights = _lane_log_weights(track.hypotheses, position.lane,
-                                                           self.params.vehicle_lane_reliability)
+        track.vehicle_lane_log_weights = _lane_log_weights(
+            track.hypotheses, position.lane, self.params.vehicle_lane_reliability
+        )
         track.vehicle_lane_until_s = position.time_s + self.params.vehicle_lane_max_age_s
 
     def _maybe_publish(self, track: Track, coasting: bool) -> list[Output]:
@@ -293,12 +301,24 @@ class FusionCore(CoreBase):
         position = track.road.to_geodetic(s, best.lane.center_offset_m, self.site.vehicle_tag_height_m)
         track.last_publish_time_s = track.time_s
         fused = FusedTrack(
-            track_id=f"trk-{track.epc[-8:]}", epc=track.epc, vehicle_id=track.vehicle_id, time_s=track.time_s,
-            road_id=track.road.road_id, lane=best.lane.index, lane_probability=probability, s_m=s,
-            speed_mps=v, covariance=[[float(cov[0, 0]), float(cov[0, 1])], [float(cov[1, 0]), float(cov[1, 1])]],
-            position=position, coasting=coasting, updates=track.updates)
-        return [Output("track", {"epc": track.epc}, fused),
-                Output("location_fix", {"epc": track.epc}, location_fix(fused, track.road, best.lane))]
+            track_id=f"trk-{track.epc[-8:]}",
+            epc=track.epc,
+            vehicle_id=track.vehicle_id,
+            time_s=track.time_s,
+            road_id=track.road.road_id,
+            lane=best.lane.index,
+            lane_probability=probability,
+            s_m=s,
+            speed_mps=v,
+            covariance=[[float(cov[0, 0]), float(cov[0, 1])], [float(cov[1, 0]), float(cov[1, 1])]],
+            position=position,
+            coasting=coasting,
+            updates=track.updates,
+        )
+        return [
+            Output("track", {"epc": track.epc}, fused),
+            Output("location_fix", {"epc": track.epc}, location_fix(fused, track.road, best.lane)),
+        ]
 
     def diagnostics(self) -> dict[str, float | int | str]:
         return {"tracks": len(self.tracks), "gated": self.gated, "reinitialized": self.reinitialized}
@@ -307,8 +327,9 @@ class FusionCore(CoreBase):
 def _lane_log_weights(hypotheses: list[_Hypothesis], lane: int, probability: float) -> tuple[float, ...]:
     """Log weights that give ``lane`` this probability and share the rest among the others."""
     others = max(len(hypotheses) - 1, 1)
-    return tuple(math.log(probability) if h.lane.index == lane else math.log((1 - probability) / others)
-                 for h in hypotheses)
+    return tuple(
+        math.log(probability) if h.lane.index == lane else math.log((1 - probability) / others) for h in hypotheses
+    )
 
 
 def location_fix(track: FusedTrack, road: Road, lane: Lane) -> LocationFix:
@@ -316,11 +337,16 @@ def location_fix(track: FusedTrack, road: Road, lane: Lane) -> LocationFix:
     psi = math.radians(road.heading_deg)
     along = np.array([math.sin(psi), math.cos(psi)])
     left = np.array([-math.cos(psi), math.sin(psi)])
-    var_lat = lane.width_m ** 2 / 12
+    var_lat = lane.width_m**2 / 12
     en = track.covariance[0][0] * np.outer(along, along) + var_lat * np.outer(left, left)
     cov = [float(en[0, 0]), float(en[0, 1]), 0.0, float(en[1, 0]), float(en[1, 1]), 0.0, 0.0, 0.0, 1.0]
     sec = math.floor(track.time_s)
-    return LocationFix(timestamp={"sec": int(sec), "nsec": int((track.time_s - sec) * 1e9)},
-                       frame_id=f"road_{road.road_id}", latitude=track.position.latitude_deg,
-                       longitude=track.position.longitude_deg, altitude=track.position.altitude_m,
-                       position_covariance=cov, position_covariance_type=3)
+    return LocationFix(
+        timestamp={"sec": int(sec), "nsec": int((track.time_s - sec) * 1e9)},
+        frame_id=f"road_{road.road_id}",
+        latitude=track.position.latitude_deg,
+        longitude=track.position.longitude_deg,
+        altitude=track.position.altitude_m,
+        position_covariance=cov,
+        position_covariance_type=3,
+    )

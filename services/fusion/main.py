@@ -1,4 +1,5 @@
 """Zenoh shell of the fusion service: `rfidnav run fusion --profile ...`."""
+
 from __future__ import annotations
 
 import sys

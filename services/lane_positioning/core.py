@@ -14,6 +14,7 @@ Between tags the position is dead-reckoned from odometry with a growing bound. A
 spaced D' = 0.9 * L_success (section 5), reading stops when the vehicle is stopped (2.3), and a
 tag of another lane marks a lane change.
 """
+
 from __future__ import annotations
 
 import math
@@ -117,12 +118,18 @@ class LanePositioningCore(CoreBase):
         l_success, _ = success_strip(self.site, state.speed_mps)
         spacing = 0.9 * l_success if reading else 0.0  # D' = 0.9 * L_success
         changed = state.reading != reading or (
-            reading and abs(spacing - state.spacing_m) > SPACING_CHANGE_TO_REPUBLISH * max(state.spacing_m, 1e-6))
+            reading and abs(spacing - state.spacing_m) > SPACING_CHANGE_TO_REPUBLISH * max(state.spacing_m, 1e-6)
+        )
         if not changed:
             return []
         state.reading, state.spacing_m = reading, spacing
-        return [Output("read_command", {"vehicle": vehicle}, ReadCommand(
-            vehicle_id=vehicle, time_s=state.time_s or 0.0, reading=reading, attempt_spacing_m=spacing))]
+        return [
+            Output(
+                "read_command",
+                {"vehicle": vehicle},
+                ReadCommand(vehicle_id=vehicle, time_s=state.time_s or 0.0, reading=reading, attempt_spacing_m=spacing),
+            )
+        ]
 
     def _on_road_tag(self, vehicle: str, state: _VehicleState, read: TagRead) -> list[Output]:
         try:
@@ -160,7 +167,7 @@ class LanePositioningCore(CoreBase):
 
     def _on_track(self, track: FusedTrack) -> list[Output]:
         vehicle = track.vehicle_id
-        if not self.combine_rsu_tracks:
+        if vehicle is None or not self.combine_rsu_tracks:
             return []
         state = self._state.get(vehicle) if vehicle in self.vehicles else None
         if state is None or state.s_m is None or state.time_s is None:
@@ -171,21 +178,32 @@ class LanePositioningCore(CoreBase):
         own_sigma = state.bound_m / 2  # bound as a ~2-sigma interval
         if sigma >= own_sigma:
             return []
-        if (track.s_m - state.s_m) ** 2 > 9.0 * (sigma ** 2 + own_sigma ** 2):
+        if (track.s_m - state.s_m) ** 2 > 9.0 * (sigma**2 + own_sigma**2):
             return self.reject("inconsistent_rsu_track", f"{vehicle}: track {track.s_m:.1f} vs own {state.s_m:.1f}")
-        w = own_sigma ** 2 / (own_sigma ** 2 + sigma ** 2)
+        w = own_sigma**2 / (own_sigma**2 + sigma**2)
         state.s_m = state.s_m + w * (track.s_m - state.s_m)
-        state.bound_m = 2 * math.sqrt(own_sigma ** 2 * sigma ** 2 / (own_sigma ** 2 + sigma ** 2))
+        state.bound_m = 2 * math.sqrt(own_sigma**2 * sigma**2 / (own_sigma**2 + sigma**2))
         return [self._position(vehicle, state, "rsu_track")]
 
     def _position(self, vehicle: str, state: _VehicleState, source: str) -> Output:
         state.last_publish_s = state.time_s or 0.0
-        return Output("lane_position", {"vehicle": vehicle}, LanePosition(
-            vehicle_id=vehicle, time_s=state.time_s or 0.0, road_id=state.road_id or 0, lane=state.lane or 0,
-            direction=state.direction, s_m=state.s_m or 0.0, error_bound_m=state.bound_m,
-            speed_mps=state.speed_mps, last_tag_epc=state.last_tag_epc,
-            lane_change=(state.time_s or 0.0) - state.lane_change_time_s < LANE_CHANGE_MEMORY_S,
-            source=source))
+        return Output(
+            "lane_position",
+            {"vehicle": vehicle},
+            LanePosition(
+                vehicle_id=vehicle,
+                time_s=state.time_s or 0.0,
+                road_id=state.road_id or 0,
+                lane=state.lane or 0,
+                direction=state.direction,
+                s_m=state.s_m or 0.0,
+                error_bound_m=state.bound_m,
+                speed_mps=state.speed_mps,
+                last_tag_epc=state.last_tag_epc,
+                lane_change=(state.time_s or 0.0) - state.lane_change_time_s < LANE_CHANGE_MEMORY_S,
+                source=source,
+            ),
+        )
 
     def diagnostics(self) -> dict[str, float | int | str]:
         return {"positions_from_tags": self.positions_from_tags, "vehicles": len(self._state)}

@@ -4,6 +4,7 @@ Metres and radians inside; the CLI accepts feet. Section 4 of the supplement set
 60 % effective read length ("current RFID readers' effective read length is only about 60 % of
 its theoretical value"); its simulation (section 5) uses delta = 1 %.
 """
+
 from __future__ import annotations
 
 import math
@@ -71,7 +72,7 @@ def check(b: Bounds, length_m: float, width_m: float) -> dict[str, bool]:
         "eq. 10: W_read < W_lane": width_m < b.w_max_m,
         "eq. 14: L_read > V S / (R delta)": length_m > b.l_min_m,
         "eq. 14: L_read < L_Vmin": length_m < b.l_max_m,
-        "eq. 12: W_read^2 + L_read^2 < W_lane^2": width_m ** 2 + length_m ** 2 < b.diagonal_max_m ** 2,
+        "eq. 12: W_read^2 + L_read^2 < W_lane^2": width_m**2 + length_m**2 < b.diagonal_max_m**2,
         "eq. 13: sqrt(W^2 + L^2) < D_tag max": math.hypot(width_m, length_m) < b.tag_spacing_max_m,
     }
 
@@ -85,8 +86,17 @@ class Design:
     read_width_m: float
 
 
-def search(b: Bounds, heights_m=np.linspace(0.15, 1.5, 136), angles_deg=np.linspace(60, 170, 221),
-           pitches: int = 121, margin: float = 0.01) -> Design | None:
+SEARCH_HEIGHTS_M = np.linspace(0.15, 1.5, 136)
+SEARCH_ANGLES_DEG = np.linspace(60, 170, 221)
+
+
+def search(
+    b: Bounds,
+    heights_m: np.ndarray = SEARCH_HEIGHTS_M,
+    angles_deg: np.ndarray = SEARCH_ANGLES_DEG,
+    pitches: int = 121,
+    margin: float = 0.01,
+) -> Design | None:
     """Grid search of h, alpha, theta for the longest read area that meets every bound with a margin."""
     best: Design | None = None
     h = np.asarray(heights_m)[:, None, None]
@@ -97,44 +107,63 @@ def search(b: Bounds, heights_m=np.linspace(0.15, 1.5, 136), angles_deg=np.linsp
     rear, front, width = read_area_edges(h, alpha, theta)
     length = front - rear
     width = np.broadcast_to(width, length.shape)
-    ok = ((width > b.w_min_m * (1 + margin)) & (width < b.w_max_m * (1 - margin))
-          & (length > b.l_min_m * (1 + margin)) & (length < b.l_max_m * (1 - margin))
-          & (width ** 2 + length ** 2 < (b.diagonal_max_m * (1 - margin)) ** 2)
-          & (np.hypot(width, length) < b.tag_spacing_max_m))
+    ok = (
+        (width > b.w_min_m * (1 + margin))
+        & (width < b.w_max_m * (1 - margin))
+        & (length > b.l_min_m * (1 + margin))
+        & (length < b.l_max_m * (1 - margin))
+        & (width**2 + length**2 < (b.diagonal_max_m * (1 - margin)) ** 2)
+        & (np.hypot(width, length) < b.tag_spacing_max_m)
+    )
     if not ok.any():
         return best
     index = np.unravel_index(np.argmax(np.where(ok, length, -np.inf)), length.shape)
     i, j, k = index
-    return Design(float(h[i, 0, 0]), float(np.degrees(alpha[0, j, 0])), float(np.degrees(theta[0, j, k])),
-                  float(length[index]), float(width[index]))
+    return Design(
+        float(h[i, 0, 0]),
+        float(np.degrees(alpha[0, j, 0])),
+        float(np.degrees(theta[0, j, k])),
+        float(length[index]),
+        float(width[index]),
+    )
 
 
 def report(inputs: DesignInputs, height_m: float | None, angle_deg: float | None, pitch_deg: float | None) -> str:
     b = bounds(inputs)
     ft = lambda m: m / FEET  # noqa: E731
-    lines = ["RFID-ANS reader design (supplement eqs. 1-14)", "",
-             "inputs: " + ", ".join(f"{k}={v:.4g}" for k, v in asdict(inputs).items()), "",
-             f"{'bound':<40}{'feet':>12}{'metres':>12}",
-             f"{'W_read >  W_lane - W_Vmin   (eq. 8)':<40}{ft(b.w_min_m):>12.3f}{b.w_min_m:>12.3f}",
-             f"{'W_read <  W_lane            (eq. 10)':<40}{ft(b.w_max_m):>12.3f}{b.w_max_m:>12.3f}",
-             f"{'L_read >  V S / (R delta)   (eq. 14)':<40}{ft(b.l_min_m):>12.3f}{b.l_min_m:>12.3f}",
-             f"{'L_read <  L_Vmin            (eq. 14)':<40}{ft(b.l_max_m):>12.3f}{b.l_max_m:>12.3f}",
-             f"{'W^2 + L^2 < W_lane^2        (eq. 12)':<40}{ft(b.diagonal_max_m) ** 2:>12.1f}{b.diagonal_max_m ** 2:>12.3f}",
-             f"{'D_tag <   read interval':<40}{ft(b.tag_spacing_max_m):>12.3f}{b.tag_spacing_max_m:>12.3f}"]
+    lines = [
+        "RFID-ANS reader design (supplement eqs. 1-14)",
+        "",
+        "inputs: " + ", ".join(f"{k}={v:.4g}" for k, v in asdict(inputs).items()),
+        "",
+        f"{'bound':<40}{'feet':>12}{'metres':>12}",
+        f"{'W_read >  W_lane - W_Vmin   (eq. 8)':<40}{ft(b.w_min_m):>12.3f}{b.w_min_m:>12.3f}",
+        f"{'W_read <  W_lane            (eq. 10)':<40}{ft(b.w_max_m):>12.3f}{b.w_max_m:>12.3f}",
+        f"{'L_read >  V S / (R delta)   (eq. 14)':<40}{ft(b.l_min_m):>12.3f}{b.l_min_m:>12.3f}",
+        f"{'L_read <  L_Vmin            (eq. 14)':<40}{ft(b.l_max_m):>12.3f}{b.l_max_m:>12.3f}",
+        f"{'W^2 + L^2 < W_lane^2        (eq. 12)':<40}{ft(b.diagonal_max_m) ** 2:>12.1f}{b.diagonal_max_m**2:>12.3f}",
+        f"{'D_tag <   read interval':<40}{ft(b.tag_spacing_max_m):>12.3f}{b.tag_spacing_max_m:>12.3f}",
+    ]
     if height_m is not None and angle_deg is not None and pitch_deg is not None:
         length, width = read_area(height_m, math.radians(angle_deg), math.radians(pitch_deg))
-        lines += ["", f"read area for h={ft(height_m):.3f} ft, alpha={angle_deg:.2f} deg, theta={pitch_deg:.2f} deg:",
-                  f"  L_read = {ft(length):.3f} ft ({length:.3f} m), W_read = {ft(width):.3f} ft ({width:.3f} m), "
-                  f"D_tag > {ft(b.tag_spacing_min_m(width, length)):.2f} ft (eq. 13)"]
+        lines += [
+            "",
+            f"read area for h={ft(height_m):.3f} ft, alpha={angle_deg:.2f} deg, theta={pitch_deg:.2f} deg:",
+            f"  L_read = {ft(length):.3f} ft ({length:.3f} m), W_read = {ft(width):.3f} ft ({width:.3f} m), "
+            f"D_tag > {ft(b.tag_spacing_min_m(width, length)):.2f} ft (eq. 13)",
+        ]
         lines += [f"  {'ok  ' if good else 'FAIL'} {name}" for name, good in check(b, length, width).items()]
     design = search(b)
     if design is None:
         lines += ["", "search: no h/alpha/theta meets every bound"]
     else:
-        lines += ["", "search (longest read area meeting every bound with a 1 % margin):",
-                  f"  h = {ft(design.height_m):.3f} ft ({design.height_m:.3f} m), alpha = {design.read_angle_deg:.2f} deg, "
-                  f"theta = {design.pitch_deg:.2f} deg -> L_read = {ft(design.read_length_m):.3f} ft, "
-                  f"W_read = {ft(design.read_width_m):.3f} ft"]
+        lines += [
+            "",
+            "search (longest read area meeting every bound with a 1 % margin):",
+            f"  h = {ft(design.height_m):.3f} ft ({design.height_m:.3f} m), alpha = {design.read_angle_deg:.2f} deg, "
+            f"theta = {design.pitch_deg:.2f} deg -> L_read = {ft(design.read_length_m):.3f} ft, "
+            f"W_read = {ft(design.read_width_m):.3f} ft",
+        ]
     return "\n".join(lines)
 
 

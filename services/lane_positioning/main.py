@@ -1,4 +1,5 @@
 """Zenoh shell of the lane_positioning service: `rfidnav run lane_positioning --profile ...`."""
+
 from __future__ import annotations
 
 import sys

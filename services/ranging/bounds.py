@@ -1,6 +1,7 @@
 """Cramer-Rao bounds on range: a stopped tag (offset unknown) and a passing tag (position, speed,
 offset and a smooth acceleration unknown). The benchmark's bound column and the stopped-tag
 solver's honest sigma rest on these."""
+
 from __future__ import annotations
 
 import math
@@ -12,9 +13,13 @@ from rfidnav.services.ranging.model import K
 from rfidnav.services.ranging.multipath import GroundPath
 
 
-def crlb_range_variance(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray,
-                        ground: GroundPath | None = None, range_m: float | None = None,
-                        channel_jitter_rad: float = 0.0) -> float:
+def crlb_range_variance(
+    frequencies_hz: np.ndarray,
+    phase_sigmas_rad: np.ndarray,
+    ground: GroundPath | None = None,
+    range_m: float | None = None,
+    channel_jitter_rad: float = 0.0,
+) -> float:
     """Cramer-Rao bound on range variance from reads at these frequencies, given each read's
     reported-phase noise sigma_phi (radians, not doubled).
 
@@ -32,7 +37,7 @@ def crlb_range_variance(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray
         return math.inf
     channels, inverse = np.unique(f, return_inverse=True)
     info_per_channel = np.bincount(inverse, weights=w, minlength=channels.size)  # sum 1/sigma^2 (reported)
-    w_psi = 1.0 / (4.0 * (channel_jitter_rad ** 2 + 1.0 / info_per_channel))
+    w_psi = 1.0 / (4.0 * (channel_jitter_rad**2 + 1.0 / info_per_channel))
     if ground is not None and ground.active and range_m is not None:
         slope = -K * channels + ground.doubled_phase_slope(channels, range_m)
     else:
@@ -52,12 +57,21 @@ class SpeedReports:
     scale_sigma: float
 
 
-def crlb_moving_range_variance(times_s: np.ndarray, frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray,
-                               along_m: np.ndarray, lane_offset_m: float, at_s: np.ndarray,
-                               speed_prior_sigma_mps: float | None, channel_jitter_rad: float = 0.0,
-                               ground: GroundPath | None = None, *, acceleration_sigma_mps2: float | None = None,
-                               acceleration_knot_s: float = 0.5,
-                               speed_reports: SpeedReports | None = None) -> np.ndarray:
+def crlb_moving_range_variance(
+    times_s: np.ndarray,
+    frequencies_hz: np.ndarray,
+    phase_sigmas_rad: np.ndarray,
+    along_m: np.ndarray,
+    lane_offset_m: float,
+    at_s: np.ndarray,
+    speed_prior_sigma_mps: float | None,
+    channel_jitter_rad: float = 0.0,
+    ground: GroundPath | None = None,
+    *,
+    acceleration_sigma_mps2: float | None = None,
+    acceleration_knot_s: float = 0.5,
+    speed_reports: SpeedReports | None = None,
+) -> np.ndarray:
     """Cramer-Rao bound on the range variance of a passing tag, at each time of ``at_s`` from
     the reads (and speed reports) before it, with position, speed and the common offset unknown.
 
@@ -94,8 +108,11 @@ def crlb_moving_range_variance(times_s: np.ndarray, frequencies_hz: np.ndarray, 
     jittered = channel_jitter_rad > 0
     # parameters: u_0, v_0, phi0, [acceleration knots], [scale s], [channel offsets]
     t_end = max(float(t[-1]), float(np.max(at_s)))
-    knots = (np.arange(t[0], t_end + acceleration_knot_s, acceleration_knot_s)
-             if acceleration_sigma_mps2 is not None else np.zeros(0))
+    knots = (
+        np.arange(t[0], t_end + acceleration_knot_s, acceleration_knot_s)
+        if acceleration_sigma_mps2 is not None
+        else np.zeros(0)
+    )
     use_reports = acceleration_sigma_mps2 is not None and speed_reports is not None
     first_knot = 3
     scale_index = first_knot + knots.size
@@ -128,13 +145,13 @@ def crlb_moving_range_variance(times_s: np.ndarray, frequencies_hz: np.ndarray, 
         G[np.arange(t.size), first_channel + channel_of] = 1.0
     prior = np.zeros(n_par)
     if not use_reports and speed_prior_sigma_mps is not None and speed_prior_sigma_mps > 0:
-        prior[1] = 1.0 / speed_prior_sigma_mps ** 2
+        prior[1] = 1.0 / speed_prior_sigma_mps**2
     if knots.size:
-        prior[first_knot:scale_index] = 1.0 / acceleration_sigma_mps2 ** 2
+        prior[first_knot:scale_index] = 1.0 / acceleration_sigma_mps2**2
     if use_reports:
-        prior[scale_index] = 1.0 / speed_reports.scale_sigma ** 2
+        prior[scale_index] = 1.0 / speed_reports.scale_sigma**2
     if jittered:
-        prior[first_channel:] = 1.0 / (4.0 * channel_jitter_rad ** 2)
+        prior[first_channel:] = 1.0 / (4.0 * channel_jitter_rad**2)
     events = [(float(x), 0, i) for i, x in enumerate(t)]
     if use_reports:
         report_t = np.asarray(speed_reports.times_s, dtype=float)
@@ -156,7 +173,7 @@ def crlb_moving_range_variance(times_s: np.ndarray, frequencies_hz: np.ndarray, 
                 J += w[i] * np.outer(G[i], G[i])
                 reads += 1
             else:
-                J += np.outer(grad_v_reports[i], grad_v_reports[i]) / speed_reports.white_sigma_mps ** 2
+                J += np.outer(grad_v_reports[i], grad_v_reports[i]) / speed_reports.white_sigma_mps**2
             n += 1
         if reads < 3:
             continue

@@ -8,6 +8,7 @@ frequency: its slope is 2m (eq. 3.2: phi_o = m f + b), equivalent to a range bia
 Beyond the thesis: with the antenna and tag heights, recordings at several distances also give
 the road's two-ray reflection coefficient (``multipath.py``), which ranging then models.
 """
+
 from __future__ import annotations
 
 import csv
@@ -21,7 +22,6 @@ import numpy as np
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 from rfidnav.services.ranging.model import K
 from rfidnav.services.ranging.multipath import doubled_phase
-
 
 READS_HEADER = ("time_s", "antenna", "epc", "frequency_hz", "phase_rad", "rssi_dbm")
 VELOCITY_HEADER = ("time_s", "epc", "speed_mps")
@@ -57,9 +57,15 @@ def read_reads_csv(path: str | Path) -> list[CsvRead]:
     for line, row in _rows(path, READS_HEADER):
         try:
             doppler = row.get("doppler_hz")
-            values = CsvRead(float(row["time_s"]), int(row["antenna"]), row["epc"].strip().lower(),
-                             float(row["frequency_hz"]), float(row["phase_rad"]), float(row["rssi_dbm"]),
-                             float(doppler) if doppler not in (None, "") else None)
+            values = CsvRead(
+                float(row["time_s"]),
+                int(row["antenna"]),
+                row["epc"].strip().lower(),
+                float(row["frequency_hz"]),
+                float(row["phase_rad"]),
+                float(row["rssi_dbm"]),
+                float(doppler) if doppler not in (None, "") else None,
+            )
         except (TypeError, ValueError) as exc:
             raise CsvFormatError(f"{path}:{line}: {exc}") from None
         if not all(math.isfinite(v) for v in (values.time_s, values.frequency_hz, values.phase_rad)):
@@ -130,8 +136,12 @@ def _fit_slope(recordings, heights, reflection: float):
     return slope2, rss, max(channels - len(parts) - 1, 1), den, channels
 
 
-def calibrate(reads: list[CsvRead], distance_m: float, heights: tuple[float, float] | None = None,
-              more: tuple[tuple[list[CsvRead], float], ...] = ()) -> OffsetCalibration:
+def calibrate(
+    reads: list[CsvRead],
+    distance_m: float,
+    heights: tuple[float, float] | None = None,
+    more: tuple[tuple[list[CsvRead], float], ...] = (),
+) -> OffsetCalibration:
     """Fit the offset slope m (thesis eq. 3.2) from static recordings at known distances.
 
     With ``heights`` (antenna, tag, metres, from the site) the two-ray ground reflection Gamma is
@@ -157,13 +167,20 @@ def calibrate(reads: list[CsvRead], distance_m: float, heights: tuple[float, flo
         gamma_sigma = math.sqrt(2 * sigma2 / curvature) if curvature > 0 else float("inf")
     slope = slope2 / 2  # the doubled offset has slope 2m
     first = _channel_offsets(reads, distance_m, heights, float(grid[best]))
-    intercept2 = float(np.average(first[1] - slope2 * (first[0] - np.average(first[0], weights=first[2])),
-                                  weights=first[2]))
-    return OffsetCalibration(slope_rad_per_hz=float(slope), slope_sigma_rad_per_hz=math.sqrt(sigma2 / den) / 2,
-                             intercept_rad=intercept2 / 2, range_bias_m=float(slope * C / (4 * math.pi)),
-                             channels=channels, reads=sum(len(r) for r, _ in recordings),
-                             ground_reflection=float(grid[best]), ground_reflection_sigma=gamma_sigma,
-                             residual_rad=math.sqrt(rss_best / sum(len(rows) for rows, _ in recordings)))
+    intercept2 = float(
+        np.average(first[1] - slope2 * (first[0] - np.average(first[0], weights=first[2])), weights=first[2])
+    )
+    return OffsetCalibration(
+        slope_rad_per_hz=float(slope),
+        slope_sigma_rad_per_hz=math.sqrt(sigma2 / den) / 2,
+        intercept_rad=intercept2 / 2,
+        range_bias_m=float(slope * C / (4 * math.pi)),
+        channels=channels,
+        reads=sum(len(r) for r, _ in recordings),
+        ground_reflection=float(grid[best]),
+        ground_reflection_sigma=gamma_sigma,
+        residual_rad=math.sqrt(rss_best / sum(len(rows) for rows, _ in recordings)),
+    )
 
 
 def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
@@ -173,5 +190,7 @@ def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
         return {}
     data = json.loads(Path(path).read_text())
     entries = {**data.get("antennas", {}), **data.get("tags", {})}
-    return {key: AntennaCalibration(value["slope_rad_per_hz"], value.get("ground_reflection", 0.0))
-            for key, value in entries.items()}
+    return {
+        key: AntennaCalibration(value["slope_rad_per_hz"], value.get("ground_reflection", 0.0))
+        for key, value in entries.items()
+    }

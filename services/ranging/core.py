@@ -7,6 +7,7 @@ geometry: a tag seen by an antenna that faces oncoming traffic is approaching, a
 v_r = -v * sqrt(1 - d_perp^2 / r^2), with d_perp the antenna's closest-approach offset to the
 road's lanes and r the current range estimate. For ``multifreq`` this is only a prior.
 """
+
 from __future__ import annotations
 
 import math
@@ -66,8 +67,7 @@ class RangingCore(CoreBase):
             return []  # the same measurement delivered by the other path (tag memory and V2X)
         if last is not None and report.time_s < last.time_s:
             return self.reject("superseded_velocity", f"{report.epc} t={report.time_s} is older than the last report")
-        self._velocity[report.epc] = _Velocity(report.time_s, report.speed_mps, report.speed_sigma_mps,
-                                               report.sequence)
+        self._velocity[report.epc] = _Velocity(report.time_s, report.speed_mps, report.speed_sigma_mps, report.sequence)
         return []
 
     def _antenna(self, rsu_id: str, antenna_id: int) -> Antenna | None:
@@ -86,8 +86,9 @@ class RangingCore(CoreBase):
         """The site geometry (each lane's closest-approach offset, whether traffic in the beam
         approaches) and the latest injected speed, if recent."""
         road = self.site.road(self.site.rsu(rsu_id).road_id)
-        offsets = tuple(perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
-                        for lane in road.lanes)
+        offsets = tuple(
+            perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m) for lane in road.lanes
+        )
         facing_oncoming = math.cos(math.radians(antenna.yaw_deg)) * road.lanes[0].direction < 0
         sign = -1.0 if facing_oncoming else 1.0
         velocity = self._recent_velocity(epc, time_s)
@@ -108,8 +109,10 @@ class RangingCore(CoreBase):
             ranger = self._rangers[key] = self._new_ranger(antenna, read.epc)
         motion = self._motion_prior(rsu_id, antenna, read.epc, read.time_s)
         limits = (max(min(motion.lane_offsets_m) - 0.5, 0.0), antenna.max_range_m + 10.0)
-        result = ranger.estimate(PhaseRead(read.time_s, read.frequency_hz, read.phase_rad, read.peak_rssi_dbm,
-                                           read.doppler_hz), ReadContext(motion, limits, antenna.max_range_m))
+        result = ranger.estimate(
+            PhaseRead(read.time_s, read.frequency_hz, read.phase_rad, read.peak_rssi_dbm, read.doppler_hz),
+            ReadContext(motion, limits, antenna.max_range_m),
+        )
         if result is None:
             return []
         quality = list(result.flags)
@@ -119,26 +122,53 @@ class RangingCore(CoreBase):
             quality.insert(0, RangeQuality.OK)
         road = self.site.road(self.site.rsu(rsu_id).road_id)
         lane = None if result.lane_index is None else road.lanes[result.lane_index].index
-        estimate = dict(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
-                        reads_used=result.reads_used, raw_range_m=result.raw_range_m, lane=lane,
-                        lane_probability=None if lane is None else result.lane_probability)
+        estimate = dict(
+            range_m=result.range_m,
+            sigma_m=result.sigma_m,
+            range_rate_mps=result.range_rate_mps,
+            reads_used=result.reads_used,
+            raw_range_m=result.raw_range_m,
+            lane=lane,
+            lane_probability=None if lane is None else result.lane_probability,
+        )
         self.estimates += 1
-        return [Output("range", {"rsu": rsu_id, "antenna": read.antenna_id, "epc": read.epc}, RangeEstimate(
-            rsu_id=rsu_id, antenna_id=read.antenna_id, epc=read.epc, time_s=read.time_s, method=self.method,
-            quality=quality, **estimate))]
+        return [
+            Output(
+                "range",
+                {"rsu": rsu_id, "antenna": read.antenna_id, "epc": read.epc},
+                RangeEstimate(
+                    rsu_id=rsu_id,
+                    antenna_id=read.antenna_id,
+                    epc=read.epc,
+                    time_s=read.time_s,
+                    method=self.method,
+                    quality=quality,
+                    **estimate,
+                ),
+            )
+        ]
 
     def _new_ranger(self, antenna: Antenna, epc: str) -> Ranger:
         site_default = AntennaCalibration(antenna.phase_offset_slope_rad_per_hz, antenna.ground_reflection)
-        cal = self.calibration.get(f"{antenna.antenna_id}/{epc}",
-                                   self.calibration.get(str(antenna.antenna_id), site_default))
+        cal = self.calibration.get(
+            f"{antenna.antenna_id}/{epc}", self.calibration.get(str(antenna.antenna_id), site_default)
+        )
         slope = cal.slope_rad_per_hz
         if self.method == "thesis":
             params = self.thesis if not slope else replace(self.thesis, offset_slope_rad_per_hz=slope)
             return ThesisRanger(params)
-        ground = GroundPath(antenna.height_m, self.site.vehicle_tag_height_m, cal.ground_reflection) \
-            if cal.ground_reflection else None
-        return MultiFreqEstimator(replace(self.multifreq, offset_slope_rad_per_hz=slope or
-                                          self.multifreq.offset_slope_rad_per_hz, ground=ground or self.multifreq.ground))
+        ground = (
+            GroundPath(antenna.height_m, self.site.vehicle_tag_height_m, cal.ground_reflection)
+            if cal.ground_reflection
+            else None
+        )
+        return MultiFreqEstimator(
+            replace(
+                self.multifreq,
+                offset_slope_rad_per_hz=slope or self.multifreq.offset_slope_rad_per_hz,
+                ground=ground or self.multifreq.ground,
+            )
+        )
 
     def diagnostics(self) -> dict[str, float | int | str]:
         return {"estimates": self.estimates, "tags_tracked": len(self._rangers), "method": self.method}

@@ -1,4 +1,5 @@
 """Zenoh shell of the ranging service: `rfidnav run ranging --profile ...`."""
+
 from __future__ import annotations
 
 import sys

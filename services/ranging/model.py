@@ -1,6 +1,7 @@
 """The measurement model the multi-frequency estimators share: constants, reader/tag parameters,
 per-read phase noise, what the site and the injected speed say about a tag's motion, and the
 result both estimators return."""
+
 from __future__ import annotations
 
 import math

@@ -14,6 +14,7 @@ at the cost of halving the unambiguous step to lambda/4. Then:
 
 The shared measurement model is in ``model``, the Cramer-Rao bounds in ``bounds``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -44,37 +45,81 @@ class MultiFreqEstimator:
             return self.tracker.result().range_m
         return self.static.last_range_m
 
-    def update(self, time_s: float, frequency_hz: float, phase_rad: float, rssi_dbm: float | None,
-               motion: MotionPrior, range_limits: tuple[float, float],
-               doppler_hz: float | None = None) -> MultiFreqResult | None:
+    def update(
+        self,
+        time_s: float,
+        frequency_hz: float,
+        phase_rad: float,
+        rssi_dbm: float | None,
+        motion: MotionPrior,
+        range_limits: tuple[float, float],
+        doppler_hz: float | None = None,
+    ) -> MultiFreqResult | None:
         if motion.stopped:
             self.tracker = None
             return self.static.update(time_s, frequency_hz, phase_rad, rssi_dbm, range_limits)
         self.static.reset()  # the tag moves: the stopped tag's reads belong to another range
         if self.tracker is None:
-            self.tracker = PhaseTracker(motion.lane_offsets_m, motion.radial_sign < 0, range_limits,
-                                        TrackerParams(offset_slope_rad_per_hz=self.params.offset_slope_rad_per_hz,
-                                                      rssi_at_1m_dbm=self.params.rssi_at_1m_dbm,
-                                                      channel_offset_sigma_rad=self.params.channel_offset_sigma_rad,
-                                                      ground=self.params.ground))
+            self.tracker = PhaseTracker(
+                motion.lane_offsets_m,
+                motion.radial_sign < 0,
+                range_limits,
+                TrackerParams(
+                    offset_slope_rad_per_hz=self.params.offset_slope_rad_per_hz,
+                    rssi_at_1m_dbm=self.params.rssi_at_1m_dbm,
+                    channel_offset_sigma_rad=self.params.channel_offset_sigma_rad,
+                    ground=self.params.ground,
+                ),
+            )
         speed = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
-        result = self.tracker.update(time_s, frequency_hz, phase_rad, self.static.phase_sigma(rssi_dbm), speed,
-                                     motion.speed_time_s, rssi_dbm, doppler_hz)
+        result = self.tracker.update(
+            time_s,
+            frequency_hz,
+            phase_rad,
+            self.static.phase_sigma(rssi_dbm),
+            speed,
+            motion.speed_time_s,
+            rssi_dbm,
+            doppler_hz,
+        )
         if result is None:
             return None
         channels = len(self.tracker.channels)
-        return MultiFreqResult(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
-                               reads_used=self.tracker.reads, channels=channels, warming_up=channels < 3,
-                               ambiguous=result.ambiguous, crlb_sigma_m=result.sigma_m,
-                               lane_index=result.lane_index, lane_probability=result.lane_probability)
+        return MultiFreqResult(
+            range_m=result.range_m,
+            sigma_m=result.sigma_m,
+            range_rate_mps=result.range_rate_mps,
+            reads_used=self.tracker.reads,
+            channels=channels,
+            warming_up=channels < 3,
+            ambiguous=result.ambiguous,
+            crlb_sigma_m=result.sigma_m,
+            lane_index=result.lane_index,
+            lane_probability=result.lane_probability,
+        )
 
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
-        result = self.update(read.time_s, read.frequency_hz, read.phase_rad, read.rssi_dbm, context.motion,
-                             context.range_limits_m, read.doppler_hz)
+        result = self.update(
+            read.time_s,
+            read.frequency_hz,
+            read.phase_rad,
+            read.rssi_dbm,
+            context.motion,
+            context.range_limits_m,
+            read.doppler_hz,
+        )
         if result is None:
             return None
-        flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + \
-            ((RangeQuality.AMBIGUOUS,) if result.ambiguous else ())
-        return Estimate(range_m=result.range_m, sigma_m=max(result.sigma_m, 1e-4), range_rate_mps=result.range_rate_mps,
-                        reads_used=result.reads_used, flags=flags, used_velocity=context.motion.speed_mps is not None,
-                        lane_index=result.lane_index, lane_probability=result.lane_probability)
+        flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + (
+            (RangeQuality.AMBIGUOUS,) if result.ambiguous else ()
+        )
+        return Estimate(
+            range_m=result.range_m,
+            sigma_m=max(result.sigma_m, 1e-4),
+            range_rate_mps=result.range_rate_mps,
+            reads_used=result.reads_used,
+            flags=flags,
+            used_velocity=context.motion.speed_mps is not None,
+            lane_index=result.lane_index,
+            lane_probability=result.lane_probability,
+        )

@@ -13,6 +13,7 @@ and 1.2 m heights it biases ranges at 2-10 m by 0.1-0.3 m, ten times the noise f
 is a property of the site (the road surface, the antenna height), so calibration estimates it
 once, with the offset slope, and ranging subtracts the term.
 """
+
 from __future__ import annotations
 
 import math
@@ -41,8 +42,10 @@ class GroundPath:
 
     def doubled_phase_slope(self, frequency_hz, range_m, step_m: float = 1e-4):
         """d doubled_phase / d range (radians per metre), by a central difference."""
-        return (self.doubled_phase(frequency_hz, np.asarray(range_m) + step_m)
-                - self.doubled_phase(frequency_hz, np.asarray(range_m) - step_m)) / (2 * step_m)
+        return (
+            self.doubled_phase(frequency_hz, np.asarray(range_m) + step_m)
+            - self.doubled_phase(frequency_hz, np.asarray(range_m) - step_m)
+        ) / (2 * step_m)
 
 
 def doubled_phase(frequency_hz, range_m, antenna_height_m: float, tag_height_m: float, reflection: float):

@@ -1,6 +1,7 @@
 """What every ranging method offers the ranging core: one read and its context in, one range
 estimate (or nothing yet) out. The multi-frequency estimator and the thesis method both
 implement ``Ranger``; the core turns an ``Estimate`` into the published ``RangeEstimate``."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

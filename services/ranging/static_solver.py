@@ -3,6 +3,7 @@ phi0 common to all channels, and R is the maximum of the frequency periodogram
 |sum_n w_n exp(j(psi'_n + K f_n R))| (an FFT over the channel grid, refined locally): the
 maximum-likelihood estimate, which reaches the Cramer-Rao bound at good SNR. No chain, nothing
 to drift (a zero-velocity update)."""
+
 from __future__ import annotations
 
 import math
@@ -33,7 +34,7 @@ class StaticRanger:
     _channels: dict = field(default_factory=dict, init=False)
     _rssi: deque = field(default_factory=lambda: deque(maxlen=50), init=False)
     last_range_m: float | None = field(default=None, init=False)
-    _last: "MultiFreqResult | None" = field(default=None, init=False)
+    _last: MultiFreqResult | None = field(default=None, init=False)
     _last_time: float = field(default=-math.inf, init=False)
 
     def phase_sigma(self, rssi_dbm: float | None) -> float:
@@ -45,11 +46,17 @@ class StaticRanger:
         self._rssi.clear()
         self._last = None
 
-    def update(self, time_s: float, frequency_hz: float, phase_rad: float, rssi_dbm: float | None,
-               range_limits: tuple[float, float] = (0.0, 80.0)) -> MultiFreqResult | None:
+    def update(
+        self,
+        time_s: float,
+        frequency_hz: float,
+        phase_rad: float,
+        rssi_dbm: float | None,
+        range_limits: tuple[float, float] = (0.0, 80.0),
+    ) -> MultiFreqResult | None:
         sigma_psi = 2.0 * self.phase_sigma(rssi_dbm)
-        w = 1.0 / sigma_psi ** 2
-        w_jitter = 1.0 / (sigma_psi ** 2 + 4.0 * self.params.channel_offset_sigma_rad ** 2)
+        w = 1.0 / sigma_psi**2
+        w_jitter = 1.0 / (sigma_psi**2 + 4.0 * self.params.channel_offset_sigma_rad**2)
         phasor = complex(math.cos(2.0 * phase_rad), math.sin(2.0 * phase_rad))
         terms = (w * phasor, w, w_jitter * phasor, w_jitter)
         channel = round(frequency_hz / 1e5)
@@ -91,8 +98,9 @@ class StaticRanger:
         if r0 is None:
             return None
         self.last_range_m = r0
-        crlb = crlb_range_variance(f, 1.0 / np.sqrt(w) / 2.0, self.params.ground, r0,
-                                   self.params.channel_offset_sigma_rad)
+        crlb = crlb_range_variance(
+            f, 1.0 / np.sqrt(w) / 2.0, self.params.ground, r0, self.params.channel_offset_sigma_rad
+        )
         # Honest sigma: the bound, scaled by how well the reads fit the one range: chi-square of
         # the residual angles (2 - 2 cos, ~angle^2, from the channel sums), each read weighted
         # with its channel's offset jitter added, as the bound counts it.
@@ -102,13 +110,20 @@ class StaticRanger:
         coherent = abs(complex(np.sum(z_jitter * np.exp(1j * model))))
         chi2 = 2.0 * max(w_jitter - coherent, 0.0) / max(reads - 2, 1)
         var = crlb * max(chi2, 1.0) if math.isfinite(crlb) else 1e4  # one channel: no range yet
-        var = max(var, plateau_m ** 2)  # a two-ray plateau is wider than the local bound
+        var = max(var, plateau_m**2)  # a two-ray plateau is wider than the local bound
         warming = f.size < self.params.min_channels
         if warming or ambiguous:
             var = max(var, 1.0)
-        return MultiFreqResult(range_m=max(r0, 0.0), sigma_m=math.sqrt(var), range_rate_mps=0.0,
-                               reads_used=reads, channels=f.size, warming_up=warming, ambiguous=ambiguous,
-                               crlb_sigma_m=math.sqrt(crlb) if math.isfinite(crlb) else 100.0)
+        return MultiFreqResult(
+            range_m=max(r0, 0.0),
+            sigma_m=math.sqrt(var),
+            range_rate_mps=0.0,
+            reads_used=reads,
+            channels=f.size,
+            warming_up=warming,
+            ambiguous=ambiguous,
+            crlb_sigma_m=math.sqrt(crlb) if math.isfinite(crlb) else 100.0,
+        )
 
     def _log_prior(self, ranges: np.ndarray) -> np.ndarray:
         """Coarse RSSI ranging as soft evidence, to break near-ties between periodogram lobes."""
@@ -125,8 +140,15 @@ class Peak(NamedTuple):
     spread_m: float = 0.0  # posterior 1-sigma over the refinement window (two-ray model only)
 
 
-def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: float, hi: float,
-                     log_prior=None, ground: GroundPath | None = None) -> Peak:
+def periodogram_peak(
+    f: np.ndarray,
+    residual: np.ndarray,
+    w: np.ndarray,
+    lo: float,
+    hi: float,
+    log_prior=None,
+    ground: GroundPath | None = None,
+) -> Peak:
     """argmax over R in [lo, hi] of |sum w exp(j(residual + K f R))| + log_prior(R), and whether
     it is ambiguous. With w = 1/sigma^2, the modulus is the phase log-likelihood profiled over
     the common offset phi0, so a log-prior adds to it directly. With a ``ground`` path the final
@@ -139,8 +161,9 @@ def periodogram_peak(f: np.ndarray, residual: np.ndarray, w: np.ndarray, lo: flo
     return channel_periodogram_peak(f, z, lo, hi, log_prior, ground)
 
 
-def channel_periodogram_peak(f: np.ndarray, z: np.ndarray, lo: float, hi: float, log_prior=None,
-                             ground: GroundPath | None = None) -> Peak:
+def channel_periodogram_peak(
+    f: np.ndarray, z: np.ndarray, lo: float, hi: float, log_prior=None, ground: GroundPath | None = None
+) -> Peak:
     """``periodogram_peak`` from per-channel sums: ``f`` the distinct channel frequencies, ``z``
     each channel's sum of w exp(j residual)."""
     lo = max(lo, -5.0)

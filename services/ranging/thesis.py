@@ -17,6 +17,7 @@ several (j, k) pairs and the winners averaged, then smoothed by the 2-state filt
 eqs. 2.12-2.18 (filterpy's KalmanFilter; its update is the covariance form of eq. 2.18's
 information form, algebraically the same).
 """
+
 from __future__ import annotations
 
 import math
@@ -73,8 +74,9 @@ class ThesisResult:
     warming_up: bool
 
 
-def radial_velocity(motion: MotionPrior, time_s: float, range_m: float | None,
-                    max_range_m: float) -> tuple[float, float] | None:
+def radial_velocity(
+    motion: MotionPrior, time_s: float, range_m: float | None, max_range_m: float
+) -> tuple[float, float] | None:
     """(v_r, sigma) projected from the injected road speed, or None without one: the thesis
     needs the radial velocity itself, v_r = -v * sqrt(1 - d_perp^2 / r^2) on the approach."""
     if motion.speed_mps is None:
@@ -108,14 +110,22 @@ class ThesisRanger:
         result = self.update(read.time_s, read.frequency_hz, read.phase_rad, radial[0] if radial else 0.0)
         if result is None:
             return None
-        flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + \
-            ((RangeQuality.COASTING,) if result.raw_range_m is None else ())
-        return Estimate(range_m=result.range_m, sigma_m=result.sigma_m, range_rate_mps=result.range_rate_mps,
-                        reads_used=result.pairs_used, flags=flags, used_velocity=radial is not None,
-                        raw_range_m=result.raw_range_m)
+        flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + (
+            (RangeQuality.COASTING,) if result.raw_range_m is None else ()
+        )
+        return Estimate(
+            range_m=result.range_m,
+            sigma_m=result.sigma_m,
+            range_rate_mps=result.range_rate_mps,
+            reads_used=result.pairs_used,
+            flags=flags,
+            used_velocity=radial is not None,
+            raw_range_m=result.raw_range_m,
+        )
 
-    def update(self, time_s: float, frequency_hz: float, phase_rad: float,
-               radial_velocity_mps: float) -> ThesisResult | None:
+    def update(
+        self, time_s: float, frequency_hz: float, phase_rad: float, radial_velocity_mps: float
+    ) -> ThesisResult | None:
         p = self.params
         phase = phase_rad % PHASE_PERIOD
         if self._history:
@@ -195,8 +205,11 @@ class ThesisRanger:
         cost = np.zeros_like(d_i)
         for k in ks:
             d_k = d_i - (i.displacement_m - k.displacement_m)
-            n_ik = (-4 * math.pi * (k.frequency_hz * d_k - i.frequency_hz * d_i) / C
-                    + m * (k.frequency_hz - i.frequency_hz) - (k.phase_rad - i.phase_rad)) / PHASE_PERIOD
+            n_ik = (
+                -4 * math.pi * (k.frequency_hz * d_k - i.frequency_hz * d_i) / C
+                + m * (k.frequency_hz - i.frequency_hz)
+                - (k.phase_rad - i.phase_rad)
+            ) / PHASE_PERIOD
             cost += np.abs(np.round(n_ik) - n_ik)
         if average is not None:
             cost = cost + p.beta * np.abs(d_i - average)
@@ -208,11 +221,12 @@ class ThesisRanger:
         if raw is None and self._kf is None:
             return None
         if self._kf is None:
+            assert raw is not None  # (returned above otherwise)
             kf = KalmanFilter(dim_x=2, dim_z=2)
             kf.x = np.array([raw[0], radial_velocity])
-            kf.P = np.diag([p.range_noise_m ** 2 * 4, p.velocity_noise_mps ** 2])
+            kf.P = np.diag([p.range_noise_m**2 * 4, p.velocity_noise_mps**2])
             kf.H = np.eye(2)
-            kf.R = np.diag([p.range_noise_m ** 2, p.velocity_noise_mps ** 2])
+            kf.R = np.diag([p.range_noise_m**2, p.velocity_noise_mps**2])
             self._kf, self._kf_time = kf, time_s
         else:
             kf = self._kf
@@ -220,7 +234,7 @@ class ThesisRanger:
             self._kf_time = time_s
             kf.F = np.array([[1.0, dt], [0.0, 1.0]])
             g = np.array([[0.0], [1.0]])
-            kf.Q = g @ g.T * p.process_noise ** 2 * max(dt, 1e-3)
+            kf.Q = g @ g.T * p.process_noise**2 * max(dt, 1e-3)
             kf.predict()
             if raw is not None:
                 kf.update(np.array([raw[0], radial_velocity]))

@@ -10,7 +10,8 @@ the speedometer's lag behind the time its reports carry (wheel-speed and CAN fil
 report stamped t says v(t - tau); unmodelled, 50 ms of it reads as +-0.1 m/s of error at
 2 m/s^2, 2 % at 5 m/s, which b then chases and the lane inference with it). The site
 geometry gives r = sqrt(u^2 + d^2) with d the lane's closest-approach offset, so the measurement
-is psi = wrap(-K f r + phi0 + e + 2 m f [+ two-ray term]), with H = [-K f u / r, 0, 0, 1, 1, 0]. No
+is psi = wrap(-K f r + phi0 + e + 2 m f [+ two-ray term]), with H = [-K f u / r, 0, 0, 1, 1, 0, 0]
+(K the doubled wavenumber per hertz, not a gain). No
 per-hop phase reset is needed: phi0 is common to all channels, so each hop tests the absolute
 range (a range error dr shows as K * delta_f * dr of phase) and the filter converges on it.
 
@@ -21,6 +22,7 @@ their wrapped-normal innovation likelihood with an outlier floor. Hypotheses far
 are pruned, but one per range bin is kept. The injected speed enters as a measurement of v at its
 own time (its white part as noise, its persistent part as b), never as truth.
 """
+
 from __future__ import annotations
 
 import math
@@ -44,7 +46,6 @@ def doppler_to_radial_mps(doppler_hz, frequency_hz: float):
 @dataclass(frozen=True)
 class TrackerParams:
     range_step_m: float = 0.4  # initial hypotheses along the road
-    speed_step_mps: float = 0.8  # initial hypotheses in speed when no speed is injected
     max_speed_mps: float = 45.0
     jerk_mps3: float = 8.0
     outlier_probability: float = 0.02
@@ -88,7 +89,6 @@ class TrackerResult:
     lane_probability: float  # posterior weight of the best hypothesis' lane over all hypotheses
     hypotheses: int
     ambiguous: bool
-    converged: bool
 
 
 @dataclass
@@ -116,14 +116,20 @@ class PhaseTracker:
         self._channel_offset_var = float(max((2 * self.params.channel_offset_sigma_rad) ** 2, 1e-12))  # doubled
 
     # -- hypotheses ------------------------------------------------------------------------
-    def _spawn(self, t: float, f: float, psi: float, speed: tuple[float, float] | None,
-               radial_candidates: list[float] | None = None) -> None:
+    def _spawn(
+        self,
+        t: float,
+        f: float,
+        psi: float,
+        speed: tuple[float, float] | None,
+        radial_candidates: list[float] | None = None,
+    ) -> None:
         p = self.params
         lo, hi = self.range_limits
         us, lanes = [], []
         for index, d in enumerate(self.lane_offsets_m):
             r = np.arange(max(lo, d + 0.05), hi, p.range_step_m)
-            us.append(np.sqrt(np.maximum(r ** 2 - d ** 2, 0.0)))
+            us.append(np.sqrt(np.maximum(r**2 - d**2, 0.0)))
             lanes.append(np.full(r.size, index))
         u = np.concatenate(us)
         lane = np.concatenate(lanes).astype(np.int64)
@@ -139,7 +145,7 @@ class PhaseTracker:
             r_all = np.hypot(u, d)
             u, lane, d, r_all = (np.repeat(x, candidates.size) for x in (u, lane, d, r_all))
             v = np.tile(candidates, u.size // candidates.size) * r_all / np.maximum(u, 0.5)
-            speed_var = 0.15 ** 2
+            speed_var = 0.15**2
             bias_var = (p.speed_scale_sigma * v) ** 2  # for injected speed that may arrive later
         n = u.size
         r = np.hypot(u, d)
@@ -155,14 +161,14 @@ class PhaseTracker:
         gain = K * f * u / np.maximum(r, 1e-3)
         self.P[:, 0, 0] = var_u
         self.P[:, 0, 3] = self.P[:, 3, 0] = gain * var_u
-        self.P[:, 3, 3] = gain ** 2 * var_u + 0.3 ** 2
+        self.P[:, 3, 3] = gain**2 * var_u + 0.3**2
         self.P[:, 1, 1] = speed_var
         self.P[:, 5, 5] = bias_var
         if speed is not None:  # v = report - b - noise: v and b start anti-correlated
             self.P[:, 1, 5] = self.P[:, 5, 1] = -bias_var
-        self.P[:, 2, 2] = 1.5 ** 2
+        self.P[:, 2, 2] = 1.5**2
         self.P[:, 4, 4] = self._channel_offset_var
-        self.P[:, 6, 6] = p.speed_lag_sigma_s ** 2
+        self.P[:, 6, 6] = p.speed_lag_sigma_s**2
         self.lane, self.ll = lane, np.zeros(n)
         self.time_s = t
         self.channels = {round(f / 1e5)}
@@ -174,14 +180,23 @@ class PhaseTracker:
         return float(min((self.params.speed_scale_sigma * speed[0]) ** 2, 0.8 * speed[1] ** 2))
 
     def _speed_white_var(self, speed: tuple[float, float]) -> float:
-        return float(max(speed[1] ** 2 - self._speed_bias_var(speed), 0.02 ** 2))
+        return float(max(speed[1] ** 2 - self._speed_bias_var(speed), 0.02**2))
 
     def _prune(self) -> None:
         p = self.params
-        rows = kernels.prune_rows(self.x, self.ll, self.lane, self._lane_offsets, float(p.prune_log_likelihood),
-                                  float(p.diversity_bin_m), float(self.range_limits[1]) + 10.0,
-                                  float(p.max_speed_mps) + 5, int(p.max_hypotheses), float(p.merge_u_m),
-                                  float(p.merge_v_mps))
+        rows = kernels.prune_rows(
+            self.x,
+            self.ll,
+            self.lane,
+            self._lane_offsets,
+            float(p.prune_log_likelihood),
+            float(p.diversity_bin_m),
+            float(self.range_limits[1]) + 10.0,
+            float(p.max_speed_mps) + 5,
+            int(p.max_hypotheses),
+            float(p.merge_u_m),
+            float(p.merge_v_mps),
+        )
         if rows.size == 0:
             self.x = None  # nothing physically possible is left: acquire again
             return
@@ -193,9 +208,17 @@ class PhaseTracker:
         self.x, self.P, self.lane, self.ll = self.x[rows], self.P[rows], self.lane[rows], self.ll[rows]
 
     # -- public ----------------------------------------------------------------------------
-    def update(self, t: float, f: float, phase_rad: float, sigma_phase_rad: float,
-               speed: tuple[float, float] | None, speed_time_s: float | None = None,
-               rssi_dbm: float | None = None, doppler_hz: float | None = None) -> TrackerResult | None:
+    def update(
+        self,
+        t: float,
+        f: float,
+        phase_rad: float,
+        sigma_phase_rad: float,
+        speed: tuple[float, float] | None,
+        speed_time_s: float | None = None,
+        rssi_dbm: float | None = None,
+        doppler_hz: float | None = None,
+    ) -> TrackerResult | None:
         """One read. ``speed`` (m/s, sigma) is applied once per report (``speed_time_s``): applying
         the same report at every read would count its scale error many times over."""
         psi = (2.0 * phase_rad) % TWO_PI
@@ -210,8 +233,9 @@ class PhaseTracker:
             return self._acquire(t, f, phase_rad, sigma_phase_rad, rssi_dbm, doppler_hz)
         dt = t - self.time_s
         self.time_s = t
-        fresh = speed is not None and (speed_time_s is None or self._speed_time is None
-                                       or speed_time_s > self._speed_time)
+        fresh = speed is not None and (
+            speed_time_s is None or self._speed_time is None or speed_time_s > self._speed_time
+        )
         age = 0.0
         if fresh:
             self._speed_time = speed_time_s
@@ -228,17 +252,44 @@ class PhaseTracker:
         p = self.params
         sign = -1.0 if self.approaching else 1.0
         # (every argument as the kernels were compiled for: float64 scalars, C-contiguous arrays)
-        kernels.predict_and_report(self.x, self.P, self.ll, float(dt), sign, float(p.jerk_mps3), fresh,
-                                   float(speed[0]) if fresh else 0.0, self._speed_white_var(speed) if fresh else 1.0,
-                                   float(age), hop, self._channel_offset_var, float(p.outlier_probability))
+        kernels.predict_and_report(
+            self.x,
+            self.P,
+            self.ll,
+            float(dt),
+            sign,
+            float(p.jerk_mps3),
+            fresh,
+            float(speed[0]) if fresh else 0.0,
+            self._speed_white_var(speed) if fresh else 1.0,
+            float(age),
+            hop,
+            self._channel_offset_var,
+            float(p.outlier_probability),
+        )
         d = self._lane_offsets[self.lane]
         offset = np.full(d.shape, 0.0) + p.model_offset(f, np.hypot(self.x[:, 0], d))
         use_doppler = doppler_hz is not None and p.doppler_sigma_hz > 0
-        kernels.phase_read(self.x, self.P, self.ll, d, offset, K * f, psi, r_var,
-                           float(p.max_predicted_phase_sigma_rad) ** 2, float(p.outlier_probability),
-                           rssi_dbm is not None, float(rssi_dbm or 0.0), float(p.rssi_at_1m_dbm),
-                           float(p.rssi_sigma_db), use_doppler, sign, float(doppler_to_radial_mps(doppler_hz or 0.0, f)),
-                           float(doppler_to_radial_mps(p.doppler_sigma_hz, f)) ** 2)
+        kernels.phase_read(
+            self.x,
+            self.P,
+            self.ll,
+            d,
+            offset,
+            K * f,
+            psi,
+            r_var,
+            float(p.max_predicted_phase_sigma_rad) ** 2,
+            float(p.outlier_probability),
+            rssi_dbm is not None,
+            float(rssi_dbm or 0.0),
+            float(p.rssi_at_1m_dbm),
+            float(p.rssi_sigma_db),
+            use_doppler,
+            sign,
+            float(doppler_to_radial_mps(doppler_hz or 0.0, f)),
+            float(doppler_to_radial_mps(p.doppler_sigma_hz, f)) ** 2,
+        )
         self.reads += 1
         self.channels.add(channel)
         self._prune()
@@ -246,8 +297,9 @@ class PhaseTracker:
             return None
         return self.result()
 
-    def _acquire(self, t: float, f: float, phase_rad: float, sigma: float, rssi_dbm: float | None,
-                 doppler_hz: float | None) -> TrackerResult | None:
+    def _acquire(
+        self, t: float, f: float, phase_rad: float, sigma: float, rssi_dbm: float | None, doppler_hz: float | None
+    ) -> TrackerResult | None:
         """Phase only: wait for a few reads on one channel, find the radial speeds they cohere at
         (a periodogram over the random read times, plus the reader's Doppler of those reads when
         it reports one), then spawn and replay them."""
@@ -268,7 +320,7 @@ class PhaseTracker:
         if dopplers.size and self.params.doppler_sigma_hz > 0:
             measured = doppler_to_radial_mps(dopplers, f)
             sigma_radial = abs(float(doppler_to_radial_mps(self.params.doppler_sigma_hz, f)))
-            log_like = log_like - 0.5 * np.sum(np.square(grid[:, None] - measured[None, :]), axis=1) / sigma_radial ** 2
+            log_like = log_like - 0.5 * np.sum(np.square(grid[:, None] - measured[None, :]), axis=1) / sigma_radial**2
         peaks = []
         for i in np.argsort(-log_like):
             if all(abs(grid[i] - q) > 0.6 for q in peaks):
@@ -289,8 +341,12 @@ class PhaseTracker:
         floor from the spread of the channels seen (recomputed only when a new channel appears)."""
         if self._floor[0] != len(self.channels):
             freqs = np.array(sorted(self.channels), dtype=float) * 1e5
-            floor = (C / (4 * math.pi) * self.params.systematic_phase_rad
-                     / max(float(np.std(freqs)) * math.sqrt(freqs.size), 1e5))
+            floor = (
+                C
+                / (4 * math.pi)
+                * self.params.systematic_phase_rad
+                / max(float(np.std(freqs)) * math.sqrt(freqs.size), 1e5)
+            )
             self._floor = (len(self.channels), floor)
         return self._floor[1]
 
@@ -307,12 +363,20 @@ class PhaseTracker:
         lane_index = int(self.lane[best])
         r_best = math.hypot(u, self.lane_offsets_m[lane_index])
         # rivals: hypotheses within 3 log-likelihood units of the best
-        r, mixture_var, lane_weight, spread = kernels.bank_summary(self.x, self.P, self.ll, self.lane,
-                                                                   self._lane_offsets, best, 3.0)
+        r, mixture_var, lane_weight, spread = kernels.bank_summary(
+            self.x, self.P, self.ll, self.lane, self._lane_offsets, best, 3.0
+        )
         sigma = math.sqrt(mixture_var + self._systematic_floor() ** 2)
         lane_probability = min(float(lane_weight), 1.0)
         sign = -1.0 if self.approaching else 1.0
-        return TrackerResult(range_m=r, sigma_m=max(sigma, 1e-4), range_rate_mps=sign * v * u / max(r_best, 1e-3),
-                             along_m=u, speed_mps=v, lane_index=lane_index, lane_probability=lane_probability,
-                             hypotheses=int(self.x.shape[0]), ambiguous=spread > 0.5,
-                             converged=len(self.channels) >= 3 and spread <= 0.5)
+        return TrackerResult(
+            range_m=r,
+            sigma_m=max(sigma, 1e-4),
+            range_rate_mps=sign * v * u / max(r_best, 1e-3),
+            along_m=u,
+            speed_mps=v,
+            lane_index=lane_index,
+            lane_probability=lane_probability,
+            hypotheses=int(self.x.shape[0]),
+            ambiguous=spread > 0.5,
+        )

@@ -6,6 +6,7 @@ calls over ~100 hypotheses each operation cost more in call overhead than in ari
 in one call per step. The maths is that of the tracker's docstring, state
 x = [u, v, a, phi0, e, b, tau]; every function works in place on the bank's arrays.
 """
+
 from __future__ import annotations
 
 import math
@@ -48,7 +49,8 @@ def _innovation_variance(P, i: int, H, r_var: float, PH) -> float:
 
 @njit(cache=True)
 def _apply_gain(x, P, i: int, PH, S: float, innovation: float) -> None:
-    """x += K innovation, P -= K (P H^T)^T with K = P H^T / S."""
+    """x += G innovation, P -= G (P H^T)^T with the Kalman gain G = P H^T / S (G, not K: K is the
+    doubled wavenumber everywhere in ranging)."""
     for j in range(N_STATE):
         x[i, j] += PH[j] / S * innovation
     for j in range(N_STATE):
@@ -58,9 +60,21 @@ def _apply_gain(x, P, i: int, PH, S: float, innovation: float) -> None:
 
 
 @njit(cache=True)
-def predict_and_report(x, P, ll, dt: float, sign: float, jerk: float, speed_report: bool, speed: float,
-                       speed_var: float, age: float, hop: bool, channel_offset_var: float,
-                       outlier_probability: float) -> None:
+def predict_and_report(
+    x,
+    P,
+    ll,
+    dt: float,
+    sign: float,
+    jerk: float,
+    speed_report: bool,
+    speed: float,
+    speed_var: float,
+    age: float,
+    hop: bool,
+    channel_offset_var: float,
+    outlier_probability: float,
+) -> None:
     """Constant-acceleration prediction over dt (clipped at rest: a vehicle does not reverse
     through the zone), then an injected speed report (a measurement of v at its own time, less
     the speedometer's unknown lag tau, plus the reports' persistent error: v - a (age + tau) + b;
@@ -68,7 +82,7 @@ def predict_and_report(x, P, ll, dt: float, sign: float, jerk: float, speed_repo
     offset e."""
     n = x.shape[0]
     u_v, u_a, v_a = sign * dt, sign * dt * dt / 2.0, dt
-    g0, g1, g2 = sign * dt ** 3 / 6.0, dt * dt / 2.0, dt
+    g0, g1, g2 = sign * dt**3 / 6.0, dt * dt / 2.0, dt
     q = jerk * jerk
     H = np.zeros(N_STATE)
     H[1], H[5] = 1.0, 1.0
@@ -107,9 +121,26 @@ def predict_and_report(x, P, ll, dt: float, sign: float, jerk: float, speed_repo
 
 
 @njit(cache=True)
-def phase_read(x, P, ll, d, offset, K_f: float, psi: float, r_var: float, max_state_var: float,
-               outlier_probability: float, has_rssi: bool, rssi: float, rssi_at_1m: float, rssi_sigma: float,
-               has_doppler: bool, sign: float, measured_radial: float, doppler_var: float) -> None:
+def phase_read(
+    x,
+    P,
+    ll,
+    d,
+    offset,
+    K_f: float,
+    psi: float,
+    r_var: float,
+    max_state_var: float,
+    outlier_probability: float,
+    has_rssi: bool,
+    rssi: float,
+    rssi_at_1m: float,
+    rssi_sigma: float,
+    has_doppler: bool,
+    sign: float,
+    measured_radial: float,
+    doppler_var: float,
+) -> None:
     """The read's phase (psi = -K f r + phi0 + e + offset), its RSSI (weak ranging evidence) and
     its Doppler (a coarse radial-speed measurement), for every hypothesis."""
     n = x.shape[0]
@@ -145,7 +176,7 @@ def phase_read(x, P, ll, d, offset, K_f: float, psi: float, r_var: float, max_st
             u, v = x[i, 0], x[i, 1]
             rr = max(math.sqrt(u * u + d[i] * d[i]), 1e-3)
             H[:] = 0.0
-            H[0], H[1] = sign * v * d[i] * d[i] / rr ** 3, sign * u / rr
+            H[0], H[1] = sign * v * d[i] * d[i] / rr**3, sign * u / rr
             innovation = measured_radial - sign * v * u / rr
             S = _innovation_variance(P, i, H, doppler_var, PH)
             ll[i] += _log_read_likelihood(innovation, S, outlier_probability, False)
@@ -177,8 +208,19 @@ def _best_of_each(keys, score, rows):
 
 
 @njit(cache=True)
-def prune_rows(x, ll, lane, lane_offsets, prune_log_likelihood: float, diversity_bin_m: float,
-               u_limit: float, v_limit: float, max_hypotheses: int, merge_u_m: float, merge_v_mps: float):
+def prune_rows(
+    x,
+    ll,
+    lane,
+    lane_offsets,
+    prune_log_likelihood: float,
+    diversity_bin_m: float,
+    u_limit: float,
+    v_limit: float,
+    max_hypotheses: int,
+    merge_u_m: float,
+    merge_v_mps: float,
+):
     """The hypotheses to keep, in order: those within ``prune_log_likelihood`` of the best, plus
     the best of each (lane, range bin) however far behind, inside the physical limits, at most
     ``max_hypotheses``; then of those that converged onto the same (lane, u, v) cell, the best."""
@@ -257,7 +299,6 @@ def warm_up() -> None:
     offsets = np.array([3.0])
     d = offsets[lane]
     predict_and_report(x, P, ll, 0.03, -1.0, 8.0, True, 5.0, 0.04, 0.01, True, 0.01, 0.02)
-    phase_read(x, P, ll, d, np.zeros(n), 150.0, 1.0, 0.04, 1.0, 0.02, True, -60.0, -16.0, 12.0, True, -1.0,
-               -4.0, 0.25)
+    phase_read(x, P, ll, d, np.zeros(n), 150.0, 1.0, 0.04, 1.0, 0.02, True, -60.0, -16.0, 12.0, True, -1.0, -4.0, 0.25)
     prune_rows(x, ll, lane, offsets, 25.0, 1.0, 70.0, 50.0, 4000, 0.03, 0.03)
     bank_summary(x, P, ll, lane, offsets, 0, 3.0)

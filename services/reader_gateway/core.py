@@ -4,6 +4,7 @@ The same conversion serves every reader link (the sim-mode air interface today, 
 decoded by the codec tomorrow): scaling of Impinj phase/RSSI/Doppler, ChannelIndex -> Hz via the
 reader's own hop table, and a common time base that stays monotonic per reader.
 """
+
 from __future__ import annotations
 
 import math
@@ -47,8 +48,9 @@ class ReaderGatewayCore(CoreBase):
         """The reader's own frequency table, as its capabilities reported it."""
         binding = self.readers.get(reader_id)
         if binding is not None and table_hz:
-            self.readers[reader_id] = ReaderBinding(binding.reader_id, binding.kind, binding.owner,
-                                                    tuple(table_hz), binding.antennas)
+            self.readers[reader_id] = ReaderBinding(
+                binding.reader_id, binding.kind, binding.owner, tuple(table_hz), binding.antennas
+            )
 
     def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
         if topic != "sim_reader_raw" or not isinstance(message, SimReaderReport):
@@ -72,8 +74,9 @@ class ReaderGatewayCore(CoreBase):
         self.reads_published += len(outputs)
         return outputs
 
-    def _to_tag_read(self, binding: ReaderBinding, clock: _ReaderClock, report: RawTagReport,
-                     host_time_s: float) -> TagRead | None:
+    def _to_tag_read(
+        self, binding: ReaderBinding, clock: _ReaderClock, report: RawTagReport, host_time_s: float
+    ) -> TagRead | None:
         epc = report.epc.lower()
         if not _HEX.match(epc):
             self.reject("bad_epc", report.epc)
@@ -109,5 +112,8 @@ class ReaderGatewayCore(CoreBase):
         )
 
     def diagnostics(self) -> dict[str, float | int | str]:
-        return {"reads_published": self.reads_published, "reader_clock_steps": self.clock_steps,
-                "readers": len(self.readers)}
+        return {
+            "reads_published": self.reads_published,
+            "reader_clock_steps": self.clock_steps,
+            "readers": len(self.readers),
+        }

@@ -8,11 +8,12 @@ failure raises ``LLRPError`` and nothing else.
 
 Numbers are from ../shared/notes/llrp.md and the LLRP 1.0.1 parameter table.
 """
+
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Iterator
 
 VERSION = 1
 HEADER = struct.Struct(">HII")
@@ -58,18 +59,25 @@ class Msg:
     CUSTOM_MESSAGE = 1023
 
 
-RESPONSE_OF = {Msg.GET_READER_CAPABILITIES: Msg.GET_READER_CAPABILITIES_RESPONSE,
-               Msg.SET_READER_CONFIG: Msg.SET_READER_CONFIG_RESPONSE, Msg.ADD_ROSPEC: Msg.ADD_ROSPEC_RESPONSE,
-               Msg.DELETE_ROSPEC: Msg.DELETE_ROSPEC_RESPONSE, Msg.START_ROSPEC: Msg.START_ROSPEC_RESPONSE,
-               Msg.STOP_ROSPEC: Msg.STOP_ROSPEC_RESPONSE, Msg.ENABLE_ROSPEC: Msg.ENABLE_ROSPEC_RESPONSE,
-               Msg.DISABLE_ROSPEC: Msg.DISABLE_ROSPEC_RESPONSE, Msg.ADD_ACCESSSPEC: Msg.ADD_ACCESSSPEC_RESPONSE,
-               Msg.DELETE_ACCESSSPEC: Msg.DELETE_ACCESSSPEC_RESPONSE,
-               Msg.ENABLE_ACCESSSPEC: Msg.ENABLE_ACCESSSPEC_RESPONSE,
-               Msg.CLOSE_CONNECTION: Msg.CLOSE_CONNECTION_RESPONSE}
+RESPONSE_OF = {
+    Msg.GET_READER_CAPABILITIES: Msg.GET_READER_CAPABILITIES_RESPONSE,
+    Msg.SET_READER_CONFIG: Msg.SET_READER_CONFIG_RESPONSE,
+    Msg.ADD_ROSPEC: Msg.ADD_ROSPEC_RESPONSE,
+    Msg.DELETE_ROSPEC: Msg.DELETE_ROSPEC_RESPONSE,
+    Msg.START_ROSPEC: Msg.START_ROSPEC_RESPONSE,
+    Msg.STOP_ROSPEC: Msg.STOP_ROSPEC_RESPONSE,
+    Msg.ENABLE_ROSPEC: Msg.ENABLE_ROSPEC_RESPONSE,
+    Msg.DISABLE_ROSPEC: Msg.DISABLE_ROSPEC_RESPONSE,
+    Msg.ADD_ACCESSSPEC: Msg.ADD_ACCESSSPEC_RESPONSE,
+    Msg.DELETE_ACCESSSPEC: Msg.DELETE_ACCESSSPEC_RESPONSE,
+    Msg.ENABLE_ACCESSSPEC: Msg.ENABLE_ACCESSSPEC_RESPONSE,
+    Msg.CLOSE_CONNECTION: Msg.CLOSE_CONNECTION_RESPONSE,
+}
 
 
 class P:
     """Parameter type numbers."""
+
     ANTENNA_ID = 1
     FIRST_SEEN_UTC = 2
     FIRST_SEEN_UPTIME = 3
@@ -133,44 +141,98 @@ class Impinj:
     RF_DOPPLER = 68
 
 
-TV_SIZES = {1: 2, 2: 8, 3: 8, 4: 8, 5: 8, 6: 1, 7: 2, 8: 2, 9: 4, 10: 2, 11: 2, 12: 2, 13: 12, 14: 2, 15: 2,
-            16: 4, 17: 2, 18: 4, 19: 2, 20: 2}
+TV_SIZES = {
+    1: 2,
+    2: 8,
+    3: 8,
+    4: 8,
+    5: 8,
+    6: 1,
+    7: 2,
+    8: 2,
+    9: 4,
+    10: 2,
+    11: 2,
+    12: 2,
+    13: 12,
+    14: 2,
+    15: 2,
+    16: 4,
+    17: 2,
+    18: 4,
+    19: 2,
+    20: 2,
+}
 _TV_FORMATS = {2: "H", 8: "Q", 1: "b", 4: "I", 12: "12s"}
 
 # Fixed fields of TLV parameters, decoded before any sub-parameters.
 # u8 u16 u32 u64 s16 | u16v: u16 count + u16 items | u32v | utf8v: u16 length + text | bitv: u16 bit
 # count + bytes | rest: all remaining bytes (leaf parameters whose body we keep opaque)
 FIELDS: dict[int, tuple[str, ...]] = {
-    P.UTC_TIMESTAMP: ("u64",), P.REGULATORY_CAPABILITIES: ("u16", "u16"), P.UHF_BAND_CAPABILITIES: (),
+    P.UTC_TIMESTAMP: ("u64",),
+    P.REGULATORY_CAPABILITIES: ("u16", "u16"),
+    P.UHF_BAND_CAPABILITIES: (),
     P.TRANSMIT_POWER_LEVEL_TABLE_ENTRY: ("u16", "s16"),
-    P.FREQUENCY_INFORMATION: ("u8",), P.FREQUENCY_HOP_TABLE: ("u8", "u8", "u32v"),
+    P.FREQUENCY_INFORMATION: ("u8",),
+    P.FREQUENCY_HOP_TABLE: ("u8", "u8", "u32v"),
     P.GENERAL_DEVICE_CAPABILITIES: ("rest",),
-    P.ROSPEC: ("u32", "u8", "u8"), P.RO_BOUNDARY_SPEC: (), P.ROSPEC_START_TRIGGER: ("u8",),
-    P.ROSPEC_STOP_TRIGGER: ("u8", "u32"), P.AISPEC: ("u16v",), P.AISPEC_STOP_TRIGGER: ("u8", "u32"),
-    P.INVENTORY_PARAMETER_SPEC: ("u16", "u8"), P.ACCESSSPEC: ("u32", "u16", "u8", "u8", "u32"),
-    P.ACCESSSPEC_STOP_TRIGGER: ("u8", "u16"), P.ACCESS_COMMAND: (), P.KEEPALIVE_SPEC: ("u8", "u32"),
-    P.ANTENNA_CONFIGURATION: ("u16",), P.RF_TRANSMITTER: ("u16", "u16", "u16"),
-    P.RO_REPORT_SPEC: ("u8", "u16"), P.TAG_REPORT_CONTENT_SELECTOR: ("u16",), P.ACCESS_REPORT_SPEC: ("u8",),
-    P.TAG_REPORT_DATA: (), P.EPC_DATA: ("bitv",), P.READER_EVENT_NOTIFICATION_DATA: (),
-    P.CONNECTION_ATTEMPT_EVENT: ("u16",), P.LLRP_STATUS: ("u16", "utf8v"), P.C1G2_TAG_SPEC: (),
-    P.C1G2_TARGET_TAG: ("rest",), P.C1G2_READ: ("u16", "u32", "u8", "u16", "u16"),
-    P.C1G2_EPC_MEMORY_SELECTOR: ("u8",), P.C1G2_READ_OP_SPEC_RESULT: ("u8", "u16", "u16v"),
+    P.ROSPEC: ("u32", "u8", "u8"),
+    P.RO_BOUNDARY_SPEC: (),
+    P.ROSPEC_START_TRIGGER: ("u8",),
+    P.ROSPEC_STOP_TRIGGER: ("u8", "u32"),
+    P.AISPEC: ("u16v",),
+    P.AISPEC_STOP_TRIGGER: ("u8", "u32"),
+    P.INVENTORY_PARAMETER_SPEC: ("u16", "u8"),
+    P.ACCESSSPEC: ("u32", "u16", "u8", "u8", "u32"),
+    P.ACCESSSPEC_STOP_TRIGGER: ("u8", "u16"),
+    P.ACCESS_COMMAND: (),
+    P.KEEPALIVE_SPEC: ("u8", "u32"),
+    P.ANTENNA_CONFIGURATION: ("u16",),
+    P.RF_TRANSMITTER: ("u16", "u16", "u16"),
+    P.RO_REPORT_SPEC: ("u8", "u16"),
+    P.TAG_REPORT_CONTENT_SELECTOR: ("u16",),
+    P.ACCESS_REPORT_SPEC: ("u8",),
+    P.TAG_REPORT_DATA: (),
+    P.EPC_DATA: ("bitv",),
+    P.READER_EVENT_NOTIFICATION_DATA: (),
+    P.CONNECTION_ATTEMPT_EVENT: ("u16",),
+    P.LLRP_STATUS: ("u16", "utf8v"),
+    P.C1G2_TAG_SPEC: (),
+    P.C1G2_TARGET_TAG: ("rest",),
+    P.C1G2_READ: ("u16", "u32", "u8", "u16", "u16"),
+    P.C1G2_EPC_MEMORY_SELECTOR: ("u8",),
+    P.C1G2_READ_OP_SPEC_RESULT: ("u8", "u16", "u16v"),
 }
 # Impinj custom parameters: subtype -> fields (after vendor and subtype)
 IMPINJ_FIELDS: dict[int, tuple[str, ...]] = {
-    Impinj.TAG_REPORT_CONTENT_SELECTOR: (), Impinj.ENABLE_RF_PHASE_ANGLE: ("u16",),
-    Impinj.ENABLE_PEAK_RSSI: ("u16",), Impinj.ENABLE_RF_DOPPLER: ("u16",), Impinj.RF_PHASE_ANGLE: ("u16",),
-    Impinj.PEAK_RSSI: ("s16",), Impinj.RF_DOPPLER: ("s16",),
+    Impinj.TAG_REPORT_CONTENT_SELECTOR: (),
+    Impinj.ENABLE_RF_PHASE_ANGLE: ("u16",),
+    Impinj.ENABLE_PEAK_RSSI: ("u16",),
+    Impinj.ENABLE_RF_DOPPLER: ("u16",),
+    Impinj.RF_PHASE_ANGLE: ("u16",),
+    Impinj.PEAK_RSSI: ("s16",),
+    Impinj.RF_DOPPLER: ("s16",),
 }
 # Message fixed fields before parameters (custom messages: vendor u32, subtype u8, then per subtype)
 MESSAGE_FIELDS: dict[int, tuple[str, ...]] = {
-    Msg.GET_READER_CAPABILITIES: ("u8",), Msg.SET_READER_CONFIG: ("u8",), Msg.DELETE_ROSPEC: ("u32",),
-    Msg.START_ROSPEC: ("u32",), Msg.STOP_ROSPEC: ("u32",), Msg.ENABLE_ROSPEC: ("u32",),
-    Msg.DISABLE_ROSPEC: ("u32",), Msg.DELETE_ACCESSSPEC: ("u32",), Msg.ENABLE_ACCESSSPEC: ("u32",),
+    Msg.GET_READER_CAPABILITIES: ("u8",),
+    Msg.SET_READER_CONFIG: ("u8",),
+    Msg.DELETE_ROSPEC: ("u32",),
+    Msg.START_ROSPEC: ("u32",),
+    Msg.STOP_ROSPEC: ("u32",),
+    Msg.ENABLE_ROSPEC: ("u32",),
+    Msg.DISABLE_ROSPEC: ("u32",),
+    Msg.DELETE_ACCESSSPEC: ("u32",),
+    Msg.ENABLE_ACCESSSPEC: ("u32",),
 }
 IMPINJ_MESSAGE_FIELDS = {Impinj.ENABLE_EXTENSIONS: ("u32",), Impinj.ENABLE_EXTENSIONS_RESPONSE: ()}
-_SCALAR = {"u8": struct.Struct(">B"), "u16": struct.Struct(">H"), "u32": struct.Struct(">I"),
-           "u64": struct.Struct(">Q"), "s16": struct.Struct(">h")}
+_SCALAR = {
+    "u8": struct.Struct(">B"),
+    "u16": struct.Struct(">H"),
+    "u32": struct.Struct(">I"),
+    "u64": struct.Struct(">Q"),
+    "s16": struct.Struct(">h"),
+}
 
 
 @dataclass(frozen=True)
@@ -188,7 +250,7 @@ class Param:
     subtype: int | None = None
     raw: bytes | None = None  # an unknown parameter, kept as it came
 
-    def find(self, type_: int, subtype: int | None = None) -> "Param | TV | None":
+    def find(self, type_: int, subtype: int | None = None) -> Param | TV | None:
         return next(iter(iter_params(self.children, type_, subtype)), None)
 
 
@@ -233,14 +295,14 @@ def _decode_fields(spec: tuple[str, ...], body: bytes, pos: int, end: int) -> tu
                 (count,) = struct.unpack_from(">H", body, pos)
                 if pos + 2 + count > end:
                     raise LLRPError("string runs past its parameter")
-                values.append(body[pos + 2:pos + 2 + count].decode("utf-8", errors="replace"))
+                values.append(body[pos + 2 : pos + 2 + count].decode("utf-8", errors="replace"))
                 pos += 2 + count
             elif kind == "bitv":
                 (bits,) = struct.unpack_from(">H", body, pos)
                 size = (bits + 7) // 8
                 if pos + 2 + size > end:
                     raise LLRPError("bit field runs past its parameter")
-                values.append((bits, bytes(body[pos + 2:pos + 2 + size])))
+                values.append((bits, bytes(body[pos + 2 : pos + 2 + size])))
                 pos += 2 + size
             elif kind == "rest":
                 values.append(bytes(body[pos:end]))
@@ -284,7 +346,7 @@ def decode_params(body: bytes, pos: int, end: int) -> tuple:
                 raise LLRPError(f"unknown TV parameter {kind}: cannot be skipped")
             if pos + 1 + size > end:
                 raise LLRPError(f"TV parameter {kind} runs past its container")
-            raw = body[pos + 1:pos + 1 + size]
+            raw = body[pos + 1 : pos + 1 + size]
             fmt = _TV_FORMATS[size]
             value = struct.unpack(">" + fmt, raw)[0] if fmt != "12s" else bytes(raw)
             if kind == P.PEAK_RSSI:
@@ -312,7 +374,7 @@ def _decode_tlv(kind: int, body: bytes, start: int, end: int) -> Param:
         vendor, subtype = struct.unpack_from(">II", body, start)
         spec = IMPINJ_FIELDS.get(subtype) if vendor == IMPINJ else None
         if spec is None:
-            return Param(kind, vendor=vendor, subtype=subtype, raw=bytes(body[start + 8:end]))
+            return Param(kind, vendor=vendor, subtype=subtype, raw=bytes(body[start + 8 : end]))
         fields, pos = _decode_fields(spec, body, start + 8, end)
         return Param(kind, fields, decode_params(body, pos, end), vendor, subtype)
     spec = FIELDS.get(kind)
@@ -345,8 +407,38 @@ def encode_param(p: Param | TV) -> bytes:
 
 # -- messages ----------------------------------------------------------------------------------
 # Message types whose body is fixed fields (MESSAGE_FIELDS) then parameters; others stay raw.
-PARAMETER_MESSAGES = {1, 3, 4, 11, 13, 14, 20, 21, 22, 23, 24, 25, 30, 31, 32, 33, 34, 35, 40, 41, 42, 50, 51, 52,
-                      61, 62, 63, 64, 72, 100}
+PARAMETER_MESSAGES = {
+    1,
+    3,
+    4,
+    11,
+    13,
+    14,
+    20,
+    21,
+    22,
+    23,
+    24,
+    25,
+    30,
+    31,
+    32,
+    33,
+    34,
+    35,
+    40,
+    41,
+    42,
+    50,
+    51,
+    52,
+    61,
+    62,
+    63,
+    64,
+    72,
+    100,
+}
 
 
 def encode_message(m: Message) -> bytes:
@@ -441,30 +533,48 @@ def simple(kind: int, msg_id: int, spec_id: int | None = None) -> Message:
     return Message(kind, msg_id, () if spec_id is None else (spec_id,))
 
 
-def rospec(rospec_id: int, antennas: tuple[int, ...] = (0,), report_every_n: int = 1, phase: bool = True,
-           peak_rssi: bool = True, doppler: bool = True, power_index: int | None = None) -> Param:
+def rospec(
+    rospec_id: int,
+    antennas: tuple[int, ...] = (0,),
+    report_every_n: int = 1,
+    phase: bool = True,
+    peak_rssi: bool = True,
+    doppler: bool = True,
+    power_index: int | None = None,
+) -> Param:
     """A ROSpec that inventories until stopped and reports every read with what ranging needs.
 
     Start trigger Null (0) and START_ROSPEC sent explicitly: some readers ignore Immediate.
     ``power_index`` (an index of the reader's transmit power table) adds an AntennaConfiguration
     with an RFTransmitter for each antenna (0: all of them).
     """
-    boundary = Param(P.RO_BOUNDARY_SPEC, children=(Param(P.ROSPEC_START_TRIGGER, (0,)),
-                                                  Param(P.ROSPEC_STOP_TRIGGER, (0, 0))))
-    configs = () if power_index is None else tuple(
-        Param(P.ANTENNA_CONFIGURATION, (antenna,), (Param(P.RF_TRANSMITTER, (1, 1, power_index)),))
-        for antenna in antennas)
+    boundary = Param(
+        P.RO_BOUNDARY_SPEC, children=(Param(P.ROSPEC_START_TRIGGER, (0,)), Param(P.ROSPEC_STOP_TRIGGER, (0, 0)))
+    )
+    configs = (
+        ()
+        if power_index is None
+        else tuple(
+            Param(P.ANTENNA_CONFIGURATION, (antenna,), (Param(P.RF_TRANSMITTER, (1, 1, power_index)),))
+            for antenna in antennas
+        )
+    )
     inventory = Param(P.INVENTORY_PARAMETER_SPEC, (1, 1), configs)  # protocol 1: EPCglobal C1G2
     aispec = Param(P.AISPEC, (tuple(antennas),), (Param(P.AISPEC_STOP_TRIGGER, (0, 0)), inventory))
     # AntennaID, ChannelIndex, PeakRSSI, FirstSeenTimestamp, AccessSpecID: bits of the u16 selector
     selector_bits = (1 << 12) | (1 << 11) | (1 << 10) | (1 << 9) | (1 << 6)
-    selector = Param(P.TAG_REPORT_CONTENT_SELECTOR, (selector_bits,),
-                     (Param(P.C1G2_EPC_MEMORY_SELECTOR, (0,)),))
-    impinj = Param(P.CUSTOM, (), (
-        Param(P.CUSTOM, (1 if phase else 0,), (), IMPINJ, Impinj.ENABLE_RF_PHASE_ANGLE),
-        Param(P.CUSTOM, (1 if peak_rssi else 0,), (), IMPINJ, Impinj.ENABLE_PEAK_RSSI),
-        Param(P.CUSTOM, (1 if doppler else 0,), (), IMPINJ, Impinj.ENABLE_RF_DOPPLER),
-    ), IMPINJ, Impinj.TAG_REPORT_CONTENT_SELECTOR)
+    selector = Param(P.TAG_REPORT_CONTENT_SELECTOR, (selector_bits,), (Param(P.C1G2_EPC_MEMORY_SELECTOR, (0,)),))
+    impinj = Param(
+        P.CUSTOM,
+        (),
+        (
+            Param(P.CUSTOM, (1 if phase else 0,), (), IMPINJ, Impinj.ENABLE_RF_PHASE_ANGLE),
+            Param(P.CUSTOM, (1 if peak_rssi else 0,), (), IMPINJ, Impinj.ENABLE_PEAK_RSSI),
+            Param(P.CUSTOM, (1 if doppler else 0,), (), IMPINJ, Impinj.ENABLE_RF_DOPPLER),
+        ),
+        IMPINJ,
+        Impinj.TAG_REPORT_CONTENT_SELECTOR,
+    )
     report = Param(P.RO_REPORT_SPEC, (2, report_every_n), (selector, impinj))  # 2: upon N tags or end of ROSpec
     return Param(P.ROSPEC, (rospec_id, 0, 0), (boundary, aispec, report))
 
@@ -473,8 +583,9 @@ def add_rospec(msg_id: int, spec: Param) -> Message:
     return Message(Msg.ADD_ROSPEC, msg_id, (), (spec,))
 
 
-def accessspec(accessspec_id: int, rospec_id: int, word_count: int, word_pointer: int = 0,
-               op_spec_id: int = 1) -> Param:
+def accessspec(
+    accessspec_id: int, rospec_id: int, word_count: int, word_pointer: int = 0, op_spec_id: int = 1
+) -> Param:
     """Read ``word_count`` words of user memory (bank 3) with every singulation."""
     # MB=1 (EPC bank), match, pointer 0, empty mask and data: matches every tag
     target = Param(P.C1G2_TARGET_TAG, (bytes([0x40 | 0x20, 0, 0, 0, 0, 0, 0]),))
@@ -493,19 +604,23 @@ def add_accessspec(msg_id: int, spec: Param) -> Message:
 # -- what a reader sends -------------------------------------------------------------------------
 def response(request: Message, code: int = 0, text: str = "") -> Message:
     if request.type == Msg.CUSTOM_MESSAGE:
-        return Message(Msg.CUSTOM_MESSAGE, request.id, (), (status(code, text),), IMPINJ,
-                       Impinj.ENABLE_EXTENSIONS_RESPONSE)
+        return Message(
+            Msg.CUSTOM_MESSAGE, request.id, (), (status(code, text),), IMPINJ, Impinj.ENABLE_EXTENSIONS_RESPONSE
+        )
     kind = RESPONSE_OF.get(request.type)
     if kind is None:
         return Message(Msg.ERROR_MESSAGE, request.id, (), (status(108 if code == 0 else code, text or "unsupported"),))
     return Message(kind, request.id, (), (status(code, text),))
 
 
-def capabilities_response(request: Message, hop_table_hz: tuple[float, ...],
-                          power_table_dbm: tuple[float, ...] = ()) -> Message:
+def capabilities_response(
+    request: Message, hop_table_hz: tuple[float, ...], power_table_dbm: tuple[float, ...] = ()
+) -> Message:
     table = Param(P.FREQUENCY_HOP_TABLE, (1, 0, tuple(int(round(f / 1000)) for f in hop_table_hz)))
-    powers = tuple(Param(P.TRANSMIT_POWER_LEVEL_TABLE_ENTRY, (i + 1, int(round(dbm * 100))))
-                   for i, dbm in enumerate(power_table_dbm))
+    powers = tuple(
+        Param(P.TRANSMIT_POWER_LEVEL_TABLE_ENTRY, (i + 1, int(round(dbm * 100))))
+        for i, dbm in enumerate(power_table_dbm)
+    )
     band = Param(P.UHF_BAND_CAPABILITIES, (), powers + (Param(P.FREQUENCY_INFORMATION, (0x80,), (table,)),))
     regulatory = Param(P.REGULATORY_CAPABILITIES, (840, 1), (band,))  # USA, FCC part 15
     return Message(Msg.GET_READER_CAPABILITIES_RESPONSE, request.id, (), (status(), regulatory))
@@ -513,6 +628,7 @@ def capabilities_response(request: Message, hop_table_hz: tuple[float, ...],
 
 def hop_table_hz(m: Message) -> tuple[float, ...]:
     """The first frequency hop table of a GET_READER_CAPABILITIES_RESPONSE, in Hz."""
+
     def walk(params):
         for p in params:
             if isinstance(p, Param):
@@ -522,6 +638,7 @@ def hop_table_hz(m: Message) -> tuple[float, ...]:
                 if found:
                     return found
         return ()
+
     return walk(m.params)
 
 
@@ -541,8 +658,11 @@ def power_table_dbm(m: Message) -> dict[int, float]:
 
 
 def connection_event(msg_id: int, utc_us: int, status_code: int = 0) -> Message:
-    data = Param(P.READER_EVENT_NOTIFICATION_DATA, (), (Param(P.UTC_TIMESTAMP, (utc_us,)),
-                                                         Param(P.CONNECTION_ATTEMPT_EVENT, (status_code,))))
+    data = Param(
+        P.READER_EVENT_NOTIFICATION_DATA,
+        (),
+        (Param(P.UTC_TIMESTAMP, (utc_us,)), Param(P.CONNECTION_ATTEMPT_EVENT, (status_code,))),
+    )
     return Message(Msg.READER_EVENT_NOTIFICATION, msg_id, (), (data,))
 
 
@@ -551,13 +671,31 @@ class TagReport(tuple):
     """One TagReportData in reader units (the fields RawTagReport has), cheap to build."""
 
     __slots__ = ()
-    _fields = ("antenna_id", "epc", "first_seen_us", "channel_index", "phase_raw", "rssi_centi_dbm",
-               "doppler_raw", "user_memory")
+    _fields = (
+        "antenna_id",
+        "epc",
+        "first_seen_us",
+        "channel_index",
+        "phase_raw",
+        "rssi_centi_dbm",
+        "doppler_raw",
+        "user_memory",
+    )
 
-    def __new__(cls, antenna_id, epc, first_seen_us, channel_index, phase_raw, rssi_centi_dbm,
-                doppler_raw=None, user_memory=None):
-        return tuple.__new__(cls, (antenna_id, epc, first_seen_us, channel_index, phase_raw, rssi_centi_dbm,
-                                   doppler_raw, user_memory))
+    def __new__(
+        cls,
+        antenna_id,
+        epc,
+        first_seen_us,
+        channel_index,
+        phase_raw,
+        rssi_centi_dbm,
+        doppler_raw=None,
+        user_memory=None,
+    ):
+        return tuple.__new__(
+            cls, (antenna_id, epc, first_seen_us, channel_index, phase_raw, rssi_centi_dbm, doppler_raw, user_memory)
+        )
 
     antenna_id = property(lambda self: self[0])
     epc = property(lambda self: self[1])
@@ -616,7 +754,7 @@ def _parse_tag_report(b: bytes, pos: int, end: int) -> TagReport:
             elif kind == P.CHANNEL_INDEX:
                 channel = _U16.unpack_from(b, pos + 1)[0]
             elif kind == P.EPC_96:
-                epc = b[pos + 1:pos + 13].hex()
+                epc = b[pos + 1 : pos + 13].hex()
             pos += 1 + size
             continue
         type_word, length = _HH.unpack_from(b, pos)
@@ -628,7 +766,7 @@ def _parse_tag_report(b: bytes, pos: int, end: int) -> TagReport:
             nbytes = (bits + 7) // 8
             if 6 + nbytes > length:
                 raise LLRPError("EPCData longer than its parameter")
-            epc = b[pos + 6:pos + 6 + nbytes].hex()
+            epc = b[pos + 6 : pos + 6 + nbytes].hex()
         elif kind == P.C1G2_READ_OP_SPEC_RESULT:
             count = _U16.unpack_from(b, pos + 7)[0]
             if 9 + 2 * count > length:
@@ -654,29 +792,46 @@ def _parse_tag_report(b: bytes, pos: int, end: int) -> TagReport:
     return TagReport(antenna, epc, first_seen, channel, phase, rssi, doppler, memory)
 
 
-def encode_tag_report(r, phase: bool = True, peak_rssi: bool = True, doppler: bool = True,
-                      access_spec_id: int | None = None, op_spec_id: int = 1) -> bytes:
+def encode_tag_report(
+    r,
+    phase: bool = True,
+    peak_rssi: bool = True,
+    doppler: bool = True,
+    access_spec_id: int | None = None,
+    op_spec_id: int = 1,
+) -> bytes:
     """One TagReportData as an Impinj reader sends it (EPC-96 when the EPC is 96 bits)."""
     epc = bytes.fromhex(r.epc)
-    parts = [b"\x8d" + epc if len(epc) == 12 else
-             struct.pack(">HHH", P.EPC_DATA, 6 + len(epc), len(epc) * 8) + epc,
-             struct.pack(">BH", 0x80 | P.ANTENNA_ID, r.antenna_id),
-             struct.pack(">Bb", 0x80 | P.PEAK_RSSI, max(-128, min(127, round(r.rssi_centi_dbm / 100)))),
-             struct.pack(">BH", 0x80 | P.CHANNEL_INDEX, r.channel_index),
-             struct.pack(">BQ", 0x80 | P.FIRST_SEEN_UTC, r.first_seen_us)]
+    parts = [
+        b"\x8d" + epc if len(epc) == 12 else struct.pack(">HHH", P.EPC_DATA, 6 + len(epc), len(epc) * 8) + epc,
+        struct.pack(">BH", 0x80 | P.ANTENNA_ID, r.antenna_id),
+        struct.pack(">Bb", 0x80 | P.PEAK_RSSI, max(-128, min(127, round(r.rssi_centi_dbm / 100)))),
+        struct.pack(">BH", 0x80 | P.CHANNEL_INDEX, r.channel_index),
+        struct.pack(">BQ", 0x80 | P.FIRST_SEEN_UTC, r.first_seen_us),
+    ]
     if access_spec_id is not None:
         parts.append(struct.pack(">BI", 0x80 | P.ACCESSSPEC_ID, access_spec_id))
         if r.user_memory is not None:
             words = r.user_memory
-            parts.append(struct.pack(f">HHBHH{len(words)}H", P.C1G2_READ_OP_SPEC_RESULT, 9 + 2 * len(words), 0,
-                                     op_spec_id, len(words), *words))
+            parts.append(
+                struct.pack(
+                    f">HHBHH{len(words)}H",
+                    P.C1G2_READ_OP_SPEC_RESULT,
+                    9 + 2 * len(words),
+                    0,
+                    op_spec_id,
+                    len(words),
+                    *words,
+                )
+            )
     if phase:
         parts.append(struct.pack(">HHIIH", P.CUSTOM, 14, IMPINJ, Impinj.RF_PHASE_ANGLE, r.phase_raw))
     if peak_rssi:
         parts.append(struct.pack(">HHIIh", P.CUSTOM, 14, IMPINJ, Impinj.PEAK_RSSI, r.rssi_centi_dbm))
     if doppler and r.doppler_raw is not None:
-        parts.append(struct.pack(">HHIIh", P.CUSTOM, 14, IMPINJ, Impinj.RF_DOPPLER,
-                                 max(-32768, min(32767, r.doppler_raw))))
+        parts.append(
+            struct.pack(">HHIIh", P.CUSTOM, 14, IMPINJ, Impinj.RF_DOPPLER, max(-32768, min(32767, r.doppler_raw)))
+        )
     body = b"".join(parts)
     return struct.pack(">HH", P.TAG_REPORT_DATA, len(body) + 4) + body
 

@@ -9,13 +9,14 @@ Then: reports go to ``on_reports``, KEEPALIVEs are answered, silence longer than
 exponential backoff, re-applying the configuration. Optional steps that a reader refuses are
 warnings (see ../shared/notes/llrp.md "Real readers differ").
 """
+
 from __future__ import annotations
 
 import asyncio
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 from rfidnav.services.reader_gateway import llrp
 from rfidnav.services.reader_gateway.llrp import Message, Msg
@@ -74,12 +75,17 @@ class LLRPClient:
             try:
                 await self._session(stop)
                 backoff = self.config.backoff_initial_s
-            except (OSError, SessionError, asyncio.TimeoutError, llrp.LLRPError) as exc:
+            except (TimeoutError, OSError, SessionError, llrp.LLRPError) as exc:
                 self.stats.last_error = f"{type(exc).__name__}: {exc}"
                 if isinstance(exc, llrp.LLRPError):
                     self.stats.decode_errors += 1
-                log.warning("LLRP %s:%d: %s; reconnecting in %.1f s", self.config.host, self.config.port,
-                            self.stats.last_error, backoff)
+                log.warning(
+                    "LLRP %s:%d: %s; reconnecting in %.1f s",
+                    self.config.host,
+                    self.config.port,
+                    self.stats.last_error,
+                    backoff,
+                )
             if self.stats.connected:
                 self.stats.connected = False
                 self.stats.disconnected_at = time.monotonic()
@@ -87,7 +93,7 @@ class LLRPClient:
                 break
             try:
                 await asyncio.wait_for(stop.wait(), timeout=backoff)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 pass
             backoff = min(backoff * 2, self.config.backoff_max_s)
             self.stats.reconnects += 1
@@ -103,7 +109,7 @@ class LLRPClient:
         await self._writer.drain()
         try:
             answer = await asyncio.wait_for(future, self.config.response_timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             if optional:
                 self.stats.refused_steps += 1
                 log.warning("LLRP: no answer to optional message %d", message.type)
@@ -143,7 +149,7 @@ class LLRPClient:
             try:  # a polite goodbye, like a real client
                 writer.write(llrp.encode_message(llrp.simple(Msg.CLOSE_CONNECTION, self._id())))
                 await asyncio.wait_for(writer.drain(), 0.5)
-            except (OSError, asyncio.TimeoutError):
+            except (TimeoutError, OSError):
                 pass
         finally:
             listener.cancel()
@@ -164,8 +170,7 @@ class LLRPClient:
         table = llrp.hop_table_hz(caps) if caps is not None else ()
         if table:
             self.on_hop_table(table)
-        await self._request(llrp.set_reader_config(self._id(), reset=True, keepalive_ms=c.keepalive_ms),
-                            optional=True)
+        await self._request(llrp.set_reader_config(self._id(), reset=True, keepalive_ms=c.keepalive_ms), optional=True)
         await self._request(llrp.simple(Msg.DELETE_ACCESSSPEC, self._id(), 0), optional=True)
         answer = await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), 0), optional=True)
         if answer is None or llrp.status_of(answer)[0] != 0:  # some readers refuse "all": delete ours
@@ -176,8 +181,12 @@ class LLRPClient:
             if table:  # the highest entry not above the request (the lowest if all are above)
                 below = [i for i, dbm in table.items() if dbm <= c.tx_power_dbm + 1e-6]
                 power_index = max(below, key=table.get) if below else min(table, key=table.get)
-        answer = await self._request(llrp.add_rospec(self._id(), llrp.rospec(
-            c.rospec_id, c.antennas, c.report_every_n, power_index=power_index)), optional=power_index is not None)
+        answer = await self._request(
+            llrp.add_rospec(
+                self._id(), llrp.rospec(c.rospec_id, c.antennas, c.report_every_n, power_index=power_index)
+            ),
+            optional=power_index is not None,
+        )
         refused = power_index is not None and (answer is None or llrp.status_of(answer)[0] != 0)
         if refused:
             log.warning("LLRP: reader refused the ROSpec with a transmit power; using the reader's own power")
@@ -186,8 +195,10 @@ class LLRPClient:
         self.stats.power_index = power_index
         await self._request(llrp.simple(Msg.ENABLE_ROSPEC, self._id(), c.rospec_id))
         if c.user_memory_words:
-            await self._request(llrp.add_accessspec(self._id(), llrp.accessspec(
-                c.accessspec_id, c.rospec_id, c.user_memory_words)), optional=True)
+            await self._request(
+                llrp.add_accessspec(self._id(), llrp.accessspec(c.accessspec_id, c.rospec_id, c.user_memory_words)),
+                optional=True,
+            )
             await self._request(llrp.simple(Msg.ENABLE_ACCESSSPEC, self._id(), c.accessspec_id), optional=True)
         self._writer.write(llrp.encode_message(llrp.simple(Msg.ENABLE_EVENTS_AND_REPORTS, self._id())))
         await self._request(llrp.simple(Msg.START_ROSPEC, self._id(), c.rospec_id))
@@ -196,7 +207,7 @@ class LLRPClient:
         while True:
             try:
                 data = await asyncio.wait_for(reader.read(262144), self.config.silence_timeout_s)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 raise SessionError(f"reader silent for {self.config.silence_timeout_s:.0f} s") from None
             if not data:
                 raise SessionError("reader closed the connection")

@@ -4,6 +4,7 @@ With the LLRP link (the default) one asyncio LLRP client per reader runs in a ba
 its reports are handed to the pure core on the main thread, which publishes them. With the
 "zenoh" link the simulator's air-interface messages are consumed from the bus instead.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -13,11 +14,11 @@ import sys
 import threading
 
 from rfidnav.schemas.messages import ServiceHealth
-from rfidnav.services.shell.cli import add_service_arguments, context_from_args
-from rfidnav.services.shell.service import ServiceShell, log, run_message_service
 from rfidnav.services.reader_gateway.core import ReaderGatewayCore
 from rfidnav.services.reader_gateway.llrp_client import ClientConfig, LLRPClient
-from rfidnav.services.registry import SERVICES, reader_endpoints, reader_link, reader_settings
+from rfidnav.services.registry import SERVICES, build_core, reader_endpoints, reader_link, reader_settings
+from rfidnav.services.shell.cli import add_service_arguments, context_from_args
+from rfidnav.services.shell.service import ServiceShell, log, run_message_service
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,17 +29,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--llrp-port-base", type=int, help="sim: readers on 127.0.0.1:<base + i>")
     args = parser.parse_args(argv)
     ctx, profile = context_from_args("reader_gateway", args)
-    core = entry.build_core(profile, args.vehicle)
+    core = build_core("reader_gateway", profile, args.vehicle)
+    assert isinstance(core, ReaderGatewayCore)
     if (args.link or reader_link(profile)) == "zenoh":
         run_message_service(ctx, core, entry.inputs)
         return 0
-    run_llrp(ctx, core, reader_endpoints(profile, args.llrp_port_base, args.vehicle),
-             reader_settings(profile, args.vehicle))
+    run_llrp(
+        ctx, core, reader_endpoints(profile, args.llrp_port_base, args.vehicle), reader_settings(profile, args.vehicle)
+    )
     return 0
 
 
-def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, int]],
-             settings: dict[str, tuple[tuple[int, ...], int, float | None]]) -> None:
+def run_llrp(
+    ctx,
+    core: ReaderGatewayCore,
+    endpoints: dict[str, tuple[str, int, int]],
+    settings: dict[str, tuple[tuple[int, ...], int, float | None]],
+) -> None:
     inbox: queue.Queue = queue.Queue(maxsize=1_000_000)
     dropped = [0]
     clients: dict[str, LLRPClient] = {}
@@ -52,9 +59,18 @@ def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, 
                 dropped[0] += len(reports)
 
         antennas, every_n, power = settings.get(reader_id, ((0,), 64, None))
-        return LLRPClient(ClientConfig(host=host, port=port, antennas=antennas, user_memory_words=words,
-                                       report_every_n=every_n, tx_power_dbm=power),
-                          on_reports, lambda table: hop_tables.put((reader_id, table)))
+        return LLRPClient(
+            ClientConfig(
+                host=host,
+                port=port,
+                antennas=antennas,
+                user_memory_words=words,
+                report_every_n=every_n,
+                tx_power_dbm=power,
+            ),
+            on_reports,
+            lambda table: hop_tables.put((reader_id, table)),
+        )
 
     for reader_id, (host, port, words) in endpoints.items():
         if reader_id in core.readers:
@@ -110,6 +126,7 @@ def run_llrp(ctx, core: ReaderGatewayCore, endpoints: dict[str, tuple[str, int, 
     finally:
         loop.call_soon_threadsafe(stop_async.set)
         thread.join(timeout=2.0)
+
 
 if __name__ == "__main__":
     sys.exit(main())

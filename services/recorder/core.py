@@ -4,6 +4,7 @@ No zenoh and no clock here: the shell hands in the key, payload and receive time
 stream to write. Topic = key expression, message encoding json, schema encoding jsonschema,
 log_time = receive time, publish_time = the message's own time (sim or reader time base).
 """
+
 from __future__ import annotations
 
 import json
@@ -12,7 +13,7 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
-from rfidnav.schemas.topics import TOPICS, Topic, match_key
+from rfidnav.schemas.topics import Topic, match_key
 from rfidnav.services.common.core import CoreBase
 
 PROFILE = "rfidnav"
@@ -46,12 +47,14 @@ class McapRecorder(CoreBase):
             schema_name = entry.model.schema_id()  # type: ignore[attr-defined]
             schema = self._schemas.get(schema_name)
             if schema is None:
-                schema = self._writer.register_schema(name=schema_name, encoding="jsonschema",
-                                                      data=schema_json(entry))
+                schema = self._writer.register_schema(name=schema_name, encoding="jsonschema", data=schema_json(entry))
                 self._schemas[schema_name] = schema
             channel = self._writer.register_channel(
-                topic=key, message_encoding="json", schema_id=schema,
-                metadata={"rfidnav_topic": entry.name, "zenoh_encoding": entry.encoding})
+                topic=key,
+                message_encoding="json",
+                schema_id=schema,
+                metadata={"rfidnav_topic": entry.name, "zenoh_encoding": entry.encoding},
+            )
             self._channels[key] = channel
         return channel
 
@@ -74,24 +77,21 @@ class McapRecorder(CoreBase):
         channel = self._channel(entry, key)
         sequence = self._sequence.get(channel, 0)
         self._sequence[channel] = sequence + 1
-        self._writer.add_message(channel_id=channel, log_time=receive_time_ns, publish_time=publish_ns,
-                                 sequence=sequence, data=payload)
+        self._writer.add_message(
+            channel_id=channel, log_time=receive_time_ns, publish_time=publish_ns, sequence=sequence, data=payload
+        )
         self.messages[entry.name] = self.messages.get(entry.name, 0) + 1
         return True
 
     def flush(self) -> None:
         """Close the open chunk so a crash loses at most what arrived since."""
         if not self._finished:
-            self._writer.flush()
+            self._writer.flush()  # type: ignore[no-untyped-call]  # mcap's Writer has no annotations
 
     def finish(self) -> None:
         if not self._finished:
             self._finished = True
-            self._writer.finish()
+            self._writer.finish()  # type: ignore[no-untyped-call]
 
     def diagnostics(self) -> dict[str, float | int | str]:
         return {"channels": len(self._channels), "messages": sum(self.messages.values())}
-
-
-def logged_topics() -> list[Topic]:
-    return [t for t in TOPICS if t.logged]

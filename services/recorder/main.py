@@ -4,6 +4,7 @@ Writes ``NAME.mcap.part`` and renames it to ``NAME.mcap`` when finished, so a fi
 name always has its summary and footer; a leftover ``.part`` from a crash stays readable by
 mcap's non-seeking reader up to the last flushed chunk (flushed once a second).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,12 +30,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", help="output file (default: <runs_dir>/<UTC time>.mcap)")
     args = parser.parse_args(argv)
     ctx, profile = context_from_args("recorder", args)
-    out = Path(args.out) if args.out else (
-        profile.runs_path() / time.strftime("%Y%m%dT%H%M%SZ.mcap", time.gmtime()))
+    out = Path(args.out) if args.out else (profile.runs_path() / time.strftime("%Y%m%dT%H%M%SZ.mcap", time.gmtime()))
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(out.name + ".part")
-    metadata = {"rfidnav": {"profile": profile.profile.profile, "site_id": profile.site.site_id},
-                "site": {"path": str(profile.site_path), "toml": profile.site_path.read_text()}}
+    metadata = {
+        "rfidnav": {"profile": profile.profile.profile, "site_id": profile.site.site_id},
+        "site": {"path": str(profile.site_path), "toml": profile.site_path.read_text()},
+    }
     if profile.scenario_path:
         metadata["scenario"] = {"path": str(profile.scenario_path), "toml": profile.scenario_path.read_text()}
     samples: queue.Queue = queue.Queue()

@@ -3,6 +3,7 @@
 The seeking reader needs the summary at the end of the file; the non-seeking reader walks the
 records in order and stops at the damage (only the chunk that was open is lost).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -28,9 +29,11 @@ def recover(damaged: str | Path, out: str | Path) -> int:
                     schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
                 if channel.id not in channels:
                     channels[channel.id] = writer.register_channel(
-                        channel.topic, channel.message_encoding, schemas.get(channel.schema_id, 0), channel.metadata)
-                writer.add_message(channels[channel.id], message.log_time, message.data, message.publish_time,
-                                   message.sequence)
+                        channel.topic, channel.message_encoding, schemas.get(channel.schema_id, 0), channel.metadata
+                    )
+                writer.add_message(
+                    channels[channel.id], message.log_time, message.data, message.publish_time, message.sequence
+                )
                 count += 1
         except (McapError, EOFError, ValueError):
             pass  # the damage: everything before it is kept

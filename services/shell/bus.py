@@ -2,6 +2,7 @@
 
 This module and the ``main.py`` shells are the only places that touch zenoh.
 """
+
 from __future__ import annotations
 
 import json
@@ -114,4 +115,3 @@ class Inbox:
             except zenoh.ZError:
                 pass
         self._subscribers.clear()
-

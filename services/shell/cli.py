@@ -1,4 +1,5 @@
 """Argument handling shared by every service entry point (``rfidnav run <service> ...``)."""
+
 from __future__ import annotations
 
 import argparse
@@ -6,9 +7,9 @@ import logging
 import os
 import sys
 
-from rfidnav.services.shell.bus import ZenohSettings
 from rfidnav.services.common.config import LoadedProfile
 from rfidnav.services.registry import load_profile
+from rfidnav.services.shell.bus import ZenohSettings
 from rfidnav.services.shell.service import ServiceContext
 
 
@@ -29,21 +30,37 @@ def add_service_arguments(parser: argparse.ArgumentParser) -> None:
 def zenoh_settings(args: argparse.Namespace, profile: LoadedProfile) -> ZenohSettings:
     z = profile.profile.zenoh
     config = args.zenoh_config or (str(profile.resolve(z.config)) if z.config else None)
-    return ZenohSettings(mode=args.mode or z.mode, connect=args.connect or list(z.connect),
-                         listen=args.listen or list(z.listen), config_file=config)
+    return ZenohSettings(
+        mode=args.mode or z.mode,
+        connect=args.connect or list(z.connect),
+        listen=args.listen or list(z.listen),
+        config_file=config,
+    )
 
 
 def setup_logging(level: str) -> None:
-    logging.basicConfig(level=level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s[%(process)d] %(message)s")
+    logging.basicConfig(
+        level=level.upper(), stream=sys.stderr, format="%(asctime)s %(levelname)s %(name)s[%(process)d] %(message)s"
+    )
 
 
 def context_from_args(name: str, args: argparse.Namespace) -> tuple[ServiceContext, LoadedProfile]:
     setup_logging(args.log_level)
     profile = load_profile(args.profile, site_override=args.site, scenario_override=args.scenario)
-    instance = args.instance or args.vehicle or profile.profile.vehicle_id or profile.profile.rsu_id \
-        or os.uname().nodename.split(".")[0].replace(" ", "_") or "local"
-    ctx = ServiceContext(name=name, instance=instance, site_id=profile.site.site_id,
-                         zenoh=zenoh_settings(args, profile), parent_pid=args.parent_pid)
+    instance = (
+        args.instance
+        or args.vehicle
+        or profile.profile.vehicle_id
+        or profile.profile.rsu_id
+        or os.uname().nodename.split(".")[0].replace(" ", "_")
+        or "local"
+    )
+    ctx = ServiceContext(
+        name=name,
+        instance=instance,
+        site_id=profile.site.site_id,
+        zenoh=zenoh_settings(args, profile),
+        parent_pid=args.parent_pid,
+    )
     ctx.install_signal_handlers()
     return ctx, profile

@@ -1,11 +1,12 @@
 """Entry point for the message-driven services: the registry says what each one consumes."""
+
 from __future__ import annotations
 
 import argparse
 
+from rfidnav.services.registry import SERVICES, build_core
 from rfidnav.services.shell.cli import add_service_arguments, context_from_args
 from rfidnav.services.shell.service import run_message_service
-from rfidnav.services.registry import SERVICES
 
 
 def main(name: str, argv: list[str] | None = None) -> int:
@@ -14,7 +15,6 @@ def main(name: str, argv: list[str] | None = None) -> int:
     add_service_arguments(parser)
     args = parser.parse_args(argv)
     ctx, profile = context_from_args(name, args)
-    assert entry.build_core is not None
-    core = entry.build_core(profile, args.vehicle)
+    core = build_core(name, profile, args.vehicle)
     run_message_service(ctx, core, entry.inputs)
     return 0

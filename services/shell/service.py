@@ -7,6 +7,7 @@ core got its inputs in goes out as an input journal (digests, in batches) so tha
 can be replayed through the core in exactly that order. SIGINT/SIGTERM
 (or the parent launcher disappearing) end it cleanly, with a final health and the session closed.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -17,15 +18,16 @@ import signal
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, TypeVar
+from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
 
 from rfidnav.schemas.messages import InputJournal, ServiceHealth, input_digest
 from rfidnav.schemas.topics import liveliness_key, topic
-from rfidnav.services.shell.bus import Bus, Inbox, Received, ZenohSettings, open_session
 from rfidnav.services.common.core import CoreBase, Output
+from rfidnav.services.shell.bus import Bus, Inbox, Received, ZenohSettings, open_session
 
 log = logging.getLogger("rfidnav")
 HEALTH_PERIOD_S = 1.0
@@ -51,9 +53,14 @@ class ServiceContext:
     def publish_journal(self, bus: Bus) -> None:
         while self.journal:
             batch, self.journal = self.journal[:JOURNAL_BATCH], self.journal[JOURNAL_BATCH:]
-            bus.put("input_journal", InputJournal(service=self.name, instance=self.instance,
-                                                  first_index=self.journal_published, entries=batch),
-                    service=self.name, instance=self.instance)
+            bus.put(
+                "input_journal",
+                InputJournal(
+                    service=self.name, instance=self.instance, first_index=self.journal_published, entries=batch
+                ),
+                service=self.name,
+                instance=self.instance,
+            )
             self.journal_published += len(batch)
 
     def install_signal_handlers(self) -> None:
@@ -74,14 +81,22 @@ class ServiceContext:
             if seen < LOG_FIRST_REJECTIONS or seen % 1000 == 0:
                 log.warning("%s rejected (%s #%d): %s", self.name, rejection.reason, seen + 1, rejection.detail)
 
-    def health(self, core: CoreBase, bus: Bus, inbox: Inbox | None, state: str,
-               last_input: float | None) -> ServiceHealth:
+    def health(
+        self, core: CoreBase, bus: Bus, inbox: Inbox | None, state: str, last_input: float | None
+    ) -> ServiceHealth:
         return ServiceHealth(
-            service=self.name, instance=self.instance, host_time_s=time.time(),
-            uptime_s=time.monotonic() - self.started, state=state, received=dict(self.received),
-            published=dict(bus.published), rejected=dict(core.rejected),
-            dropped=inbox.dropped if inbox else 0, last_input_time_s=last_input,
-            detail=core.diagnostics())
+            service=self.name,
+            instance=self.instance,
+            host_time_s=time.time(),
+            uptime_s=time.monotonic() - self.started,
+            state=state,
+            received=dict(self.received),
+            published=dict(bus.published),
+            rejected=dict(core.rejected),
+            dropped=inbox.dropped if inbox else 0,
+            last_input_time_s=last_input,
+            detail=core.diagnostics(),
+        )
 
 
 class ServiceShell:
@@ -95,8 +110,15 @@ class ServiceShell:
     health message, the final one included.
     """
 
-    def __init__(self, ctx: ServiceContext, core: CoreBase, inputs: tuple[str, ...] = (), *,
-                 journal: bool = True, health_hook: Callable[[ServiceHealth], ServiceHealth] | None = None):
+    def __init__(
+        self,
+        ctx: ServiceContext,
+        core: CoreBase,
+        inputs: tuple[str, ...] = (),
+        *,
+        journal: bool = True,
+        health_hook: Callable[[ServiceHealth], ServiceHealth] | None = None,
+    ):
         self.ctx, self.core, self.inputs = ctx, core, inputs
         self.journal = journal
         self.health_hook = health_hook
@@ -105,7 +127,7 @@ class ServiceShell:
         self._stack = contextlib.ExitStack()
 
     # -- lifetime --------------------------------------------------------------------------
-    def __enter__(self) -> "ServiceShell":
+    def __enter__(self) -> ServiceShell:
         ctx = self.ctx
         with contextlib.ExitStack() as stack:
             self.session = stack.enter_context(open_session(ctx.zenoh))
@@ -220,8 +242,9 @@ class ServiceShell:
             self.publish_health("running")
 
 
-def run_message_service(ctx: ServiceContext, core: CoreBase, inputs: tuple[str, ...],
-                        on_idle: Callable[[Bus], None] | None = None) -> None:
+def run_message_service(
+    ctx: ServiceContext, core: CoreBase, inputs: tuple[str, ...], on_idle: Callable[[Bus], None] | None = None
+) -> None:
     """Drive a message-driven core from the bus until asked to stop."""
     with ServiceShell(ctx, core, inputs) as shell:
         while shell.running():

@@ -4,6 +4,7 @@ Two pure cores, one per side of the air gap:
 - ``VehicleVelocityCore`` (vehicle host): odometry -> EM4325 user-memory write + V2X report.
 - ``RsuVelocityCore`` (RSU host): tag reads carrying user memory -> decoded velocity reports.
 """
+
 from __future__ import annotations
 
 import math
@@ -47,15 +48,35 @@ class VehicleVelocityCore(CoreBase):
         outputs: list[Output] = []
         if self.tag_memory:
             words = velocity_block.encode(seq, message.speed_mps, message.speed_sigma_mps, message.time_s)
-            outputs.append(Output("tag_memory_write", {"vehicle": vehicle}, TagMemoryWrite(
-                vehicle_id=vehicle, epc=epc, time_s=message.time_s,
-                word_offset=VELOCITY_BLOCK_WORD_OFFSET, words=words)))
+            outputs.append(
+                Output(
+                    "tag_memory_write",
+                    {"vehicle": vehicle},
+                    TagMemoryWrite(
+                        vehicle_id=vehicle,
+                        epc=epc,
+                        time_s=message.time_s,
+                        word_offset=VELOCITY_BLOCK_WORD_OFFSET,
+                        words=words,
+                    ),
+                )
+            )
         if self.v2x:
-            outputs.append(Output("velocity", {"vehicle": vehicle, "source": VelocitySource.V2X.value},
-                                  VelocityReport(vehicle_id=vehicle, epc=epc, time_s=message.time_s,
-                                                 speed_mps=message.speed_mps,
-                                                 speed_sigma_mps=message.speed_sigma_mps,
-                                                 source=VelocitySource.V2X, sequence=seq)))
+            outputs.append(
+                Output(
+                    "velocity",
+                    {"vehicle": vehicle, "source": VelocitySource.V2X.value},
+                    VelocityReport(
+                        vehicle_id=vehicle,
+                        epc=epc,
+                        time_s=message.time_s,
+                        speed_mps=message.speed_mps,
+                        speed_sigma_mps=message.speed_sigma_mps,
+                        source=VelocitySource.V2X,
+                        sequence=seq,
+                    ),
+                )
+            )
         return outputs
 
 
@@ -87,10 +108,21 @@ class RsuVelocityCore(CoreBase):
         self._last_time[epc] = measured_at
         self.decoded += 1
         vehicle = self.fleet.get(epc, epc)
-        return [Output("velocity", {"vehicle": vehicle, "source": VelocitySource.TAG_MEMORY.value},
-                       VelocityReport(vehicle_id=vehicle, epc=epc, time_s=measured_at,
-                                      speed_mps=block.speed_mps, speed_sigma_mps=max(block.sigma_mps, 0.001),
-                                      source=VelocitySource.TAG_MEMORY, sequence=block.sequence))]
+        return [
+            Output(
+                "velocity",
+                {"vehicle": vehicle, "source": VelocitySource.TAG_MEMORY.value},
+                VelocityReport(
+                    vehicle_id=vehicle,
+                    epc=epc,
+                    time_s=measured_at,
+                    speed_mps=block.speed_mps,
+                    speed_sigma_mps=max(block.sigma_mps, 0.001),
+                    source=VelocitySource.TAG_MEMORY,
+                    sequence=block.sequence,
+                ),
+            )
+        ]
 
     def diagnostics(self) -> dict[str, float | int | str]:
         return {"velocity_blocks_decoded": self.decoded}

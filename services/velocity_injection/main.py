@@ -1,4 +1,5 @@
 """Zenoh shell of the velocity_injection service: `rfidnav run velocity_injection --profile ...`."""
+
 from __future__ import annotations
 
 import sys
