@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import socket
+import time
 from pathlib import Path
 
 import pytest
@@ -8,13 +9,27 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]  # the checkout: README, deploy files as a user sees them
 
 
+KERNEL_WARM_UP: dict[str, float] = {}
+
+
 @pytest.fixture(scope="session", autouse=True)
 def compiled_tracker_kernels():
     """Compile (or load) the numba kernels once, in this process: the services the system tests
-    start as subprocesses then load the cache instead of each compiling for ~10 s at start."""
+    start as subprocesses then load the cache instead of each compiling for ~10 s at start. Its
+    time is reported on its own at the end of the run, not hidden in the first test's set-up."""
     from rfidnav.services.ranging.tracker_kernels import warm_up
 
+    started = time.perf_counter()
     warm_up()
+    KERNEL_WARM_UP["seconds"] = time.perf_counter() - started
+
+
+def pytest_terminal_summary(terminalreporter):
+    if "seconds" in KERNEL_WARM_UP:
+        terminalreporter.write_line(
+            f"numba tracker kernels compiled or loaded in {KERNEL_WARM_UP['seconds']:.1f} s "
+            "(session set-up, counted in the first test's set-up time)"
+        )
 
 
 @pytest.fixture(scope="session")

@@ -5,6 +5,7 @@ import sys
 import pytest
 
 
+@pytest.mark.slow
 def test_accuracy_benchmark_prints_both_tables(monkeypatch, capsys):
     from rfidnav.benchmarks import ranging_accuracy
 
@@ -20,6 +21,7 @@ def test_accuracy_benchmark_prints_both_tables(monkeypatch, capsys):
     assert float(near.split("|")[5]) < 0.3  # RMSE of the valid estimates within 10 m
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("distance, wide", [(2.0, True), (10.0, False)])
 def test_static_posterior_benchmark_prints_its_table(monkeypatch, capsys, distance, wide):
     from rfidnav.benchmarks import static_posterior

@@ -83,6 +83,7 @@ def test_csv_format_errors_are_clear(tmp_path):
         read_reads_csv(bad)
 
 
+@pytest.mark.slow
 def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them(sim_profile, tmp_path):
     rf = RfParams(offset_slope_rad_per_hz=SLOPE, two_ray_reflection=-0.3, channel_jitter_rad=0.05)
     paths, distances = [], (3.0, 4.0, 5.0, 7.0, 10.0)

@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from rfidnav.report import records_from_pipeline, summarize
 from rfidnav.sim.in_process import run_scenario
 
@@ -15,6 +17,7 @@ def test_sim_scenario_is_deterministic(sim_profile):
     assert dump(c) != dump(a)
 
 
+@pytest.mark.slow
 def test_full_scenario_through_every_core(sim_profile):
     pipeline = run_scenario(sim_profile)
     report = summarize(records_from_pipeline(pipeline.log))
