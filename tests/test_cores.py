@@ -13,7 +13,6 @@ from rfidnav.schemas.messages import (
     RangeQuality,
     RawTagReport,
     SimReaderReport,
-    TagRead,
     VehicleOdometry,
     VelocityReport,
     VelocitySource,
@@ -29,8 +28,7 @@ from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCor
 from rfidnav.services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore
 from rfidnav.sim.rf import RoadsideLink
 from tests.conftest import REPO
-
-EPC = "300833b2ddd9014000000001"
+from tests.factories import EPC, tag_read
 
 
 def _raw(**kw):
@@ -104,19 +102,7 @@ def test_velocity_travels_through_tag_memory():
     write = next(o.message for o in outs if o.topic == "tag_memory_write")
     v2x = next(o.message for o in outs if o.topic == "velocity")
     assert v2x.source == VelocitySource.V2X and v2x.speed_mps == 23.45
-    read = TagRead(
-        reader_id="r",
-        antenna_id=1,
-        epc=EPC,
-        reader_time_us=10_030_000,
-        host_time_s=10.03,
-        time_s=10.03,
-        channel_index=1,
-        frequency_hz=9e8,
-        phase_rad=0.1,
-        peak_rssi_dbm=-50,
-        user_memory=write.words,
-    )
+    read = tag_read(10.03, peak_rssi_dbm=-50, user_memory=write.words)
     [decoded] = rsu.handle("rsu_tag_read", {}, read)
     report = decoded.message
     assert report.source == VelocitySource.TAG_MEMORY and report.vehicle_id == "veh1"
@@ -141,19 +127,7 @@ def test_velocity_travels_through_tag_memory():
 def test_stale_velocity_block_is_rejected():
     rsu = RsuVelocityCore()
     words = velocity_block.encode(1, 10.0, 0.1, 5.0)
-    read = TagRead(
-        reader_id="r",
-        antenna_id=1,
-        epc=EPC,
-        reader_time_us=9_000_000,
-        host_time_s=9,
-        time_s=9.0,
-        channel_index=1,
-        frequency_hz=9e8,
-        phase_rad=0.1,
-        peak_rssi_dbm=-50,
-        user_memory=words,
-    )
+    read = tag_read(9.0, peak_rssi_dbm=-50, user_memory=words)
     assert rsu.handle("rsu_tag_read", {}, read) == [] and rsu.rejected["stale_velocity_block"] == 1
 
 
@@ -209,34 +183,12 @@ def test_ranging_core_projects_road_speed_and_rejects_bad_input(site):
                 sequence=n,
             ),
         )
-        read = TagRead(
-            reader_id="rsu1-reader",
-            antenna_id=1,
-            epc=EPC,
-            reader_time_us=int(t * 1e6),
-            host_time_s=t,
-            time_s=t,
-            channel_index=1,
-            frequency_hz=f,
-            phase_rad=phase,
-            peak_rssi_dbm=-60,
-        )
+        read = tag_read(t, reader_id="rsu1-reader", frequency_hz=f, phase_rad=phase)
         outs += core.handle("rsu_tag_read", {"rsu": "rsu1", "antenna": "1"}, read)
     last = outs[-1].message
     assert last.method == "thesis" and abs(last.range_m - 15.0) < 0.5 and RangeQuality.OK in last.quality
     assert outs[-1].fields == {"rsu": "rsu1", "antenna": 1, "epc": EPC}
-    stale = TagRead(
-        reader_id="rsu1-reader",
-        antenna_id=1,
-        epc=EPC,
-        reader_time_us=0,
-        host_time_s=0,
-        time_s=0.0,
-        channel_index=1,
-        frequency_hz=9e8,
-        phase_rad=0.1,
-        peak_rssi_dbm=-60,
-    )
+    stale = tag_read(0.0, reader_id="rsu1-reader")
     assert core.handle("rsu_tag_read", {"rsu": "rsu1", "antenna": "1"}, stale) == []
     assert core.rejected["out_of_order"] == 1
     assert (
@@ -477,18 +429,7 @@ def test_lane_positioning_eq18_and_lane_change(site):
     outs = []
     for tag in tags:
         t = 1.0 + tag.s_m / speed
-        read = TagRead(
-            reader_id="veh1-bumper",
-            antenna_id=1,
-            epc=tag.epc,
-            reader_time_us=int(t * 1e6),
-            host_time_s=t,
-            time_s=t,
-            channel_index=1,
-            frequency_hz=9e8,
-            phase_rad=0.0,
-            peak_rssi_dbm=-48,
-        )
+        read = tag_read(t, reader_id="veh1-bumper", epc=tag.epc, phase_rad=0.0, peak_rssi_dbm=-48)
         outs = core.handle("bumper_tag_read", {"vehicle": "veh1"}, read)
         pos = outs[0].message
         assert pos.s_m == pytest.approx(tag.s_m - centre)

@@ -6,19 +6,9 @@ from rfidnav.schemas.messages import SimStatus, TagRead
 from rfidnav.schemas.topics import topic
 from rfidnav.services.recorder.core import McapRecorder
 from rfidnav.services.recorder.recover import recover
+from tests.factories import tag_read
 
-READ = TagRead(
-    reader_id="r",
-    antenna_id=1,
-    epc="300833b2ddd9014000000001",
-    reader_time_us=1,
-    host_time_s=0.0,
-    time_s=1.5,
-    channel_index=1,
-    frequency_hz=902.75e6,
-    phase_rad=1.0,
-    peak_rssi_dbm=-60.0,
-)
+READ = tag_read(1.5, reader_time_us=1, host_time_s=0.0, frequency_hz=902.75e6, phase_rad=1.0)
 
 
 def test_recorded_file_reads_back_with_schemas_and_times(tmp_path):

@@ -9,19 +9,9 @@ from rfidnav.schemas.export import export_json_schemas
 from rfidnav.schemas.messages import ALL_MODELS, TagRead
 from rfidnav.schemas.site import FEET, Site, load_site
 from tests.conftest import REPO
+from tests.factories import tag_read_fields
 
-READ = dict(
-    reader_id="r",
-    antenna_id=1,
-    epc="300833b2ddd9014000000001",
-    reader_time_us=1,
-    host_time_s=0.0,
-    time_s=0.0,
-    channel_index=1,
-    frequency_hz=902.75e6,
-    phase_rad=1.0,
-    peak_rssi_dbm=-60.0,
-)
+READ = tag_read_fields(0.0, reader_time_us=1, frequency_hz=902.75e6, phase_rad=1.0)
 
 
 def test_nan_and_out_of_range_values_are_refused():
