@@ -29,8 +29,10 @@ Position error is the estimate's error at each successful read.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -125,21 +127,160 @@ def tag_layout(cfg: StudyConfig) -> np.ndarray:
     return 18.0 + np.concatenate([[0.0], np.cumsum(gaps)])
 
 
+@dataclass(frozen=True)
+class TagPass:
+    """What a scheduler faces at one tag, for every run at once."""
+
+    index: int  # which tag of the layout
+    deployment_error: np.ndarray  # d: the tag in reach's survey error, ft
+    l_success: np.ndarray  # ft, from the vehicle's own speed (eq. 17)
+    e_max: float  # the deployment-error bound E, ft
+    visible: np.ndarray  # some tag is in reach sideways
+    manoeuvre: np.ndarray  # the vehicle is changing lanes
+
+
+class Scheduler(Protocol):
+    """When to attempt reads near the next expected tag, and what a read says of the position.
+
+    ``error`` is each run's believed-minus-true position before the tag (the vehicle's own speed
+    is looked up where it believes it is); ``read_tag`` returns, per run, whether the tag was read,
+    how many attempts it took, and |position error| after the read (used where it was read).
+    """
+
+    error: np.ndarray
+
+    def read_tag(self, tag: TagPass) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+class PaperRule:
+    """The supplement's rule as reconstructed here: attempts D' = 0.9 L_success apart; before the
+    first read a search over the whole start uncertainty, then ``paper_attempts_per_tag`` attempts
+    from the expected tag's arrival at the front edge; a read puts the vehicle at the centre of
+    the success strip (eq. 18)."""
+
+    def __init__(self, cfg: StudyConfig, start: np.ndarray):
+        self.cfg = cfg
+        self.error = 9.0 - start  # the vehicle believes it starts at 9 ft, the middle of (0, 18)
+        self.first = np.ones(start.size, dtype=bool)  # no read yet: search every D'
+
+    def read_tag(self, tag: TagPass) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        d_prime = self.cfg.attempt_spacing_fraction * tag.l_success
+        searching = np.ceil((18.0 + 2 * tag.e_max) / d_prime).astype(int) + 1
+        count = np.where(self.first, searching, self.cfg.paper_attempts_per_tag)
+        base = np.where(self.first, -9.0 - tag.e_max, 0.0)
+
+        def locate(o: np.ndarray, success: np.ndarray, failed: np.ndarray) -> np.ndarray:
+            return self.error + tag.l_success / 2 - o  # eq. (18): the centre of the success strip
+
+        done, attempts = _attempt_series(self, tag, base, d_prime, count, locate)
+        self.first &= ~done
+        return done, attempts, np.abs(self.error)
+
+
+class IntervalScheduler:
+    """Keeps an interval [lo, hi] that must hold the position error; attempts tile it (plus the
+    deployment-error bound) 0.98 L_success apart, a read narrows it and a failure cuts off what
+    would certainly have succeeded."""
+
+    def __init__(self, cfg: StudyConfig, start: np.ndarray):
+        self.error = 9.0 - start
+        self.lo, self.hi = np.full(start.size, -9.0), np.full(start.size, 9.0)
+
+    def read_tag(self, tag: TagPass) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        e_max, l_success = tag.e_max, tag.l_success
+        u_lo, u_hi = self.lo - e_max, self.hi + e_max
+        step = 0.98 * l_success
+        count = np.maximum(1, np.ceil((u_hi - u_lo - l_success) / step).astype(int) + 1)
+        base = u_lo + l_success
+        lo_before, hi_before = self.lo.copy(), self.hi.copy()
+
+        def locate(o: np.ndarray, success: np.ndarray, failed: np.ndarray) -> np.ndarray:
+            keep_lo = np.maximum(self.lo, o - l_success - e_max)
+            keep_hi = np.minimum(self.hi, o + e_max)
+            mid = (keep_lo + keep_hi) / 2
+            lo = np.where(success, keep_lo - mid, self.lo)
+            hi = np.where(success, keep_hi - mid, self.hi)
+            # a failure rules out the errors for which the attempt succeeds whatever d is
+            z_lo, z_hi = o - l_success + e_max, o - e_max
+            cut_low = failed & (z_lo <= lo) & (z_hi > lo) & (z_hi < hi)
+            cut_high = failed & (z_hi >= hi) & (z_lo < hi) & (z_lo > lo)
+            self.lo = np.where(cut_low, z_hi, lo)
+            self.hi = np.where(cut_high, z_lo, hi)
+            return self.error - mid
+
+        done, attempts = _attempt_series(self, tag, base, step, count, locate)
+        # a tag missed entirely may have been missed for a reason the interval does not know
+        # (the reader off to the side): undo what its failures cut, widened by the survey error
+        missed = ~done
+        self.lo = np.where(missed, lo_before - e_max, self.lo)
+        self.hi = np.where(missed, hi_before + e_max, self.hi)
+        return done, attempts, np.abs(self.error)
+
+
+class BayesScheduler:
+    """The grid posterior over the position error of ``_PositionPosterior``."""
+
+    def __init__(self, cfg: StudyConfig, start: np.ndarray):
+        # (its own estimate lives in the posterior; ``error`` stays the belief it started with,
+        # which is what the vehicle's speed is looked up by)
+        self.error = 9.0 - start
+        rear, front = cfg.read_area_ft()
+        self.posterior = _PositionPosterior(start.size, 9.0 - start, front - rear)
+
+    def read_tag(self, tag: TagPass) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.posterior.read_tag(
+            tag.deployment_error, tag.l_success, tag.e_max, tag.index, tag.visible, tag.manoeuvre
+        )
+
+
+def _attempt_series(
+    scheduler: PaperRule | IntervalScheduler,
+    tag: TagPass,
+    base: np.ndarray,
+    step: np.ndarray,
+    count: np.ndarray,
+    locate: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Attempts at offsets base + i * step (i < count) until the tag is read. Notation: error =
+    estimated - true vehicle position (exact odometry keeps it constant between reads); an attempt
+    at offset o starts when the expected tag is at front - o of the estimate, so with the tag's
+    deployment error d the tag is at x = front - o + d + error, and the attempt succeeds iff
+    -L_success <= d + error - o <= 0. ``locate(o, success, failed)`` gives the error a read at o
+    leaves (and updates what the scheduler knows)."""
+    runs = base.shape[0]
+    done = np.zeros(runs, dtype=bool)
+    attempts = np.zeros(runs)
+    for i in range(int(count.max())):
+        active = ~done & (i < count)
+        if not active.any():
+            break
+        o = base + i * step
+        u = tag.deployment_error + scheduler.error - o
+        in_strip = (u >= -tag.l_success) & (u <= 0.0)
+        success = active & in_strip & tag.visible
+        attempts += active
+        new_error = locate(o, success, active & ~success)
+        scheduler.error = np.where(success, new_error, scheduler.error)
+        done |= success
+    return done, attempts
+
+
+SCHEDULER_TYPES: dict[str, type[PaperRule] | type[IntervalScheduler] | type[BayesScheduler]] = {
+    "paper": PaperRule,
+    "interval": IntervalScheduler,
+    "bayes": BayesScheduler,
+}
+
+
 def run_point(
     cfg: StudyConfig,
     limit_mph: float,
     error_fraction: float,
-    scheduler: str,
+    scheduler_name: str,
     rng: np.random.Generator,
     speeds: np.ndarray | None = None,
 ) -> PointResult:
-    """One point of Fig. 7/8 for one scheduler ("paper", "interval" or "bayes"), all runs vectorized.
-
-    Notation: error = estimated - true vehicle position (exact odometry keeps it constant between
-    reads); an attempt at offset o starts when the expected tag is at front - o of the estimate,
-    so with the tag's deployment error d the tag is at x = front - o + d + error, and the attempt
-    succeeds iff -L_success <= d + error - o <= 0.
-    """
+    """One point of Fig. 7/8 for one scheduler (``SCHEDULER_TYPES``), all runs vectorized."""
     rear, front = cfg.read_area_ft()
     l_read = front - rear
     nominal = tag_layout(cfg)
@@ -151,14 +292,10 @@ def run_point(
     lanes = _LaneTraffic.draw(cfg, limit_mph, nominal, np.random.default_rng(rng.integers(2**63)), e_max)
     start = rng.uniform(0.0, 18.0, runs)
     rows = np.arange(runs)
+    scheduler: Scheduler = SCHEDULER_TYPES[scheduler_name](cfg, start)
 
-    # The vehicle starts believing it is at 9 ft, the middle of where it may start.
-    error = 9.0 - start
-    lo, hi = np.full(runs, -9.0), np.full(runs, 9.0)  # what "interval" knows of its error
-    first = np.ones(runs, dtype=bool)  # no read yet: the paper's rule searches every D'
     reads = np.zeros(runs)
     attempts = np.zeros(runs)
-    bayes = _PositionPosterior(runs, 9.0 - start, l_read) if scheduler == "bayes" else None
     read_count = np.zeros(runs, dtype=int)
     position_errors: list[np.ndarray] = []
     steady_errors: list[np.ndarray] = []
@@ -167,75 +304,21 @@ def run_point(
         visible, seen_lane = lanes.visible[:, k], lanes.seen_lane[:, k]
         # the tag in reach is the one of the lane the reader is over, with that tag's survey error
         d = np.where(seen_lane == 1, lanes.other_deployment[:, k], deployment[:, k])
-        index = np.clip((n - front - error).astype(int), 0, speeds.shape[1] - 1)
+        index = np.clip((n - front - scheduler.error).astype(int), 0, speeds.shape[1] - 1)
         l_min = speeds[rows, index] * cfg.attempt_time_s  # eq. (17), from the vehicle's own speed
         l_success = np.maximum(l_read - l_min, 1e-6)
-        if scheduler == "bayes":
-            success_k, attempts_k, errs = bayes.read_tag(d, l_success, e_max, k, visible, lanes.manoeuvre[:, k])
-            lanes.after_tag(k, success_k)
-            reads += success_k
-            attempts += attempts_k
-            position_errors.append(errs[success_k])
-            steady_errors.append(errs[success_k & (read_count >= SETTLE_READS)])
-            read_count += success_k
-            continue
-        if scheduler == "paper":
-            d_prime = cfg.attempt_spacing_fraction * l_success
-            searching = np.ceil((18.0 + 2 * e_max) / d_prime).astype(int) + 1
-            count = np.where(first, searching, cfg.paper_attempts_per_tag)
-            base = np.where(first, -9.0 - e_max, 0.0)
-            step = d_prime
-        else:
-            u_lo, u_hi = lo - e_max, hi + e_max
-            step = 0.98 * l_success
-            count = np.maximum(1, np.ceil((u_hi - u_lo - l_success) / step).astype(int) + 1)
-            base = u_lo + l_success
-        done = np.zeros(runs, dtype=bool)
-        lo_before, hi_before = lo.copy(), hi.copy()
-        for i in range(int(count.max())):
-            active = ~done & (i < count)
-            if not active.any():
-                break
-            o = base + i * step
-            u = d + error - o
-            in_strip = (u >= -l_success) & (u <= 0.0)
-            success = active & in_strip & visible
-            attempts += active
-            if scheduler == "paper":
-                new_error = error + l_success / 2 - o  # eq. (18): the centre of the success strip
-            else:
-                keep_lo = np.maximum(lo, o - l_success - e_max)
-                keep_hi = np.minimum(hi, o + e_max)
-                mid = (keep_lo + keep_hi) / 2
-                new_error = error - mid
-                lo = np.where(success, keep_lo - mid, lo)
-                hi = np.where(success, keep_hi - mid, hi)
-                # a failure rules out the errors for which the attempt succeeds whatever d is
-                failed = active & ~success
-                z_lo, z_hi = o - l_success + e_max, o - e_max
-                cut_low = failed & (z_lo <= lo) & (z_hi > lo) & (z_hi < hi)
-                cut_high = failed & (z_hi >= hi) & (z_lo < hi) & (z_lo > lo)
-                lo = np.where(cut_low, z_hi, lo)
-                hi = np.where(cut_high, z_lo, hi)
-            error = np.where(success, new_error, error)
-            position_errors.append(np.abs(error[success]))
-            steady_errors.append(np.abs(error[success & (read_count >= SETTLE_READS)]))
-            read_count += success
-            done |= success
-            reads += success
-        if scheduler == "interval":
-            # a tag missed entirely may have been missed for a reason the interval does not know
-            # (the reader off to the side): undo what its failures cut, widened by the survey error
-            missed = ~done
-            lo = np.where(missed, lo_before - e_max, lo)
-            hi = np.where(missed, hi_before + e_max, hi)
-        lanes.after_tag(k, done)
-        first &= ~done
+        read, tried, errors = scheduler.read_tag(TagPass(k, d, l_success, e_max, visible, lanes.manoeuvre[:, k]))
+        lanes.after_tag(k, read)
+        reads += read
+        attempts += tried
+        position_errors.append(errors[read])
+        steady_errors.append(errors[read & (read_count >= SETTLE_READS)])
+        read_count += read
     all_errors = np.concatenate(position_errors + [np.zeros(1)])
     steady = np.concatenate(steady_errors + [np.zeros(1)])
     total = runs * cfg.tags
     return PointResult(
-        scheduler,
+        scheduler_name,
         limit_mph,
         error_fraction,
         float(reads.sum() / total),
@@ -526,7 +609,7 @@ class _PositionPosterior:
 
 SPEED_LIMITS_MPH = (50, 60, 70, 80, 90, 100)
 ERROR_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
-SCHEDULERS = ("paper", "interval", "bayes")
+SCHEDULERS = tuple(SCHEDULER_TYPES)
 
 
 def _point(args: tuple) -> list[PointResult]:
