@@ -38,6 +38,7 @@ import time
 
 import numpy as np
 
+from rfidnav.schemas.messages import FusedTrack, RangeEstimate
 from rfidnav.schemas.scenario import OdometryParams
 from rfidnav.services.common.config import load_profile
 from rfidnav.services.fusion.core import FusionCore
@@ -116,23 +117,25 @@ def evaluate(
     cals = {} if calibration is None else {str(recording.site.rsus[0].antennas[0].antenna_id): calibration}
     core = RangingCore(site=recording.site, method=method, use_velocity=use_velocity, calibration=cals)
     fusion = FusionCore(site=recording.site)
-    estimates, tracks = [], []
+    estimates: list[RangeEstimate] = []
+    tracks: list[FusedTrack] = []
     cost = 0.0  # ranging only: fusion is not part of the per-read cost
     for output in as_outputs(recording):
         fields = {k: str(v) for k, v in output.fields.items()}
         tick = time.perf_counter()
-        produced = [o.message for o in core.handle(output.topic, fields, output.message)]
+        outputs = core.handle(output.topic, fields, output.message)
         cost += time.perf_counter() - tick
+        produced = [o.message for o in outputs if isinstance(o.message, RangeEstimate)]
         estimates += produced
         if output.topic == "velocity" and use_velocity:
             fusion.handle("velocity", {}, output.message)
         for estimate in produced:
-            tracks += [o.message for o in fusion.handle("range", {}, estimate) if o.topic == "track"]
+            tracks += [o.message for o in fusion.handle("range", {}, estimate) if isinstance(o.message, FusedTrack)]
     if not recording.reads:
         return None
     t0 = recording.reads[0].time_s
     valid_flags = np.array(
-        [("warming_up" not in e.quality and "ambiguous" not in e.quality) for e in estimates], dtype=bool
+        [("warming_up" not in e.quality and "ambiguous" not in e.quality) for e in estimates], dtype=np.bool_
     )
     first_valid = (estimates[int(np.argmax(valid_flags))].time_s - t0) if valid_flags.any() else float("nan")
     # every estimate in the zone (after after_s, within max_range), valid or flagged

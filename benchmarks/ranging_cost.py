@@ -14,11 +14,18 @@ from __future__ import annotations
 import argparse
 import time
 
+from rfidnav.schemas.messages import TagRead, VelocityReport
 from rfidnav.services.common.config import load_profile
 from rfidnav.services.common.core import Output
 from rfidnav.services.ranging.core import RangingCore
 from rfidnav.services.ranging.tracker_kernels import warm_up
 from rfidnav.sim.ranging_scenarios import as_outputs, moving_recording, static_recording
+
+
+def _time_s(output: Output) -> float:
+    message = output.message
+    assert isinstance(message, (TagRead, VelocityReport))  # what a recording's outputs carry
+    return message.time_s
 
 
 def stream(recordings, tags: int) -> list[Output]:
@@ -27,8 +34,8 @@ def stream(recordings, tags: int) -> list[Output]:
         recording = recordings[n % len(recordings)]
         epc = f"300833b2ddd9014000{n:06x}"
         for output in as_outputs(recording):
-            message = output.message.model_copy(update={"epc": epc})
-            items.append((message.time_s + 0.001 * n, Output(output.topic, output.fields, message)))
+            moved = Output(output.topic, output.fields, output.message.model_copy(update={"epc": epc}))
+            items.append((_time_s(moved) + 0.001 * n, moved))
     items.sort(key=lambda x: x[0])
     return [o for _, o in items]
 
@@ -41,7 +48,7 @@ def measure(outputs: list[Output], site, method: str) -> tuple[float, int, float
     for output in outputs:
         estimates += len(core.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message))
     cpu = time.process_time() - started
-    duration = max(o.message.time_s for o in outputs) - min(o.message.time_s for o in outputs)
+    duration = max(map(_time_s, outputs)) - min(map(_time_s, outputs))
     return reads / cpu, estimates, estimates / max(duration, 1e-9)
 
 

@@ -16,7 +16,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -24,6 +24,9 @@ from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, topic
 from rfidnav.services.common.config import LoadedProfile
 from rfidnav.services.registry import START_ORDER, load_profile, reader_endpoints, reader_link
 from rfidnav.services.shell.bus import ZenohSettings, open_session
+
+if TYPE_CHECKING:
+    from rich.live import Live
 
 READY_TIMEOUT_S = 60.0
 STOP_GRACE_S = 1.0
@@ -157,15 +160,16 @@ class _Display:
     def __init__(self, state: LiveState, services: list[str], quiet: bool):
         self.state, self.services, self.quiet = state, services, quiet
         self.tty = sys.stdout.isatty() and not quiet
-        self._live = None
+        self._live: Live | None = None
         self._last_line = 0.0
 
     def __enter__(self) -> _Display:
         if self.tty:
             from rich.live import Live
 
-            self._live = Live(self._render(), refresh_per_second=4, transient=False)
-            self._live.__enter__()
+            live = Live(self._render(), refresh_per_second=4, transient=False)
+            live.__enter__()
+            self._live = live
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -229,10 +233,10 @@ def up(
     profile = load_profile(profile_name, site_override=site, scenario_override=scenario)
     endpoint = listen or (profile.profile.router_listen or ["tcp/127.0.0.1:7447"])[0]
     run_name = name or time.strftime("run-%Y%m%dT%H%M%S", time.gmtime())
-    runs_dir = Path(runs_dir).resolve() if runs_dir else profile.runs_path()
-    log_dir = runs_dir / f"{run_name}.logs"
+    runs = Path(runs_dir).resolve() if runs_dir else profile.runs_path()
+    log_dir = runs / f"{run_name}.logs"
     log_dir.mkdir(parents=True, exist_ok=True)
-    out = runs_dir / f"{run_name}.mcap"
+    out = runs / f"{run_name}.mcap"
     services = [s for s in START_ORDER if s in profile.profile.services]
     state = LiveState()
     children: list[Child] = []

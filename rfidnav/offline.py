@@ -6,8 +6,9 @@ import csv
 import json
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
-from rfidnav.schemas.messages import RangeEstimate, TagRead, VelocityReport, VelocitySource
+from rfidnav.schemas.messages import FusedTrack, RangeEstimate, TagRead, VelocityReport, VelocitySource
 from rfidnav.schemas.site import Site
 from rfidnav.services.fusion.core import FusionCore
 from rfidnav.services.ranging.calibration import calibrate, load_calibration, read_reads_csv, read_velocity_csv
@@ -26,7 +27,7 @@ def run_calibrate(
     ``heights`` (antenna id -> antenna and tag height, from the site) the ground reflection is
     fitted too."""
     data = [(read_reads_csv(path), distance) for path, distance in recordings]
-    result: dict[str, dict] = {
+    result: dict[str, Any] = {
         "recordings": [{"source": str(p), "distance_m": d} for p, d in recordings],
         "antennas": {},
         "tags": {},
@@ -62,18 +63,19 @@ def run_range(
     rsu = site.rsu(rsu_id) if rsu_id else site.rsus[0]
     ranging = RangingCore(site=site, method=method, calibration=load_calibration(calibration))
     fusion = FusionCore(site=site)
-    events = [(r.time_s, 1, r) for r in read_reads_csv(reads_csv)]
-    if velocity_csv:
-        events += [(t, 0, (t, epc, speed)) for t, epc, speed in read_velocity_csv(velocity_csv)]
+    reads = read_reads_csv(reads_csv)
+    velocities = read_velocity_csv(velocity_csv) if velocity_csv else []
+    # (time, kind, index): at one time a velocity (kind 0) goes in before a read (kind 1)
+    events = [(r.time_s, 1, i) for i, r in enumerate(reads)] + [(v[0], 0, i) for i, v in enumerate(velocities)]
     events.sort(key=lambda e: (e[0], e[1]))
     written = 0
     sequence = 0
     with open(out, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(OUT_HEADER)
-        for _, kind, item in events:
+        for _, kind, index in events:
             if kind == 0:
-                t, epc, speed = item
+                t, epc, speed = velocities[index]
                 sequence += 1
                 report = VelocityReport(
                     vehicle_id=epc,
@@ -87,6 +89,7 @@ def run_range(
                 ranging.handle("velocity", {}, report)
                 fusion.handle("velocity", {}, report)
                 continue
+            item = reads[index]
             read = TagRead(
                 reader_id=rsu.reader_id,
                 antenna_id=item.antenna,
@@ -101,8 +104,9 @@ def run_range(
                 doppler_hz=item.doppler_hz,
             )
             for output in ranging.handle("rsu_tag_read", {"rsu": rsu.rsu_id, "antenna": str(item.antenna)}, read):
-                estimate: RangeEstimate = output.message
-                tracks = [o.message for o in fusion.handle("range", {}, estimate) if o.topic == "track"]
+                estimate = output.message
+                assert isinstance(estimate, RangeEstimate)
+                tracks = [o.message for o in fusion.handle("range", {}, estimate) if isinstance(o.message, FusedTrack)]
                 s_m = f"{tracks[-1].s_m:.4f}" if tracks else ""
                 lane = str(tracks[-1].lane) if tracks else ""
                 writer.writerow(

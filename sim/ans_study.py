@@ -352,9 +352,9 @@ class _LaneTraffic:
     true_lane: np.ndarray  # (runs, tags): the lane whose centre the reader is nearer
     other_deployment: np.ndarray  # survey error of lane 1's tags
     changes: float  # lane changes per run, on average
-    manoeuvre: np.ndarray = None  # (runs, tags): mid lane change, which the vehicle knows (it steers)
-    steered_lane: np.ndarray = None  # (runs, tags): the lane nearer the path the vehicle steers
-    estimate: np.ndarray = None  # the vehicle's lane after each tag (-1: no read yet)
+    manoeuvre: np.ndarray  # (runs, tags): mid lane change, which the vehicle knows (it steers)
+    steered_lane: np.ndarray  # (runs, tags): the lane nearer the path the vehicle steers
+    estimate: np.ndarray  # the vehicle's lane after each tag (-1: no read yet)
     reads_right: int = 0
     reads_total: int = 0
     passages_right: int = 0

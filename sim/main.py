@@ -40,13 +40,13 @@ class Emulators:
         import asyncio
         import threading
 
-        from rfidnav.sim.reader_emulator import EmulatedReader, QueueTagSource, serve
+        from rfidnav.sim.reader_emulator import EmulatedReader, EmulatorServer, QueueTagSource, serve
 
         self.sources = {reader_id: QueueTagSource() for reader_id in endpoints}
         self.states: dict[str, list[EmulatedReader]] = {reader_id: [] for reader_id in endpoints}
         self.loop = asyncio.new_event_loop()
         self.ready = threading.Event()
-        self.servers = []
+        self.servers: list[EmulatorServer] = []
 
         async def start() -> None:
             for reader_id, (host, port, _) in endpoints.items():

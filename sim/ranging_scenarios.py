@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rfidnav.schemas.messages import TagMemoryWrite, TagRead, VehicleTruth, VelocityReport
+from rfidnav.schemas.messages import SimReaderReport, TagMemoryWrite, TagRead, VehicleTruth, VelocityReport
 from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
 from rfidnav.schemas.scenario import OdometryParams, RfParams, Scenario, SimVehicle
 from rfidnav.schemas.site import Site, bumper_reader_id
@@ -86,16 +86,18 @@ def _record(
     reads, velocities, truth = [], [], []
     while not world.finished:
         for output in world.step():
-            if output.topic == "sim_reader_raw" and output.message.reader_id == bumper_reader_id(vehicle.vehicle_id):
+            message = output.message
+            if isinstance(message, SimReaderReport) and message.reader_id == bumper_reader_id(vehicle.vehicle_id):
                 continue
             for item in pipeline.feed(output):
                 if isinstance(item.message, TagMemoryWrite):
                     world.apply(item.message)
-                elif item.topic == "rsu_tag_read":
+                elif item.topic == "rsu_tag_read" and isinstance(item.message, TagRead):
                     reads.append(item.message)
-                elif item.topic == "velocity" and item.fields["source"] == "tag_memory" and inject_velocity:
-                    velocities.append(item.message)
-                elif item.topic == "truth":
+                elif isinstance(item.message, VelocityReport) and item.fields["source"] == "tag_memory":
+                    if inject_velocity:
+                        velocities.append(item.message)
+                elif isinstance(item.message, VehicleTruth):
                     truth.append(item.message)
     return Recording(reads, velocities, truth, site)
 

@@ -136,6 +136,7 @@ class EmulatedReader:
                 read = command.find(P.C1G2_READ) if isinstance(command, Param) else None
             if not isinstance(read, Param) or (read.fields[2] >> 6) != 3:
                 return llrp.response(m, 100, "only C1G2Read of user memory is supported")
+            assert isinstance(spec, Param)  # (the command was found inside it)
             op_spec_id, _, _, pointer, count = read.fields
             self.access[spec.fields[0]] = _AccessConfig(spec.fields[0], op_spec_id, pointer, count)
             return llrp.response(m)
@@ -445,9 +446,9 @@ def run_standalone(host: str, port: int, tags: int = 3, rate_hz: float = 30.0, f
         if tags <= 6
         else tuple(float(d) for d in np.linspace(3, 40, tags))
     )
-    source = TagFieldSource(distances_m=distances, rate_hz=rate_hz)
-    if flood_hz:
-        source = FloodSource(flood_hz)
+    source: TagFieldSource | FloodSource = (
+        FloodSource(flood_hz) if flood_hz else TagFieldSource(distances_m=distances, rate_hz=rate_hz)
+    )
 
     async def main() -> None:
         server = await serve(host, port, source)
@@ -455,7 +456,7 @@ def run_standalone(host: str, port: int, tags: int = 3, rate_hz: float = 30.0, f
             f"LLRP reader emulator on {host}:{port}: "
             + (
                 f"{flood_hz:.0f} reads/s flood"
-                if flood_hz
+                if isinstance(source, FloodSource)
                 else f"{len(distances)} tags, velocity record in {source.epcs[0]}"
             )
             + "; Ctrl-C stops",

@@ -113,13 +113,15 @@ def crlb_moving_range_variance(
         if acceleration_sigma_mps2 is not None
         else np.zeros(0)
     )
-    use_reports = acceleration_sigma_mps2 is not None and speed_reports is not None
+    # the reports count only with the acceleration unknown (a constant-speed pass has no use for them)
+    reports = speed_reports if acceleration_sigma_mps2 is not None else None
+    use_reports = reports is not None
     first_knot = 3
     scale_index = first_knot + knots.size
     first_channel = scale_index + (1 if use_reports else 0)
     n_par = first_channel + (channels.size if jittered else 0)
 
-    def displacement_gradient(at: np.ndarray) -> np.ndarray:
+    def displacement_gradient(at: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """d(along-road displacement)/d(v_0, knots) at times ``at``, and d(speed)/d(...) as well."""
         grad_u = np.zeros((at.size, n_par))
         grad_v = np.zeros((at.size, n_par))
@@ -146,15 +148,15 @@ def crlb_moving_range_variance(
     prior = np.zeros(n_par)
     if not use_reports and speed_prior_sigma_mps is not None and speed_prior_sigma_mps > 0:
         prior[1] = 1.0 / speed_prior_sigma_mps**2
-    if knots.size:
+    if knots.size and acceleration_sigma_mps2 is not None:
         prior[first_knot:scale_index] = 1.0 / acceleration_sigma_mps2**2
-    if use_reports:
-        prior[scale_index] = 1.0 / speed_reports.scale_sigma**2
+    if reports is not None:
+        prior[scale_index] = 1.0 / reports.scale_sigma**2
     if jittered:
         prior[first_channel:] = 1.0 / (4.0 * channel_jitter_rad**2)
     events = [(float(x), 0, i) for i, x in enumerate(t)]
-    if use_reports:
-        report_t = np.asarray(speed_reports.times_s, dtype=float)
+    if reports is not None:
+        report_t = np.asarray(reports.times_s, dtype=float)
         report_t = report_t[(report_t >= t[0]) & (report_t <= t_end)]
         _, grad_v_reports = displacement_gradient(report_t)
         # v(t) (1 + s): d/ds = v(t), the speed along the true track
@@ -173,7 +175,8 @@ def crlb_moving_range_variance(
                 J += w[i] * np.outer(G[i], G[i])
                 reads += 1
             else:
-                J += np.outer(grad_v_reports[i], grad_v_reports[i]) / speed_reports.white_sigma_mps**2
+                assert reports is not None  # (only they add events of this kind)
+                J += np.outer(grad_v_reports[i], grad_v_reports[i]) / reports.white_sigma_mps**2
             n += 1
         if reads < 3:
             continue

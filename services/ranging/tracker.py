@@ -127,10 +127,10 @@ class PhaseTracker:
         p = self.params
         lo, hi = self.range_limits
         us, lanes = [], []
-        for index, d in enumerate(self.lane_offsets_m):
-            r = np.arange(max(lo, d + 0.05), hi, p.range_step_m)
-            us.append(np.sqrt(np.maximum(r**2 - d**2, 0.0)))
-            lanes.append(np.full(r.size, index))
+        for index, offset in enumerate(self.lane_offsets_m):
+            r_lane = np.arange(max(lo, offset + 0.05), hi, p.range_step_m)
+            us.append(np.sqrt(np.maximum(r_lane**2 - offset**2, 0.0)))
+            lanes.append(np.full(r_lane.size, index))
         u = np.concatenate(us)
         lane = np.concatenate(lanes).astype(np.int64)
         d = self._lane_offsets[lane]
@@ -200,12 +200,19 @@ class PhaseTracker:
         if rows.size == 0:
             self.x = None  # nothing physically possible is left: acquire again
             return
-        if rows.size < self.x.shape[0]:
+        if rows.size < self._bank()[0].shape[0]:
             self._select(rows)
-        self.ll -= self.ll.max()
+        ll = self._bank()[3]
+        ll -= ll.max()
+
+    def _bank(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """x, P, lane, ll of an acquired bank."""
+        assert self.x is not None and self.P is not None and self.lane is not None and self.ll is not None
+        return self.x, self.P, self.lane, self.ll
 
     def _select(self, rows: np.ndarray) -> None:
-        self.x, self.P, self.lane, self.ll = self.x[rows], self.P[rows], self.lane[rows], self.ll[rows]
+        x, P, lane, ll = self._bank()
+        self.x, self.P, self.lane, self.ll = x[rows], P[rows], lane[rows], ll[rows]
 
     # -- public ----------------------------------------------------------------------------
     def update(
@@ -260,8 +267,8 @@ class PhaseTracker:
             sign,
             float(p.jerk_mps3),
             fresh,
-            float(speed[0]) if fresh else 0.0,
-            self._speed_white_var(speed) if fresh else 1.0,
+            float(speed[0]) if fresh and speed is not None else 0.0,
+            self._speed_white_var(speed) if fresh and speed is not None else 1.0,
             float(age),
             hop,
             self._channel_offset_var,
@@ -321,7 +328,7 @@ class PhaseTracker:
             measured = doppler_to_radial_mps(dopplers, f)
             sigma_radial = abs(float(doppler_to_radial_mps(self.params.doppler_sigma_hz, f)))
             log_like = log_like - 0.5 * np.sum(np.square(grid[:, None] - measured[None, :]), axis=1) / sigma_radial**2
-        peaks = []
+        peaks: list[float] = []
         for i in np.argsort(-log_like):
             if all(abs(grid[i] - q) > 0.6 for q in peaks):
                 peaks.append(float(grid[i]))
@@ -358,14 +365,13 @@ class PhaseTracker:
         (each hypothesis' own variance plus its distance from the mean) with the systematic floor.
         The lane, speed and along-road position are the best hypothesis': they label one
         consistent explanation, and the lane posterior says how sure it is."""
-        best = int(np.argmax(self.ll))
-        u, v = float(self.x[best, 0]), float(self.x[best, 1])
-        lane_index = int(self.lane[best])
+        x, P, lane, ll = self._bank()
+        best = int(np.argmax(ll))
+        u, v = float(x[best, 0]), float(x[best, 1])
+        lane_index = int(lane[best])
         r_best = math.hypot(u, self.lane_offsets_m[lane_index])
         # rivals: hypotheses within 3 log-likelihood units of the best
-        r, mixture_var, lane_weight, spread = kernels.bank_summary(
-            self.x, self.P, self.ll, self.lane, self._lane_offsets, best, 3.0
-        )
+        r, mixture_var, lane_weight, spread = kernels.bank_summary(x, P, ll, lane, self._lane_offsets, best, 3.0)
         sigma = math.sqrt(mixture_var + self._systematic_floor() ** 2)
         lane_probability = min(float(lane_weight), 1.0)
         sign = -1.0 if self.approaching else 1.0
@@ -377,6 +383,6 @@ class PhaseTracker:
             speed_mps=v,
             lane_index=lane_index,
             lane_probability=lane_probability,
-            hypotheses=int(self.x.shape[0]),
+            hypotheses=int(x.shape[0]),
             ambiguous=spread > 0.5,
         )

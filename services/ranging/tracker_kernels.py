@@ -245,10 +245,10 @@ def prune_rows(
         rows = np.sort(rows[np.argsort(-ll[rows], kind="mergesort")[:max_hypotheses]])
     if rows.size > 1:  # hypotheses that converged onto each other are one: keep the best
         keys = np.empty(n, dtype=np.int64)
-        for i in rows:
-            u_cell = int(math.floor(x[i, 0] / merge_u_m + 0.5)) + 100_000
-            v_cell = int(math.floor(x[i, 1] / merge_v_mps + 0.5)) + 100_000
-            keys[i] = (lane[i] * 1_000_000 + u_cell) * 1_000_000 + v_cell
+        for row in rows:
+            u_cell = int(math.floor(x[row, 0] / merge_u_m + 0.5)) + 100_000
+            v_cell = int(math.floor(x[row, 1] / merge_v_mps + 0.5)) + 100_000
+            keys[row] = (lane[row] * 1_000_000 + u_cell) * 1_000_000 + v_cell
         rows = _best_of_each(keys, ll, rows)
     return rows
 

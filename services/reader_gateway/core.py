@@ -9,14 +9,38 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Protocol
 
 from pydantic import BaseModel
 
-from rfidnav.schemas.messages import RawTagReport, SimReaderReport, TagRead
+from rfidnav.schemas.messages import SimReaderReport, TagRead
 from rfidnav.schemas.rf_bands import PHASE_RAW_FULL_SCALE
 from rfidnav.services.common.core import CoreBase, Output
+
+
+class TagReportLike(Protocol):
+    """A reader's tag report in its own units: the simulator's ``RawTagReport`` or the LLRP
+    codec's ``TagReport`` tuple (parsed straight from the bytes, no model on the hot path)."""
+
+    @property
+    def antenna_id(self) -> int: ...
+    @property
+    def epc(self) -> str: ...
+    @property
+    def first_seen_us(self) -> int: ...
+    @property
+    def channel_index(self) -> int: ...
+    @property
+    def phase_raw(self) -> int: ...
+    @property
+    def rssi_centi_dbm(self) -> int: ...
+    @property
+    def doppler_raw(self) -> int | None: ...
+    @property
+    def user_memory(self) -> list[int] | None: ...
+
 
 _HEX = re.compile(r"^[0-9a-f]{4,64}$")
 
@@ -57,7 +81,7 @@ class ReaderGatewayCore(CoreBase):
             return self.reject("unexpected_topic", topic)
         return self.convert(message.reader_id, message.reports, host_time_s=message.time_s)
 
-    def convert(self, reader_id: str, reports: list[RawTagReport], host_time_s: float) -> list[Output]:
+    def convert(self, reader_id: str, reports: Sequence[TagReportLike], host_time_s: float) -> list[Output]:
         binding = self.readers.get(reader_id)
         if binding is None:
             return self.reject("unknown_reader", reader_id)
@@ -75,7 +99,7 @@ class ReaderGatewayCore(CoreBase):
         return outputs
 
     def _to_tag_read(
-        self, binding: ReaderBinding, clock: _ReaderClock, report: RawTagReport, host_time_s: float
+        self, binding: ReaderBinding, clock: _ReaderClock, report: TagReportLike, host_time_s: float
     ) -> TagRead | None:
         epc = report.epc.lower()
         if not _HEX.match(epc):

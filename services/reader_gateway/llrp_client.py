@@ -102,10 +102,16 @@ class LLRPClient:
         self._next_id += 1
         return self._next_id
 
+    def _send(self, message: Message) -> None:
+        if self._writer is None:
+            raise SessionError("not connected")
+        self._writer.write(llrp.encode_message(message))
+
     async def _request(self, message: Message, optional: bool = False) -> Message | None:
         future = asyncio.get_running_loop().create_future()
         self._waiting[message.id] = future
-        self._writer.write(llrp.encode_message(message))
+        self._send(message)
+        assert self._writer is not None
         await self._writer.drain()
         try:
             answer = await asyncio.wait_for(future, self.config.response_timeout_s)
@@ -167,20 +173,22 @@ class LLRPClient:
         c = self.config
         await self._request(llrp.impinj_enable_extensions(self._id()), optional=True)
         caps = await self._request(llrp.get_reader_capabilities(self._id()))
-        table = llrp.hop_table_hz(caps) if caps is not None else ()
-        if table:
-            self.on_hop_table(table)
+        hop_table = llrp.hop_table_hz(caps) if caps is not None else ()
+        if hop_table:
+            self.on_hop_table(hop_table)
         await self._request(llrp.set_reader_config(self._id(), reset=True, keepalive_ms=c.keepalive_ms), optional=True)
         await self._request(llrp.simple(Msg.DELETE_ACCESSSPEC, self._id(), 0), optional=True)
         answer = await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), 0), optional=True)
         if answer is None or llrp.status_of(answer)[0] != 0:  # some readers refuse "all": delete ours
             await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), c.rospec_id), optional=True)
-        power_index = None
+        power_index: int | None = None
         if c.tx_power_dbm is not None and caps is not None:
-            table = llrp.power_table_dbm(caps)
-            if table:  # the highest entry not above the request (the lowest if all are above)
-                below = [i for i, dbm in table.items() if dbm <= c.tx_power_dbm + 1e-6]
-                power_index = max(below, key=table.get) if below else min(table, key=table.get)
+            power_table = llrp.power_table_dbm(caps)
+            if power_table:  # the highest entry not above the request (the lowest if all are above)
+                below = [i for i, dbm in power_table.items() if dbm <= c.tx_power_dbm + 1e-6]
+                power_index = (
+                    max(below, key=power_table.__getitem__) if below else min(power_table, key=power_table.__getitem__)
+                )
         answer = await self._request(
             llrp.add_rospec(
                 self._id(), llrp.rospec(c.rospec_id, c.antennas, c.report_every_n, power_index=power_index)
@@ -200,7 +208,7 @@ class LLRPClient:
                 optional=True,
             )
             await self._request(llrp.simple(Msg.ENABLE_ACCESSSPEC, self._id(), c.accessspec_id), optional=True)
-        self._writer.write(llrp.encode_message(llrp.simple(Msg.ENABLE_EVENTS_AND_REPORTS, self._id())))
+        self._send(llrp.simple(Msg.ENABLE_EVENTS_AND_REPORTS, self._id()))
         await self._request(llrp.simple(Msg.START_ROSPEC, self._id(), c.rospec_id))
 
     async def _listen(self, reader: asyncio.StreamReader, frames: llrp.FrameBuffer) -> None:
@@ -221,7 +229,7 @@ class LLRPClient:
                     continue
                 message = llrp.decode_message(frame)
                 if message.type == Msg.KEEPALIVE:
-                    self._writer.write(llrp.encode_message(llrp.simple(Msg.KEEPALIVE_ACK, message.id)))
+                    self._send(llrp.simple(Msg.KEEPALIVE_ACK, message.id))
                 elif message.id in self._waiting and message.type != Msg.READER_EVENT_NOTIFICATION:
                     future = self._waiting[message.id]
                     if not future.done():
