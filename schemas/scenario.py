@@ -50,6 +50,11 @@ class SimVehicle(_Strict):
     tag_height_m: float = Field(1.2, gt=0)
     speed_profile: list[tuple[float, float]] = Field(min_length=1, description="(time s, speed m/s) knots")
     lane_changes: list[LaneChange] = Field(default_factory=list)
+    tag_seen_from_behind: bool = Field(
+        False,
+        description="a roof or plate tag an antenna also reads once the vehicle has passed it "
+        "(default: a windscreen tag, which faces forward)",
+    )
 
     @model_validator(mode="after")
     def _profile_is_sane(self) -> SimVehicle:

@@ -40,21 +40,32 @@ class Recording:
         return np.interp(times, t, r)
 
 
-def bench_site(base: Site, yaw_offset_deg: float = 0.0, in_lane: bool = True) -> Site:
+# How the RSU antenna looks at the road: along it at oncoming traffic (the thesis's and the demo's
+# layout: only the approach is read), along it at departing traffic, or across it at the lane
+# (boresight perpendicular: approach and departure both in the beam).
+MOUNTINGS = ("facing_oncoming", "facing_departing", "across")
+
+
+def bench_site(
+    base: Site, yaw_offset_deg: float = 0.0, in_lane: bool = True, mounting: str = "facing_oncoming"
+) -> Site:
     """The demo road with one RSU antenna; ``in_lane`` puts it on the lane line (thesis layout)."""
     road = base.roads[0]
     lane = road.lane(0)
-    antenna = (
-        base.rsus[0]
-        .antennas[0]
-        .model_copy(
-            update={
-                "lateral_m": lane.center_offset_m if in_lane else base.rsus[0].antennas[0].lateral_m,
-                "height_m": base.vehicle_tag_height_m if in_lane else base.rsus[0].antennas[0].height_m,
-                "yaw_deg": 180.0 + yaw_offset_deg,
-                "max_range_m": 55.0,
-            }
-        )
+    original = base.rsus[0].antennas[0]
+    lateral = lane.center_offset_m if in_lane else original.lateral_m
+    yaw = {
+        "facing_oncoming": 180.0 if lane.direction > 0 else 0.0,
+        "facing_departing": 0.0 if lane.direction > 0 else 180.0,
+        "across": 90.0 if lane.center_offset_m > lateral else -90.0,
+    }[mounting]
+    antenna = original.model_copy(
+        update={
+            "lateral_m": lateral,
+            "height_m": base.vehicle_tag_height_m if in_lane else original.height_m,
+            "yaw_deg": yaw + yaw_offset_deg,
+            "max_range_m": 55.0,
+        }
     )
     rsu = base.rsus[0].model_copy(update={"antennas": [antenna]})
     return base.model_copy(update={"rsus": [rsu], "road_tags": []})
@@ -131,13 +142,17 @@ def moving_recording(
     inject_velocity: bool = True,
     rf: RfParams = REALISTIC_RF,
     zone_m: float = 45.0,
+    mounting: str = "facing_oncoming",
+    past_m: float = 10.0,
 ) -> Recording:
-    site = bench_site(base, in_lane=False)
+    """A pass from ``zone_m`` before the antenna to ``past_m`` beyond it. With any mounting but
+    facing oncoming traffic the tag is one that is also read from behind (the whole pass)."""
+    site = bench_site(base, in_lane=False, mounting=mounting)
     antenna = site.rsus[0].antennas[0]
     rng = np.random.default_rng(seed + 1000)
     # Acceleration varies smoothly within +-max_accel (periods 2-6 s, so jerk stays below ~6 m/s^3,
     # as in real driving); the speed profile is sampled every 50 ms and kept positive.
-    duration = (zone_m + 10.0) / max(speed_mps, 0.5) + 1.0
+    duration = (zone_m + past_m) / max(speed_mps, 0.5) + 1.0
     period = float(rng.uniform(2.0, 6.0))
     phase = float(rng.uniform(0, 2 * np.pi))
     times = np.arange(0.0, duration + 0.05, 0.05)
@@ -151,6 +166,7 @@ def moving_recording(
         lane=0,
         start_s_m=antenna.s_m - zone_m - 2.0,
         speed_profile=knots,
+        tag_seen_from_behind=mounting != "facing_oncoming",
     )
     return _record(site, vehicle, min(duration, 40.0), seed, rf, inject_velocity)
 

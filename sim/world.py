@@ -191,7 +191,7 @@ class World:
         ds = v.s_m - antenna.s_m
         dy = v.lateral_m - antenna.lateral_m
         direction = self.site.road(v.spec.road_id).lane(v.lane).direction
-        if ds * direction >= 0:
+        if ds * direction >= 0 and not v.spec.tag_seen_from_behind:
             return None  # the windscreen tag faces forward: once past the antenna it is out of view
         r = slant_range(antenna, v.s_m, v.lateral_m, v.spec.tag_height_m)
         if r > antenna.max_range_m:

@@ -184,6 +184,29 @@ def test_a_slow_pass_that_nearly_stops_keeps_its_lock():
     assert len(errors) > 300 and np.sqrt(np.mean(np.square(errors))) < 0.5
 
 
+@pytest.mark.parametrize("mounting", ["across", "facing_departing"])
+def test_the_whole_pass_is_tracked_on_both_sides_of_the_antenna(mounting):
+    """An antenna that reads the tag before and after it passes: the departure is tracked as a
+    departure, not as the approach's mirror image (which was 8 m off, flagged ok, before the
+    hypotheses covered both sides)."""
+    from rfidnav.services.common.config import load_profile
+    from rfidnav.services.ranging.core import RangingCore
+    from rfidnav.sim.ranging_scenarios import as_outputs, moving_recording
+
+    recording = moving_recording(load_profile("sim").site, 15.0, seed=1, mounting=mounting, past_m=30.0)
+    core = RangingCore(site=recording.site, method="multifreq")
+    errors, departing = [], 0
+    for output in as_outputs(recording):
+        for produced in core.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message):
+            estimate = produced.message
+            truth = float(recording.true_range(np.array([estimate.time_s]))[0])
+            if "ambiguous" not in estimate.quality and "warming_up" not in estimate.quality and truth <= 40.0:
+                errors.append(estimate.range_m - truth)
+                departing += estimate.range_rate_mps > 0
+    assert len(errors) >= 10 and departing >= 5  # (an across antenna sees a 15 m/s tag ~1.5 s: ~20 reads)
+    assert np.sqrt(np.mean(np.square(errors))) < 0.3 and np.max(np.abs(errors)) < 1.0
+
+
 def test_sparse_far_reads_do_not_scramble_the_speed():
     """Reads 0.15 s apart at first (weak signal far out), then dense; the injected speed is 1 %
     off with a stated sigma of 0.4 m/s. Between the sparse reads a hypothesis cannot know which

@@ -1,7 +1,8 @@
 """Moving tags: a bank of extended Kalman filters in road coordinates on the wrapped phase itself.
 
 State per hypothesis x = [u, v, a, phi0, e, b, tau]: u the tag's along-road distance from the
-antenna's foot (upstream positive), v its speed, a its acceleration, phi0 the common phase offset
+antenna's foot (signed: du/dt = -v facing oncoming traffic, +v otherwise, so a pass runs
+through u = 0 from one side to the other), v its speed, a its acceleration, phi0 the common phase offset
 and e the current channel's own small offset (both doubled domain; e is drawn afresh at each
 hop), b the injected speed's persistent error (a speedometer's scale error repeats in every
 report of a pass: counted as independent, 20 reports a second would make the filter sure of a
@@ -53,6 +54,7 @@ class TrackerParams:
     max_hypotheses: int = 4000
     merge_u_m: float = 0.03
     diversity_bin_m: float = 1.0
+    side_log_likelihood: float = 30.0  # a side of the antenna this far behind keeps no range-bin keepers
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
     max_predicted_phase_sigma_rad: float = 1.0  # doubled phase; beyond it a read cannot be unwrapped
     channel_offset_sigma_rad: float = CHANNEL_OFFSET_SIGMA_RAD  # see update()
@@ -129,8 +131,11 @@ class PhaseTracker:
         us, lanes = [], []
         for index, offset in enumerate(self.lane_offsets_m):
             r_lane = np.arange(max(lo, offset + 0.05), hi, p.range_step_m)
-            us.append(np.sqrt(np.maximum(r_lane**2 - offset**2, 0.0)))
-            lanes.append(np.full(r_lane.size, index))
+            along = np.sqrt(np.maximum(r_lane**2 - offset**2, 0.0))
+            # both sides of the antenna: one range is two places on the road (approach and
+            # departure), which only the range's rate of change over the next dwells tells apart
+            us += [along, -along]
+            lanes += [np.full(r_lane.size, index)] * 2
         u = np.concatenate(us)
         lane = np.concatenate(lanes).astype(np.int64)
         d = self._lane_offsets[lane]
@@ -144,7 +149,7 @@ class PhaseTracker:
             candidates = np.abs(np.asarray(radial_candidates or [10.0]))
             r_all = np.hypot(u, d)
             u, lane, d, r_all = (np.repeat(x, candidates.size) for x in (u, lane, d, r_all))
-            v = np.tile(candidates, u.size // candidates.size) * r_all / np.maximum(u, 0.5)
+            v = np.tile(candidates, u.size // candidates.size) * r_all / np.maximum(np.abs(u), 0.5)
             speed_var = 0.15**2
             bias_var = (p.speed_scale_sigma * v) ** 2  # for injected speed that may arrive later
         n = u.size
@@ -196,6 +201,7 @@ class PhaseTracker:
             int(p.max_hypotheses),
             float(p.merge_u_m),
             float(p.merge_v_mps),
+            float(p.side_log_likelihood),
         )
         if rows.size == 0:
             self.x = None  # nothing physically possible is left: acquire again

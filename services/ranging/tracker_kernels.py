@@ -220,9 +220,12 @@ def prune_rows(
     max_hypotheses: int,
     merge_u_m: float,
     merge_v_mps: float,
+    side_log_likelihood: float,
 ):
     """The hypotheses to keep, in order: those within ``prune_log_likelihood`` of the best, plus
-    the best of each (lane, range bin) however far behind, inside the physical limits, at most
+    the best of each (lane, side of the antenna, range bin) however far behind (on a side whose
+    best is within ``side_log_likelihood`` of the best), inside the
+    physical limits (|u| below ``u_limit``: approach and departure alike), at most
     ``max_hypotheses``; then of those that converged onto the same (lane, u, v) cell, the best."""
     n = x.shape[0]
     best = ll.max()
@@ -234,11 +237,21 @@ def prune_rows(
         bins = np.empty(n, dtype=np.int64)
         for i in range(n):
             d = lane_offsets[lane[i]]
-            bins[i] = lane[i] * 1000 + int(math.floor(math.sqrt(x[i, 0] ** 2 + d * d) / diversity_bin_m + 0.5))
+            side = 1 if x[i, 0] >= 0.0 else 0
+            range_bin = int(math.floor(math.sqrt(x[i, 0] ** 2 + d * d) / diversity_bin_m + 0.5))
+            bins[i] = (lane[i] * 2 + side) * 1000 + range_bin
+        # ... on a side of the antenna that is still in the running: once the range's rate of change
+        # has told approach from departure, the other side's keepers would only double the bank
+        # (a pass crosses to the other side by moving through u = 0, not by a rival there)
+        side_best = np.full(2, -np.inf)
+        for i in range(n):
+            side = 1 if x[i, 0] >= 0.0 else 0
+            side_best[side] = max(side_best[side], ll[i])
         for i in _best_of_each(bins, ll, np.arange(n)):
-            keep[i] = True
+            if side_best[1 if x[i, 0] >= 0.0 else 0] > best - side_log_likelihood:
+                keep[i] = True
     for i in range(n):
-        if not (-5.0 < x[i, 0] < u_limit and -1.0 < x[i, 1] < v_limit):
+        if not (-u_limit < x[i, 0] < u_limit and -1.0 < x[i, 1] < v_limit):
             keep[i] = False
     rows = np.nonzero(keep)[0]
     if rows.size > max_hypotheses:
@@ -300,5 +313,5 @@ def warm_up() -> None:
     d = offsets[lane]
     predict_and_report(x, P, ll, 0.03, -1.0, 8.0, True, 5.0, 0.04, 0.01, True, 0.01, 0.02)
     phase_read(x, P, ll, d, np.zeros(n), 150.0, 1.0, 0.04, 1.0, 0.02, True, -60.0, -16.0, 12.0, True, -1.0, -4.0, 0.25)
-    prune_rows(x, ll, lane, offsets, 25.0, 1.0, 70.0, 50.0, 4000, 0.03, 0.03)
+    prune_rows(x, ll, lane, offsets, 25.0, 1.0, 70.0, 50.0, 4000, 0.03, 0.03, 30.0)
     bank_summary(x, P, ll, lane, offsets, 0, 3.0)
