@@ -176,7 +176,9 @@ def _cmd_range(args: argparse.Namespace) -> int:
     from rfidnav.services.registry import load_profile
 
     site = load_site(args.site) if args.site else load_profile("sim").site
-    count = run_range(args.reads, site, args.out, args.velocity, args.calibration, args.method, args.rsu)
+    count = run_range(
+        args.reads, site, args.out, args.velocity, args.calibration, args.method, args.rsu, static=args.static
+    )
     print(f"{count} range estimates written to {args.out}")
     return 0
 
@@ -317,7 +319,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("range", help="offline ranging of logged reads with the service's cores")
     p.add_argument("reads", help="CSV: time_s,antenna,epc,frequency_hz,phase_rad,rssi_dbm[,doppler_hz]")
-    p.add_argument("--velocity", help="CSV: time_s,epc,speed_mps")
+    p.add_argument("--velocity", help="CSV: time_s,epc,speed_mps[,speed_sigma_mps]")
+    p.add_argument(
+        "--static",
+        action="store_true",
+        help="every tag is stopped: the stopped-tag solver (without it and without velocity, a tag whose "
+        "phases stand still is found stopped from its reads)",
+    )
     p.add_argument("--site", help="site file (default: the demo site)")
     p.add_argument("--rsu", help="which RSU of the site the antenna ids belong to (default: the first)")
     p.add_argument("--calibration", help="calibration JSON from `rfidnav calibrate`")

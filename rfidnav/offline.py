@@ -59,14 +59,19 @@ def run_range(
     method: str = "multifreq",
     rsu_id: str | None = None,
     speed_sigma_mps: float = 0.15,
+    static: bool = False,
 ) -> int:
+    """Range every read of the CSV with the ranging core (and fuse it). A velocity row's sigma is
+    its ``speed_sigma_mps`` column, else ``speed_sigma_mps`` + 1 % of the speed; ``static`` says
+    every tag is stopped (the stopped-tag solver); without either a tag whose phases stand still
+    is found stopped from the reads themselves."""
     rsu = site.rsu(rsu_id) if rsu_id else site.rsus[0]
-    ranging = RangingCore(site=site, method=method, calibration=load_calibration(calibration))
+    ranging = RangingCore(site=site, method=method, calibration=load_calibration(calibration), assume_static=static)
     fusion = FusionCore(site=site)
     reads = read_reads_csv(reads_csv)
     velocities = read_velocity_csv(velocity_csv) if velocity_csv else []
     # (time, kind, index): at one time a velocity (kind 0) goes in before a read (kind 1)
-    events = [(r.time_s, 1, i) for i, r in enumerate(reads)] + [(v[0], 0, i) for i, v in enumerate(velocities)]
+    events = [(r.time_s, 1, i) for i, r in enumerate(reads)] + [(v.time_s, 0, i) for i, v in enumerate(velocities)]
     events.sort(key=lambda e: (e[0], e[1]))
     written = 0
     sequence = 0
@@ -75,14 +80,15 @@ def run_range(
         writer.writerow(OUT_HEADER)
         for _, kind, index in events:
             if kind == 0:
-                t, epc, speed = velocities[index]
+                row = velocities[index]
                 sequence += 1
+                sigma = row.speed_sigma_mps
                 report = VelocityReport(
-                    vehicle_id=epc,
-                    epc=epc,
-                    time_s=t,
-                    speed_mps=speed,
-                    speed_sigma_mps=speed_sigma_mps + 0.01 * abs(speed),
+                    vehicle_id=row.epc,
+                    epc=row.epc,
+                    time_s=row.time_s,
+                    speed_mps=row.speed_mps,
+                    speed_sigma_mps=speed_sigma_mps + 0.01 * row.speed_mps if sigma is None else sigma,
                     source=VelocitySource.V2X,
                     sequence=sequence,
                 )

@@ -73,6 +73,77 @@ def test_range_cli_over_a_logged_pass(sim_profile, tmp_path):
     assert any(r["s_m"] for r in rows)
 
 
+def _range_cli(tmp_path, *extra: str) -> list[dict]:
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rfidnav",
+            "range",
+            str(tmp_path / "reads.csv"),
+            "--out",
+            str(tmp_path / "out.csv"),
+            *extra,
+        ],
+        cwd=REPO,
+        check=True,
+        capture_output=True,
+    )
+    with open(tmp_path / "out.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def _static_rmse(rows: list[dict], truth_m: float, after_s: float = 2.0) -> tuple[float, int]:
+    t0 = float(rows[0]["time_s"])
+    good = [
+        float(r["range_m"]) - truth_m
+        for r in rows
+        if "ambiguous" not in r["quality"] and "warming_up" not in r["quality"] and float(r["time_s"]) - t0 >= after_s
+    ]
+    return float(np.sqrt(np.mean(np.square(good)))), len(good)
+
+
+@pytest.mark.parametrize("how", ["no velocity file", "--static", "zero speed with its sigma"])
+def test_range_cli_reaches_the_stopped_tag_solver(sim_profile, tmp_path, how):
+    """A static recording through the CLI: found stopped from its phases, declared with --static,
+    or a VEL.csv of zero speeds whose speed_sigma_mps says how sure; all three reach the
+    stopped-tag solver (the default 0.15 m/s sigma of a bare VEL.csv row never could)."""
+    recording = static_recording(sim_profile.site, 12.0, seed=3, duration_s=10.0)
+    write_csvs(recording, tmp_path / "reads.csv")
+    extra: tuple[str, ...] = ()
+    if how == "--static":
+        extra = ("--static",)
+    elif how == "zero speed with its sigma":
+        with open(tmp_path / "vel.csv", "w") as f:
+            f.write("time_s,epc,speed_mps,speed_sigma_mps\n")
+            for t in np.arange(recording.reads[0].time_s - 0.5, recording.reads[-1].time_s, 0.1):
+                f.write(f"{t:.3f},{recording.reads[0].epc},0.0,0.01\n")
+        extra = ("--velocity", str(tmp_path / "vel.csv"))
+    rows = _range_cli(tmp_path, *extra)
+    rmse, count = _static_rmse(rows, float(recording.true_range(np.array([recording.reads[0].time_s]))[0]))
+    assert count > 150 and rmse < 0.1, (rmse, count)
+    assert all(float(r["range_m"]) > 0 for r in rows)
+
+
+def test_a_stillness_detector_finds_stops_and_never_a_moving_tag():
+    from rfidnav.services.ranging.stillness import StillnessDetector
+
+    rng = np.random.default_rng(5)
+    hop = rng.permutation(50)
+    for speed, expect_still in ((0.0, True), (0.3, False), (1.0, False), (5.0, False), (30.0, False)):
+        detector, found = StillnessDetector(), []
+        t, r = 0.0, 20.0
+        while t < 6.0:
+            f = 902.75e6 + 0.5e6 * hop[int(t / 0.2) % 50]
+            phase = (-4 * np.pi * f * r / 299_792_458.0 + rng.normal(0, 0.1) + np.pi * rng.integers(2)) % np.pi
+            found.append(detector.update(t, f, phase))
+            dt = float(rng.uniform(0.015, 0.05))
+            t, r = t + dt, r - speed * dt  # radial speed
+        assert any(found[-20:]) == expect_still, speed
+        if not expect_still:
+            assert not any(found), speed
+
+
 def test_csv_format_errors_are_clear(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("time_s,antenna,epc\n1,1,ab\n")

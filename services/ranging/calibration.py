@@ -24,7 +24,7 @@ from rfidnav.services.ranging.model import K
 from rfidnav.services.ranging.multipath import doubled_phase
 
 READS_HEADER = ("time_s", "antenna", "epc", "frequency_hz", "phase_rad", "rssi_dbm")
-VELOCITY_HEADER = ("time_s", "epc", "speed_mps")
+VELOCITY_HEADER = ("time_s", "epc", "speed_mps")  # optional: speed_sigma_mps
 
 
 class CsvFormatError(ValueError):
@@ -74,14 +74,32 @@ def read_reads_csv(path: str | Path) -> list[CsvRead]:
     return sorted(rows, key=lambda r: r.time_s)
 
 
-def read_velocity_csv(path: str | Path) -> list[tuple[float, str, float]]:
+@dataclass(frozen=True)
+class CsvVelocity:
+    time_s: float
+    epc: str
+    speed_mps: float
+    speed_sigma_mps: float | None = None  # the optional column; None: the caller's default
+
+
+def read_velocity_csv(path: str | Path) -> list[CsvVelocity]:
     rows = []
     for line, row in _rows(path, VELOCITY_HEADER):
         try:
-            rows.append((float(row["time_s"]), row["epc"].strip().lower(), float(row["speed_mps"])))
+            sigma = row.get("speed_sigma_mps")
+            values = CsvVelocity(
+                float(row["time_s"]),
+                row["epc"].strip().lower(),
+                float(row["speed_mps"]),
+                float(sigma) if sigma not in (None, "") else None,
+            )
         except (TypeError, ValueError) as exc:
             raise CsvFormatError(f"{path}:{line}: {exc}") from None
-    return sorted(rows)
+        numbers = (values.time_s, values.speed_mps, 0.0 if values.speed_sigma_mps is None else values.speed_sigma_mps)
+        if not all(math.isfinite(v) for v in numbers) or values.speed_mps < 0 or (values.speed_sigma_mps or 0.0) < 0:
+            raise CsvFormatError(f"{path}:{line}: speeds and sigmas must be finite and not negative")
+        rows.append(values)
+    return sorted(rows, key=lambda v: v.time_s)
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,7 @@ class RangingCore(CoreBase):
     multifreq: MultiFreqParams = field(default_factory=MultiFreqParams)
     use_velocity: bool = True  # False: phase-only ranging even when velocity reports arrive
     calibration: dict[str, AntennaCalibration] = field(default_factory=dict)  # key 'antenna' or 'antenna/epc'
+    assume_static: bool = False  # every tag is stopped (a static survey): the stopped-tag solver throughout
     estimates: int = 0
     _rangers: dict[tuple[str, int, str], Ranger] = field(default_factory=dict, init=False)
     _last_read_time: dict[tuple[str, int, str], float] = field(default_factory=dict, init=False)
@@ -91,6 +92,8 @@ class RangingCore(CoreBase):
         )
         facing_oncoming = math.cos(math.radians(antenna.yaw_deg)) * road.lanes[0].direction < 0
         sign = -1.0 if facing_oncoming else 1.0
+        if self.assume_static:
+            return MotionPrior(0.0, 0.0, sign, offsets, time_s)
         velocity = self._recent_velocity(epc, time_s)
         if velocity is None:
             return MotionPrior(None, 0.0, sign, offsets)

@@ -17,12 +17,14 @@ The shared measurement model is in ``model``, the Cramer-Rao bounds in ``bounds`
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections import deque
+from dataclasses import dataclass, field, replace
 
 from rfidnav.schemas.messages import RangeQuality
 from rfidnav.services.ranging.model import MotionPrior, MultiFreqParams, MultiFreqResult
 from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
 from rfidnav.services.ranging.static_solver import StaticRanger
+from rfidnav.services.ranging.stillness import StillnessDetector
 from rfidnav.services.ranging.tracker import PhaseTracker, TrackerParams
 
 
@@ -34,6 +36,8 @@ class MultiFreqEstimator:
     params: MultiFreqParams = field(default_factory=MultiFreqParams)
     ok_without_velocity = True  # the motion comes from the phase; the injected speed is a prior
     static: StaticRanger = field(init=False)
+    stillness: StillnessDetector = field(default_factory=StillnessDetector, init=False)
+    _recent: deque[PhaseRead] = field(default_factory=lambda: deque(maxlen=400), init=False)  # ~2 s and more
     tracker: PhaseTracker | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
@@ -99,12 +103,33 @@ class MultiFreqEstimator:
         )
 
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
+        motion = context.motion
+        was_still = self.stillness.still
+        self._recent.append(read)
+        if self.stillness.update(read.time_s, read.frequency_hz, read.phase_rad) and motion.speed_mps is None:
+            # no speed report, but the phases stand still: the stopped-tag solver (still flagged
+            # no_velocity), started on the reads of the still streak; a dwell that turns hands the
+            # tag back to the tracker
+            motion = replace(motion, speed_mps=0.0, speed_sigma_mps=0.0)
+            if not was_still:
+                start = self.stillness.streak_started_s or read.time_s
+                self.tracker = None
+                self.static.reset()
+                for earlier in list(self._recent)[:-1]:
+                    if earlier.time_s >= start:
+                        self.static.update(
+                            earlier.time_s,
+                            earlier.frequency_hz,
+                            earlier.phase_rad,
+                            earlier.rssi_dbm,
+                            context.range_limits_m,
+                        )
         result = self.update(
             read.time_s,
             read.frequency_hz,
             read.phase_rad,
             read.rssi_dbm,
-            context.motion,
+            motion,
             context.range_limits_m,
             read.doppler_hz,
         )
