@@ -165,6 +165,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         )
         if heights:
             line += f", ground reflection {cal['ground_reflection']:+.2f} +- {cal['ground_reflection_sigma']:.2f}"
+        if cal.get("rssi_at_1m_dbm") is not None:
+            line += f", RSSI at 1 m {cal['rssi_at_1m_dbm']:.1f} dBm (spread {cal['rssi_spread_db']:.1f} dB)"
         print(f"{line}, {cal['channels']} channels, {cal['reads']} reads, residual {cal['residual_rad']:.3f} rad")
     print(f"wrote {args.out}")
     return 0

@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+from rfidnav.benchmarks.ranging_accuracy import as_csv_reads
 from rfidnav.schemas.scenario import RfParams
 from rfidnav.services.ranging.calibration import CsvFormatError, calibrate, read_reads_csv
 from rfidnav.sim.ranging_scenarios import moving_recording, static_recording, write_csvs
@@ -238,3 +239,15 @@ def test_the_ranging_service_loads_the_profiles_calibration(sim_profile, tmp_pat
 
     core = SERVICES["ranging"].build_core(Profile(), None)
     assert core.calibration["1"].slope_rad_per_hz == 2.5e-9 and core.calibration["1"].ground_reflection == -0.3
+
+
+def test_calibration_learns_the_links_rssi_at_1m(sim_profile):
+    """RSSI ranging needs this installation's P1 (link budgets differ by 10-20 dB): the calibration
+    recovers a link 8 dB stronger than the simulator's default from recordings at known distances."""
+    rf = RfParams(rssi_at_1m_dbm=-8.0, shadowing_db=1.5)
+    recordings = [
+        (as_csv_reads(static_recording(sim_profile.site, d, seed=20 + i, duration_s=5.0, rf=rf)), d)
+        for i, d in enumerate((3.0, 6.0, 12.0))
+    ]
+    cal = calibrate(recordings[0][0], recordings[0][1], more=tuple(recordings[1:]))
+    assert cal.rssi_at_1m_dbm == pytest.approx(-8.0, abs=2.0) and cal.rssi_spread_db < 3.0

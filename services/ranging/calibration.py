@@ -108,6 +108,7 @@ class AntennaCalibration:
 
     slope_rad_per_hz: float = 0.0
     ground_reflection: float = 0.0
+    rssi_at_1m_dbm: float | None = None  # P1 of P(r) = P1 - 40 log10 r (None: RSSI not used for range)
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,8 @@ class OffsetCalibration:
     ground_reflection: float = 0.0  # two-ray Gamma, fitted when the heights are known
     ground_reflection_sigma: float = 0.0
     residual_rad: float = 0.0  # rms of the per-channel offsets about the fitted model
+    rssi_at_1m_dbm: float | None = None  # this link's P1: mean of RSSI + 40 log10 d over the recordings
+    rssi_spread_db: float = 0.0  # how far the recordings' own P1 values scatter about it
 
 
 def _channel_offsets(reads: list[CsvRead], distance_m: float, heights, reflection: float):
@@ -188,6 +191,7 @@ def calibrate(
     intercept2 = float(
         np.average(first[1] - slope2 * (first[0] - np.average(first[0], weights=first[2])), weights=first[2])
     )
+    rssi_at_1m, rssi_spread = _rssi_at_1m(recordings)
     return OffsetCalibration(
         slope_rad_per_hz=float(slope),
         slope_sigma_rad_per_hz=math.sqrt(sigma2 / den) / 2,
@@ -198,7 +202,22 @@ def calibrate(
         ground_reflection=float(grid[best]),
         ground_reflection_sigma=gamma_sigma,
         residual_rad=math.sqrt(rss_best / sum(len(rows) for rows, _ in recordings)),
+        rssi_at_1m_dbm=rssi_at_1m,
+        rssi_spread_db=rssi_spread,
     )
+
+
+def _rssi_at_1m(recordings: tuple[tuple[list[CsvRead], float], ...]) -> tuple[float | None, float]:
+    """P1 of the two-way path-loss line P(r) = P1 - 40 log10 r, from each recording's mean RSSI
+    at its known distance (the mean of dB values: fading averages out over the channels)."""
+    values = [
+        float(np.mean([r.rssi_dbm for r in rows if math.isfinite(r.rssi_dbm)])) + 40.0 * math.log10(distance)
+        for rows, distance in recordings
+        if distance > 0 and any(math.isfinite(r.rssi_dbm) for r in rows)
+    ]
+    if not values:
+        return None, 0.0
+    return float(np.mean(values)), float(np.std(values))
 
 
 def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
@@ -209,6 +228,8 @@ def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
     data = json.loads(Path(path).read_text())
     entries = {**data.get("antennas", {}), **data.get("tags", {})}
     return {
-        key: AntennaCalibration(value["slope_rad_per_hz"], value.get("ground_reflection", 0.0))
+        key: AntennaCalibration(
+            value["slope_rad_per_hz"], value.get("ground_reflection", 0.0), value.get("rssi_at_1m_dbm")
+        )
         for key, value in entries.items()
     }

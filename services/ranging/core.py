@@ -170,6 +170,7 @@ class RangingCore(CoreBase):
                 self.multifreq,
                 offset_slope_rad_per_hz=slope or self.multifreq.offset_slope_rad_per_hz,
                 ground=ground or self.multifreq.ground,
+                rssi_at_1m_dbm=self.multifreq.rssi_at_1m_dbm if cal.rssi_at_1m_dbm is None else cal.rssi_at_1m_dbm,
             )
         )
 

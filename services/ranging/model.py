@@ -19,7 +19,9 @@ TWO_PI = 2 * math.pi
 # the random per-channel offset (reported phase) that repeated reads on a channel share;
 # Impinj-class readers show a few hundredths of a radian between channels after calibration
 CHANNEL_OFFSET_SIGMA_RAD = 0.05
-RSSI_AT_1M_DBM = -16.0  # coarse RSSI ranging: P(r) = P1 - 40 log10 r
+# Coarse RSSI ranging, P(r) = P1 - 40 log10 r, needs P1 of this reader, antenna, cable and tag:
+# link budgets differ by 10-20 dB between installations, so P1 comes from a calibration
+# (`rfidnav calibrate`) or not at all; a constant here would be evidence for the wrong range.
 
 
 @dataclass(frozen=True)
@@ -32,7 +34,7 @@ class MultiFreqParams:
     min_interval_s: float = 0.05  # a stopped tag is solved again at most at 20 Hz
     min_channels: int = 3
     offset_slope_rad_per_hz: float = 0.0  # calibrated m of phi_o(f) = m f + b
-    rssi_at_1m_dbm: float = RSSI_AT_1M_DBM
+    rssi_at_1m_dbm: float | None = None  # calibrated P1; None: RSSI says nothing of the range
     rssi_sigma_db: float = 6.0
     ground: GroundPath | None = None  # calibrated two-ray ground reflection (None: free space)
 

@@ -127,7 +127,7 @@ class StaticRanger:
 
     def _log_prior(self, ranges: np.ndarray) -> np.ndarray:
         """Coarse RSSI ranging as soft evidence, to break near-ties between periodogram lobes."""
-        if not self._rssi:
+        if not self._rssi or self.params.rssi_at_1m_dbm is None:
             return np.zeros_like(ranges)
         mean = sum(self._rssi) / len(self._rssi)
         model = self.params.rssi_at_1m_dbm - 40 * np.log10(np.maximum(ranges, 0.5))

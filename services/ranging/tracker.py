@@ -27,13 +27,13 @@ own time (its white part as noise, its persistent part as b), never as truth.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 from rfidnav.services.ranging import tracker_kernels as kernels
-from rfidnav.services.ranging.model import CHANNEL_OFFSET_SIGMA_RAD, RSSI_AT_1M_DBM, TWO_PI, K
+from rfidnav.services.ranging.model import CHANNEL_OFFSET_SIGMA_RAD, TWO_PI, K
 from rfidnav.services.ranging.multipath import GroundPath
 
 N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b, tau
@@ -54,6 +54,8 @@ class TrackerParams:
     max_hypotheses: int = 4000
     merge_u_m: float = 0.03
     diversity_bin_m: float = 1.0
+    settle_s: float = 0.0  # an estimate is ok only after the bank has been unambiguous this long
+    settle_reads: int = 2  # ... and for this many reads
     side_log_likelihood: float = 30.0  # a side of the antenna this far behind keeps no range-bin keepers
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
     max_predicted_phase_sigma_rad: float = 1.0  # doubled phase; beyond it a read cannot be unwrapped
@@ -64,7 +66,7 @@ class TrackerParams:
     speed_lag_s: float = 0.0
     speed_lag_sigma_s: float = 0.05
     doppler_sigma_hz: float = 3.0  # reader Doppler noise (Impinj reports it in 1/16 Hz; it is noisy)
-    rssi_at_1m_dbm: float = RSSI_AT_1M_DBM  # coarse RSSI ranging, a weak per-read prior
+    rssi_at_1m_dbm: float | None = None  # calibrated coarse RSSI ranging (None: not used)
     rssi_sigma_db: float = 12.0
     merge_v_mps: float = 0.03
     max_gap_s: float = 1.5
@@ -108,6 +110,7 @@ class PhaseTracker:
     channels: set = field(default_factory=set, init=False)
     _speed_time: float | None = field(default=None, init=False)
     _pending: list = field(default_factory=list, init=False)
+    _settled_since: tuple[float, int] | None = field(default=None, init=False)  # (time, reads) unambiguous since
     _last_channel: int | None = field(default=None, init=False)
     _lane_offsets: np.ndarray = field(init=False)
     _floor: tuple[int, float] = field(default=(0, 0.0), init=False)  # (channels seen, range floor)
@@ -176,6 +179,7 @@ class PhaseTracker:
         self.P[:, 6, 6] = p.speed_lag_sigma_s**2
         self.lane, self.ll = lane, np.zeros(n)
         self.time_s = t
+        self._settled_since = None
         self.channels = {round(f / 1e5)}
         self._last_channel = round(f / 1e5)
         self.reads = 1
@@ -294,9 +298,11 @@ class PhaseTracker:
             r_var,
             float(p.max_predicted_phase_sigma_rad) ** 2,
             float(p.outlier_probability),
-            rssi_dbm is not None,
+            # RSSI is weak and correlated evidence (fading and the antenna pattern change slowly):
+            # one measurement per channel dwell, not one per read, and only when calibrated
+            rssi_dbm is not None and p.rssi_at_1m_dbm is not None and hop,
             float(rssi_dbm or 0.0),
-            float(p.rssi_at_1m_dbm),
+            float(p.rssi_at_1m_dbm or 0.0),
             float(p.rssi_sigma_db),
             use_doppler,
             sign,
@@ -308,7 +314,18 @@ class PhaseTracker:
         self._prune()
         if self.x is None:
             return None
-        return self.result()
+        result = self.result()
+        # Ambiguity with hysteresis: a bank whose rivals agree for one read after a long ambiguous
+        # spell (weak far-out phases, a slow pass) has not settled; it must stay settled for
+        # ``settle_s`` and ``settle_reads`` before an estimate may be ok.
+        if result.ambiguous:
+            self._settled_since = None
+        elif self._settled_since is None:
+            self._settled_since = (t, self.reads)
+        settled = self._settled_since is not None and (
+            t - self._settled_since[0] >= p.settle_s and self.reads - self._settled_since[1] >= p.settle_reads
+        )
+        return result if settled else replace(result, ambiguous=True)
 
     def _acquire(
         self, t: float, f: float, phase_rad: float, sigma: float, rssi_dbm: float | None, doppler_hz: float | None
