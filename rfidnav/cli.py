@@ -163,11 +163,25 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             f"antenna {antenna}: m = {cal['slope_rad_per_hz'] * 1e6:.5f} +- {cal['slope_sigma_rad_per_hz'] * 1e6:.5f} "
             f"rad/MHz (range bias {cal['range_bias_m'] * 100:.1f} cm)"
         )
-        if heights:
+        if heights and cal.get("ground_model") == "fresnel":
+            line += (
+                f", Fresnel ground of permittivity {cal['ground_permittivity']:.1f}"
+                f" (Gamma {cal['ground_reflection']:+.2f}"
+                f" at 10 m; residual {cal['residual_fresnel_rad']:.3f} rad against {cal['residual_constant_rad']:.3f}"
+                " for a constant Gamma)"
+            )
+        elif heights:
             line += f", ground reflection {cal['ground_reflection']:+.2f} +- {cal['ground_reflection_sigma']:.2f}"
+            if cal.get("residual_fresnel_rad") is not None:
+                line += f" (residual {cal['residual_constant_rad']:.3f} rad; Fresnel {cal['residual_fresnel_rad']:.3f})"
         if cal.get("rssi_at_1m_dbm") is not None:
             line += f", RSSI at 1 m {cal['rssi_at_1m_dbm']:.1f} dBm (spread {cal['rssi_spread_db']:.1f} dB)"
         print(f"{line}, {cal['channels']} channels, {cal['reads']} reads, residual {cal['residual_rad']:.3f} rad")
+        if not cal.get("separable", True):
+            print(
+                f"  antenna {antenna}: these recordings cannot tell the offset slope from the ground reflection "
+                "(record at two or more distances, e.g. 3, 5, 7 and 12 m)"
+            )
     print(f"wrote {args.out}")
     return 0
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -32,6 +33,16 @@ class RfParams(_Strict):
     channel_jitter_rad: float = Field(0.0, ge=0, description="per-channel offset jitter (1-sigma)")
     doppler_noise_hz: float = Field(2.0, ge=0)
     two_ray_reflection: float = Field(0.0, ge=-1, le=1, description="ground reflection coefficient (0: free space)")
+    ground_permittivity: float | None = Field(
+        None,
+        gt=1,
+        description="instead of the constant: a Fresnel ground of this relative permittivity "
+        "(asphalt and dry soil ~3-6, wet soil ~15-25), its reflection depending on the grazing angle",
+    )
+    ground_conductivity_s_per_m: float = Field(0.0, ge=0, description="the Fresnel ground's conductivity")
+    ground_roughness_m: float = Field(0.0, ge=0, description="rms surface height (Rayleigh roughness factor)")
+    ground_polarization: Literal["horizontal", "vertical", "circular"] = "horizontal"
+    report_doppler: bool = Field(True, description="whether the reader reports Doppler (an Impinj extension)")
     quantize: bool = True
 
 

@@ -8,6 +8,7 @@ phase = (-4*pi*f*D/c + phi_tag + m*f + b + jitter[channel]) mod 2*pi, then repor
 
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass, field
 
@@ -60,18 +61,40 @@ class RoadsideLink:
         self, channel_index: int, horizontal_m: float, antenna_height_m: float, tag_height_m: float
     ) -> tuple[float, float]:
         """(phase error rad, gain dB) of the two-ray ground reflection, squared for the round trip."""
-        gamma = self.params.two_ray_reflection
-        if gamma == 0.0:
-            return 0.0, 0.0
         f = FCC_HOP_TABLE_HZ[channel_index - 1]
         direct = math.hypot(horizontal_m, antenna_height_m - tag_height_m)
         reflected = math.hypot(horizontal_m, antenna_height_m + tag_height_m)
+        if self.params.ground_permittivity is not None:
+            grazing = math.atan2(antenna_height_m + tag_height_m, max(horizontal_m, 1e-3))
+            gamma: complex = self.fresnel(grazing, f)
+        else:
+            gamma = self.params.two_ray_reflection
+        if gamma == 0.0:
+            return 0.0, 0.0
         path = 1 + gamma * direct / reflected * complex(
             math.cos(-2 * math.pi * f * (reflected - direct) / SPEED_OF_LIGHT_MPS),
             math.sin(-2 * math.pi * f * (reflected - direct) / SPEED_OF_LIGHT_MPS),
         )
         round_trip = path * path
         return math.atan2(round_trip.imag, round_trip.real), 20 * math.log10(max(abs(round_trip), 1e-6))
+
+    def fresnel(self, grazing_rad: float, frequency_hz: float) -> complex:
+        """The ground's reflection coefficient at this grazing angle: Fresnel for a lossy dielectric
+        (complex permittivity eps_r - j 60 lambda sigma), the chosen polarization (circular: the mean
+        of the two linear ones), times the Rayleigh roughness factor exp(-2 (k h_rms sin psi)^2)."""
+        p = self.params
+        assert p.ground_permittivity is not None
+        wavelength = SPEED_OF_LIGHT_MPS / frequency_hz
+        eps = complex(p.ground_permittivity, -60.0 * wavelength * p.ground_conductivity_s_per_m)
+        sin, cos2 = math.sin(grazing_rad), math.cos(grazing_rad) ** 2
+        root = cmath.sqrt(eps - cos2)
+        horizontal = (sin - root) / (sin + root)
+        vertical = (eps * sin - root) / (eps * sin + root)
+        gamma = {"horizontal": horizontal, "vertical": vertical, "circular": (horizontal + vertical) / 2}[
+            p.ground_polarization
+        ]
+        k = 2 * math.pi / wavelength
+        return gamma * math.exp(-2.0 * (k * p.ground_roughness_m * sin) ** 2)
 
     def measure(
         self,

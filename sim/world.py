@@ -233,7 +233,7 @@ class World:
                         channel_index=channel,
                         phase_raw=phase_raw,
                         rssi_centi_dbm=int(round(rssi * 100)),
-                        doppler_raw=doppler_raw,
+                        doppler_raw=doppler_raw if link.params.report_doppler else None,
                         user_memory=list(v.tag_memory) if rsu.reader.user_memory_words else None,
                     )
                 )

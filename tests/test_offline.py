@@ -251,3 +251,25 @@ def test_calibration_learns_the_links_rssi_at_1m(sim_profile):
     ]
     cal = calibrate(recordings[0][0], recordings[0][1], more=tuple(recordings[1:]))
     assert cal.rssi_at_1m_dbm == pytest.approx(-8.0, abs=2.0) and cal.rssi_spread_db < 3.0
+
+
+def test_ground_models_agree_and_the_calibration_reports_both(sim_profile):
+    """The estimator's Fresnel ground (multipath.py) against the simulator's own (complex, with
+    polarization and roughness; here lossless and horizontal), and what calibrate says of them."""
+    import math
+
+    from rfidnav.services.ranging.multipath import fresnel_reflection
+    from rfidnav.sim.rf import RoadsideLink
+
+    link = RoadsideLink(RfParams(ground_permittivity=6.0), np.random.default_rng(0))
+    for r in (2.0, 5.0, 10.0, 40.0):
+        grazing = math.atan2(2.4, math.sqrt(r * r))  # antenna and tag at 1.2 m: horizontal = slant
+        assert float(fresnel_reflection(r, 1.2, 1.2, 6.0)) == pytest.approx(link.fresnel(grazing, 915e6).real, abs=1e-9)
+    rf = RfParams(ground_permittivity=6.0, ground_roughness_m=0.01)
+    one = as_csv_reads(static_recording(sim_profile.site, 4.0, seed=30, duration_s=5.0, rf=rf))
+    alone = calibrate(one, 4.0, (1.2, 1.2))
+    assert not alone.separable and alone.residual_fresnel_rad is None  # one distance: cannot separate
+    two = as_csv_reads(static_recording(sim_profile.site, 9.0, seed=31, duration_s=5.0, rf=rf))
+    both = calibrate(one, 4.0, (1.2, 1.2), ((two, 9.0),))
+    assert both.residual_constant_rad is not None and both.residual_fresnel_rad is not None
+    assert both.ground_model in ("constant", "fresnel")

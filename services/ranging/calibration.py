@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +22,7 @@ import numpy as np
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 from rfidnav.services.ranging.model import K
-from rfidnav.services.ranging.multipath import doubled_phase
+from rfidnav.services.ranging.multipath import doubled_phase, fresnel_reflection
 
 READS_HEADER = ("time_s", "antenna", "epc", "frequency_hz", "phase_rad", "rssi_dbm")
 VELOCITY_HEADER = ("time_s", "epc", "speed_mps")  # optional: speed_sigma_mps
@@ -109,6 +110,7 @@ class AntennaCalibration:
     slope_rad_per_hz: float = 0.0
     ground_reflection: float = 0.0
     rssi_at_1m_dbm: float | None = None  # P1 of P(r) = P1 - 40 log10 r (None: RSSI not used for range)
+    ground_permittivity: float | None = None  # a Fresnel ground (then ground_reflection is its 10 m value)
 
 
 @dataclass(frozen=True)
@@ -124,15 +126,21 @@ class OffsetCalibration:
     residual_rad: float = 0.0  # rms of the per-channel offsets about the fitted model
     rssi_at_1m_dbm: float | None = None  # this link's P1: mean of RSSI + 40 log10 d over the recordings
     rssi_spread_db: float = 0.0  # how far the recordings' own P1 values scatter about it
+    ground_model: str = "none"  # "constant" Gamma, "fresnel" (permittivity) or "none" (no heights)
+    ground_permittivity: float | None = None
+    residual_constant_rad: float | None = None  # each ground model's residual, to compare them
+    residual_fresnel_rad: float | None = None
+    separable: bool = True  # False: the recordings cannot tell the slope from the ground
 
 
-def _channel_offsets(reads: list[CsvRead], distance_m: float, heights, reflection: float):
+def _channel_offsets(reads: list[CsvRead], distance_m: float, heights, reflection):
     """Per-channel circular mean of the doubled offset once the range (and the two-ray term)
     is removed: (frequencies, unwrapped offsets, read counts)."""
     f = np.array([r.frequency_hz for r in reads])
     doubled = 2 * np.array([r.phase_rad for r in reads]) + K * f * distance_m  # eq. 3.1 x 2
-    if reflection:
-        doubled -= doubled_phase(f, distance_m, heights[0], heights[1], reflection)
+    gamma = reflection(distance_m) if callable(reflection) else reflection
+    if gamma:
+        doubled -= doubled_phase(f, distance_m, heights[0], heights[1], gamma)
     freqs, inverse = np.unique(f, return_inverse=True)
     phasor = np.zeros(freqs.size, dtype=complex)
     np.add.at(phasor, inverse, np.exp(1j * doubled))
@@ -140,7 +148,7 @@ def _channel_offsets(reads: list[CsvRead], distance_m: float, heights, reflectio
     return freqs, np.unwrap(np.angle(phasor)), counts
 
 
-def _fit_slope(recordings, heights, reflection: float):
+def _fit_slope(recordings, heights, reflection):
     """One slope 2m for every recording, an intercept each: (slope2, weighted RSS, dof, parts)."""
     parts = [_channel_offsets(reads, d, heights, reflection) for reads, d in recordings]
     num = den = 0.0
@@ -168,7 +176,11 @@ def calibrate(
     With ``heights`` (antenna, tag, metres, from the site) the two-ray ground reflection Gamma is
     fitted too: both tilt the phase with frequency, but Gamma's tilt depends on the distance
     (``multipath.py``) and m's does not, so recordings at two or more distances (``more``)
-    separate them; Gamma is searched on a grid, m solved in closed form for each.
+    separate them; Gamma is searched on a grid, m solved in closed form for each. Two ground models
+    are fitted, a constant Gamma and a Fresnel ground (Gamma by grazing angle, from one
+    permittivity, ``multipath.fresnel_reflection``); the one with the smaller residual is kept,
+    both residuals are reported, and ``separable`` says False when the recordings cannot tell the
+    slope from the ground (one distance, or a flat residual).
     """
     recordings = ((reads, distance_m), *more)
     for rows, _ in recordings:
@@ -186,8 +198,33 @@ def calibrate(
     if 0 < best < grid.size - 1:
         curvature = (rss[best - 1] - 2 * rss[best] + rss[best + 1]) / (grid[1] - grid[0]) ** 2
         gamma_sigma = math.sqrt(2 * sigma2 / curvature) if curvature > 0 else float("inf")
+    reads_total = sum(len(rows) for rows, _ in recordings)
+    model, permittivity = ("constant" if heights is not None else "none"), None
+    reflection: float | Callable[[float], float] = float(grid[best])
+    residual_constant = math.sqrt(rss_best / reads_total) if heights is not None else None
+    residual_fresnel = None
+    distances = {round(d, 3) for _, d in recordings}
+    if heights is not None and len(distances) >= 2:
+        ha, ht = heights
+
+        def fresnel_at(eps: float) -> Callable[[float], float]:
+            return lambda d: float(fresnel_reflection(d, ha, ht, eps))
+
+        eps_grid = np.geomspace(1.5, 40.0, 80)
+        fresnel_fits = [_fit_slope(recordings, heights, fresnel_at(float(e))) for e in eps_grid]
+        f_best = int(np.argmin([fit[1] for fit in fresnel_fits]))
+        residual_fresnel = math.sqrt(fresnel_fits[f_best][1] / reads_total)
+        # the Fresnel ground only where it explains the phases clearly better (both have one
+        # parameter; on a near tie the constant keeps what earlier calibrations gave)
+        if fresnel_fits[f_best][1] < 0.95 * rss_best:
+            model, permittivity = "fresnel", float(eps_grid[f_best])
+            reflection = fresnel_at(permittivity)
+            slope2, rss_best, dof, den, channels = fresnel_fits[f_best]
+            sigma2 = rss_best / dof
+            gamma_sigma = 0.0
+    separable = heights is None or (len(distances) >= 2 and gamma_sigma < 0.3)
     slope = slope2 / 2  # the doubled offset has slope 2m
-    first = _channel_offsets(reads, distance_m, heights, float(grid[best]))
+    first = _channel_offsets(reads, distance_m, heights, reflection)
     intercept2 = float(
         np.average(first[1] - slope2 * (first[0] - np.average(first[0], weights=first[2])), weights=first[2])
     )
@@ -199,11 +236,16 @@ def calibrate(
         range_bias_m=float(slope * C / (4 * math.pi)),
         channels=channels,
         reads=sum(len(r) for r, _ in recordings),
-        ground_reflection=float(grid[best]),
+        ground_reflection=float(grid[best]) if permittivity is None else float(reflection(10.0)),  # type: ignore[operator]
         ground_reflection_sigma=gamma_sigma,
-        residual_rad=math.sqrt(rss_best / sum(len(rows) for rows, _ in recordings)),
+        residual_rad=math.sqrt(rss_best / reads_total),
         rssi_at_1m_dbm=rssi_at_1m,
         rssi_spread_db=rssi_spread,
+        ground_model=model,
+        ground_permittivity=permittivity,
+        residual_constant_rad=residual_constant,
+        residual_fresnel_rad=residual_fresnel,
+        separable=separable,
     )
 
 
@@ -229,7 +271,10 @@ def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
     entries = {**data.get("antennas", {}), **data.get("tags", {})}
     return {
         key: AntennaCalibration(
-            value["slope_rad_per_hz"], value.get("ground_reflection", 0.0), value.get("rssi_at_1m_dbm")
+            value["slope_rad_per_hz"],
+            value.get("ground_reflection", 0.0),
+            value.get("rssi_at_1m_dbm"),
+            value.get("ground_permittivity"),
         )
         for key, value in entries.items()
     }

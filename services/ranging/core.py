@@ -161,8 +161,8 @@ class RangingCore(CoreBase):
             params = self.thesis if not slope else replace(self.thesis, offset_slope_rad_per_hz=slope)
             return ThesisRanger(params)
         ground = (
-            GroundPath(antenna.height_m, self.site.vehicle_tag_height_m, cal.ground_reflection)
-            if cal.ground_reflection
+            GroundPath(antenna.height_m, self.site.vehicle_tag_height_m, cal.ground_reflection, cal.ground_permittivity)
+            if cal.ground_reflection or cal.ground_permittivity is not None
             else None
         )
         return MultiFreqEstimator(

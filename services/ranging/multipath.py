@@ -12,6 +12,13 @@ band the term is a slowly turning phase that the periodogram reads as range: at 
 and 1.2 m heights it biases ranges at 2-10 m by 0.1-0.3 m, ten times the noise floor. Gamma
 is a property of the site (the road surface, the antenna height), so calibration estimates it
 once, with the offset slope, and ranging subtracts the term.
+
+A real ground's Gamma is not one number: it depends on the grazing angle psi, tan psi =
+(h_a + h_t) / horizontal distance (Fresnel). For a horizontally polarized tag and a ground of
+relative permittivity eps, Gamma(psi) = (sin psi - sqrt(eps - cos^2 psi)) / (sin psi + sqrt(eps -
+cos^2 psi)): about -0.4 at 2 m and -0.93 at 40 m for eps = 4 and 1.2 m heights. A constant
+fitted at 10 m is then wrong at 2 m and at 40 m, so ``GroundPath`` also takes a permittivity
+(``calibration`` fits whichever model explains the recordings better).
 """
 
 from __future__ import annotations
@@ -30,15 +37,22 @@ class GroundPath:
 
     antenna_height_m: float
     tag_height_m: float
-    reflection: float  # Gamma, real, in [-1, 1]; 0 switches the model off
+    reflection: float  # Gamma, real, in [-1, 1]; 0 switches the model off (unless a permittivity is given)
+    permittivity: float | None = None  # a Fresnel ground instead of the constant Gamma
 
     @property
     def active(self) -> bool:
-        return self.reflection != 0.0
+        return self.reflection != 0.0 or self.permittivity is not None
+
+    def coefficient(self, range_m):
+        """Gamma at this range: the constant, or Fresnel at the range's grazing angle."""
+        if self.permittivity is None:
+            return self.reflection
+        return fresnel_reflection(range_m, self.antenna_height_m, self.tag_height_m, self.permittivity)
 
     def doubled_phase(self, frequency_hz, range_m):
         """The reflection's contribution to the doubled phase (radians), broadcasting numpy arrays."""
-        return doubled_phase(frequency_hz, range_m, self.antenna_height_m, self.tag_height_m, self.reflection)
+        return doubled_phase(frequency_hz, range_m, self.antenna_height_m, self.tag_height_m, self.coefficient(range_m))
 
     def doubled_phase_slope(self, frequency_hz, range_m, step_m: float = 1e-4):
         """d doubled_phase / d range (radians per metre), by a central difference."""
@@ -48,7 +62,18 @@ class GroundPath:
         ) / (2 * step_m)
 
 
-def doubled_phase(frequency_hz, range_m, antenna_height_m: float, tag_height_m: float, reflection: float):
+def fresnel_reflection(range_m, antenna_height_m: float, tag_height_m: float, permittivity: float):
+    """Fresnel reflection coefficient (horizontal polarization, lossless ground) at the grazing
+    angle of a tag at slant range ``range_m``."""
+    r = np.maximum(np.asarray(range_m, dtype=float), 1e-3)
+    horizontal = np.sqrt(np.maximum(r * r - (antenna_height_m - tag_height_m) ** 2, 1e-6))
+    grazing = np.arctan2(antenna_height_m + tag_height_m, horizontal)
+    sin, cos2 = np.sin(grazing), np.cos(grazing) ** 2
+    root = np.sqrt(permittivity - cos2)
+    return (sin - root) / (sin + root)
+
+
+def doubled_phase(frequency_hz, range_m, antenna_height_m: float, tag_height_m: float, reflection):
     r = np.maximum(np.asarray(range_m, dtype=float), 1e-3)
     reflected = np.sqrt(r * r + 4.0 * antenna_height_m * tag_height_m)
     g = reflection * r / reflected
