@@ -120,8 +120,13 @@ def static_recording(
     duration_s: float = 20.0,
     yaw_offset_deg: float = 0.0,
     rf: RfParams = REALISTIC_RF,
+    site: Site | None = None,
+    tag_height_m: float | None = None,
+    tag_seen_from_behind: bool = False,
 ) -> Recording:
-    site = bench_site(base, yaw_offset_deg)
+    """A tag stopped ``distance_m`` along the road before the antenna: in the thesis layout, or on
+    a given one-antenna ``site`` (then the range is slant, whatever the antenna's offset)."""
+    site = site or bench_site(base, yaw_offset_deg)
     antenna = site.rsus[0].antennas[0]
     vehicle = SimVehicle(
         vehicle_id="bench",
@@ -130,6 +135,8 @@ def static_recording(
         lane=0,
         start_s_m=antenna.s_m - distance_m,
         speed_profile=[(0.0, 0.0)],
+        tag_height_m=tag_height_m or site.vehicle_tag_height_m,
+        tag_seen_from_behind=tag_seen_from_behind,
     )
     return _record(site, vehicle, duration_s, seed, rf, inject_velocity=True)
 
@@ -144,10 +151,12 @@ def moving_recording(
     zone_m: float = 45.0,
     mounting: str = "facing_oncoming",
     past_m: float = 10.0,
+    site: Site | None = None,
+    tag_height_m: float | None = None,
 ) -> Recording:
     """A pass from ``zone_m`` before the antenna to ``past_m`` beyond it. With any mounting but
     facing oncoming traffic the tag is one that is also read from behind (the whole pass)."""
-    site = bench_site(base, in_lane=False, mounting=mounting)
+    site = site or bench_site(base, in_lane=False, mounting=mounting)
     antenna = site.rsus[0].antennas[0]
     rng = np.random.default_rng(seed + 1000)
     # Acceleration varies smoothly within +-max_accel (periods 2-6 s, so jerk stays below ~6 m/s^3,
@@ -167,6 +176,7 @@ def moving_recording(
         start_s_m=antenna.s_m - zone_m - 2.0,
         speed_profile=knots,
         tag_seen_from_behind=mounting != "facing_oncoming",
+        tag_height_m=tag_height_m or site.vehicle_tag_height_m,
     )
     return _record(site, vehicle, min(duration, 40.0), seed, rf, inject_velocity)
 

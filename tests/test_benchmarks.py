@@ -31,3 +31,30 @@ def test_static_posterior_benchmark_prints_its_table(monkeypatch, capsys, distan
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith(f"| {distance:g} |"))
     spread = float(row.split("|")[2])
     assert (spread > 0.1) == wide
+
+
+@pytest.mark.slow
+def test_world_families_benchmark_prints_its_table(monkeypatch, capsys):
+    from rfidnav.benchmarks import ranging_worlds
+
+    monkeypatch.setattr(sys, "argv", ["ranging_worlds", "--worlds", "1"])
+    ranging_worlds.main()
+    out = capsys.readouterr().out
+    assert out.startswith("world 1000: ")
+    row = next(line for line in out.splitlines() if line.startswith("| all worlds / moving 5 m/s |"))
+    assert float(row.split("|")[4]) < 0.3  # RMSE of the unflagged estimates
+    assert float(row.split("|")[6].strip(" %")) < 1.0  # flagged ok and far off, percent
+
+
+def test_worlds_are_drawn_from_their_families():
+    from rfidnav.benchmarks.ranging_worlds import draw_world
+    from rfidnav.services.common.config import load_profile
+
+    base = load_profile("sim").site
+    worlds = [draw_world(base, seed) for seed in range(40)]
+    assert {w.mounting for w in worlds} == {"facing_oncoming", "facing_departing", "across"}
+    heights = [w.site.rsus[0].antennas[0].height_m for w in worlds]
+    assert 1.0 <= min(heights) and max(heights) <= 7.0
+    assert {w.rf.report_doppler for w in worlds} == {True, False}
+    assert any(w.rf.ground_permittivity for w in worlds) and any(w.rf.ground_permittivity is None for w in worlds)
+    assert draw_world(base, 7) == draw_world(base, 7)  # a world is its seed

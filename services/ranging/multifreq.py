@@ -17,6 +17,7 @@ The shared measurement model is in ``model``, the Cramer-Rao bounds in ``bounds`
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, field, replace
 
@@ -26,6 +27,8 @@ from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
 from rfidnav.services.ranging.static_solver import StaticRanger
 from rfidnav.services.ranging.stillness import StillnessDetector
 from rfidnav.services.ranging.tracker import PhaseTracker, TrackerParams
+
+RSSI_MARGIN_DB = 10.0  # shadowing and calibration spread a read may exceed the path-loss line by
 
 
 @dataclass
@@ -102,6 +105,17 @@ class MultiFreqEstimator:
             lane_probability=result.lane_probability,
         )
 
+    def _louder_than_its_range(self, range_m: float) -> bool:
+        """A one-sided sanity check with a calibrated link: the recent reads are far stronger than a
+        tag at ``range_m`` could give (P1 - 40 log10 r, + RSSI_MARGIN_DB). The antenna pattern
+        and fading only ever make a read weaker than that, so a tag this loud is nearer than the
+        estimate: the estimate is not ok, whatever the phases' own agreement."""
+        recent = [r.rssi_dbm for r in list(self._recent)[-20:] if r.rssi_dbm is not None]
+        if self.params.rssi_at_1m_dbm is None or len(recent) < 5:
+            return False
+        loudest_possible = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5))
+        return sum(recent) / len(recent) > loudest_possible + RSSI_MARGIN_DB
+
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
         motion = context.motion
         was_still = self.stillness.still
@@ -135,8 +149,11 @@ class MultiFreqEstimator:
         )
         if result is None:
             return None
+        # (the stopped-tag solver has its own lobe test; a calibrated P1 also carries the
+        # calibration positions' antenna-pattern loss, which would flag good static ranges)
+        ambiguous = result.ambiguous or (self.tracker is not None and self._louder_than_its_range(result.range_m))
         flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + (
-            (RangeQuality.AMBIGUOUS,) if result.ambiguous else ()
+            (RangeQuality.AMBIGUOUS,) if ambiguous else ()
         )
         return Estimate(
             range_m=result.range_m,

@@ -315,6 +315,13 @@ class PhaseTracker:
         if self.x is None:
             return None
         result = self.result()
+        # A bank that disagrees with what it was told is not to be trusted, however sure it is of
+        # itself: a best hypothesis far off the injected speed (an uncalibrated offset slope or a
+        # wrong geometry pulls it there), or a range beyond where the antenna reads at all.
+        if (speed is not None and abs(result.speed_mps - speed[0]) > 5.0 * speed[1] + 1.0) or (
+            result.range_m > self.range_limits[1]
+        ):
+            result = replace(result, ambiguous=True)
         # Ambiguity with hysteresis: a bank whose rivals agree for one read after a long ambiguous
         # spell (weak far-out phases, a slow pass) has not settled; it must stay settled for
         # ``settle_s`` and ``settle_reads`` before an estimate may be ok.

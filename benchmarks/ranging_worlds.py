@@ -1,0 +1,249 @@
+"""Ranging on worlds drawn from families, through the README's flow, reported on held-out seeds.
+
+    python -m rfidnav.benchmarks.ranging_worlds [--worlds 12] [--seed-base 1000] [--json]
+
+One simulated world is one choice of everything the estimator was not told: each world draws its
+antenna mounting (facing oncoming or departing traffic, or across the road), antenna height
+1-7 m and lateral offset 0-8 m from the lane, the tag's real height 0.5-1.6 m (the site file
+keeps saying 1.2 m), the link (RSSI at 1 m -5 to -25 dBm, reader sensitivity -80 to -88 dBm), the
+ground (a Fresnel ground of permittivity 3-15 and 0-3 cm roughness, or a constant Gamma), the
+hardware (offset slope up to 3e-7 rad/Hz either sign, per-channel jitter 0-0.08 rad), whether
+the reader reports Doppler, and its read rate (20-300 reads/s). Then, as a user would: calibrate
+from static recordings at 3, 5, 7 and 12 m (with the site's heights), range static tags at 3,
+10, 20 and 35 m (after 2 s), passes at 5 and 30 m/s with injected speed and a 30 m/s pass
+without it (an across antenna: static tags within a few metres of its foot,
+on both sides). Seeds from ``--seed-base`` on are the report set; tune on others (the code's
+defaults were set on seeds below 1000).
+
+Per family (mounting) and for all worlds: RMSE of the unflagged estimates, their share, the
+share within 2 sigma, and the share of unflagged estimates off by more than both 0.5 m and
+3 sigma (flagged ok and far off: the failure that matters most).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+
+from rfidnav.benchmarks.ranging_accuracy import as_csv_reads
+from rfidnav.schemas.messages import RangeEstimate
+from rfidnav.schemas.scenario import RfParams
+from rfidnav.schemas.site import Site
+from rfidnav.services.common.config import load_profile
+from rfidnav.services.ranging.calibration import AntennaCalibration, calibrate
+from rfidnav.services.ranging.core import RangingCore
+from rfidnav.sim.ranging_scenarios import (
+    MOUNTINGS,
+    Recording,
+    as_outputs,
+    bench_site,
+    moving_recording,
+    static_recording,
+)
+
+CALIBRATION_DISTANCES_M = (3.0, 5.0, 7.0, 12.0)
+STATIC_DISTANCES_M = (3.0, 10.0, 20.0, 35.0)
+# An antenna across the road sees the lane only near its foot: its static tags stand there,
+# on both sides (metres along the road before the antenna; negative: past it).
+ACROSS_CALIBRATION_M = (3.0, 1.5, -1.5, -3.0)
+ACROSS_STATIC_M = (4.0, 2.0, -2.0, -5.0)
+
+
+@dataclass(frozen=True)
+class World:
+    seed: int
+    mounting: str
+    site: Site
+    tag_height_m: float
+    rf: RfParams
+
+    def describe(self) -> str:
+        antenna = self.site.rsus[0].antennas[0]
+        ground = (
+            f"Fresnel eps {self.rf.ground_permittivity:.0f}"
+            if self.rf.ground_permittivity
+            else f"Gamma {self.rf.two_ray_reflection:+.2f}"
+        )
+        doppler = "Doppler" if self.rf.report_doppler else "no Doppler"
+        return (
+            f"{self.mounting}, h {antenna.height_m:.1f} m, tag {self.tag_height_m:.2f} m, "
+            f"P1 {self.rf.rssi_at_1m_dbm:.0f} dBm, {ground}, m {self.rf.offset_slope_rad_per_hz:.1e}, {doppler}, "
+            f"{self.rf.read_rate_hz:.0f} reads/s"
+        )
+
+
+def _along(world: World, distances: tuple[float, ...], across: tuple[float, ...]) -> tuple[float, ...]:
+    """Where a user would stand static tags: where the antenna looks (before it when it faces
+    oncoming traffic, past it when it faces departing traffic, beside it when across)."""
+    if world.mounting == "across":
+        return across
+    return distances if world.mounting == "facing_oncoming" else tuple(-d for d in distances)
+
+
+def draw_world(base: Site, seed: int) -> World:
+    rng = np.random.default_rng(seed)
+    mounting = MOUNTINGS[int(rng.integers(len(MOUNTINGS)))]
+    site = bench_site(base, in_lane=False, mounting=mounting)
+    road = site.roads[0]
+    lane = road.lane(0)
+    antenna = site.rsus[0].antennas[0]
+    lateral = lane.center_offset_m - float(rng.uniform(0.0, 8.0)) * (
+        1 if antenna.lateral_m < lane.center_offset_m else -1
+    )
+    antenna = antenna.model_copy(update={"height_m": float(rng.uniform(1.0, 7.0)), "lateral_m": lateral})
+    site = site.model_copy(update={"rsus": [site.rsus[0].model_copy(update={"antennas": [antenna]})]})
+    fresnel = bool(rng.random() < 0.7)
+    rf = RfParams(
+        read_rate_hz=float(rng.uniform(20.0, 300.0)),
+        rssi_at_1m_dbm=float(rng.uniform(-25.0, -5.0)),
+        sensitivity_dbm=float(rng.uniform(-88.0, -80.0)),
+        channel_jitter_rad=float(rng.uniform(0.0, 0.08)),
+        offset_slope_rad_per_hz=float(rng.uniform(-3e-7, 3e-7)),
+        two_ray_reflection=0.0 if fresnel else float(rng.uniform(-0.6, 0.0)),
+        ground_permittivity=float(rng.uniform(3.0, 15.0)) if fresnel else None,
+        ground_roughness_m=float(rng.uniform(0.0, 0.03)),
+        report_doppler=bool(rng.random() < 0.5),
+    )
+    return World(seed, mounting, site, float(rng.uniform(0.5, 1.6)), rf)
+
+
+def _calibrate(world: World, base: Site) -> AntennaCalibration:
+    antenna = world.site.rsus[0].antennas[0]
+    recordings = []
+    for i, along in enumerate(_along(world, CALIBRATION_DISTANCES_M, ACROSS_CALIBRATION_M)):
+        recording = static_recording(
+            base,
+            along,
+            world.seed * 100 + i,
+            duration_s=20.0,
+            rf=world.rf,
+            site=world.site,
+            tag_height_m=world.tag_height_m,
+            tag_seen_from_behind=world.mounting != "facing_oncoming",
+        )
+        if len(recording.reads) >= 10:
+            distance = float(recording.true_range(np.array([recording.reads[0].time_s]))[0])
+            recordings.append((as_csv_reads(recording), distance))
+    if not recordings:
+        return AntennaCalibration()
+    cal = calibrate(
+        recordings[0][0], recordings[0][1], (antenna.height_m, world.site.vehicle_tag_height_m), tuple(recordings[1:])
+    )
+    return AntennaCalibration(cal.slope_rad_per_hz, cal.ground_reflection, cal.rssi_at_1m_dbm, cal.ground_permittivity)
+
+
+def _estimates(recording: Recording, calibration: AntennaCalibration, use_velocity: bool) -> list[RangeEstimate]:
+    antenna = recording.site.rsus[0].antennas[0]
+    core = RangingCore(
+        site=recording.site, use_velocity=use_velocity, calibration={str(antenna.antenna_id): calibration}
+    )
+    out: list[RangeEstimate] = []
+    for output in as_outputs(recording):
+        for produced in core.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message):
+            if isinstance(produced.message, RangeEstimate):
+                out.append(produced.message)
+    return out
+
+
+def _score(recording: Recording, estimates: list[RangeEstimate], after_s: float, max_range_m: float) -> dict[str, list]:
+    if not estimates or not recording.reads:
+        return {"err": [], "sigma": [], "valid": []}
+    t0 = recording.reads[0].time_s
+    times = np.array([e.time_s for e in estimates])
+    truth = recording.true_range(times)
+    zone = (times - t0 >= after_s) & (truth <= max_range_m)
+    valid = np.array(["ok" in e.quality for e in estimates])
+    err = np.array([e.range_m for e in estimates]) - truth
+    sigma = np.array([e.sigma_m for e in estimates])
+    return {"err": err[zone].tolist(), "sigma": sigma[zone].tolist(), "valid": valid[zone].tolist()}
+
+
+def run_world(world: World, base: Site) -> dict[str, dict[str, list]]:
+    calibration = _calibrate(world, base)
+    cases: dict[str, dict[str, list]] = {}
+    for nominal, distance in zip(STATIC_DISTANCES_M, _along(world, STATIC_DISTANCES_M, ACROSS_STATIC_M)):
+        rec = static_recording(
+            base,
+            distance,
+            world.seed * 100 + 50 + int(nominal),
+            rf=world.rf,
+            site=world.site,
+            tag_height_m=world.tag_height_m,
+            duration_s=12.0,
+            tag_seen_from_behind=world.mounting != "facing_oncoming",
+        )
+        cases[f"static {nominal:g} m"] = _score(rec, _estimates(rec, calibration, True), 2.0, 45.0)
+    for speed, inject, name in (
+        (5.0, True, "moving 5 m/s"),
+        (30.0, True, "moving 30 m/s"),
+        (30.0, False, "phase only 30 m/s"),
+    ):
+        rec = moving_recording(
+            base,
+            speed,
+            world.seed * 100 + 80 + int(speed) + inject,
+            inject_velocity=inject,
+            rf=world.rf,
+            mounting=world.mounting,
+            past_m=30.0,
+            site=world.site,
+            tag_height_m=world.tag_height_m,
+        )
+        cases[name] = _score(rec, _estimates(rec, calibration, inject), 0.0, 40.0)
+    return cases
+
+
+def summarize(scores: list[dict[str, list]]) -> dict[str, float]:
+    err = np.concatenate([np.asarray(s["err"], dtype=float) for s in scores]) if scores else np.zeros(0)
+    sigma = np.concatenate([np.asarray(s["sigma"], dtype=float) for s in scores]) if scores else np.zeros(0)
+    valid = np.concatenate([np.asarray(s["valid"], dtype=bool) for s in scores]) if scores else np.zeros(0, bool)
+    e, s = err[valid], sigma[valid]
+    return {
+        "estimates": int(err.size),
+        "unflagged": float(valid.mean()) if valid.size else math.nan,
+        "rmse": float(np.sqrt(np.mean(e**2))) if e.size else math.nan,
+        "within_2_sigma": float(np.mean(np.abs(e) <= 2 * s)) if e.size else math.nan,
+        "ok_far_off": float(np.mean((np.abs(e) > 0.5) & (np.abs(e) > 3 * s))) if e.size else math.nan,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--worlds", type=int, default=12)
+    parser.add_argument("--seed-base", type=int, default=1000, help="first seed of the report set")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    base = load_profile("sim").site
+    by_family: dict[tuple[str, str], list] = defaultdict(list)
+    by_case: dict[str, list] = defaultdict(list)
+    worlds = [draw_world(base, args.seed_base + i) for i in range(args.worlds)]
+    for world in worlds:
+        print(f"world {world.seed}: {world.describe()}", flush=True)
+        for case, score in run_world(world, base).items():
+            kind = case.split(" ")[0] if not case.startswith("phase") else "phase only"
+            by_family[(world.mounting, kind)].append(score)
+            by_case[case].append(score)
+    rows = [(f"{m} / {k}", summarize(v)) for (m, k), v in sorted(by_family.items())]
+    rows += [(f"all worlds / {case}", summarize(v)) for case, v in by_case.items()]
+    if args.json:
+        print(json.dumps({name: row for name, row in rows}, indent=2))
+        return
+    print()
+    print(
+        "| family / case | estimates | unflagged | RMSE of unflagged m | within 2 sigma | ok but > 0.5 m and 3 sigma |"
+    )
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name, row in rows:
+        print(
+            f"| {name} | {row['estimates']} | {100 * row['unflagged']:.0f} % | {row['rmse']:.3f} | "
+            f"{100 * row['within_2_sigma']:.0f} % | {100 * row['ok_far_off']:.1f} % |"
+        )
+
+
+if __name__ == "__main__":
+    main()
