@@ -169,19 +169,28 @@ def test_a_slow_pass_that_nearly_stops_keeps_its_lock():
     once. A constant-acceleration prediction overshoots into reversing; clipped at rest, the
     tracker keeps the true range (this pass was 9 m off before)."""
     from rfidnav.services.common.config import load_profile
-    from rfidnav.services.ranging.core import RangingCore
-    from rfidnav.sim.ranging_scenarios import as_outputs, moving_recording
+    from rfidnav.sim.ranging_scenarios import moving_recording
 
     recording = moving_recording(load_profile("sim").site, 1.0, seed=10)
+    errors = [error for error, _ in _valid_pass_errors(recording)]
+    assert len(errors) > 300 and np.sqrt(np.mean(np.square(errors))) < 0.5
+
+
+def _valid_pass_errors(recording, max_range_m: float = 40.0):
+    """(error, estimate) of every estimate the ranging core makes of a recording within
+    ``max_range_m`` that is neither warming up nor ambiguous."""
+    from rfidnav.services.ranging.core import RangingCore
+    from rfidnav.sim.ranging_scenarios import as_outputs
+
     core = RangingCore(site=recording.site, method="multifreq")
-    errors = []
+    out = []
     for output in as_outputs(recording):
         for produced in core.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message):
             estimate = produced.message
             truth = float(recording.true_range(np.array([estimate.time_s]))[0])
-            if "ambiguous" not in estimate.quality and "warming_up" not in estimate.quality and truth <= 40.0:
-                errors.append(estimate.range_m - truth)
-    assert len(errors) > 300 and np.sqrt(np.mean(np.square(errors))) < 0.5
+            if "ambiguous" not in estimate.quality and "warming_up" not in estimate.quality and truth <= max_range_m:
+                out.append((estimate.range_m - truth, estimate))
+    return out
 
 
 @pytest.mark.parametrize("mounting", ["across", "facing_departing"])
@@ -190,19 +199,12 @@ def test_the_whole_pass_is_tracked_on_both_sides_of_the_antenna(mounting):
     departure, not as the approach's mirror image (which was 8 m off, flagged ok, before the
     hypotheses covered both sides)."""
     from rfidnav.services.common.config import load_profile
-    from rfidnav.services.ranging.core import RangingCore
-    from rfidnav.sim.ranging_scenarios import as_outputs, moving_recording
+    from rfidnav.sim.ranging_scenarios import moving_recording
 
     recording = moving_recording(load_profile("sim").site, 15.0, seed=1, mounting=mounting, past_m=30.0)
-    core = RangingCore(site=recording.site, method="multifreq")
-    errors, departing = [], 0
-    for output in as_outputs(recording):
-        for produced in core.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message):
-            estimate = produced.message
-            truth = float(recording.true_range(np.array([estimate.time_s]))[0])
-            if "ambiguous" not in estimate.quality and "warming_up" not in estimate.quality and truth <= 40.0:
-                errors.append(estimate.range_m - truth)
-                departing += estimate.range_rate_mps > 0
+    valid = _valid_pass_errors(recording)
+    errors = [error for error, _ in valid]
+    departing = sum(estimate.range_rate_mps > 0 for _, estimate in valid)
     assert len(errors) >= 10 and departing >= 5  # (an across antenna sees a 15 m/s tag ~1.5 s: ~20 reads)
     assert np.sqrt(np.mean(np.square(errors))) < 0.3 and np.max(np.abs(errors)) < 1.0
 

@@ -45,35 +45,6 @@ def test_calibration_recovers_the_offset_slope(sim_profile, tmp_path):
     assert "rad/MHz" in out.stdout and (tmp_path / "cal.json").exists()
 
 
-def test_range_cli_over_a_logged_pass(sim_profile, tmp_path):
-    recording = moving_recording(sim_profile.site, 15.0, seed=0)
-    write_csvs(recording, tmp_path / "reads.csv", tmp_path / "vel.csv")
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "rfidnav",
-            "range",
-            str(tmp_path / "reads.csv"),
-            "--velocity",
-            str(tmp_path / "vel.csv"),
-            "--out",
-            str(tmp_path / "out.csv"),
-        ],
-        cwd=REPO,
-        check=True,
-        capture_output=True,
-    )
-    with open(tmp_path / "out.csv") as f:
-        rows = list(csv.DictReader(f))
-    assert {"time_s", "antenna", "epc", "range_m", "sigma_m", "s_m"} <= set(rows[0])
-    good = [r for r in rows if "ambiguous" not in r["quality"] and "warming_up" not in r["quality"]]
-    times = np.array([float(r["time_s"]) for r in good])
-    errors = np.array([float(r["range_m"]) for r in good]) - recording.true_range(times)
-    assert len(good) >= 15 and float(np.sqrt(np.mean(errors**2))) < 0.5  # of ~90 rows: a 3 s pass
-    assert any(r["s_m"] for r in rows)
-
-
 def _range_cli(tmp_path, *extra: str) -> list[dict]:
     subprocess.run(
         [
@@ -102,6 +73,18 @@ def _static_rmse(rows: list[dict], truth_m: float, after_s: float = 2.0) -> tupl
         if "ambiguous" not in r["quality"] and "warming_up" not in r["quality"] and float(r["time_s"]) - t0 >= after_s
     ]
     return float(np.sqrt(np.mean(np.square(good)))), len(good)
+
+
+def test_range_cli_over_a_logged_pass(sim_profile, tmp_path):
+    recording = moving_recording(sim_profile.site, 15.0, seed=0)
+    write_csvs(recording, tmp_path / "reads.csv", tmp_path / "vel.csv")
+    rows = _range_cli(tmp_path, "--velocity", str(tmp_path / "vel.csv"))
+    assert {"time_s", "antenna", "epc", "range_m", "sigma_m", "s_m"} <= set(rows[0])
+    good = [r for r in rows if "ambiguous" not in r["quality"] and "warming_up" not in r["quality"]]
+    times = np.array([float(r["time_s"]) for r in good])
+    errors = np.array([float(r["range_m"]) for r in good]) - recording.true_range(times)
+    assert len(good) >= 15 and float(np.sqrt(np.mean(errors**2))) < 0.5  # of ~90 rows: a 3 s pass
+    assert any(r["s_m"] for r in rows)
 
 
 @pytest.mark.parametrize("how", ["no velocity file", "--static", "zero speed with its sigma"])
