@@ -103,7 +103,7 @@ def site_calibration(site, seed: int = 1000) -> AntennaCalibration:
         f"{cal.ground_reflection_sigma:.2f} (simulated {REALISTIC_RF.two_ray_reflection:+.2f})\n",
         flush=True,
     )
-    return AntennaCalibration(cal.slope_rad_per_hz, cal.ground_reflection, cal.rssi_at_1m_dbm, cal.ground_permittivity)
+    return cal.for_ranging()
 
 
 def evaluate(

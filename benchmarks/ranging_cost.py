@@ -14,9 +14,13 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
+
+from rfidnav.benchmarks.ranging_accuracy import as_csv_reads
 from rfidnav.schemas.messages import TagRead, VelocityReport
 from rfidnav.services.common.config import load_profile
 from rfidnav.services.common.core import Output
+from rfidnav.services.ranging.calibration import AntennaCalibration, calibrate
 from rfidnav.services.ranging.core import RangingCore
 from rfidnav.services.ranging.tracker_kernels import warm_up
 from rfidnav.sim.ranging_scenarios import as_outputs, moving_recording, static_recording
@@ -40,8 +44,10 @@ def stream(recordings, tags: int) -> list[Output]:
     return [o for _, o in items]
 
 
-def measure(outputs: list[Output], site, method: str) -> tuple[float, int, float]:
-    core = RangingCore(site=site, method=method)
+def measure(
+    outputs: list[Output], site, method: str, calibration: dict[str, AntennaCalibration] | None = None
+) -> tuple[float, int, float]:
+    core = RangingCore(site=site, method=method, calibration=calibration or {})
     reads = sum(1 for o in outputs if o.topic == "rsu_tag_read")
     started = time.process_time()
     estimates = 0
@@ -50,6 +56,21 @@ def measure(outputs: list[Output], site, method: str) -> tuple[float, int, float
     cpu = time.process_time() - started
     duration = max(map(_time_s, outputs)) - min(map(_time_s, outputs))
     return reads / cpu, estimates, estimates / max(duration, 1e-9)
+
+
+def ground_calibration(site) -> dict[str, AntennaCalibration]:
+    """What ``rfidnav calibrate`` gives from static recordings at 3, 5, 7 and 12 m with the
+    site's heights: a fitted ground and its ensemble, so the stopped-tag solver marginalizes over
+    the ensemble and the tracker carries its tag-height hypotheses (the deployed cost)."""
+    antenna = site.rsus[0].antennas[0]
+    recordings = []
+    for seed, distance in enumerate((3.0, 5.0, 7.0, 12.0)):
+        recording = static_recording(site, distance, 500 + seed, duration_s=10.0)
+        true_range = float(recording.true_range(np.array([recording.reads[0].time_s]))[0])
+        recordings.append((as_csv_reads(recording), true_range))
+    heights = (antenna.height_m, site.vehicle_tag_height_m)
+    fitted = calibrate(recordings[0][0], recordings[0][1], heights, tuple(recordings[1:]))
+    return {str(antenna.antenna_id): fitted.for_ranging()}
 
 
 def main() -> None:
@@ -68,10 +89,14 @@ def main() -> None:
     for label, recordings in cases.items():
         outputs = stream(recordings, args.tags)
         site_used = recordings[0].site
-        for method in ("multifreq", "thesis"):
+        for method, calibration in (
+            ("multifreq", None),
+            ("multifreq, calibrated ground", ground_calibration(site_used)),
+            ("thesis", None),
+        ):
             # the best of a few runs: on a shared (virtual) machine the slow runs measure the
             # neighbours; the median is printed too
-            runs = [measure(outputs, site_used, method) for _ in range(args.repeat)]
+            runs = [measure(outputs, site_used, method.split(",")[0], calibration) for _ in range(args.repeat)]
             rates = sorted(run[0] for run in runs)
             per_second = runs[0][2]
             print(

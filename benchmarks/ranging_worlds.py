@@ -25,7 +25,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,7 +114,7 @@ def draw_world(base: Site, seed: int) -> World:
     return World(seed, mounting, site, float(rng.uniform(0.5, 1.6)), rf)
 
 
-def _calibrate(world: World, base: Site) -> AntennaCalibration:
+def calibrate_world(world: World, base: Site) -> AntennaCalibration:
     antenna = world.site.rsus[0].antennas[0]
     recordings = []
     for i, along in enumerate(_along(world, CALIBRATION_DISTANCES_M, ACROSS_CALIBRATION_M)):
@@ -134,10 +136,10 @@ def _calibrate(world: World, base: Site) -> AntennaCalibration:
     cal = calibrate(
         recordings[0][0], recordings[0][1], (antenna.height_m, world.site.vehicle_tag_height_m), tuple(recordings[1:])
     )
-    return AntennaCalibration(cal.slope_rad_per_hz, cal.ground_reflection, cal.rssi_at_1m_dbm, cal.ground_permittivity)
+    return cal.for_ranging()
 
 
-def _estimates(recording: Recording, calibration: AntennaCalibration, use_velocity: bool) -> list[RangeEstimate]:
+def range_recording(recording: Recording, calibration: AntennaCalibration, use_velocity: bool) -> list[RangeEstimate]:
     antenna = recording.site.rsus[0].antennas[0]
     core = RangingCore(
         site=recording.site, use_velocity=use_velocity, calibration={str(antenna.antenna_id): calibration}
@@ -150,7 +152,7 @@ def _estimates(recording: Recording, calibration: AntennaCalibration, use_veloci
     return out
 
 
-def _score(recording: Recording, estimates: list[RangeEstimate], after_s: float, max_range_m: float) -> dict[str, list]:
+def score(recording: Recording, estimates: list[RangeEstimate], after_s: float, max_range_m: float) -> dict[str, list]:
     if not estimates or not recording.reads:
         return {"err": [], "sigma": [], "valid": []}
     t0 = recording.reads[0].time_s
@@ -164,7 +166,7 @@ def _score(recording: Recording, estimates: list[RangeEstimate], after_s: float,
 
 
 def run_world(world: World, base: Site) -> dict[str, dict[str, list]]:
-    calibration = _calibrate(world, base)
+    calibration = calibrate_world(world, base)
     cases: dict[str, dict[str, list]] = {}
     for nominal, distance in zip(STATIC_DISTANCES_M, _along(world, STATIC_DISTANCES_M, ACROSS_STATIC_M)):
         rec = static_recording(
@@ -177,7 +179,7 @@ def run_world(world: World, base: Site) -> dict[str, dict[str, list]]:
             duration_s=12.0,
             tag_seen_from_behind=world.mounting != "facing_oncoming",
         )
-        cases[f"static {nominal:g} m"] = _score(rec, _estimates(rec, calibration, True), 2.0, 45.0)
+        cases[f"static {nominal:g} m"] = score(rec, range_recording(rec, calibration, True), 2.0, 45.0)
     for speed, inject, name in (
         (5.0, True, "moving 5 m/s"),
         (30.0, True, "moving 30 m/s"),
@@ -194,7 +196,7 @@ def run_world(world: World, base: Site) -> dict[str, dict[str, list]]:
             site=world.site,
             tag_height_m=world.tag_height_m,
         )
-        cases[name] = _score(rec, _estimates(rec, calibration, inject), 0.0, 40.0)
+        cases[name] = score(rec, range_recording(rec, calibration, inject), 0.0, 40.0)
     return cases
 
 
@@ -216,6 +218,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--worlds", type=int, default=12)
     parser.add_argument("--seed-base", type=int, default=1000, help="first seed of the report set")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worlds run in parallel")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     base = load_profile("sim").site
@@ -224,7 +227,10 @@ def main() -> None:
     worlds = [draw_world(base, args.seed_base + i) for i in range(args.worlds)]
     for world in worlds:
         print(f"world {world.seed}: {world.describe()}", flush=True)
-        for case, score in run_world(world, base).items():
+    with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
+        results = list(pool.map(run_world, worlds, [base] * len(worlds)))
+    for world, cases in zip(worlds, results):
+        for case, score in cases.items():
             kind = case.split(" ")[0] if not case.startswith("phase") else "phase only"
             by_family[(world.mounting, kind)].append(score)
             by_case[case].append(score)

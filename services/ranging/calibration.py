@@ -104,6 +104,20 @@ def read_velocity_csv(path: str | Path) -> list[CsvVelocity]:
 
 
 @dataclass(frozen=True)
+class GroundHypothesis:
+    """One way to explain the calibration recordings: a tag height, a ground (constant Gamma, or
+    Fresnel with a permittivity) and the offset slope that goes with them. Recordings at one or
+    two distances fit many of these almost equally well (each slope absorbs its ground's bias at
+    those distances) and they part ways at other ranges, so ranging keeps all that fit."""
+
+    slope_rad_per_hz: float
+    tag_height_m: float
+    reflection: float  # constant Gamma, or the Fresnel ground's value at 10 m
+    permittivity: float | None
+    weight: float  # exp(-delta chi-square / 2) against the best fit
+
+
+@dataclass(frozen=True)
 class AntennaCalibration:
     """What ranging takes from a calibration file, per antenna (or per antenna and tag)."""
 
@@ -111,6 +125,7 @@ class AntennaCalibration:
     ground_reflection: float = 0.0
     rssi_at_1m_dbm: float | None = None  # P1 of P(r) = P1 - 40 log10 r (None: RSSI not used for range)
     ground_permittivity: float | None = None  # a Fresnel ground (then ground_reflection is its 10 m value)
+    ensemble: tuple[GroundHypothesis, ...] = ()  # every explanation of the recordings that fits (may be empty)
 
 
 @dataclass(frozen=True)
@@ -131,26 +146,53 @@ class OffsetCalibration:
     residual_constant_rad: float | None = None  # each ground model's residual, to compare them
     residual_fresnel_rad: float | None = None
     separable: bool = True  # False: the recordings cannot tell the slope from the ground
+    ensemble: tuple[GroundHypothesis, ...] = ()  # the (tag height, ground, slope) sets that fit as well
+
+    def for_ranging(self) -> AntennaCalibration:
+        return AntennaCalibration(
+            self.slope_rad_per_hz,
+            self.ground_reflection,
+            self.rssi_at_1m_dbm,
+            self.ground_permittivity,
+            self.ensemble,
+        )
 
 
-def _channel_offsets(reads: list[CsvRead], distance_m: float, heights, reflection):
-    """Per-channel circular mean of the doubled offset once the range (and the two-ray term)
-    is removed: (frequencies, unwrapped offsets, read counts)."""
+@dataclass(frozen=True)
+class _Recording:
+    """One static recording reduced to what every fit needs: per channel, the sum of the doubled
+    offset's phasor once the free-space range is removed, and the read count."""
+
+    frequencies: np.ndarray
+    phasor: np.ndarray
+    counts: np.ndarray
+    distance_m: float
+
+
+def _reduce(reads: list[CsvRead], distance_m: float) -> _Recording:
     f = np.array([r.frequency_hz for r in reads])
     doubled = 2 * np.array([r.phase_rad for r in reads]) + K * f * distance_m  # eq. 3.1 x 2
-    gamma = reflection(distance_m) if callable(reflection) else reflection
-    if gamma:
-        doubled -= doubled_phase(f, distance_m, heights[0], heights[1], gamma)
     freqs, inverse = np.unique(f, return_inverse=True)
     phasor = np.zeros(freqs.size, dtype=complex)
     np.add.at(phasor, inverse, np.exp(1j * doubled))
     counts = np.bincount(inverse, minlength=freqs.size).astype(float)
-    return freqs, np.unwrap(np.angle(phasor)), counts
+    return _Recording(freqs, phasor, counts, distance_m)
 
 
-def _fit_slope(recordings, heights, reflection):
+def _channel_offsets(recording: _Recording, heights, reflection):
+    """Per-channel circular mean of the doubled offset once the range (and the two-ray term)
+    is removed: (frequencies, unwrapped offsets, read counts)."""
+    phasor = recording.phasor
+    gamma = reflection(recording.distance_m) if callable(reflection) else reflection
+    if gamma:
+        ground = doubled_phase(recording.frequencies, recording.distance_m, heights[0], heights[1], gamma)
+        phasor = phasor * np.exp(-1j * ground)
+    return recording.frequencies, np.unwrap(np.angle(phasor)), recording.counts
+
+
+def _fit_slope(recordings: list[_Recording], heights, reflection):
     """One slope 2m for every recording, an intercept each: (slope2, weighted RSS, dof, parts)."""
-    parts = [_channel_offsets(reads, d, heights, reflection) for reads, d in recordings]
+    parts = [_channel_offsets(recording, heights, reflection) for recording in recordings]
     num = den = 0.0
     centred = []
     for freqs, offsets, counts in parts:
@@ -163,6 +205,71 @@ def _fit_slope(recordings, heights, reflection):
     rss = sum(float(np.sum(w * (y - slope2 * x) ** 2)) for x, y, w in centred)
     channels = sum(len(x) for x, _, _ in centred)
     return slope2, rss, max(channels - len(parts) - 1, 1), den, channels
+
+
+GAMMA_GRID = np.round(np.arange(-0.95, 0.951, 0.01), 2)
+PERMITTIVITY_GRID = np.geomspace(1.5, 40.0, 80)
+# Tag heights the ensemble tries: a low bumper to a truck's windscreen (the site's one height is
+# a guess for the calibration tag and for every vehicle after it)
+ENSEMBLE_TAG_HEIGHTS_M = tuple(round(0.3 + 0.1 * i, 1) for i in range(18))
+ENSEMBLE_MAX_DELTA_CHI2 = 6.0  # ~95 % for the two or three parameters a member sets
+# The members' misfits are not independent across channels: a ground the one-parameter models
+# cannot hold (rough, lossy, uneven) leaves a smooth residual that every channel shares, and a
+# plain chi-square then picks one wrong height with confidence (across-road calibrations, where
+# every distance sees the ground at the same angle). Differences are counted as if from this
+# many times fewer independent channels.
+ENSEMBLE_TEMPERATURE = 10.0
+ENSEMBLE_MIN_WEIGHT = 1e-3  # a height the calibration fits poorly stays in, at this weight
+ENSEMBLE_MAX_MEMBERS = 16  # what the stopped-tag solver can afford to try on every solve
+
+
+def _fresnel_at(antenna_height_m: float, tag_height_m: float, permittivity: float) -> Callable[[float], float]:
+    return lambda d: float(fresnel_reflection(d, antenna_height_m, tag_height_m, permittivity))
+
+
+def _ground_ensemble(recordings: list[_Recording], antenna_height_m: float) -> tuple[GroundHypothesis, ...]:
+    """Every (tag height, ground model and parameter, slope) whose fit is within
+    ``ENSEMBLE_MAX_DELTA_CHI2`` of the best: per height and model the best parameter and the
+    lowest and highest that still fit, so that the set spans the valley the recordings leave open."""
+    several_distances = len({round(r.distance_m, 3) for r in recordings}) >= 2
+    # per height and model, its rows: (rss, slope2, tag height, Gamma at 10 m, permittivity or None)
+    fits: list[list[tuple[float, float, float, float, float | None]]] = []
+    dof = 1
+    for height in ENSEMBLE_TAG_HEIGHTS_M:
+        heights = (antenna_height_m, height)
+        constant: list[tuple[float, float, float, float, float | None]] = []
+        for g in GAMMA_GRID:
+            slope2, rss, dof, _, _ = _fit_slope(recordings, heights, float(g))
+            constant.append((rss, slope2, height, float(g), None))
+        fits.append(constant)
+        if several_distances:  # at one distance a Fresnel ground is just one more constant
+            fresnel: list[tuple[float, float, float, float, float | None]] = []
+            for e in PERMITTIVITY_GRID:
+                reflection = _fresnel_at(*heights, float(e))
+                slope2, rss, dof, _, _ = _fit_slope(recordings, heights, reflection)
+                fresnel.append((rss, slope2, height, reflection(10.0), float(e)))
+            fits.append(fresnel)
+    best = min(row[0] for group in fits for row in group)
+    # the noise scale from the best fit's own residual (the site's height may fit far worse)
+    scale = max(best / dof, 1e-12) * ENSEMBLE_TEMPERATURE
+    members = []
+    for group in fits:
+        inside = [row for row in group if (row[0] - best) / scale < ENSEMBLE_MAX_DELTA_CHI2]
+        # every height keeps its best fit, however poor: the tags ranged later need not sit where
+        # the calibration tag did, and their own phases may favour a height it disfavoured
+        chosen = {min(group, key=lambda row: row[0])}
+        if inside:
+            chosen |= {inside[0], inside[-1]}
+        for rss, slope2, height, gamma, eps in sorted(chosen, key=lambda row: (row[3], row[0])):
+            weight = max(math.exp(-0.5 * (rss - best) / scale), ENSEMBLE_MIN_WEIGHT)
+            members.append(GroundHypothesis(slope2 / 2, height, gamma, eps, weight))
+    if len(members) > ENSEMBLE_MAX_MEMBERS:
+        # thin the valley evenly along its length (heights, then parameters), keeping the best
+        best_member = max(members, key=lambda m: m.weight)
+        step = len(members) / (ENSEMBLE_MAX_MEMBERS - 1)
+        thinned = {members[int(i * step)] for i in range(ENSEMBLE_MAX_MEMBERS - 1)} | {best_member}
+        members = [m for m in members if m in thinned]
+    return tuple(members)
 
 
 def calibrate(
@@ -182,13 +289,13 @@ def calibrate(
     both residuals are reported, and ``separable`` says False when the recordings cannot tell the
     slope from the ground (one distance, or a flat residual).
     """
-    recordings = ((reads, distance_m), *more)
-    for rows, _ in recordings:
+    for rows, _ in ((reads, distance_m), *more):
         if len(rows) < 10:
             raise ValueError("need at least 10 reads to calibrate")
         if len({r.frequency_hz for r in rows}) < 3:
             raise ValueError("need reads on at least 3 channels")
-    grid = np.round(np.arange(-0.95, 0.951, 0.01), 2) if heights is not None else np.zeros(1)
+    recordings = [_reduce(rows, distance) for rows, distance in ((reads, distance_m), *more)]
+    grid = GAMMA_GRID if heights is not None else np.zeros(1)
     fits = [_fit_slope(recordings, heights, float(g)) for g in grid]
     rss = np.array([fit[1] for fit in fits])
     best = int(np.argmin(rss))
@@ -198,44 +305,40 @@ def calibrate(
     if 0 < best < grid.size - 1:
         curvature = (rss[best - 1] - 2 * rss[best] + rss[best + 1]) / (grid[1] - grid[0]) ** 2
         gamma_sigma = math.sqrt(2 * sigma2 / curvature) if curvature > 0 else float("inf")
-    reads_total = sum(len(rows) for rows, _ in recordings)
+    reads_total = sum(len(rows) for rows, _ in ((reads, distance_m), *more))
     model, permittivity = ("constant" if heights is not None else "none"), None
     reflection: float | Callable[[float], float] = float(grid[best])
     residual_constant = math.sqrt(rss_best / reads_total) if heights is not None else None
     residual_fresnel = None
-    distances = {round(d, 3) for _, d in recordings}
+    distances = {round(r.distance_m, 3) for r in recordings}
     if heights is not None and len(distances) >= 2:
-        ha, ht = heights
-
-        def fresnel_at(eps: float) -> Callable[[float], float]:
-            return lambda d: float(fresnel_reflection(d, ha, ht, eps))
-
-        eps_grid = np.geomspace(1.5, 40.0, 80)
-        fresnel_fits = [_fit_slope(recordings, heights, fresnel_at(float(e))) for e in eps_grid]
+        eps_grid = PERMITTIVITY_GRID
+        fresnel_fits = [_fit_slope(recordings, heights, _fresnel_at(*heights, float(e))) for e in eps_grid]
         f_best = int(np.argmin([fit[1] for fit in fresnel_fits]))
         residual_fresnel = math.sqrt(fresnel_fits[f_best][1] / reads_total)
         # the Fresnel ground only where it explains the phases clearly better (both have one
         # parameter; on a near tie the constant keeps what earlier calibrations gave)
         if fresnel_fits[f_best][1] < 0.95 * rss_best:
             model, permittivity = "fresnel", float(eps_grid[f_best])
-            reflection = fresnel_at(permittivity)
+            reflection = _fresnel_at(*heights, permittivity)
             slope2, rss_best, dof, den, channels = fresnel_fits[f_best]
             sigma2 = rss_best / dof
             gamma_sigma = 0.0
     separable = heights is None or (len(distances) >= 2 and gamma_sigma < 0.3)
     slope = slope2 / 2  # the doubled offset has slope 2m
-    first = _channel_offsets(reads, distance_m, heights, reflection)
+    first = _channel_offsets(recordings[0], heights, reflection)
     intercept2 = float(
         np.average(first[1] - slope2 * (first[0] - np.average(first[0], weights=first[2])), weights=first[2])
     )
-    rssi_at_1m, rssi_spread = _rssi_at_1m(recordings)
+    rssi_at_1m, rssi_spread = _rssi_at_1m(((reads, distance_m), *more))
+    ensemble = _ground_ensemble(recordings, heights[0]) if heights is not None else ()
     return OffsetCalibration(
         slope_rad_per_hz=float(slope),
         slope_sigma_rad_per_hz=math.sqrt(sigma2 / den) / 2,
         intercept_rad=intercept2 / 2,
         range_bias_m=float(slope * C / (4 * math.pi)),
         channels=channels,
-        reads=sum(len(r) for r, _ in recordings),
+        reads=reads_total,
         ground_reflection=float(grid[best]) if permittivity is None else float(reflection(10.0)),  # type: ignore[operator]
         ground_reflection_sigma=gamma_sigma,
         residual_rad=math.sqrt(rss_best / reads_total),
@@ -246,6 +349,7 @@ def calibrate(
         residual_constant_rad=residual_constant,
         residual_fresnel_rad=residual_fresnel,
         separable=separable,
+        ensemble=ensemble,
     )
 
 
@@ -275,6 +379,7 @@ def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
             value.get("ground_reflection", 0.0),
             value.get("rssi_at_1m_dbm"),
             value.get("ground_permittivity"),
+            tuple(GroundHypothesis(**member) for member in value.get("ensemble", ())),
         )
         for key, value in entries.items()
     }

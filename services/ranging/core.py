@@ -19,7 +19,7 @@ from rfidnav.schemas.messages import RangeEstimate, RangeQuality, TagRead, Veloc
 from rfidnav.schemas.site import Antenna, Site, perpendicular_offset
 from rfidnav.services.common.core import CoreBase, Output
 from rfidnav.services.ranging.calibration import AntennaCalibration
-from rfidnav.services.ranging.model import MotionPrior, MultiFreqParams
+from rfidnav.services.ranging.model import GroundMember, MotionPrior, MultiFreqParams
 from rfidnav.services.ranging.multifreq import MultiFreqEstimator
 from rfidnav.services.ranging.multipath import GroundPath
 from rfidnav.services.ranging.ranger import PhaseRead, Ranger, ReadContext
@@ -92,12 +92,23 @@ class RangingCore(CoreBase):
         )
         facing_oncoming = math.cos(math.radians(antenna.yaw_deg)) * road.lanes[0].direction < 0
         sign = -1.0 if facing_oncoming else 1.0
+        prior = MotionPrior(
+            None,
+            0.0,
+            sign,
+            offsets,
+            lane_laterals_m=tuple(abs(lane.center_offset_m - antenna.lateral_m) for lane in road.lanes),
+            antenna_height_m=antenna.height_m,
+            tag_height_m=self.site.vehicle_tag_height_m,
+        )
         if self.assume_static:
-            return MotionPrior(0.0, 0.0, sign, offsets, time_s)
+            return replace(prior, speed_mps=0.0, speed_time_s=time_s)
         velocity = self._recent_velocity(epc, time_s)
         if velocity is None:
-            return MotionPrior(None, 0.0, sign, offsets)
-        return MotionPrior(velocity.speed_mps, velocity.sigma_mps, sign, offsets, velocity.time_s)
+            return prior
+        return replace(
+            prior, speed_mps=velocity.speed_mps, speed_sigma_mps=velocity.sigma_mps, speed_time_s=velocity.time_s
+        )
 
     def _on_read(self, rsu_id: str, read: TagRead) -> list[Output]:
         antenna = self._antenna(rsu_id, read.antenna_id)
@@ -165,11 +176,20 @@ class RangingCore(CoreBase):
             if cal.ground_reflection or cal.ground_permittivity is not None
             else None
         )
+        ensemble = tuple(
+            GroundMember(
+                GroundPath(antenna.height_m, member.tag_height_m, member.reflection, member.permittivity),
+                member.slope_rad_per_hz,
+                member.weight,
+            )
+            for member in cal.ensemble
+        )
         return MultiFreqEstimator(
             replace(
                 self.multifreq,
                 offset_slope_rad_per_hz=slope or self.multifreq.offset_slope_rad_per_hz,
                 ground=ground or self.multifreq.ground,
+                ground_ensemble=ensemble or self.multifreq.ground_ensemble,
                 rssi_at_1m_dbm=self.multifreq.rssi_at_1m_dbm if cal.rssi_at_1m_dbm is None else cal.rssi_at_1m_dbm,
             )
         )

@@ -25,6 +25,16 @@ CHANNEL_OFFSET_SIGMA_RAD = 0.05
 
 
 @dataclass(frozen=True)
+class GroundMember:
+    """One explanation of the calibration recordings (``calibration.GroundHypothesis``) as the
+    stopped-tag solver uses it: its ground path (with its tag height), its slope, its weight."""
+
+    ground: GroundPath
+    slope_rad_per_hz: float
+    weight: float
+
+
+@dataclass(frozen=True)
 class MultiFreqParams:
     phase_sigma_rad: float = 0.1  # at good signal
     good_signal_dbm: float = -65.0  # below it phase noise grows as 1/amplitude
@@ -37,6 +47,16 @@ class MultiFreqParams:
     rssi_at_1m_dbm: float | None = None  # calibrated P1; None: RSSI says nothing of the range
     rssi_sigma_db: float = 6.0
     ground: GroundPath | None = None  # calibrated two-ray ground reflection (None: free space)
+    # what else explains the calibration as well; the stopped-tag solver marginalizes over it
+    ground_ensemble: tuple[GroundMember, ...] = ()
+    # how far the fitted ground's Gamma may be from the real one (relative): a real road is rough,
+    # lossy and not flat, none of which a one-parameter fit holds; the stopped-tag solver turns it
+    # into per-channel phase uncertainty (largest near a two-ray null)
+    ground_model_error: float = 0.25
+    # the share of the reflection's range bias bound (``GroundPath.range_bias_bound``) that stays
+    # after calibration: the reflected path's carrier phase turns once per ~0.1 m of tag height
+    # under a high antenna, and no vehicle's tag height is known to centimetres
+    ground_range_error: float = 0.3
 
 
 def phase_sigma(params: MultiFreqParams, rssi_dbm: float | None) -> float:
@@ -56,6 +76,17 @@ class MotionPrior:
     radial_sign: float  # -1: approaching the antenna (it faces oncoming traffic)
     lane_offsets_m: tuple[float, ...]  # closest-approach distance for each lane
     speed_time_s: float | None = None  # when the injected speed was measured
+    # the geometry behind the offsets, so that other tag heights can be tried: each lane centre's
+    # horizontal distance from the antenna, the antenna's height and the site's tag height
+    lane_laterals_m: tuple[float, ...] = ()
+    antenna_height_m: float | None = None
+    tag_height_m: float | None = None
+
+    def lane_offset(self, lane_index: int, tag_height_m: float) -> float:
+        """Closest-approach distance to a lane for a tag at this height."""
+        if self.antenna_height_m is None or not self.lane_laterals_m:
+            return self.lane_offsets_m[lane_index]
+        return math.hypot(self.lane_laterals_m[lane_index], self.antenna_height_m - tag_height_m)
 
     @property
     def stopped(self) -> bool:

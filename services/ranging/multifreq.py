@@ -22,13 +22,73 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 
 from rfidnav.schemas.messages import RangeQuality
-from rfidnav.services.ranging.model import MotionPrior, MultiFreqParams, MultiFreqResult
+from rfidnav.services.ranging.model import GroundMember, MotionPrior, MultiFreqParams, MultiFreqResult
+from rfidnav.services.ranging.multipath import GroundPath
 from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
 from rfidnav.services.ranging.static_solver import StaticRanger
 from rfidnav.services.ranging.stillness import StillnessDetector
-from rfidnav.services.ranging.tracker import PhaseTracker, TrackerParams
+from rfidnav.services.ranging.tracker import Geometry, PhaseTracker, TrackerParams
 
 RSSI_MARGIN_DB = 10.0  # shadowing and calibration spread a read may exceed the path-loss line by
+# Tag heights the tracker tries about the site's one, when no calibration ensemble gives its own
+TAG_HEIGHT_OFFSETS_M = (-0.6, -0.3, 0.0, 0.3, 0.6)
+TRACKER_MAX_HEIGHTS = 5  # heights from a calibration ensemble (each multiplies the bank)
+SAME_OFFSET_M = 0.05
+
+
+def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Geometry, ...]:
+    """The (lane, tag height, slope, ground) hypotheses for a pass. From a calibration ensemble:
+    per tag height its best-fitting member (at most ``TRACKER_MAX_HEIGHTS`` heights, evenly
+    spread, the best always in), with its fit as the prior. Without one: the site's height and
+    ``TAG_HEIGHT_OFFSETS_M`` about it, each with the calibrated slope and ground. Without the
+    geometry behind the lane offsets (an old caller): one hypothesis per lane, as given."""
+    if motion.antenna_height_m is None or not motion.lane_laterals_m or motion.tag_height_m is None:
+        return ()
+    best_at: dict[float, GroundMember] = {}
+    for member in params.ground_ensemble:
+        height = member.ground.tag_height_m
+        if height not in best_at or member.weight > best_at[height].weight:
+            best_at[height] = member
+    options: list[tuple[float, float, GroundPath | None, float]] = []
+    if best_at:
+        heights = sorted(best_at)
+        if len(heights) > TRACKER_MAX_HEIGHTS:
+            best_height = max(heights, key=lambda h: best_at[h].weight)
+            picked = {
+                heights[round(i * (len(heights) - 1) / (TRACKER_MAX_HEIGHTS - 2))]
+                for i in range(TRACKER_MAX_HEIGHTS - 1)
+            }
+            heights = sorted(picked | {best_height})
+        options = [
+            (h, best_at[h].slope_rad_per_hz, best_at[h].ground, math.log(max(best_at[h].weight, 1e-12)))
+            for h in heights
+        ]
+    else:
+        ground = params.ground
+        for delta in TAG_HEIGHT_OFFSETS_M:
+            h = max(motion.tag_height_m + delta, 0.2)
+            path = (
+                None
+                if ground is None
+                else GroundPath(ground.antenna_height_m, h, ground.reflection, ground.permittivity)
+            )
+            options.append((h, params.offset_slope_rad_per_hz, path, 0.0))
+    # the site's height first: a height whose offset is within SAME_OFFSET_M of one already in,
+    # with no ground to tell them apart, is the same hypothesis (an antenna at tag height sees
+    # 0.6 m lower and 0.6 m higher tags at one offset) and would only double the bank
+    site_height = motion.tag_height_m
+    options.sort(key=lambda o: abs(o[0] - site_height))
+    geometries: list[Geometry] = []
+    for lane in range(len(motion.lane_offsets_m)):
+        kept: list[Geometry] = []
+        for h, slope, ground, log_prior in options:
+            offset = motion.lane_offset(lane, h)
+            grounded = ground is not None and ground.active
+            if not grounded and any(abs(g.offset_m - offset) < SAME_OFFSET_M and g.ground is None for g in kept):
+                continue
+            kept.append(Geometry(lane, offset, h, slope, ground if grounded else None, log_prior))
+        geometries += kept
+    return tuple(geometries)
 
 
 @dataclass
@@ -77,6 +137,7 @@ class MultiFreqEstimator:
                     channel_offset_sigma_rad=self.params.channel_offset_sigma_rad,
                     ground=self.params.ground,
                 ),
+                tracker_geometries(self.params, motion),
             )
         speed = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
         result = self.tracker.update(

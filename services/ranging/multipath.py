@@ -54,6 +54,27 @@ class GroundPath:
         """The reflection's contribution to the doubled phase (radians), broadcasting numpy arrays."""
         return doubled_phase(frequency_hz, range_m, self.antenna_height_m, self.tag_height_m, self.coefficient(range_m))
 
+    def phase_sensitivity(self, frequency_hz, range_m):
+        """d doubled_phase / d g per unit relative error of g (radians): 4 |g| / |1 + g e^{-j turn}|.
+        Near a two-ray null the reflection's phase swings with the smallest error in Gamma, so a
+        model fitted on a few recordings is least trustworthy exactly there."""
+        r = max(float(range_m), 1e-3)
+        reflected = math.sqrt(r * r + 4.0 * self.antenna_height_m * self.tag_height_m)
+        g = float(self.coefficient(r)) * r / reflected
+        turn = 2.0 * math.pi * np.asarray(frequency_hz, dtype=float) * (reflected - r) / C
+        return 4.0 * abs(g) / np.maximum(np.abs(1.0 + g * np.exp(-1j * turn)), 1e-3)
+
+    def range_bias_bound(self, range_m: float) -> float:
+        """How far the reflection can move the apparent range at this range: the doubled phase's
+        slope across frequency, as range, is (d arg / d turn) (d2 - d1), and d arg / d turn
+        reaches |g| / (1 - |g|) near a null. A ground known only roughly leaves an error that is a
+        share of this bound (a few centimetres far out or for a low antenna, a metre under a
+        high antenna over a wet road)."""
+        r = max(float(range_m), 1e-3)
+        reflected = math.sqrt(r * r + 4.0 * self.antenna_height_m * self.tag_height_m)
+        g = min(abs(float(self.coefficient(r))) * r / reflected, 0.9)
+        return (reflected - r) * g / (1.0 - g)
+
     def doubled_phase_slope(self, frequency_hz, range_m, step_m: float = 1e-4):
         """d doubled_phase / d range (radians per metre), by a central difference."""
         return (
@@ -62,7 +83,16 @@ class GroundPath:
         ) / (2 * step_m)
 
 
-def fresnel_reflection(range_m, antenna_height_m: float, tag_height_m: float, permittivity: float):
+def doubled_phase_rows(frequency_hz: float, range_m, antenna_height_m: float, tag_height_m, reflection, permittivity):
+    """``doubled_phase`` with a tag height, a constant Gamma and a permittivity per element (arrays
+    of one shape; permittivity 0 where that element's ground is the constant Gamma): one call
+    for a bank of hypotheses that each hold their own tag height and ground."""
+    fresnel = fresnel_reflection(range_m, antenna_height_m, tag_height_m, np.where(permittivity > 0, permittivity, 4.0))
+    gamma = np.where(permittivity > 0, fresnel, reflection)
+    return doubled_phase(frequency_hz, range_m, antenna_height_m, tag_height_m, gamma)
+
+
+def fresnel_reflection(range_m, antenna_height_m: float, tag_height_m, permittivity):
     """Fresnel reflection coefficient (horizontal polarization, lossless ground) at the grazing
     angle of a tag at slant range ``range_m``."""
     r = np.maximum(np.asarray(range_m, dtype=float), 1e-3)
@@ -73,7 +103,7 @@ def fresnel_reflection(range_m, antenna_height_m: float, tag_height_m: float, pe
     return (sin - root) / (sin + root)
 
 
-def doubled_phase(frequency_hz, range_m, antenna_height_m: float, tag_height_m: float, reflection):
+def doubled_phase(frequency_hz, range_m, antenna_height_m: float, tag_height_m, reflection):
     r = np.maximum(np.asarray(range_m, dtype=float), 1e-3)
     reflected = np.sqrt(r * r + 4.0 * antenna_height_m * tag_height_m)
     g = reflection * r / reflected

@@ -15,10 +15,14 @@ import numpy as np
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 from rfidnav.services.ranging.bounds import crlb_range_variance
-from rfidnav.services.ranging.model import K, MultiFreqParams, MultiFreqResult, phase_sigma
+from rfidnav.services.ranging.model import GroundMember, K, MultiFreqParams, MultiFreqResult, phase_sigma
 from rfidnav.services.ranging.multipath import GroundPath
 
 FFT_SIZE = 4096
+# a solve over a calibration ensemble tries every member: a parked tag is solved at 2 Hz then
+ENSEMBLE_INTERVAL_S = 0.5
+GROUND_WINDOW_M = 1.5  # the ground bias the coarse (free-space) peak may carry
+GROUND_STEP_M = 0.02
 
 
 @dataclass
@@ -77,7 +81,10 @@ class StaticRanger:
                 for k, term in enumerate(old_terms):
                     sums[1 + k] -= term
         last = self._last
-        if last is not None and time_s - self._last_time < self.params.min_interval_s:
+        interval = self.params.min_interval_s
+        if self.params.ground_ensemble:
+            interval = max(interval, ENSEMBLE_INTERVAL_S)
+        if last is not None and time_s - self._last_time < interval:
             # a stopped tag's range does not change between solves: report it at >= 20 Hz
             return MultiFreqResult(**{**last.__dict__, "reads_used": len(self.reads)})
         result = self._solve(range_limits)
@@ -97,6 +104,15 @@ class StaticRanger:
         r0, ambiguous, plateau_m = peak
         if r0 is None:
             return None
+        ground = self.params.ground
+        if ground is not None and ground.active:
+            # channel means with their own weight: reads on one channel share its offset jitter,
+            # so a channel's weight saturates at 1 / jitter^2 however many reads it holds
+            raw_mean = np.array([c[1] for c in sums]) / w
+            model_sigma = np.minimum(self.params.ground_model_error * ground.phase_sensitivity(f, r0), math.pi)
+            channel_weight = 1.0 / (1.0 / w + 4.0 * self.params.channel_offset_sigma_rad**2 + model_sigma**2)
+            members = self.params.ground_ensemble or (GroundMember(ground, self.params.offset_slope_rad_per_hz, 1.0),)
+            r0, plateau_m = ground_posterior_range(f, raw_mean, channel_weight, r0, members)
         self.last_range_m = r0
         crlb = crlb_range_variance(
             f, 1.0 / np.sqrt(w) / 2.0, self.params.ground, r0, self.params.channel_offset_sigma_rad
@@ -105,12 +121,23 @@ class StaticRanger:
         # the residual angles (2 - 2 cos, ~angle^2, from the channel sums), each read weighted
         # with its channel's offset jitter added, as the bound counts it.
         model = K * f * r0
-        if self.params.ground is not None:
-            model = model - self.params.ground.doubled_phase(f, r0)
+        if ground is not None:
+            model = model - ground.doubled_phase(f, r0)
         coherent = abs(complex(np.sum(z_jitter * np.exp(1j * model))))
         chi2 = 2.0 * max(w_jitter - coherent, 0.0) / max(reads - 2, 1)
         var = crlb * max(chi2, 1.0) if math.isfinite(crlb) else 1e4  # one channel: no range yet
         var = max(var, plateau_m**2)  # a two-ray plateau is wider than the local bound
+        if ground is not None and ground.active:
+            # what no fit of a one-parameter ground removes: a share of the reflection's reach
+            # (as the calibration's explanations see it, weighted: the primary alone may be a
+            # poor one that the ensemble outweighs)
+            members = self.params.ground_ensemble
+            if members:
+                total = sum(m.weight for m in members)
+                reach = sum(m.weight * m.ground.range_bias_bound(r0) for m in members) / total
+            else:
+                reach = ground.range_bias_bound(r0)
+            var += (self.params.ground_range_error * reach) ** 2
         warming = f.size < self.params.min_channels
         if warming or ambiguous:
             var = max(var, 1.0)
@@ -219,3 +246,50 @@ def channel_periodogram_peak(
         offset = 0.5 * (a - c) / denom if denom != 0 else 0.0
         return Peak(float(fine[i] + offset * (fine[1] - fine[0])), ambiguous)
     return Peak(float(fine[i]), ambiguous)
+
+
+def _member_models(members: tuple[GroundMember, ...], ranges: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """exp(j model) of every member over ``ranges`` x ``f``, shape (members, ranges, channels),
+    the member's offset slope folded in. In complex arithmetic: the reflection's doubled phase
+    -4 arg(1 + g e^{-j turn}) enters as (conj(z) / |z|)^4, one complex exponential per element
+    instead of the four transcendental calls of ``doubled_phase`` (this is most of a solve)."""
+    direct = np.exp(1j * K * np.outer(ranges, f))
+    models = np.empty((len(members), ranges.size, f.size), dtype=complex)
+    for i, member in enumerate(members):
+        ground = member.ground
+        reflected = np.sqrt(ranges**2 + 4.0 * ground.antenna_height_m * ground.tag_height_m)
+        g = np.asarray(ground.coefficient(ranges), dtype=float) * ranges / reflected
+        z = 1.0 + g[:, None] * np.exp(np.outer(reflected - ranges, (-2j * math.pi / C) * f))
+        z = np.conj(z) / np.maximum(np.abs(z), 1e-9)
+        z *= z
+        z *= z
+        models[i] = direct * z * np.exp(-2j * member.slope_rad_per_hz * f)[None, :]
+    return models
+
+
+def ground_posterior_range(
+    f: np.ndarray, raw_mean: np.ndarray, weight: np.ndarray, coarse_m: float, members: tuple[GroundMember, ...]
+) -> tuple[float, float]:
+    """Posterior mean and sigma of the range under the two-ray model near ``coarse_m``, over
+    every explanation of the calibration (each member its own tag height, ground and slope,
+    weighted by how well it fit the calibration). ``raw_mean`` is each channel's mean doubled
+    phasor before any slope is removed, ``weight`` its weight. The likelihood is the channel-mean
+    fit profiled over the common offset, tempered by its reduced chi-square when the best member
+    fits worse than the noise says (a lossy or rough ground, an unmodelled path): model error then
+    widens the posterior instead of hiding in a sharp wrong peak. A calibration that could not
+    separate slope and ground leaves members that agree near its distances and part ways
+    elsewhere: the sigma grows where the calibration did not look."""
+    ranges = np.arange(coarse_m - GROUND_WINDOW_M, coarse_m + GROUND_WINDOW_M + 1e-9, GROUND_STEP_M)
+    ranges = ranges[ranges > 0.1]
+    if ranges.size == 0:
+        return coarse_m, 0.0
+    models = _member_models(members, ranges, f)
+    log_like = np.abs(models @ (weight * raw_mean))  # (members, ranges)
+    best = float(log_like.max())
+    dof = max(f.size - 3, 1)  # range, common offset, and what the member's ground leaves free
+    reduced_chi2 = 2.0 * max(float(weight.sum()) - best, 0.0) / dof
+    prior = np.array([member.weight for member in members])[:, None]
+    posterior = (prior * np.exp((log_like - best) / max(reduced_chi2, 1.0))).sum(axis=0)
+    posterior /= posterior.sum()
+    mean = float(posterior @ ranges)
+    return mean, math.sqrt(max(float(posterior @ (ranges - mean) ** 2), 0.0))

@@ -34,9 +34,10 @@ import numpy as np
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 from rfidnav.services.ranging import tracker_kernels as kernels
 from rfidnav.services.ranging.model import CHANNEL_OFFSET_SIGMA_RAD, TWO_PI, K
-from rfidnav.services.ranging.multipath import GroundPath
+from rfidnav.services.ranging.multipath import GroundPath, doubled_phase_rows
 
 N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b, tau
+AMBIGUOUS_MIXTURE_SIGMA_M = 1.0
 
 
 def doppler_to_radial_mps(doppler_hz, frequency_hz: float):
@@ -73,13 +74,22 @@ class TrackerParams:
     offset_slope_rad_per_hz: float = 0.0
     ground: GroundPath | None = None  # calibrated two-ray ground reflection (None: free space)
 
-    def model_offset(self, f: float, r: np.ndarray) -> np.ndarray | float:
-        """Doubled phase the model adds to -K f r: the offset slope and the ground reflection
-        (whose range derivative is small next to K f and is left out of H)."""
-        offset = 2 * self.offset_slope_rad_per_hz * f
-        if self.ground is not None and self.ground.active:
-            return offset + self.ground.doubled_phase(f, r)
-        return offset
+
+@dataclass(frozen=True)
+class Geometry:
+    """One explanation of where the tag passes: its lane, its height (hence its closest-approach
+    offset from the antenna and the ground path it sees), the offset slope and ground the
+    calibration fits with that height, and how well that fit went (log prior). A site file gives
+    one tag height, but the vehicles differ and a wrong height is a wrong offset: 0.6 m of it
+    under a 4.6 m antenna made a departing pass look 16 m further out, flagged ok. So the bank
+    holds hypotheses for several heights and lets the phases choose."""
+
+    lane_index: int
+    offset_m: float
+    tag_height_m: float
+    slope_rad_per_hz: float
+    ground: GroundPath | None
+    log_prior: float = 0.0
 
 
 @dataclass
@@ -101,9 +111,13 @@ class PhaseTracker:
     approaching: bool = True
     range_limits: tuple[float, float] = (0.0, 60.0)
     params: TrackerParams = field(default_factory=TrackerParams)
+    # every (lane, tag height, ground) the bank tries; empty: one per lane offset, with the
+    # params' slope and ground
+    geometries: tuple[Geometry, ...] = ()
     x: np.ndarray | None = field(default=None, init=False)  # (H, N_STATE)
     P: np.ndarray | None = field(default=None, init=False)  # (H, N_STATE, N_STATE)
-    lane: np.ndarray | None = field(default=None, init=False)  # (H,) lane index into lane_offsets_m
+    # (H,) each hypothesis' geometry, an index into ``geometries`` (the kernels call it the lane)
+    lane: np.ndarray | None = field(default=None, init=False)
     ll: np.ndarray | None = field(default=None, init=False)
     time_s: float = field(default=0.0, init=False)
     reads: int = field(default=0, init=False)
@@ -117,8 +131,37 @@ class PhaseTracker:
     _channel_offset_var: float = field(default=0.0, init=False)
 
     def __post_init__(self) -> None:
-        self._lane_offsets = np.asarray(self.lane_offsets_m, dtype=float)
-        self._channel_offset_var = float(max((2 * self.params.channel_offset_sigma_rad) ** 2, 1e-12))  # doubled
+        p = self.params
+        if not self.geometries:
+            height = p.ground.tag_height_m if p.ground is not None else 0.0
+            self.geometries = tuple(
+                Geometry(i, d, height, p.offset_slope_rad_per_hz, p.ground) for i, d in enumerate(self.lane_offsets_m)
+            )
+        g = self.geometries
+        self._lane_offsets = np.array([x.offset_m for x in g], dtype=float)
+        self._geometry_lane = np.array([x.lane_index for x in g], dtype=np.int64)
+        self._geometry_slope = np.array([x.slope_rad_per_hz for x in g], dtype=float)
+        self._geometry_height = np.array([x.tag_height_m for x in g], dtype=float)
+        grounds = [x.ground if x.ground is not None and x.ground.active else None for x in g]
+        self._geometry_gamma = np.array([0.0 if gr is None else gr.reflection for gr in grounds], dtype=float)
+        self._geometry_eps = np.array([(gr.permittivity or 0.0) if gr is not None else 0.0 for gr in grounds])
+        self._antenna_height = next((gr.antenna_height_m for gr in grounds if gr is not None), None)
+        self._channel_offset_var = float(max((2 * p.channel_offset_sigma_rad) ** 2, 1e-12))  # doubled
+
+    def _model_offset(self, f: float, r: np.ndarray, geometry: np.ndarray) -> np.ndarray:
+        """Doubled phase the model adds to -K f r for each hypothesis: its geometry's offset slope
+        and ground reflection (whose range derivative is small next to K f and is left out of H)."""
+        offset = 2.0 * self._geometry_slope[geometry] * f
+        if self._antenna_height is None:
+            return offset
+        return offset + doubled_phase_rows(
+            f,
+            r,
+            self._antenna_height,
+            self._geometry_height[geometry],
+            self._geometry_gamma[geometry],
+            self._geometry_eps[geometry],
+        )
 
     # -- hypotheses ------------------------------------------------------------------------
     def _spawn(
@@ -132,7 +175,7 @@ class PhaseTracker:
         p = self.params
         lo, hi = self.range_limits
         us, lanes = [], []
-        for index, offset in enumerate(self.lane_offsets_m):
+        for index, offset in enumerate(self._lane_offsets):
             r_lane = np.arange(max(lo, offset + 0.05), hi, p.range_step_m)
             along = np.sqrt(np.maximum(r_lane**2 - offset**2, 0.0))
             # both sides of the antenna: one range is two places on the road (approach and
@@ -157,7 +200,7 @@ class PhaseTracker:
             bias_var = (p.speed_scale_sigma * v) ** 2  # for injected speed that may arrive later
         n = u.size
         r = np.hypot(u, d)
-        phi0 = (psi + K * f * r - p.model_offset(f, r)) % TWO_PI  # explains this first read
+        phi0 = (psi + K * f * r - self._model_offset(f, r, lane)) % TWO_PI  # explains this first read
         self.x = np.stack([u, v, np.zeros(n), phi0, np.zeros(n), np.zeros(n), np.full(n, p.speed_lag_s)], axis=1)
         self.P = np.zeros((n, N_STATE, N_STATE))
         # phi0 is set from this read, phi0 = psi + K f r(u): it inherits u's uncertainty through
@@ -177,7 +220,7 @@ class PhaseTracker:
         self.P[:, 2, 2] = 1.5**2
         self.P[:, 4, 4] = self._channel_offset_var
         self.P[:, 6, 6] = p.speed_lag_sigma_s**2
-        self.lane, self.ll = lane, np.zeros(n)
+        self.lane, self.ll = lane, np.array([self.geometries[i].log_prior for i in lane], dtype=float).reshape(n)
         self.time_s = t
         self._settled_since = None
         self.channels = {round(f / 1e5)}
@@ -198,6 +241,9 @@ class PhaseTracker:
             self.ll,
             self.lane,
             self._lane_offsets,
+            # range-bin keepers per road lane, not per tag height: the heights of one lane differ
+            # only near the antenna, where the phases separate them anyway
+            self._geometry_lane[self.lane],
             float(p.prune_log_likelihood),
             float(p.diversity_bin_m),
             float(self.range_limits[1]) + 10.0,
@@ -284,8 +330,9 @@ class PhaseTracker:
             self._channel_offset_var,
             float(p.outlier_probability),
         )
-        d = self._lane_offsets[self.lane]
-        offset = np.full(d.shape, 0.0) + p.model_offset(f, np.hypot(self.x[:, 0], d))
+        geometry = self._bank()[2]
+        d = self._lane_offsets[geometry]
+        offset = np.ascontiguousarray(self._model_offset(f, np.hypot(self.x[:, 0], d), geometry), dtype=np.float64)
         use_doppler = doppler_hz is not None and p.doppler_sigma_hz > 0
         kernels.phase_read(
             self.x,
@@ -398,12 +445,13 @@ class PhaseTracker:
         x, P, lane, ll = self._bank()
         best = int(np.argmax(ll))
         u, v = float(x[best, 0]), float(x[best, 1])
-        lane_index = int(lane[best])
-        r_best = math.hypot(u, self.lane_offsets_m[lane_index])
+        lane_index = int(self._geometry_lane[lane[best]])
+        r_best = math.hypot(u, float(self._lane_offsets[lane[best]]))
         # rivals: hypotheses within 3 log-likelihood units of the best
-        r, mixture_var, lane_weight, spread = kernels.bank_summary(x, P, ll, lane, self._lane_offsets, best, 3.0)
+        r, mixture_var, _, spread = kernels.bank_summary(x, P, ll, lane, self._lane_offsets, best, 3.0)
         sigma = math.sqrt(mixture_var + self._systematic_floor() ** 2)
-        lane_probability = min(float(lane_weight), 1.0)
+        weights = np.exp(ll - ll[best])
+        lane_probability = min(float(weights[self._geometry_lane[lane] == lane_index].sum() / weights.sum()), 1.0)
         sign = -1.0 if self.approaching else 1.0
         return TrackerResult(
             range_m=r,
@@ -414,5 +462,7 @@ class PhaseTracker:
             lane_index=lane_index,
             lane_probability=lane_probability,
             hypotheses=int(x.shape[0]),
-            ambiguous=spread > 0.5,
+            # rivals near the best that disagree, or much of the posterior far from it (a lock
+            # whose mixture spans more than a metre is a lobe winning by luck among many)
+            ambiguous=spread > 0.5 or mixture_var > AMBIGUOUS_MIXTURE_SIGMA_M**2,
         )

@@ -213,6 +213,7 @@ def prune_rows(
     ll,
     lane,
     lane_offsets,
+    keeper_group,
     prune_log_likelihood: float,
     diversity_bin_m: float,
     u_limit: float,
@@ -223,7 +224,8 @@ def prune_rows(
     side_log_likelihood: float,
 ):
     """The hypotheses to keep, in order: those within ``prune_log_likelihood`` of the best, plus
-    the best of each (lane, side of the antenna, range bin) however far behind (on a side whose
+    the best of each (``keeper_group`` of its lane, side of the antenna, range bin) however far
+    behind (on a side whose
     best is within ``side_log_likelihood`` of the best), inside the
     physical limits (|u| below ``u_limit``: approach and departure alike), at most
     ``max_hypotheses``; then of those that converged onto the same (lane, u, v) cell, the best."""
@@ -239,7 +241,7 @@ def prune_rows(
             d = lane_offsets[lane[i]]
             side = 1 if x[i, 0] >= 0.0 else 0
             range_bin = int(math.floor(math.sqrt(x[i, 0] ** 2 + d * d) / diversity_bin_m + 0.5))
-            bins[i] = (lane[i] * 2 + side) * 1000 + range_bin
+            bins[i] = (keeper_group[i] * 2 + side) * 1000 + range_bin
         # ... on a side of the antenna that is still in the running: once the range's rate of change
         # has told approach from departure, the other side's keepers would only double the bank
         # (a pass crosses to the other side by moving through u = 0, not by a rival there)
@@ -313,5 +315,5 @@ def warm_up() -> None:
     d = offsets[lane]
     predict_and_report(x, P, ll, 0.03, -1.0, 8.0, True, 5.0, 0.04, 0.01, True, 0.01, 0.02)
     phase_read(x, P, ll, d, np.zeros(n), 150.0, 1.0, 0.04, 1.0, 0.02, True, -60.0, -16.0, 12.0, True, -1.0, -4.0, 0.25)
-    prune_rows(x, ll, lane, offsets, 25.0, 1.0, 70.0, 50.0, 4000, 0.03, 0.03, 30.0)
+    prune_rows(x, ll, lane, offsets, lane, 25.0, 1.0, 70.0, 50.0, 4000, 0.03, 0.03, 30.0)
     bank_summary(x, P, ll, lane, offsets, 0, 3.0)

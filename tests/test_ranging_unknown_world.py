@@ -1,0 +1,97 @@
+"""Ranging on a world the site file describes wrongly: a departing-traffic antenna 4.6 m up, a
+tag 0.51 m high where the site says 1.2 m, a constant-Gamma ground, an offset slope of -2.8e-7
+rad/Hz and 0.07 rad of per-channel jitter. Calibrated as a user would (static recordings at 3, 5,
+7 and 12 m with the site's heights), then ranged. Before the calibration ensemble and the
+tracker's tag-height hypotheses, the pass was tracked 0.67 m short with a sigma of 0.07 m and
+the 20 m static tag 0.6 m long with a sigma of 0.1 m, both flagged ok."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, range_recording, score
+from rfidnav.schemas.scenario import RfParams
+from rfidnav.services.common.config import load_profile
+from rfidnav.services.ranging.calibration import load_calibration
+from rfidnav.sim.ranging_scenarios import bench_site, moving_recording, static_recording
+
+TAG_HEIGHT_M = 0.51
+
+
+@pytest.fixture(scope="module")
+def world() -> tuple[World, object]:
+    base = load_profile("sim").site
+    site = bench_site(base, in_lane=False, mounting="facing_departing")
+    antenna = site.rsus[0].antennas[0].model_copy(update={"height_m": 4.6, "lateral_m": -4.12})
+    site = site.model_copy(update={"rsus": [site.rsus[0].model_copy(update={"antennas": [antenna]})]})
+    rf = RfParams(
+        read_rate_hz=220.0,
+        rssi_at_1m_dbm=-6.7,
+        sensitivity_dbm=-81.0,
+        channel_jitter_rad=0.073,
+        offset_slope_rad_per_hz=-2.84e-7,
+        two_ray_reflection=-0.34,
+        ground_roughness_m=0.015,
+        report_doppler=True,
+    )
+    return World(9, "facing_departing", site, TAG_HEIGHT_M, rf), base
+
+
+@pytest.fixture(scope="module")
+def calibration(world):
+    return calibrate_world(*world)
+
+
+def _honesty(scores: dict) -> tuple[float, float, float]:
+    """(RMSE of the ok estimates, share within 2 sigma, share off by > 0.5 m and 3 sigma)."""
+    err, sigma, ok = (np.asarray(scores[k]) for k in ("err", "sigma", "valid"))
+    e, s = err[ok], sigma[ok]
+    assert e.size > 50
+    return (
+        float(np.sqrt(np.mean(e**2))),
+        float(np.mean(np.abs(e) <= 2 * s)),
+        float(np.mean((np.abs(e) > 0.5) & (np.abs(e) > 3 * s))),
+    )
+
+
+def test_the_calibration_keeps_every_explanation_and_the_file_carries_them(calibration, tmp_path):
+    heights = {m.tag_height_m for m in calibration.ensemble}
+    assert len(heights) >= 5 and min(heights) < TAG_HEIGHT_M < max(heights)
+    assert max(m.weight for m in calibration.ensemble) == pytest.approx(1.0)
+    path = tmp_path / "cal.json"
+    members = [m.__dict__ for m in calibration.ensemble]
+    path.write_text(
+        json.dumps({"antennas": {"1": {"slope_rad_per_hz": calibration.slope_rad_per_hz, "ensemble": members}}})
+    )
+    assert load_calibration(path)["1"].ensemble == calibration.ensemble
+
+
+def test_a_departing_pass_of_a_tag_lower_than_the_site_says(world, calibration):
+    _, base = world
+    w = world[0]
+    recording = moving_recording(
+        base,
+        5.0,
+        985,
+        inject_velocity=True,
+        rf=w.rf,
+        mounting=w.mounting,
+        past_m=30.0,
+        site=w.site,
+        tag_height_m=w.tag_height_m,
+    )
+    rmse, within, far_off = _honesty(score(recording, range_recording(recording, calibration, True), 0.0, 40.0))
+    assert rmse < 0.2 and far_off == 0.0 and within > 0.9, (rmse, within, far_off)
+
+
+def test_a_stopped_tag_20_m_out_is_honest_about_the_ground_it_cannot_pin_down(world, calibration):
+    _, base = world
+    w = world[0]
+    recording = static_recording(
+        base, -20.0, 970, rf=w.rf, site=w.site, tag_height_m=w.tag_height_m, duration_s=12.0, tag_seen_from_behind=True
+    )
+    rmse, within, far_off = _honesty(score(recording, range_recording(recording, calibration, True), 2.0, 45.0))
+    assert rmse < 0.3 and within > 0.9 and far_off == 0.0, (rmse, within, far_off)
