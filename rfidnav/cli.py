@@ -177,6 +177,15 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         if cal.get("rssi_at_1m_dbm") is not None:
             line += f", RSSI at 1 m {cal['rssi_at_1m_dbm']:.1f} dBm (spread {cal['rssi_spread_db']:.1f} dB)"
         print(f"{line}, {cal['channels']} channels, {cal['reads']} reads, residual {cal['residual_rad']:.3f} rad")
+        members = cal.get("ensemble") or []
+        likely = [m for m in members if m["weight"] > 0.05]
+        if likely:
+            tag_heights = sorted({m["tag_height_m"] for m in likely})
+            print(
+                f"  antenna {antenna}: {len(likely)} (tag height, ground, slope) explanations fit about as well "
+                f"(tag heights {tag_heights[0]:.1f}-{tag_heights[-1]:.1f} m); ranging carries all {len(members)} kept, "
+                "so its sigmas grow where they disagree"
+            )
         if not cal.get("separable", True):
             print(
                 f"  antenna {antenna}: these recordings cannot tell the offset slope from the ground reflection "

@@ -149,7 +149,7 @@ def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them
         )
         paths.append(str(tmp_path / f"static{distance:g}.csv"))
     site_file = REPO / "deploy" / "sites" / "demo.toml"
-    subprocess.run(
+    printed = subprocess.run(
         [
             sys.executable,
             "-m",
@@ -171,6 +171,7 @@ def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them
 
     loaded = load_calibration(str(tmp_path / "cal.json"))["1"]
     assert loaded.ground_reflection != 0.0 and loaded.slope_rad_per_hz != 0.0
+    assert loaded.ensemble and "explanations fit about as well" in printed.stdout.decode()
     # the demo site's antenna is not the bench layout's: fit with the bench heights directly
     reads = [(read_reads_csv(p), d) for p, d in zip(paths, distances)]
     cal = calibrate(reads[0][0], reads[0][1], (1.2, 1.2), tuple(reads[1:]))
@@ -193,10 +194,14 @@ def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them
             for out in as_outputs(recording)
             for o in core.handle(out.topic, {k: str(v) for k, v in out.fields.items()}, out.message)
         ]
-        return abs(estimates[-1].range_m - 4.0)
+        return abs(estimates[-1].range_m - 4.0), estimates[-1].sigma_m
 
-    assert final_error(AntennaCalibration(cal.slope_rad_per_hz, cal.ground_reflection)) < 0.08
-    assert final_error(AntennaCalibration(cal.slope_rad_per_hz, 0.0)) > 0.12
+    assert final_error(AntennaCalibration(cal.slope_rad_per_hz, cal.ground_reflection))[0] < 0.08
+    assert final_error(AntennaCalibration(cal.slope_rad_per_hz, 0.0))[0] > 0.12
+    # the whole ensemble, as the calibration file carries it: the other tag heights that fit the
+    # recordings cost a few centimetres here (the site's height is the true one) and say so
+    error, sigma = final_error(cal.for_ranging())
+    assert error < 0.15 and error < 2 * sigma
 
 
 def test_the_ranging_service_loads_the_profiles_calibration(sim_profile, tmp_path):

@@ -97,9 +97,12 @@ class RangingCore(CoreBase):
             0.0,
             sign,
             offsets,
-            lane_laterals_m=tuple(abs(lane.center_offset_m - antenna.lateral_m) for lane in road.lanes),
+            lane_laterals_m=tuple(lane.center_offset_m - antenna.lateral_m for lane in road.lanes),
             antenna_height_m=antenna.height_m,
             tag_height_m=self.site.vehicle_tag_height_m,
+            antenna_yaw_deg=antenna.yaw_deg,
+            beamwidth_deg=antenna.beamwidth_deg,
+            road_direction=1 if road.lanes[0].direction > 0 else -1,
         )
         if self.assume_static:
             return replace(prior, speed_mps=0.0, speed_time_s=time_s)

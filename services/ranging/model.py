@@ -78,9 +78,37 @@ class MotionPrior:
     speed_time_s: float | None = None  # when the injected speed was measured
     # the geometry behind the offsets, so that other tag heights can be tried: each lane centre's
     # horizontal distance from the antenna, the antenna's height and the site's tag height
-    lane_laterals_m: tuple[float, ...] = ()
+    lane_laterals_m: tuple[float, ...] = ()  # signed: lane centre minus antenna, across the road
     antenna_height_m: float | None = None
     tag_height_m: float | None = None
+    # where the antenna looks, to say what it could hear: its yaw in road coordinates (0: along +s),
+    # its half-power beamwidth, and which way the road's traffic runs (+1: towards +s)
+    antenna_yaw_deg: float | None = None
+    beamwidth_deg: float | None = None
+    road_direction: int = 1
+
+    def off_boresight_rad(self, along_m: float, lane_index: int) -> float | None:
+        """The angle off the antenna's boresight (in the road plane) of a tag at the tracker's
+        along-road coordinate u in this lane: u runs against traffic for an antenna facing it
+        (``radial_sign`` -1), with it otherwise."""
+        if self.antenna_yaw_deg is None or not self.lane_laterals_m:
+            return None
+        ds = self.radial_sign * self.road_direction * along_m
+        dy = self.lane_laterals_m[lane_index]
+        horizontal = math.hypot(ds, dy)
+        if horizontal < 1e-6:
+            return 0.0
+        yaw = math.radians(self.antenna_yaw_deg)
+        return math.acos(max(-1.0, min(1.0, (ds * math.cos(yaw) + dy * math.sin(yaw)) / horizontal)))
+
+    def pattern_gain_db(self, along_m: float, lane_index: int) -> float:
+        """The antenna's gain there relative to boresight, from the standard parabolic pattern
+        -min(12 (theta / beamwidth)^2, 25) dB (3GPP TR 36.814): a bound a real patch meets or beats
+        off-axis, not a model of this antenna's lobes."""
+        angle = self.off_boresight_rad(along_m, lane_index)
+        if angle is None or not self.beamwidth_deg:
+            return 0.0
+        return -min(12.0 * (math.degrees(angle) / self.beamwidth_deg) ** 2, 25.0)
 
     def lane_offset(self, lane_index: int, tag_height_m: float) -> float:
         """Closest-approach distance to a lane for a tag at this height."""
@@ -105,3 +133,4 @@ class MultiFreqResult:
     crlb_sigma_m: float
     lane_index: int | None = None  # index into the motion prior's lane offsets
     lane_probability: float | None = None
+    along_m: float | None = None  # a moving tag's along-road distance from the antenna's foot (tracker's u)

@@ -136,6 +136,7 @@ class MultiFreqEstimator:
                     rssi_at_1m_dbm=self.params.rssi_at_1m_dbm,
                     channel_offset_sigma_rad=self.params.channel_offset_sigma_rad,
                     ground=self.params.ground,
+                    ground_range_error=self.params.ground_range_error,
                 ),
                 tracker_geometries(self.params, motion),
             )
@@ -164,17 +165,20 @@ class MultiFreqEstimator:
             crlb_sigma_m=result.sigma_m,
             lane_index=result.lane_index,
             lane_probability=result.lane_probability,
+            along_m=result.along_m,
         )
 
-    def _louder_than_its_range(self, range_m: float) -> bool:
+    def _louder_than_its_range(self, range_m: float, pattern_gain_db: float = 0.0) -> bool:
         """A one-sided sanity check with a calibrated link: the recent reads are far stronger than a
-        tag at ``range_m`` could give (P1 - 40 log10 r, + RSSI_MARGIN_DB). The antenna pattern
-        and fading only ever make a read weaker than that, so a tag this loud is nearer than the
-        estimate: the estimate is not ok, whatever the phases' own agreement."""
+        tag at ``range_m`` could give (P1 - 40 log10 r + the antenna's off-axis gain bound there,
+        + RSSI_MARGIN_DB). Fading only ever makes a read weaker than that, so a tag this loud is
+        nearer (or nearer the beam) than the estimate: the estimate is not ok, whatever the phases'
+        own agreement. The off-axis bound is what catches an across-road antenna's pass tracked
+        45 m down the road, 80 degrees out of its beam."""
         recent = [r.rssi_dbm for r in list(self._recent)[-20:] if r.rssi_dbm is not None]
         if self.params.rssi_at_1m_dbm is None or len(recent) < 5:
             return False
-        loudest_possible = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5))
+        loudest_possible = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5)) + pattern_gain_db
         return sum(recent) / len(recent) > loudest_possible + RSSI_MARGIN_DB
 
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
@@ -212,7 +216,10 @@ class MultiFreqEstimator:
             return None
         # (the stopped-tag solver has its own lobe test; a calibrated P1 also carries the
         # calibration positions' antenna-pattern loss, which would flag good static ranges)
-        ambiguous = result.ambiguous or (self.tracker is not None and self._louder_than_its_range(result.range_m))
+        gain = 0.0
+        if result.along_m is not None and result.lane_index is not None:
+            gain = motion.pattern_gain_db(result.along_m, result.lane_index)
+        ambiguous = result.ambiguous or (self.tracker is not None and self._louder_than_its_range(result.range_m, gain))
         flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + (
             (RangeQuality.AMBIGUOUS,) if ambiguous else ()
         )

@@ -19,8 +19,8 @@ from rfidnav.services.ranging.model import GroundMember, K, MultiFreqParams, Mul
 from rfidnav.services.ranging.multipath import GroundPath
 
 FFT_SIZE = 4096
-# a solve over a calibration ensemble tries every member: a parked tag is solved at 2 Hz then
-ENSEMBLE_INTERVAL_S = 0.5
+# a solve over a calibration ensemble tries every member: a parked tag is solved once a second then
+ENSEMBLE_INTERVAL_S = 1.0
 GROUND_WINDOW_M = 1.5  # the ground bias the coarse (free-space) peak may carry
 GROUND_STEP_M = 0.02
 

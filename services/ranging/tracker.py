@@ -73,6 +73,7 @@ class TrackerParams:
     max_gap_s: float = 1.5
     offset_slope_rad_per_hz: float = 0.0
     ground: GroundPath | None = None  # calibrated two-ray ground reflection (None: free space)
+    ground_range_error: float = 0.3  # see MultiFreqParams.ground_range_error
 
 
 @dataclass(frozen=True)
@@ -449,7 +450,11 @@ class PhaseTracker:
         r_best = math.hypot(u, float(self._lane_offsets[lane[best]]))
         # rivals: hypotheses within 3 log-likelihood units of the best
         r, mixture_var, _, spread = kernels.bank_summary(x, P, ll, lane, self._lane_offsets, best, 3.0)
-        sigma = math.sqrt(mixture_var + self._systematic_floor() ** 2)
+        ground = self.geometries[int(lane[best])].ground
+        # a calibrated ground is known only roughly: a share of its reach at this range, as the
+        # stopped-tag solver counts it (the phases of a pass average it only partly)
+        ground_sigma = 0.0 if ground is None else self.params.ground_range_error * ground.range_bias_bound(r_best)
+        sigma = math.sqrt(mixture_var + self._systematic_floor() ** 2 + ground_sigma**2)
         weights = np.exp(ll - ll[best])
         lane_probability = min(float(weights[self._geometry_lane[lane] == lane_index].sum() / weights.sum()), 1.0)
         sign = -1.0 if self.approaching else 1.0
