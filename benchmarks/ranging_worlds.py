@@ -230,25 +230,37 @@ def main() -> None:
     with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
         results = list(pool.map(run_world, worlds, [base] * len(worlds)))
     for world, cases in zip(worlds, results):
-        for case, score in cases.items():
+        for case, score_ in cases.items():
             kind = case.split(" ")[0] if not case.startswith("phase") else "phase only"
-            by_family[(world.mounting, kind)].append(score)
-            by_case[case].append(score)
-    rows = [(f"{m} / {k}", summarize(v)) for (m, k), v in sorted(by_family.items())]
-    rows += [(f"all worlds / {case}", summarize(v)) for case, v in by_case.items()]
+            by_family[(world.mounting, kind)].append((world.seed, score_))
+            by_case[case].append((world.seed, score_))
+    rows = [(f"{m} / {k}", summarize([x for _, x in v]), worst(v)) for (m, k), v in sorted(by_family.items())]
+    rows += [(f"all worlds / {case}", summarize([x for _, x in v]), worst(v)) for case, v in by_case.items()]
     if args.json:
-        print(json.dumps({name: row for name, row in rows}, indent=2))
+        print(json.dumps({name: {**row, "worst": bad} for name, row, bad in rows}, indent=2))
         return
     print()
     print(
-        "| family / case | estimates | unflagged | RMSE of unflagged m | within 2 sigma | ok but > 0.5 m and 3 sigma |"
+        "| family / case | estimates | unflagged | RMSE of unflagged m | within 2 sigma | ok but > 0.5 m and 3 sigma "
+        "| worst world: ok but far off, RMSE m |"
     )
-    print("| --- | --- | --- | --- | --- | --- |")
-    for name, row in rows:
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, row, bad in rows:
+        worst_text = "-" if bad is None else f"{bad[0]}: {100 * bad[1]['ok_far_off']:.1f} %, {bad[1]['rmse']:.3f}"
         print(
             f"| {name} | {row['estimates']} | {100 * row['unflagged']:.0f} % | {row['rmse']:.3f} | "
-            f"{100 * row['within_2_sigma']:.0f} % | {100 * row['ok_far_off']:.1f} % |"
+            f"{100 * row['within_2_sigma']:.0f} % | {100 * row['ok_far_off']:.1f} % | {worst_text} |"
         )
+
+
+def worst(scores: list[tuple[int, dict[str, list]]]) -> tuple[int, dict[str, float]] | None:
+    """The world of a family that does worst: most estimates flagged ok and far off, then the
+    largest unflagged RMSE (worlds with no unflagged estimate do not count)."""
+    rated = [(seed, summarize([s])) for seed, s in scores]
+    rated = [(seed, row) for seed, row in rated if row["estimates"] and not math.isnan(row["rmse"])]
+    if not rated:
+        return None
+    return max(rated, key=lambda item: (item[1]["ok_far_off"], item[1]["rmse"]))
 
 
 if __name__ == "__main__":

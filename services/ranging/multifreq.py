@@ -30,6 +30,7 @@ from rfidnav.services.ranging.stillness import StillnessDetector
 from rfidnav.services.ranging.tracker import Geometry, PhaseTracker, TrackerParams
 
 RSSI_MARGIN_DB = 10.0  # shadowing and calibration spread a read may exceed the path-loss line by
+QUIET_MARGIN_DB = 15.0  # ... and fall below it by (fading, polarization, the pattern bound's error)
 # Tag heights the tracker tries about the site's one, when no calibration ensemble gives its own
 TAG_HEIGHT_OFFSETS_M = (-0.6, -0.3, 0.0, 0.3, 0.6)
 TRACKER_MAX_HEIGHTS = 5  # heights from a calibration ensemble (each multiplies the bank)
@@ -168,6 +169,21 @@ class MultiFreqEstimator:
             along_m=result.along_m,
         )
 
+    def _link_disagrees(self, range_m: float, pattern_gain_db: float = 0.0) -> bool:
+        """The recent reads are far louder than a tag at ``range_m`` could be
+        (``_louder_than_its_range``), or far quieter than one there would be: below the path-loss
+        line with the antenna's off-axis gain by more than QUIET_MARGIN_DB (a deep fade averages
+        out over 20 reads on several channels; a blocked line of sight is flagged too, which only
+        costs an estimate). Either way the phases have locked on a range the link does not
+        support: a 30 m/s phase-only departure tracked at 8 m while 25 m away, 20 dB too quiet."""
+        if self._louder_than_its_range(range_m, pattern_gain_db):
+            return True
+        recent = [r.rssi_dbm for r in list(self._recent)[-20:] if r.rssi_dbm is not None]
+        if self.params.rssi_at_1m_dbm is None or len(recent) < 5:
+            return False
+        expected = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5)) + pattern_gain_db
+        return sum(recent) / len(recent) < expected - QUIET_MARGIN_DB
+
     def _louder_than_its_range(self, range_m: float, pattern_gain_db: float = 0.0) -> bool:
         """A one-sided sanity check with a calibrated link: the recent reads are far stronger than a
         tag at ``range_m`` could give (P1 - 40 log10 r + the antenna's off-axis gain bound there,
@@ -219,7 +235,7 @@ class MultiFreqEstimator:
         gain = 0.0
         if result.along_m is not None and result.lane_index is not None:
             gain = motion.pattern_gain_db(result.along_m, result.lane_index)
-        ambiguous = result.ambiguous or (self.tracker is not None and self._louder_than_its_range(result.range_m, gain))
+        ambiguous = result.ambiguous or (self.tracker is not None and self._link_disagrees(result.range_m, gain))
         flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + (
             (RangeQuality.AMBIGUOUS,) if ambiguous else ()
         )
