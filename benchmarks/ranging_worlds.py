@@ -114,10 +114,13 @@ def draw_world(base: Site, seed: int) -> World:
     return World(seed, mounting, site, float(rng.uniform(0.5, 1.6)), rf)
 
 
-def calibrate_world(world: World, base: Site) -> AntennaCalibration:
+def calibrate_world(
+    world: World, base: Site, distances: tuple[float, ...] = CALIBRATION_DISTANCES_M
+) -> AntennaCalibration:
     antenna = world.site.rsus[0].antennas[0]
     recordings = []
-    for i, along in enumerate(_along(world, CALIBRATION_DISTANCES_M, ACROSS_CALIBRATION_M)):
+    across = ACROSS_CALIBRATION_M if distances == CALIBRATION_DISTANCES_M else ACROSS_CALIBRATION_M[: len(distances)]
+    for i, along in enumerate(_along(world, distances, across)):
         recording = static_recording(
             base,
             along,
@@ -131,8 +134,8 @@ def calibrate_world(world: World, base: Site) -> AntennaCalibration:
         if len(recording.reads) >= 10:
             distance = float(recording.true_range(np.array([recording.reads[0].time_s]))[0])
             recordings.append((as_csv_reads(recording), distance))
-    if not recordings:
-        return AntennaCalibration()
+    if not recordings:  # the antenna never heard the calibration tag: ranging runs uncalibrated
+        return AntennaCalibration(calibrated=False)
     cal = calibrate(
         recordings[0][0], recordings[0][1], (antenna.height_m, world.site.vehicle_tag_height_m), tuple(recordings[1:])
     )
@@ -165,8 +168,10 @@ def score(recording: Recording, estimates: list[RangeEstimate], after_s: float, 
     return {"err": err[zone].tolist(), "sigma": sigma[zone].tolist(), "valid": valid[zone].tolist()}
 
 
-def run_world(world: World, base: Site) -> dict[str, dict[str, list]]:
-    calibration = calibrate_world(world, base)
+def run_world(
+    world: World, base: Site, calibration_distances: tuple[float, ...] = CALIBRATION_DISTANCES_M
+) -> dict[str, dict[str, list]]:
+    calibration = calibrate_world(world, base, calibration_distances)
     cases: dict[str, dict[str, list]] = {}
     for nominal, distance in zip(STATIC_DISTANCES_M, _along(world, STATIC_DISTANCES_M, ACROSS_STATIC_M)):
         rec = static_recording(
@@ -219,8 +224,14 @@ def main() -> None:
     parser.add_argument("--worlds", type=int, default=12)
     parser.add_argument("--seed-base", type=int, default=1000, help="first seed of the report set")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worlds run in parallel")
+    parser.add_argument(
+        "--calibrate-at",
+        default=",".join(f"{d:g}" for d in CALIBRATION_DISTANCES_M),
+        help="distances of the static calibration recordings, m (e.g. 10: one recording, as a hurried user)",
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    calibration_distances = tuple(float(x) for x in args.calibrate_at.split(","))
     base = load_profile("sim").site
     by_family: dict[tuple[str, str], list] = defaultdict(list)
     by_case: dict[str, list] = defaultdict(list)
@@ -228,7 +239,7 @@ def main() -> None:
     for world in worlds:
         print(f"world {world.seed}: {world.describe()}", flush=True)
     with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
-        results = list(pool.map(run_world, worlds, [base] * len(worlds)))
+        results = list(pool.map(run_world, worlds, [base] * len(worlds), [calibration_distances] * len(worlds)))
     for world, cases in zip(worlds, results):
         for case, score_ in cases.items():
             kind = case.split(" ")[0] if not case.startswith("phase") else "phase only"

@@ -96,6 +96,11 @@ class Antenna(_Strict):
     beamwidth_deg: float = Field(63.0, gt=0, le=180)
     max_range_m: float = Field(50.0, gt=0)
     phase_offset_slope_rad_per_hz: float = Field(0.0, description="calibrated slope m of thesis eq. 2.7")
+    phase_offset_calibrated: bool = Field(
+        False,
+        description="the slope above is known (measured, or an emulated reader's zero); otherwise ranging without "
+        "a calibration file counts the slope's spread across readers and cables in every sigma",
+    )
     ground_reflection: float = Field(
         0.0,
         ge=-1,

@@ -95,3 +95,18 @@ def test_a_stopped_tag_20_m_out_is_honest_about_the_ground_it_cannot_pin_down(wo
     )
     rmse, within, far_off = _honesty(score(recording, range_recording(recording, calibration, True), 2.0, 45.0))
     assert rmse < 0.3 and within > 0.9 and far_off == 0.0, (rmse, within, far_off)
+
+
+def test_without_a_calibration_the_unknown_offset_slope_is_in_the_sigma():
+    """2e-7 rad/Hz of reader and cable group delay is ~4.8 m of range. A site that does not say
+    its slope is known, ranged with no calibration file: the estimate is that far off, and says so."""
+    from rfidnav.services.ranging.calibration import AntennaCalibration
+
+    base = load_profile("sim").site
+    rf = RfParams(offset_slope_rad_per_hz=2e-7)
+    recording = static_recording(base, 15.0, 31, rf=rf, duration_s=6.0)
+    unknown = range_recording(recording, AntennaCalibration(calibrated=False), True)[-1]
+    error = abs(unknown.range_m - float(recording.true_range(np.array([unknown.time_s]))[0]))
+    assert error > 3.0 and error < 2 * unknown.sigma_m, (error, unknown.sigma_m)
+    known = range_recording(recording, AntennaCalibration(2e-7), True)[-1]
+    assert known.sigma_m < 0.5

@@ -126,6 +126,8 @@ class AntennaCalibration:
     rssi_at_1m_dbm: float | None = None  # P1 of P(r) = P1 - 40 log10 r (None: RSSI not used for range)
     ground_permittivity: float | None = None  # a Fresnel ground (then ground_reflection is its 10 m value)
     ensemble: tuple[GroundHypothesis, ...] = ()  # every explanation of the recordings that fits (may be empty)
+    separable: bool = True  # False: the recordings could not tell the slope from the ground
+    calibrated: bool = True  # False: nothing measured this antenna's offset slope (see model.UNCALIBRATED_...)
 
 
 @dataclass(frozen=True)
@@ -155,6 +157,7 @@ class OffsetCalibration:
             self.rssi_at_1m_dbm,
             self.ground_permittivity,
             self.ensemble,
+            self.separable,
         )
 
 
@@ -219,6 +222,10 @@ ENSEMBLE_MAX_DELTA_CHI2 = 6.0  # ~95 % for the two or three parameters a member 
 # every distance sees the ground at the same angle). Differences are counted as if from this
 # many times fewer independent channels.
 ENSEMBLE_TEMPERATURE = 10.0
+# a fit that runs to the end of the Gamma grid is the valley leaving it, not a ground: one
+# recording at one distance fits every height best at +-0.95, whose near-null phase then
+# throws a tracker that uses it
+ENSEMBLE_MAX_GAMMA = 0.9
 ENSEMBLE_MIN_WEIGHT = 1e-3  # a height the calibration fits poorly stays in, at this weight
 ENSEMBLE_MAX_MEMBERS = 16  # what the stopped-tag solver can afford to try on every solve
 
@@ -238,7 +245,7 @@ def _ground_ensemble(recordings: list[_Recording], antenna_height_m: float) -> t
     for height in ENSEMBLE_TAG_HEIGHTS_M:
         heights = (antenna_height_m, height)
         constant: list[tuple[float, float, float, float, float | None]] = []
-        for g in GAMMA_GRID:
+        for g in GAMMA_GRID[np.abs(GAMMA_GRID) <= ENSEMBLE_MAX_GAMMA]:
             slope2, rss, dof, _, _ = _fit_slope(recordings, heights, float(g))
             constant.append((rss, slope2, height, float(g), None))
         fits.append(constant)
@@ -380,6 +387,7 @@ def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
             value.get("rssi_at_1m_dbm"),
             value.get("ground_permittivity"),
             tuple(GroundHypothesis(**member) for member in value.get("ensemble", ())),
+            value.get("separable", True),
         )
         for key, value in entries.items()
     }

@@ -19,7 +19,12 @@ from rfidnav.schemas.messages import RangeEstimate, RangeQuality, TagRead, Veloc
 from rfidnav.schemas.site import Antenna, Site, perpendicular_offset
 from rfidnav.services.common.core import CoreBase, Output
 from rfidnav.services.ranging.calibration import AntennaCalibration
-from rfidnav.services.ranging.model import GroundMember, MotionPrior, MultiFreqParams
+from rfidnav.services.ranging.model import (
+    UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ,
+    GroundMember,
+    MotionPrior,
+    MultiFreqParams,
+)
 from rfidnav.services.ranging.multifreq import MultiFreqEstimator
 from rfidnav.services.ranging.multipath import GroundPath
 from rfidnav.services.ranging.ranger import PhaseRead, Ranger, ReadContext
@@ -166,7 +171,11 @@ class RangingCore(CoreBase):
         ]
 
     def _new_ranger(self, antenna: Antenna, epc: str) -> Ranger:
-        site_default = AntennaCalibration(antenna.phase_offset_slope_rad_per_hz, antenna.ground_reflection)
+        site_default = AntennaCalibration(
+            antenna.phase_offset_slope_rad_per_hz,
+            antenna.ground_reflection,
+            calibrated=antenna.phase_offset_calibrated or antenna.phase_offset_slope_rad_per_hz != 0.0,
+        )
         cal = self.calibration.get(
             f"{antenna.antenna_id}/{epc}", self.calibration.get(str(antenna.antenna_id), site_default)
         )
@@ -193,6 +202,8 @@ class RangingCore(CoreBase):
                 offset_slope_rad_per_hz=slope or self.multifreq.offset_slope_rad_per_hz,
                 ground=ground or self.multifreq.ground,
                 ground_ensemble=ensemble or self.multifreq.ground_ensemble,
+                ground_separable=cal.separable,
+                offset_slope_sigma_rad_per_hz=0.0 if cal.calibrated else UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ,
                 rssi_at_1m_dbm=self.multifreq.rssi_at_1m_dbm if cal.rssi_at_1m_dbm is None else cal.rssi_at_1m_dbm,
             )
         )

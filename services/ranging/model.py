@@ -11,6 +11,9 @@ from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 from rfidnav.services.ranging.multipath import GroundPath
 
 K = 8 * math.pi / C  # doubled phase per metre per hertz
+# An uncalibrated reader's offset slope: group delay of the reader, cable and antenna, seen from
+# 2e-9 to 3e-7 rad/Hz (up to ~7 m of range); without a calibration ranging says so in its sigma
+UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ = 1.5e-7
 TWO_PI = 2 * math.pi
 
 
@@ -49,6 +52,16 @@ class MultiFreqParams:
     ground: GroundPath | None = None  # calibrated two-ray ground reflection (None: free space)
     # what else explains the calibration as well; the stopped-tag solver marginalizes over it
     ground_ensemble: tuple[GroundMember, ...] = ()
+    ground_separable: bool = True  # False: the calibration could not tell its ground from its slope
+    # what is known of the offset slope m beyond its value: 0 when calibrated, else the spread of
+    # readers and cables (UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ), counted in every sigma as range
+    offset_slope_sigma_rad_per_hz: float = 0.0
+
+    @property
+    def slope_range_sigma_m(self) -> float:
+        """The offset slope's uncertainty as range: m c / (4 pi) (thesis eq. 3.2)."""
+        return self.offset_slope_sigma_rad_per_hz * C / (4 * math.pi)
+
     # how far the fitted ground's Gamma may be from the real one (relative): a real road is rough,
     # lossy and not flat, none of which a one-parameter fit holds; the stopped-tag solver turns it
     # into per-channel phase uncertainty (largest near a two-ray null)

@@ -21,8 +21,11 @@ import math
 from collections import deque
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
 from rfidnav.schemas.messages import RangeQuality
-from rfidnav.services.ranging.model import GroundMember, MotionPrior, MultiFreqParams, MultiFreqResult
+from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+from rfidnav.services.ranging.model import GroundMember, K, MotionPrior, MultiFreqParams, MultiFreqResult
 from rfidnav.services.ranging.multipath import GroundPath
 from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
 from rfidnav.services.ranging.static_solver import StaticRanger
@@ -37,6 +40,28 @@ TRACKER_MAX_HEIGHTS = 5  # heights from a calibration ensemble (each multiplies 
 SAME_OFFSET_M = 0.05
 
 
+def ensemble_spread_m(members: tuple[GroundMember, ...], range_m: float) -> float:
+    """How far apart the calibration's explanations put a tag the tracker ranges at ``range_m``.
+    A pass's range comes from the phase's slope across frequency, psi = -K f R + 2 m f + G(f, R),
+    so had member k been the truth the same phases would say R_k = R + [2 m_k + dG_k/df] / K + c
+    (the ground's slope over the hop band at R; c common to all). Near the calibration's
+    distances the members agree (that is how they were fitted); elsewhere their weighted spread
+    is model uncertainty that no hypothesis of the bank holds (one recording at 10 m leaves every
+    ground possible, and a pass runs from 2 to 40 m)."""
+    if len(members) < 2:
+        return 0.0
+    band = np.array([FCC_HOP_TABLE_HZ[0], FCC_HOP_TABLE_HZ[-1]])
+    shifts = np.empty(len(members))
+    weights = np.empty(len(members))
+    for i, member in enumerate(members):
+        ground = member.ground.doubled_phase(band, range_m)
+        shifts[i] = (2.0 * member.slope_rad_per_hz + (ground[1] - ground[0]) / (band[1] - band[0])) / K
+        weights[i] = member.weight
+    weights /= weights.sum()
+    mean = float(weights @ shifts)
+    return math.sqrt(max(float(weights @ (shifts - mean) ** 2), 0.0))
+
+
 def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Geometry, ...]:
     """The (lane, tag height, slope, ground) hypotheses for a pass. From a calibration ensemble:
     per tag height its best-fitting member (at most ``TRACKER_MAX_HEIGHTS`` heights, evenly
@@ -46,7 +71,9 @@ def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Ge
     if motion.antenna_height_m is None or not motion.lane_laterals_m or motion.tag_height_m is None:
         return ()
     best_at: dict[float, GroundMember] = {}
-    for member in params.ground_ensemble:
+    # a calibration that could not separate ground and slope (one distance) fits every height
+    # with some ground: none of them is a ground to track with, only a spread to report
+    for member in params.ground_ensemble if params.ground_separable else ():
         height = member.ground.tag_height_m
         if height not in best_at or member.weight > best_at[height].weight:
             best_at[height] = member
@@ -65,7 +92,7 @@ def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Ge
             for h in heights
         ]
     else:
-        ground = params.ground
+        ground = params.ground if params.ground_separable else None
         for delta in TAG_HEIGHT_OFFSETS_M:
             h = max(motion.tag_height_m + delta, 0.2)
             path = (
@@ -155,9 +182,10 @@ class MultiFreqEstimator:
         if result is None:
             return None
         channels = len(self.tracker.channels)
+        spread = ensemble_spread_m(self.params.ground_ensemble, result.range_m)
         return MultiFreqResult(
             range_m=result.range_m,
-            sigma_m=result.sigma_m,
+            sigma_m=math.sqrt(result.sigma_m**2 + spread**2 + self.params.slope_range_sigma_m**2),
             range_rate_mps=result.range_rate_mps,
             reads_used=self.tracker.reads,
             channels=channels,

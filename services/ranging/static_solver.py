@@ -138,6 +138,7 @@ class StaticRanger:
             else:
                 reach = ground.range_bias_bound(r0)
             var += (self.params.ground_range_error * reach) ** 2
+        var += self.params.slope_range_sigma_m**2  # an uncalibrated offset slope is a range bias
         warming = f.size < self.params.min_channels
         if warming or ambiguous:
             var = max(var, 1.0)
