@@ -168,6 +168,21 @@ def score(recording: Recording, estimates: list[RangeEstimate], after_s: float, 
     return {"err": err[zone].tolist(), "sigma": sigma[zone].tolist(), "valid": valid[zone].tolist()}
 
 
+def world_pass(world: World, base: Site, speed_mps: float, seed: int, inject_velocity: bool) -> Recording:
+    """A whole pass through the world's antenna (30 m beyond it too), its tag at the world's height."""
+    return moving_recording(
+        base,
+        speed_mps,
+        seed,
+        inject_velocity=inject_velocity,
+        rf=world.rf,
+        mounting=world.mounting,
+        past_m=30.0,
+        site=world.site,
+        tag_height_m=world.tag_height_m,
+    )
+
+
 def run_world(
     world: World, base: Site, calibration_distances: tuple[float, ...] = CALIBRATION_DISTANCES_M
 ) -> dict[str, dict[str, list]]:
@@ -190,17 +205,7 @@ def run_world(
         (30.0, True, "moving 30 m/s"),
         (30.0, False, "phase only 30 m/s"),
     ):
-        rec = moving_recording(
-            base,
-            speed,
-            world.seed * 100 + 80 + int(speed) + inject,
-            inject_velocity=inject,
-            rf=world.rf,
-            mounting=world.mounting,
-            past_m=30.0,
-            site=world.site,
-            tag_height_m=world.tag_height_m,
-        )
+        rec = world_pass(world, base, speed, world.seed * 100 + 80 + int(speed) + inject, inject)
         cases[name] = score(rec, range_recording(rec, calibration, inject), 0.0, 40.0)
     return cases
 

@@ -12,11 +12,11 @@ import json
 import numpy as np
 import pytest
 
-from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, range_recording, score
+from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, range_recording, score, world_pass
 from rfidnav.schemas.scenario import RfParams
 from rfidnav.services.common.config import load_profile
 from rfidnav.services.ranging.calibration import load_calibration
-from rfidnav.sim.ranging_scenarios import bench_site, moving_recording, static_recording
+from rfidnav.sim.ranging_scenarios import bench_site, static_recording
 
 TAG_HEIGHT_M = 0.51
 
@@ -72,17 +72,7 @@ def test_the_calibration_keeps_every_explanation_and_the_file_carries_them(calib
 def test_a_departing_pass_of_a_tag_lower_than_the_site_says(world, calibration):
     _, base = world
     w = world[0]
-    recording = moving_recording(
-        base,
-        5.0,
-        985,
-        inject_velocity=True,
-        rf=w.rf,
-        mounting=w.mounting,
-        past_m=30.0,
-        site=w.site,
-        tag_height_m=w.tag_height_m,
-    )
+    recording = world_pass(w, base, 5.0, 985, inject_velocity=True)
     rmse, within, far_off = _honesty(score(recording, range_recording(recording, calibration, True), 0.0, 40.0))
     assert rmse < 0.2 and far_off == 0.0 and within > 0.9, (rmse, within, far_off)
 
