@@ -198,32 +198,25 @@ class MultiFreqEstimator:
         )
 
     def _link_disagrees(self, range_m: float, pattern_gain_db: float = 0.0) -> bool:
-        """The recent reads are far louder than a tag at ``range_m`` could be
-        (``_louder_than_its_range``), or far quieter than one there would be: below the path-loss
-        line with the antenna's off-axis gain by more than QUIET_MARGIN_DB (a deep fade averages
-        out over 20 reads on several channels; a blocked line of sight is flagged too, which only
-        costs an estimate). Either way the phases have locked on a range the link does not
-        support: a 30 m/s phase-only departure tracked at 8 m while 25 m away, 20 dB too quiet."""
-        if self._louder_than_its_range(range_m, pattern_gain_db):
-            return True
-        recent = [r.rssi_dbm for r in list(self._recent)[-20:] if r.rssi_dbm is not None]
-        if self.params.rssi_at_1m_dbm is None or len(recent) < 5:
-            return False
-        expected = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5)) + pattern_gain_db
-        return sum(recent) / len(recent) < expected - QUIET_MARGIN_DB
+        """A sanity check with a calibrated link: the mean RSSI of the recent reads against the
+        path-loss line at ``range_m`` with the antenna's off-axis gain bound there,
+        P1 - 40 log10 r + gain.
 
-    def _louder_than_its_range(self, range_m: float, pattern_gain_db: float = 0.0) -> bool:
-        """A one-sided sanity check with a calibrated link: the recent reads are far stronger than a
-        tag at ``range_m`` could give (P1 - 40 log10 r + the antenna's off-axis gain bound there,
-        + RSSI_MARGIN_DB). Fading only ever makes a read weaker than that, so a tag this loud is
-        nearer (or nearer the beam) than the estimate: the estimate is not ok, whatever the phases'
-        own agreement. The off-axis bound is what catches an across-road antenna's pass tracked
-        45 m down the road, 80 degrees out of its beam."""
+        - Far louder (> RSSI_MARGIN_DB above): fading only ever makes a read weaker than the line,
+          so the tag is nearer (or nearer the beam) than the estimate. This catches an across-road
+          antenna's pass tracked 45 m down the road, 80 degrees out of its beam.
+        - Far quieter (> QUIET_MARGIN_DB below): a deep fade averages out over 20 reads on several
+          channels (a blocked line of sight is flagged too, which only costs an estimate); e.g. a
+          30 m/s phase-only departure tracked at 8 m while 25 m away, 20 dB too quiet.
+
+        Either way the phases have locked on a range the link does not support: the estimate is not
+        ok, whatever the phases' own agreement."""
         recent = [r.rssi_dbm for r in list(self._recent)[-20:] if r.rssi_dbm is not None]
         if self.params.rssi_at_1m_dbm is None or len(recent) < 5:
             return False
-        loudest_possible = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5)) + pattern_gain_db
-        return sum(recent) / len(recent) > loudest_possible + RSSI_MARGIN_DB
+        line = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5)) + pattern_gain_db
+        mean = sum(recent) / len(recent)
+        return mean > line + RSSI_MARGIN_DB or mean < line - QUIET_MARGIN_DB
 
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
         motion = context.motion

@@ -54,14 +54,18 @@ class GroundPath:
         """The reflection's contribution to the doubled phase (radians), broadcasting numpy arrays."""
         return doubled_phase(frequency_hz, range_m, self.antenna_height_m, self.tag_height_m, self.coefficient(range_m))
 
+    def _path(self, range_m: float) -> tuple[float, float]:
+        """(d2 - d1, g) at this range: the reflected path's excess length and its relative amplitude."""
+        r = max(float(range_m), 1e-3)
+        reflected = math.sqrt(r * r + 4.0 * self.antenna_height_m * self.tag_height_m)
+        return reflected - r, float(self.coefficient(r)) * r / reflected
+
     def phase_sensitivity(self, frequency_hz, range_m):
         """d doubled_phase / d g per unit relative error of g (radians): 4 |g| / |1 + g e^{-j turn}|.
         Near a two-ray null the reflection's phase swings with the smallest error in Gamma, so a
         model fitted on a few recordings is least trustworthy exactly there."""
-        r = max(float(range_m), 1e-3)
-        reflected = math.sqrt(r * r + 4.0 * self.antenna_height_m * self.tag_height_m)
-        g = float(self.coefficient(r)) * r / reflected
-        turn = 2.0 * math.pi * np.asarray(frequency_hz, dtype=float) * (reflected - r) / C
+        excess, g = self._path(range_m)
+        turn = 2.0 * math.pi * np.asarray(frequency_hz, dtype=float) * excess / C
         return 4.0 * abs(g) / np.maximum(np.abs(1.0 + g * np.exp(-1j * turn)), 1e-3)
 
     def range_bias_bound(self, range_m: float) -> float:
@@ -70,10 +74,9 @@ class GroundPath:
         reaches |g| / (1 - |g|) near a null. A ground known only roughly leaves an error that is a
         share of this bound (a few centimetres far out or for a low antenna, a metre under a
         high antenna over a wet road)."""
-        r = max(float(range_m), 1e-3)
-        reflected = math.sqrt(r * r + 4.0 * self.antenna_height_m * self.tag_height_m)
-        g = min(abs(float(self.coefficient(r))) * r / reflected, 0.9)
-        return (reflected - r) * g / (1.0 - g)
+        excess, g = self._path(range_m)
+        g = min(abs(g), 0.9)
+        return excess * g / (1.0 - g)
 
     def doubled_phase_slope(self, frequency_hz, range_m, step_m: float = 1e-4):
         """d doubled_phase / d range (radians per metre), by a central difference."""
