@@ -27,6 +27,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         scenario=args.scenario,
         connect=args.connect,
         runs_dir=args.runs_dir,
+        instance=args.instance,
     )
 
 
@@ -249,6 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", default=[], help="another host's router endpoint")
     p.add_argument("--runs-dir", help="where recordings and logs go (default from the profile)")
     p.add_argument("--quiet", action="store_true", help="no live display")
+    p.add_argument(
+        "--instance", help="this host's instance id (default: the profile's RSU or vehicle id, or the host name)"
+    )
     p.set_defaults(func=_cmd_up)
 
     p = sub.add_parser("run", help="run one service (rfidnav run <service> --help)", add_help=False)

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -24,6 +25,7 @@ from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, topic
 from rfidnav.services.common.config import LoadedProfile
 from rfidnav.services.registry import START_ORDER, load_profile, reader_endpoints, reader_link
 from rfidnav.services.shell.bus import ZenohSettings, open_session
+from rfidnav.supervisor import RestartPolicy, Supervised, Supervisor
 
 if TYPE_CHECKING:
     from rich.live import Live
@@ -33,21 +35,14 @@ STOP_GRACE_S = 1.0
 
 
 @dataclass
-class Child:
-    name: str
-    process: subprocess.Popen
-    log_path: Path
-
-
-@dataclass
 class LiveState:
     lock: threading.Lock = field(default_factory=threading.Lock)
     health: dict[str, dict[str, Any]] = field(default_factory=dict)
     previous: dict[str, tuple[float, int, int]] = field(default_factory=dict)
     rates: dict[str, tuple[float, float]] = field(default_factory=dict)
+    heard: dict[str, float] = field(default_factory=dict)  # service -> monotonic time of its last health
     sim_time_s: float = 0.0
     sim_duration_s: float = 0.0
-    sim_finished: bool = False
 
     def on_health(self, sample: zenoh.Sample) -> None:
         try:
@@ -64,15 +59,19 @@ class LiveState:
                 self.rates[who] = ((received - prev[1]) / dt, (published - prev[2]) / dt)
             self.previous[who] = (now, received, published)
             self.health[who] = h
+            self.heard[who] = time.monotonic()
+
+    def last_heard(self, service: str) -> float | None:
+        with self.lock:
+            return self.heard.get(service)
 
     def on_status(self, sample: zenoh.Sample) -> None:
         try:
             s = json.loads(sample.payload.to_bytes())
         except ValueError:
             return
-        with self.lock:
-            self.sim_time_s, self.sim_duration_s = s["time_s"], s["duration_s"]
-            self.sim_finished = self.sim_finished or bool(s.get("finished"))
+        with self.lock:  # progress display only: the run ends when the simulator process does
+            self.sim_time_s, self.sim_duration_s = float(s.get("time_s", 0.0)), float(s.get("duration_s", 0.0))
 
 
 def free_port_block(count: int, attempts: int = 50) -> int:
@@ -97,7 +96,18 @@ def free_port_block(count: int, attempts: int = 50) -> int:
     raise RuntimeError("no block of free loopback ports")
 
 
-def _child_command(name: str, profile: LoadedProfile, endpoint: str, extra: list[str]) -> list[str]:
+def host_instance(profile: LoadedProfile) -> str:
+    """This host's instance id: the profile's RSU or vehicle id, else the host name (so health,
+    liveliness and journal keys never collide across hosts)."""
+    return (
+        profile.profile.rsu_id
+        or profile.profile.vehicle_id
+        or os.uname().nodename.split(".")[0].replace(" ", "_")
+        or "local"
+    )
+
+
+def _child_command(name: str, profile: LoadedProfile, endpoint: str, extra: list[str], instance: str) -> list[str]:
     return [
         sys.executable,
         "-m",
@@ -114,44 +124,47 @@ def _child_command(name: str, profile: LoadedProfile, endpoint: str, extra: list
         "--connect",
         endpoint,
         "--instance",
-        "local",
+        instance,
         "--parent-pid",
         str(os.getpid()),
         *extra,
     ]
 
 
-def _wait_alive(session: zenoh.Session, site: str, names: set[str], deadline: float, children: list[Child]) -> set[str]:
-    selector = LIVELINESS_TEMPLATE.format(site=site, service="*", instance="*")
+def _wait_alive(
+    session: zenoh.Session, site: str, instance: str, names: set[str], deadline: float, supervisor: Supervisor
+) -> None:
+    selector = LIVELINESS_TEMPLATE.format(site=site, service="*", instance=instance)
     alive: set[str] = set()
     while time.monotonic() < deadline:
         for reply in session.liveliness().get(selector, timeout=1.0):
             if reply.ok is not None:
                 alive.add(str(reply.ok.key_expr).split("/")[-2])
         if names <= alive:
-            return alive
-        dead = [c.name for c in children if c.process.poll() is not None]
+            return
+        dead = [name for name, process in supervisor.processes() if process.poll() is not None]
         if dead:
             raise RuntimeError(f"service(s) exited during start-up: {', '.join(dead)} (see their logs)")
         time.sleep(0.1)
     raise RuntimeError(f"services not alive after {READY_TIMEOUT_S:.0f} s: {', '.join(sorted(names - alive))}")
 
 
-def stop_children(children: list[Child], grace_s: float = STOP_GRACE_S) -> None:
+def stop_children(children: list[tuple[str, subprocess.Popen]], grace_s: float = STOP_GRACE_S) -> None:
     """Producers first, the recorder last (so it can finish its file), then nothing is left."""
-    producers = [c for c in children if c.name != "recorder"]
-    recorders = [c for c in children if c.name == "recorder"]
+    producers = [p for name, p in children if name != "recorder"]
+    recorders = [p for name, p in children if name == "recorder"]
     for group, grace in ((producers, grace_s), (recorders, grace_s * 1.5)):
-        for child in group:
-            if child.process.poll() is None:
-                child.process.send_signal(signal.SIGTERM)
+        for process in group:
+            if process.poll() is None:
+                process.send_signal(signal.SIGCONT)  # a stopped process cannot act on SIGTERM
+                process.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace
-        for child in group:
+        for process in group:
             try:
-                child.process.wait(timeout=max(deadline - time.monotonic(), 0.01))
+                process.wait(timeout=max(deadline - time.monotonic(), 0.01))
             except subprocess.TimeoutExpired:
-                child.process.kill()
-                child.process.wait()
+                process.kill()
+                process.wait()
 
 
 class _Display:
@@ -217,6 +230,11 @@ class _Display:
                 )
 
 
+def _recording_name(out: Path, restart: int) -> Path:
+    """The recorder's file: the run's name, then one more per restart (a crash loses nothing else)."""
+    return out if restart == 0 else out.with_name(f"{out.stem}.restart{restart}{out.suffix}")
+
+
 def up(
     profile_name: str = "sim",
     name: str | None = None,
@@ -229,7 +247,12 @@ def up(
     scenario: str | None = None,
     connect: list[str] | None = None,
     runs_dir: str | None = None,
+    instance: str | None = None,
+    policy: RestartPolicy | None = None,
 ) -> int:
+    """Run a profile's services until the simulator finishes (sim) or the launcher is stopped.
+    Exit codes: 0 finished, 3 finished but services were restarted (listed), 130 interrupted,
+    1 start-up failed or the simulator itself crashed."""
     profile = load_profile(profile_name, site_override=site, scenario_override=scenario)
     endpoint = listen or (profile.profile.router_listen or ["tcp/127.0.0.1:7447"])[0]
     run_name = name or time.strftime("run-%Y%m%dT%H%M%S", time.gmtime())
@@ -238,9 +261,11 @@ def up(
     log_dir.mkdir(parents=True, exist_ok=True)
     out = runs / f"{run_name}.mcap"
     services = [s for s in START_ORDER if s in profile.profile.services]
+    me = instance or host_instance(profile)
     state = LiveState()
-    children: list[Child] = []
+    supervisor = Supervisor(policy or RestartPolicy())
     interrupted = False
+    sim_failed: int | None = None
 
     def on_sigterm(_signum, _frame):
         raise KeyboardInterrupt
@@ -251,12 +276,12 @@ def up(
     )
     try:
         site_id = profile.site.site_id
-        subs = [
-            router.declare_subscriber(topic("health").selector(site=site_id), state.on_health),
-            router.declare_subscriber(topic("sim_status").selector(site=site_id), state.on_status),
-        ]
+        # only this host's services: another host's health must not keep a dead one "alive"
+        subs = [router.declare_subscriber(topic("health").selector(site=site_id, instance=me), state.on_health)]
+        if "sim" in services:
+            subs.append(router.declare_subscriber(topic("sim_status").selector(site=site_id), state.on_status))
         try:
-            extras = {"recorder": ["--out", str(out)]}
+            extras: dict[str, list[str]] = {}
             if "sim" in services and reader_link(profile) == "llrp":
                 base = ["--llrp-port-base", str(free_port_block(len(reader_endpoints(profile))))]
                 extras["reader_gateway"] = base
@@ -268,40 +293,43 @@ def up(
             if seed is not None:
                 sim_extra += ["--seed", str(seed)]
             extras["sim"] = sim_extra + extras.get("reader_gateway", [])
+
+            def command_for(service: str) -> Callable[[int], list[str]]:
+                def command(restart: int) -> list[str]:
+                    extra = list(extras.get(service, []))
+                    if service == "recorder":
+                        extra += ["--out", str(_recording_name(out, restart))]
+                    return _child_command(service, profile, endpoint, extra, me)
+
+                return command
+
             deadline = time.monotonic() + READY_TIMEOUT_S
             for service in services:
                 if service == "sim":
-                    _wait_alive(router, site_id, set(services) - {"sim"}, deadline, children)
-                log_path = log_dir / f"{service}.log"
-                with open(log_path, "wb") as log_file:
-                    process = subprocess.Popen(
-                        _child_command(service, profile, endpoint, extras.get(service, [])),
-                        stdout=log_file,
-                        stderr=subprocess.STDOUT,
-                        stdin=subprocess.DEVNULL,
-                        start_new_session=True,
-                    )
-                children.append(Child(service, process, log_path))
+                    _wait_alive(router, site_id, me, set(services) - {"sim"}, deadline, supervisor)
+                supervisor.start(
+                    Supervised(service, command_for(service), log_dir / f"{service}.log", restartable=service != "sim")
+                )
                 if service == "recorder":  # nothing may be published before the recorder listens
-                    _wait_alive(router, site_id, {"recorder"}, deadline, children)
+                    _wait_alive(router, site_id, me, {"recorder"}, deadline, supervisor)
             if not quiet:
-                print(f"rfidnav: {len(children)} services up on {endpoint}; recording {out}", flush=True)
-            sim = next((c for c in children if c.name == "sim"), None)
+                print(f"rfidnav: {len(services)} services up on {endpoint} as {me}; recording {out}", flush=True)
             with _Display(state, services, quiet) as display:
                 while True:
                     display.tick()
-                    if state.sim_finished or (sim is not None and sim.process.poll() is not None):
+                    if "sim" in services and not supervisor.alive("sim"):
+                        code = supervisor.children["sim"].process.poll()  # type: ignore[union-attr]
+                        sim_failed = code if code else None
                         break
-                    crashed = [c.name for c in children if c.process.poll() not in (None, 0) and c.name != "sim"]
-                    if crashed:
-                        raise RuntimeError(f"service(s) died: {', '.join(crashed)} (logs in {log_dir})")
+                    supervisor.poll(state.last_heard)
                     time.sleep(0.25)
-                _drain(state)
+                if sim_failed is None:
+                    _drain(state)
                 display.tick()
         except KeyboardInterrupt:
             interrupted = True
         finally:
-            stop_children(children)
+            stop_children(supervisor.processes())
             for sub in subs:
                 sub.undeclare()
     finally:
@@ -314,8 +342,25 @@ def up(
     from rfidnav.summary import print_summary
 
     print_summary(out)
-    print(f"recording: {out}\nlogs:      {log_dir}")
-    return 130 if interrupted else 0
+    recordings = (
+        [_recording_name(out, i) for i in range(supervisor.children["recorder"].restarts + 1)]
+        if "recorder" in supervisor.children
+        else [out]
+    )
+    print("recording: " + "\n           ".join(str(p) for p in recordings if p.exists()) + f"\nlogs:      {log_dir}")
+    if supervisor.events:
+        print(f"rfidnav: {len(supervisor.events)} restart(s):")
+        for event in supervisor.events:
+            print(
+                f"  {event.service:<18} at {event.at_s:7.1f} s: {event.reason}; "
+                f"restarted {event.restarted_after_s:.1f} s later"
+            )
+    if sim_failed is not None:
+        print(f"rfidnav: the simulator exited with code {sim_failed} (see {log_dir / 'sim.log'})", file=sys.stderr)
+        return 1
+    if interrupted:
+        return 130
+    return 3 if supervisor.events else 0
 
 
 def _drain(state: LiveState, quiet_s: float = 0.6, limit_s: float = 4.0) -> None:

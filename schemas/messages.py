@@ -15,6 +15,10 @@ from typing import ClassVar, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 EPC_PATTERN = r"^[0-9a-f]{4,64}$"
+# Every time on the bus is seconds on the common time base (sim time from 0, Unix time, or a
+# user's recording's own zero): within +-MAX_TIME_S (2100), so a nanosecond time stamp always fits
+# 64 bits. An unbounded time_s of 1e11 passed every schema and crashed the recorder.
+MAX_TIME_S = 4_102_444_800.0  # 2100-01-01T00:00:00Z
 
 
 class Message(BaseModel):
@@ -37,13 +41,17 @@ class TagRead(Message):
     antenna_id: int = Field(ge=1, le=65535)
     epc: str = Field(pattern=EPC_PATTERN, description="EPC as lower-case hex")
     reader_time_us: int = Field(ge=0, description="reader's FirstSeenTimestampUTC, microseconds")
-    host_time_s: float = Field(description="gateway time when the read was received, seconds")
-    time_s: float = Field(description="read time on the common time base, seconds (monotonic per reader)")
+    host_time_s: float = Field(
+        ge=-MAX_TIME_S, le=MAX_TIME_S, description="gateway time when the read was received, seconds"
+    )
+    time_s: float = Field(
+        ge=-MAX_TIME_S, le=MAX_TIME_S, description="read time on the common time base, seconds (monotonic per reader)"
+    )
     channel_index: int = Field(ge=1, description="1-based index into the reader's hop table")
-    frequency_hz: float = Field(gt=0)
+    frequency_hz: float = Field(ge=1e6, le=1e11, description="carrier frequency (UHF RFID: 860-960 MHz)")
     phase_rad: float = Field(ge=0.0, lt=2 * math.pi, description="reported RF phase, radians in [0, 2pi)")
-    peak_rssi_dbm: float
-    doppler_hz: float | None = None
+    peak_rssi_dbm: float = Field(ge=-200.0, le=50.0)
+    doppler_hz: float | None = Field(default=None, ge=-1e4, le=1e4)
     user_memory: list[int] | None = Field(default=None, description="user-memory words (u16) read by an AccessSpec")
 
     @field_validator("user_memory")
@@ -64,9 +72,9 @@ class VehicleOdometry(Message):
 
     SCHEMA_NAME: ClassVar[str] = "rfidnav.VehicleOdometry"
     vehicle_id: str
-    time_s: float
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
     speed_mps: float = Field(ge=-100.0, le=100.0, description="speed along the direction of travel")
-    speed_sigma_mps: float = Field(gt=0.0)
+    speed_sigma_mps: float = Field(gt=0.0, le=100.0)
 
 
 class TagMemoryWrite(Message):
@@ -75,7 +83,7 @@ class TagMemoryWrite(Message):
     SCHEMA_NAME: ClassVar[str] = "rfidnav.TagMemoryWrite"
     vehicle_id: str
     epc: str = Field(pattern=EPC_PATTERN)
-    time_s: float
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
     word_offset: int = Field(ge=0, le=255)
     words: list[int] = Field(min_length=1, max_length=32)
 
@@ -86,9 +94,9 @@ class VelocityReport(Message):
     SCHEMA_NAME: ClassVar[str] = "rfidnav.VelocityReport"
     vehicle_id: str
     epc: str = Field(pattern=EPC_PATTERN)
-    time_s: float = Field(description="time the speed was measured on the vehicle")
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S, description="time the speed was measured on the vehicle")
     speed_mps: float = Field(ge=-100.0, le=100.0)
-    speed_sigma_mps: float = Field(gt=0.0)
+    speed_sigma_mps: float = Field(gt=0.0, le=100.0)
     source: VelocitySource
     sequence: int = Field(ge=0)
 
@@ -108,9 +116,9 @@ class RangeEstimate(Message):
     rsu_id: str
     antenna_id: int
     epc: str = Field(pattern=EPC_PATTERN)
-    time_s: float
-    range_m: float = Field(ge=0.0)
-    sigma_m: float = Field(gt=0.0)
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
+    range_m: float = Field(ge=0.0, le=1e5)
+    sigma_m: float = Field(gt=0.0, le=1e7)
     range_rate_mps: float | None = None
     raw_range_m: float | None = Field(default=None, description="unfiltered estimate of this read")
     method: str
@@ -136,7 +144,7 @@ class FusedTrack(Message):
     track_id: str
     epc: str = Field(pattern=EPC_PATTERN)
     vehicle_id: str | None = None
-    time_s: float
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
     road_id: int
     lane: int
     lane_probability: float = Field(ge=0.0, le=1.0)
@@ -153,7 +161,7 @@ class LanePosition(Message):
 
     SCHEMA_NAME: ClassVar[str] = "rfidnav.LanePosition"
     vehicle_id: str
-    time_s: float
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
     road_id: int
     lane: int
     direction: int = Field(ge=0, le=7, description="3-bit lane direction code of the road tag")
@@ -170,7 +178,7 @@ class ReadCommand(Message):
 
     SCHEMA_NAME: ClassVar[str] = "rfidnav.ReadCommand"
     vehicle_id: str
-    time_s: float
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
     reading: bool
     attempt_spacing_m: float = Field(ge=0.0)
 
@@ -179,14 +187,14 @@ class ServiceHealth(Message):
     SCHEMA_NAME: ClassVar[str] = "rfidnav.ServiceHealth"
     service: str
     instance: str
-    host_time_s: float
-    uptime_s: float = Field(ge=0.0)
+    host_time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
+    uptime_s: float = Field(ge=0.0, le=MAX_TIME_S)
     state: Literal["starting", "running", "degraded", "stopping"]
     received: dict[str, int] = Field(default_factory=dict)
     published: dict[str, int] = Field(default_factory=dict)
     rejected: dict[str, int] = Field(default_factory=dict, description="rejections by reason")
     dropped: int = 0
-    last_input_time_s: float | None = None
+    last_input_time_s: float | None = Field(default=None, ge=-MAX_TIME_S, le=MAX_TIME_S)
     detail: dict[str, float | int | str] = Field(default_factory=dict)
 
 
@@ -214,7 +222,7 @@ class VehicleTruth(Message):
     SCHEMA_NAME: ClassVar[str] = "rfidnav.VehicleTruth"
     vehicle_id: str
     epc: str = Field(pattern=EPC_PATTERN)
-    time_s: float
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
     road_id: int
     lane: int
     s_m: float
@@ -229,7 +237,7 @@ class SimStatus(Message):
     SCHEMA_NAME: ClassVar[str] = "rfidnav.SimStatus"
     scenario: str
     seed: int
-    time_s: float
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
     duration_s: float
     finished: bool
     reads_generated: int
@@ -254,7 +262,7 @@ class SimReaderReport(Message):
 
     SCHEMA_NAME: ClassVar[str] = "rfidnav.SimReaderReport"
     reader_id: str
-    time_s: float
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
     reports: list[RawTagReport]
 
 

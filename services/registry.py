@@ -42,11 +42,20 @@ class VelocityInjectionOptions(_Options):
     v2x: bool = Field(True, description="also publish the velocity over V2X")
 
 
-class RangingOptions(_Options):
+class StateBounds(_Options):
+    max_tags: int = Field(5000, ge=1, description="live tags (per antenna) at most; more are rejected, counted")
+    tag_idle_s: float = Field(60.0, gt=0, description="a tag silent this long is forgotten")
+
+
+class RangingOptions(StateBounds):
     method: Literal["multifreq", "thesis"] = "multifreq"
     calibration: str | None = Field(
         None, description="calibration JSON from `rfidnav calibrate`, relative to the profile"
     )
+
+
+class FusionOptions(StateBounds):
+    pass
 
 
 class LanePositioningOptions(_Options):
@@ -55,6 +64,12 @@ class LanePositioningOptions(_Options):
 
 class SimOptions(_Options):
     speed: float = Field(1.0, ge=0, description="simulated seconds per wall-clock second (0: unpaced)")
+
+
+class RecorderOptions(_Options):
+    max_file_mb: float = Field(1024.0, gt=0, description="start a new file beyond this size")
+    max_file_age_s: float = Field(3600.0, gt=0, description="... or this age")
+    min_free_mb: float = Field(512.0, ge=0, description="end the recording cleanly when the disk has less free")
 
 
 class NoOptions(_Options):
@@ -141,13 +156,16 @@ def _ranging(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
         site=profile.site,
         method=options.method,
         calibration=load_calibration(profile.resolve(options.calibration) if options.calibration else None),
+        max_tags=options.max_tags,
+        tag_idle_s=options.tag_idle_s,
     )
 
 
 def _fusion(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
     from rfidnav.services.fusion.core import FusionCore
 
-    return FusionCore(site=profile.site)
+    options = service_options(profile, "fusion", FusionOptions)
+    return FusionCore(site=profile.site, max_tracks=options.max_tags, track_idle_s=options.tag_idle_s)
 
 
 def _lane(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
@@ -171,7 +189,7 @@ SERVICES: dict[str, ServiceEntry] = {
             (),
             ("rsu", "vehicle", "sim"),
             "writes every logged topic to MCAP",
-            NoOptions,
+            RecorderOptions,
             None,
         ),
         ServiceEntry(
@@ -211,7 +229,7 @@ SERVICES: dict[str, ServiceEntry] = {
             ("track", "location_fix"),
             ("rsu",),
             "Kalman-filter tracks per vehicle in road coordinates",
-            NoOptions,
+            FusionOptions,
             _fusion,
         ),
         ServiceEntry(

@@ -28,7 +28,11 @@ def test_recorded_file_reads_back_with_schemas_and_times(tmp_path):
         )
         assert not rec.record("rfidnav/v1/demo/sim/reader/x/raw", b"{}", 1)  # not a logged topic
         assert not rec.record("somewhere/else", b"{}", 1) and rec.rejected["unknown_key"] == 1
-        assert not rec.record(key, b"{not json", 1) and rec.rejected["invalid_json"] == 1
+        assert not rec.record(key, b"{not json", 1) and rec.rejected["invalid_payload"] == 1
+        # what would crash a reader of the file, or the recorder itself, is refused and counted
+        assert not rec.record(key, b'{"time_s": 1e11}', 1) and rec.rejected["invalid_payload"] == 2
+        assert not rec.record(key, b'{"time_s": NaN}', 1) and rec.rejected["invalid_payload"] == 3
+        assert not rec.record(key, b"[" * (2 << 20), 1) and rec.rejected["too_large"] == 1
         rec.finish()
     with open(path, "rb") as f:
         reader = make_reader(f)

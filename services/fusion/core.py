@@ -18,6 +18,7 @@ unobservable: a vehicle stopped 28 m from the antenna gives ranges that fit both
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +28,7 @@ from pydantic import BaseModel
 from rfidnav.schemas.messages import FusedTrack, LanePosition, LocationFix, RangeEstimate, RangeQuality, VelocityReport
 from rfidnav.schemas.site import Antenna, Lane, Road, Site, perpendicular_offset
 from rfidnav.services.common.core import CoreBase, Output
+from rfidnav.services.common.streams import Admission, StreamClock
 
 GATE_CHI2 = 9.0  # 3 sigma on a 1-D innovation
 MIN_RANGE_SIGMA_M = 0.03
@@ -37,6 +39,7 @@ STOPPED_SPEED_MPS = 0.5
 REINIT_AFTER_GATED = 15
 COAST_PUBLISH_INTERVAL_S = 0.1
 DROP_AFTER_S = 120.0
+MIN_STALE_WINDOW_S, MAX_STALE_WINDOW_S = 0.3, 2.0  # velocity report age against its track, see _stale_window
 
 
 @dataclass(frozen=True)
@@ -117,6 +120,16 @@ class FusionCore(CoreBase):
     _vehicle_ids: dict[str, str] = field(default_factory=dict, init=False)  # EPC -> vehicle id (from V2X)
     _last_velocity_sequence: dict[str, int] = field(default_factory=dict, init=False)
     _vehicle_lanes: dict[str, LanePosition] = field(default_factory=dict, init=False)  # vehicle id -> latest
+    max_tracks: int = 5000  # a new tag beyond it is rejected (table_full), counted
+    track_idle_s: float = 60.0  # a track with no range this long (message time) is forgotten
+    _ranges: StreamClock[tuple[str, int, str]] = field(init=False)
+    _velocities: StreamClock[str] = field(init=False)
+    _velocity_lags: deque[float] = field(default_factory=lambda: deque(maxlen=200), init=False)
+    _stale_window_s: float = field(default=MIN_STALE_WINDOW_S, init=False)
+
+    def __post_init__(self) -> None:
+        self._ranges = StreamClock(max_streams=4 * self.max_tracks, idle_s=self.track_idle_s)
+        self._velocities = StreamClock(max_streams=self.max_tracks, idle_s=self.track_idle_s)
 
     def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
         if isinstance(message, RangeEstimate):
@@ -217,9 +230,18 @@ class FusionCore(CoreBase):
             road = self.site.road(self.site.rsu(estimate.rsu_id).road_id)
         except KeyError:
             return self.reject("unknown_antenna", f"{estimate.rsu_id}/{estimate.antenna_id}")
+        for _ in self._ranges.evictions_due():
+            self._forget_idle_tracks()
+        admission = self._ranges.admit((estimate.rsu_id, estimate.antenna_id, estimate.epc), estimate.time_s)
+        if not admission.admitted:
+            return self.reject(admission.value, f"range {estimate.epc} t={estimate.time_s}")
         track = self.tracks.get(estimate.epc)
         if track is not None and estimate.time_s < track.time_s - 0.5:
             return self.reject("out_of_order", f"range {estimate.epc} t={estimate.time_s}")
+        if track is None and len(self.tracks) >= self.max_tracks:
+            self._forget_idle_tracks()
+            if len(self.tracks) >= self.max_tracks:
+                return self.reject("table_full", f"{len(self.tracks)} tracks; {estimate.epc} not started")
         if track is None or track.road.road_id != road.road_id or track.consecutive_gated >= REINIT_AFTER_GATED:
             if track is not None:
                 self.reinitialized += 1
@@ -239,9 +261,35 @@ class FusionCore(CoreBase):
         track.last_range_time_s = estimate.time_s
         return self._publish(track, coasting=False)
 
+    def _forget_idle_tracks(self) -> None:
+        """Tracks, and what is kept per tag, with no range for ``track_idle_s``."""
+        now = self._ranges.now_s
+        if now is None:
+            return
+        for epc in [e for e, t in self.tracks.items() if t.last_range_time_s < now - self.track_idle_s]:
+            del self.tracks[epc]
+            for per_tag in (self._speed_hint, self._vehicle_ids, self._last_velocity_sequence):
+                per_tag.pop(epc, None)
+
+    def _stale_window(self, lag_s: float) -> float:
+        """How old a velocity report may be against its track and still count: the link's own
+        latency (95th percentile of the recent lags, plus 0.1 s), never below 0.3 s or above 2 s.
+        A fixed 0.3 s threw away 38 % of V2X reports over a 200 ms link."""
+        self._velocity_lags.append(lag_s)
+        if len(self._velocity_lags) % 20 == 0:
+            lags = sorted(self._velocity_lags)
+            p95 = lags[min(int(0.95 * len(lags)), len(lags) - 1)]
+            self._stale_window_s = min(max(p95 + 0.1, MIN_STALE_WINDOW_S), MAX_STALE_WINDOW_S)
+        return self._stale_window_s
+
     def _on_velocity(self, report: VelocityReport) -> list[Output]:
         if self._last_velocity_sequence.get(report.epc) == report.sequence:
             return []  # the same measurement delivered by the other path (tag memory and V2X)
+        for epc in self._velocities.evictions_due():
+            self._last_velocity_sequence.pop(epc, None)
+        admission = self._velocities.admit(report.epc, report.time_s)
+        if admission in (Admission.FUTURE_DATED, Admission.TABLE_FULL):
+            return self.reject(f"velocity_{admission.value}", f"{report.epc} t={report.time_s}")
         self._last_velocity_sequence[report.epc] = report.sequence
         self._speed_hint[report.epc] = (report.speed_mps, report.speed_sigma_mps)
         if report.vehicle_id != report.epc:
@@ -253,7 +301,7 @@ class FusionCore(CoreBase):
             track.vehicle_id = self._vehicle_ids[report.epc]
             self._apply_vehicle_lane(track)
         measured_at = report.time_s + self.params.velocity_latency_s
-        if measured_at < track.time_s - 0.3:
+        if measured_at < track.time_s - self._stale_window(track.time_s - measured_at):
             return self.reject("stale_velocity", f"{report.epc} {track.time_s - measured_at:.2f}s old")
         if report.time_s - track.last_range_time_s > DROP_AFTER_S:
             del self.tracks[report.epc]
@@ -321,7 +369,13 @@ class FusionCore(CoreBase):
         ]
 
     def diagnostics(self) -> dict[str, float | int | str]:
-        return {"tracks": len(self.tracks), "gated": self.gated, "reinitialized": self.reinitialized}
+        return {
+            "tracks": len(self.tracks),
+            "gated": self.gated,
+            "reinitialized": self.reinitialized,
+            "clock_steps": self._ranges.clock_steps + self._velocities.clock_steps,
+            "stale_window_s": round(self._stale_window_s, 3),
+        }
 
 
 def _lane_log_weights(hypotheses: list[_Hypothesis], lane: int, probability: float) -> tuple[float, ...]:

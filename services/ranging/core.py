@@ -18,6 +18,7 @@ from pydantic import BaseModel
 from rfidnav.schemas.messages import RangeEstimate, RangeQuality, TagRead, VelocityReport
 from rfidnav.schemas.site import Antenna, Site, perpendicular_offset
 from rfidnav.services.common.core import CoreBase, Output
+from rfidnav.services.common.streams import Admission, StreamClock
 from rfidnav.services.ranging.calibration import AntennaCalibration
 from rfidnav.services.ranging.model import (
     UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ,
@@ -51,14 +52,19 @@ class RangingCore(CoreBase):
     use_velocity: bool = True  # False: phase-only ranging even when velocity reports arrive
     calibration: dict[str, AntennaCalibration] = field(default_factory=dict)  # key 'antenna' or 'antenna/epc'
     assume_static: bool = False  # every tag is stopped (a static survey): the stopped-tag solver throughout
+    max_tags: int = 5000  # live (antenna, tag) streams at most; a new one beyond it is rejected, counted
+    tag_idle_s: float = 60.0  # a stream silent this long (message time) is forgotten
     estimates: int = 0
     _rangers: dict[tuple[str, int, str], Ranger] = field(default_factory=dict, init=False)
-    _last_read_time: dict[tuple[str, int, str], float] = field(default_factory=dict, init=False)
     _velocity: dict[str, _Velocity] = field(default_factory=dict, init=False)
+    _reads: StreamClock[tuple[str, int, str]] = field(init=False)
+    _velocities: StreamClock[str] = field(init=False)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown ranging method {self.method!r}; known: {', '.join(METHODS)}")
+        self._reads = StreamClock(max_streams=self.max_tags, idle_s=self.tag_idle_s)
+        self._velocities = StreamClock(max_streams=self.max_tags, idle_s=self.tag_idle_s)
 
     def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
         if isinstance(message, VelocityReport):
@@ -69,10 +75,15 @@ class RangingCore(CoreBase):
 
     def _on_velocity(self, report: VelocityReport) -> list[Output]:
         last = self._velocity.get(report.epc)
-        if last is not None and report.sequence == last.sequence:
+        if last is not None and report.sequence == last.sequence and report.time_s == last.time_s:
             return []  # the same measurement delivered by the other path (tag memory and V2X)
-        if last is not None and report.time_s < last.time_s:
+        for epc in self._velocities.evictions_due():
+            self._velocity.pop(epc, None)
+        admission = self._velocities.admit(report.epc, report.time_s)
+        if admission is Admission.OUT_OF_ORDER:
             return self.reject("superseded_velocity", f"{report.epc} t={report.time_s} is older than the last report")
+        if not admission.admitted:
+            return self.reject(f"velocity_{admission.value}", f"{report.epc} t={report.time_s}")
         self._velocity[report.epc] = _Velocity(report.time_s, report.speed_mps, report.speed_sigma_mps, report.sequence)
         return []
 
@@ -123,9 +134,15 @@ class RangingCore(CoreBase):
         if antenna is None:
             return self.reject("unknown_antenna", f"{rsu_id}/{read.antenna_id}")
         key = (rsu_id, read.antenna_id, read.epc)
-        if read.time_s <= self._last_read_time.get(key, -math.inf):
-            return self.reject("out_of_order", f"read {read.epc} t={read.time_s}")
-        self._last_read_time[key] = read.time_s
+        for gone in self._reads.evictions_due():
+            self._rangers.pop(gone, None)
+        admission = self._reads.admit(key, read.time_s)
+        if admission is Admission.REBASED:
+            self._rangers.pop(
+                key, None
+            )  # its clock stepped back (or one bad time stamp wedged it): counted in clock_steps
+        elif not admission.admitted:
+            return self.reject(admission.value, f"read {read.epc} t={read.time_s}")
         ranger = self._rangers.get(key)
         if ranger is None:
             ranger = self._rangers[key] = self._new_ranger(antenna, read.epc)
@@ -209,4 +226,10 @@ class RangingCore(CoreBase):
         )
 
     def diagnostics(self) -> dict[str, float | int | str]:
-        return {"estimates": self.estimates, "tags_tracked": len(self._rangers), "method": self.method}
+        return {
+            "estimates": self.estimates,
+            "tags_tracked": len(self._rangers),
+            "tags_evicted": self._reads.evicted,
+            "clock_steps": self._reads.clock_steps + self._velocities.clock_steps,
+            "method": self.method,
+        }

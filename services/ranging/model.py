@@ -147,3 +147,5 @@ class MultiFreqResult:
     lane_index: int | None = None  # index into the motion prior's lane offsets
     lane_probability: float | None = None
     along_m: float | None = None  # a moving tag's along-road distance from the antenna's foot (tracker's u)
+    speed_mps: float | None = None  # ... and its along-road speed (tracker's v)
+    offset_m: float | None = None  # ... and its closest-approach distance from the antenna

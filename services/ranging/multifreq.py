@@ -30,10 +30,11 @@ from rfidnav.services.ranging.multipath import GroundPath
 from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
 from rfidnav.services.ranging.static_solver import StaticRanger
 from rfidnav.services.ranging.stillness import StillnessDetector
-from rfidnav.services.ranging.tracker import Geometry, PhaseTracker, TrackerParams
+from rfidnav.services.ranging.tracker import Geometry, PhaseTracker, TrackerParams, doppler_to_radial_mps
 
 RSSI_MARGIN_DB = 10.0  # shadowing and calibration spread a read may exceed the path-loss line by
 QUIET_MARGIN_DB = 15.0  # ... and fall below it by (fading, polarization, the pattern bound's error)
+DOPPLER_SLACK_MPS = 0.75  # range-rate model error a lock may show against the reader's Doppler
 # Tag heights the tracker tries about the site's one, when no calibration ensemble gives its own
 TAG_HEIGHT_OFFSETS_M = (-0.6, -0.3, 0.0, 0.3, 0.6)
 TRACKER_MAX_HEIGHTS = 5  # heights from a calibration ensemble (each multiplies the bank)
@@ -195,6 +196,8 @@ class MultiFreqEstimator:
             lane_index=result.lane_index,
             lane_probability=result.lane_probability,
             along_m=result.along_m,
+            speed_mps=result.speed_mps,
+            offset_m=result.offset_m,
         )
 
     def _link_disagrees(self, range_m: float, pattern_gain_db: float = 0.0) -> bool:
@@ -217,6 +220,28 @@ class MultiFreqEstimator:
         line = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5)) + pattern_gain_db
         mean = sum(recent) / len(recent)
         return mean > line + RSSI_MARGIN_DB or mean < line - QUIET_MARGIN_DB
+
+    def _doppler_disagrees(self, time_s: float, result: MultiFreqResult) -> bool:
+        """The lock's range rate against the reader's Doppler of the last 20 reads, each compared
+        with the rate the lock predicts at its own time (the rate swings through zero within a
+        few tenths of a second at closest approach). Inside the filter a Doppler read is one
+        observation among many, with an outlier floor; a lobe 2-3 m/s off the Doppler (6 sigma
+        on every read) kept the lead and was flagged ok. Their mean must agree."""
+        if self.tracker is None or result.along_m is None or result.speed_mps is None or result.offset_m is None:
+            return False
+        recent = [r for r in list(self._recent)[-20:] if r.doppler_hz is not None]
+        if len(recent) < 5:
+            return False
+        sign = -1.0 if self.tracker.approaching else 1.0
+        u, v, offset_sq = result.along_m, result.speed_mps, result.offset_m**2
+        residuals = []
+        for read in recent:
+            u_i = u - sign * v * (time_s - read.time_s)
+            r_i = max(math.sqrt(u_i * u_i + offset_sq), 1e-3)
+            measured = float(doppler_to_radial_mps(read.doppler_hz, read.frequency_hz))
+            residuals.append(measured - sign * v * u_i / r_i)
+        sigma = abs(float(doppler_to_radial_mps(self.tracker.params.doppler_sigma_hz, FCC_HOP_TABLE_HZ[0])))
+        return abs(sum(residuals) / len(residuals)) > 3.0 * sigma / math.sqrt(len(residuals)) + DOPPLER_SLACK_MPS
 
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
         motion = context.motion
@@ -257,6 +282,14 @@ class MultiFreqEstimator:
         if result.along_m is not None and result.lane_index is not None:
             gain = motion.pattern_gain_db(result.along_m, result.lane_index)
         ambiguous = result.ambiguous or (self.tracker is not None and self._link_disagrees(result.range_m, gain))
+        # Phase alone, with no speed from the vehicle and no Doppler from the reader, leaves speed
+        # free: each hop's range-dependent phase step (4 pi df dr / c, 0.2 rad for 10 m at a
+        # 500 kHz hop) is absorbed by a few millimetres of along-road motion, so a lobe 6-10 m off
+        # fits as well as the truth and was flagged ok in 3 of 4 such drawn worlds. Ranged, but
+        # never ok.
+        if self.tracker is not None and motion.speed_mps is None and read.doppler_hz is None:
+            ambiguous = True
+        ambiguous = ambiguous or self._doppler_disagrees(read.time_s, result)
         flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + (
             (RangeQuality.AMBIGUOUS,) if ambiguous else ()
         )

@@ -57,6 +57,12 @@ class TrackerParams:
     diversity_bin_m: float = 1.0
     settle_s: float = 0.0  # an estimate is ok only after the bank has been unambiguous this long
     settle_reads: int = 2  # ... and for this many reads
+    # a posterior mean that jumps by more than its sigmas allow, between one read and the next,
+    # was overconfident before the jump or is now: no estimate is ok until it has held this long
+    jump_sigmas: float = 3.0
+    jump_min_m: float = 0.5
+    jump_settle_s: float = 0.25
+    jump_settle_reads: int = 15
     side_log_likelihood: float = 30.0  # a side of the antenna this far behind keeps no range-bin keepers
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
     max_predicted_phase_sigma_rad: float = 1.0  # doubled phase; beyond it a read cannot be unwrapped
@@ -104,6 +110,7 @@ class TrackerResult:
     lane_probability: float  # posterior weight of the best hypothesis' lane over all hypotheses
     hypotheses: int
     ambiguous: bool
+    offset_m: float = 0.0  # the best hypothesis' closest-approach distance (its lane and tag height)
 
 
 @dataclass
@@ -126,6 +133,8 @@ class PhaseTracker:
     _speed_time: float | None = field(default=None, init=False)
     _pending: list = field(default_factory=list, init=False)
     _settled_since: tuple[float, int] | None = field(default=None, init=False)  # (time, reads) unambiguous since
+    _last_lock: tuple[float, ...] | None = field(default=None, init=False)  # t, r, rate, sigma
+    _resettle_until: tuple[float, int] = field(default=(-math.inf, 0), init=False)  # (time, reads) after a jump
     _last_channel: int | None = field(default=None, init=False)
     _lane_offsets: np.ndarray = field(init=False)
     _floor: tuple[int, float] = field(default=(0, 0.0), init=False)  # (channels seen, range floor)
@@ -370,6 +379,10 @@ class PhaseTracker:
             result.range_m > self.range_limits[1]
         ):
             result = replace(result, ambiguous=True)
+        if self._jumped(t, result):
+            self._resettle_until = (t + p.jump_settle_s, self.reads + p.jump_settle_reads)
+        if t < self._resettle_until[0] or self.reads < self._resettle_until[1]:
+            result = replace(result, ambiguous=True)
         # Ambiguity with hysteresis: a bank whose rivals agree for one read after a long ambiguous
         # spell (weak far-out phases, a slow pass) has not settled; it must stay settled for
         # ``settle_s`` and ``settle_reads`` before an estimate may be ok.
@@ -381,6 +394,25 @@ class PhaseTracker:
             t - self._settled_since[0] >= p.settle_s and self.reads - self._settled_since[1] >= p.settle_reads
         )
         return result if settled else replace(result, ambiguous=True)
+
+    def _jumped(self, t: float, result: TrackerResult) -> bool:
+        """Whether the posterior mean left the last confident lock's prediction by more than both
+        sigmas allow (a rival lobe took over: a departing pass at 30 m/s, phase only, slid 3.5 m
+        off over three reads of widened sigma and was flagged ok on the fourth). The reference is
+        the last result the bank itself found unambiguous, for at most a second, moved along its
+        own track (the range rate swings through zero at closest approach), loosened by 0.5 m/s."""
+        previous = self._last_lock
+        if not result.ambiguous:
+            self._last_lock = (t, result.range_m, result.along_m, result.speed_mps, result.offset_m, result.sigma_m)
+        if previous is None or t - previous[0] > 1.0:
+            return False
+        t0, r0, u0, v0, d0, sigma0 = previous
+        sign = -1.0 if self.approaching else 1.0
+        dt = t - t0
+        predicted = r0 + math.hypot(u0 + sign * v0 * dt, d0) - math.hypot(u0, d0)  # du/dt = sign v
+        p = self.params
+        allowed = p.jump_sigmas * math.hypot(sigma0, result.sigma_m) + 0.5 * dt
+        return abs(result.range_m - predicted) > max(allowed, p.jump_min_m)
 
     def _acquire(
         self, t: float, f: float, phase_rad: float, sigma: float, rssi_dbm: float | None, doppler_hz: float | None
@@ -467,6 +499,7 @@ class PhaseTracker:
             lane_index=lane_index,
             lane_probability=lane_probability,
             hypotheses=int(x.shape[0]),
+            offset_m=float(self._lane_offsets[lane[best]]),
             # rivals near the best that disagree, or much of the posterior far from it (a lock
             # whose mixture spans more than a metre is a lobe winning by luck among many)
             ambiguous=spread > 0.5 or mixture_var > AMBIGUOUS_MIXTURE_SIGMA_M**2,

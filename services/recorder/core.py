@@ -12,11 +12,13 @@ from dataclasses import dataclass, field
 from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
+from pydantic import ValidationError
 
 from rfidnav.schemas.topics import Topic, match_key
 from rfidnav.services.common.core import CoreBase
 
 PROFILE = "rfidnav"
+MAX_PAYLOAD_BYTES = 1 << 20  # no bus message is near this; a 10 MB payload is refused, not logged
 
 
 def schema_json(entry: Topic) -> bytes:
@@ -66,14 +68,22 @@ class McapRecorder(CoreBase):
         entry, _ = matched
         if not entry.logged:
             return False
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            self.reject("too_large", f"{key}: {len(payload)} bytes")
+            return False
+        # What is recorded is what the services accept: the topic's schema (finite numbers, times
+        # within MAX_TIME_S), so the recording and every reader of it stay sound. JSON-valid
+        # garbage used to be recorded and crash the summary later.
         try:
-            message: Any = json.loads(payload)
-        except (UnicodeDecodeError, json.JSONDecodeError):
-            self.reject("invalid_json", key)
+            message: Any = entry.model.model_validate_json(payload)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            self.reject("invalid_payload", f"{key}: {first.get('loc')} {first.get('msg')}")
             return False
         publish_ns = receive_time_ns
-        if isinstance(message, dict) and isinstance(message.get("time_s"), (int, float)):
-            publish_ns = max(int(message["time_s"] * 1e9), 0)
+        time_s = getattr(message, "time_s", None)
+        if isinstance(time_s, (int, float)):
+            publish_ns = max(int(time_s * 1e9), 0)
         channel = self._channel(entry, key)
         sequence = self._sequence.get(channel, 0)
         self._sequence[channel] = sequence + 1

@@ -1,0 +1,118 @@
+"""Time checks and bounded per-stream state, shared by every core (pure: times come from messages).
+
+A core keeps state per stream (per antenna and tag, per vehicle). Left alone that state grows
+with every EPC anyone cares to send and trusts every time stamp: one read dated +1000 s made
+every later real read of its tag "out of order" until restart. ``StreamClock`` admits one
+message at a time and says why it will not:
+
+- ``future_dated``: more than ``future_tolerance_s`` ahead of the newest time the core has
+  accepted. A real clock step forward (a reader rebooted onto GNSS time) is confirmed by
+  ``confirmations`` consecutive future messages that agree with one another, and re-bases.
+- ``duplicate``: the same stream at exactly its last time (a read or range delivered twice).
+- ``out_of_order``: older than the stream's last time. A stream that keeps arriving more than
+  ``step_back_s`` in its own past (``confirmations`` times in a row) has had its clock stepped
+  back, or was wedged by one bad message: its state is dropped and it starts again
+  (``Admission.rebased``).
+- ``table_full``: a new stream while ``max_streams`` are live and none is idle.
+
+Streams idle for ``idle_s`` of message time are evicted (``evictions_due`` hands their keys back
+so the core drops what it holds for them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Generic, TypeVar
+
+K = TypeVar("K", bound=Hashable)
+
+
+class Admission(str, Enum):
+    ACCEPTED = "accepted"
+    REBASED = "rebased"  # accepted, after a confirmed clock step: the stream's old state is void
+    FUTURE_DATED = "future_dated"
+    DUPLICATE = "duplicate"
+    OUT_OF_ORDER = "out_of_order"
+    TABLE_FULL = "table_full"
+
+    @property
+    def admitted(self) -> bool:
+        return self in (Admission.ACCEPTED, Admission.REBASED)
+
+
+@dataclass
+class StreamClock(Generic[K]):
+    future_tolerance_s: float = 5.0
+    step_back_s: float = 2.0
+    confirmations: int = 5
+    max_streams: int = 5000
+    idle_s: float = 60.0
+    now_s: float | None = field(default=None, init=False)
+    clock_steps: int = field(default=0, init=False)
+    evicted: int = field(default=0, init=False)
+    _last: dict[K, float] = field(default_factory=dict, init=False)
+    _behind: dict[K, int] = field(default_factory=dict, init=False)  # consecutive reads far in the stream's past
+    _ahead: list[float] = field(default_factory=list, init=False)  # consecutive future-dated times
+    _since_sweep: int = field(default=0, init=False)
+
+    def __len__(self) -> int:
+        return len(self._last)
+
+    def admit(self, key: K, time_s: float) -> Admission:
+        if self.now_s is not None and time_s > self.now_s + self.future_tolerance_s:
+            self._ahead.append(time_s)
+            agreeing = max(self._ahead) - min(self._ahead) <= self.future_tolerance_s
+            if len(self._ahead) < self.confirmations or not agreeing:
+                if not agreeing:
+                    self._ahead = [time_s]
+                return Admission.FUTURE_DATED
+            self.now_s = min(self._ahead)  # a confirmed step forward: the clock moved, not one message
+            self.clock_steps += 1
+        self._ahead.clear()
+        last = self._last.get(key)
+        verdict = Admission.ACCEPTED
+        if last is not None and time_s <= last:
+            if time_s == last:
+                return Admission.DUPLICATE
+            if last - time_s <= self.step_back_s:
+                return Admission.OUT_OF_ORDER
+            behind = self._behind.get(key, 0) + 1
+            if behind < self.confirmations:
+                self._behind[key] = behind
+                return Admission.OUT_OF_ORDER
+            self.clock_steps += 1
+            verdict = Admission.REBASED
+        elif last is None and len(self._last) >= self.max_streams:
+            return Admission.TABLE_FULL
+        self._behind.pop(key, None)
+        self._last[key] = time_s
+        self.now_s = time_s if self.now_s is None else max(self.now_s, time_s)
+        return verdict
+
+    def evictions_due(self, every: int = 1000) -> list[K]:
+        """Call before each ``admit``: every ``every`` messages, or when the table is full, the
+        streams to evict (see ``sweep``); otherwise nothing."""
+        self._since_sweep += 1
+        full = len(self._last) >= self.max_streams
+        if self._since_sweep >= (every // 10 if full else every):  # full: sweep sooner, never per message
+            return self.sweep()
+        return []
+
+    def sweep(self) -> list[K]:
+        """Evict every stream idle for ``idle_s``; the keys evicted, for the core to forget."""
+        self._since_sweep = 0
+        if self.now_s is None:
+            return []
+        cutoff = self.now_s - self.idle_s
+        gone = [key for key, last in self._last.items() if last < cutoff]
+        for key in gone:
+            del self._last[key]
+            self._behind.pop(key, None)
+        self.evicted += len(gone)
+        return gone
+
+    def forget(self, key: K) -> None:
+        self._last.pop(key, None)
+        self._behind.pop(key, None)

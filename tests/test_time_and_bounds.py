@@ -1,0 +1,160 @@
+"""Time checks and bounded state in the cores: no time stamp can wedge a tag, no flood of EPCs can
+grow a service without bound, duplicates are dropped and counted."""
+
+from __future__ import annotations
+
+import pytest
+from pydantic import ValidationError
+
+from rfidnav.schemas.messages import RangeEstimate, TagRead, VelocityReport, VelocitySource
+from rfidnav.services.common.streams import Admission, StreamClock
+from rfidnav.services.fusion.core import FusionCore
+from rfidnav.services.ranging.core import RangingCore
+from tests.factories import EPC, tag_read, tag_read_fields
+
+
+def test_one_future_time_stamp_is_rejected_and_wedges_nothing():
+    clock: StreamClock[str] = StreamClock(future_tolerance_s=5.0, confirmations=5)
+    for t in range(10):
+        assert clock.admit("a", float(t)) is Admission.ACCEPTED
+    assert clock.admit("a", 1009.0) is Admission.FUTURE_DATED
+    assert clock.admit("a", 10.0) is Admission.ACCEPTED  # the real stream goes on
+
+
+def test_a_clock_step_forward_is_confirmed_by_agreeing_messages_and_rebased():
+    clock: StreamClock[str] = StreamClock(future_tolerance_s=5.0, confirmations=3)
+    clock.admit("a", 0.0)
+    verdicts = [clock.admit("a", 100.0 + i * 0.1) for i in range(3)]
+    assert verdicts[:2] == [Admission.FUTURE_DATED] * 2 and verdicts[2].admitted
+    assert clock.clock_steps == 1 and clock.now_s == pytest.approx(100.2)
+
+
+def test_a_stream_wedged_in_its_future_or_stepped_back_starts_again():
+    clock: StreamClock[str] = StreamClock(step_back_s=2.0, confirmations=3)
+    clock.admit("a", 50.0)  # e.g. one read dated ahead of the rest, within the global tolerance
+    assert clock.admit("a", 49.5) is Admission.OUT_OF_ORDER  # a little late: just late
+    verdicts = [clock.admit("a", 40.0 + i) for i in range(3)]
+    assert verdicts == [Admission.OUT_OF_ORDER, Admission.OUT_OF_ORDER, Admission.REBASED]
+    assert clock.admit("a", 43.0) is Admission.ACCEPTED
+
+
+def test_duplicates_are_named_and_idle_streams_evicted_and_the_table_capped():
+    clock: StreamClock[int] = StreamClock(max_streams=3, idle_s=10.0)
+    assert clock.admit(1, 0.0) is Admission.ACCEPTED
+    assert clock.admit(1, 0.0) is Admission.DUPLICATE
+    clock.admit(2, 1.0)
+    clock.admit(3, 2.0)
+    assert clock.admit(4, 3.0) is Admission.TABLE_FULL
+    for t in (6.0, 10.0, 12.0):  # (each within the future tolerance of the last)
+        clock.admit(3, t)  # 1 and 2 are now idle for more than 10 s
+    assert sorted(clock.sweep()) == [1, 2] and clock.evicted == 2
+    assert clock.admit(4, 12.5) is Admission.ACCEPTED
+
+
+def _reads(core: RangingCore, start: float, count: int, epc: str = EPC, step: float = 0.01) -> int:
+    """Feed ``count`` reads of one tag; the number of range estimates they produced."""
+    produced = 0
+    for i in range(count):
+        t = start + i * step
+        read = tag_read(t, epc=epc, reader_id="rsu1-reader", phase_rad=(i * 0.37) % 6.28, channel_index=1 + i % 50)
+        produced += len(core.handle("rsu_tag_read", {"rsu": "rsu1"}, read))
+    return produced
+
+
+def test_ranging_survives_a_future_read_and_a_flood_of_new_epcs(site):
+    core = RangingCore(site=site, max_tags=100, tag_idle_s=5.0)
+    assert _reads(core, 1.0, 50) > 0
+    # one read dated +1000 s used to make every later real read "out of order" until restart
+    core.handle("rsu_tag_read", {"rsu": "rsu1"}, tag_read(1001.0, reader_id="rsu1-reader"))
+    assert core.rejected["future_dated"] == 1
+    assert _reads(core, 1.5, 50) > 0
+    # a flood of fake EPCs: capped, counted; the real tag keeps being ranged
+    for n in range(300):
+        core.handle("rsu_tag_read", {"rsu": "rsu1"}, tag_read(2.0 + n * 1e-4, epc=f"dead{n:08x}"))
+    assert core.diagnostics()["tags_tracked"] <= 100 and core.rejected["table_full"] >= 199
+    assert _reads(core, 2.1, 50) > 0
+    # once they fall silent they are evicted, and new tags are welcome again
+    _reads(core, 10.0, 1100, step=0.001)  # (eviction runs every 1000 messages)
+    assert core.diagnostics()["tags_tracked"] < 10 and core.diagnostics()["tags_evicted"] >= 99
+
+
+def test_ranging_drops_duplicated_reads_and_velocity_from_the_future(site):
+    core = RangingCore(site=site)
+    read = tag_read(1.0, reader_id="rsu1-reader")
+    core.handle("rsu_tag_read", {"rsu": "rsu1"}, read)
+    core.handle("rsu_tag_read", {"rsu": "rsu1"}, read)
+    assert core.rejected["duplicate"] == 1
+
+    def velocity(t: float, sequence: int) -> VelocityReport:
+        return VelocityReport(
+            vehicle_id="v", epc=EPC, time_s=t, speed_mps=10.0, speed_sigma_mps=0.1, source="v2x", sequence=sequence
+        )
+
+    core.handle("velocity", {}, velocity(1.0, 1))
+    core.handle("velocity", {}, velocity(61.0, 2))  # 60 s ahead: forged or a broken clock
+    assert core.rejected["velocity_future_dated"] == 1
+    core.handle("velocity", {}, velocity(1.1, 3))
+    assert core.rejected["superseded_velocity"] == 0  # the real reports still count
+
+
+def _range(t: float, antenna: int = 1, epc: str = EPC) -> RangeEstimate:
+    return RangeEstimate(
+        rsu_id="rsu1",
+        antenna_id=antenna,
+        epc=epc,
+        time_s=t,
+        range_m=20.0 - 10.0 * t,
+        sigma_m=0.1,
+        method="multifreq",
+        reads_used=10,
+        quality=["ok"],
+        range_rate_mps=-10.0,
+    )
+
+
+def test_fusion_drops_duplicated_ranges_and_caps_its_tracks(site):
+    core = FusionCore(site=site, max_tracks=10, track_idle_s=5.0)
+    for i in range(5):
+        estimate = _range(0.1 * i)
+        core.handle("range", {}, estimate)
+        core.handle("range", {}, estimate)  # delivered twice: once counted, never applied twice
+    assert core.rejected["duplicate"] == 5
+    for n in range(30):
+        core.handle("range", {}, _range(0.5 + n * 1e-3, epc=f"beef{n:08x}"))
+    assert len(core.tracks) <= 10 and core.rejected["table_full"] >= 20
+
+
+def test_fusion_staleness_window_follows_the_link_latency(site):
+    core = FusionCore(site=site)
+    core.handle("range", {}, _range(0.0))
+    stale = 0
+    for i in range(1, 200):
+        t = i * 0.01
+        core.handle("range", {}, _range(t))
+        # velocity over a link 0.45 s slower than the ranges: stale for a fixed 0.3 s window
+        core.handle(
+            "velocity",
+            {},
+            VelocityReport(
+                vehicle_id="v",
+                epc=EPC,
+                time_s=max(t - 0.45, 0.0),
+                speed_mps=10.0,
+                speed_sigma_mps=0.1,
+                source=VelocitySource.V2X,
+                sequence=i,
+            ),
+        )
+        stale = core.rejected["stale_velocity"]
+    assert core.diagnostics()["stale_window_s"] >= 0.5
+    assert stale < 40  # only until the window has learnt the link (it used to be every report)
+
+
+@pytest.mark.parametrize(
+    "bad", [{"host_time_s": 1e11}, {"host_time_s": -1e11}, {"frequency_hz": 1e15}, {"peak_rssi_dbm": 1e9}]
+)
+def test_schemas_bound_times_and_magnitudes(bad):
+    with pytest.raises(ValidationError):
+        TagRead(**tag_read_fields(1.0, **bad))
+    with pytest.raises(ValidationError):
+        TagRead(**tag_read_fields(1e11))
