@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from rfidnav.services.registry import SERVICES, ProfileError
+from rfidnav.services.registry import SERVICES, ProfileError, load_profile
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
@@ -28,6 +28,9 @@ def _cmd_up(args: argparse.Namespace) -> int:
         connect=args.connect,
         runs_dir=args.runs_dir,
         instance=args.instance,
+        secure=args.secure,
+        certs=args.certs,
+        zenoh_config=args.zenoh_config,
     )
 
 
@@ -253,6 +256,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--instance", help="this host's instance id (default: the profile's RSU or vehicle id, or the host name)"
     )
+    p.add_argument(
+        "--secure",
+        action="store_true",
+        help="TLS with mutual authentication to other hosts and access control (the sim profile makes a test CA)",
+    )
+    p.add_argument("--certs", help="directory with ca.pem and this host's <id>.pem and <id>.key (with --secure)")
+    p.add_argument("--zenoh-config", help="zenoh JSON5 config to start the router from")
     p.set_defaults(func=_cmd_up)
 
     p = sub.add_parser("run", help="run one service (rfidnav run <service> --help)", add_help=False)
@@ -379,7 +389,83 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("damaged")
     p.add_argument("--out")
     p.set_defaults(func=_cmd_recover)
+
+    p = sub.add_parser("security", help="certificates and access-control rules for secure hosts")
+    sec_sub = p.add_subparsers(dest="security_command", required=True)
+    c = sec_sub.add_parser("test-ca", help="a throw-away CA and host certificates (tests and trials only)")
+    c.add_argument("--out", required=True)
+    c.add_argument("--hosts", help="comma-separated host ids (default: every host of the profile's site)")
+    c.add_argument("--address", action="append", default=[], help="HOST=NAME_OR_IP other hosts connect to (repeat)")
+    c.add_argument("--profile", default="rsu")
+    c.set_defaults(func=_cmd_test_ca)
+    a = sec_sub.add_parser("router-config", help="print the zenoh security sections a secure host's router uses")
+    a.add_argument("--profile", default="rsu")
+    a.add_argument("--certs", required=True)
+    a.add_argument("--instance")
+    a.set_defaults(func=_cmd_router_config)
+
+    p = sub.add_parser("keys", help="per-vehicle velocity keys")
+    keys_sub = p.add_subparsers(dest="keys_command", required=True)
+    k = keys_sub.add_parser("new", help="write a keys file with a fresh random key per vehicle (mode 600)")
+    k.add_argument("--vehicles", required=True, help="comma-separated vehicle ids")
+    k.add_argument("--out", required=True, help="the keys file (keep it out of the repository)")
+    k.add_argument("--force", action="store_true", help="overwrite an existing file")
+    k.set_defaults(func=_cmd_keys_new)
     return parser
+
+
+def _cmd_test_ca(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from rfidnav.launcher import host_instance
+    from rfidnav.security import SecurityError, host_ids, make_test_ca
+
+    profile = load_profile(args.profile)
+    hosts = [h.strip() for h in args.hosts.split(",")] if args.hosts else host_ids(profile, host_instance(profile))
+    addresses: dict[str, list[str]] = {}
+    for item in args.address:
+        host, _, address = item.partition("=")
+        addresses.setdefault(host, []).append(address)
+    try:
+        written = make_test_ca(Path(args.out), hosts, addresses)
+    except SecurityError as exc:
+        print(f"rfidnav: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.out}: test CA and certificates for {', '.join(hosts)} ({len(written)} files; keys mode 600)")
+    return 0
+
+
+def _cmd_router_config(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from rfidnav.launcher import host_instance
+    from rfidnav.security import SecurityError, dump, router_settings
+
+    profile = load_profile(args.profile)
+    try:
+        print(dump(router_settings(profile, Path(args.certs), args.instance or host_instance(profile))))
+    except SecurityError as exc:
+        print(f"rfidnav: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _cmd_keys_new(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from rfidnav.services.common.fleet_keys import write_new_keys
+
+    out = Path(args.out)
+    vehicles = [v.strip() for v in args.vehicles.split(",") if v.strip()]
+    if not vehicles:
+        print("rfidnav: --vehicles names no vehicle", file=sys.stderr)
+        return 2
+    if out.exists() and not args.force:
+        print(f"rfidnav: {out} exists (keys in use?); --force to replace it", file=sys.stderr)
+        return 2
+    write_new_keys(out, vehicles)
+    print(f"{out}: keys for {', '.join(vehicles)} (install it on the vehicle and its RSUs; RFIDNAV_FLEET_KEYS={out})")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -249,6 +249,9 @@ def up(
     runs_dir: str | None = None,
     instance: str | None = None,
     policy: RestartPolicy | None = None,
+    secure: bool = False,
+    certs: str | None = None,
+    zenoh_config: str | None = None,
 ) -> int:
     """Run a profile's services until the simulator finishes (sim) or the launcher is stopped.
     Exit codes: 0 finished, 3 finished but services were restarted (listed), 130 interrupted,
@@ -271,9 +274,34 @@ def up(
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_sigterm)
-    router = open_session(
-        ZenohSettings(mode="router", listen=[endpoint], connect=list(connect or profile.profile.router_connect))
-    )
+    peers = list(connect or profile.profile.router_connect)
+    cleanup: list[Callable[[], None]] = []
+    if secure:
+        from rfidnav.security import host_ids, make_test_ca, secure_endpoints, secure_router
+
+        if certs is None and "sim" in services:
+            # the demo: a throw-away CA for this run's hosts, deleted when the run ends (its keys
+            # never land in the run's logs); `rfidnav security test-ca` makes one to keep
+            import tempfile
+
+            scratch = tempfile.TemporaryDirectory(prefix="rfidnav-certs-")
+            cleanup.append(scratch.cleanup)
+            certs = scratch.name
+            make_test_ca(Path(certs), host_ids(profile, me))
+        if certs is None:
+            print("rfidnav: --secure needs --certs DIR (the CA and this host's certificate and key)", file=sys.stderr)
+            return 2
+        # this host's services reach the router over loopback; every other host over TLS (on a
+        # loopback-only demo, a TLS listener beside it for outside tools)
+        loopback = endpoint.startswith("tcp/127.")
+        local = endpoint if loopback else f"tcp/127.0.0.1:{free_port_block(1)}"
+        remote = f"tls/127.0.0.1:{free_port_block(1)}" if loopback else endpoint
+        router = zenoh.open(secure_router(profile, Path(certs), me, [remote, local], peers, zenoh_config))
+        if not quiet:
+            print(f"rfidnav: secure: TLS (mutual) on {secure_endpoints([remote])[0]}, certificates in {certs}")
+        endpoint = local
+    else:
+        router = open_session(ZenohSettings(mode="router", listen=[endpoint], connect=peers, config_file=zenoh_config))
     try:
         site_id = profile.site.site_id
         # only this host's services: another host's health must not keep a dead one "alive"
@@ -334,6 +362,8 @@ def up(
                 sub.undeclare()
     finally:
         router.close()
+        for step in cleanup:
+            step()
     if interrupted:
         print(f"\nrfidnav: interrupted; services stopped, recording finished: {out}", flush=True)
     if not out.exists():

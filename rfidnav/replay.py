@@ -111,7 +111,7 @@ def replay(
     entry = SERVICES[service]
     if not entry.replayable:
         raise ValueError(f"{service} cannot be replayed: its inputs are not in a recording")
-    core = build_core(service, profile)
+    core = build_core(service, profile, live=False)
     result = ReplayResult(service)
     expected: dict[tuple[str, float], list[dict]] = {}
     produced: list[tuple[str, dict]] = []

@@ -99,6 +99,8 @@ class VelocityReport(Message):
     speed_sigma_mps: float = Field(gt=0.0, le=100.0)
     source: VelocitySource
     sequence: int = Field(ge=0)
+    key_id: int | None = Field(default=None, ge=0, le=15, description="the vehicle key that signed it (V2X)")
+    mac: str | None = Field(default=None, pattern="^[0-9a-f]{32}$", description="HMAC-SHA256/128 of the report (V2X)")
 
 
 class RangeQuality(str, Enum):

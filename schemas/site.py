@@ -84,7 +84,7 @@ class ReaderConnection(_Strict):
     port: int = Field(5084, ge=1, le=65535)
     report_every_n: int = Field(64, ge=1, le=65535, description="tag reports batched per RO_ACCESS_REPORT")
     tx_power_dbm: float | None = Field(None, description="transmit power; None leaves the reader's own setting")
-    user_memory_words: int = Field(5, ge=0, le=32, description="EM4325 words read per singulation")
+    user_memory_words: int = Field(8, ge=0, le=32, description="EM4325 words read per singulation")
 
 
 class Antenna(_Strict):

@@ -17,6 +17,7 @@ from rfidnav.schemas.topics import TOPICS_BY_NAME
 from rfidnav.services.common import config
 from rfidnav.services.common.config import LoadedProfile
 from rfidnav.services.common.core import CoreBase
+from rfidnav.services.common.fleet_keys import FleetKeys, find_fleet_keys, simulator_keys
 
 
 class _Options(BaseModel):
@@ -130,18 +131,42 @@ def _vehicles(profile: LoadedProfile, vehicle: str | None) -> list[str]:
     return sorted(profile.fleet())
 
 
+_LIVE = {"live": True}
+
+
+def fleet_keys(profile: LoadedProfile) -> FleetKeys | None:
+    """The host's velocity keys: RFIDNAV_FLEET_KEYS, else the profile's ``fleet_keys``.
+
+    Where none are provisioned: a simulation (a profile with a scenario) gets keys derived from
+    its vehicle ids, simulator-only and deterministic, so its runs and their replays reproduce;
+    a live host gets an empty set (every velocity refused, never accepted unchecked); a replay of
+    a real host gets None (the recording does not hold the keys: MACs go unchecked, and what was
+    accepted live is accepted again).
+    """
+    setting = profile.resolve(profile.profile.fleet_keys) if profile.profile.fleet_keys else None
+    keys = find_fleet_keys(setting)
+    if keys is not None:
+        return keys
+    if profile.scenario_path is not None:
+        return simulator_keys(sorted(profile.fleet()))
+    return FleetKeys() if _LIVE["live"] else None
+
+
 def _velocity(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
     from rfidnav.services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore, VelocityInjectionCore
 
     options = service_options(profile, "velocity_injection", VelocityInjectionOptions)
     fleet = profile.fleet()
+    keys = fleet_keys(profile)
     roles = _host_roles(profile)
     vehicle_core = rsu_core = None
     if "vehicle" in roles:
         mine = {v: fleet[v] for v in _vehicles(profile, vehicle) if v in fleet}
-        vehicle_core = VehicleVelocityCore(vehicle_epcs=mine, tag_memory=options.tag_memory, v2x=options.v2x)
+        vehicle_core = VehicleVelocityCore(
+            vehicle_epcs=mine, tag_memory=options.tag_memory, v2x=options.v2x, keys=keys or FleetKeys()
+        )
     if "rsu" in roles:
-        rsu_core = RsuVelocityCore(fleet={epc: v for v, epc in fleet.items()})
+        rsu_core = RsuVelocityCore(fleet={epc: v for v, epc in fleet.items()}, keys=keys)
     return VelocityInjectionCore(vehicle=vehicle_core, rsu=rsu_core)
 
 
@@ -158,6 +183,7 @@ def _ranging(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
         calibration=load_calibration(profile.resolve(options.calibration) if options.calibration else None),
         max_tags=options.max_tags,
         tag_idle_s=options.tag_idle_s,
+        velocity_keys=fleet_keys(profile),
     )
 
 
@@ -165,7 +191,12 @@ def _fusion(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
     from rfidnav.services.fusion.core import FusionCore
 
     options = service_options(profile, "fusion", FusionOptions)
-    return FusionCore(site=profile.site, max_tracks=options.max_tags, track_idle_s=options.tag_idle_s)
+    return FusionCore(
+        site=profile.site,
+        max_tracks=options.max_tags,
+        track_idle_s=options.tag_idle_s,
+        velocity_keys=fleet_keys(profile),
+    )
 
 
 def _lane(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
@@ -258,12 +289,17 @@ SERVICES: dict[str, ServiceEntry] = {
 START_ORDER = tuple(SERVICES)
 
 
-def build_core(name: str, profile: LoadedProfile, vehicle: str | None = None) -> CoreBase:
-    """The pure core of a message-driven service, configured from the profile."""
+def build_core(name: str, profile: LoadedProfile, vehicle: str | None = None, *, live: bool = True) -> CoreBase:
+    """The pure core of a message-driven service, configured from the profile (``live`` False:
+    for a replay, see ``fleet_keys``)."""
     build = SERVICES[name].build_core
     if build is None:
         raise ValueError(f"{name} runs a shell of its own and has no core to build")
-    return build(profile, vehicle)
+    _LIVE["live"] = live
+    try:
+        return build(profile, vehicle)
+    finally:
+        _LIVE["live"] = True
 
 
 class ProfileError(ValueError):

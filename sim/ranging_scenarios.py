@@ -18,6 +18,7 @@ from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
 from rfidnav.schemas.scenario import OdometryParams, RfParams, Scenario, SimVehicle
 from rfidnav.schemas.site import Site, bumper_reader_id
 from rfidnav.services.common.core import Output
+from rfidnav.services.common.fleet_keys import simulator_keys
 from rfidnav.services.pipeline import Pipeline
 from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
 from rfidnav.services.velocity_injection.core import RsuVelocityCore, VehicleVelocityCore, VelocityInjectionCore
@@ -89,9 +90,10 @@ def _record(
     gateway = ReaderGatewayCore(
         readers={rsu.reader_id: ReaderBinding(rsu.reader_id, "rsu", rsu.rsu_id, FCC_HOP_TABLE_HZ, frozenset({1}))}
     )
+    keys = simulator_keys([vehicle.vehicle_id])
     velocity = VelocityInjectionCore(
-        vehicle=VehicleVelocityCore(vehicle_epcs={vehicle.vehicle_id: vehicle.epc}),
-        rsu=RsuVelocityCore(fleet={vehicle.epc: vehicle.vehicle_id}),
+        vehicle=VehicleVelocityCore(vehicle_epcs={vehicle.vehicle_id: vehicle.epc}, keys=keys),
+        rsu=RsuVelocityCore(fleet={vehicle.epc: vehicle.vehicle_id}, keys=keys),
     )
     pipeline = Pipeline({"reader_gateway": gateway, "velocity_injection": velocity})
     reads, velocities, truth = [], [], []

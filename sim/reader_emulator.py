@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import secrets
 import time
 from collections import deque
 from collections.abc import Callable
@@ -256,12 +257,15 @@ class QueueTagSource:
 
 @dataclass
 class TagFieldSource:
-    """A few static tags in front of a stand-alone emulator; one carries a velocity record."""
+    """A few static tags in front of a stand-alone emulator; one carries a velocity record,
+    signed with ``velocity_key`` (random unless given: an LLRP client sees the words either way,
+    and a test that gives the key can verify them)."""
 
     distances_m: tuple[float, ...] = (4.0, 12.0, 27.0)
     rate_hz: float = 30.0
     seed: int = 1
     epcs: tuple[str, ...] = ()
+    velocity_key: bytes = field(default_factory=lambda: secrets.token_bytes(32))
     _link: RoadsideLink = field(init=False)
     _rng: np.random.Generator = field(init=False)
     _last_us: int | None = field(default=None, init=False)
@@ -274,7 +278,7 @@ class TagFieldSource:
             self.epcs = tuple(f"300833b2ddd90140000e{i:04x}" for i in range(len(self.distances_m)))
         for epc in self.epcs:
             self._memory[epc] = [0] * velocity_block.WORDS
-        self._memory[self.epcs[0]] = velocity_block.encode(0, 0.0, 0.005, 0.0)
+        self._memory[self.epcs[0]] = velocity_block.encode(self.velocity_key, self.epcs[0], 0, 0.0, 0.005, 0.0)
         self._sequence = 0
         self._last_write_us = -(10**12)
 
@@ -282,7 +286,9 @@ class TagFieldSource:
         if now_us - self._last_write_us >= 100_000:  # the first tag's vehicle rewrites its record at 10 Hz
             self._last_write_us = now_us
             self._sequence += 1
-            self._memory[self.epcs[0]] = velocity_block.encode(self._sequence, 0.0, 0.005, now_us / 1e6)
+            self._memory[self.epcs[0]] = velocity_block.encode(
+                self.velocity_key, self.epcs[0], self._sequence, 0.0, 0.005, now_us / 1e6
+            )
         if self._last_us is None:
             self._last_us = now_us
             return []

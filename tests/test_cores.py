@@ -20,6 +20,7 @@ from rfidnav.schemas.messages import (
 from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
 from rfidnav.schemas.scenario import RfParams
 from rfidnav.schemas.site import perpendicular_offset, road_tag_map, slant_range
+from rfidnav.services.common.fleet_keys import FleetKeys
 from rfidnav.services.fusion.core import FusionCore
 from rfidnav.services.lane_positioning.core import LanePositioningCore, success_strip
 from rfidnav.services.ranging.core import RangingCore
@@ -93,23 +94,25 @@ def test_gateway_keeps_reader_time_monotonic():
     assert b[0].message.reader_time_us == 4_000_000 and core.clock_steps == 1
 
 
+KEYS = FleetKeys({"veh1": {0: bytes(range(32))}})
+
+
 def test_velocity_travels_through_tag_memory():
-    vehicle = VehicleVelocityCore(vehicle_epcs={"veh1": EPC})
-    rsu = RsuVelocityCore(fleet={EPC: "veh1"})
+    vehicle = VehicleVelocityCore(vehicle_epcs={"veh1": EPC}, keys=KEYS)
+    rsu = RsuVelocityCore(fleet={EPC: "veh1"}, keys=KEYS)
     outs = vehicle.handle(
         "odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=10.0, speed_mps=23.45, speed_sigma_mps=0.1)
     )
     write = next(o.message for o in outs if o.topic == "tag_memory_write")
     v2x = next(o.message for o in outs if o.topic == "velocity")
-    assert v2x.source == VelocitySource.V2X and v2x.speed_mps == 23.45
+    assert v2x.source == VelocitySource.V2X and v2x.speed_mps == 23.45 and v2x.mac is not None
+    assert len(write.words) == velocity_block.WORDS == 8
     read = tag_read(10.03, peak_rssi_dbm=-50, user_memory=write.words)
     [decoded] = rsu.handle("rsu_tag_read", {}, read)
     report = decoded.message
     assert report.source == VelocitySource.TAG_MEMORY and report.vehicle_id == "veh1"
     assert report.speed_mps == pytest.approx(23.45) and report.time_s == pytest.approx(10.0)
     assert rsu.handle("rsu_tag_read", {}, read.model_copy(update={"time_s": 10.05})) == []  # same record again
-    corrupt = read.model_copy(update={"user_memory": [w ^ 1 for w in write.words], "time_s": 10.1})
-    assert rsu.handle("rsu_tag_read", {}, corrupt) == [] and rsu.rejected["bad_velocity_block"] == 1
     # out-of-order odometry is refused, and writes are rate-limited to 10 Hz
     assert (
         vehicle.handle("odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=9.0, speed_mps=1, speed_sigma_mps=0.1))
@@ -122,13 +125,57 @@ def test_velocity_travels_through_tag_memory():
         )
         == []
     )
+    # a vehicle without a key sends nothing unsigned
+    keyless = VehicleVelocityCore(vehicle_epcs={"veh1": EPC})
+    odometry = VehicleOdometry(vehicle_id="veh1", time_s=1.0, speed_mps=1, speed_sigma_mps=0.1)
+    assert keyless.handle("odometry", {}, odometry) == [] and keyless.rejected["no_vehicle_key"] == 1
 
 
-def test_stale_velocity_block_is_rejected():
-    rsu = RsuVelocityCore()
-    words = velocity_block.encode(1, 10.0, 0.1, 5.0)
-    read = tag_read(9.0, peak_rssi_dbm=-50, user_memory=words)
-    assert rsu.handle("rsu_tag_read", {}, read) == [] and rsu.rejected["stale_velocity_block"] == 1
+def _record(time_s: float, sequence: int, speed: float = 14.0, key: bytes = bytes(range(32)), epc: str = EPC):
+    return velocity_block.encode(key, epc, sequence, speed, 0.1, time_s)
+
+
+def test_forged_replayed_stale_torn_and_unknown_key_records_are_refused_each_with_its_reason():
+    other = "300833b2ddd90140000000ff"
+    keys = FleetKeys({**KEYS.keys, "veh9": {0: b"\x09" * 32}})
+    rsu = RsuVelocityCore(fleet={EPC: "veh1", other: "veh9"}, keys=keys)
+
+    def offer(words, t, epc=EPC):
+        return rsu.handle("rsu_tag_read", {}, tag_read(t, epc=epc, peak_rssi_dbm=-50, user_memory=words))
+
+    assert len(offer(_record(5.0, 50), 5.02)) == 1
+    cases = {
+        "velocity_forged": (_record(5.1, 51, speed=40.0, key=b"\x01" * 32), 5.12),  # a key that is not veh1's
+        "velocity_replayed": (_record(4.9, 49), 5.15),  # an older record, its MAC valid
+        "velocity_stale": (_record(1.0, 60), 5.2),  # 4 s old
+        "velocity_torn": ([w ^ 1 if i == 2 else w for i, w in enumerate(_record(5.3, 53))], 5.3),
+    }
+    for reason, (words, t) in cases.items():
+        assert offer(words, t) == [], reason
+        assert rsu.rejected[reason] == 1, (reason, dict(rsu.rejected))
+    # veh1's record copied onto veh9's tag fails its MAC (the EPC is signed); a tag nobody enrolled
+    # has no key
+    assert offer(_record(5.4, 54), 5.42, epc=other) == [] and rsu.rejected["velocity_forged"] == 2
+    assert offer(_record(5.4, 54, epc="300833b2ddd90140000000ee"), 5.42, epc="300833b2ddd90140000000ee") == []
+    assert rsu.rejected["velocity_unknown_key"] == 1
+    assert offer(_record(5.5, 55), 5.52) != []  # and the real vehicle's next record still counts
+    assert offer([0] * 8, 5.6) == []  # blank memory: nothing written yet, not an error
+    assert sum(rsu.rejected.values()) == 6
+
+
+def test_v2x_velocity_is_checked_by_its_consumers(site):
+    vehicle = VehicleVelocityCore(vehicle_epcs={"veh1": EPC}, keys=KEYS)
+    outs = vehicle.handle(
+        "odometry", {}, VehicleOdometry(vehicle_id="veh1", time_s=1.0, speed_mps=8.0, speed_sigma_mps=0.1)
+    )
+    signed = next(o.message for o in outs if o.topic == "velocity")
+    forged = signed.model_copy(update={"speed_mps": 30.0})
+    unsigned = signed.model_copy(update={"mac": None, "key_id": None})
+    for core in (RangingCore(site=site, velocity_keys=KEYS), FusionCore(site=site, velocity_keys=KEYS)):
+        core.handle("velocity", {}, signed)
+        core.handle("velocity", {}, forged)
+        core.handle("velocity", {}, unsigned)
+        assert core.rejected["velocity_forged"] == 1 and core.rejected["velocity_unknown_key"] == 1
 
 
 def _static_reads(distance, seconds=12.0, seed=3, rf=None):
@@ -471,3 +518,24 @@ def test_perpendicular_offset_is_the_closest_approach(site):
     lateral = site.road(101).lane(1).center_offset_m
     d = perpendicular_offset(antenna, lateral, 1.2)
     assert slant_range(antenna, antenna.s_m, lateral, 1.2) == pytest.approx(d)
+
+
+def test_fleet_keys_files_are_private_and_well_formed(tmp_path):
+    from rfidnav.services.common.fleet_keys import FleetKeyError, load_fleet_keys, write_new_keys
+
+    path = tmp_path / "keys.toml"
+    write_new_keys(path, ["veh1", "veh2"])
+    keys = load_fleet_keys(path)
+    assert set(keys.keys) == {"veh1", "veh2"} and len(keys.keys["veh1"][0]) == 32
+    assert keys.signing_key("veh1") == (0, keys.keys["veh1"][0]) and keys.signing_key("veh9") is None
+    path.chmod(0o644)
+    with pytest.raises(FleetKeyError, match="owner only"):
+        load_fleet_keys(path)
+    path.chmod(0o600)
+    path.write_text('[keys]\nveh1 = { 0 = "00", 1 = "zz" }\n')
+    with pytest.raises(FleetKeyError):
+        load_fleet_keys(path)
+    rotated = tmp_path / "rotated.toml"
+    rotated.write_text(f'[keys]\nveh1 = {{ 0 = "{"aa" * 32}", 1 = "{"bb" * 32}" }}\n')
+    rotated.chmod(0o600)
+    assert load_fleet_keys(rotated).signing_key("veh1") == (1, b"\xbb" * 32)

@@ -263,7 +263,7 @@ async def _run_client_against(port: int, seconds: float, quirky: bool = False):
         ClientConfig(
             host="127.0.0.1",
             port=port,
-            user_memory_words=5,
+            user_memory_words=8,
             backoff_initial_s=0.05,
             backoff_max_s=0.4,
             silence_timeout_s=2.0,
@@ -296,7 +296,7 @@ def test_client_and_emulator_over_tcp_with_quirks(unused_port):
     assert len(got) > 50
     assert {r.epc for r in got} == set(TagFieldSource().epcs)
     with_velocity = [r for r in got if r.user_memory and r.user_memory[0] >> 8 == 0x56]
-    assert with_velocity and all(len(r.user_memory) == 5 for r in got if r.user_memory)
+    assert with_velocity and all(len(r.user_memory) == 8 for r in got if r.user_memory)
 
 
 def test_client_reconnects_after_the_reader_dies_and_reports_the_gap(unused_port):

@@ -13,6 +13,9 @@ import time
 
 import pytest
 
+from rfidnav.schemas.messages import VelocityReport
+from rfidnav.services.common.fleet_keys import ENV_VAR, load_fleet_keys, write_new_keys
+from rfidnav.services.common.velocity_auth import check_report
 from tests.conftest import REPO
 
 pytestmark = [
@@ -93,6 +96,8 @@ def test_vehicle_velocity_reaches_the_rsu_across_hosts(hosts, tmp_path):
         cwd=REPO,
     )
     time.sleep(1.5)
+    keys = tmp_path / "fleet-keys.toml"  # the vehicle signs its velocity with its provisioned key
+    write_new_keys(keys, ["veh1"])
     service = subprocess.Popen(
         [
             "ip",
@@ -116,6 +121,7 @@ def test_vehicle_velocity_reaches_the_rsu_across_hosts(hosts, tmp_path):
         cwd=REPO,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
+        env={**os.environ, ENV_VAR: str(keys)},
     )
     source = subprocess.Popen(
         ["ip", "netns", "exec", veh, sys.executable, "-c", ODOMETRY_SOURCE, f"tcp/{VEH_ADDR}:7448"],
@@ -137,3 +143,6 @@ def test_vehicle_velocity_reaches_the_rsu_across_hosts(hosts, tmp_path):
     reports = json.loads(out.strip().splitlines()[-1]) if out.strip() else []
     assert len(reports) >= 5, err
     assert all(r["source"] == "v2x" and r["speed_mps"] == 22.5 and r["vehicle_id"] == "veh1" for r in reports)
+    # each carries the vehicle's MAC, which the RSU's consumers check with the same keys
+    fleet = load_fleet_keys(keys)
+    assert all(check_report(VelocityReport.model_validate(r), fleet) is None for r in reports)

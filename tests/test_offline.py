@@ -214,8 +214,11 @@ def test_the_ranging_service_loads_the_profiles_calibration(sim_profile, tmp_pat
         json.dumps({"antennas": {"1": {"slope_rad_per_hz": 2.5e-9, "ground_reflection": -0.3}}})
     )
 
-    class Profile:  # the three things the service's builder asks of a loaded profile
+    class Profile:  # the things the service's builder asks of a loaded profile
         site = sim_profile.site
+        profile = sim_profile.profile
+        scenario_path = sim_profile.scenario_path
+        fleet = sim_profile.fleet
 
         @staticmethod
         def options(service):

@@ -40,18 +40,24 @@ def test_json_schema_export_writes_one_valid_schema_per_type(tmp_path):
 
 
 def test_velocity_block_round_trip_and_corruption():
-    words = velocity_block.encode(7, -12.34, 0.1, 123.456)
-    block = velocity_block.decode(words)
-    assert (block.sequence, block.speed_mps, block.sigma_mps) == (7, -12.34, 0.1)
+    key, epc = b"k" * 32, "300833b2ddd9014000000001"
+    words = velocity_block.encode(key, epc, 7, -12.34, 0.1, 123.456, key_id=3)
+    block = velocity_block.decode(words, epc, key)
+    assert (block.sequence, block.speed_mps, block.sigma_mps, block.key_id) == (7, -12.34, 0.1, 3)
+    assert velocity_block.key_id_of(words) == 3
     assert velocity_block.unwrap_time(block.time_ms_mod, 123.9) == pytest.approx(123.456)
     assert velocity_block.unwrap_time(block.time_ms_mod, 123.456 + 65.536 + 0.2) == pytest.approx(123.456 + 65.536)
-    for i in range(5):
+    for i in range(velocity_block.WORDS):  # any flipped bit is caught (torn, or no record at all)
         bad = list(words)
         bad[i] ^= 0x0100
         with pytest.raises(velocity_block.VelocityBlockError):
-            velocity_block.decode(bad)
+            velocity_block.decode(bad, epc, key)
+    with pytest.raises(velocity_block.VelocityBlockError) as refused:
+        velocity_block.decode(words, epc, b"x" * 32)
+    assert refused.value.reason is velocity_block.Refusal.FORGED
     with pytest.raises(velocity_block.VelocityBlockError):
-        velocity_block.decode(words[:3])
+        velocity_block.decode(words[:3], epc, key)
+    assert velocity_block.sequence_newer(2, 65535) and not velocity_block.sequence_newer(65535, 2)
 
 
 def test_road_tag_64_bit_layout_round_trips():

@@ -60,7 +60,32 @@ def test_killed_stopped_and_exited_services_are_restarted_and_forged_status_stop
         with open_session(ZenohSettings(mode="client", connect=[endpoint])) as session:
             forged = {"scenario": "x", "seed": 0, "time_s": 1.0, "duration_s": 1.0, "finished": True}
             session.put("rfidnav/v1/demo/sim/status", json.dumps({**forged, "reads_generated": 0}))
-            time.sleep(1.5)
+            # and forged V2X speeds for a real vehicle: a parked car at 14 m/s, a made-up MAC
+            for i in range(20):
+                fake = {
+                    "vehicle_id": "veh1",
+                    "epc": "300833b2ddd9014000000001",
+                    "time_s": 5.0 + 0.1 * i,
+                    "speed_mps": 14.0,
+                    "speed_sigma_mps": 0.1,
+                    "source": "v2x",
+                    "sequence": 60000 + i,
+                    "key_id": 0,
+                    "mac": "0" * 32,
+                }
+                session.put("rfidnav/v1/demo/vehicle/veh1/velocity/v2x", json.dumps(fake))
+            refused: dict[str, int] = {}
+
+            def on_health(sample):
+                health = json.loads(sample.payload.to_bytes())
+                refused[health["service"]] = health.get("rejected", {}).get("velocity_forged", 0)
+
+            sub = session.declare_subscriber("rfidnav/v1/demo/health/*/*", on_health)
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline and not (refused.get("ranging") and refused.get("fusion")):
+                time.sleep(0.1)
+            sub.undeclare()
+        assert refused.get("ranging") == 20 and refused.get("fusion") == 20, refused
         assert launcher.poll() is None
         outages = {}
         for service, how in (

@@ -46,6 +46,9 @@ class Profile(_Strict):
     vehicle_id: str | None = Field(None, description="this host's vehicle (vehicle profile)")
     rsu_id: str | None = Field(None, description="this host's RSU (rsu profile)")
     fleet: list[FleetVehicle] = Field(default_factory=list, description="enrolled vehicles and their tag EPCs")
+    fleet_keys: str | None = Field(
+        None, description="TOML file of per-vehicle velocity keys, relative to the profile (or RFIDNAV_FLEET_KEYS)"
+    )
     runs_dir: str = Field(
         "runs", description="where recordings go; a relative path is taken from the current directory"
     )

@@ -28,7 +28,9 @@ from pydantic import BaseModel
 from rfidnav.schemas.messages import FusedTrack, LanePosition, LocationFix, RangeEstimate, RangeQuality, VelocityReport
 from rfidnav.schemas.site import Antenna, Lane, Road, Site, perpendicular_offset
 from rfidnav.services.common.core import CoreBase, Output
+from rfidnav.services.common.fleet_keys import FleetKeys
 from rfidnav.services.common.streams import Admission, StreamClock
+from rfidnav.services.common.velocity_auth import check_report
 
 GATE_CHI2 = 9.0  # 3 sigma on a 1-D innovation
 MIN_RANGE_SIGMA_M = 0.03
@@ -122,6 +124,7 @@ class FusionCore(CoreBase):
     _vehicle_lanes: dict[str, LanePosition] = field(default_factory=dict, init=False)  # vehicle id -> latest
     max_tracks: int = 5000  # a new tag beyond it is rejected (table_full), counted
     track_idle_s: float = 60.0  # a track with no range this long (message time) is forgotten
+    velocity_keys: FleetKeys | None = None  # V2X velocity must carry a valid MAC (None: not checked)
     _ranges: StreamClock[tuple[str, int, str]] = field(init=False)
     _velocities: StreamClock[str] = field(init=False)
     _velocity_lags: deque[float] = field(default_factory=lambda: deque(maxlen=200), init=False)
@@ -283,6 +286,11 @@ class FusionCore(CoreBase):
         return self._stale_window_s
 
     def _on_velocity(self, report: VelocityReport) -> list[Output]:
+        refusal = check_report(report, self.velocity_keys)
+        if refusal is not None:
+            return self.reject(
+                f"velocity_{refusal.value}", f"{report.vehicle_id}/{report.epc} over {report.source.value}"
+            )
         if self._last_velocity_sequence.get(report.epc) == report.sequence:
             return []  # the same measurement delivered by the other path (tag memory and V2X)
         for epc in self._velocities.evictions_due():

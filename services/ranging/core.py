@@ -18,7 +18,9 @@ from pydantic import BaseModel
 from rfidnav.schemas.messages import RangeEstimate, RangeQuality, TagRead, VelocityReport
 from rfidnav.schemas.site import Antenna, Site, perpendicular_offset
 from rfidnav.services.common.core import CoreBase, Output
+from rfidnav.services.common.fleet_keys import FleetKeys
 from rfidnav.services.common.streams import Admission, StreamClock
+from rfidnav.services.common.velocity_auth import check_report
 from rfidnav.services.ranging.calibration import AntennaCalibration
 from rfidnav.services.ranging.model import (
     UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ,
@@ -54,6 +56,7 @@ class RangingCore(CoreBase):
     assume_static: bool = False  # every tag is stopped (a static survey): the stopped-tag solver throughout
     max_tags: int = 5000  # live (antenna, tag) streams at most; a new one beyond it is rejected, counted
     tag_idle_s: float = 60.0  # a stream silent this long (message time) is forgotten
+    velocity_keys: FleetKeys | None = None  # V2X velocity must carry a valid MAC (None: not checked)
     estimates: int = 0
     _rangers: dict[tuple[str, int, str], Ranger] = field(default_factory=dict, init=False)
     _velocity: dict[str, _Velocity] = field(default_factory=dict, init=False)
@@ -74,6 +77,11 @@ class RangingCore(CoreBase):
         return self.reject("unexpected_topic", topic)
 
     def _on_velocity(self, report: VelocityReport) -> list[Output]:
+        refusal = check_report(report, self.velocity_keys)
+        if refusal is not None:
+            return self.reject(
+                f"velocity_{refusal.value}", f"{report.vehicle_id}/{report.epc} over {report.source.value}"
+            )
         last = self._velocity.get(report.epc)
         if last is not None and report.sequence == last.sequence and report.time_s == last.time_s:
             return []  # the same measurement delivered by the other path (tag memory and V2X)
