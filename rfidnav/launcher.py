@@ -21,10 +21,11 @@ from typing import TYPE_CHECKING, Any
 
 import zenoh
 
+from rfidnav import router as host_router
 from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, topic
 from rfidnav.services.common.config import LoadedProfile
 from rfidnav.services.registry import START_ORDER, load_profile, reader_endpoints, reader_link
-from rfidnav.services.shell.bus import ZenohSettings, open_session
+from rfidnav.services.shell.bus import ZenohSettings
 from rfidnav.supervisor import RestartPolicy, Supervised, Supervisor
 
 if TYPE_CHECKING:
@@ -301,7 +302,8 @@ def up(
             print(f"rfidnav: secure: TLS (mutual) on {secure_endpoints([remote])[0]}, certificates in {certs}")
         endpoint = local
     else:
-        router = open_session(ZenohSettings(mode="router", listen=[endpoint], connect=peers, config_file=zenoh_config))
+        settings = ZenohSettings(mode="router", listen=[endpoint], connect=peers, config_file=zenoh_config)
+        router = zenoh.open(host_router.apply(settings.to_config(), profile.site.site_id))
     try:
         site_id = profile.site.site_id
         # only this host's services: another host's health must not keep a dead one "alive"

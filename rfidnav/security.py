@@ -28,6 +28,7 @@ from typing import Any
 
 import zenoh
 
+from rfidnav import router
 from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, ROOT, TOPICS, VERSION
 from rfidnav.services.common.config import LoadedProfile
 
@@ -231,7 +232,7 @@ def secure_router(
     conf.insert_json5("scouting/multicast/enabled", "false")
     for section, value in router_settings(profile, certs, instance).items():
         conf.insert_json5(section, json.dumps(value))
-    return conf
+    return router.apply(conf, profile.site.site_id)
 
 
 def dump(settings: dict[str, Any]) -> str:

@@ -30,6 +30,12 @@ class Topic:
     rate_hz: float
     logged: bool
     description: str
+    # zenoh priority of its publications (health outranks telemetry, the journal yields to all)
+    priority: str = "data"
+    # what a router does when a link to another host cannot take more: "drop" (high-rate
+    # telemetry: the next one comes soon, and waiting would stall this host's own pipeline) or
+    # "block" (low-rate messages whose loss is worse than their delay). Within a host it blocks.
+    across_hosts: str = "drop"
 
     @property
     def fields(self) -> tuple[str, ...]:
@@ -94,6 +100,8 @@ TOPICS: tuple[Topic, ...] = (
         20.0,
         True,
         "the vehicle's own wheel/CAN speed",
+        priority="data_high",
+        across_hosts="drop",
     ),
     Topic(
         "tag_memory_write",
@@ -102,6 +110,8 @@ TOPICS: tuple[Topic, ...] = (
         10.0,
         True,
         "velocity block written into the vehicle tag's EM4325 user memory",
+        priority="interactive_high",
+        across_hosts="block",
     ),
     Topic(
         "velocity",
@@ -110,6 +120,8 @@ TOPICS: tuple[Topic, ...] = (
         10.0,
         True,
         "vehicle speed delivered via tag memory (decoded at the RSU) or V2X",
+        priority="data_high",
+        across_hosts="block",
     ),
     Topic(
         "read_command",
@@ -118,6 +130,8 @@ TOPICS: tuple[Topic, ...] = (
         1.0,
         True,
         "lane positioning's read schedule for the bumper reader",
+        priority="interactive_high",
+        across_hosts="block",
     ),
     Topic(
         "lane_position",
@@ -126,6 +140,8 @@ TOPICS: tuple[Topic, ...] = (
         10.0,
         True,
         "RFID-ANS lane-level position of the vehicle",
+        priority="data_high",
+        across_hosts="drop",
     ),
     Topic(
         "range",
@@ -142,6 +158,8 @@ TOPICS: tuple[Topic, ...] = (
         30.0,
         True,
         "fused vehicle track in road coordinates with covariance and geodetic position",
+        priority="data_high",
+        across_hosts="drop",
     ),
     Topic(
         "location_fix",
@@ -150,6 +168,8 @@ TOPICS: tuple[Topic, ...] = (
         30.0,
         True,
         "the same track as foxglove.LocationFix for map panels",
+        priority="data",
+        across_hosts="drop",
     ),
     Topic(
         "health",
@@ -158,6 +178,8 @@ TOPICS: tuple[Topic, ...] = (
         1.0,
         True,
         "per-service counters, rates and rejections",
+        priority="interactive_low",
+        across_hosts="drop",
     ),
     Topic(
         "input_journal",
@@ -166,6 +188,8 @@ TOPICS: tuple[Topic, ...] = (
         2.0,
         True,
         "the order a service instance consumed its inputs in (digests), for deterministic replay",
+        priority="background",
+        across_hosts="drop",
     ),
     Topic("truth", _P + "/sim/truth/{vehicle}", m.VehicleTruth, 10.0, True, "simulator ground truth"),
     Topic("sim_status", _P + "/sim/status", m.SimStatus, 1.0, True, "simulator clock and end of scenario"),

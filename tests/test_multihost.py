@@ -146,3 +146,96 @@ def test_vehicle_velocity_reaches_the_rsu_across_hosts(hosts, tmp_path):
     # each carries the vehicle's MAC, which the RSU's consumers check with the same keys
     fleet = load_fleet_keys(keys)
     assert all(check_report(VelocityReport.model_validate(r), fleet) is None for r in reports)
+
+
+RSU_PIPELINE = textwrap.dedent("""
+    import json, sys, threading, time
+    import zenoh
+    from rfidnav import router as host_router
+    listen, seconds, qos = sys.argv[1], float(sys.argv[2]), sys.argv[3] == "qos"
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([listen, "tcp/127.0.0.1:7447"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if qos:
+        host_router.apply(conf, "demo")
+
+    def client():
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", '["tcp/127.0.0.1:7447"]')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        return zenoh.open(c)
+
+    arrivals = []
+    with zenoh.open(conf), client() as sub_session, client() as pub_session:
+        sub_session.declare_subscriber("rfidnav/v1/demo/track/*", lambda s: arrivals.append(time.monotonic()))
+        pub = pub_session.declare_publisher("rfidnav/v1/demo/track/300833b2ddd9014000000001",
+                                            congestion_control=zenoh.CongestionControl.BLOCK)
+        start = time.monotonic()
+        print("ready", flush=True)
+        payload = b"x" * 2000
+        while time.monotonic() - start < seconds:  # a local pipeline: 500 tracks/s, 1 MB/s
+            pub.put(payload)
+            time.sleep(0.002)
+    gaps = [b - a for a, b in zip(arrivals, arrivals[1:])]
+    print(json.dumps({"received": len(arrivals), "max_gap_s": max(gaps) if gaps else None}), flush=True)
+""")
+
+REMOTE_SUBSCRIBER = textwrap.dedent("""
+    import json, sys, time
+    import zenoh
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    arrivals = []
+    with zenoh.open(c) as s:
+        s.declare_subscriber("rfidnav/v1/demo/track/*", lambda x: arrivals.append(time.time()))
+        time.sleep(float(sys.argv[2]))
+    print(json.dumps(arrivals), flush=True)
+""")
+
+
+def test_a_cut_link_never_stalls_the_local_pipeline_and_traffic_resumes(hosts):
+    """10 s without the link to the other host: this host's own subscriber keeps receiving (the
+    router drops telemetry for the dead link instead of blocking), and the other host receives
+    again within 3 s of the link's return."""
+    rsu, veh = hosts
+    tag = str(os.getpid())
+    endpoint = f"tcp/{RSU_ADDR}:7447"
+    pipeline = subprocess.Popen(
+        ["ip", "netns", "exec", rsu, sys.executable, "-c", RSU_PIPELINE, endpoint, "22", "qos"],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    remote = None
+    try:
+        assert pipeline.stdout is not None and pipeline.stdout.readline().strip() == "ready"
+        remote = subprocess.Popen(
+            ["ip", "netns", "exec", veh, sys.executable, "-c", REMOTE_SUBSCRIBER, endpoint, "19"],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        time.sleep(4.0)
+        sh("ip", "-n", rsu, "link", "set", f"vr{tag}", "down")
+        cut_at = time.time()
+        time.sleep(10.0)
+        sh("ip", "-n", rsu, "link", "set", f"vr{tag}", "up")
+        back_at = time.time()
+        local = json.loads(pipeline.communicate(timeout=60)[0].strip().splitlines()[-1])
+        arrivals = json.loads(remote.communicate(timeout=60)[0].strip().splitlines()[-1])
+    finally:
+        for p in (pipeline, remote):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    assert local["received"] > 5000 and local["max_gap_s"] < 0.5, local
+    before = [t for t in arrivals if t < cut_at]
+    after = [t for t in arrivals if t > back_at]
+    assert before and after, (len(before), len(after))
+    assert after[0] - back_at < 3.0, after[0] - back_at

@@ -53,3 +53,20 @@ def test_unknown_service_option_or_value_is_an_error(tmp_path):
     for old, new, message in cases:
         with pytest.raises(ProfileError, match=message):
             load_profile(_edited_sim_profile(tmp_path, old, new))
+
+
+def test_the_systemd_unit_runs_unprivileged_and_its_command_line_parses():
+    import configparser
+    import shlex
+
+    from rfidnav.cli import build_parser
+    from tests.conftest import REPO
+
+    unit = configparser.ConfigParser(strict=False, interpolation=None)
+    unit.read(REPO / "deploy" / "systemd" / "rfidnav@.service")
+    service = unit["Service"]
+    assert service["User"] not in ("", "root") and service["Restart"] == "always"
+    assert service["NoNewPrivileges"] == "yes"
+    argv = shlex.split(service["ExecStart"].replace("%i", "rsu"))
+    args = build_parser().parse_args(argv[1:])
+    assert args.profile == "rsu" and args.secure and args.certs

@@ -65,10 +65,13 @@ class Bus:
         key = entry.key(site=self.site_id, **fields)
         publisher = self._publishers.get(key)
         if publisher is None:
+            # Within the host a publication waits rather than being lost; the router drops it on a
+            # congested link to another host where the topic table says so (rfidnav/router.py).
             publisher = self.session.declare_publisher(
                 key,
                 encoding=zenoh.Encoding(entry.encoding),
                 congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=getattr(zenoh.Priority, entry.priority.upper()),
             )
             self._publishers[key] = publisher
         publisher.put(encode(message))

@@ -33,6 +33,7 @@ log = logging.getLogger("rfidnav")
 HEALTH_PERIOD_S = 1.0
 LOG_FIRST_REJECTIONS = 10
 JOURNAL_BATCH = 500  # digests per input_journal message at most (~10 kB of JSON)
+MAX_PAYLOAD_BYTES = 1 << 20  # no input is near this; bigger ones are refused before parsing
 _T = TypeVar("_T")
 
 
@@ -174,6 +175,9 @@ class ServiceShell:
     def accept(self, item: Received) -> tuple[dict[str, str], BaseModel] | None:
         """The key's fields and the validated message, journalled; or None, counted as rejected."""
         self.ctx.received[item.topic.name] += 1
+        if len(item.payload) > MAX_PAYLOAD_BYTES:
+            self.core.reject("too_large", f"{item.key}: {len(item.payload)} bytes")
+            return None
         fields = item.topic.parse_key(item.key)
         if fields is None:
             self.core.reject("unexpected_key", item.key)
@@ -199,15 +203,18 @@ class ServiceShell:
             self.publish(outputs)
             self.last_input = getattr(message, "time_s", None) or self.last_input
 
-    def pump(self, timeout_s: float = 0.05, batch: int = 1000) -> None:
+    def pump(self, timeout_s: float = 0.05, batch: int = 1000, budget_s: float = 0.25) -> None:
         """Wait up to ``timeout_s`` for a message, then handle what is already queued (at most
-        ``batch``) before the caller looks at the clock again."""
+        ``batch``, for at most ``budget_s``) before the caller looks at the clock again: a flood
+        keeps the service busy, never silent (its health, once a second, is how the launcher
+        tells busy from hung)."""
         item = self.next_input(timeout_s)
         handled = 0
+        until = time.monotonic() + budget_s
         while item is not None:
             self.dispatch(item)
             handled += 1
-            item = self.next_input() if handled < batch else None
+            item = self.next_input() if handled < batch and time.monotonic() < until else None
 
     def guarded(self, what: str, call: Callable[..., _T], *args: Any) -> _T | None:
         """``call(*args)``, or None when it raises: a bug in a core must not take the service down."""

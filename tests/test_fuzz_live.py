@@ -1,0 +1,144 @@
+"""A live demo run while an outside client throws everything at every input key of every service:
+no service dies or restarts, each rejection is counted with its reason, the real vehicles' tracks
+keep their rate and accuracy, and resident memory stays bounded."""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from rfidnav.report import read_mcap, summarize
+from rfidnav.schemas.topics import TOPICS_BY_NAME
+from rfidnav.services.registry import SERVICES
+from rfidnav.services.shell.bus import ZenohSettings, open_session
+from tests.factories import tag_read_fields
+from tests.test_supervision import service_pid
+from tests.test_system import launch, wait_for_port
+
+pytestmark = pytest.mark.slow
+
+DURATION_S = 24.0
+RSS_BOUND_MB = 700.0  # per service process, fuzzed or not (ranging, the largest, idles near 250 MB)
+KEY_FIELDS = {
+    "rsu": "rsu1",
+    "antenna": "1",
+    "vehicle": "veh1",
+    "source": "v2x",
+    "epc": "dead00000000000000000001",
+    "service": "fuzz",
+    "instance": "fuzz",
+    "reader": "rsu1-reader",
+}
+
+
+def rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+class Watch(threading.Thread):
+    """Peak resident memory of each service of a launcher, sampled every 0.2 s."""
+
+    def __init__(self, launcher_pid: int):
+        super().__init__(daemon=True)
+        self.launcher_pid, self.peak, self.done = launcher_pid, {}, threading.Event()
+
+    def run(self) -> None:
+        while not self.done.is_set():
+            for name in SERVICES:
+                pid = service_pid(name, self.launcher_pid)
+                if pid is not None:
+                    self.peak[name] = max(self.peak.get(name, 0.0), rss_mb(pid))
+            time.sleep(0.2)
+
+
+def wait_for_sim(launcher) -> None:
+    deadline = time.monotonic() + 90
+    while service_pid("sim", launcher.pid) is None:
+        assert time.monotonic() < deadline and launcher.poll() is None, "services never came up"
+        time.sleep(0.2)
+
+
+def fuzz(endpoint: str) -> dict[str, int]:
+    """Everything bad, on every input key of every service; then a flood of new EPCs."""
+    sent: dict[str, int] = {}
+    inputs = sorted({t for entry in SERVICES.values() for t in entry.inputs})
+    huge = b"[" * (10 << 20)
+    with open_session(ZenohSettings(mode="client", connect=[endpoint])) as session:
+        for name in inputs:
+            entry = TOPICS_BY_NAME[name]
+            key = entry.key(site="demo", **{f: KEY_FIELDS[f] for f in entry.fields if f != "site"})
+            for payload in (b"not json", b"{}", b'{"time_s": NaN}', b'{"time_s": 1e11}', b"\xff\xfe", huge):
+                session.put(key, payload)
+                sent[name] = sent.get(name, 0) + 1
+        # valid reads of unknown tags: one far in the future, one twice, then 50,000 for 20,000 EPCs
+        reads = TOPICS_BY_NAME["rsu_tag_read"].key(site="demo", rsu="rsu1", antenna="1")
+        publisher = session.declare_publisher(reads)
+        future = tag_read_fields(1e6, reader_id="rsu1-reader", epc="dead00000000000000000002")
+        publisher.put(json.dumps(future))
+        twice = tag_read_fields(3.0, reader_id="rsu1-reader", epc="dead00000000000000000003")
+        publisher.put(json.dumps(twice))
+        publisher.put(json.dumps(twice))
+        for i in range(50_000):
+            fake = tag_read_fields(
+                3.0 + i * 1e-4, reader_id="rsu1-reader", epc=f"beef{i % 20_000:020x}", phase_rad=(i * 0.7) % 6.28
+            )
+            publisher.put(json.dumps(fake))
+            if i % 500 == 0:
+                time.sleep(0.1)  # ~5,000 reads/s offered for 10 s, in bursts of 500
+        time.sleep(0.5)
+    return sent
+
+
+def run(endpoint: str, run_dir: Path, attack: bool) -> tuple[int, str, dict[str, float], dict]:
+    launcher = launch(endpoint, run_dir, duration=DURATION_S, speed=1.0)
+    watch = Watch(launcher.pid)
+    try:
+        wait_for_port(endpoint)
+        wait_for_sim(launcher)
+        watch.start()
+        if attack:
+            time.sleep(3.0)
+            fuzz(endpoint)
+        out, _ = launcher.communicate(timeout=180)
+    finally:
+        watch.done.set()
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    return launcher.returncode, out, watch.peak, summarize(read_mcap(run_dir / "t.mcap")).as_dict()
+
+
+def test_fuzzing_every_input_key_stops_nothing_and_costs_the_real_traffic_little(tmp_path):
+    from tests.conftest import free_tcp_port
+
+    code, out, calm_rss, calm = run(f"tcp/127.0.0.1:{free_tcp_port()}", tmp_path / "calm", attack=False)
+    assert code == 0, out[-2000:]
+    code, out, rss, report = run(f"tcp/127.0.0.1:{free_tcp_port()}", tmp_path / "fuzzed", attack=True)
+    assert code == 0, out[-3000:]  # finished, and nothing was restarted (exit 3 would say so)
+    assert "restart(s)" not in out
+    rejected: dict[str, int] = {}
+    for who, reasons in report["rejected"].items():
+        for reason, count in reasons.items():
+            rejected[f"{who.split('/')[0]}:{reason}"] = count
+    for expected in ("ranging:invalid_payload", "ranging:too_large", "ranging:table_full", "ranging:future_dated",
+                     "ranging:duplicate", "fusion:invalid_payload", "velocity_injection:invalid_payload",
+                     "lane_positioning:invalid_payload", "recorder:invalid_payload", "recorder:too_large"):  # fmt: skip
+        assert rejected.get(expected, 0) > 0, (expected, sorted(rejected.items()))
+    # the real vehicles: their tracks keep rate and accuracy within 10 %
+    calm_tracks, tracks = calm["messages"].get("track", 0), report["messages"].get("track", 0)
+    assert tracks >= 0.9 * calm_tracks, (tracks, calm_tracks)
+    calm_rmse, rmse = calm["fused_s"]["rmse"], report["fused_s"]["rmse"]
+    assert math.isfinite(rmse) and rmse <= 1.1 * calm_rmse + 0.02, (rmse, calm_rmse)
+    for name, peak in rss.items():
+        assert peak < RSS_BOUND_MB, (name, peak, calm_rss.get(name))
