@@ -66,3 +66,25 @@ def test_a_file_cut_short_keeps_its_flushed_chunks(tmp_path):
         reader = make_reader(f)
         assert reader.get_summary().statistics.message_count == 50
         assert {s.name for s in reader.get_summary().schemas.values()} == {"rfidnav.TagRead.v1"}
+
+
+def test_recordings_rotate_by_size_and_stop_cleanly_before_the_disk_fills(tmp_path):
+    from rfidnav.services.recorder.main import Segments
+    from rfidnav.services.registry import RecorderOptions
+
+    key = "rfidnav/v1/demo/sim/status"
+    payload = b'{"scenario":"s","seed":1,"time_s":1.0,"duration_s":2.0,"finished":false,"reads_generated":0}'
+    segments = Segments(tmp_path / "run.mcap", {}, RecorderOptions(max_file_mb=0.001, min_free_mb=0))
+    recorder = segments.open()
+    for i in range(200):
+        recorder.record(key, payload, i)
+    segments.housekeeping()  # over 1 kB: a new file
+    assert segments.index == 1 and (tmp_path / "run.mcap").exists()
+    segments.options = RecorderOptions(min_free_mb=1e12)  # "the disk is nearly full"
+    segments.recorder.record(key, payload, 1000)
+    segments.housekeeping()
+    assert segments.stopped_for_disk and segments.recorder is None
+    assert [p.name for p in segments.finished] == ["run.mcap", "run.001.mcap"]
+    for path in segments.finished:  # both complete, readable files
+        with open(path, "rb") as f:
+            assert make_reader(f).get_summary() is not None

@@ -48,7 +48,7 @@ def wait_new_pid(service: str, launcher_pid: int, old: int, timeout_s: float) ->
 
 def test_killed_stopped_and_exited_services_are_restarted_and_forged_status_stops_nothing(endpoint, tmp_path):
     run_dir = tmp_path / "runs"
-    launcher = launch(endpoint, run_dir, duration=45.0, speed=1.0)
+    launcher = launch(endpoint, run_dir, duration=55.0, speed=1.0)
     try:
         wait_for_port(endpoint)
         deadline = time.monotonic() + 60
@@ -93,10 +93,12 @@ def test_killed_stopped_and_exited_services_are_restarted_and_forged_status_stop
             ("fusion", signal.SIGSTOP),
             ("recorder", signal.SIGTERM),
             ("reader_gateway", signal.SIGKILL),
+            ("velocity_injection", signal.SIGSTOP),
+            ("lane_positioning", signal.SIGTERM),
         ):
             pid = service_pid(service, launcher.pid)
             assert pid is not None, service
-            others = {s: service_pid(s, launcher.pid) for s in ("velocity_injection", "lane_positioning", "sim")}
+            others = {s: service_pid(s, launcher.pid) for s in ("sim", "ranging", "recorder") if s != service}
             os.kill(pid, how)
             outages[service] = wait_new_pid(service, launcher.pid, pid, timeout_s=5.0)
             # nobody else went down with it
@@ -111,7 +113,7 @@ def test_killed_stopped_and_exited_services_are_restarted_and_forged_status_stop
             except subprocess.TimeoutExpired:
                 launcher.kill()
     assert launcher.returncode == 3, out[-3000:]  # finished, with restarts
-    assert "4 restart(s)" in out
+    assert "6 restart(s)" in out
     for reason in ("killed by signal SIGKILL", "no health for", "exited with code 0"):
         assert reason in out
     assert all(delay <= 5.0 for delay in outages.values()), outages
