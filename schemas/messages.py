@@ -53,6 +53,9 @@ class TagRead(Message):
     peak_rssi_dbm: float = Field(ge=-200.0, le=50.0)
     doppler_hz: float | None = Field(default=None, ge=-1e4, le=1e4)
     user_memory: list[int] | None = Field(default=None, description="user-memory words (u16) read by an AccessSpec")
+    phase_missing: bool | None = Field(
+        default=None, description="true: the reader reported no RF phase (phase_rad is meaningless; not ranged)"
+    )
 
     @field_validator("user_memory")
     @classmethod

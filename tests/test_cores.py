@@ -539,3 +539,23 @@ def test_fleet_keys_files_are_private_and_well_formed(tmp_path):
     rotated.write_text(f'[keys]\nveh1 = {{ 0 = "{"aa" * 32}", 1 = "{"bb" * 32}" }}\n')
     rotated.chmod(0o600)
     assert load_fleet_keys(rotated).signing_key("veh1") == (1, b"\xbb" * 32)
+
+
+def test_reader_clock_steps_keep_read_spacing_and_reads_without_phase_are_flagged(site):
+    from rfidnav.services.reader_gateway.llrp import TagReport
+
+    core = ReaderGatewayCore(readers={"r": ReaderBinding("r", "rsu", "rsu1", FCC_HOP_TABLE_HZ)})
+
+    def convert(first_seen_us: int, phase_raw: int | None = 100):
+        report = TagReport(1, EPC, first_seen_us, 3, phase_raw, -6050, None, None)
+        [out] = core.convert("r", [report], 1.0)
+        return out.message
+
+    before = convert(20_000_000)
+    stepped = [convert(10_000_000), convert(10_010_000)]  # the reader's clock went back 10 s
+    assert stepped[0].time_s > before.time_s and core.clock_steps == 1
+    assert stepped[1].time_s - stepped[0].time_s == pytest.approx(0.010)  # spacing kept, not collapsed
+    blind = convert(10_020_000, phase_raw=None)
+    assert blind.phase_missing and core.diagnostics()["reads_without_phase"] == 1
+    ranging = RangingCore(site=site)
+    assert ranging.handle("rsu_tag_read", {"rsu": "rsu1"}, blind) == [] and ranging.rejected["no_phase"] == 1

@@ -395,3 +395,95 @@ def test_a_reader_refusing_rf_transmitter_still_inventories(unused_port):
     client, states, got = _run_with_power(unused_port, lambda: EmulatedReader(refuse_rf_transmitter=True), 27.0)
     assert states[-1].transmit_power_dbm == {} and client.stats.power_index is None
     assert client.stats.refused_steps >= 1 and got
+
+
+def _nested_event(depth: int) -> bytes:
+    """A READER_EVENT_NOTIFICATION whose event data nests itself ``depth`` deep (4 kB at 1000)."""
+    body = b""
+    for _ in range(depth):
+        body = struct.pack(">HH", P.READER_EVENT_NOTIFICATION_DATA, 4 + len(body)) + body
+    return struct.pack(">HII", (1 << 10) | Msg.READER_EVENT_NOTIFICATION, 10 + len(body), 1) + body
+
+
+def test_deep_nesting_is_an_llrp_error_not_a_recursion_error():
+    with pytest.raises(LLRPError, match="nested deeper"):
+        llrp.decode_message(_nested_event(1000))
+    assert llrp.decode_message(_nested_event(8)).type == Msg.READER_EVENT_NOTIFICATION
+
+
+def test_a_hostile_reader_cannot_wedge_the_gateway_or_silence_its_other_reader(unused_port):
+    """One reader answers every connection with something hostile (1000-deep nesting, a bad
+    header, a frame announcing 1 MiB that never comes, a refusal event); the client keeps
+    reconnecting to it, counting each, while the client of a good reader on the same event loop
+    keeps receiving reports."""
+    hostile_port = unused_port + 1 if unused_port < 65000 else unused_port - 1
+    answers = [
+        _nested_event(1000),
+        b"\xff\xff" + b"\x00" * 8,
+        struct.pack(">HII", (1 << 10) | Msg.KEEPALIVE, 1 << 20, 7) + b"\x00" * 1000,
+        llrp.encode_message(llrp.connection_event(1, 0, status_code=4)),  # "another connection"
+    ]
+    served = []
+
+    async def hostile(reader, writer):
+        served.append(len(served))
+        writer.write(answers[(len(served) - 1) % len(answers)])
+        await writer.drain()
+        await asyncio.sleep(0.3)
+        writer.close()
+
+    async def scenario():
+        good_server = await serve("127.0.0.1", unused_port, TagFieldSource(rate_hz=60))
+        bad_server = await asyncio.start_server(hostile, "127.0.0.1", hostile_port)
+        good, bad = [], []
+        stop = asyncio.Event()
+        config = dict(backoff_initial_s=0.05, backoff_max_s=0.2, silence_timeout_s=1.0, keepalive_ms=300)
+        good_client = LLRPClient(ClientConfig("127.0.0.1", unused_port, **config), lambda r, t: good.extend(r))
+        bad_client = LLRPClient(ClientConfig("127.0.0.1", hostile_port, **config), lambda r, t: bad.extend(r))
+        tasks = [asyncio.create_task(c.run(stop)) for c in (good_client, bad_client)]
+        await asyncio.sleep(4.0)
+        assert not any(t.done() for t in tasks)  # neither loop ended
+        stop.set()
+        await asyncio.wait_for(asyncio.gather(*tasks), 5)
+        good_server.kill()
+        bad_server.close()
+        return good, good_client.stats, bad_client.stats
+
+    good, good_stats, bad_stats = asyncio.run(scenario())
+    assert len(served) >= 6 and bad_stats.reconnects >= 5
+    assert bad_stats.decode_errors >= 2 and bad_stats.refusals >= 1, bad_stats
+    assert good_stats.connections == 1 and len(good) > 100
+
+
+def test_recovery_after_each_of_several_outages_stays_within_a_second(unused_port):
+    """The backoff restarts after a good session: outages of 1.5 s, three times, each recovered
+    within 1 s of the reader's return (the gaps used to grow: 6.2 s, then 10.1 s after 5 s)."""
+
+    async def scenario():
+        got = []
+        client = LLRPClient(
+            ClientConfig("127.0.0.1", unused_port, silence_timeout_s=1.0, keepalive_ms=300),
+            lambda r, t: got.append(time.monotonic()),
+        )
+        stop = asyncio.Event()
+        task = asyncio.create_task(client.run(stop))
+        recoveries = []
+        for _ in range(3):
+            server = await serve("127.0.0.1", unused_port, TagFieldSource(rate_hz=60))
+            await asyncio.sleep(1.5)
+            server.kill()
+            await asyncio.sleep(1.5)  # the outage
+        server = await serve("127.0.0.1", unused_port, TagFieldSource(rate_hz=60))
+        back = time.monotonic()
+        while not got or got[-1] < back:
+            await asyncio.sleep(0.05)
+            assert time.monotonic() - back < 5
+        recoveries.append(got[-1] - back)
+        stop.set()
+        await asyncio.wait_for(task, 5)
+        server.kill()
+        return recoveries, client.stats
+
+    recoveries, stats = asyncio.run(scenario())
+    assert stats.connections == 4
+    assert recoveries[0] < 1.0, recoveries

@@ -39,7 +39,7 @@ def test_a_stream_wedged_in_its_future_or_stepped_back_starts_again():
 
 
 def test_duplicates_are_named_and_idle_streams_evicted_and_the_table_capped():
-    clock: StreamClock[int] = StreamClock(max_streams=3, idle_s=10.0)
+    clock: StreamClock[int] = StreamClock(max_streams=3, idle_s=10.0, reclaim_idle_s=5.0)
     assert clock.admit(1, 0.0) is Admission.ACCEPTED
     assert clock.admit(1, 0.0) is Admission.DUPLICATE
     clock.admit(2, 1.0)
@@ -158,3 +158,15 @@ def test_schemas_bound_times_and_magnitudes(bad):
         TagRead(**tag_read_fields(1.0, **bad))
     with pytest.raises(ValidationError):
         TagRead(**tag_read_fields(1e11))
+
+
+def test_a_full_table_of_idle_streams_makes_room_for_a_new_one():
+    clock: StreamClock[str] = StreamClock(max_streams=3, reclaim_idle_s=1.0)
+    for n, t in enumerate((0.0, 0.1, 0.2)):  # e.g. a burst of fake EPCs, then silence
+        clock.admit(f"fake{n}", t)
+    assert clock.admit("busy", 0.3) is Admission.TABLE_FULL  # all heard within the last second
+    clock.admit("fake2", 2.0)  # one of them goes on: the others are now idle for over a second
+    assert clock.admit("real", 2.1) is Admission.ACCEPTED and clock.last_reclaimed == "fake0"
+    assert clock.admit("real2", 2.2) is Admission.ACCEPTED and clock.last_reclaimed == "fake1"
+    assert clock.admit("real3", 2.3) is Admission.TABLE_FULL  # fake2, real, real2: all recent
+    assert clock.reclaimed == 2

@@ -13,7 +13,11 @@ message at a time and says why it will not:
   ``step_back_s`` in its own past (``confirmations`` times in a row) has had its clock stepped
   back, or was wedged by one bad message: its state is dropped and it starts again
   (``Admission.rebased``).
-- ``table_full``: a new stream while ``max_streams`` are live and none is idle.
+- ``table_full``: a new stream while ``max_streams`` are live and even the least recently seen
+  of them was heard within ``reclaim_idle_s``. Otherwise that one makes room (``reclaimed``,
+  handed back as ``last_reclaimed``): a flood of fake EPCs then churns through the table among
+  itself, while a real tag, read many times a second, is never the least recent and a new real
+  tag still finds a place.
 
 Streams idle for ``idle_s`` of message time are evicted (``evictions_due`` hands their keys back
 so the core drops what it holds for them).
@@ -21,6 +25,7 @@ so the core drops what it holds for them).
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass, field
 from enum import Enum
@@ -49,10 +54,13 @@ class StreamClock(Generic[K]):
     confirmations: int = 5
     max_streams: int = 5000
     idle_s: float = 60.0
+    reclaim_idle_s: float = 1.0
     now_s: float | None = field(default=None, init=False)
     clock_steps: int = field(default=0, init=False)
     evicted: int = field(default=0, init=False)
-    _last: dict[K, float] = field(default_factory=dict, init=False)
+    reclaimed: int = field(default=0, init=False)
+    last_reclaimed: K | None = field(default=None, init=False)  # the stream the last admit dropped, if any
+    _last: OrderedDict[K, float] = field(default_factory=OrderedDict, init=False)  # least recently heard first
     _behind: dict[K, int] = field(default_factory=dict, init=False)  # consecutive reads far in the stream's past
     _ahead: list[float] = field(default_factory=list, init=False)  # consecutive future-dated times
     _since_sweep: int = field(default=0, init=False)
@@ -61,6 +69,7 @@ class StreamClock(Generic[K]):
         return len(self._last)
 
     def admit(self, key: K, time_s: float) -> Admission:
+        self.last_reclaimed = None
         if self.now_s is not None and time_s > self.now_s + self.future_tolerance_s:
             self._ahead.append(time_s)
             agreeing = max(self._ahead) - min(self._ahead) <= self.future_tolerance_s
@@ -85,9 +94,15 @@ class StreamClock(Generic[K]):
             self.clock_steps += 1
             verdict = Admission.REBASED
         elif last is None and len(self._last) >= self.max_streams:
-            return Admission.TABLE_FULL
+            oldest_key, oldest = next(iter(self._last.items()))
+            if self.now_s is not None and oldest >= self.now_s - self.reclaim_idle_s:
+                return Admission.TABLE_FULL
+            self.forget(oldest_key)
+            self.reclaimed += 1
+            self.last_reclaimed = oldest_key
         self._behind.pop(key, None)
         self._last[key] = time_s
+        self._last.move_to_end(key)
         self.now_s = time_s if self.now_s is None else max(self.now_s, time_s)
         return verdict
 

@@ -88,6 +88,8 @@ class RangingCore(CoreBase):
         for epc in self._velocities.evictions_due():
             self._velocity.pop(epc, None)
         admission = self._velocities.admit(report.epc, report.time_s)
+        if self._velocities.last_reclaimed is not None:
+            self._velocity.pop(self._velocities.last_reclaimed, None)
         if admission is Admission.OUT_OF_ORDER:
             return self.reject("superseded_velocity", f"{report.epc} t={report.time_s} is older than the last report")
         if not admission.admitted:
@@ -138,6 +140,8 @@ class RangingCore(CoreBase):
         )
 
     def _on_read(self, rsu_id: str, read: TagRead) -> list[Output]:
+        if read.phase_missing:
+            return self.reject("no_phase", f"{read.reader_id} {read.epc}: the reader sent no RF phase")
         antenna = self._antenna(rsu_id, read.antenna_id)
         if antenna is None:
             return self.reject("unknown_antenna", f"{rsu_id}/{read.antenna_id}")
@@ -145,6 +149,8 @@ class RangingCore(CoreBase):
         for gone in self._reads.evictions_due():
             self._rangers.pop(gone, None)
         admission = self._reads.admit(key, read.time_s)
+        if self._reads.last_reclaimed is not None:
+            self._rangers.pop(self._reads.last_reclaimed, None)
         if admission is Admission.REBASED:
             self._rangers.pop(
                 key, None
@@ -238,6 +244,7 @@ class RangingCore(CoreBase):
             "estimates": self.estimates,
             "tags_tracked": len(self._rangers),
             "tags_evicted": self._reads.evicted,
+            "tags_reclaimed": self._reads.reclaimed,
             "clock_steps": self._reads.clock_steps + self._velocities.clock_steps,
             "method": self.method,
         }

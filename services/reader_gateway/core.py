@@ -33,7 +33,7 @@ class TagReportLike(Protocol):
     @property
     def channel_index(self) -> int: ...
     @property
-    def phase_raw(self) -> int: ...
+    def phase_raw(self) -> int | None: ...
     @property
     def rssi_centi_dbm(self) -> int: ...
     @property
@@ -56,9 +56,13 @@ class ReaderBinding:
     antennas: frozenset[int] = frozenset()
 
 
+CLOCK_STEP_S = 0.5  # a reader time this far behind its last is a clock step, not reordering
+
+
 @dataclass
 class _ReaderClock:
     last_time_s: float = -math.inf
+    offset_s: float = 0.0  # added to the reader's time after it stepped back (see _to_tag_read)
 
 
 @dataclass
@@ -66,6 +70,7 @@ class ReaderGatewayCore(CoreBase):
     readers: dict[str, ReaderBinding] = field(default_factory=dict)
     reads_published: int = 0
     clock_steps: int = 0
+    no_phase: int = 0
     _clocks: dict[str, _ReaderClock] = field(default_factory=dict, init=False)
 
     def set_hop_table(self, reader_id: str, table_hz: tuple[float, ...]) -> None:
@@ -111,14 +116,23 @@ class ReaderGatewayCore(CoreBase):
         if not 1 <= report.channel_index <= len(binding.hop_table_hz):
             self.reject("bad_channel_index", f"{binding.reader_id} channel {report.channel_index}")
             return None
-        if not 0 <= report.phase_raw < PHASE_RAW_FULL_SCALE:
+        phase_missing = report.phase_raw is None
+        if not phase_missing and not 0 <= report.phase_raw < PHASE_RAW_FULL_SCALE:  # type: ignore[operator]
             self.reject("bad_phase", str(report.phase_raw))
             return None
-        time_s = report.first_seen_us / 1e6
+        if phase_missing:
+            self.no_phase += 1  # still published (its user memory may hold a velocity), flagged
+        time_s = report.first_seen_us / 1e6 + clock.offset_s
         if time_s <= clock.last_time_s:
-            # Reader clock stepped back (NTP correction, reboot): keep our time base monotonic.
-            self.clock_steps += 1
-            time_s = clock.last_time_s + 1e-6
+            if clock.last_time_s - time_s > CLOCK_STEP_S:
+                # The reader's clock stepped back (NTP correction, reboot): re-base it so its reads
+                # keep their spacing (forcing each to last + 1 us collapsed 10 s of reads into
+                # microseconds).
+                clock.offset_s += clock.last_time_s - time_s + 1e-3
+                self.clock_steps += 1
+                time_s = report.first_seen_us / 1e6 + clock.offset_s
+            else:  # reads reported a little out of order (antennas, report batching)
+                time_s = clock.last_time_s + 1e-6
         clock.last_time_s = time_s
         return TagRead(
             reader_id=binding.reader_id,
@@ -129,7 +143,8 @@ class ReaderGatewayCore(CoreBase):
             time_s=time_s,
             channel_index=report.channel_index,
             frequency_hz=binding.hop_table_hz[report.channel_index - 1],
-            phase_rad=report.phase_raw * 2 * math.pi / PHASE_RAW_FULL_SCALE,
+            phase_rad=0.0 if report.phase_raw is None else report.phase_raw * 2 * math.pi / PHASE_RAW_FULL_SCALE,
+            phase_missing=True if phase_missing else None,
             peak_rssi_dbm=report.rssi_centi_dbm / 100,
             doppler_hz=None if report.doppler_raw is None else report.doppler_raw / 16,
             user_memory=report.user_memory,
@@ -139,5 +154,6 @@ class ReaderGatewayCore(CoreBase):
         return {
             "reads_published": self.reads_published,
             "reader_clock_steps": self.clock_steps,
+            "reads_without_phase": self.no_phase,
             "readers": len(self.readers),
         }

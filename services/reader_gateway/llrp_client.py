@@ -38,7 +38,8 @@ class ClientConfig:
     silence_timeout_s: float = 6.0
     response_timeout_s: float = 5.0
     backoff_initial_s: float = 0.2
-    backoff_max_s: float = 5.0
+    # a TCP connect every second costs a LAN nothing and bounds recovery after an outage to ~1 s
+    backoff_max_s: float = 1.0
 
 
 @dataclass
@@ -50,7 +51,11 @@ class ClientStats:
     refused_steps: int = 0
     power_index: int | None = None  # the transmit power table entry in use, if one was set
     reports: int = 0
+    reader_errors: int = 0  # ERROR_MESSAGEs the reader sent unasked (e.g. to ENABLE_EVENTS_AND_REPORTS)
+    session_errors: int = 0  # sessions ended by anything unexpected (caught, counted, reconnected)
+    refusals: int = 0  # the reader refused the connection (another client holds it)
     last_gap_s: float = 0.0
+    last_input_at: float | None = None  # monotonic time of the last bytes from the reader
     disconnected_at: float | None = None
     last_error: str = ""
 
@@ -70,15 +75,27 @@ class LLRPClient:
     _writer: asyncio.StreamWriter | None = None
 
     async def run(self, stop: asyncio.Event) -> None:
+        """Connect, configure, receive, until ``stop``; whatever ends a session (a reader going
+        away, a malformed or hostile frame, a bug) is counted and followed by a reconnect: no
+        reader can end this loop. After a session that ran, the first retry comes at once."""
         backoff = self.config.backoff_initial_s
         while not stop.is_set():
+            ran = False
             try:
                 await self._session(stop)
-                backoff = self.config.backoff_initial_s
-            except (TimeoutError, OSError, SessionError, llrp.LLRPError) as exc:
-                self.stats.last_error = f"{type(exc).__name__}: {exc}"
+                ran = True
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - every failure of a session is a reconnect
+                ran = self.stats.connected
+                self.stats.last_error = f"{type(exc).__name__}: {exc}"[:300]
                 if isinstance(exc, llrp.LLRPError):
                     self.stats.decode_errors += 1
+                elif not isinstance(exc, (TimeoutError, OSError, SessionError)):
+                    self.stats.session_errors += 1
+                    log.exception("LLRP %s:%d: session failed unexpectedly", self.config.host, self.config.port)
+                if ran:
+                    backoff = self.config.backoff_initial_s
                 log.warning(
                     "LLRP %s:%d: %s; reconnecting in %.1f s",
                     self.config.host,
@@ -138,6 +155,7 @@ class LLRPClient:
         self._writer = writer
         frames = llrp.FrameBuffer()
         listener = asyncio.create_task(self._listen(reader, frames))
+        listener.add_done_callback(self._fail_waiting)
         try:
             await self._configure()
             self.stats.connected = True
@@ -211,6 +229,26 @@ class LLRPClient:
         self._send(llrp.simple(Msg.ENABLE_EVENTS_AND_REPORTS, self._id()))
         await self._request(llrp.simple(Msg.START_ROSPEC, self._id(), c.rospec_id))
 
+    def _fail_waiting(self, listener: asyncio.Task) -> None:
+        """The stream ended (a refusal, a bad frame, the reader gone): every request still
+        waiting for an answer fails now with the same reason, instead of at its timeout."""
+        if listener.cancelled() or listener.exception() is None:
+            return
+        for future in self._waiting.values():
+            if not future.done():
+                future.set_exception(listener.exception())  # type: ignore[arg-type]
+
+    def _on_event(self, message: Message) -> None:
+        """A ConnectionAttemptEvent other than success: the reader will not serve us (another
+        client holds it). Reconnect later instead of waiting out a response timeout."""
+        for data in llrp.iter_params(message.params, llrp.P.READER_EVENT_NOTIFICATION_DATA):
+            for event in llrp.iter_params(getattr(data, "children", ()), llrp.P.CONNECTION_ATTEMPT_EVENT):
+                fields = getattr(event, "fields", ())
+                status = int(fields[0]) if fields else 0
+                if status != 0:
+                    self.stats.refusals += 1
+                    raise SessionError(f"reader refused the connection (ConnectionAttemptEvent status {status})")
+
     async def _listen(self, reader: asyncio.StreamReader, frames: llrp.FrameBuffer) -> None:
         while True:
             try:
@@ -220,6 +258,7 @@ class LLRPClient:
             if not data:
                 raise SessionError("reader closed the connection")
             host_time = time.time()
+            self.stats.last_input_at = time.monotonic()
             for frame in frames.feed(data):
                 kind = ((frame[0] << 8) | frame[1]) & 0x3FF
                 if kind == Msg.RO_ACCESS_REPORT:
@@ -230,6 +269,13 @@ class LLRPClient:
                 message = llrp.decode_message(frame)
                 if message.type == Msg.KEEPALIVE:
                     self._send(llrp.simple(Msg.KEEPALIVE_ACK, message.id))
+                elif message.type == Msg.READER_EVENT_NOTIFICATION:
+                    self._on_event(message)
+                elif message.type == Msg.ERROR_MESSAGE and message.id not in self._waiting:
+                    self.stats.reader_errors += 1
+                    code, text = llrp.status_of(message)
+                    log.warning("LLRP %s:%d: reader error for message %d: %s (%d)",
+                                self.config.host, self.config.port, message.id, text, code)  # fmt: skip
                 elif message.id in self._waiting and message.type != Msg.READER_EVENT_NOTIFICATION:
                     future = self._waiting[message.id]
                     if not future.done():

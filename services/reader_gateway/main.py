@@ -12,6 +12,7 @@ import asyncio
 import queue
 import sys
 import threading
+import time
 
 from rfidnav.schemas.messages import ServiceHealth
 from rfidnav.services.reader_gateway.core import ReaderGatewayCore
@@ -86,9 +87,21 @@ def run_llrp(
     thread.start()
 
     def link_health(health: ServiceHealth) -> ServiceHealth:
+        """Per reader: whether its session is up, how long since it last sent anything, and what
+        went wrong; the state from those, not from a flag."""
         detail = dict(health.detail)
+        now = time.monotonic()
+        stale = False
         for reader_id, client in clients.items():
             stats = client.stats
+            age = None if stats.last_input_at is None else now - stats.last_input_at
+            stale = stale or age is None or age > client.config.silence_timeout_s
+            detail[f"{reader_id}.input_age_s"] = -1.0 if age is None else round(age, 2)
+            detail[f"{reader_id}.reader_errors"] = stats.reader_errors
+            detail[f"{reader_id}.session_errors"] = stats.session_errors
+            detail[f"{reader_id}.refusals"] = stats.refusals
+            if stats.last_error:
+                detail[f"{reader_id}.last_error"] = stats.last_error[:120]
             detail[f"{reader_id}.connected"] = int(stats.connected)
             detail[f"{reader_id}.reconnects"] = stats.reconnects
             detail[f"{reader_id}.decode_errors"] = stats.decode_errors
@@ -97,7 +110,7 @@ def run_llrp(
             if stats.power_index is not None:
                 detail[f"{reader_id}.power_index"] = stats.power_index
         state = health.state
-        if state == "running" and not all(c.stats.connected for c in clients.values()):
+        if state == "running" and (stale or not all(c.stats.connected for c in clients.values())):
             state = "degraded"
         return health.model_copy(update={"detail": detail, "state": state, "dropped": dropped[0]})
 
@@ -106,6 +119,9 @@ def run_llrp(
         with ServiceShell(ctx, core, journal=False, health_hook=link_health) as shell:
             log.info("reader_gateway: LLRP to %s", ", ".join(f"{r}@{h}:{p}" for r, (h, p, _) in endpoints.items()))
             while shell.running():
+                if not thread.is_alive():  # the LLRP loop itself ended: exit, and be restarted
+                    log.error("reader_gateway: the LLRP thread ended; exiting so the launcher restarts it")
+                    raise SystemExit(1)
                 while not hop_tables.empty():
                     reader_id, table = hop_tables.get_nowait()
                     shell.guarded(f"{reader_id} hop table", core.set_hop_table, reader_id, table)

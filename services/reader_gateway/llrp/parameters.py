@@ -247,7 +247,14 @@ def encode_fields(spec: tuple[str, ...], values: tuple) -> bytes:
 
 
 # -- parameters --------------------------------------------------------------------------------
-def decode_params(body: bytes, pos: int, end: int) -> tuple:
+MAX_DEPTH = 16  # LLRP's deepest real nesting is about 7 (ROSpec > AISpec > InventoryParameterSpec > ...)
+
+
+def decode_params(body: bytes, pos: int, end: int, depth: int = 0) -> tuple:
+    """The parameters in body[pos:end]; a frame nested deeper than MAX_DEPTH is refused (a 4 kB
+    frame nested 1000 deep used to end the connection loop with a RecursionError)."""
+    if depth > MAX_DEPTH:
+        raise LLRPError(f"parameters nested deeper than {MAX_DEPTH}")
     params: list[Param | TV] = []
     while pos < end:
         first = body[pos]
@@ -274,12 +281,12 @@ def decode_params(body: bytes, pos: int, end: int) -> tuple:
             raise LLRPError(f"TLV {kind} has reserved bits set")
         if length < 4 or pos + length > end:
             raise LLRPError(f"TLV {kind} length {length} does not fit its container")
-        params.append(_decode_tlv(kind, body, pos + 4, pos + length))
+        params.append(_decode_tlv(kind, body, pos + 4, pos + length, depth))
         pos += length
     return tuple(params)
 
 
-def _decode_tlv(kind: int, body: bytes, start: int, end: int) -> Param:
+def _decode_tlv(kind: int, body: bytes, start: int, end: int, depth: int) -> Param:
     if kind == P.CUSTOM:
         if start + 8 > end:
             raise LLRPError("custom parameter too short")
@@ -288,12 +295,12 @@ def _decode_tlv(kind: int, body: bytes, start: int, end: int) -> Param:
         if spec is None:
             return Param(kind, vendor=vendor, subtype=subtype, raw=bytes(body[start + 8 : end]))
         fields, pos = decode_fields(spec, body, start + 8, end)
-        return Param(kind, fields, decode_params(body, pos, end), vendor, subtype)
+        return Param(kind, fields, decode_params(body, pos, end, depth + 1), vendor, subtype)
     spec = FIELDS.get(kind)
     if spec is None:
         return Param(kind, raw=bytes(body[start:end]))  # unknown: skipped by its length, kept raw
     fields, pos = decode_fields(spec, body, start, end)
-    return Param(kind, fields, decode_params(body, pos, end))
+    return Param(kind, fields, decode_params(body, pos, end, depth + 1))
 
 
 def encode_param(p: Param | TV) -> bytes:

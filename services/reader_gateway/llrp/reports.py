@@ -77,7 +77,8 @@ def parse_tag_reports(frame: bytes) -> list[TagReport]:
 
 
 def _parse_tag_report(b: bytes, pos: int, end: int) -> TagReport:
-    antenna = channel = phase = 0
+    antenna = channel = 0
+    phase: int | None = None  # None: the reader sent no Impinj phase (extensions off, another reader)
     first_seen = rssi = 0
     doppler = memory = None
     epc = ""
