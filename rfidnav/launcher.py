@@ -373,13 +373,15 @@ def up(
         return 1
     from rfidnav.summary import print_summary
 
-    print_summary(out)
-    recordings = (
-        [_recording_name(out, i) for i in range(supervisor.children["recorder"].restarts + 1)]
-        if "recorder" in supervisor.children
-        else [out]
-    )
-    print("recording: " + "\n           ".join(str(p) for p in recordings if p.exists()) + f"\nlogs:      {log_dir}")
+    # every file of the run, in the order written: restarts of the recorder, and its rotations
+    restarts = supervisor.children["recorder"].restarts if "recorder" in supervisor.children else 0
+    recordings = []
+    for restart in range(restarts + 1):
+        first = _recording_name(out, restart)
+        recordings += [first] + sorted(first.parent.glob(f"{first.stem}.[0-9][0-9][0-9]{first.suffix}"))
+    recordings = [p for p in recordings if p.exists()]
+    print_summary(*recordings)
+    print("recording: " + "\n           ".join(str(p) for p in recordings) + f"\nlogs:      {log_dir}")
     if supervisor.events:
         print(f"rfidnav: {len(supervisor.events)} restart(s):")
         for event in supervisor.events:

@@ -64,7 +64,9 @@ def render(report: RunReport, console: Console) -> None:
     )
 
 
-def print_summary(path: str | Path) -> RunReport:
-    report = summarize(read_mcap(path))
+def print_summary(path: str | Path, *more: str | Path) -> RunReport:
+    """The summary of one recording, or of several files of one run read as one (a run whose
+    recorder was restarted or rotated writes more than one)."""
+    report = summarize(record for p in (path, *more) for record in read_mcap(p))
     render(report, Console(width=None if sys.stdout.isatty() else 140))
     return report

@@ -114,6 +114,7 @@ def test_killed_stopped_and_exited_services_are_restarted_and_forged_status_stop
                 launcher.kill()
     assert launcher.returncode == 3, out[-3000:]  # finished, with restarts
     assert "6 restart(s)" in out
+    assert "scenario finished: yes" in out  # the summary reads the run's files as one
     for reason in ("killed by signal SIGKILL", "no health for", "exited with code 0"):
         assert reason in out
     assert all(delay <= 5.0 for delay in outages.values()), outages
