@@ -225,10 +225,13 @@ def match_key(key: str) -> tuple[Topic, dict[str, str]] | None:
 
 
 def markdown_table() -> str:
-    rows = ["| topic | key expression | message | rate (Hz) | logged | what |", "| --- | --- | --- | --- | --- | --- |"]
+    rows = [
+        "| topic | key expression | message | rate (Hz) | logged | priority | congested remote link | what |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for t in TOPICS:
         rows.append(
             f"| {t.name} | `{t.key_template}` | `{t.model.schema_id()}` | "  # type: ignore[attr-defined]
-            f"{t.rate_hz:g} | {'yes' if t.logged else 'no'} | {t.description} |"
+            f"{t.rate_hz:g} | {'yes' if t.logged else 'no'} | {t.priority} | {t.across_hosts} | {t.description} |"
         )
     return "\n".join(rows)
