@@ -13,8 +13,14 @@ from rfidnav.services.registry import SERVICES, ProfileError, load_profile
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
+    import math
+
     from rfidnav.launcher import up
 
+    for flag, value in (("--speed", args.speed), ("--duration", args.duration)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            print(f"rfidnav: {flag} must be a positive number of seconds, not {value:g}", file=sys.stderr)
+            return 2
     return up(
         args.profile,
         name=args.name,
@@ -31,6 +37,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         secure=args.secure,
         certs=args.certs,
         zenoh_config=args.zenoh_config,
+        force=args.force,
     )
 
 
@@ -244,6 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("up", help="run a profile's services as separate processes (the sim profile: everything)")
     p.add_argument("--profile", default="sim")
     p.add_argument("--name", help="run name: the recording is <runs_dir>/<name>.mcap")
+    p.add_argument("--force", action="store_true", help="overwrite the recording of a run of the same --name")
     p.add_argument("--speed", type=float, help="sim seconds per wall second (default from the profile)")
     p.add_argument("--duration", type=float, help="override the scenario duration (s)")
     p.add_argument("--seed", type=int)

@@ -97,6 +97,23 @@ def free_port_block(count: int, attempts: int = 50) -> int:
     raise RuntimeError("no block of free loopback ports")
 
 
+def endpoint_in_use(endpoint: str) -> bool:
+    """Whether a tcp/tls endpoint's host:port cannot be listened on right now."""
+    import socket
+
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return False
+    with socket.socket(socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a closed run's TIME_WAIT is no conflict
+        try:
+            s.bind((host.strip("[]") or "0.0.0.0", int(port)))
+        except OSError:
+            return True
+    return False
+
+
 def host_instance(profile: LoadedProfile) -> str:
     """This host's instance id: the profile's RSU or vehicle id, else the host name (so health,
     liveliness and journal keys never collide across hosts)."""
@@ -253,17 +270,28 @@ def up(
     secure: bool = False,
     certs: str | None = None,
     zenoh_config: str | None = None,
+    force: bool = False,
 ) -> int:
     """Run a profile's services until the simulator finishes (sim) or the launcher is stopped.
     Exit codes: 0 finished, 3 finished but services were restarted (listed), 130 interrupted,
     1 start-up failed or the simulator itself crashed."""
     profile = load_profile(profile_name, site_override=site, scenario_override=scenario)
     endpoint = listen or (profile.profile.router_listen or ["tcp/127.0.0.1:7447"])[0]
+    if endpoint_in_use(endpoint):
+        print(
+            f"rfidnav: {endpoint} is already in use (another `rfidnav up`? `ss -ltnp` shows which process); "
+            "choose another with --listen tcp/127.0.0.1:PORT",
+            file=sys.stderr,
+        )
+        return 2
     run_name = name or time.strftime("run-%Y%m%dT%H%M%S", time.gmtime())
     runs = Path(runs_dir).resolve() if runs_dir else profile.runs_path()
     log_dir = runs / f"{run_name}.logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     out = runs / f"{run_name}.mcap"
+    if out.exists() and name and not force:
+        print(f"rfidnav: {out} exists; choose another --name, or --force to overwrite it", file=sys.stderr)
+        return 2
     services = [s for s in START_ORDER if s in profile.profile.services]
     me = instance or host_instance(profile)
     state = LiveState()

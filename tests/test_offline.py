@@ -264,3 +264,31 @@ def test_ground_models_agree_and_the_calibration_reports_both(sim_profile):
     both = calibrate(one, 4.0, (1.2, 1.2), ((two, 9.0),))
     assert both.residual_constant_rad is not None and both.residual_fresnel_rad is not None
     assert both.ground_model in ("constant", "fresnel")
+
+
+def test_up_refuses_nonsense_flags_a_taken_port_and_a_reused_name_in_one_line(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    def up(*flags):
+        done = subprocess.run(
+            [sys.executable, "-m", "rfidnav", "up", "--profile", "sim", "--runs-dir", str(tmp_path), "--quiet", *flags],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        return done.returncode, done.stderr.strip()
+
+    for flags in (["--speed", "0"], ["--speed", "-1"], ["--duration", "-5"], ["--speed", "nan"]):
+        code, err = up(*flags)
+        assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err, (flags, err)
+    (tmp_path / "taken.mcap").write_bytes(b"")
+    code, err = up("--name", "taken")
+    assert code == 2 and "--force" in err and "Traceback" not in err
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        code, err = up("--listen", f"tcp/127.0.0.1:{port}")
+    assert code == 2 and "already in use" in err and "--listen" in err and "Traceback" not in err
