@@ -29,7 +29,7 @@ from typing import Any
 import zenoh
 
 from rfidnav import router
-from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, ROOT, TOPICS, VERSION
+from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, ROOT, TOPICS, VERSION, topic
 from rfidnav.services.common.config import LoadedProfile
 
 BACKOFFICE = "backoffice"
@@ -55,34 +55,28 @@ def host_files(certs: Path, host: str) -> tuple[Path, Path, Path]:
     return paths
 
 
-def _key(template: str, site: str, **fields: str) -> str:
-    """A topic's key template with the site and given fields filled and '*' for the rest."""
-    import string
-
-    names = [f for _, f, _, _ in string.Formatter().parse(template) if f]
-    return template.format(**{n: fields.get(n, site if n == "site" else "*") for n in names})
+def _alive(site: str, instance: str = "*") -> str:
+    return LIVELINESS_TEMPLATE.format(site=site, service="*", instance=instance)
 
 
 def _own_keys(site: str, instance: str) -> list[str]:
     """A host's own health, journal and liveliness keys (its services run as its instance)."""
-    by_name = {t.name: t for t in TOPICS}
     return [
-        _key(by_name["health"].key_template, site, instance=instance),
-        _key(by_name["input_journal"].key_template, site, instance=instance),
-        _key(LIVELINESS_TEMPLATE, site, instance=instance),
+        topic("health").selector(site=site, instance=instance),
+        topic("input_journal").selector(site=site, instance=instance),
+        _alive(site, instance),
     ]
 
 
 def access_control(profile: LoadedProfile, instance: str) -> dict[str, Any]:
     site = profile.site.site_id
     sim_allowed = "sim" in profile.profile.services
-    by_name = {t.name: t for t in TOPICS}
     local = [
-        _key(t.key_template, site)
+        t.selector(site=site)
         for t in TOPICS
         if sim_allowed or not t.key_template.startswith(f"{ROOT}/{VERSION}/{{site}}/sim/")
     ]
-    local.append(_key(LIVELINESS_TEMPLATE, site))
+    local.append(_alive(site))
     rules: list[dict[str, Any]] = [
         _rule("declare", DECLARE, ["ingress", "egress"], [f"{ROOT}/{VERSION}/{site}/**"]),
         _rule("local", PUBLISH + RECEIVE, ["ingress", "egress"], local),
@@ -90,12 +84,12 @@ def access_control(profile: LoadedProfile, instance: str) -> dict[str, Any]:
     subjects: list[dict[str, Any]] = [{"id": "local", "interfaces": ["lo"]}]
     policies: list[dict[str, Any]] = [{"rules": ["declare", "local"], "subjects": ["local"]}]
     everything_real = [k for k in local if "/sim/" not in k]
-    tracks = [_key(by_name[t].key_template, site) for t in ("track", "location_fix")]
+    tracks = [topic(t).selector(site=site) for t in ("track", "location_fix")]
     vehicles = sorted(profile.fleet())
     for vehicle in vehicles:
-        own = [_key(by_name[t].key_template, site, vehicle=vehicle) for t in VEHICLE_TOPICS]
+        own = [topic(t).selector(site=site, vehicle=vehicle) for t in VEHICLE_TOPICS]
         own = [k for k in own if not k.endswith("/velocity/*")] + [
-            _key(by_name["velocity"].key_template, site, vehicle=vehicle, source="v2x")
+            topic("velocity").selector(site=site, vehicle=vehicle, source="v2x")
         ]
         rules.append(_rule(f"{vehicle}-publish", PUBLISH, ["ingress"], own + _own_keys(site, vehicle)))
         rules.append(_rule(f"{vehicle}-receive", RECEIVE, ["egress"], tracks + own + _own_keys(site, vehicle)))
@@ -104,8 +98,8 @@ def access_control(profile: LoadedProfile, instance: str) -> dict[str, Any]:
             {"rules": ["declare", f"{vehicle}-publish", f"{vehicle}-receive"], "subjects": [f"vehicle-{vehicle}"]}
         )
     for rsu in profile.site.rsus:
-        own = [_key(by_name[t].key_template, site, rsu=rsu.rsu_id) for t in RSU_TOPICS] + [
-            _key(by_name["velocity"].key_template, site, source="tag_memory")
+        own = [topic(t).selector(site=site, rsu=rsu.rsu_id) for t in RSU_TOPICS] + [
+            topic("velocity").selector(site=site, source="tag_memory")
         ]
         rules.append(_rule(f"{rsu.rsu_id}-publish", PUBLISH, ["ingress"], own + _own_keys(site, rsu.rsu_id)))
         rules.append(_rule(f"{rsu.rsu_id}-receive", RECEIVE, ["egress"], everything_real))

@@ -20,6 +20,7 @@ from rfidnav.schemas import messages as m
 ROOT = "rfidnav"
 VERSION = "v1"
 JSON_ENCODING = "application/json"
+MAX_PAYLOAD_BYTES = 1 << 20  # no bus message is near this; services and the recorder refuse bigger ones unparsed
 
 
 @dataclass(frozen=True)

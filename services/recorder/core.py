@@ -14,11 +14,10 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 from pydantic import ValidationError
 
-from rfidnav.schemas.topics import Topic, match_key
+from rfidnav.schemas.topics import MAX_PAYLOAD_BYTES, Topic, match_key
 from rfidnav.services.common.core import CoreBase
 
 PROFILE = "rfidnav"
-MAX_PAYLOAD_BYTES = 1 << 20  # no bus message is near this; a 10 MB payload is refused, not logged
 
 
 def schema_json(entry: Topic) -> bytes:

@@ -25,7 +25,7 @@ from typing import Any, TypeVar
 from pydantic import BaseModel, ValidationError
 
 from rfidnav.schemas.messages import InputJournal, ServiceHealth, input_digest
-from rfidnav.schemas.topics import liveliness_key, topic
+from rfidnav.schemas.topics import MAX_PAYLOAD_BYTES, liveliness_key, topic
 from rfidnav.services.common.core import CoreBase, Output
 from rfidnav.services.shell.bus import Bus, Inbox, Received, ZenohSettings, open_session
 
@@ -33,7 +33,6 @@ log = logging.getLogger("rfidnav")
 HEALTH_PERIOD_S = 1.0
 LOG_FIRST_REJECTIONS = 10
 JOURNAL_BATCH = 500  # digests per input_journal message at most (~10 kB of JSON)
-MAX_PAYLOAD_BYTES = 1 << 20  # no input is near this; bigger ones are refused before parsing
 _T = TypeVar("_T")
 
 
