@@ -6,6 +6,14 @@ BIN    := $(VENV)/bin
 
 .PHONY: demo test test-fast check format references clean
 
+# Independent LLRP client for the conformance tests. sllurp is GPL-3.0, so it lives in its own
+# environment, is run as a separate process, and is never imported by rfidnav.
+SLLURP := .venv-sllurp
+$(SLLURP)/bin/.installed:
+	$(PYTHON) -m venv $(SLLURP)
+	$(SLLURP)/bin/pip install --quiet sllurp==3.0.5
+	touch $@
+
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "rfidnav needs Python >= 3.11"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
@@ -16,7 +24,7 @@ $(BIN)/.installed: pyproject.toml
 demo: $(BIN)/.installed
 	$(BIN)/rfidnav up --profile sim
 
-test: $(BIN)/.installed
+test: $(BIN)/.installed $(SLLURP)/bin/.installed
 	$(BIN)/python -m pytest
 
 test-fast: $(BIN)/.installed
@@ -36,4 +44,4 @@ references: $(BIN)/.installed
 	$(BIN)/python -m tests.replay_references
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache .hypothesis .mypy_cache .ruff_cache build
+	rm -rf $(VENV) $(SLLURP) runs .pytest_cache .hypothesis .mypy_cache .ruff_cache build

@@ -11,10 +11,13 @@ baseline decodes and converts the same reports without any I/O, for the ratio.
 from __future__ import annotations
 
 import argparse
+import re
 import socket
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 from rfidnav.services.shell.bus import ZenohSettings, open_session
 
@@ -23,6 +26,23 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def batched_site(directory: Path, every_n: int = 64) -> Path:
+    """The demo site with its RSU readers batching ``every_n`` reads per report: a flood of
+    thousands of reads a second is what batching is for (the default, 1, is for latency)."""
+    from rfidnav.schemas.site import load_site
+
+    source = Path(__file__).resolve().parents[1] / "deploy" / "sites" / "demo.toml"
+    text = source.read_text()
+    batched = re.sub(r"reader = \{", f"reader = {{ report_every_n = {every_n},", text)
+    load_site(_write(directory / "site.toml", batched))  # still a valid site
+    return directory / "site.toml"
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text)
+    return path
 
 
 def baseline(reports_per_frame: int = 64, frames: int = 300) -> float:
@@ -52,7 +72,7 @@ def main() -> None:
     llrp_base, zenoh_port = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"
     count = [0]
-    with open_session(ZenohSettings(mode="router", listen=[endpoint])) as session:
+    with tempfile.TemporaryDirectory() as tmp, open_session(ZenohSettings(mode="router", listen=[endpoint])) as session:
         session.declare_subscriber(
             "rfidnav/v1/demo/rsu/*/antenna/*/tag_read", lambda s: count.__setitem__(0, count[0] + 1)
         )
@@ -69,6 +89,8 @@ def main() -> None:
                 "reader_gateway",
                 "--profile",
                 "rsu",
+                "--site",
+                str(batched_site(Path(tmp))),
                 "--llrp-port-base",
                 str(llrp_base),
                 "--connect",

@@ -82,7 +82,12 @@ class Road(_Strict):
 class ReaderConnection(_Strict):
     host: str = "127.0.0.1"
     port: int = Field(5084, ge=1, le=65535)
-    report_every_n: int = Field(64, ge=1, le=65535, description="tag reports batched per RO_ACCESS_REPORT")
+    # LLRP 1.0.1 has no report timeout: a reader holds reads until N have come, so N > 1 delays a
+    # slow pass's reads until later reads arrive (or for good, if none do). 1 reports each read
+    # at once; raise it only for a reader seeing thousands of reads a second.
+    report_every_n: int = Field(
+        1, ge=1, le=65535, description="tag reports per RO_ACCESS_REPORT (the reader holds reads until N)"
+    )
     tx_power_dbm: float | None = Field(None, description="transmit power; None leaves the reader's own setting")
     user_memory_words: int = Field(8, ge=0, le=32, description="EM4325 words read per singulation")
 

@@ -89,13 +89,20 @@ class Emulators:
     def stop(self) -> None:
         import asyncio
 
+        for reader_id, states in self.states.items():
+            offered = sum(s.reads_offered for s in states)
+            reported = sum(s.reads_reported for s in states)
+            log.info("sim: reader %s: %d connection(s), %d reads while connected, %d reported, %d dropped unsent",
+                     reader_id, len(states), offered, reported, self.sources[reader_id].dropped)  # fmt: skip
+
         async def shutdown() -> None:
             for server in self.servers:
-                server.kill()
+                server.kill()  # connections see their transport go and end by themselves ...
             tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
-            for task in tasks:
+            _, stuck = await asyncio.wait(tasks, timeout=1.0) if tasks else (set(), set())
+            for task in stuck:  # ... and what did not is cancelled
                 task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
+            await asyncio.gather(*stuck, return_exceptions=True)
             self.loop.stop()
 
         asyncio.run_coroutine_threadsafe(shutdown(), self.loop)

@@ -1,10 +1,13 @@
-"""An LLRP reader emulator: answers the conversation like an Impinj reader and streams reports.
+"""An LLRP reader emulator over TCP: one client at a time, like a reader, with the state machine
+of ``rfidnav.sim.emulated_reader`` behind it.
 
-``EmulatedReader`` is the pure state machine (decoded client messages in, frames out; tag reads
-in, RO_ACCESS_REPORT frames out), honouring the client's own ROSpec (antennas, report batching,
-content selector, Impinj phase/RSSI/Doppler switches) and AccessSpec (which user-memory words to
-read). ``serve`` is the asyncio TCP shell; tag reads come from a ``TagSource``: the simulator's
-RF model in the sim profile, or a small built-in field of tags for ``rfidnav sim reader``.
+``serve`` listens (5084 is LLRP's port). A second client while one is connected gets the standard
+ConnectionAttemptEvent refusal (status 2) and is closed; the connected one is told (status 4).
+A client that sends nothing for ``idle_timeout_s`` while no ROSpec runs, that stops answering
+keepalives, or that stops reading its reports, is disconnected, so a dead or hostile peer cannot
+hold the reader. Frames larger than ``max_frame_bytes`` or nested deeper than the codec allows are
+refused and logged. Tag reads come from a ``TagSource`` and are generated in real time for the
+connection that is inventorying: a client never receives reads from before its ROSpec started.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ import asyncio
 import logging
 import secrets
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -21,218 +24,27 @@ from typing import Protocol
 import numpy as np
 
 from rfidnav.schemas import velocity_block
-from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
 from rfidnav.schemas.scenario import RfParams
 from rfidnav.services.reader_gateway import llrp
-from rfidnav.services.reader_gateway.llrp import IMPINJ, Impinj, Message, Msg, P, Param
+from rfidnav.services.reader_gateway.llrp import Msg
+from rfidnav.sim.emulated_reader import EmulatedReader
 from rfidnav.sim.rf import RoadsideLink
+
+__all__ = [
+    "EmulatedReader",
+    "EmulatorServer",
+    "FloodSource",
+    "QueueTagSource",
+    "ShellLimits",
+    "TagFieldSource",
+    "serve",
+]
 
 log = logging.getLogger("rfidnav.emulator")
 
-
-@dataclass
-class _ReportConfig:
-    antennas: frozenset[int] = frozenset()  # empty: all
-    every_n: int = 1
-    phase: bool = False
-    peak_rssi: bool = False
-    doppler: bool = False
-
-
-@dataclass
-class _AccessConfig:
-    access_spec_id: int
-    op_spec_id: int
-    word_pointer: int
-    word_count: int
-    enabled: bool = False
-
-
-@dataclass
-class EmulatedReader:
-    hop_table_hz: tuple[float, ...] = FCC_HOP_TABLE_HZ
-    refuse_delete_all: bool = False  # a quirk some readers have: DELETE_ROSPEC 0 is refused
-    refuse_rf_transmitter: bool = False  # another: an RFTransmitter in the ROSpec is refused
-    power_table_dbm: tuple[float, ...] = tuple(10.0 + 0.25 * i for i in range(91))  # 10 .. 32.5 dBm
-    transmit_power_dbm: dict[int, float] = field(default_factory=dict)  # antenna -> set power
-    extensions: bool = False
-    rospecs: dict[int, tuple[_ReportConfig, bool]] = field(default_factory=dict)  # id -> (config, enabled)
-    running: int | None = None
-    access: dict[int, _AccessConfig] = field(default_factory=dict)
-    keepalive_ms: int = 0
-    _next_id: int = 1000
-    _pending: list[bytes] = field(default_factory=list)
-
-    def _msg_id(self) -> int:
-        self._next_id += 1
-        return self._next_id
-
-    def connected(self, utc_us: int) -> bytes:
-        return llrp.encode_message(llrp.connection_event(self._msg_id(), utc_us))
-
-    def handle(self, m: Message) -> list[bytes]:
-        """One client message -> the frames a reader answers with."""
-        out = self._answer(m)
-        return [llrp.encode_message(out)] if out is not None else []
-
-    def _answer(self, m: Message) -> Message | None:
-        if m.type == Msg.KEEPALIVE_ACK:
-            return None
-        if m.type == Msg.CUSTOM_MESSAGE and m.vendor == IMPINJ and m.subtype == Impinj.ENABLE_EXTENSIONS:
-            self.extensions = True
-            return llrp.response(m)
-        if m.type == Msg.GET_READER_CAPABILITIES:
-            return llrp.capabilities_response(m, self.hop_table_hz, self.power_table_dbm)
-        if m.type == Msg.SET_READER_CONFIG:
-            if m.fields and m.fields[0] & 0x80:
-                self.rospecs.clear()
-                self.access.clear()
-                self.running = None
-            spec = m.find(P.KEEPALIVE_SPEC)
-            if isinstance(spec, Param) and spec.fields[0] == 1:
-                self.keepalive_ms = spec.fields[1]
-            return llrp.response(m)
-        if m.type == Msg.ADD_ROSPEC:
-            spec = m.find(P.ROSPEC)
-            if not isinstance(spec, Param):
-                return llrp.response(m, 101, "ADD_ROSPEC without a ROSpec")
-            powers = self._transmit_powers(spec)
-            if powers and self.refuse_rf_transmitter:
-                return llrp.response(m, 101, "RFTransmitter not supported")
-            if any(not 1 <= index <= len(self.power_table_dbm) for index in powers.values()):
-                return llrp.response(m, 101, "TransmitPower index out of the table")
-            self.transmit_power_dbm.update({a: self.power_table_dbm[i - 1] for a, i in powers.items()})
-            self.rospecs[spec.fields[0]] = (self._report_config(spec), False)
-            return llrp.response(m)
-        if m.type in (Msg.ENABLE_ROSPEC, Msg.START_ROSPEC, Msg.DISABLE_ROSPEC, Msg.STOP_ROSPEC, Msg.DELETE_ROSPEC):
-            spec_id = m.fields[0]
-            if m.type == Msg.DELETE_ROSPEC and spec_id == 0:
-                if self.refuse_delete_all:
-                    return llrp.response(m, 100, "ROSpec 0 not supported")
-                self.rospecs.clear()
-                self.running = None
-                return llrp.response(m)
-            if spec_id not in self.rospecs:
-                return llrp.response(m, 100, f"no ROSpec {spec_id}")
-            config, enabled = self.rospecs[spec_id]
-            if m.type == Msg.ENABLE_ROSPEC:
-                self.rospecs[spec_id] = (config, True)
-            elif m.type == Msg.START_ROSPEC:
-                if not enabled:
-                    return llrp.response(m, 100, "ROSpec not enabled")
-                self.running = spec_id
-            elif m.type in (Msg.STOP_ROSPEC, Msg.DISABLE_ROSPEC):
-                self.running = None if self.running == spec_id else self.running
-                if m.type == Msg.DISABLE_ROSPEC:
-                    self.rospecs[spec_id] = (config, False)
-            else:
-                del self.rospecs[spec_id]
-                self.running = None if self.running == spec_id else self.running
-            return llrp.response(m)
-        if m.type == Msg.ADD_ACCESSSPEC:
-            spec = m.find(P.ACCESSSPEC)
-            read = None
-            if isinstance(spec, Param):
-                command = spec.find(P.ACCESS_COMMAND)
-                read = command.find(P.C1G2_READ) if isinstance(command, Param) else None
-            if not isinstance(read, Param) or (read.fields[2] >> 6) != 3:
-                return llrp.response(m, 100, "only C1G2Read of user memory is supported")
-            assert isinstance(spec, Param)  # (the command was found inside it)
-            op_spec_id, _, _, pointer, count = read.fields
-            self.access[spec.fields[0]] = _AccessConfig(spec.fields[0], op_spec_id, pointer, count)
-            return llrp.response(m)
-        if m.type in (Msg.ENABLE_ACCESSSPEC, Msg.DELETE_ACCESSSPEC):
-            spec_id = m.fields[0]
-            if m.type == Msg.DELETE_ACCESSSPEC and spec_id == 0:
-                self.access.clear()
-            elif spec_id not in self.access:
-                return llrp.response(m, 100, f"no AccessSpec {spec_id}")
-            elif m.type == Msg.ENABLE_ACCESSSPEC:
-                self.access[spec_id].enabled = True
-            else:
-                del self.access[spec_id]
-            return llrp.response(m)
-        if m.type == Msg.ENABLE_EVENTS_AND_REPORTS:
-            return None  # no response is defined for it
-        if m.type == Msg.CLOSE_CONNECTION:
-            self.running = None
-            return llrp.response(m)
-        return Message(Msg.ERROR_MESSAGE, m.id, (), (llrp.status(108, f"message type {m.type} unsupported"),))
-
-    @staticmethod
-    def _transmit_powers(spec: Param) -> dict[int, int]:
-        """antenna -> power table index, from the ROSpec's AntennaConfiguration parameters."""
-        powers = {}
-        ai = spec.find(P.AISPEC)
-        inventory = ai.find(P.INVENTORY_PARAMETER_SPEC) if isinstance(ai, Param) else None
-        for config in inventory.children if isinstance(inventory, Param) else ():
-            if isinstance(config, Param) and config.type == P.ANTENNA_CONFIGURATION:
-                transmitter = config.find(P.RF_TRANSMITTER)
-                if isinstance(transmitter, Param):
-                    powers[config.fields[0]] = transmitter.fields[2]
-        return powers
-
-    def _report_config(self, spec: Param) -> _ReportConfig:
-        config = _ReportConfig()
-        ai = spec.find(P.AISPEC)
-        if isinstance(ai, Param):
-            antennas = ai.fields[0]
-            config.antennas = frozenset() if 0 in antennas else frozenset(antennas)
-        report = spec.find(P.RO_REPORT_SPEC)
-        if isinstance(report, Param):
-            config.every_n = max(int(report.fields[1]), 1)
-            impinj = report.find(P.CUSTOM, Impinj.TAG_REPORT_CONTENT_SELECTOR)
-            if isinstance(impinj, Param):
-                for child in impinj.children:
-                    on = bool(child.fields and child.fields[0])
-                    if child.subtype == Impinj.ENABLE_RF_PHASE_ANGLE:
-                        config.phase = on
-                    elif child.subtype == Impinj.ENABLE_PEAK_RSSI:
-                        config.peak_rssi = on
-                    elif child.subtype == Impinj.ENABLE_RF_DOPPLER:
-                        config.doppler = on
-        return config
-
-    def reports(self, reads: list) -> list[bytes]:
-        """Tag reads (with the tag's whole user memory) -> RO_ACCESS_REPORT frames per the ROSpec."""
-        if self.running is None or not reads:
-            return []
-        config, _ = self.rospecs[self.running]
-        access = next((a for a in self.access.values() if a.enabled), None)
-        ext = self.extensions
-        encoded = []
-        for r in reads:
-            if config.antennas and r.antenna_id not in config.antennas:
-                continue
-            memory = None
-            if access is not None and r.user_memory is not None:
-                words = list(r.user_memory[access.word_pointer : access.word_pointer + access.word_count])
-                memory = words + [0] * (access.word_count - len(words))
-            view = llrp.TagReport(
-                r.antenna_id,
-                r.epc,
-                r.first_seen_us,
-                r.channel_index,
-                r.phase_raw,
-                r.rssi_centi_dbm,
-                r.doppler_raw,
-                memory,
-            )
-            encoded.append(
-                llrp.encode_tag_report(
-                    view,
-                    phase=ext and config.phase,
-                    peak_rssi=ext and config.peak_rssi,
-                    doppler=ext and config.doppler,
-                    access_spec_id=None if access is None else access.access_spec_id,
-                    op_spec_id=1 if access is None else access.op_spec_id,
-                )
-            )
-        n = config.every_n
-        return [llrp.ro_access_report(self._msg_id(), encoded[i : i + n]) for i in range(0, len(encoded), n)]
-
-    def keepalive(self) -> bytes:
-        return llrp.encode_message(Message(Msg.KEEPALIVE, self._msg_id()))
+# A reader reads only while it inventories: a source asked after a long pause generates at most
+# this much catch-up, never the whole pause.
+MAX_CATCH_UP_S = 0.25
 
 
 class TagSource(Protocol):
@@ -241,11 +53,18 @@ class TagSource(Protocol):
 
 @dataclass
 class QueueTagSource:
-    """Reads pushed by the simulator's world (its thread), taken by the emulator's report loop."""
+    """Reads pushed by the simulator's world (its thread), taken by the emulator's report loop.
+    Bounded: with no client taking them, the oldest go (counted in ``dropped``). Reads from
+    before a client's ROSpec started are the state machine's to drop, not this queue's: the
+    world's thread may run ahead of the emulator's by more than a report period."""
 
-    pending: deque = field(default_factory=deque)
+    pending: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    dropped: int = 0
 
     def push(self, reads: list) -> None:
+        overflow = len(self.pending) + len(reads) - (self.pending.maxlen or 0)
+        if overflow > 0:
+            self.dropped += overflow
         self.pending.extend(reads)
 
     def take(self, now_us: int) -> list:
@@ -292,7 +111,7 @@ class TagFieldSource:
         if self._last_us is None:
             self._last_us = now_us
             return []
-        dt = (now_us - self._last_us) / 1e6
+        dt = min((now_us - self._last_us) / 1e6, MAX_CATCH_UP_S)
         self._last_us = now_us
         reads = []
         for epc, distance in zip(self.epcs, self.distances_m):
@@ -328,6 +147,7 @@ class FloodSource:
         if self._last_us is None:
             self._last_us = now_us
             return []
+        self._last_us = max(self._last_us, now_us - int(MAX_CATCH_UP_S * 1e6))
         count = int((now_us - self._last_us) / 1e6 * self.rate_hz)
         if count <= 0:
             return []
@@ -352,54 +172,107 @@ class FloodSource:
         return out
 
 
+@dataclass(frozen=True)
+class ShellLimits:
+    idle_timeout_s: float = 30.0  # silence from a client with no ROSpec running
+    keepalive_misses: int = 3  # keepalives a client may leave unanswered
+    drain_timeout_s: float = 5.0  # a client that stops reading its reports for this long is dropped
+    max_frame_bytes: int = 65536  # no client message is near this; a reader's reports are not limited
+    report_period_s: float = 0.02
+
+
+@dataclass
+class EmulatorStats:
+    connections: int = 0
+    refused_connections: int = 0  # a second client while one was connected
+    disconnects: Counter = field(default_factory=Counter)  # why the emulator ended a connection
+    refused_requests: Counter = field(default_factory=Counter)  # "message type:status" summed over connections
+
+
 async def serve_connection(
     reader: asyncio.StreamReader,
     writer: asyncio.StreamWriter,
     state: EmulatedReader,
     source: TagSource,
     clock_us: Callable[[], int],
-    report_period_s: float = 0.02,
-) -> None:
-    frames = llrp.FrameBuffer()
-    writer.write(state.connected(clock_us()))
-    await writer.drain()
-    stop = asyncio.Event()
+    limits: ShellLimits = ShellLimits(),
+) -> str:
+    """Serve one client until it goes or must go; returns why the connection ended."""
+    frames = llrp.FrameBuffer(max_bytes=limits.max_frame_bytes)
+    last_input = time.monotonic()
+    closing = asyncio.Event()
+    reason = "client closed"
+
+    async def send(chunks: list[bytes]) -> None:
+        for chunk in chunks:
+            writer.write(chunk)
+        await asyncio.wait_for(writer.drain(), limits.drain_timeout_s)
 
     async def stream() -> None:
+        nonlocal reason
         last_keepalive = time.monotonic()
-        while not stop.is_set():
-            await asyncio.sleep(report_period_s)
-            for frame in state.reports(source.take(clock_us())):
-                writer.write(frame)
-            if state.keepalive_ms and time.monotonic() - last_keepalive > state.keepalive_ms / 1000:
-                last_keepalive = time.monotonic()
-                writer.write(state.keepalive())
-            await writer.drain()
+        while not closing.is_set():
+            await asyncio.sleep(limits.report_period_s)
+            now = time.monotonic()
+            out = state.advance(clock_us(), source.take(clock_us()))
+            if state.keepalive_ms and now - last_keepalive > state.keepalive_ms / 1000:
+                last_keepalive = now
+                out.append(state.keepalive())
+            try:
+                await send(out)
+            except TimeoutError:
+                reason = "client stopped reading"
+                break
+            silent = now - last_input
+            if state.keepalive_ms and silent > limits.keepalive_misses * state.keepalive_ms / 1000 + 1.0:
+                reason = "keepalives unanswered"
+                break
+            if not state.keepalive_ms and state.running is None and silent > limits.idle_timeout_s:
+                reason = "idle"
+                break
+        closing.set()
 
+    await send([state.connected(clock_us())])
     task = asyncio.create_task(stream())
+    reading = None
     try:
-        while True:
-            data = await reader.read(65536)
+        while not closing.is_set():
+            reading = asyncio.ensure_future(reader.read(65536))
+            done, _ = await asyncio.wait({reading, task}, return_when=asyncio.FIRST_COMPLETED)
+            if reading not in done:
+                break
+            data = reading.result()
             if not data:
                 break
+            last_input = time.monotonic()
             try:
-                for frame in frames.feed(data):
-                    for answer in state.handle(llrp.decode_message(frame)):
-                        writer.write(answer)
-            except llrp.LLRPError as exc:
-                log.warning("emulator: malformed frame from client (%s); closing", exc)
+                chunks = frames.feed(data)
+            except llrp.LLRPError as exc:  # the stream cannot be re-synchronised: end it
+                log.warning("emulator: unframeable bytes from the client (%s); closing", exc)
+                reason = "unframeable bytes"
                 break
-            await writer.drain()
-    except (ConnectionError, asyncio.IncompleteReadError):
-        pass
+            out: list[bytes] = []
+            for frame in chunks:
+                try:
+                    message = llrp.decode_message(frame)
+                except llrp.LLRPError as exc:  # framed but not decodable: refuse it, keep serving
+                    out.append(state.refuse_frame(llrp.HEADER.unpack_from(frame, 0)[2], str(exc)))
+                    continue
+                out += state.handle(message, clock_us())
+                if message.type == Msg.CLOSE_CONNECTION:
+                    closing.set()
+                    reason = "client closed"
+            await send(out)
+    except (ConnectionError, asyncio.IncompleteReadError, TimeoutError):
+        reason = "connection lost"
     finally:
-        stop.set()
-        task.cancel()
-        try:
-            await task
-        except (asyncio.CancelledError, ConnectionError):
-            pass
+        closing.set()
+        for pending in (task, reading):
+            if pending is not None and not pending.done():
+                pending.cancel()
+        await asyncio.gather(task, return_exceptions=True)
         writer.close()
+    return reason
 
 
 @dataclass
@@ -408,6 +281,7 @@ class EmulatorServer:
 
     server: asyncio.base_events.Server
     writers: set = field(default_factory=set)
+    stats: EmulatorStats = field(default_factory=EmulatorStats)
 
     def kill(self) -> None:
         self.server.close()
@@ -427,22 +301,51 @@ class EmulatorServer:
 async def serve(
     host: str,
     port: int,
-    source: TagSource,
+    source: TagSource | Callable[[], TagSource],
     clock_us: Callable[[], int] | None = None,
     reader_factory: Callable[[], EmulatedReader] = EmulatedReader,
+    limits: ShellLimits = ShellLimits(),
 ) -> EmulatorServer:
-    """Listen like a reader on host:port (5084 is LLRP's port). One state machine per connection."""
+    """Listen like a reader on host:port. Each connection starts from factory defaults (as after
+    a reboot) with its own state machine, and its own tag source when ``source`` is a factory."""
     clock = clock_us or (lambda: int(time.time() * 1e6))
-    writers: set = set()
+    current: list[tuple[asyncio.StreamWriter, EmulatedReader]] = []
+    emulator = EmulatorServer(None)  # type: ignore[arg-type]
 
     async def on_client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        writers.add(writer)
+        emulator.writers.add(writer)
         try:
-            await serve_connection(reader, writer, reader_factory(), source, clock)
+            if current:  # one client at a time: the standard refusal, and the holder is told
+                emulator.stats.refused_connections += 1
+                holder_writer, holder = current[0]
+                log.warning("emulator: refused a second client from %s", writer.get_extra_info("peername"))
+                writer.write(llrp.encode_message(llrp.connection_event(1, clock(), 2)))
+                holder_writer.write(llrp.encode_message(llrp.connection_event(holder._msg_id(), clock(), 4)))
+                await asyncio.wait_for(writer.drain(), 1.0)
+                return
+            state = reader_factory()
+            current.append((writer, state))
+            emulator.stats.connections += 1
+            own_source = source if hasattr(source, "take") else source()
+            try:
+                why = await serve_connection(reader, writer, state, own_source, clock, limits)
+            except Exception:  # noqa: BLE001 - one connection's failure never stops the reader
+                log.exception("emulator: connection failed")
+                why = "emulator error"
+            finally:
+                current.clear()
+                emulator.stats.refused_requests.update(state.refusals)
+            emulator.stats.disconnects[why] += 1
+            if why not in ("client closed", "connection lost"):
+                log.warning("emulator: ended the connection: %s", why)
+        except (ConnectionError, TimeoutError):
+            pass
         finally:
-            writers.discard(writer)
+            emulator.writers.discard(writer)
+            writer.close()
 
-    return EmulatorServer(await asyncio.start_server(on_client, host, port), writers)
+    emulator.server = await asyncio.start_server(on_client, host, port)
+    return emulator
 
 
 def run_standalone(host: str, port: int, tags: int = 3, rate_hz: float = 30.0, flood_hz: float = 0.0) -> None:
@@ -452,18 +355,22 @@ def run_standalone(host: str, port: int, tags: int = 3, rate_hz: float = 30.0, f
         if tags <= 6
         else tuple(float(d) for d in np.linspace(3, 40, tags))
     )
-    source: TagFieldSource | FloodSource = (
-        FloodSource(flood_hz) if flood_hz else TagFieldSource(distances_m=distances, rate_hz=rate_hz)
-    )
+    key = secrets.token_bytes(32)
+    first = TagFieldSource(distances_m=distances, rate_hz=rate_hz, velocity_key=key)
+
+    def new_source() -> TagSource:  # each connection's reads start when it connects
+        if flood_hz:
+            return FloodSource(flood_hz)
+        return TagFieldSource(distances_m=distances, rate_hz=rate_hz, velocity_key=key)
 
     async def main() -> None:
-        server = await serve(host, port, source)
+        server = await serve(host, port, new_source)
         print(
             f"LLRP reader emulator on {host}:{port}: "
             + (
                 f"{flood_hz:.0f} reads/s flood"
-                if isinstance(source, FloodSource)
-                else f"{len(distances)} tags, velocity record in {source.epcs[0]}"
+                if flood_hz
+                else f"{len(distances)} tags, velocity record in {first.epcs[0]}"
             )
             + "; Ctrl-C stops",
             flush=True,

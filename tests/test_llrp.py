@@ -232,16 +232,19 @@ def test_emulator_honours_the_clients_rospec_and_accessspec():
     for m in client_messages()[:11]:
         if m.type == Msg.ADD_ROSPEC:
             m = llrp.add_rospec(m.id, llrp.rospec(14, (2,), 2))
-        reader.handle(m)
+        reader.handle(m, 1_000)
     assert reader.running == 14 and reader.extensions
     reads = [
-        report(antenna_id=1),
-        report(antenna_id=2, user_memory=[9, 8, 7, 6, 5, 4]),
-        report(antenna_id=2),
-        report(antenna_id=2),
+        report(antenna_id=1, first_seen_us=2_000),
+        report(antenna_id=2, first_seen_us=2_000, user_memory=[9, 8, 7, 6, 5, 4]),
+        report(antenna_id=2, first_seen_us=2_000),
+        report(antenna_id=2, first_seen_us=2_000),
+        report(antenna_id=2, first_seen_us=500),  # before the ROSpec started: never reported
     ]
-    frames = reader.reports(reads)
-    assert len(frames) == 2  # three reads on antenna 2, two per report
+    frames = reader.advance(3_000, reads)
+    assert len(frames) == 1  # three reads on antenna 2, two per report: the third is held ...
+    frames += [f for f in reader.handle(llrp.simple(Msg.STOP_ROSPEC, 12, 14), 4_000) if f[1] == Msg.RO_ACCESS_REPORT]
+    assert len(frames) == 2  # ... until the ROSpec ends
     parsed = [r for f in frames for r in llrp.parse_tag_reports(f)]
     assert len(parsed) == 3 and all(r.antenna_id == 2 for r in parsed)
     assert parsed[0].user_memory == [9, 8, 7, 6, 5]  # the five words the AccessSpec asked for
@@ -249,12 +252,14 @@ def test_emulator_honours_the_clients_rospec_and_accessspec():
 
 def test_emulator_quirks_and_unsupported_messages():
     reader = EmulatedReader(refuse_delete_all=True)
-    [answer] = reader.handle(llrp.simple(Msg.DELETE_ROSPEC, 5, 0))
+    [answer] = reader.handle(llrp.simple(Msg.DELETE_ROSPEC, 5, 0), 0)
     assert llrp.status_of(llrp.decode_message(answer))[0] == 100
-    [answer] = reader.handle(Message(Msg.START_ROSPEC, 6, (99,)))
-    assert llrp.status_of(llrp.decode_message(answer))[0] != 0
-    [answer] = reader.handle(Message(2, 7, (b"\x00",)))  # GET_READER_CONFIG: not emulated
+    [answer] = reader.handle(Message(Msg.START_ROSPEC, 6, (99,)), 0)
+    assert llrp.status_of(llrp.decode_message(answer))[0] == 101  # M_FieldError: no such ROSpec
+    [answer] = reader.handle(Message(Msg.GET_REPORT + 7, 7, (b"",)), 0)  # no such message type
     assert llrp.decode_message(answer).type == Msg.ERROR_MESSAGE
+    assert llrp.status_of(llrp.decode_message(answer))[0] == 109  # M_UnsupportedMessage
+    assert sum(reader.refusals.values()) == 3
 
 
 async def _run_client_against(port: int, seconds: float, quirky: bool = False):
@@ -344,7 +349,7 @@ def test_a_malformed_frame_from_the_reader_resets_the_connection(unused_port):
                 if not data:
                     break
                 for frame in frames.feed(data):
-                    for answer in state.handle(llrp.decode_message(frame)):
+                    for answer in state.handle(llrp.decode_message(frame), 0):
                         writer.write(answer)
                     if state.running is not None and len(connections) == 1:
                         writer.write(b"\x04\x3d\x00\x00\x00\x20\x00\x00\x00\x01" + b"\xff" * 22)  # garbage body
@@ -421,7 +426,7 @@ def test_a_hostile_reader_cannot_wedge_the_gateway_or_silence_its_other_reader(u
         _nested_event(1000),
         b"\xff\xff" + b"\x00" * 8,
         struct.pack(">HII", (1 << 10) | Msg.KEEPALIVE, 1 << 20, 7) + b"\x00" * 1000,
-        llrp.encode_message(llrp.connection_event(1, 0, status_code=4)),  # "another connection"
+        llrp.encode_message(llrp.connection_event(1, 0, status_code=2)),  # "another client holds it"
     ]
     served = []
 

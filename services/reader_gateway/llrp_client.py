@@ -54,6 +54,7 @@ class ClientStats:
     reader_errors: int = 0  # ERROR_MESSAGEs the reader sent unasked (e.g. to ENABLE_EVENTS_AND_REPORTS)
     session_errors: int = 0  # sessions ended by anything unexpected (caught, counted, reconnected)
     refusals: int = 0  # the reader refused the connection (another client holds it)
+    intrusions: int = 0  # the reader said another client tried to connect while we held it
     last_gap_s: float = 0.0
     last_input_at: float | None = None  # monotonic time of the last bytes from the reader
     disconnected_at: float | None = None
@@ -239,13 +240,18 @@ class LLRPClient:
                 future.set_exception(listener.exception())  # type: ignore[arg-type]
 
     def _on_event(self, message: Message) -> None:
-        """A ConnectionAttemptEvent other than success: the reader will not serve us (another
-        client holds it). Reconnect later instead of waiting out a response timeout."""
+        """A ConnectionAttemptEvent refusal (status 1-3: another client holds the reader): reconnect
+        later instead of waiting out a response timeout. Status 4 tells the client that holds the
+        reader that someone else tried: logged and counted, the session goes on."""
         for data in llrp.iter_params(message.params, llrp.P.READER_EVENT_NOTIFICATION_DATA):
             for event in llrp.iter_params(getattr(data, "children", ()), llrp.P.CONNECTION_ATTEMPT_EVENT):
                 fields = getattr(event, "fields", ())
                 status = int(fields[0]) if fields else 0
-                if status != 0:
+                if status == 4:
+                    self.stats.intrusions += 1
+                    log.warning("LLRP %s:%d: another client tried to connect to the reader",
+                                self.config.host, self.config.port)  # fmt: skip
+                elif status != 0:
                     self.stats.refusals += 1
                     raise SessionError(f"reader refused the connection (ConnectionAttemptEvent status {status})")
 
@@ -259,13 +265,17 @@ class LLRPClient:
                 raise SessionError("reader closed the connection")
             host_time = time.time()
             self.stats.last_input_at = time.monotonic()
+            # A reader reporting every read (N = 1) sends many small frames per TCP read: they go
+            # on as one batch, so the per-batch cost downstream is paid once per read() call.
+            batch: list = []
             for frame in frames.feed(data):
                 kind = ((frame[0] << 8) | frame[1]) & 0x3FF
                 if kind == Msg.RO_ACCESS_REPORT:
-                    reports = llrp.parse_tag_reports(frame)
-                    self.stats.reports += len(reports)
-                    self.on_reports(reports, host_time)
+                    batch += llrp.parse_tag_reports(frame)
                     continue
+                if batch:  # keep reports and other messages in the order they came
+                    self._deliver(batch, host_time)
+                    batch = []
                 message = llrp.decode_message(frame)
                 if message.type == Msg.KEEPALIVE:
                     self._send(llrp.simple(Msg.KEEPALIVE_ACK, message.id))
@@ -280,3 +290,9 @@ class LLRPClient:
                     future = self._waiting[message.id]
                     if not future.done():
                         future.set_result(message)
+            if batch:
+                self._deliver(batch, host_time)
+
+    def _deliver(self, reports: list, host_time: float) -> None:
+        self.stats.reports += len(reports)
+        self.on_reports(reports, host_time)

@@ -20,6 +20,7 @@ class LLRPError(ValueError):
 class FrameBuffer:
     """Byte stream -> complete LLRP frames. A header that cannot be right raises LLRPError."""
 
+    max_bytes: int = MAX_MESSAGE_BYTES  # a frame announcing more is refused before it arrives
     _buffer: bytearray = field(default_factory=bytearray)
 
     def feed(self, data: bytes) -> list[bytes]:
@@ -29,7 +30,7 @@ class FrameBuffer:
             word, length, _ = HEADER.unpack_from(self._buffer, 0)
             if (word >> 10) & 0x7 != VERSION or word >> 13:
                 raise LLRPError(f"bad LLRP header word 0x{word:04x}")
-            if not HEADER.size <= length <= MAX_MESSAGE_BYTES:
+            if not HEADER.size <= length <= self.max_bytes:
                 raise LLRPError(f"implausible LLRP length {length}")
             if len(self._buffer) < length:
                 break

@@ -22,9 +22,11 @@ from rfidnav.services.reader_gateway.llrp.parameters import (
 
 class Msg:
     GET_READER_CAPABILITIES = 1
+    GET_READER_CONFIG = 2
     SET_READER_CONFIG = 3
     CLOSE_CONNECTION_RESPONSE = 4
     GET_READER_CAPABILITIES_RESPONSE = 11
+    GET_READER_CONFIG_RESPONSE = 12
     SET_READER_CONFIG_RESPONSE = 13
     CLOSE_CONNECTION = 14
     ADD_ROSPEC = 20
@@ -33,18 +35,25 @@ class Msg:
     STOP_ROSPEC = 23
     ENABLE_ROSPEC = 24
     DISABLE_ROSPEC = 25
+    GET_ROSPECS = 26
     ADD_ROSPEC_RESPONSE = 30
     DELETE_ROSPEC_RESPONSE = 31
     START_ROSPEC_RESPONSE = 32
     STOP_ROSPEC_RESPONSE = 33
     ENABLE_ROSPEC_RESPONSE = 34
     DISABLE_ROSPEC_RESPONSE = 35
+    GET_ROSPECS_RESPONSE = 36
     ADD_ACCESSSPEC = 40
     DELETE_ACCESSSPEC = 41
     ENABLE_ACCESSSPEC = 42
+    DISABLE_ACCESSSPEC = 43
+    GET_ACCESSSPECS = 44
     ADD_ACCESSSPEC_RESPONSE = 50
     DELETE_ACCESSSPEC_RESPONSE = 51
     ENABLE_ACCESSSPEC_RESPONSE = 52
+    DISABLE_ACCESSSPEC_RESPONSE = 53
+    GET_ACCESSSPECS_RESPONSE = 54
+    GET_REPORT = 60
     RO_ACCESS_REPORT = 61
     KEEPALIVE = 62
     READER_EVENT_NOTIFICATION = 63
@@ -56,6 +65,7 @@ class Msg:
 
 RESPONSE_OF = {
     Msg.GET_READER_CAPABILITIES: Msg.GET_READER_CAPABILITIES_RESPONSE,
+    Msg.GET_READER_CONFIG: Msg.GET_READER_CONFIG_RESPONSE,
     Msg.SET_READER_CONFIG: Msg.SET_READER_CONFIG_RESPONSE,
     Msg.ADD_ROSPEC: Msg.ADD_ROSPEC_RESPONSE,
     Msg.DELETE_ROSPEC: Msg.DELETE_ROSPEC_RESPONSE,
@@ -63,9 +73,12 @@ RESPONSE_OF = {
     Msg.STOP_ROSPEC: Msg.STOP_ROSPEC_RESPONSE,
     Msg.ENABLE_ROSPEC: Msg.ENABLE_ROSPEC_RESPONSE,
     Msg.DISABLE_ROSPEC: Msg.DISABLE_ROSPEC_RESPONSE,
+    Msg.GET_ROSPECS: Msg.GET_ROSPECS_RESPONSE,
     Msg.ADD_ACCESSSPEC: Msg.ADD_ACCESSSPEC_RESPONSE,
     Msg.DELETE_ACCESSSPEC: Msg.DELETE_ACCESSSPEC_RESPONSE,
     Msg.ENABLE_ACCESSSPEC: Msg.ENABLE_ACCESSSPEC_RESPONSE,
+    Msg.DISABLE_ACCESSSPEC: Msg.DISABLE_ACCESSSPEC_RESPONSE,
+    Msg.GET_ACCESSSPECS: Msg.GET_ACCESSSPECS_RESPONSE,
     Msg.CLOSE_CONNECTION: Msg.CLOSE_CONNECTION_RESPONSE,
 }
 
@@ -73,6 +86,7 @@ RESPONSE_OF = {
 # Message fixed fields before parameters (custom messages: vendor u32, subtype u8, then per subtype)
 MESSAGE_FIELDS: dict[int, tuple[str, ...]] = {
     Msg.GET_READER_CAPABILITIES: ("u8",),
+    Msg.GET_READER_CONFIG: ("u16", "u8", "u16", "u16"),  # antenna, requested data, GPI port, GPO port
     Msg.SET_READER_CONFIG: ("u8",),
     Msg.DELETE_ROSPEC: ("u32",),
     Msg.START_ROSPEC: ("u32",),
@@ -81,6 +95,7 @@ MESSAGE_FIELDS: dict[int, tuple[str, ...]] = {
     Msg.DISABLE_ROSPEC: ("u32",),
     Msg.DELETE_ACCESSSPEC: ("u32",),
     Msg.ENABLE_ACCESSSPEC: ("u32",),
+    Msg.DISABLE_ACCESSSPEC: ("u32",),
 }
 IMPINJ_MESSAGE_FIELDS = {Impinj.ENABLE_EXTENSIONS: ("u32",), Impinj.ENABLE_EXTENSIONS_RESPONSE: ()}
 
@@ -102,8 +117,8 @@ class Message:
 # Message types whose body is fixed fields (MESSAGE_FIELDS) then parameters; others stay raw.
 # fmt: off
 PARAMETER_MESSAGES = {
-    1, 3, 4, 11, 13, 14, 20, 21, 22, 23, 24, 25, 30, 31, 32, 33, 34, 35,
-    40, 41, 42, 50, 51, 52, 61, 62, 63, 64, 72, 100,
+    1, 2, 3, 4, 11, 12, 13, 14, 20, 21, 22, 23, 24, 25, 26, 30, 31, 32, 33, 34, 35, 36,
+    40, 41, 42, 43, 44, 50, 51, 52, 53, 54, 60, 61, 62, 63, 64, 72, 100,
 }
 # fmt: on
 
@@ -230,7 +245,7 @@ def accessspec(
 ) -> Param:
     """Read ``word_count`` words of user memory (bank 3) with every singulation."""
     # MB=1 (EPC bank), match, pointer 0, empty mask and data: matches every tag
-    target = Param(P.C1G2_TARGET_TAG, (bytes([0x40 | 0x20, 0, 0, 0, 0, 0, 0]),))
+    target = Param(P.C1G2_TARGET_TAG, (0x40 | 0x20, 0, (0, b""), (0, b"")))
     tag_spec = Param(P.C1G2_TAG_SPEC, (), (target,))
     read = Param(P.C1G2_READ, (op_spec_id, 0, 3 << 6, word_pointer, word_count))
     command = Param(P.ACCESS_COMMAND, (), (tag_spec, read))
@@ -244,6 +259,25 @@ def add_accessspec(msg_id: int, spec: Param) -> Message:
 
 
 # -- what a reader sends -------------------------------------------------------------------------
+class Status:
+    """LLRPStatus codes (LLRP 1.0.1 section 14.2.2.1)."""
+
+    SUCCESS = 0
+    PARAMETER_ERROR = 100
+    FIELD_ERROR = 101
+    UNEXPECTED_PARAMETER = 102
+    MISSING_PARAMETER = 103
+    DUPLICATE_PARAMETER = 104
+    OVERFLOW_PARAMETER = 105
+    OVERFLOW_FIELD = 106
+    UNKNOWN_PARAMETER = 107
+    UNKNOWN_FIELD = 108
+    UNSUPPORTED_MESSAGE = 109
+    UNSUPPORTED_VERSION = 110
+    UNSUPPORTED_PARAMETER = 111
+    DEVICE_ERROR = 401
+
+
 def response(request: Message, code: int = 0, text: str = "") -> Message:
     if request.type == Msg.CUSTOM_MESSAGE:
         return Message(
@@ -251,21 +285,103 @@ def response(request: Message, code: int = 0, text: str = "") -> Message:
         )
     kind = RESPONSE_OF.get(request.type)
     if kind is None:
-        return Message(Msg.ERROR_MESSAGE, request.id, (), (status(108 if code == 0 else code, text or "unsupported"),))
+        return Message(
+            Msg.ERROR_MESSAGE, request.id, (), (status(code or Status.UNSUPPORTED_MESSAGE, text or "unsupported"),)
+        )
     return Message(kind, request.id, (), (status(code, text),))
 
 
-def capabilities_response(
-    request: Message, hop_table_hz: tuple[float, ...], power_table_dbm: tuple[float, ...] = ()
-) -> Message:
-    table = Param(P.FREQUENCY_HOP_TABLE, (1, 0, tuple(int(round(f / 1000)) for f in hop_table_hz)))
-    powers = tuple(
-        Param(P.TRANSMIT_POWER_LEVEL_TABLE_ENTRY, (i + 1, int(round(dbm * 100))))
-        for i, dbm in enumerate(power_table_dbm)
+@dataclass(frozen=True)
+class ReaderIdentity:
+    """What a reader says about itself in its capabilities (the emulator's defaults: an
+    Impinj-like four-port reader; numbers a client may check, not claims about a product)."""
+
+    antennas: int = 4
+    gpis: int = 4
+    gpos: int = 4
+    manufacturer: int = IMPINJ  # IANA private enterprise number
+    model: int = 2001002
+    firmware: str = "rfidnav-emulator-1.0"
+    max_rospecs: int = 8
+    max_accessspecs: int = 8
+    # (mode id, Miller M: 0 FM0 .. 3 M8, backscatter rate bps, PIE x1000, min Tari ns, max Tari ns)
+    rf_modes: tuple[tuple[int, int, int, int, int, int], ...] = (
+        (0, 0, 640_000, 1500, 6250, 6250),
+        (1, 1, 640_000, 1500, 6250, 6250),
+        (2, 2, 274_000, 2000, 20_000, 20_000),
+        (3, 3, 170_600, 2000, 20_000, 20_000),
     )
-    band = Param(P.UHF_BAND_CAPABILITIES, (), powers + (Param(P.FREQUENCY_INFORMATION, (0x80,), (table,)),))
-    regulatory = Param(P.REGULATORY_CAPABILITIES, (840, 1), (band,))  # USA, FCC part 15
-    return Message(Msg.GET_READER_CAPABILITIES_RESPONSE, request.id, (), (status(), regulatory))
+
+
+class Capability:
+    """GET_READER_CAPABILITIES RequestedData values."""
+
+    ALL = 0
+    GENERAL_DEVICE = 1
+    LLRP = 2
+    REGULATORY = 3
+    AIR_PROTOCOL = 4
+
+
+def capabilities_response(
+    request: Message,
+    hop_table_hz: tuple[float, ...],
+    power_table_dbm: tuple[float, ...] = (),
+    identity: ReaderIdentity = ReaderIdentity(),
+) -> Message:
+    """The answer to GET_READER_CAPABILITIES, with the sections its RequestedData asks for."""
+    requested = request.fields[0] if request.fields else Capability.ALL
+    if requested > Capability.AIR_PROTOCOL:
+        return Message(
+            Msg.GET_READER_CAPABILITIES_RESPONSE,
+            request.id,
+            (),
+            (status(Status.FIELD_ERROR, f"RequestedData {requested} is not defined"),),
+        )
+    sections: list[Param] = []
+    if requested in (Capability.ALL, Capability.GENERAL_DEVICE):
+        antennas = range(1, identity.antennas + 1)
+        sensitivity = (Param(P.RECEIVE_SENSITIVITY_TABLE_ENTRY, (1, 0)),)  # index 1: the reader's maximum
+        per_antenna = tuple(Param(P.PER_ANTENNA_AIR_PROTOCOL, (a, b"\x01")) for a in antennas)  # C1G2
+        gpio = Param(P.GPIO_CAPABILITIES, (identity.gpis, identity.gpos))
+        flags = 0x8000 | 0x4000  # CanSetAntennaProperties, HasUTCClockCapability
+        sections.append(
+            Param(
+                P.GENERAL_DEVICE_CAPABILITIES,
+                (identity.antennas, flags, identity.manufacturer, identity.model, identity.firmware),
+                sensitivity + (gpio,) + per_antenna,
+            )
+        )
+    if requested in (Capability.ALL, Capability.LLRP):
+        sections.append(
+            Param(
+                P.LLRP_CAPABILITIES,
+                # flags: none of RF survey, buffer warning, client op specs, state-aware singulation,
+                # event holding; 8 priority levels; ROSpecs, specs per ROSpec, InventoryParameterSpecs
+                # per AISpec, AccessSpecs, OpSpecs per AccessSpec
+                (0, 8, 0, identity.max_rospecs, 1, 1, identity.max_accessspecs, 1),
+            )
+        )
+    if requested in (Capability.ALL, Capability.REGULATORY):
+        table = Param(P.FREQUENCY_HOP_TABLE, (1, 0, tuple(int(round(f / 1000)) for f in hop_table_hz)))
+        powers = tuple(
+            Param(P.TRANSMIT_POWER_LEVEL_TABLE_ENTRY, (i + 1, int(round(dbm * 100))))
+            for i, dbm in enumerate(power_table_dbm)
+        )
+        modes = tuple(
+            # DR 64/3, M, PR-ASK forward link, multi-interrogator spectral mask, BDR, PIE, Tari min/max/step
+            Param(P.UHF_C1G2_RF_MODE_TABLE_ENTRY, (mode, 0x80, m, 0, 2, bdr, pie, tari_min, tari_max, 0))
+            for mode, m, bdr, pie, tari_min, tari_max in identity.rf_modes
+        )
+        band = Param(
+            P.UHF_BAND_CAPABILITIES,
+            (),
+            powers + (Param(P.FREQUENCY_INFORMATION, (0x80,), (table,)), Param(P.UHF_C1G2_RF_MODE_TABLE, (), modes)),
+        )
+        sections.append(Param(P.REGULATORY_CAPABILITIES, (840, 1), (band,)))  # USA, FCC part 15
+    if requested in (Capability.ALL, Capability.AIR_PROTOCOL):
+        sections.append(Param(P.C1G2_LLRP_CAPABILITIES, (0, 1)))  # no block ops, one Select filter per query
+    return Message(Msg.GET_READER_CAPABILITIES_RESPONSE, request.id, (), (status(), *sections))
 
 
 def hop_table_hz(m: Message) -> tuple[float, ...]:

@@ -30,7 +30,12 @@ class P:
     SPEC_INDEX = 14
     ACCESSSPEC_ID = 16
     UTC_TIMESTAMP = 128
+    UPTIME = 129
     GENERAL_DEVICE_CAPABILITIES = 137
+    RECEIVE_SENSITIVITY_TABLE_ENTRY = 139
+    PER_ANTENNA_AIR_PROTOCOL = 140
+    GPIO_CAPABILITIES = 141
+    LLRP_CAPABILITIES = 142
     REGULATORY_CAPABILITIES = 143
     UHF_BAND_CAPABILITIES = 144
     FREQUENCY_INFORMATION = 146
@@ -39,24 +44,48 @@ class P:
     ROSPEC = 177
     RO_BOUNDARY_SPEC = 178
     ROSPEC_START_TRIGGER = 179
+    PERIODIC_TRIGGER_VALUE = 180
+    GPI_TRIGGER_VALUE = 181
     ROSPEC_STOP_TRIGGER = 182
     AISPEC = 183
     AISPEC_STOP_TRIGGER = 184
+    TAG_OBSERVATION_TRIGGER = 185
     INVENTORY_PARAMETER_SPEC = 186
+    RF_SURVEY_SPEC = 187
+    LOOP_SPEC = 355
     ACCESSSPEC = 207
     ACCESSSPEC_STOP_TRIGGER = 208
     ACCESS_COMMAND = 209
+    LLRP_CONFIGURATION_STATE_VALUE = 217
+    IDENTIFICATION = 218
+    GPO_WRITE_DATA = 219
     KEEPALIVE_SPEC = 220
+    ANTENNA_PROPERTIES = 221
     ANTENNA_CONFIGURATION = 222
+    RF_RECEIVER = 223
     RF_TRANSMITTER = 224
+    GPI_PORT_CURRENT_STATE = 225
+    EVENTS_AND_REPORTS = 226
     RO_REPORT_SPEC = 237
     TAG_REPORT_CONTENT_SELECTOR = 238
     ACCESS_REPORT_SPEC = 239
     TAG_REPORT_DATA = 240
     EPC_DATA = 241
+    READER_EVENT_NOTIFICATION_SPEC = 244
+    EVENT_NOTIFICATION_STATE = 245
     READER_EVENT_NOTIFICATION_DATA = 246
+    GPI_EVENT = 248
+    ROSPEC_EVENT = 249
+    AISPEC_EVENT = 254
     CONNECTION_ATTEMPT_EVENT = 256
+    CONNECTION_CLOSE_EVENT = 257
     LLRP_STATUS = 287
+    FIELD_ERROR = 288
+    PARAMETER_ERROR = 289
+    C1G2_LLRP_CAPABILITIES = 327
+    UHF_C1G2_RF_MODE_TABLE = 328
+    UHF_C1G2_RF_MODE_TABLE_ENTRY = 329
+    C1G2_INVENTORY_COMMAND = 330
     C1G2_TAG_SPEC = 338
     C1G2_TARGET_TAG = 339
     C1G2_READ = 341
@@ -102,8 +131,8 @@ TV_SIZES = {
 _TV_FORMATS = {2: "H", 8: "Q", 1: "b", 4: "I", 12: "12s"}
 
 # Fixed fields of TLV parameters, decoded before any sub-parameters.
-# u8 u16 u32 u64 s16 | u16v: u16 count + u16 items | u32v | utf8v: u16 length + text | bitv: u16 bit
-# count + bytes | rest: all remaining bytes (leaf parameters whose body we keep opaque)
+# u8 u16 u32 u64 s16 | u8v: u16 count + bytes | u16v: u16 count + u16 items | u32v | utf8v: u16
+# length + text | bitv: u16 bit count + bytes | rest: all remaining bytes (leaf parameters whose body we keep opaque)
 FIELDS: dict[int, tuple[str, ...]] = {
     P.UTC_TIMESTAMP: ("u64",),
     P.REGULATORY_CAPABILITIES: ("u16", "u16"),
@@ -111,7 +140,35 @@ FIELDS: dict[int, tuple[str, ...]] = {
     P.TRANSMIT_POWER_LEVEL_TABLE_ENTRY: ("u16", "s16"),
     P.FREQUENCY_INFORMATION: ("u8",),
     P.FREQUENCY_HOP_TABLE: ("u8", "u8", "u32v"),
-    P.GENERAL_DEVICE_CAPABILITIES: ("rest",),
+    P.UPTIME: ("u64",),
+    # max antennas, flags (CanSetAntennaProperties, HasUTCClock), manufacturer, model, firmware
+    P.GENERAL_DEVICE_CAPABILITIES: ("u16", "u16", "u32", "u32", "utf8v"),
+    P.RECEIVE_SENSITIVITY_TABLE_ENTRY: ("u16", "s16"),
+    P.PER_ANTENNA_AIR_PROTOCOL: ("u16", "u8v"),
+    P.GPIO_CAPABILITIES: ("u16", "u16"),
+    P.LLRP_CAPABILITIES: ("u8", "u8", "u16", "u32", "u32", "u32", "u32", "u32"),
+    P.PERIODIC_TRIGGER_VALUE: ("u32", "u32"),
+    P.GPI_TRIGGER_VALUE: ("u16", "u8", "u32"),
+    P.TAG_OBSERVATION_TRIGGER: ("u8", "u8", "u16", "u16", "u16", "u32"),
+    P.LLRP_CONFIGURATION_STATE_VALUE: ("u32",),
+    P.IDENTIFICATION: ("u8", "u8v"),
+    P.GPO_WRITE_DATA: ("u16", "u8"),
+    P.ANTENNA_PROPERTIES: ("u8", "u16", "s16"),
+    P.RF_RECEIVER: ("u16",),
+    P.GPI_PORT_CURRENT_STATE: ("u16", "u8", "u8"),
+    P.EVENTS_AND_REPORTS: ("u8",),
+    P.READER_EVENT_NOTIFICATION_SPEC: (),
+    P.EVENT_NOTIFICATION_STATE: ("u16", "u8"),
+    P.GPI_EVENT: ("u16", "u8"),
+    P.ROSPEC_EVENT: ("u8", "u32", "u32"),
+    P.AISPEC_EVENT: ("u8", "u32", "u16"),
+    P.CONNECTION_CLOSE_EVENT: (),
+    P.FIELD_ERROR: ("u16", "u16"),
+    P.PARAMETER_ERROR: ("u16", "u16"),
+    P.C1G2_LLRP_CAPABILITIES: ("u8", "u16"),
+    P.UHF_C1G2_RF_MODE_TABLE: (),
+    # mode id, DR/EPC HAG T&C bits, M, forward link modulation, spectral mask, BDR, PIE, Tari min/max/step
+    P.UHF_C1G2_RF_MODE_TABLE_ENTRY: ("u32", "u8", "u8", "u8", "u8", "u32", "u32", "u32", "u32", "u32"),
     P.ROSPEC: ("u32", "u8", "u8"),
     P.RO_BOUNDARY_SPEC: (),
     P.ROSPEC_START_TRIGGER: ("u8",),
@@ -134,7 +191,7 @@ FIELDS: dict[int, tuple[str, ...]] = {
     P.CONNECTION_ATTEMPT_EVENT: ("u16",),
     P.LLRP_STATUS: ("u16", "utf8v"),
     P.C1G2_TAG_SPEC: (),
-    P.C1G2_TARGET_TAG: ("rest",),
+    P.C1G2_TARGET_TAG: ("u8", "u16", "bitv", "bitv"),  # MB and Match bits, bit pointer, mask, data
     P.C1G2_READ: ("u16", "u32", "u8", "u16", "u16"),
     P.C1G2_EPC_MEMORY_SELECTOR: ("u8",),
     P.C1G2_READ_OP_SPEC_RESULT: ("u8", "u16", "u16v"),
@@ -203,6 +260,12 @@ def decode_fields(spec: tuple[str, ...], body: bytes, pos: int, end: int) -> tup
                     raise LLRPError("array runs past its parameter")
                 values.append(tuple(struct.unpack_from(f">{count}{'H' if size == 2 else 'I'}", body, pos + 2)))
                 pos += 2 + count * size
+            elif kind == "u8v":
+                (count,) = struct.unpack_from(">H", body, pos)
+                if pos + 2 + count > end:
+                    raise LLRPError("byte array runs past its parameter")
+                values.append(bytes(body[pos + 2 : pos + 2 + count]))
+                pos += 2 + count
             elif kind == "utf8v":
                 (count,) = struct.unpack_from(">H", body, pos)
                 if pos + 2 + count > end:
@@ -235,6 +298,8 @@ def encode_fields(spec: tuple[str, ...], values: tuple) -> bytes:
             out += struct.pack(f">H{len(value)}H", len(value), *value)
         elif kind == "u32v":
             out += struct.pack(f">H{len(value)}I", len(value), *value)
+        elif kind == "u8v":
+            out += struct.pack(">H", len(value)) + bytes(value)
         elif kind == "utf8v":
             data = value.encode()
             out += struct.pack(">H", len(data)) + data

@@ -137,6 +137,24 @@ def _parse_tag_report(b: bytes, pos: int, end: int) -> TagReport:
     return TagReport(antenna, epc, first_seen, channel, phase, rssi, doppler, memory)
 
 
+# TagReportContentSelector bits (the u16 of parameter 238): which optional fields a report carries
+class Content:
+    ROSPEC_ID = 1 << 15
+    SPEC_INDEX = 1 << 14
+    INVENTORY_PARAMETER_SPEC_ID = 1 << 13
+    ANTENNA_ID = 1 << 12
+    CHANNEL_INDEX = 1 << 11
+    PEAK_RSSI = 1 << 10
+    FIRST_SEEN = 1 << 9
+    LAST_SEEN = 1 << 8
+    TAG_SEEN_COUNT = 1 << 7
+    ACCESSSPEC_ID = 1 << 6
+
+
+# What the gateway asks for, and what a report carries when no selector is given
+GATEWAY_CONTENT = Content.ANTENNA_ID | Content.CHANNEL_INDEX | Content.PEAK_RSSI | Content.FIRST_SEEN
+
+
 def encode_tag_report(
     r,
     phase: bool = True,
@@ -144,26 +162,52 @@ def encode_tag_report(
     doppler: bool = True,
     access_spec_id: int | None = None,
     op_spec_id: int = 1,
+    content: int = GATEWAY_CONTENT | Content.ACCESSSPEC_ID,
+    rospec_id: int = 0,
+    inventory_spec_id: int = 1,
+    read_result: int = 0,
+    pc_and_crc: tuple[int, int] | None = None,
 ) -> bytes:
-    """One TagReportData as an Impinj reader sends it (EPC-96 when the EPC is 96 bits)."""
+    """One TagReportData as an Impinj reader sends it (EPC-96 when the EPC is 96 bits), with the
+    optional fields ``content`` selects, in the order LLRP lays them out.
+
+    ``access_spec_id`` set: an AccessSpec ran, and its C1G2ReadOpSpecResult follows (``read_result``
+    0 with the words of ``r.user_memory``, or an error code with none). ``pc_and_crc``: the tag's
+    PC and CRC, for a C1G2EPCMemorySelector that asked for them.
+    """
     epc = bytes.fromhex(r.epc)
-    parts = [
-        b"\x8d" + epc if len(epc) == 12 else struct.pack(">HHH", P.EPC_DATA, 6 + len(epc), len(epc) * 8) + epc,
-        struct.pack(">BH", 0x80 | P.ANTENNA_ID, r.antenna_id),
-        struct.pack(">Bb", 0x80 | P.PEAK_RSSI, max(-128, min(127, round(r.rssi_centi_dbm / 100)))),
-        struct.pack(">BH", 0x80 | P.CHANNEL_INDEX, r.channel_index),
-        struct.pack(">BQ", 0x80 | P.FIRST_SEEN_UTC, r.first_seen_us),
-    ]
+    parts = [b"\x8d" + epc if len(epc) == 12 else struct.pack(">HHH", P.EPC_DATA, 6 + len(epc), len(epc) * 8) + epc]
+    if content & Content.ROSPEC_ID:
+        parts.append(struct.pack(">BI", 0x80 | P.ROSPEC_ID, rospec_id))
+    if content & Content.SPEC_INDEX:
+        parts.append(struct.pack(">BH", 0x80 | P.SPEC_INDEX, 1))
+    if content & Content.INVENTORY_PARAMETER_SPEC_ID:
+        parts.append(struct.pack(">BH", 0x80 | P.INVENTORY_PARAMETER_SPEC_ID, inventory_spec_id))
+    if content & Content.ANTENNA_ID:
+        parts.append(struct.pack(">BH", 0x80 | P.ANTENNA_ID, r.antenna_id))
+    if content & Content.PEAK_RSSI:
+        parts.append(struct.pack(">Bb", 0x80 | P.PEAK_RSSI, max(-128, min(127, round(r.rssi_centi_dbm / 100)))))
+    if content & Content.CHANNEL_INDEX:
+        parts.append(struct.pack(">BH", 0x80 | P.CHANNEL_INDEX, r.channel_index))
+    if content & Content.FIRST_SEEN:
+        parts.append(struct.pack(">BQ", 0x80 | P.FIRST_SEEN_UTC, r.first_seen_us))
+    if content & Content.LAST_SEEN:  # one singulation per report: last seen is first seen
+        parts.append(struct.pack(">BQ", 0x80 | P.LAST_SEEN_UTC, r.first_seen_us))
+    if content & Content.TAG_SEEN_COUNT:
+        parts.append(struct.pack(">BH", 0x80 | P.TAG_SEEN_COUNT, 1))
+    if pc_and_crc is not None:
+        parts.append(struct.pack(">BHBH", 0x80 | P.C1G2_PC, pc_and_crc[0], 0x80 | P.C1G2_CRC, pc_and_crc[1]))
     if access_spec_id is not None:
-        parts.append(struct.pack(">BI", 0x80 | P.ACCESSSPEC_ID, access_spec_id))
-        if r.user_memory is not None:
-            words = r.user_memory
+        if content & Content.ACCESSSPEC_ID:
+            parts.append(struct.pack(">BI", 0x80 | P.ACCESSSPEC_ID, access_spec_id))
+        words = r.user_memory if read_result == 0 and r.user_memory is not None else []
+        if read_result != 0 or r.user_memory is not None:
             parts.append(
                 struct.pack(
                     f">HHBHH{len(words)}H",
                     P.C1G2_READ_OP_SPEC_RESULT,
                     9 + 2 * len(words),
-                    0,
+                    read_result,
                     op_spec_id,
                     len(words),
                     *words,
