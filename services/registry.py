@@ -11,7 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from rfidnav.schemas.topics import TOPICS_BY_NAME
 from rfidnav.services.common import config
@@ -71,6 +71,45 @@ class RecorderOptions(_Options):
     max_file_mb: float = Field(1024.0, gt=0, description="start a new file beyond this size")
     max_file_age_s: float = Field(3600.0, gt=0, description="... or this age")
     min_free_mb: float = Field(512.0, ge=0, description="end the recording cleanly when the disk has less free")
+
+
+class CanOdometryOptions(_Options):
+    interface: str = Field("socketcan", description="python-can interface (socketcan, pcan, kvaser, virtual, ...)")
+    channel: str = "can0"
+    dbc: str = Field("", description="the vehicle's DBC file, relative to the profile")
+    message: str = Field("", description="the frame carrying the speed, by its DBC name")
+    signal: str = Field("", description="the speed signal in that frame")
+    scale: float | None = Field(None, gt=0, description="m/s per signal unit; default: from the DBC unit")
+    sigma_mps: float = Field(0.05, gt=0)
+
+
+class GnssOdometryOptions(_Options):
+    gpsd_host: str = "127.0.0.1"
+    gpsd_port: int = Field(2947, ge=1, le=65535)
+    nmea_file: str | None = Field(None, description="replay a recorded NMEA file instead of gpsd")
+    replay_period_s: float = Field(0.1, gt=0, description="pause before each RMC sentence of a replay")
+    sigma_mps: float = Field(0.1, gt=0)
+
+
+class VehicleIoOptions(_Options):
+    odometry: Literal["none", "can", "gnss"] = Field("none", description="where the vehicle's speed comes from")
+    can: CanOdometryOptions = CanOdometryOptions()
+    gnss: GnssOdometryOptions = GnssOdometryOptions()
+    tag_writer: Literal["none", "em4325", "model"] = Field(
+        "none", description='"em4325": the tag over Linux spidev; "model": a byte-level model of the chip'
+    )
+    spi_bus: int = Field(0, ge=0)
+    spi_device: int = Field(0, ge=0)
+    spi_hz: int = Field(1_000_000, ge=10_000, le=10_000_000)
+    user_word0: int = Field(0x2C, ge=0, le=255, description="physical address of user memory word 0")
+    user_words: int = Field(64, ge=8, le=212)
+    secure_tag: bool = Field(True, description="lock user memory against RF writes at start (random password)")
+
+    @model_validator(mode="after")
+    def _complete(self) -> VehicleIoOptions:
+        if self.odometry == "can" and not (self.can.dbc and self.can.message and self.can.signal):
+            raise ValueError("odometry = 'can' needs can.dbc, can.message and can.signal")
+        return self
 
 
 class NoOptions(_Options):
@@ -232,6 +271,16 @@ SERVICES: dict[str, ServiceEntry] = {
             "reader link (LLRP, or the sim air interface) -> tag reads in physical units",
             ReaderGatewayOptions,
             _gateway,
+        ),
+        ServiceEntry(
+            "vehicle_io",
+            "rfidnav.services.vehicle_io.main",
+            ("tag_memory_write",),
+            ("odometry",),
+            ("vehicle",),
+            "vehicle hardware: speed from CAN or GNSS -> odometry; velocity records -> the EM4325 over SPI",
+            VehicleIoOptions,
+            None,
         ),
         ServiceEntry(
             "velocity_injection",

@@ -25,7 +25,8 @@ SOURCE_ROOTS = {
     "rfidnav.sim": "sim",
 }
 LAYERS = ("schemas", "cores", "wiring", "shells", "simulator", "top")
-SHELL_MODULES = {"rfidnav.services.reader_gateway.llrp_client"}  # the asyncio LLRP client is a shell over the codec
+# the asyncio LLRP client is a shell over the codec; the EM4325 driver polls its chip over a transport
+SHELL_MODULES = {"rfidnav.services.reader_gateway.llrp_client", "rfidnav.services.vehicle_io.em4325"}
 IO_MODULES = {"zenoh", "socket", "asyncio", "time", "threading", "subprocess", "selectors"}
 
 
