@@ -28,7 +28,8 @@ import math
 import os
 from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -142,11 +143,18 @@ def calibrate_world(
     return cal.for_ranging()
 
 
+# Estimator parameters to try instead of the defaults (``--set name=value``): for tuning, on
+# training seeds only.
+OVERRIDES: dict[str, Any] = {}
+
+
 def range_recording(recording: Recording, calibration: AntennaCalibration, use_velocity: bool) -> list[RangeEstimate]:
     antenna = recording.site.rsus[0].antennas[0]
     core = RangingCore(
         site=recording.site, use_velocity=use_velocity, calibration={str(antenna.antenna_id): calibration}
     )
+    if OVERRIDES:
+        core.multifreq = replace(core.multifreq, **OVERRIDES)
     out: list[RangeEstimate] = []
     for output in as_outputs(recording):
         for produced in core.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message):
@@ -234,8 +242,14 @@ def main() -> None:
         default=",".join(f"{d:g}" for d in CALIBRATION_DISTANCES_M),
         help="distances of the static calibration recordings, m (e.g. 10: one recording, as a hurried user)",
     )
+    parser.add_argument(
+        "--set", action="append", default=[], help="estimator parameter NAME=VALUE instead of its default (tuning)"
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    for setting in args.set:
+        name, _, value = setting.partition("=")
+        OVERRIDES[name] = float(value)
     calibration_distances = tuple(float(x) for x in args.calibrate_at.split(","))
     base = load_profile("sim").site
     by_family: dict[tuple[str, str], list] = defaultdict(list)
@@ -243,7 +257,9 @@ def main() -> None:
     worlds = [draw_world(base, args.seed_base + i) for i in range(args.worlds)]
     for world in worlds:
         print(f"world {world.seed}: {world.describe()}", flush=True)
-    with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
+    with ProcessPoolExecutor(
+        max_workers=max(args.jobs, 1), initializer=OVERRIDES.update, initargs=(OVERRIDES,)
+    ) as pool:
         results = list(pool.map(run_world, worlds, [base] * len(worlds), [calibration_distances] * len(worlds)))
     for world, cases in zip(worlds, results):
         for case, score_ in cases.items():

@@ -138,10 +138,15 @@ def _cmd_design(args: argparse.Namespace) -> int:
 
 
 def _cmd_ans_study(args: argparse.Namespace) -> int:
+    from rich.progress import Progress
+
     from rfidnav.sim.ans_study import StudyConfig, run_study, write_outputs
 
     started = time.perf_counter()
-    results = run_study(StudyConfig(runs=args.runs, lane_changes_per_mile=args.lane_changes_per_mile), seed=args.seed)
+    cfg = StudyConfig(runs=args.runs, lane_changes_per_mile=args.lane_changes_per_mile)
+    with Progress(transient=True) as bar:
+        task = bar.add_task("RFID-ANS study (12 points, every scheduler)", total=12)
+        results = run_study(cfg, seed=args.seed, progress=lambda done, total: bar.update(task, completed=done))
     elapsed = time.perf_counter() - started
     for path in write_outputs(results, Path(args.out), elapsed, args.runs):
         print(path)
@@ -324,10 +329,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "ans-study",
-        help="the RFID-ANS simulation study (supplement section 5), the paper's rule and two better schedulers",
+        help="the RFID-ANS simulation study (supplement section 5): the paper's rule, its two-attempt reading, "
+        "and two better schedulers",
     )
     p.add_argument("--out", default="runs/ans-study")
-    p.add_argument("--runs", type=int, default=100)
+    p.add_argument("--runs", type=int, default=100, help="simulated vehicles (runs) per point, each over 1000 tags")
     p.add_argument("--seed", type=int, default=2024)
     p.add_argument(
         "--lane-changes-per-mile",

@@ -179,13 +179,19 @@ class LanePosition(Message):
 
 
 class ReadCommand(Message):
-    """What the lane-positioning scheduler asks of the bumper reader."""
+    """What the lane-positioning scheduler asks of the bumper reader: nothing (``reading``
+    false), a search (an attempt every ``attempt_spacing_m`` of travel), or, once the vehicle
+    knows where it is and the next tag of the map is due, the planned attempts' start times
+    (``attempt_times_s``, on the same clock as ``time_s``; they replace any earlier plan, and no
+    search attempts are made while a plan is in force)."""
 
     SCHEMA_NAME: ClassVar[str] = "rfidnav.ReadCommand"
     vehicle_id: str
     time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S)
     reading: bool
     attempt_spacing_m: float = Field(ge=0.0)
+    attempt_times_s: list[float] = Field(default_factory=list, max_length=64)
+    target_epc: str | None = Field(None, pattern=EPC_PATTERN, description="the map tag the plan aims at")
 
 
 class ServiceHealth(Message):

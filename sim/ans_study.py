@@ -10,10 +10,12 @@ Assumptions where the supplement is silent (its main paper is not available):
 - Speed starts at the limit and is reflected there (v = limit - |random walk|); odometry is exact.
 - An attempt started with the tag at x (ahead of the antenna foot point) succeeds iff the tag stays
   in the read area for the attempt, i.e. x in [rear + L'_min, front]: L_success = L_read - L'_min.
-- The paper's rule: after a read, the vehicle places itself with eq. (18) and, for the next tag
-  of the map, makes attempts when the expected tag is at the front of the read area and every
-  D' after, while it is still in the read area (two attempts), stopping at the first success.
-  Until its first read (and after a missed tag it keeps its estimate) it attempts every D'.
+- The paper's rule, read from what the supplement states: after a read the vehicle places itself
+  with eq. (18) (|error| <= L_success / 2); for the next tag of the map the first attempt covers
+  the rear of +-(L_success / 2 + E), E the deployment-error bound, and retries follow D' apart
+  until the tag is read or the window has passed; before its first read the window is the start
+  uncertainty, +-9 ft. ``two-attempt`` is the earlier reading (first attempt with the expected
+  tag at the read area's front edge, one retry), kept for comparison.
 - Ours ("interval"): the vehicle keeps the set of positions consistent with everything it knows
   (eq. (18)'s strip, the tag survey error E, and the attempts that failed), places each attempt so
   the attempts cover that set with as few as possible, and reports the set's centre.
@@ -38,6 +40,7 @@ import numpy as np
 
 from rfidnav.schemas.site import FEET, read_area_edges
 from rfidnav.services.lane_positioning.design import MPH
+from rfidnav.services.lane_positioning.schedule import paper_offsets, two_attempt_offsets
 
 MS = 0.001
 SETTLE_READS = 30
@@ -153,28 +156,43 @@ class Scheduler(Protocol):
 
 
 class PaperRule:
-    """The supplement's rule as reconstructed here: attempts D' = 0.9 L_success apart; before the
-    first read a search over the whole start uncertainty, then ``paper_attempts_per_tag`` attempts
-    from the expected tag's arrival at the front edge; a read puts the vehicle at the centre of
-    the success strip (eq. 18)."""
+    """The supplement's rule (``services/lane_positioning/schedule.py``, shared with the live
+    service): before the first read a search over the whole start uncertainty (+-9 ft), then at
+    each tag attempts D' = 0.9 L_success apart from the rear of +-(L_success/2 + E) until the tag
+    is read; a read puts the vehicle at the centre of the success strip (eq. 18)."""
+
+    two_attempts = False
 
     def __init__(self, cfg: StudyConfig, start: np.ndarray):
         self.cfg = cfg
         self.error = 9.0 - start  # the vehicle believes it starts at 9 ft, the middle of (0, 18)
-        self.first = np.ones(start.size, dtype=bool)  # no read yet: search every D'
+        self.first = np.ones(start.size, dtype=bool)  # no read yet: search the start uncertainty
+        self.uncertainty = np.full(start.size, 9.0)  # |error| bound: +-9 ft, then L_success / 2
 
     def read_tag(self, tag: TagPass) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        d_prime = self.cfg.attempt_spacing_fraction * tag.l_success
-        searching = np.ceil((18.0 + 2 * tag.e_max) / d_prime).astype(int) + 1
-        count = np.where(self.first, searching, self.cfg.paper_attempts_per_tag)
-        base = np.where(self.first, -9.0 - tag.e_max, 0.0)
+        fraction = self.cfg.attempt_spacing_fraction
+        first, step, count = paper_offsets(tag.l_success, tag.e_max, self.uncertainty, fraction)
+        if self.two_attempts:
+            after_first, step_two, two = two_attempt_offsets(tag.l_success, fraction)
+            first = np.where(self.first, first, after_first)
+            step = np.where(self.first, step, step_two)
+            count = np.where(self.first, count, two)
 
         def locate(o: np.ndarray, success: np.ndarray, failed: np.ndarray) -> np.ndarray:
             return self.error + tag.l_success / 2 - o  # eq. (18): the centre of the success strip
 
-        done, attempts = _attempt_series(self, tag, base, d_prime, count, locate)
+        done, attempts = _attempt_series(self, tag, first, step, count, locate)
+        self.uncertainty = np.where(done, tag.l_success / 2, self.uncertainty)
         self.first &= ~done
         return done, attempts, np.abs(self.error)
+
+
+class TwoAttemptRule(PaperRule):
+    """The earlier reading of the paper's rule, kept for comparison: after the first read, the
+    first attempt when the expected tag reaches the read area's front edge and exactly one retry
+    D' later (attempt success fixed at 1 / (1 + (0.5 - c/L_s)/0.9), and no search after a miss)."""
+
+    two_attempts = True
 
 
 class IntervalScheduler:
@@ -267,6 +285,7 @@ def _attempt_series(
 
 SCHEDULER_TYPES: dict[str, type[PaperRule] | type[IntervalScheduler] | type[BayesScheduler]] = {
     "paper": PaperRule,
+    "two-attempt": TwoAttemptRule,
     "interval": IntervalScheduler,
     "bayes": BayesScheduler,
 }
@@ -463,23 +482,40 @@ def write_outputs(results: list[PointResult], out: Path, elapsed_s: float, runs:
                 f"{r.lane_estimate_correct_steered:.3%} | {r.lane_changes:.1f} |"
             )
         lines.append("")
-        fig, ax = plt.subplots(figsize=(6, 4))
-        for scheduler, style in (("paper", "-"), ("interval", "--"), ("bayes", ":")):
+        xlabel = "speed limit (mph)" if key == "speed_limit_mph" else "max deployment error (% of L_read)"
+        stem = "fig7_speed_limit" if key == "speed_limit_mph" else "fig8_deployment_error"
+        # one colour per scheduler, one marker per measure, so that lines on top of each other
+        # (several schedulers read every tag) can still be told apart
+        colours = {"paper": "tab:blue", "two-attempt": "tab:gray", "interval": "tab:orange", "bayes": "tab:green"}
+        fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(11, 4.2))
+        for scheduler in SCHEDULERS:
             sub = [r for r in rows if r.scheduler == scheduler]
             x = [getattr(r, key) * (100 if key == "error_fraction" else 1) for r in sub]
-            ax.plot(x, [r.tags_read for r in sub], "o" + style, label=f"tags read ({scheduler})")
-            ax.plot(x, [r.attempts_successful for r in sub], "s" + style, label=f"attempts successful ({scheduler})")
-        ax.set_xlabel("speed limit (mph)" if key == "speed_limit_mph" else "max deployment error (% of L_read)")
+            colour = colours.get(scheduler, "black")
+            ax.plot(x, [r.tags_read for r in sub], "-o", color=colour, label=f"tags read ({scheduler})")
+            ax.plot(x, [r.attempts_successful for r in sub], "--s", color=colour, mfc="none",
+                    label=f"attempts successful ({scheduler})")  # fmt: skip
+            ax_err.plot(x, [r.position_error_mean_ft for r in sub], "-o", color=colour, label=f"mean ({scheduler})")
+            ax_err.plot(x, [r.position_error_max_ft for r in sub], ":^", color=colour, mfc="none",
+                        label=f"max ({scheduler})")  # fmt: skip
+        ax.set_xlabel(xlabel)
         ax.set_ylabel("ratio")
         ax.set_ylim(0.0, 1.05)
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8, loc="lower left")
+        ax.legend(fontsize=7, loc="lower left")
         ax.set_title(title)
-        name = "fig7_speed_limit.png" if key == "speed_limit_mph" else "fig8_deployment_error.png"
+        ax_err.axhline(2.0, color="black", lw=0.8, ls="--")
+        ax_err.text(x[0], 2.05, 'supplement: "error < 2 ft"', fontsize=7)
+        ax_err.set_xlabel(xlabel)
+        ax_err.set_ylabel("position error at reads (ft)")
+        ax_err.grid(True, alpha=0.3)
+        ax_err.legend(fontsize=7, loc="upper left", ncol=2)
+        ax_err.set_title("position error: mean and maximum")
         fig.tight_layout()
-        fig.savefig(out / name, dpi=120)
+        for suffix in (".png", ".svg"):
+            fig.savefig(out / f"{stem}{suffix}", dpi=130)
+            written.append(out / f"{stem}{suffix}")
         plt.close(fig)
-        written.append(out / name)
     (out / "ans_study.md").write_text("\n".join(lines) + "\n")
     written.append(out / "ans_study.md")
     return written
@@ -623,14 +659,30 @@ def _point(args: tuple) -> list[PointResult]:
     ]
 
 
-def run_study(cfg: StudyConfig = StudyConfig(), seed: int = 2024, workers: int = 2) -> list[PointResult]:
-    """Fig. 7 (speed limits at 10 % deployment error) and Fig. 8 (errors at 70 mph)."""
+def run_study(
+    cfg: StudyConfig = StudyConfig(),
+    seed: int = 2024,
+    workers: int = 2,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[PointResult]:
+    """Fig. 7 (speed limits at 10 % deployment error) and Fig. 8 (errors at 70 mph), every
+    scheduler on the same vehicles and tags; ``progress(done, total)`` after each point."""
     jobs = [(cfg, limit, 0.1, seed, (limit, 1)) for limit in SPEED_LIMITS_MPH]
     jobs += [(cfg, 70, fraction, seed, (70, int(fraction * 100))) for fraction in ERROR_FRACTIONS]
+    results: list[list[PointResult] | None] = [None] * len(jobs)
     if workers <= 1:
-        return [r for job in jobs for r in _point(job)]
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+        for i, job in enumerate(jobs):
+            results[i] = _point(job)
+            if progress is not None:
+                progress(i + 1, len(jobs))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return [r for point in pool.map(_point, jobs) for r in point]
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_point, job): i for i, job in enumerate(jobs)}
+            for done, future in enumerate(as_completed(futures), 1):
+                results[futures[future]] = future.result()
+                if progress is not None:
+                    progress(done, len(jobs))
+    return [r for point in results if point is not None for r in point]

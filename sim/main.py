@@ -29,6 +29,12 @@ class _SimCounters(CoreBase):
             "sim_time_s": round(self.world.time_s, 3),
             "duration_s": self.world.scenario.duration_s,
             "reads_generated": self.world.reads_generated,
+            # the bumper readers' air interface, as only the simulator can count it
+            "bumper_attempts": self.world.bumper_attempts,
+            "bumper_reads": self.world.bumper_reads,
+            "bumper_tags_passed": self.world.bumper_tags_passed,
+            "bumper_planned_attempts": self.world.bumper_planned_attempts,
+            "bumper_planned_reads": self.world.bumper_planned_reads,
         }
 
 

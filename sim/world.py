@@ -48,6 +48,11 @@ class VehicleState:
     reading: bool = True
     attempt_spacing_m: float | None = None  # None: back-to-back attempts
     next_attempt_odometer_m: float = 0.0
+    planned_attempts: list[float] = field(default_factory=list)  # start times of a planned series
+    plan_until_s: float = -1.0  # while a plan is in force no search attempts are made
+    plan_target: str | None = None
+    attempt_busy_until_s: float = -1.0  # one reader: an attempt starts after the last one ended
+    last_read_epc: str | None = None
     pending_reads: list[tuple[float, RawTagReport]] = field(default_factory=list)
 
 
@@ -105,6 +110,11 @@ class World:
         self._next_truth = 0.0
         self._next_odometry = 0.0
         self._next_status = 0.0
+        self.bumper_attempts = 0
+        self.bumper_reads = 0
+        self.bumper_tags_passed = 0
+        self.bumper_planned_attempts = 0
+        self.bumper_planned_reads = 0
 
     # -- inputs from the services ---------------------------------------------------------------
     def apply(self, message: BaseModel) -> None:
@@ -120,6 +130,17 @@ class World:
             if vehicle is not None:
                 vehicle.reading = message.reading
                 vehicle.attempt_spacing_m = message.attempt_spacing_m or None
+                # a plan for the tag the reader has just read (sent before that read reached the
+                # scheduler) is moot: the reader knows what it read
+                if message.target_epc is not None and message.target_epc == vehicle.last_read_epc:
+                    return
+                vehicle.planned_attempts = sorted(t for t in message.attempt_times_s if t >= self.time_s - 1e-9)
+                vehicle.plan_target = message.target_epc
+                vehicle.plan_until_s = (
+                    vehicle.planned_attempts[-1] + self.site.bumper_reader.attempt_time_s
+                    if vehicle.planned_attempts
+                    else -1.0
+                )
 
     # -- time step ---------------------------------------------------------------------------
     def step(self) -> list[Output]:
@@ -171,8 +192,16 @@ class World:
         v.speed_mps = speed
         road = self.site.road(v.spec.road_id)
         direction = road.lane(v.lane).direction
+        before = v.s_m
         v.s_m += speed * dt * direction
         v.odometer_m += speed * dt
+        # tags of the vehicle's own lane whose station the bumper antenna passed: what it could read
+        lo, hi = sorted((before, v.s_m))
+        half = self.site.bumper_reader.read_area[2] / 2
+        for index in range(int(np.searchsorted(self._tag_s, lo)), int(np.searchsorted(self._tag_s, hi))):
+            tag = self.road_tags[index]
+            if tag.road_id == v.spec.road_id and abs(tag.lateral_m - v.lateral_m) <= half:
+                self.bumper_tags_passed += 1
         v.speed_history.append((self.time_s, speed))
         from_lane = v.spec.lane
         v.lateral_m = road.lane(from_lane).center_offset_m
@@ -240,15 +269,41 @@ class World:
                 self.reads_generated += 1
 
     def _bumper_reads(self, v: VehicleState) -> None:
+        """The bumper reader's attempts: the planned ones when they are due, else (no plan in
+        force) one every ``attempt_spacing_m`` of travel. An attempt reads the tag in reach that
+        stays in the read area for the attempt's duration (eq. 17)."""
         if not v.reading or v.speed_mps <= 0:
             return
         design = self.site.bumper_reader
-        if v.odometer_m < v.next_attempt_odometer_m:
+        if v.planned_attempts:
+            if v.planned_attempts[0] > self.time_s + 1e-9 or self.time_s < v.attempt_busy_until_s:
+                return  # not due, or the reader is still busy with the last attempt (then it is late)
+            while v.planned_attempts and v.planned_attempts[0] <= self.time_s + 1e-9:
+                v.planned_attempts.pop(0)
+            self.bumper_planned_attempts += 1
+            read = self._attempt(v)
+            if read is not None:
+                self.bumper_planned_reads += 1
+            if read == v.plan_target:
+                # the reader saw the tag it was sent for: the rest is moot, and it waits for the
+                # next plan rather than searching
+                v.planned_attempts = []
+                v.plan_until_s = math.inf
             return
-        attempt_time = design.attempt_time_s
-        travel_during_attempt = v.speed_mps * attempt_time
+        if self.time_s < max(v.plan_until_s, v.attempt_busy_until_s) or v.odometer_m < v.next_attempt_odometer_m:
+            return
+        travel_during_attempt = v.speed_mps * design.attempt_time_s
         spacing = v.attempt_spacing_m if v.attempt_spacing_m else travel_during_attempt
         v.next_attempt_odometer_m = v.odometer_m + max(spacing, 1e-3)
+        self._attempt(v)
+
+    def _attempt(self, v: VehicleState) -> str | None:
+        """One attempt from now: the EPC it reads (reported when the attempt ends), or None."""
+        design = self.site.bumper_reader
+        attempt_time = design.attempt_time_s
+        travel_during_attempt = v.speed_mps * attempt_time
+        self.bumper_attempts += 1
+        v.attempt_busy_until_s = self.time_s + attempt_time
         rear, front, width = design.read_area
         direction = self.site.road(v.spec.road_id).lane(v.lane).direction
         lo = int(np.searchsorted(self._tag_s, v.s_m - 10.0))
@@ -269,7 +324,10 @@ class World:
                 )
                 v.pending_reads.append((self.time_s + attempt_time, report))
                 self.reads_generated += 1
-                break  # the design guarantees at most one tag in the read area
+                self.bumper_reads += 1
+                v.last_read_epc = tag.epc
+                return tag.epc  # the design guarantees at most one tag in the read area
+        return None
 
     def _flush_reports(self, final: bool = False) -> list[Output]:
         outputs = []

@@ -17,7 +17,7 @@ from rfidnav.services.lane_positioning.design import (
     read_area,
     search,
 )
-from rfidnav.sim.ans_study import StudyConfig, run_point, tag_layout, write_outputs
+from rfidnav.sim.ans_study import SCHEDULERS, StudyConfig, run_point, tag_layout, write_outputs
 from tests.conftest import REPO
 
 
@@ -60,6 +60,21 @@ def test_layout_is_five_miles_of_alternating_spacing():
     assert (positions[-1] - positions[0]) / 5280 == pytest.approx(5.1, abs=0.1)
 
 
+def test_the_papers_rule_as_the_supplement_states_it_and_the_two_attempt_reading():
+    """The rule from the supplement's words reads > 97 % of tags with ~80 % of attempts at 10 %
+    deployment error and >= 90 % of tags at 70 mph with 60 %; the two-attempt reading is pinned
+    by arithmetic at 64.3 % of attempts and falls behind as the error grows."""
+    cfg = StudyConfig(tags=400, runs=20)
+    rule = run_point(cfg, 70, 0.1, "paper", np.random.default_rng(3))
+    two = run_point(cfg, 70, 0.1, "two-attempt", np.random.default_rng(3))
+    assert rule.tags_read > 0.99 and 0.78 < rule.attempts_successful < 0.9
+    assert two.attempts_successful == pytest.approx(0.643, abs=0.01)
+    wide = run_point(cfg, 70, 0.6, "paper", np.random.default_rng(3))
+    wide_two = run_point(cfg, 70, 0.6, "two-attempt", np.random.default_rng(3))
+    assert wide.tags_read >= 0.90 > wide_two.tags_read
+    assert rule.position_error_mean_ft < 2.0 < rule.position_error_max_ft  # "< 2 ft" holds for the mean only
+
+
 def test_study_point_and_the_better_scheduler():
     cfg = StudyConfig(tags=300, runs=20)
     paper = run_point(cfg, 70, 0.1, "paper", np.random.default_rng(1))
@@ -96,17 +111,17 @@ def test_outputs_include_both_figures(tmp_path):
     results = [
         run_point(cfg, limit, 0.1, s, np.random.default_rng(0))
         for limit in (50, 60, 70, 80, 90, 100)
-        for s in ("paper", "interval", "bayes")
+        for s in SCHEDULERS
     ]
     results += [
-        run_point(cfg, 70, e, s, np.random.default_rng(0))
-        for e in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
-        for s in ("paper", "interval", "bayes")
+        run_point(cfg, 70, e, s, np.random.default_rng(0)) for e in (0.1, 0.2, 0.3, 0.4, 0.5, 0.6) for s in SCHEDULERS
     ]
     paths = write_outputs(results, tmp_path, 0.1, cfg.runs)
     names = {p.name for p in paths}
     assert f"{cfg.runs} runs each" in (tmp_path / "ans_study.md").read_text()
     assert {"fig7_speed_limit.png", "fig8_deployment_error.png", "ans_study.md", "ans_study.csv"} <= names
+    assert {"fig7_speed_limit.svg", "fig8_deployment_error.svg"} <= names
+    assert "<svg" in (tmp_path / "fig8_deployment_error.svg").read_text()[:500]
     assert (tmp_path / "fig7_speed_limit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

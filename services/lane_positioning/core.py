@@ -10,9 +10,12 @@ error is bounded by L_success / 2. Eq. (18) then places the vehicle at the strip
 
     s_vehicle(t_attempt) = P_tag - (front - L_success / 2),   |error| <= L_success / 2
 
-Between tags the position is dead-reckoned from odometry with a growing bound. Attempts are
-spaced D' = 0.9 * L_success (section 5), reading stops when the vehicle is stopped (2.3), and a
-tag of another lane marks a lane change.
+Between tags the position is dead-reckoned from odometry with a growing bound. Until its first
+read the vehicle searches, an attempt every D' = 0.9 * L_success of travel (section 5); once it
+knows where it is, it plans the attempts for the next tag of the map with the paper's rule
+(``schedule.paper_offsets``, shared with the study: from the rear of +-(bound + E), D' apart, until
+the tag is read or its window has passed) and sends their start times. Reading stops when the
+vehicle is stopped (2.3), and a tag of another lane marks a lane change.
 """
 
 from __future__ import annotations
@@ -20,18 +23,22 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
 from pydantic import BaseModel
 
 from rfidnav.schemas.messages import FusedTrack, LanePosition, ReadCommand, TagRead, VehicleOdometry
 from rfidnav.schemas.road_tag import RoadTagError, decode_epc
 from rfidnav.schemas.site import Site, road_tag_map
 from rfidnav.services.common.core import CoreBase, Output
+from rfidnav.services.lane_positioning.schedule import attempt_positions, paper_offsets
 
 STOPPED_SPEED_MPS = 0.2
 DEAD_RECKONING_SCALE_ERROR = 0.02
 PUBLISH_INTERVAL_S = 0.1
 SPACING_CHANGE_TO_REPUBLISH = 0.1
 LANE_CHANGE_MEMORY_S = 5.0
+MAX_PLANNED_ATTEMPTS = 32
+REPLAN_SHIFT_S = 0.002  # a plan whose attempt times moved less than this is not sent again
 
 
 def success_strip(site: Site, speed_mps: float) -> tuple[float, float]:
@@ -58,6 +65,9 @@ class _VehicleState:
     last_publish_s: float = -math.inf
     reading: bool | None = None
     spacing_m: float = 0.0
+    plan_target: str | None = None
+    plan_times: list[float] = field(default_factory=list)
+    plan_counted_s: float = -math.inf  # planned attempts up to this time are counted as made
 
 
 @dataclass
@@ -68,12 +78,20 @@ class LanePositioningCore(CoreBase):
     # the thesis-method ranging does not guarantee on moving vehicles.
     combine_rsu_tracks: bool = False
     positions_from_tags: int = 0
+    planned_attempts_made: int = 0
+    plans_sent: int = 0
+    tags_missed: int = 0
     _state: dict[str, _VehicleState] = field(default_factory=dict, init=False)
     _tags: dict[str, tuple[int, int, float]] = field(default_factory=dict, init=False)
+    _lane_tags: dict[tuple[int, int], list[tuple[float, str]]] = field(default_factory=dict, init=False)
     _survey_error_m: float = field(default=0.0, init=False)
 
     def __post_init__(self) -> None:
         self._tags = {t.epc: (t.road_id, t.lane, t.s_m) for t in road_tag_map(self.site)}
+        for epc, (road, lane, s_m) in self._tags.items():
+            self._lane_tags.setdefault((road, lane), []).append((s_m, epc))
+        for tags in self._lane_tags.values():
+            tags.sort()
         self._survey_error_m = max((lay.deployment_error_max_m for lay in self.site.road_tags), default=0.0)
 
     def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
@@ -117,19 +135,75 @@ class LanePositioningCore(CoreBase):
         reading = abs(state.speed_mps) > STOPPED_SPEED_MPS
         l_success, _ = success_strip(self.site, state.speed_mps)
         spacing = 0.9 * l_success if reading else 0.0  # D' = 0.9 * L_success
-        changed = state.reading != reading or (
-            reading and abs(spacing - state.spacing_m) > SPACING_CHANGE_TO_REPUBLISH * max(state.spacing_m, 1e-6)
+        now = state.time_s or 0.0
+        self._count_due(state, now)
+        target, times = self._plan(state, l_success) if reading else (None, [])
+        moved = len(times) != len(state.plan_times) or any(
+            abs(a - b) > REPLAN_SHIFT_S for a, b in zip(times, state.plan_times)
+        )
+        changed = (
+            state.reading != reading
+            or (
+                not times
+                and reading
+                and abs(spacing - state.spacing_m) > SPACING_CHANGE_TO_REPUBLISH * max(state.spacing_m, 1e-6)
+            )
+            or target != state.plan_target
+            or moved
         )
         if not changed:
             return []
+        if state.plan_target is not None and target != state.plan_target and state.plan_target != state.last_tag_epc:
+            self.tags_missed += 1  # its window passed without a read
         state.reading, state.spacing_m = reading, spacing
+        state.plan_target, state.plan_times = target, times
+        self.plans_sent += bool(times)
         return [
             Output(
                 "read_command",
                 {"vehicle": vehicle},
-                ReadCommand(vehicle_id=vehicle, time_s=state.time_s or 0.0, reading=reading, attempt_spacing_m=spacing),
+                ReadCommand(
+                    vehicle_id=vehicle,
+                    time_s=now,
+                    reading=reading,
+                    attempt_spacing_m=spacing,
+                    attempt_times_s=times,
+                    target_epc=target,
+                ),
             )
         ]
+
+    def _count_due(self, state: _VehicleState, now: float) -> None:
+        """Planned attempts whose start has come are made (the reader runs each when due)."""
+        due = [t for t in state.plan_times if state.plan_counted_s < t <= now]
+        self.planned_attempts_made += len(due)
+        state.plan_counted_s = max(state.plan_counted_s, now)
+
+    def _plan(self, state: _VehicleState, l_success: float) -> tuple[str | None, list[float]]:
+        """The next map tag ahead in the vehicle's lane whose window has not passed, and the start
+        times of the paper's rule's attempts at it that are still to come; (None, []) without a
+        position, a map or a usable speed."""
+        if state.s_m is None or state.road_id is None or state.lane is None or state.time_s is None:
+            return None, []
+        speed = abs(state.speed_mps)
+        tags = self._lane_tags.get((state.road_id, state.lane))
+        if not tags or speed <= STOPPED_SPEED_MPS or l_success <= 0:
+            return None, []
+        rear, front, _ = self.site.bumper_reader.read_area
+        direction = self._lane_direction(state)
+        uncertainty = min(state.bound_m, front - rear)  # beyond a read area the search covers it anyway
+        first, step, count = paper_offsets(l_success, self._survey_error_m, uncertainty)
+        offsets = float(first) + float(step) * np.arange(min(int(count), MAX_PLANNED_ATTEMPTS))
+        ordered = tags if direction > 0 else tags[::-1]
+        for s_tag, epc in ordered:
+            if epc == state.last_tag_epc or (s_tag - state.s_m) * direction < rear:
+                continue
+            starts = attempt_positions(s_tag, direction, front, offsets)
+            times = state.time_s + (starts - state.s_m) * direction / speed
+            upcoming = [round(float(t), 6) for t in times if t >= state.time_s]
+            if upcoming:
+                return epc, upcoming
+        return None, []
 
     def _on_road_tag(self, vehicle: str, state: _VehicleState, read: TagRead) -> list[Output]:
         try:
@@ -163,7 +237,7 @@ class LanePositioningCore(CoreBase):
         state.road_id, state.lane, state.direction = tag.road_id, tag.lane, tag.direction
         state.last_tag_epc, state.last_tag_time_s = read.epc, read.time_s
         self.positions_from_tags += 1
-        return [self._position(vehicle, state, "road_tag")]
+        return [self._position(vehicle, state, "road_tag"), *self._schedule(vehicle, state)]
 
     def _on_track(self, track: FusedTrack) -> list[Output]:
         vehicle = track.vehicle_id
@@ -206,4 +280,12 @@ class LanePositioningCore(CoreBase):
         )
 
     def diagnostics(self) -> dict[str, float | int | str]:
-        return {"positions_from_tags": self.positions_from_tags, "vehicles": len(self._state)}
+        bounds = [st.bound_m for st in self._state.values() if st.s_m is not None and math.isfinite(st.bound_m)]
+        return {
+            "positions_from_tags": self.positions_from_tags,
+            "planned_attempts_made": self.planned_attempts_made,
+            "plans_sent": self.plans_sent,
+            "tags_missed": self.tags_missed,
+            "error_bound_max_m": round(max(bounds), 3) if bounds else -1.0,
+            "vehicles": len(self._state),
+        }

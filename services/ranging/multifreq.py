@@ -174,7 +174,7 @@ class MultiFreqEstimator:
             time_s,
             frequency_hz,
             phase_rad,
-            self.static.phase_sigma(rssi_dbm),
+            max(self.static.phase_sigma(rssi_dbm), self.params.tracker_phase_floor_rad),
             speed,
             motion.speed_time_s,
             rssi_dbm,
