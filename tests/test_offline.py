@@ -83,7 +83,9 @@ def test_range_cli_over_a_logged_pass(sim_profile, tmp_path):
     good = [r for r in rows if "ambiguous" not in r["quality"] and "warming_up" not in r["quality"]]
     times = np.array([float(r["time_s"]) for r in good])
     errors = np.array([float(r["range_m"]) for r in good]) - recording.true_range(times)
-    assert len(good) >= 15 and float(np.sqrt(np.mean(errors**2))) < 0.5  # of ~90 rows: a 3 s pass
+    # of ~90 rows of a 3 s pass: 9 ok at 0.1 m RMSE with the tracker's 0.2 rad phase floor (18
+    # with 0.1 rad, which on drawn worlds flagged 2-6 % of passes ok and metres off)
+    assert len(good) >= 8 and float(np.sqrt(np.mean(errors**2))) < 0.5
     assert any(r["s_m"] for r in rows)
 
 

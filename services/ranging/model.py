@@ -45,9 +45,10 @@ class MultiFreqParams:
     # A moving tag's reads are weighted as if no phase were better than this: the model's own
     # error (a tag height or lateral offset a centimetre off, the ground, the antenna's phase
     # centre) drifts along a pass, and a filter that trusts 0.1 rad reads that far locked
-    # a departing 30 m/s pass 3.7 m off, sure of it (sigma 0.26 m), when the tag rode 1 cm above
-    # the site's height; at exactly the site's height the same pass ranged to 0.08 m.
-    tracker_phase_floor_rad: float = 0.1
+    # a departing 30 m/s pass 3.7 m off, in the wrong lane and sure of it (sigma 0.26 m), when
+    # the tag rode 1 cm above the site's height; at exactly the site's height the same pass
+    # ranged to 0.08 m. 0.2 was the best of 0.1 / 0.2 / 0.3 on training seeds 0-11.
+    tracker_phase_floor_rad: float = 0.2
     channel_offset_sigma_rad: float = CHANNEL_OFFSET_SIGMA_RAD
     max_window_s: float = 20.0  # a stopped tag's reads kept for the periodogram
     min_interval_s: float = 0.05  # a stopped tag is solved again at most at 20 Hz
