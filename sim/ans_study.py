@@ -68,7 +68,6 @@ class StudyConfig:
     loss_ratio: float = 0.01
     accel_mph_s: float = 20.0
     attempt_spacing_fraction: float = 0.9  # D' = 0.9 L_success
-    paper_attempts_per_tag: int = 2  # the paper's rule: attempts D' apart while the tag is in the read area
     lane_width_ft: float = 12.0  # a second lane of tags beside the vehicle's, at the same spacing
     lateral_sigma_ft: float = 1.0  # lane-keeping wander of the bumper reader about the lane centre
     lane_changes_per_mile: float = 0.0  # the supplement's study is single-lane; `--lane-changes-per-mile`
