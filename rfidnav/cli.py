@@ -161,6 +161,28 @@ def _cmd_sim_reader(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from rfidnav.export import export_csv
+
+    missing = [m for m in args.mcap if not Path(m).is_file()]
+    if missing:
+        print(f"rfidnav export: no such file: {missing[0]}", file=sys.stderr)
+        return 2
+    try:
+        result = export_csv(args.mcap, args.out, args.reader, args.antenna)
+    except Exception as exc:  # noqa: BLE001 - an unreadable recording is the user's error, in one line
+        print(f"rfidnav export: cannot read {' '.join(args.mcap)}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
+    skipped = ", ".join(f"{k} {v}" for k, v in sorted(result.skipped.items())) or "none"
+    print(f"{result.reads} reads, {result.velocities} velocity reports (left out: {skipped})")
+    for path in result.paths:
+        print(path)
+    if not result.reads:
+        print("rfidnav export: the recording holds no RSU tag reads with phase", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from rfidnav.offline import run_calibrate
     from rfidnav.schemas.site import load_site
@@ -385,6 +407,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="multifreq", choices=["multifreq", "thesis"])
     p.add_argument("--out", required=True)
     p.set_defaults(func=_cmd_range)
+
+    p = sub.add_parser(
+        "export", help="a recording's reads and velocities as the CSV files `calibrate` and `range` take"
+    )
+    p.add_argument("mcap", nargs="+", help="the run's MCAP file(s): restarts and rotations of one run together")
+    p.add_argument("--out", required=True, help="directory for reads.csv and velocity.csv")
+    p.add_argument("--reader", help="only this reader's reads (e.g. rsu1-reader)")
+    p.add_argument("--antenna", type=int, help="only this antenna's reads")
+    p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser("replay", help="feed a recording's inputs through a service core and compare its outputs")
     p.add_argument("mcap")

@@ -16,11 +16,11 @@ from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pyproj import Geod
 
 from rfidnav.schemas.messages import GeodeticPosition
 from rfidnav.schemas.road_tag import RoadTag
 
-EARTH_RADIUS_M = 6_378_137.0
 FEET = 0.3048
 
 
@@ -60,23 +60,38 @@ class Road(_Strict):
         return min(self.lanes, key=lambda ln: abs(ln.center_offset_m - lateral_m)).index
 
     def to_geodetic(self, s_m: float, lateral_m: float, height_m: float = 0.0) -> GeodeticPosition:
-        psi = math.radians(self.heading_deg)
-        east = s_m * math.sin(psi) - lateral_m * math.cos(psi)
-        north = s_m * math.cos(psi) + lateral_m * math.sin(psi)
-        lat0 = math.radians(self.origin.latitude_deg)
-        return GeodeticPosition(
-            latitude_deg=self.origin.latitude_deg + math.degrees(north / EARTH_RADIUS_M),
-            longitude_deg=self.origin.longitude_deg + math.degrees(east / (EARTH_RADIUS_M * math.cos(lat0))),
-            altitude_m=self.origin.altitude_m + height_m,
-        )
+        """WGS84 position of a road point: the road line is the geodesic leaving the origin at
+        ``heading_deg``, ``s`` the distance along it and ``lateral`` the distance along the
+        geodesic at right angles to it there (positive to the left of +s), both on the
+        ellipsoid, computed with pyproj (Karney's geodesics, nanometre-exact over any road)."""
+        lon, lat, back = _WGS84.fwd(self.origin.longitude_deg, self.origin.latitude_deg, self.heading_deg, s_m)
+        if lateral_m:
+            left = back + 180.0 - 90.0  # the road's azimuth at that point, turned to the left
+            lon, lat, _ = _WGS84.fwd(lon, lat, left, lateral_m)
+        return GeodeticPosition(latitude_deg=lat, longitude_deg=lon, altitude_m=self.origin.altitude_m + height_m)
 
     def from_geodetic(self, latitude_deg: float, longitude_deg: float) -> tuple[float, float]:
-        """(s, lateral) of a geodetic point, inverse of ``to_geodetic`` (flat earth, fine over km)."""
-        lat0 = math.radians(self.origin.latitude_deg)
-        north = math.radians(latitude_deg - self.origin.latitude_deg) * EARTH_RADIUS_M
-        east = math.radians(longitude_deg - self.origin.longitude_deg) * EARTH_RADIUS_M * math.cos(lat0)
-        psi = math.radians(self.heading_deg)
-        return east * math.sin(psi) + north * math.cos(psi), -east * math.cos(psi) + north * math.sin(psi)
+        """(s, lateral) of a geodetic point, the inverse of ``to_geodetic``: a local flat guess,
+        then Newton steps on the ellipsoid until the point is matched to well under a millimetre."""
+        azimuth, _, distance = _WGS84.inv(
+            self.origin.longitude_deg, self.origin.latitude_deg, longitude_deg, latitude_deg
+        )
+        turn = math.radians(azimuth - self.heading_deg)
+        s_m, lateral_m = distance * math.cos(turn), -distance * math.sin(turn)
+        for _ in range(8):
+            here = self.to_geodetic(s_m, lateral_m)
+            az, _, miss = _WGS84.inv(here.longitude_deg, here.latitude_deg, longitude_deg, latitude_deg)
+            if miss < 1e-5:
+                break
+            # the road frame is locally a rotation of east/north: step along it
+            _, _, back = _WGS84.fwd(self.origin.longitude_deg, self.origin.latitude_deg, self.heading_deg, s_m)
+            turn = math.radians(az - (back + 180.0))
+            s_m += miss * math.cos(turn)
+            lateral_m -= miss * math.sin(turn)
+        return s_m, lateral_m
+
+
+_WGS84 = Geod(ellps="WGS84")
 
 
 class ReaderConnection(_Strict):

@@ -294,3 +294,26 @@ def test_up_refuses_nonsense_flags_a_taken_port_and_a_reused_name_in_one_line(tm
         port = busy.getsockname()[1]
         code, err = up("--listen", f"tcp/127.0.0.1:{port}")
     assert code == 2 and "already in use" in err and "--listen" in err and "Traceback" not in err
+
+
+def test_export_turns_a_recording_into_the_csvs_calibrate_and_range_take(tmp_path):
+    """The stored reference recording out as reads.csv / velocity.csv, read back by the offline
+    tools' own parsers, and ranged by `rfidnav range` like the live service ranged it."""
+    from rfidnav.export import export_csv
+    from rfidnav.report import read_mcap
+    from rfidnav.services.ranging.calibration import read_reads_csv, read_velocity_csv
+
+    recording = REPO / "tests" / "data" / "replay-default-seed.mcap"
+    messages = list(read_mcap(recording))
+    result = export_csv([recording], tmp_path)
+    reads, velocities = read_reads_csv(tmp_path / "reads.csv"), read_velocity_csv(tmp_path / "velocity.csv")
+    assert len(reads) == result.reads == sum(name == "rsu_tag_read" for name, _ in messages) > 100
+    assert len(velocities) == result.velocities == sum(name == "velocity" for name, _ in messages) > 10
+    assert all(v.speed_sigma_mps is not None for v in velocities)
+    rsu1 = export_csv([recording], tmp_path / "rsu1", reader="rsu1-reader")
+    assert 0 < rsu1.reads < result.reads and rsu1.skipped["other_reader"] == result.reads - rsu1.reads
+    out = subprocess.run(
+        [sys.executable, "-m", "rfidnav", "export", str(tmp_path / "missing.mcap"), "--out", str(tmp_path)],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert out.returncode == 2 and "no such file" in out.stderr and "Traceback" not in out.stderr

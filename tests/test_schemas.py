@@ -93,3 +93,37 @@ def test_geodetic_round_trip(site):
     where = road.to_geodetic(1234.5, -1.83)
     s, lateral = road.from_geodetic(where.latitude_deg, where.longitude_deg)
     assert s == pytest.approx(1234.5, abs=1e-3) and lateral == pytest.approx(-1.83, abs=1e-3)
+
+
+@pytest.mark.parametrize("latitude", [30.628, -45.0, 64.0])
+def test_road_geodesy_on_the_wgs84_ellipsoid_to_a_millimetre_over_10_km(site, latitude):
+    """Checked with pyproj's own inverse (distances and azimuths, not the forward call the road
+    uses): s is the distance along the road's geodesic, lateral the distance at right angles to
+    it, and from_geodetic undoes to_geodetic; on roads of every heading, 10 km long. The old
+    flat-earth sphere was 0.4-2.2 m off over 0.5-2.5 km on the demo road."""
+    from pyproj import Geod
+
+    geod = Geod(ellps="WGS84")
+    base = site.roads[0]
+    origin = base.origin.model_copy(update={"latitude_deg": latitude})
+    for heading in range(0, 360, 30):
+        road = base.model_copy(update={"heading_deg": float(heading), "origin": origin})
+        for s_m in (0.0, 250.0, 2500.0, 10_000.0):
+            on = road.to_geodetic(s_m, 0.0)
+            azimuth, back, along = geod.inv(
+                origin.longitude_deg, origin.latitude_deg, on.longitude_deg, on.latitude_deg
+            )
+            assert along == pytest.approx(s_m, abs=1e-3)
+            if s_m:
+                assert (azimuth - heading + 180) % 360 - 180 == pytest.approx(0.0, abs=1e-7)
+            for lateral_m in (-7.3, 1.83, 12.0):
+                point = road.to_geodetic(s_m, lateral_m)
+                to_point, _, across = geod.inv(
+                    on.longitude_deg, on.latitude_deg, point.longitude_deg, point.latitude_deg
+                )
+                assert across == pytest.approx(abs(lateral_m), abs=1e-3)
+                road_azimuth = (back + 180.0) if s_m else float(heading)
+                left = (to_point - road_azimuth + 180) % 360 - 180
+                assert left == pytest.approx(-90.0 if lateral_m > 0 else 90.0, abs=1e-6)  # left of +s
+                s_back, lateral_back = road.from_geodetic(point.latitude_deg, point.longitude_deg)
+                assert s_back == pytest.approx(s_m, abs=1e-3) and lateral_back == pytest.approx(lateral_m, abs=1e-3)
