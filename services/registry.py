@@ -50,6 +50,10 @@ class StateBounds(_Options):
 
 class RangingOptions(StateBounds):
     method: Literal["multifreq", "thesis"] = "multifreq"
+    tags: Literal["fleet", "any"] = Field(
+        "fleet",
+        description='"fleet": range only the enrolled vehicles\' tags (when a fleet is listed); "any": every tag',
+    )
     calibration: str | None = Field(
         None, description="calibration JSON from `rfidnav calibrate`, relative to the profile"
     )
@@ -223,6 +227,7 @@ def _ranging(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
         max_tags=options.max_tags,
         tag_idle_s=options.tag_idle_s,
         velocity_keys=fleet_keys(profile),
+        enrolled=frozenset(profile.fleet().values()) if options.tags == "fleet" and profile.fleet() else None,
     )
 
 

@@ -85,12 +85,13 @@ def fuzz(endpoint: str) -> dict[str, int]:
             for name, key in keys.items():
                 session.put(key, payload, congestion_control=block)
                 sent[name] = sent.get(name, 0) + 1
-        # valid reads of unknown tags: one far in the future, one twice, then 50,000 for 20,000 EPCs
+        # valid reads: of enrolled vehicles' tags, one far in the future and one twice (veh2 and veh3
+        # are not at rsu1 then); then 50,000 of 20,000 tags no vehicle of the fleet carries
         reads = TOPICS_BY_NAME["rsu_tag_read"].key(site="demo", rsu="rsu1", antenna="1")
         publisher = session.declare_publisher(reads, congestion_control=block)
-        future = tag_read_fields(1e6, reader_id="rsu1-reader", epc="dead00000000000000000002")
+        future = tag_read_fields(1e6, reader_id="rsu1-reader", epc="300833b2ddd9014000000002")
         publisher.put(json.dumps(future))
-        twice = tag_read_fields(3.0, reader_id="rsu1-reader", epc="dead00000000000000000003")
+        twice = tag_read_fields(3.0, reader_id="rsu1-reader", epc="300833b2ddd9014000000003")
         publisher.put(json.dumps(twice))
         publisher.put(json.dumps(twice))
         for i in range(50_000):
@@ -136,7 +137,7 @@ def test_fuzzing_every_input_key_stops_nothing_and_costs_the_real_traffic_little
         for reason, count in reasons.items():
             rejected[f"{who.split('/')[0]}:{reason}"] = count
     for expected in ("ranging:invalid_payload", "ranging:too_large", "ranging:future_dated",
-                     "ranging:duplicate", "fusion:invalid_payload", "velocity_injection:invalid_payload",
+                     "ranging:duplicate", "ranging:not_enrolled", "fusion:invalid_payload", "velocity_injection:invalid_payload",
                      "lane_positioning:invalid_payload", "recorder:invalid_payload", "recorder:too_large"):  # fmt: skip
         assert rejected.get(expected, 0) > 0, (expected, sorted(rejected.items()))
     # the real vehicles: their tracks keep rate and accuracy within 10 %

@@ -57,6 +57,10 @@ class RangingCore(CoreBase):
     max_tags: int = 5000  # live (antenna, tag) streams at most; a new one beyond it is rejected, counted
     tag_idle_s: float = 60.0  # a stream silent this long (message time) is forgotten
     velocity_keys: FleetKeys | None = None  # V2X velocity must carry a valid MAC (None: not checked)
+    # The tags to range: the enrolled vehicles' EPCs (None: any tag). Other tags an RSU hears
+    # (toll tags, freight, anyone's) cost a tracker each and range no vehicle of ours; refused
+    # first, before any state is kept for them, a flood of them costs almost nothing.
+    enrolled: frozenset[str] | None = None
     estimates: int = 0
     _rangers: dict[tuple[str, int, str], Ranger] = field(default_factory=dict, init=False)
     _velocity: dict[str, _Velocity] = field(default_factory=dict, init=False)
@@ -140,6 +144,8 @@ class RangingCore(CoreBase):
         )
 
     def _on_read(self, rsu_id: str, read: TagRead) -> list[Output]:
+        if self.enrolled is not None and read.epc not in self.enrolled:
+            return self.reject("not_enrolled", f"{read.epc}: not an enrolled vehicle's tag")
         if read.phase_missing:
             return self.reject("no_phase", f"{read.reader_id} {read.epc}: the reader sent no RF phase")
         antenna = self._antenna(rsu_id, read.antenna_id)
