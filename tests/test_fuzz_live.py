@@ -136,9 +136,12 @@ def test_fuzzing_every_input_key_stops_nothing_and_costs_the_real_traffic_little
     for who, reasons in report["rejected"].items():
         for reason, count in reasons.items():
             rejected[f"{who.split('/')[0]}:{reason}"] = count
-    for expected in ("ranging:invalid_payload", "ranging:too_large", "ranging:future_dated",
-                     "ranging:duplicate", "ranging:not_enrolled", "fusion:invalid_payload", "velocity_injection:invalid_payload",
-                     "lane_positioning:invalid_payload", "recorder:invalid_payload", "recorder:too_large"):  # fmt: skip
+    expected_reasons = (
+        "ranging:invalid_payload", "ranging:too_large", "ranging:future_dated", "ranging:duplicate",
+        "ranging:not_enrolled", "fusion:invalid_payload", "velocity_injection:invalid_payload",
+        "lane_positioning:invalid_payload", "recorder:invalid_payload", "recorder:too_large",
+    )  # fmt: skip
+    for expected in expected_reasons:
         assert rejected.get(expected, 0) > 0, (expected, sorted(rejected.items()))
     # the real vehicles: their tracks keep rate and accuracy within 10 %
     calm_tracks, tracks = calm["messages"].get("track", 0), report["messages"].get("track", 0)
