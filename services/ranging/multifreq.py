@@ -289,6 +289,12 @@ class MultiFreqEstimator:
         # never ok.
         if self.tracker is not None and motion.speed_mps is None and read.doppler_hz is None:
             ambiguous = True
+        # Phase only after a calibration that could not tell slope from ground (one recording
+        # distance): a departing pass's two lanes then fit alike, and the wrong one was flagged
+        # ok 4 m off with sigma 0.3 m (66 % of such estimates on held-out departing worlds).
+        # Ranged, but not ok; a calibration at three or more distances lifts this.
+        if self.tracker is not None and motion.speed_mps is None and not self.params.ground_separable:
+            ambiguous = True
         ambiguous = ambiguous or self._doppler_disagrees(read.time_s, result)
         flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + (
             (RangeQuality.AMBIGUOUS,) if ambiguous else ()
