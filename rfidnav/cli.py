@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from rfidnav.services.registry import SERVICES, ProfileError, load_profile
 
 
@@ -271,6 +273,21 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0 if result.match_ratio >= args.min_ratio else 1
 
 
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """What a user's files and flags can raise: each is reported in one line, exit code 2."""
+    import tomllib
+
+    from rfidnav.schemas.site import SiteError
+    from rfidnav.services.ranging.calibration import CsvFormatError
+
+    return (
+        ProfileError, SiteError, CsvFormatError, OSError, ValidationError, tomllib.TOMLDecodeError, UnicodeDecodeError,
+    )  # fmt: skip
+
+
+USER_ERRORS = _user_errors()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rfidnav", description="UHF RFID vehicle localization over Zenoh")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -518,12 +535,30 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["run"] and len(argv) >= 2 and argv[1] in SERVICES:
         module = importlib.import_module(SERVICES[argv[1]].module)
         return int(module.main(argv[2:]))
+    debug = "--debug" in argv  # the traceback behind a one-line error, for a bug report
+    if debug:
+        argv.remove("--debug")
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except ProfileError as exc:
-        print(f"rfidnav: {exc}", file=sys.stderr)
+    except USER_ERRORS as exc:
+        if debug:
+            raise
+        print(f"rfidnav {argv[0] if argv else ''}: {_one_line(exc)} (--debug shows where)", file=sys.stderr)
         return 2
+
+
+def _one_line(exc: BaseException) -> str:
+    """What went wrong with the user's input, in one line: the file and what is wrong with it."""
+    if isinstance(exc, OSError) and exc.filename:
+        return f"{exc.filename}: {exc.strerror or exc}"
+    if isinstance(exc, ValidationError):
+        first = exc.errors()[0]
+        where = ".".join(str(part) for part in first.get("loc", ()))
+        return f"{exc.title}: {where}: {first.get('msg')}" + (
+            f" ({exc.error_count()} problems)" if exc.error_count() > 1 else ""
+        )
+    return " ".join(str(exc).split())
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pyproj import Geod
 
 from rfidnav.schemas.messages import GeodeticPosition
@@ -274,9 +274,23 @@ def bumper_reader_id(vehicle_id: str) -> str:
     return f"{vehicle_id}-bumper"
 
 
+class SiteError(ValueError):
+    """A site file that is not TOML or not a valid site, with the file named."""
+
+
 def load_site(path: str | Path) -> Site:
     with open(path, "rb") as f:
-        return Site.model_validate(tomllib.load(f))
+        try:
+            data = tomllib.load(f)
+        except tomllib.TOMLDecodeError as exc:
+            raise SiteError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        return Site.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(part) for part in first.get("loc", ()))
+        more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+        raise SiteError(f"{path}: {where}: {first.get('msg')}{more}") from None
 
 
 def slant_range(antenna: Antenna, s_m: float, lateral_m: float, tag_height_m: float) -> float:

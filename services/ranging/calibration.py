@@ -46,15 +46,18 @@ class CsvRead:
 def _rows(path: str | Path, header: tuple[str, ...]):
     """(line number, row) of a CSV file that has at least the given columns."""
     with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        missing = set(header) - set(reader.fieldnames or ())
-        if missing:
-            raise CsvFormatError(f"{path}: missing columns {sorted(missing)}; expected {','.join(header)}")
-        yield from enumerate(reader, start=2)
+        try:
+            reader = csv.DictReader(f)
+            missing = set(header) - set(reader.fieldnames or ())
+            if missing:
+                raise CsvFormatError(f"{path}: missing columns {sorted(missing)}; expected {','.join(header)}")
+            yield from enumerate(reader, start=2)
+        except (UnicodeDecodeError, csv.Error) as exc:
+            raise CsvFormatError(f"{path}: not a text CSV file ({exc})") from None
 
 
 def read_reads_csv(path: str | Path) -> list[CsvRead]:
-    rows = []
+    rows: list[CsvRead] = []
     for line, row in _rows(path, READS_HEADER):
         try:
             doppler = row.get("doppler_hz")
@@ -72,6 +75,8 @@ def read_reads_csv(path: str | Path) -> list[CsvRead]:
         if not all(math.isfinite(v) for v in (values.time_s, values.frequency_hz, values.phase_rad)):
             raise CsvFormatError(f"{path}:{line}: non-finite value")
         rows.append(values)
+    if not rows:
+        raise CsvFormatError(f"{path}: no reads (a header and nothing else)")
     return sorted(rows, key=lambda r: r.time_s)
 
 
