@@ -553,11 +553,9 @@ def _one_line(exc: BaseException) -> str:
     if isinstance(exc, OSError) and exc.filename:
         return f"{exc.filename}: {exc.strerror or exc}"
     if isinstance(exc, ValidationError):
-        first = exc.errors()[0]
-        where = ".".join(str(part) for part in first.get("loc", ()))
-        return f"{exc.title}: {where}: {first.get('msg')}" + (
-            f" ({exc.error_count()} problems)" if exc.error_count() > 1 else ""
-        )
+        from rfidnav.schemas.site import first_problem
+
+        return f"{exc.title}: {first_problem(exc)}"
     return " ".join(str(exc).split())
 
 

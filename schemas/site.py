@@ -287,10 +287,15 @@ def load_site(path: str | Path) -> Site:
     try:
         return Site.model_validate(data)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(part) for part in first.get("loc", ()))
-        more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
-        raise SiteError(f"{path}: {where}: {first.get('msg')}{more}") from None
+        raise SiteError(f"{path}: {first_problem(exc)}") from None
+
+
+def first_problem(exc: ValidationError) -> str:
+    """A validation error in one line: where the first problem is, what it is, how many more."""
+    first = exc.errors()[0]
+    where = ".".join(str(part) for part in first.get("loc", ()))
+    more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+    return f"{where}: {first.get('msg')}{more}"
 
 
 def slant_range(antenna: Antenna, s_m: float, lateral_m: float, tag_height_m: float) -> float:
