@@ -79,6 +79,57 @@ def read_channels_and_sigmas(recording: Recording) -> tuple[np.ndarray, np.ndarr
     )
 
 
+def range_bounds(
+    recording: Recording,
+    times: np.ndarray,
+    true_ranges: np.ndarray,
+    *,
+    moving: bool,
+    use_velocity: bool,
+    ground: GroundPath | None,
+    channel_jitter_rad: float = REALISTIC_RF.channel_jitter_rad,
+) -> np.ndarray:
+    """The Cramer-Rao bound on range variance at each of ``times`` from every read before it.
+    Static: the offset unknown. A pass: position, speed, offset and a smooth acceleration unknown
+    (the tracker knows none of them), the injected speed reports as what they are, along the
+    true track."""
+    freqs, sig = read_channels_and_sigmas(recording)
+    read_t = np.array([r.time_s for r in recording.reads])
+    if not moving:
+        return np.array(
+            [
+                crlb_range_variance(freqs[read_t <= t], sig[read_t <= t], ground, float(r), channel_jitter_rad)
+                for t, r in zip(times, true_ranges)
+            ]
+        )
+    antenna = recording.site.rsus[0].antennas[0]
+    truth_t = np.array([x.time_s for x in recording.truth])
+    truth_s = np.array([x.s_m for x in recording.truth])
+    along = antenna.s_m - np.interp(read_t, truth_t, truth_s)
+    ranges = recording.true_range(read_t)
+    offset = float(np.median(np.sqrt(np.maximum(ranges**2 - along**2, 0.0))))
+    odometry = OdometryParams()
+    reports = (
+        SpeedReports(np.array([v.time_s for v in recording.velocities]), odometry.noise_mps, odometry.scale_error)
+        if use_velocity and recording.velocities
+        else None
+    )
+    return crlb_moving_range_variance(
+        read_t,
+        freqs,
+        sig,
+        along,
+        offset,
+        times,
+        None,
+        channel_jitter_rad,
+        ground,
+        acceleration_sigma_mps2=PASS_ACCELERATION_RMS_MPS2,
+        acceleration_knot_s=PASS_ACCELERATION_KNOT_S,
+        speed_reports=reports,
+    )
+
+
 def ground_path(recording: Recording, reflection: float = REALISTIC_RF.two_ray_reflection) -> GroundPath:
     """The recording's antenna's view of the ground (default: the simulated reflection)."""
     antenna = recording.site.rsus[0].antennas[0]
@@ -152,47 +203,11 @@ def evaluate(
     err, sigma_m = err_all[valid], sigma_all[valid]
     # Cramer-Rao bound from every read up to each estimate, for the simulated physics (the true
     # two-ray reflection at the true range, the channel offset jitter)
-    freqs, sig = read_channels_and_sigmas(recording)
-    read_t = np.array([r.time_s for r in recording.reads])
-    antenna = recording.site.rsus[0].antennas[0]
-    ground = ground_path(recording)
+    bounds = range_bounds(
+        recording, times, truth, moving=max_range < 1e9, use_velocity=use_velocity, ground=ground_path(recording)
+    )
     truth_t = np.array([x.time_s for x in recording.truth])
     truth_s = np.array([x.s_m for x in recording.truth])
-    if max_range < 1e9:
-        # a pass: position, speed, offset and a smooth acceleration unknown (the tracker knows
-        # none of them), the injected speed reports as what they are, along the true track
-        along = antenna.s_m - np.interp(read_t, truth_t, truth_s)
-        ranges = recording.true_range(read_t)
-        offset = float(np.median(np.sqrt(np.maximum(ranges**2 - along**2, 0.0))))
-        odometry = OdometryParams()
-        reports = (
-            SpeedReports(np.array([v.time_s for v in recording.velocities]), odometry.noise_mps, odometry.scale_error)
-            if use_velocity and recording.velocities
-            else None
-        )
-        bounds = crlb_moving_range_variance(
-            read_t,
-            freqs,
-            sig,
-            along,
-            offset,
-            times,
-            None,
-            REALISTIC_RF.channel_jitter_rad,
-            ground,
-            acceleration_sigma_mps2=PASS_ACCELERATION_RMS_MPS2,
-            acceleration_knot_s=PASS_ACCELERATION_KNOT_S,
-            speed_reports=reports,
-        )
-    else:
-        bounds = np.array(
-            [
-                crlb_range_variance(
-                    freqs[read_t <= t], sig[read_t <= t], ground, float(r_true), REALISTIC_RF.channel_jitter_rad
-                )
-                for t, r_true in zip(times, truth)
-            ]
-        )
     finite = bounds[valid][np.isfinite(bounds[valid])]
     moving_tracks = [t for t in tracks if not t.coasting and t.time_s - t0 >= after_s]
     fused = np.array([t.s_m - np.interp(t.time_s, truth_t, truth_s) for t in moving_tracks])

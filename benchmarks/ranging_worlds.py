@@ -1,23 +1,29 @@
 """Ranging on worlds drawn from families, through the README's flow, reported on held-out seeds.
 
-    python -m rfidnav.benchmarks.ranging_worlds [--worlds 12] [--seed-base 1000] [--json]
+    python -m rfidnav.benchmarks.ranging_worlds [--worlds 24] [--seed-base 1000] [--json]
 
 One simulated world is one choice of everything the estimator was not told: each world draws its
-antenna mounting (facing oncoming or departing traffic, or across the road), antenna height
-1-7 m and lateral offset 0-8 m from the lane, the tag's real height 0.5-1.6 m (the site file
-keeps saying 1.2 m), the link (RSSI at 1 m -5 to -25 dBm, reader sensitivity -80 to -88 dBm), the
-ground (a Fresnel ground of permittivity 3-15 and 0-3 cm roughness, or a constant Gamma), the
-hardware (offset slope up to 3e-7 rad/Hz either sign, per-channel jitter 0-0.08 rad), whether
-the reader reports Doppler, and its read rate (20-300 reads/s). Then, as a user would: calibrate
-from static recordings at 3, 5, 7 and 12 m (with the site's heights), range static tags at 3,
-10, 20 and 35 m (after 2 s), passes at 5 and 30 m/s with injected speed and a 30 m/s pass
-without it (an across antenna: static tags within a few metres of its foot,
-on both sides). Seeds from ``--seed-base`` on are the report set; tune on others (the code's
-defaults were set on seeds below 1000).
+antenna mounting (facing oncoming or departing traffic, across the road, or on a gantry over
+the lane looking down at oncoming traffic: 5-7.5 m up, down-tilt 20-60 deg), antenna height
+1-7 m and lateral offset 0-8 m from the lane (a gantry's: up to 1.8 m from the lane centre),
+the tag's real height 0.5-1.6 m (the site file keeps saying 1.2 m), the link (RSSI at 1 m -5 to
+-25 dBm, reader sensitivity -80 to -88 dBm), the ground (a Fresnel ground of permittivity 3-15
+and 0-3 cm roughness, or a constant Gamma), the hardware (offset slope up to 3e-7 rad/Hz either
+sign, per-channel jitter 0-0.08 rad), whether the reader reports Doppler, and its read rate
+(20-300 reads/s). Then, as a user would: calibrate from static recordings at 3, 5, 7 and 12 m
+(with the site's heights), range static tags at 3, 10, 20 and 35 m (after 2 s), passes at 5 and
+30 m/s with injected speed and a 30 m/s pass without it (an across antenna: static tags within a
+few metres of its foot, on both sides). Seeds from ``--seed-base`` on are the report set; tune
+on others (the code's defaults were set on seeds below 1000).
 
-Per family (mounting) and for all worlds: RMSE of the unflagged estimates, their share, the
-share within 2 sigma, and the share of unflagged estimates off by more than both 0.5 m and
-3 sigma (flagged ok and far off: the failure that matters most).
+Per family (mounting) and for all worlds: RMSE of the unflagged estimates, their share, that
+RMSE over the root-mean-square Cramer-Rao bound at those estimates (from the reads' phases and
+the world's per-channel jitter, with the ground left out: a ground whose parameters are known
+would add range information from its frequency pattern that no calibration delivers, up to 100x
+under a gantry; for a pass with position, speed, offset and acceleration unknown, as in
+``ranging_accuracy``), the share within 2 sigma, and the share of unflagged
+estimates off by more than both 0.5 m and 3 sigma (flagged ok and far off: the failure that
+matters most).
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from rfidnav.benchmarks.ranging_accuracy import as_csv_reads
+from rfidnav.benchmarks.ranging_accuracy import as_csv_reads, range_bounds
 from rfidnav.schemas.messages import RangeEstimate
 from rfidnav.schemas.scenario import RfParams
 from rfidnav.schemas.site import Site
@@ -73,8 +79,9 @@ class World:
             else f"Gamma {self.rf.two_ray_reflection:+.2f}"
         )
         doppler = "Doppler" if self.rf.report_doppler else "no Doppler"
+        tilt = f", tilt {antenna.down_tilt_deg:.0f} deg" if antenna.down_tilt_deg is not None else ""
         return (
-            f"{self.mounting}, h {antenna.height_m:.1f} m, tag {self.tag_height_m:.2f} m, "
+            f"{self.mounting}, h {antenna.height_m:.1f} m{tilt}, tag {self.tag_height_m:.2f} m, "
             f"P1 {self.rf.rssi_at_1m_dbm:.0f} dBm, {ground}, m {self.rf.offset_slope_rad_per_hz:.1e}, {doppler}, "
             f"{self.rf.read_rate_hz:.0f} reads/s"
         )
@@ -85,7 +92,7 @@ def _along(world: World, distances: tuple[float, ...], across: tuple[float, ...]
     oncoming traffic, past it when it faces departing traffic, beside it when across)."""
     if world.mounting == "across":
         return across
-    return distances if world.mounting == "facing_oncoming" else tuple(-d for d in distances)
+    return tuple(-d for d in distances) if world.mounting == "facing_departing" else distances
 
 
 def draw_world(base: Site, seed: int) -> World:
@@ -98,7 +105,17 @@ def draw_world(base: Site, seed: int) -> World:
     lateral = lane.center_offset_m - float(rng.uniform(0.0, 8.0)) * (
         1 if antenna.lateral_m < lane.center_offset_m else -1
     )
-    antenna = antenna.model_copy(update={"height_m": float(rng.uniform(1.0, 7.0)), "lateral_m": lateral})
+    height = float(rng.uniform(1.0, 7.0))
+    update: dict[str, Any] = {"height_m": height, "lateral_m": lateral}
+    if mounting == "gantry":
+        # over the lane (up to a half lane off its centre) on a sign gantry's truss, looking down
+        # at oncoming traffic
+        update = {
+            "height_m": float(rng.uniform(5.0, 7.5)),
+            "lateral_m": lane.center_offset_m + float(rng.uniform(-1.8, 1.8)),
+            "down_tilt_deg": float(rng.uniform(20.0, 60.0)),
+        }
+    antenna = antenna.model_copy(update=update)
     site = site.model_copy(update={"rsus": [site.rsus[0].model_copy(update={"antennas": [antenna]})]})
     fresnel = bool(rng.random() < 0.7)
     rf = RfParams(
@@ -163,9 +180,22 @@ def range_recording(recording: Recording, calibration: AntennaCalibration, use_v
     return out
 
 
-def score(recording: Recording, estimates: list[RangeEstimate], after_s: float, max_range_m: float) -> dict[str, list]:
+BOUND_SAMPLES = 200  # estimates per case the Cramer-Rao bound is evaluated at (it is smooth in time)
+
+
+def score(
+    recording: Recording,
+    estimates: list[RangeEstimate],
+    after_s: float,
+    max_range_m: float,
+    world: World | None = None,
+    moving: bool = False,
+    use_velocity: bool = True,
+) -> dict[str, list]:
+    """Each estimate's error, sigma and flag in the zone; with the ``world``, also the bound
+    (variance) at a sample of the unflagged ones."""
     if not estimates or not recording.reads:
-        return {"err": [], "sigma": [], "valid": []}
+        return {"err": [], "sigma": [], "valid": [], "bound": []}
     t0 = recording.reads[0].time_s
     times = np.array([e.time_s for e in estimates])
     truth = recording.true_range(times)
@@ -173,7 +203,20 @@ def score(recording: Recording, estimates: list[RangeEstimate], after_s: float, 
     valid = np.array(["ok" in e.quality for e in estimates])
     err = np.array([e.range_m for e in estimates]) - truth
     sigma = np.array([e.sigma_m for e in estimates])
-    return {"err": err[zone].tolist(), "sigma": sigma[zone].tolist(), "valid": valid[zone].tolist()}
+    bound: list[float] = []
+    picked = np.flatnonzero(zone & valid)
+    if world is not None and picked.size:
+        picked = picked[np.linspace(0, picked.size - 1, min(BOUND_SAMPLES, picked.size)).astype(int)]
+        bound = range_bounds(
+            recording,
+            times[picked],
+            truth[picked],
+            moving=moving,
+            use_velocity=use_velocity,
+            ground=None,
+            channel_jitter_rad=world.rf.channel_jitter_rad,
+        ).tolist()
+    return {"err": err[zone].tolist(), "sigma": sigma[zone].tolist(), "valid": valid[zone].tolist(), "bound": bound}
 
 
 def world_pass(world: World, base: Site, speed_mps: float, seed: int, inject_velocity: bool) -> Recording:
@@ -207,14 +250,14 @@ def run_world(
             duration_s=12.0,
             tag_seen_from_behind=world.mounting != "facing_oncoming",
         )
-        cases[f"static {nominal:g} m"] = score(rec, range_recording(rec, calibration, True), 2.0, 45.0)
+        cases[f"static {nominal:g} m"] = score(rec, range_recording(rec, calibration, True), 2.0, 45.0, world)
     for speed, inject, name in (
         (5.0, True, "moving 5 m/s"),
         (30.0, True, "moving 30 m/s"),
         (30.0, False, "phase only 30 m/s"),
     ):
         rec = world_pass(world, base, speed, world.seed * 100 + 80 + int(speed) + inject, inject)
-        cases[name] = score(rec, range_recording(rec, calibration, inject), 0.0, 40.0)
+        cases[name] = score(rec, range_recording(rec, calibration, inject), 0.0, 40.0, world, True, inject)
     return cases
 
 
@@ -223,7 +266,12 @@ def summarize(scores: list[dict[str, list]]) -> dict[str, float]:
     sigma = np.concatenate([np.asarray(s["sigma"], dtype=float) for s in scores]) if scores else np.zeros(0)
     valid = np.concatenate([np.asarray(s["valid"], dtype=bool) for s in scores]) if scores else np.zeros(0, bool)
     e, s = err[valid], sigma[valid]
+    bounds = np.concatenate([np.asarray(x.get("bound", []), dtype=float) for x in scores]) if scores else np.zeros(0)
+    bounds = bounds[np.isfinite(bounds)]
     return {
+        "rmse_over_bound": (
+            float(np.sqrt(np.mean(e**2)) / np.sqrt(np.mean(bounds))) if e.size and bounds.size else math.nan
+        ),
         "estimates": int(err.size),
         "unflagged": float(valid.mean()) if valid.size else math.nan,
         "rmse": float(np.sqrt(np.mean(e**2))) if e.size else math.nan,
@@ -234,7 +282,7 @@ def summarize(scores: list[dict[str, list]]) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--worlds", type=int, default=12)
+    parser.add_argument("--worlds", type=int, default=24)
     parser.add_argument("--seed-base", type=int, default=1000, help="first seed of the report set")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worlds run in parallel")
     parser.add_argument(
@@ -273,14 +321,15 @@ def main() -> None:
         return
     print()
     print(
-        "| family / case | estimates | unflagged | RMSE of unflagged m | within 2 sigma | ok but > 0.5 m and 3 sigma "
-        "| worst world: ok but far off, RMSE m |"
+        "| family / case | estimates | unflagged | RMSE of unflagged m | RMSE / sqrt(CRLB) | within 2 sigma "
+        "| ok but > 0.5 m and 3 sigma | worst world: ok but far off, RMSE m |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, row, bad in rows:
         worst_text = "-" if bad is None else f"{bad[0]}: {100 * bad[1]['ok_far_off']:.1f} %, {bad[1]['rmse']:.3f}"
         print(
             f"| {name} | {row['estimates']} | {100 * row['unflagged']:.0f} % | {row['rmse']:.3f} | "
+            f"{row['rmse_over_bound']:.2f} | "
             f"{100 * row['within_2_sigma']:.0f} % | {100 * row['ok_far_off']:.1f} % | {worst_text} |"
         )
 

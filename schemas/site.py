@@ -113,6 +113,14 @@ class Antenna(_Strict):
     lateral_m: float
     height_m: float = Field(gt=0)
     yaw_deg: float = Field(180.0, description="boresight relative to +s; 180 faces oncoming +s traffic")
+    down_tilt_deg: float | None = Field(
+        None,
+        ge=0,
+        le=90,
+        description="boresight below horizontal (a gantry antenna over the lane looks down, 90: straight "
+        "down); None: the beam pattern is taken in the road plane, as for a pole-mounted antenna aimed "
+        "along or across the road",
+    )
     beamwidth_deg: float = Field(63.0, gt=0, le=180)
     max_range_m: float = Field(50.0, gt=0)
     phase_offset_slope_rad_per_hz: float = Field(0.0, description="calibrated slope m of thesis eq. 2.7")
@@ -303,6 +311,21 @@ def slant_range(antenna: Antenna, s_m: float, lateral_m: float, tag_height_m: fl
     return math.sqrt(
         (s_m - antenna.s_m) ** 2 + (lateral_m - antenna.lateral_m) ** 2 + (tag_height_m - antenna.height_m) ** 2
     )
+
+
+def off_boresight_rad(yaw_deg: float, down_tilt_deg: float | None, ds_m: float, dy_m: float, dz_m: float) -> float:
+    """Angle between an antenna's boresight and the direction to a tag (ds along the road, dy
+    across it, dz up, all from the antenna). With no down-tilt the angle is taken in the road
+    plane (dz ignored); with one, in 3-D, so that an overhead antenna's tag beneath it sits
+    (90 - tilt) degrees off boresight, not on it."""
+    yaw = math.radians(yaw_deg)
+    if down_tilt_deg is None:
+        cos_angle = (ds_m * math.cos(yaw) + dy_m * math.sin(yaw)) / max(math.hypot(ds_m, dy_m), 1e-6)
+    else:
+        tilt = math.radians(down_tilt_deg)
+        norm = max(math.sqrt(ds_m * ds_m + dy_m * dy_m + dz_m * dz_m), 1e-6)
+        cos_angle = (math.cos(tilt) * (ds_m * math.cos(yaw) + dy_m * math.sin(yaw)) - math.sin(tilt) * dz_m) / norm
+    return math.acos(max(-1.0, min(1.0, cos_angle)))
 
 
 def perpendicular_offset(antenna: Antenna, lateral_m: float, tag_height_m: float) -> float:

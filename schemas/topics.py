@@ -3,7 +3,8 @@
 The recorder, ``rfidnav echo``/``status``, the README's topic table and the health checks all
 derive from ``TOPICS``. Keys are hierarchical, versioned (``v1``) and put the site, RSU, antenna
 and vehicle ids in chunks, so ``rfidnav/v1/demo/rsu/rsu1/**`` selects one RSU and
-``rfidnav/v1/*/track/*`` every fused track on every site.
+``rfidnav/v1/*/rsu/*/track/*`` every fused track on every site (a track is published under the
+RSU that wrote it, so that access control can let each RSU write only its own).
 """
 
 from __future__ import annotations
@@ -154,7 +155,7 @@ TOPICS: tuple[Topic, ...] = (
     ),
     Topic(
         "track",
-        _P + "/track/{epc}",
+        _P + "/rsu/{rsu}/track/{epc}",
         m.FusedTrack,
         30.0,
         True,
@@ -164,7 +165,7 @@ TOPICS: tuple[Topic, ...] = (
     ),
     Topic(
         "location_fix",
-        _P + "/track/{epc}/location_fix",
+        _P + "/rsu/{rsu}/track/{epc}/location_fix",
         m.LocationFix,
         30.0,
         True,

@@ -240,6 +240,7 @@ def _fusion(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
         max_tracks=options.max_tags,
         track_idle_s=options.tag_idle_s,
         velocity_keys=fleet_keys(profile),
+        publisher_rsu=profile.profile.rsu_id,
     )
 
 

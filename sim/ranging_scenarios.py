@@ -42,9 +42,12 @@ class Recording:
 
 
 # How the RSU antenna looks at the road: along it at oncoming traffic (the thesis's and the demo's
-# layout: only the approach is read), along it at departing traffic, or across it at the lane
-# (boresight perpendicular: approach and departure both in the beam).
-MOUNTINGS = ("facing_oncoming", "facing_departing", "across")
+# layout: only the approach is read), along it at departing traffic, across it at the lane
+# (boresight perpendicular: approach and departure both in the beam), or down from a gantry over
+# the lane at oncoming traffic (the tag passes beneath it; the sign-gantry layout of PDOA tolling).
+MOUNTINGS = ("facing_oncoming", "facing_departing", "across", "gantry")
+GANTRY_HEIGHT_M = 6.0
+GANTRY_DOWN_TILT_DEG = 45.0
 
 
 def bench_site(
@@ -54,17 +57,21 @@ def bench_site(
     road = base.roads[0]
     lane = road.lane(0)
     original = base.rsus[0].antennas[0]
-    lateral = lane.center_offset_m if in_lane else original.lateral_m
+    gantry = mounting == "gantry"
+    lateral = lane.center_offset_m if in_lane or gantry else original.lateral_m
     yaw = {
         "facing_oncoming": 180.0 if lane.direction > 0 else 0.0,
         "facing_departing": 0.0 if lane.direction > 0 else 180.0,
         "across": 90.0 if lane.center_offset_m > lateral else -90.0,
+        "gantry": 180.0 if lane.direction > 0 else 0.0,
     }[mounting]
+    height = GANTRY_HEIGHT_M if gantry else base.vehicle_tag_height_m if in_lane else original.height_m
     antenna = original.model_copy(
         update={
             "lateral_m": lateral,
-            "height_m": base.vehicle_tag_height_m if in_lane else original.height_m,
+            "height_m": height,
             "yaw_deg": yaw + yaw_offset_deg,
+            "down_tilt_deg": GANTRY_DOWN_TILT_DEG if gantry else None,
             "max_range_m": 55.0,
         }
     )

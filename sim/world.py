@@ -25,7 +25,7 @@ from rfidnav.schemas.messages import (
     VehicleTruth,
 )
 from rfidnav.schemas.scenario import Scenario, SimVehicle
-from rfidnav.schemas.site import Antenna, Rsu, Site, bumper_reader_id, road_tag_map, slant_range
+from rfidnav.schemas.site import Antenna, Rsu, Site, bumper_reader_id, off_boresight_rad, road_tag_map, slant_range
 from rfidnav.services.common.core import Output
 from rfidnav.sim.rf import RoadsideLink
 
@@ -225,9 +225,8 @@ class World:
         r = slant_range(antenna, v.s_m, v.lateral_m, v.spec.tag_height_m)
         if r > antenna.max_range_m:
             return None
-        yaw = math.radians(antenna.yaw_deg)
-        cos_angle = (ds * math.cos(yaw) + dy * math.sin(yaw)) / max(math.hypot(ds, dy), 1e-6)
-        angle = math.acos(max(-1.0, min(1.0, cos_angle)))
+        dz = v.spec.tag_height_m - antenna.height_m
+        angle = off_boresight_rad(antenna.yaw_deg, antenna.down_tilt_deg, ds, dy, dz)
         if angle > math.radians(antenna.beamwidth_deg):
             return None
         return r, angle

@@ -169,8 +169,8 @@ RSU_PIPELINE = textwrap.dedent("""
 
     arrivals = []
     with zenoh.open(conf), client() as sub_session, client() as pub_session:
-        sub_session.declare_subscriber("rfidnav/v1/demo/track/*", lambda s: arrivals.append(time.monotonic()))
-        pub = pub_session.declare_publisher("rfidnav/v1/demo/track/300833b2ddd9014000000001",
+        sub_session.declare_subscriber("rfidnav/v1/demo/rsu/*/track/*", lambda s: arrivals.append(time.monotonic()))
+        pub = pub_session.declare_publisher("rfidnav/v1/demo/rsu/rsu1/track/300833b2ddd9014000000001",
                                             congestion_control=zenoh.CongestionControl.BLOCK)
         start = time.monotonic()
         print("ready", flush=True)
@@ -191,7 +191,7 @@ REMOTE_SUBSCRIBER = textwrap.dedent("""
     c.insert_json5("scouting/multicast/enabled", "false")
     arrivals = []
     with zenoh.open(c) as s:
-        s.declare_subscriber("rfidnav/v1/demo/track/*", lambda x: arrivals.append(time.time()))
+        s.declare_subscriber("rfidnav/v1/demo/rsu/*/track/*", lambda x: arrivals.append(time.time()))
         time.sleep(float(sys.argv[2]))
     print(json.dumps(arrivals), flush=True)
 """)

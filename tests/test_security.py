@@ -76,10 +76,18 @@ ATTEMPTS = [
     "rfidnav/v1/demo/vehicle/veh1/odometry",  # its own: allowed
     "rfidnav/v1/demo/vehicle/veh2/velocity/v2x",  # another vehicle's
     "rfidnav/v1/demo/vehicle/veh1/velocity/tag_memory",  # only an RSU decodes tag memory
-    "rfidnav/v1/demo/track/300833b2ddd9014000000001",  # an RSU's output
+    "rfidnav/v1/demo/rsu/rsu1/track/300833b2ddd9014000000001",  # an RSU's output
     "rfidnav/v1/demo/rsu/rsu1/antenna/1/range/300833b2ddd9014000000001",  # an RSU's output
     "rfidnav/v1/demo/health/fusion/rsu1",  # another host's health
     "rfidnav/v1/demo/sim/status",  # the simulator's, refused outside the sim profile
+]
+# another RSU of the site, authenticated: it writes its own outputs, never rsu1's
+RSU_ATTEMPTS = [
+    "rfidnav/v1/demo/rsu/rsu2/track/300833b2ddd9014000000001",  # its own: allowed
+    "rfidnav/v1/demo/rsu/rsu1/track/300833b2ddd9014000000001",  # rsu1's track
+    "rfidnav/v1/demo/rsu/rsu1/track/300833b2ddd9014000000001/location_fix",  # rsu1's
+    "rfidnav/v1/demo/rsu/rsu1/antenna/1/range/300833b2ddd9014000000001",  # rsu1's range
+    "rfidnav/v1/demo/vehicle/veh1/velocity/v2x",  # a vehicle's
 ]
 
 
@@ -87,7 +95,7 @@ ATTEMPTS = [
 def test_only_authenticated_hosts_connect_and_a_vehicle_writes_only_its_own_keys(hosts, tmp_path):  # noqa: F811
     rsu, veh = hosts
     certs, rogue = tmp_path / "certs", tmp_path / "rogue"
-    make_test_ca(certs, ["rsu1", "veh1"], addresses={"rsu1": [RSU_ADDR]})
+    make_test_ca(certs, ["rsu1", "rsu2", "veh1"], addresses={"rsu1": [RSU_ADDR]})
     make_test_ca(rogue, ["veh1"])  # the right name, from another CA
     endpoint = f"tls/{RSU_ADDR}:7447"
     router = subprocess.Popen(
@@ -115,13 +123,14 @@ def test_only_authenticated_hosts_connect_and_a_vehicle_writes_only_its_own_keys
         assert client(certs / "ca.pem", str(rogue / "veh1"), ATTEMPTS[0]) == "refused"  # another CA's
         assert client(certs / "ca.pem", str(certs / "veh1"), ATTEMPTS[0], to=f"tcp/{RSU_ADDR}:7447") == "refused"
         assert client(certs / "ca.pem", str(certs / "veh1"), *ATTEMPTS) == "connected"
+        assert client(certs / "ca.pem", str(certs / "rsu2"), *RSU_ATTEMPTS) == "connected"
         out, err = router.communicate(timeout=30)
     finally:
         if router.poll() is None:
             router.kill()
             router.wait()
     received = json.loads(out.strip().splitlines()[-1])
-    assert received == sorted(ATTEMPTS[:2]), (received, err[-2000:])
+    assert received == sorted(ATTEMPTS[:2] + RSU_ATTEMPTS[:1]), (received, err[-2000:])
 
 
 def test_the_demo_runs_secure_and_leaves_no_keys_behind(endpoint, tmp_path):

@@ -41,14 +41,15 @@ def test_key_round_trips_through_the_table():
 
 
 def test_selector_leaves_missing_fields_as_wildcards():
-    assert topic("track").selector(site="demo") == "rfidnav/v1/demo/track/*"
+    assert topic("track").selector(site="demo") == "rfidnav/v1/demo/rsu/*/track/*"
+    assert topic("track").selector(site="demo", rsu="rsu2") == "rfidnav/v1/demo/rsu/rsu2/track/*"
     assert topic("rsu_tag_read").selector(site="demo", rsu="rsu1") == "rfidnav/v1/demo/rsu/rsu1/antenna/*/tag_read"
 
 
 @pytest.mark.parametrize("bad", ["a/b", "*", "", "x y", "@admin"])
 def test_key_fields_must_be_plain_chunks(bad):
     with pytest.raises(ValueError):
-        topic("track").key(site="demo", epc=bad)
+        topic("track").key(site="demo", rsu="rsu1", epc=bad)
 
 
 def test_readme_topic_table_is_the_generated_one():

@@ -80,6 +80,7 @@ class Track:
     time_s: float
     hypotheses: list[_Hypothesis]
     vehicle_id: str | None = None
+    rsu_id: str = ""  # the RSU whose range updated the track last
     updates: int = 0
     consecutive_gated: int = 0
     last_range_time_s: float = -math.inf
@@ -125,6 +126,10 @@ class FusionCore(CoreBase):
     max_tracks: int = 5000  # a new tag beyond it is rejected (table_full), counted
     track_idle_s: float = 60.0  # a track with no range this long (message time) is forgotten
     velocity_keys: FleetKeys | None = None  # V2X velocity must carry a valid MAC (None: not checked)
+    # the RSU whose key the tracks are published under: an RSU host's own (its access control lets
+    # it write only there, whichever RSU's ranges it fuses); None (one fusion for a whole site, as
+    # in the sim profile): the RSU whose range updated the track last
+    publisher_rsu: str | None = None
     _ranges: StreamClock[tuple[str, int, str]] = field(init=False)
     _velocities: StreamClock[str] = field(init=False)
     _velocity_lags: deque[float] = field(default_factory=lambda: deque(maxlen=200), init=False)
@@ -262,6 +267,7 @@ class FusionCore(CoreBase):
             track.consecutive_gated = 0
         track.updates += 1
         track.last_range_time_s = estimate.time_s
+        track.rsu_id = estimate.rsu_id
         return self._publish(track, coasting=False)
 
     def _forget_idle_tracks(self) -> None:
@@ -371,9 +377,10 @@ class FusionCore(CoreBase):
             coasting=coasting,
             updates=track.updates,
         )
+        fields = {"rsu": self.publisher_rsu or track.rsu_id, "epc": track.epc}
         return [
-            Output("track", {"epc": track.epc}, fused),
-            Output("location_fix", {"epc": track.epc}, location_fix(fused, track.road, best.lane)),
+            Output("track", fields, fused),
+            Output("location_fix", fields, location_fix(fused, track.road, best.lane)),
         ]
 
     def diagnostics(self) -> dict[str, float | int | str]:

@@ -215,11 +215,45 @@ def _fit_slope(recordings: list[_Recording], heights, reflection):
     return slope2, rss, max(channels - len(parts) - 1, 1), den, channels
 
 
+def _fit_slope_batch(recordings: list[_Recording], tag_height_m: float, antenna_height_m: float, gammas: np.ndarray):
+    """``_fit_slope`` for many grounds at once: ``gammas`` is (grounds, recordings), each ground's
+    reflection coefficient at each recording's distance. Returns (slope2, rss) per ground and dof."""
+    num = np.zeros(gammas.shape[0])
+    den = 0.0
+    centred = []
+    channels = 0
+    for j, recording in enumerate(recordings):
+        ground = doubled_phase(
+            recording.frequencies[None, :], recording.distance_m, antenna_height_m, tag_height_m, gammas[:, j : j + 1]
+        )
+        offsets = np.unwrap(np.angle(recording.phasor[None, :] * np.exp(-1j * ground)), axis=1)
+        w = recording.counts
+        fc = recording.frequencies - np.average(recording.frequencies, weights=w)
+        yc = offsets - (offsets @ w / w.sum())[:, None]
+        centred.append((fc, yc, w))
+        num += yc @ (w * fc)
+        den += float(np.sum(w * fc * fc))
+        channels += fc.size
+    slope2 = num / den if den > 0 else np.zeros_like(num)
+    rss = sum(((y - slope2[:, None] * x[None, :]) ** 2) @ w for x, y, w in centred)
+    return slope2, rss, max(channels - len(recordings) - 1, 1)
+
+
 GAMMA_GRID = np.round(np.arange(-0.95, 0.951, 0.01), 2)
 PERMITTIVITY_GRID = np.geomspace(1.5, 40.0, 80)
 # Tag heights the ensemble tries: a low bumper to a truck's windscreen (the site's one height is
 # a guess for the calibration tag and for every vehicle after it)
-ENSEMBLE_TAG_HEIGHTS_M = tuple(round(0.3 + 0.1 * i, 1) for i in range(18))
+# a low bumper to a truck's windscreen (the site's one height is a guess for the calibration tag
+# and for every vehicle after it). The step is fine because the reflected path's carrier phase
+# turns fast with tag height: d(d2)/dh = (h_a + h_t) / d2, so at 3 m from a 1.2 m antenna 0.1 m of
+# height is 2.4 rad of round-trip reflected phase, and under a gantry 3.6 rad; a 0.1 m grid could
+# miss the true (height, ground) valley and fit a wrong pair with confidence (a gantry world's
+# static tag 1.5 m off, flagged ok). At 0.025 m the worst case is under 1 rad.
+ENSEMBLE_HEIGHT_STEP_M = 0.025
+ENSEMBLE_TAG_HEIGHTS_M = tuple(round(0.3 + ENSEMBLE_HEIGHT_STEP_M * i, 3) for i in range(69))
+ENSEMBLE_REFINED_HEIGHTS = 4  # per ground model, the best-fitting heights refined between grid points
+ENSEMBLE_REFINE_STEPS = 12  # golden-section steps: one grid step narrowed to ~0.2 mm
+ENSEMBLE_SAME_HEIGHT_M = 0.005  # refined heights closer than this are one explanation
 ENSEMBLE_MAX_DELTA_CHI2 = 6.0  # ~95 % for the two or three parameters a member sets
 # The members' misfits are not independent across channels: a ground the one-parameter models
 # cannot hold (rough, lossy, uneven) leaves a smooth residual that every channel shares, and a
@@ -233,34 +267,87 @@ ENSEMBLE_TEMPERATURE = 10.0
 ENSEMBLE_MAX_GAMMA = 0.9
 ENSEMBLE_MIN_WEIGHT = 1e-3  # a height the calibration fits poorly stays in, at this weight
 ENSEMBLE_MAX_MEMBERS = 16  # what the stopped-tag solver can afford to try on every solve
+ENSEMBLE_KEEP_WEIGHT = 0.05  # a member fitting this well is kept before the valley is thinned
 
 
 def _fresnel_at(antenna_height_m: float, tag_height_m: float, permittivity: float) -> Callable[[float], float]:
     return lambda d: float(fresnel_reflection(d, antenna_height_m, tag_height_m, permittivity))
 
 
+_Row = tuple[float, float, float, float, float | None]  # rss, slope2, tag height, Gamma at 10 m, permittivity
+
+
+def _height_group(recordings: list[_Recording], antenna_height_m: float, height: float, fresnel: bool):
+    """Every ground of one model at one tag height, fitted: (rows, dof)."""
+    if fresnel:
+        distances = np.array([r.distance_m for r in recordings])
+        gammas = fresnel_reflection(distances[None, :], antenna_height_m, height, PERMITTIVITY_GRID[:, None])
+        labels = fresnel_reflection(10.0, antenna_height_m, height, PERMITTIVITY_GRID)
+        params: list[float | None] = [float(e) for e in PERMITTIVITY_GRID]
+    else:
+        labels = GAMMA_GRID[np.abs(GAMMA_GRID) <= ENSEMBLE_MAX_GAMMA]
+        gammas = np.repeat(labels[:, None], len(recordings), axis=1)
+        params = [None] * labels.size
+    slopes, rss_values, dof = _fit_slope_batch(recordings, height, antenna_height_m, gammas)
+    rows: list[_Row] = [
+        (float(r), float(m), height, float(g), e) for r, m, g, e in zip(rss_values, slopes, labels, params)
+    ]
+    return rows, dof
+
+
+def _refine_height(recordings: list[_Recording], antenna_height_m: float, group: list[_Row], fresnel: bool):
+    """The group's height moved to the best within one grid step either side (golden section on
+    the best fit over the model's parameter): a 7 mm height error under a 5 m antenna can cost a
+    true Fresnel ground more misfit than a wrong (height, constant Gamma) alias has."""
+    height = group[0][2]
+    lo, hi = max(height - ENSEMBLE_HEIGHT_STEP_M, 0.1), height + ENSEMBLE_HEIGHT_STEP_M
+    ratio = (math.sqrt(5.0) - 1.0) / 2.0
+    cache: dict[float, list[_Row]] = {}
+
+    def misfit(h: float) -> float:
+        if h not in cache:
+            cache[h] = _height_group(recordings, antenna_height_m, h, fresnel)[0]
+        return min(row[0] for row in cache[h])
+
+    a, b = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+    for _ in range(ENSEMBLE_REFINE_STEPS):
+        if misfit(a) < misfit(b):
+            hi, b = b, a
+            a = hi - ratio * (hi - lo)
+        else:
+            lo, a = a, b
+            b = lo + ratio * (hi - lo)
+    best_height = min(cache, key=misfit)
+    refined = cache[best_height]
+    return refined if min(r[0] for r in refined) < min(r[0] for r in group) else group
+
+
 def _ground_ensemble(recordings: list[_Recording], antenna_height_m: float) -> tuple[GroundHypothesis, ...]:
     """Every (tag height, ground model and parameter, slope) whose fit is within
     ``ENSEMBLE_MAX_DELTA_CHI2`` of the best: per height and model the best parameter and the
-    lowest and highest that still fit, so that the set spans the valley the recordings leave open."""
+    lowest and highest that still fit, so that the set spans the valley the recordings leave open.
+    The best-fitting heights of each model are refined between grid points."""
     several_distances = len({round(r.distance_m, 3) for r in recordings}) >= 2
-    # per height and model, its rows: (rss, slope2, tag height, Gamma at 10 m, permittivity or None)
-    fits: list[list[tuple[float, float, float, float, float | None]]] = []
+    models = (False, True) if several_distances else (False,)  # at one distance Fresnel is one more constant
+    fits: list[list[_Row]] = []
     dof = 1
-    for height in ENSEMBLE_TAG_HEIGHTS_M:
-        heights = (antenna_height_m, height)
-        constant: list[tuple[float, float, float, float, float | None]] = []
-        for g in GAMMA_GRID[np.abs(GAMMA_GRID) <= ENSEMBLE_MAX_GAMMA]:
-            slope2, rss, dof, _, _ = _fit_slope(recordings, heights, float(g))
-            constant.append((rss, slope2, height, float(g), None))
-        fits.append(constant)
-        if several_distances:  # at one distance a Fresnel ground is just one more constant
-            fresnel: list[tuple[float, float, float, float, float | None]] = []
-            for e in PERMITTIVITY_GRID:
-                reflection = _fresnel_at(*heights, float(e))
-                slope2, rss, dof, _, _ = _fit_slope(recordings, heights, reflection)
-                fresnel.append((rss, slope2, height, reflection(10.0), float(e)))
-            fits.append(fresnel)
+    for fresnel in models:
+        groups = []
+        for height in ENSEMBLE_TAG_HEIGHTS_M:
+            rows, dof = _height_group(recordings, antenna_height_m, height, fresnel)
+            groups.append(rows)
+        ranked = sorted(range(len(groups)), key=lambda i: min(row[0] for row in groups[i]))
+        refined: list[list[_Row]] = []
+        for i in ranked[:ENSEMBLE_REFINED_HEIGHTS]:
+            group = _refine_height(recordings, antenna_height_m, groups[i], fresnel)
+            # neighbouring grid heights often refine into the same valley: one member for it
+            if any(abs(group[0][2] - other[0][2]) < ENSEMBLE_SAME_HEIGHT_M for other in refined):
+                groups[i] = []
+                continue
+            groups[i] = group
+            refined.append(group)
+        fits.extend(g for g in groups if g)
+    fits.sort(key=lambda group: group[0][2])  # along the valley: by height, as the thinning below expects
     best = min(row[0] for group in fits for row in group)
     # the noise scale from the best fit's own residual (the site's height may fit far worse)
     scale = max(best / dof, 1e-12) * ENSEMBLE_TEMPERATURE
@@ -276,11 +363,16 @@ def _ground_ensemble(recordings: list[_Recording], antenna_height_m: float) -> t
             weight = max(math.exp(-0.5 * (rss - best) / scale), ENSEMBLE_MIN_WEIGHT)
             members.append(GroundHypothesis(slope2 / 2, height, gamma, eps, weight))
     if len(members) > ENSEMBLE_MAX_MEMBERS:
-        # thin the valley evenly along its length (heights, then parameters), keeping the best
-        best_member = max(members, key=lambda m: m.weight)
-        step = len(members) / (ENSEMBLE_MAX_MEMBERS - 1)
-        thinned = {members[int(i * step)] for i in range(ENSEMBLE_MAX_MEMBERS - 1)} | {best_member}
-        members = [m for m in members if m in thinned]
+        # keep the explanations that fit (up to half the slots, best first: an alias height with
+        # the opposite Gamma can fit nearly as well as the truth), then thin the rest evenly along
+        # the valley's length (heights, then parameters)
+        fitting = sorted((m for m in members if m.weight >= ENSEMBLE_KEEP_WEIGHT), key=lambda m: -m.weight)
+        kept = set(fitting[: max(ENSEMBLE_MAX_MEMBERS // 2, 1)])
+        rest = [m for m in members if m not in kept]
+        slots = ENSEMBLE_MAX_MEMBERS - len(kept)
+        step = len(rest) / slots
+        kept |= {rest[int(i * step)] for i in range(slots)}
+        members = [m for m in members if m in kept]
     return tuple(members)
 
 

@@ -131,6 +131,7 @@ class RangingCore(CoreBase):
             antenna_height_m=antenna.height_m,
             tag_height_m=self.site.vehicle_tag_height_m,
             antenna_yaw_deg=antenna.yaw_deg,
+            antenna_down_tilt_deg=antenna.down_tilt_deg,
             beamwidth_deg=antenna.beamwidth_deg,
             road_direction=1 if road.lanes[0].direction > 0 else -1,
         )

@@ -8,6 +8,7 @@ import math
 from dataclasses import dataclass
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.schemas.site import off_boresight_rad
 from rfidnav.services.ranging.multipath import GroundPath
 
 K = 8 * math.pi / C  # doubled phase per metre per hertz
@@ -104,22 +105,20 @@ class MotionPrior:
     # where the antenna looks, to say what it could hear: its yaw in road coordinates (0: along +s),
     # its half-power beamwidth, and which way the road's traffic runs (+1: towards +s)
     antenna_yaw_deg: float | None = None
+    antenna_down_tilt_deg: float | None = None
     beamwidth_deg: float | None = None
     road_direction: int = 1
 
     def off_boresight_rad(self, along_m: float, lane_index: int) -> float | None:
-        """The angle off the antenna's boresight (in the road plane) of a tag at the tracker's
-        along-road coordinate u in this lane: u runs against traffic for an antenna facing it
-        (``radial_sign`` -1), with it otherwise."""
+        """The angle off the antenna's boresight of a tag at the tracker's along-road coordinate u
+        in this lane: u runs against traffic for an antenna facing it (``radial_sign`` -1), with it
+        otherwise. In the road plane, or in 3-D for an antenna with a down-tilt."""
         if self.antenna_yaw_deg is None or not self.lane_laterals_m:
             return None
         ds = self.radial_sign * self.road_direction * along_m
+        dz = (self.tag_height_m or 0.0) - (self.antenna_height_m or 0.0)
         dy = self.lane_laterals_m[lane_index]
-        horizontal = math.hypot(ds, dy)
-        if horizontal < 1e-6:
-            return 0.0
-        yaw = math.radians(self.antenna_yaw_deg)
-        return math.acos(max(-1.0, min(1.0, (ds * math.cos(yaw) + dy * math.sin(yaw)) / horizontal)))
+        return off_boresight_rad(self.antenna_yaw_deg, self.antenna_down_tilt_deg, ds, dy, dz)
 
     def pattern_gain_db(self, along_m: float, lane_index: int) -> float:
         """The antenna's gain there relative to boresight, from the standard parabolic pattern

@@ -38,6 +38,7 @@ DOPPLER_SLACK_MPS = 0.75  # range-rate model error a lock may show against the r
 # Tag heights the tracker tries about the site's one, when no calibration ensemble gives its own
 TAG_HEIGHT_OFFSETS_M = (-0.6, -0.3, 0.0, 0.3, 0.6)
 TRACKER_MAX_HEIGHTS = 5  # heights from a calibration ensemble (each multiplies the bank)
+TRACKER_FITTING_HEIGHTS = 3  # of them, the best-fitting; the others spread over the ensemble's range
 SAME_OFFSET_M = 0.05
 
 
@@ -82,12 +83,15 @@ def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Ge
     if best_at:
         heights = sorted(best_at)
         if len(heights) > TRACKER_MAX_HEIGHTS:
-            best_height = max(heights, key=lambda h: best_at[h].weight)
-            picked = {
-                heights[round(i * (len(heights) - 1) / (TRACKER_MAX_HEIGHTS - 2))]
-                for i in range(TRACKER_MAX_HEIGHTS - 1)
-            }
-            heights = sorted(picked | {best_height})
+            # the heights the calibration fits best (an alias with the opposite Gamma can fit as
+            # well as the truth: both must be in), then the rest evenly spread, for vehicles
+            # whose tag sits elsewhere than the calibration tag did
+            by_fit = sorted(heights, key=lambda h: -best_at[h].weight)
+            picked = set(by_fit[:TRACKER_FITTING_HEIGHTS])
+            rest = [h for h in heights if h not in picked]
+            spread = TRACKER_MAX_HEIGHTS - len(picked)
+            picked |= {rest[round(i * (len(rest) - 1) / max(spread - 1, 1))] for i in range(spread)}
+            heights = sorted(picked)
         options = [
             (h, best_at[h].slope_rad_per_hz, best_at[h].ground, math.log(max(best_at[h].weight, 1e-12)))
             for h in heights

@@ -21,7 +21,8 @@ from rfidnav.services.ranging.multipath import GroundPath
 FFT_SIZE = 4096
 # a solve over a calibration ensemble tries every member: a parked tag is solved once a second then
 ENSEMBLE_INTERVAL_S = 1.0
-GROUND_WINDOW_M = 1.5  # the ground bias the coarse (free-space) peak may carry
+GROUND_WINDOW_M = 1.5  # the ground bias the coarse (free-space) peak may carry, at least
+GROUND_WINDOW_MAX_M = 4.0
 GROUND_STEP_M = 0.02
 
 
@@ -105,6 +106,12 @@ class StaticRanger:
         if r0 is None:
             return None
         ground = self.params.ground
+        if (ground is None or not ground.active) and self.params.ground_ensemble:
+            # the site's tag height fitted no ground, but the calibration's other explanations
+            # did: the posterior over them still applies (before, a primary Gamma of exactly 0
+            # dropped the whole ensemble, and a tag under a 5.9 m antenna over a wet road was
+            # ranged 0.8 m short with sigma 0.25 m)
+            ground = max(self.params.ground_ensemble, key=lambda m: m.weight).ground
         if ground is not None and ground.active:
             # channel means with their own weight: reads on one channel share its offset jitter,
             # so a channel's weight saturates at 1 / jitter^2 however many reads it holds
@@ -280,7 +287,12 @@ def ground_posterior_range(
     widens the posterior instead of hiding in a sharp wrong peak. A calibration that could not
     separate slope and ground leaves members that agree near its distances and part ways
     elsewhere: the sigma grows where the calibration did not look."""
-    ranges = np.arange(coarse_m - GROUND_WINDOW_M, coarse_m + GROUND_WINDOW_M + 1e-9, GROUND_STEP_M)
+    # the coarse peak carries up to a member's reflection reach of bias: look that far and more
+    # (under a gantry the reach is over a metre at 10 m, and a 1.5 m window left the truth at
+    # its edge, the posterior narrow beside it)
+    reach = max(member.ground.range_bias_bound(coarse_m) for member in members)
+    window = min(max(GROUND_WINDOW_M, 1.0 + 1.5 * reach), GROUND_WINDOW_MAX_M)
+    ranges = np.arange(coarse_m - window, coarse_m + window + 1e-9, GROUND_STEP_M)
     ranges = ranges[ranges > 0.1]
     if ranges.size == 0:
         return coarse_m, 0.0
