@@ -317,6 +317,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-config", help="zenoh JSON5 config to start the router from")
     p.set_defaults(func=_cmd_up)
 
+    p = sub.add_parser(
+        "bench", help="the pipeline across processes against bare zenoh (rfidnav bench --help)", add_help=False
+    )
+    p.set_defaults(func=None)
+
     p = sub.add_parser("run", help="run one service (rfidnav run <service> --help)", add_help=False)
     p.add_argument("service", choices=list(SERVICES))
     p.set_defaults(func=None)
@@ -535,6 +540,10 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["run"] and len(argv) >= 2 and argv[1] in SERVICES:
         module = importlib.import_module(SERVICES[argv[1]].module)
         return int(module.main(argv[2:]))
+    if argv[:1] == ["bench"]:  # its own parser (it also runs its helper processes)
+        from rfidnav.benchmarks.pipeline import main as bench
+
+        return bench(argv[1:])
     debug = "--debug" in argv  # the traceback behind a one-line error, for a bug report
     if debug:
         argv.remove("--debug")

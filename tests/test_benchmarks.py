@@ -43,7 +43,8 @@ def test_world_families_benchmark_prints_its_table(monkeypatch, capsys):
     assert out.startswith("world 1000: ")
     row = next(line for line in out.splitlines() if line.startswith("| all worlds / moving 5 m/s |"))
     assert float(row.split("|")[4]) < 0.3  # RMSE of the unflagged estimates
-    assert float(row.split("|")[6].strip(" %")) < 1.0  # flagged ok and far off, percent
+    assert float(row.split("|")[5]) > 0.0  # RMSE over the bound
+    assert float(row.split("|")[7].strip(" %")) < 1.0  # flagged ok and far off, percent
 
 
 def test_worlds_are_drawn_from_their_families():
@@ -52,9 +53,30 @@ def test_worlds_are_drawn_from_their_families():
 
     base = load_profile("sim").site
     worlds = [draw_world(base, seed) for seed in range(40)]
-    assert {w.mounting for w in worlds} == {"facing_oncoming", "facing_departing", "across"}
-    heights = [w.site.rsus[0].antennas[0].height_m for w in worlds]
+    assert {w.mounting for w in worlds} == {"facing_oncoming", "facing_departing", "across", "gantry"}
+    heights = [w.site.rsus[0].antennas[0].height_m for w in worlds if w.mounting != "gantry"]
     assert 1.0 <= min(heights) and max(heights) <= 7.0
+    for gantry in (w for w in worlds if w.mounting == "gantry"):
+        antenna, lane = gantry.site.rsus[0].antennas[0], gantry.site.roads[0].lane(0)
+        assert 5.0 <= antenna.height_m <= 7.5 and 20.0 <= (antenna.down_tilt_deg or 0.0) <= 60.0
+        assert abs(antenna.lateral_m - lane.center_offset_m) <= 1.8  # over the lane
     assert {w.rf.report_doppler for w in worlds} == {True, False}
     assert any(w.rf.ground_permittivity for w in worlds) and any(w.rf.ground_permittivity is None for w in worlds)
     assert draw_world(base, 7) == draw_world(base, 7)  # a world is its seed
+
+
+@pytest.mark.slow
+def test_the_pipeline_benchmark_measures_a_real_pipeline_against_bare_zenoh(capsys):
+    """`rfidnav bench` on one tag: every process starts and stops, the tag's reads come back as
+    ranges and tracks, and the tables carry the figures (not judged: they are the machine's)."""
+    from rfidnav.benchmarks import pipeline
+
+    assert pipeline.main(["--tags", "1", "--seconds", "2"]) == 0
+    out = capsys.readouterr().out
+    throughput = next(line for line in out.splitlines() if line.startswith("| throughput"))
+    assert float(throughput.split("|")[2].split()[0].replace(",", "")) > 1000
+    row = next(line for line in out.splitlines() if line.startswith("| 1 |"))
+    cells = [c.strip() for c in row.split("|")[1:-1]]
+    assert float(cells[2]) > 5  # reads/s received of the 20 offered
+    assert float(cells[5]) > 0.8 and float(cells[6]) > 0.5  # ranges and tracks per read
+    assert 0 < float(cells[8].split("/")[0]) < 1000  # read -> track p50, ms

@@ -1,0 +1,385 @@
+"""The roadside pipeline across processes, against bare Zenoh in the same run.
+
+    rfidnav bench [--tags 1,10,100,500] [--rate 20] [--seconds 10] [--json]
+    python -m rfidnav.benchmarks.pipeline ...   (the same)
+
+Two parts, each printed as a table:
+
+- **Bare zenoh-python** across processes: a client process puts TagRead-sized JSON payloads,
+  with the pipeline's encoding, as fast as it can for ``--seconds``; this process (the router)
+  counts what arrives. Then ping-pong between this process and another: the round trip's
+  p50/p99. This is the baseline the pipeline's figures are divided by.
+- **The pipeline**: an emulated LLRP reader (``rfidnav sim reader``, N static tags at ``--rate``
+  reads/s each) -> reader gateway -> ranging -> fusion, each its own process, talking through
+  this process's zenoh router. This process is the outside client: it keeps every tag_read,
+  range and track with its arrival time and afterwards matches them by EPC and read time. Per
+  tag count: reads/s received, ranges and tracks per read, the reads that never became a range
+  (drops), read -> range and read -> track latency p50/p99/max as an outside client sees them
+  (from the tag_read's arrival to the output's), and each service's CPU per read.
+
+Figures, not assertions: nothing here passes or fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+SERVICES_UNDER_TEST = ("reader_gateway", "ranging", "fusion")
+SITE = Path(__file__).resolve().parents[1] / "deploy" / "sites" / "demo.toml"
+SETTLE_S = 3.0  # after the first track, before the measured window
+START_TIMEOUT_S = 60.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _router(endpoint: str):
+    from rfidnav.services.shell.bus import ZenohSettings, open_session
+
+    return open_session(ZenohSettings(mode="router", listen=[endpoint]))
+
+
+def _client_config(endpoint: str):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def tag_read_payload() -> tuple[bytes, str]:
+    from rfidnav.schemas.messages import TagRead
+    from rfidnav.schemas.topics import topic
+    from rfidnav.services.shell.bus import encode
+
+    now = time.time()
+    read = TagRead(
+        time_s=now,
+        host_time_s=now,
+        reader_time_us=int(now * 1e6),
+        reader_id="rsu1-reader",
+        antenna_id=1,
+        epc="300833b2ddd90140000e0001",
+        frequency_hz=915.25e6,
+        channel_index=26,
+        phase_rad=2.345678,
+        peak_rssi_dbm=-61.5,
+        doppler_hz=-12.3,
+        user_memory=[0x1234] * 8,  # the gateway reads 8 user-memory words per singulation
+    )
+    return encode(read), topic("rsu_tag_read").encoding
+
+
+# -- bare zenoh ------------------------------------------------------------------------------
+
+
+def _publisher_role(endpoint: str, seconds: float) -> None:
+    import zenoh
+
+    payload, encoding = tag_read_payload()
+    with zenoh.open(_client_config(endpoint)) as session:
+        publisher = session.declare_publisher(
+            "bench/bare/tag_read", encoding=zenoh.Encoding(encoding), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        time.sleep(0.5)  # the router's subscriber is known before the first put
+        sent, deadline = 0, time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            for _ in range(100):
+                publisher.put(payload)
+            sent += 100
+        print(json.dumps({"sent": sent}), flush=True)
+
+
+def _pong_role(endpoint: str, seconds: float) -> None:
+    import zenoh
+
+    with zenoh.open(_client_config(endpoint)) as session:
+        reply = session.declare_publisher("bench/bare/pong", congestion_control=zenoh.CongestionControl.BLOCK)
+        session.declare_subscriber("bench/bare/ping", lambda sample: reply.put(sample.payload))
+        print("ready", flush=True)
+        time.sleep(seconds)
+
+
+@dataclass
+class BareFigures:
+    throughput_msgs_per_s: float
+    round_trip_p50_ms: float
+    round_trip_p99_ms: float
+    payload_bytes: int
+
+
+def bare_zenoh(seconds: float, pings: int = 2000) -> BareFigures:
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    payload, _ = tag_read_payload()
+    count = [0]
+    with _router(endpoint) as session:
+        session.declare_subscriber("bench/bare/tag_read", lambda _s: count.__setitem__(0, count[0] + 1))
+        publisher = _role_process("publish", endpoint, seconds)
+        try:
+            deadline = time.monotonic() + 20
+            while count[0] == 0 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            first, started = count[0], time.monotonic()
+            publisher.wait(timeout=seconds + 30)
+            elapsed = time.monotonic() - started
+            throughput = (count[0] - first) / max(elapsed, 1e-9)
+        finally:
+            _stop([publisher])
+        pong = _role_process("pong", endpoint, 60.0)
+        try:
+            assert pong.stdout is not None and pong.stdout.readline().strip() == "ready"
+            arrived = threading.Event()
+            session.declare_subscriber("bench/bare/pong", lambda _s: arrived.set())
+            ping = session.declare_publisher("bench/bare/ping", congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.5)
+            rtts = []
+            for _ in range(pings):
+                arrived.clear()
+                sent = time.perf_counter()
+                ping.put(payload)
+                if arrived.wait(1.0):
+                    rtts.append(time.perf_counter() - sent)
+        finally:
+            _stop([pong])
+    ms = np.array(rtts) * 1e3 if rtts else np.array([np.nan])
+    return BareFigures(throughput, float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), len(payload))
+
+
+def _role_process(role: str, endpoint: str, seconds: float) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "rfidnav.benchmarks.pipeline", "--role", role, endpoint, str(seconds)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _stop(processes: list[subprocess.Popen]) -> None:
+    for p in processes:
+        if p.poll() is None:
+            p.terminate()
+    for p in processes:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+# -- the pipeline ----------------------------------------------------------------------------
+
+
+@dataclass
+class PipelineFigures:
+    tags: int
+    offered_reads_per_s: float
+    reads_per_s: float
+    ranges_per_read: float
+    tracks_per_read: float
+    reads_without_range: float  # share of the window's reads no range came back for (within 1 s after it)
+    read_to_range_ms: tuple[float, float, float]  # p50, p99, max
+    read_to_track_ms: tuple[float, float, float]
+    cpu_ms_per_read: dict[str, float]  # per service
+    cpu_share: dict[str, float]  # of one core, per service
+
+
+def _cpu_seconds(pid: int) -> float:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _wait_for_port(port: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise RuntimeError(f"the reader emulator did not listen on port {port}")
+
+
+def _bench_profile(directory: Path, endpoint: str) -> Path:
+    """The RSU profile for rsu1 of the demo site, every tag ranged (the emulator's tags are not
+    an enrolled fleet), nothing recorded."""
+    path = directory / "bench.toml"
+    path.write_text(
+        "\n".join(
+            [
+                'profile = "rsu"',  # the name is the host's role
+                'description = "pipeline benchmark: rsu1 of the demo site"',
+                f"site = {json.dumps(str(SITE))}",
+                'rsu_id = "rsu1"',
+                'services = ["reader_gateway", "ranging", "fusion"]',
+                f"runs_dir = {json.dumps(str(directory))}",
+                "[zenoh]",
+                'mode = "client"',
+                f"connect = [{json.dumps(endpoint)}]",
+                "[options.ranging]",
+                'tags = "any"',
+                "",
+            ]
+        )
+    )
+    return path
+
+
+def _percentiles(values: list[float]) -> tuple[float, float, float]:
+    if not values:
+        return (float("nan"),) * 3
+    ms = np.array(values) * 1e3
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), float(ms.max())
+
+
+def pipeline(tags: int, rate_hz: float, seconds: float) -> PipelineFigures:
+    from rfidnav.schemas.topics import topic
+
+    endpoint, llrp_port = f"tcp/127.0.0.1:{free_port()}", free_port()
+    arrivals: dict[str, list[tuple[float, bytes]]] = {"read": [], "range": [], "track": []}
+
+    def keep(kind: str):
+        box = arrivals[kind]
+        return lambda sample: box.append((time.monotonic(), sample.payload.to_bytes()))
+
+    with tempfile.TemporaryDirectory() as tmp, _router(endpoint) as session:
+        session.declare_subscriber(topic("rsu_tag_read").selector(site="demo"), keep("read"))
+        session.declare_subscriber(topic("range").selector(site="demo"), keep("range"))
+        session.declare_subscriber(topic("track").selector(site="demo"), keep("track"))
+        profile = _bench_profile(Path(tmp), endpoint)
+        rfidnav = [sys.executable, "-m", "rfidnav"]
+        reader = subprocess.Popen(
+            [*rfidnav, "sim", "reader", "--port", str(llrp_port), "--tags", str(tags), "--rate", str(rate_hz)],
+            stdout=subprocess.DEVNULL,
+        )
+        _wait_for_port(llrp_port)  # the gateway exits (for its supervisor to restart) if no reader answers
+        services = {
+            name: subprocess.Popen(
+                [*rfidnav, "run", name, "--profile", str(profile), "--log-level", "WARNING"]
+                + (["--llrp-port-base", str(llrp_port)] if name == "reader_gateway" else [])
+            )
+            for name in SERVICES_UNDER_TEST
+        }
+        try:
+            deadline = time.monotonic() + START_TIMEOUT_S
+            while not arrivals["track"] and time.monotonic() < deadline:
+                time.sleep(0.1)
+            if not arrivals["track"]:
+                raise RuntimeError(f"no track within {START_TIMEOUT_S:.0f} s ({tags} tags)")
+            time.sleep(SETTLE_S)
+            cpu_start = {name: _cpu_seconds(p.pid) for name, p in services.items()}
+            window_start = time.monotonic()
+            time.sleep(seconds)
+            window_end = time.monotonic()
+            cpu = {name: _cpu_seconds(p.pid) - cpu_start[name] for name, p in services.items()}
+            time.sleep(1.0)  # outputs of the window's last reads
+        finally:
+            _stop([*services.values(), reader])
+    return _figures(tags, rate_hz, arrivals, window_start, window_end, cpu)
+
+
+def _figures(tags, rate_hz, arrivals, window_start, window_end, cpu) -> PipelineFigures:
+    def parsed(kind: str) -> list[tuple[float, tuple[str, float]]]:
+        out = []
+        for arrived, payload in arrivals[kind]:
+            message = json.loads(payload)
+            out.append((arrived, (message["epc"], message["time_s"])))
+        return out
+
+    every_read = parsed("read")
+    read_at = {key: t for t, key in every_read}  # every read of the run: a backlog shows as latency
+    reads = [(t, key) for t, key in every_read if window_start <= t < window_end]
+    ranges = [(t, key) for t, key in parsed("range") if window_start <= t < window_end]
+    tracks = [(t, key) for t, key in parsed("track") if window_start <= t < window_end]
+    range_latency = [t - read_at[key] for t, key in ranges if key in read_at]
+    track_latency = [t - read_at[key] for t, key in tracks if key in read_at]
+    ranged = {key for _, key in parsed("range")}
+    seconds = window_end - window_start
+    n = max(len(reads), 1)
+    return PipelineFigures(
+        tags=tags,
+        offered_reads_per_s=tags * rate_hz,
+        reads_per_s=len(reads) / seconds,
+        ranges_per_read=len(ranges) / n,
+        tracks_per_read=len(tracks) / n,
+        reads_without_range=sum(1 for _, key in reads if key not in ranged) / n,
+        read_to_range_ms=_percentiles(range_latency),
+        read_to_track_ms=_percentiles(track_latency),
+        cpu_ms_per_read={name: 1e3 * c / n for name, c in cpu.items()},
+        cpu_share={name: c / seconds for name, c in cpu.items()},
+    )
+
+
+# -- report ----------------------------------------------------------------------------------
+
+
+def print_tables(bare: BareFigures, runs: list[PipelineFigures]) -> None:
+    print("| bare zenoh-python across processes | value |")
+    print("| --- | --- |")
+    size, rate = bare.payload_bytes, bare.throughput_msgs_per_s
+    print(f"| throughput, {size}-byte TagRead JSON, one publisher | {rate:,.0f} msgs/s |")
+    print(f"| round trip p50 / p99 | {bare.round_trip_p50_ms:.3f} / {bare.round_trip_p99_ms:.3f} ms |")
+    print()
+    print(
+        "| tags | offered reads/s | reads/s received | ratio to bare zenoh | reads without a range | ranges / read "
+        "| tracks / read | read -> range p50 / p99 / max ms | read -> track p50 / p99 / max ms "
+        "| CPU ms per read: gateway / ranging / fusion | CPU of a core: gateway / ranging / fusion |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for r in runs:
+        cpu = " / ".join(f"{r.cpu_ms_per_read[s]:.3f}" for s in SERVICES_UNDER_TEST)
+        share = " / ".join(f"{100 * r.cpu_share[s]:.0f} %" for s in SERVICES_UNDER_TEST)
+        print(
+            f"| {r.tags} | {r.offered_reads_per_s:,.0f} | {r.reads_per_s:,.0f} | "
+            f"{100 * r.reads_per_s / bare.throughput_msgs_per_s:.2f} % | {100 * r.reads_without_range:.1f} % | "
+            f"{r.ranges_per_read:.2f} | {r.tracks_per_read:.2f} | "
+            f"{' / '.join(f'{x:.1f}' for x in r.read_to_range_ms)} | "
+            f"{' / '.join(f'{x:.1f}' for x in r.read_to_track_ms)} | {cpu} | {share} |"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="rfidnav bench", description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--tags", default="1,10,100,500", help="tag counts of the scaling curve")
+    parser.add_argument("--rate", type=float, default=20.0, help="reads/s per tag")
+    parser.add_argument("--seconds", type=float, default=10.0, help="measured window per point")
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--role", nargs=3, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.role:
+        role, endpoint, seconds = args.role
+        {"publish": _publisher_role, "pong": _pong_role}[role](endpoint, float(seconds))
+        return 0
+    bare = bare_zenoh(args.seconds)
+    runs = [pipeline(int(n), args.rate, args.seconds) for n in args.tags.split(",")]
+    if args.json:
+        print(json.dumps({"bare_zenoh": asdict(bare), "pipeline": [asdict(r) for r in runs]}, indent=2))
+    else:
+        print_tables(bare, runs)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
