@@ -248,10 +248,55 @@ def _cmd_range(args: argparse.Namespace) -> int:
     return 0
 
 
+def _replay_onto_bus(args: argparse.Namespace) -> int:
+    import threading
+
+    from rfidnav.replay import publish_recording, recorded_messages
+    from rfidnav.schemas.topics import TOPICS_BY_NAME
+    from rfidnav.services.shell.bus import ZenohSettings, open_session
+
+    if args.speed < 0:
+        raise UsageError(f"--speed {args.speed:g}: must be 0 (as fast as possible) or positive")
+    topics = None
+    if args.topics:
+        topics = {t.strip() for t in args.topics.split(",") if t.strip()}
+        unknown = sorted(topics - set(TOPICS_BY_NAME))
+        if unknown:
+            raise UsageError(f"--topics: no such table topic: {', '.join(unknown)} (`rfidnav topics` lists them)")
+    if not Path(args.mcap).is_file():
+        raise UsageError(f"{args.mcap}: no such file")
+    messages = recorded_messages(args.mcap, topics)
+    if not messages:
+        raise UsageError(f"{args.mcap}: no message on a table topic to publish")
+    stop = threading.Event()
+    settings = ZenohSettings(mode="client", connect=args.connect or ["tcp/127.0.0.1:7447"])
+    span = (messages[-1].log_time_ns - messages[0].log_time_ns) / 1e9
+    print(
+        f"publishing {len(messages)} messages ({span:.1f} s recorded) from {args.mcap}"
+        + (f" under {args.prefix}/" if args.prefix else "")
+        + (f" at {args.speed:g}x" if args.speed else " as fast as possible")
+        + (", looping (Ctrl-C stops)" if args.loop else ""),
+        flush=True,
+    )
+    try:
+        with open_session(settings) as session:
+            sent = publish_recording(session, messages, args.speed, args.prefix, loops=0 if args.loop else 1, stop=stop)
+            time.sleep(0.5)  # the last puts leave the transmit queue before the session closes
+    except KeyboardInterrupt:
+        stop.set()
+        return 0
+    print(f"{sent} messages published")
+    return 0
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from rfidnav.replay import mcap_records, replay
     from rfidnav.services.registry import load_profile
 
+    if args.publish:
+        return _replay_onto_bus(args)
+    if not args.service:
+        raise UsageError("give --service (through a service core) or --publish (back onto the bus)")
     profile = load_profile(args.profile)
     try:
         result = replay(mcap_records(args.mcap), profile, args.service, args.tolerance, args.instance)
@@ -273,6 +318,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0 if result.match_ratio >= args.min_ratio else 1
 
 
+class UsageError(ValueError):
+    """A flag that makes no sense, or a combination of them: one line, exit code 2."""
+
+
 def _user_errors() -> tuple[type[BaseException], ...]:
     """What a user's files and flags can raise: each is reported in one line, exit code 2."""
     import tomllib
@@ -282,6 +331,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
     return (
         ProfileError, SiteError, CsvFormatError, OSError, ValidationError, tomllib.TOMLDecodeError, UnicodeDecodeError,
+        UsageError,
     )  # fmt: skip
 
 
@@ -441,7 +491,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("replay", help="feed a recording's inputs through a service core and compare its outputs")
     p.add_argument("mcap")
-    p.add_argument("--service", required=True, choices=[n for n, e in SERVICES.items() if e.replayable])
+    p.add_argument(
+        "--service", choices=[n for n, e in SERVICES.items() if e.replayable], help="feed this service's core"
+    )
+    p.add_argument("--publish", action="store_true", help="instead: put the recording back on the bus with its timing")
+    p.add_argument("--topics", help="with --publish: only these table topics (comma-separated names)")
+    p.add_argument("--speed", type=float, default=1.0, help="with --publish: x real time (0: as fast as possible)")
+    p.add_argument("--loop", action="store_true", help="with --publish: start over at the end, until Ctrl-C")
+    p.add_argument("--prefix", default="", help="with --publish: put every key under this prefix")
+    p.add_argument("--connect", action="append", default=[], help="with --publish: router endpoint")
     p.add_argument("--profile", default="sim")
     p.add_argument("--tolerance", type=float, default=1e-6)
     p.add_argument(

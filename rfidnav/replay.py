@@ -155,3 +155,88 @@ def mcap_records(path: str | Path) -> Iterable[tuple[str, str, bytes]]:
             matched = match_key(channel.topic)
             if matched:
                 yield channel.topic, matched[0].name, message.data
+
+
+# -- replay onto the bus ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """One logged message: when it was logged (ns), its key and topic, its payload."""
+
+    log_time_ns: int
+    key: str
+    topic: str
+    payload: bytes
+
+
+def recorded_messages(path: str | Path, topics: set[str] | None = None) -> list[Recorded]:
+    """Every message of a recording on a key of the topic table, in log-time order (``topics``:
+    only those table names). Keys outside the table are left out: nothing would know them."""
+    from mcap.reader import make_reader
+
+    out = []
+    with open(path, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            matched = match_key(channel.topic)
+            if matched and (topics is None or matched[0].name in topics):
+                out.append(Recorded(message.log_time, channel.topic, matched[0].name, message.data))
+    return out
+
+
+def due_times(messages: list[Recorded], speed: float) -> list[float]:
+    """When each message is due, in seconds after the replay starts: the recorded gaps divided
+    by ``speed`` (0: all at once, as fast as the bus takes them)."""
+    if not messages:
+        return []
+    first = messages[0].log_time_ns
+    if speed <= 0:
+        return [0.0] * len(messages)
+    return [(m.log_time_ns - first) / 1e9 / speed for m in messages]
+
+
+def publish_recording(
+    session: Any,
+    messages: list[Recorded],
+    speed: float = 1.0,
+    prefix: str = "",
+    loops: int = 1,
+    stop: Any = None,
+    clock=None,
+    sleep=None,
+) -> int:
+    """Put ``messages`` on the bus on their recorded keys (under ``prefix`` when given), with the
+    recorded timing scaled by ``speed``, ``loops`` times (0: until ``stop`` is set). Each put
+    carries the topic's declared encoding. One priority for all: the table's priorities would
+    let zenoh reorder messages of different topics, and a replay keeps the recorded order.
+    Returns how many messages were put."""
+    import time
+
+    import zenoh
+
+    clock = clock or time.monotonic
+    sleep = sleep or time.sleep
+    due = due_times(messages, speed)
+    publishers: dict[str, Any] = {}
+    sent = 0
+    loop = 0
+    while (loops == 0 or loop < loops) and not (stop is not None and stop.is_set()):
+        started = clock()
+        for message, at in zip(messages, due):
+            if stop is not None and stop.is_set():
+                return sent
+            wait = started + at - clock()
+            if wait > 0:
+                sleep(wait)
+            key = f"{prefix.rstrip('/')}/{message.key}" if prefix else message.key
+            publisher = publishers.get(key)
+            if publisher is None:
+                publisher = publishers[key] = session.declare_publisher(
+                    key,
+                    encoding=zenoh.Encoding(TOPICS_BY_NAME[message.topic].encoding),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
+            publisher.put(message.payload)
+            sent += 1
+        loop += 1
+    return sent

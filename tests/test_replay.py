@@ -54,3 +54,80 @@ def test_todays_cores_reproduce_the_stored_references(reference, service, sim_pr
     result = replay(mcap_records(reference.path), sim_profile, service, REFERENCE_TOLERANCE)
     assert result.recorded > 20 and result.inputs > 0
     assert result.matched == result.recorded == result.produced, result.mismatches[:5]
+
+
+def test_a_recording_put_back_on_the_bus_arrives_with_its_keys_payloads_and_encodings_in_order():
+    """`rfidnav replay RUN.mcap --publish`, a real process, into a router this test runs: a
+    subscriber sees every chosen topic's recorded key (under the prefix), payload and declared
+    encoding, in the recorded order."""
+    import subprocess
+    import sys
+    import time
+
+    from rfidnav.replay import recorded_messages
+    from rfidnav.services.shell.bus import ZenohSettings, open_session
+    from tests.conftest import REPO, free_tcp_port
+
+    path = REFERENCES[0].path
+    chosen = "rsu_tag_read,range,track,velocity"
+    expected = [(f"replay/{m.key}", m.payload) for m in recorded_messages(path, set(chosen.split(",")))]
+    assert len(expected) > 100
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    got: list[tuple[str, bytes, str]] = []
+    with open_session(ZenohSettings(mode="router", listen=[endpoint])) as session:
+        session.declare_subscriber(
+            "replay/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes(), str(s.encoding)))
+        )
+        done = subprocess.run(
+            [sys.executable, "-m", "rfidnav", "replay", str(path), "--publish", "--speed", "0", "--topics", chosen,
+             "--prefix", "replay", "--connect", endpoint],
+            cwd=REPO, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr[-2000:]
+        deadline = time.monotonic() + 5
+        while len(got) < len(expected) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert [(k, p) for k, p, _ in got] == expected
+    track = next(e for k, _, e in got if "/track/" in k)
+    assert track == topic("track").encoding
+    bad = subprocess.run(
+        [sys.executable, "-m", "rfidnav", "replay", str(path), "--publish", "--topics", "tracks"],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert bad.returncode == 2 and "no such table topic: tracks" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_bus_replay_keeps_the_recorded_timing_scaled_and_loops_until_stopped():
+    import threading
+
+    from rfidnav.replay import Recorded, due_times, publish_recording
+
+    key = topic("track").key(site="demo", rsu="rsu1", epc="300833b2ddd9014000000001")
+    messages = [Recorded(int(t * 1e9), key, "track", b"{}") for t in (100.0, 100.5, 102.0)]
+    assert due_times(messages, 1.0) == [0.0, 0.5, 2.0]
+    assert due_times(messages, 2.0) == [0.0, 0.25, 1.0]
+    assert due_times(messages, 0.0) == [0.0, 0.0, 0.0]
+
+    now = [0.0]
+    put_at: list[tuple[str, float]] = []
+    stop = threading.Event()
+
+    class Publisher:
+        def __init__(self, key):
+            self.key = key
+
+        def put(self, payload):
+            put_at.append((self.key, now[0]))
+            if len(put_at) == 7:
+                stop.set()  # Ctrl-C during the third loop
+
+    class Session:
+        def declare_publisher(self, key, **_):
+            return Publisher(key)
+
+    def sleep(seconds):
+        now[0] += seconds
+
+    sent = publish_recording(Session(), messages, 2.0, "p", loops=0, stop=stop, clock=lambda: now[0], sleep=sleep)
+    assert sent == 7 and all(k == f"p/{key}" for k, _ in put_at)
+    assert [round(t, 6) for _, t in put_at] == [0.0, 0.25, 1.0, 1.0, 1.25, 2.0, 2.0]
