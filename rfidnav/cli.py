@@ -100,9 +100,12 @@ def _cmd_topics(args: argparse.Namespace) -> int:
 
 def _cmd_report(args: argparse.Namespace) -> int:
     if args.json:
+        from rfidnav.progress import one_file, reading
         from rfidnav.report import read_mcap, summarize
 
-        print(json.dumps(summarize(read_mcap(args.mcap)).as_dict(), indent=2))
+        with reading("reading the recording", args.mcap) as report_progress:
+            summary = summarize(read_mcap(args.mcap, one_file(report_progress)))
+        print(json.dumps(summary.as_dict(), indent=2))
     else:
         from rfidnav.summary import print_summary
 
@@ -251,6 +254,7 @@ def _cmd_range(args: argparse.Namespace) -> int:
 def _replay_onto_bus(args: argparse.Namespace) -> int:
     import threading
 
+    from rfidnav.progress import one_file, reading
     from rfidnav.replay import publish_recording, recorded_messages
     from rfidnav.schemas.topics import TOPICS_BY_NAME
     from rfidnav.services.shell.bus import ZenohSettings, open_session
@@ -265,7 +269,8 @@ def _replay_onto_bus(args: argparse.Namespace) -> int:
             raise UsageError(f"--topics: no such table topic: {', '.join(unknown)} (`rfidnav topics` lists them)")
     if not Path(args.mcap).is_file():
         raise UsageError(f"{args.mcap}: no such file")
-    messages = recorded_messages(args.mcap, topics)
+    with reading("reading the recording", args.mcap) as report_progress:
+        messages = recorded_messages(args.mcap, topics, one_file(report_progress))
     if not messages:
         raise UsageError(f"{args.mcap}: no message on a table topic to publish")
     stop = threading.Event()
@@ -290,6 +295,7 @@ def _replay_onto_bus(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    from rfidnav.progress import one_file, reading
     from rfidnav.replay import mcap_records, replay
     from rfidnav.services.registry import load_profile
 
@@ -299,7 +305,9 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         raise UsageError("give --service (through a service core) or --publish (back onto the bus)")
     profile = load_profile(args.profile)
     try:
-        result = replay(mcap_records(args.mcap), profile, args.service, args.tolerance, args.instance)
+        with reading(f"replaying through {args.service}", args.mcap) as report_progress:
+            records = mcap_records(args.mcap, one_file(report_progress))
+            result = replay(records, profile, args.service, args.tolerance, args.instance)
     except ValueError as exc:  # an --instance the recording has no journal of
         print(f"rfidnav replay: {exc}", file=sys.stderr)
         return 2

@@ -8,6 +8,7 @@ import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rfidnav.progress import one_file, reading
 from rfidnav.report import read_mcap
 from rfidnav.services.ranging.calibration import READS_HEADER, VELOCITY_HEADER
 
@@ -30,8 +31,23 @@ def export_csv(
     result = Exported()
     reads: list[list[str]] = []
     velocities: list[list[str]] = []
-    for recording in recordings:
-        for name, message in read_mcap(recording):
+    with reading("reading the recording", *recordings) as report_progress:
+        _collect(recordings, report_progress, reader, antenna, result, reads, velocities)
+    _write(out, reads, velocities, result)
+    return result
+
+
+def _collect(
+    recordings: list[str | Path],
+    report_progress,
+    reader: str | None,
+    antenna: int | None,
+    result: Exported,
+    reads: list[list[str]],
+    velocities: list[list[str]],
+) -> None:
+    for index, recording in enumerate(recordings):
+        for name, message in read_mcap(recording, one_file(report_progress, index)):
             if name == "rsu_tag_read":
                 if reader is not None and message.get("reader_id") != reader:
                     result.skipped["other_reader"] = result.skipped.get("other_reader", 0) + 1
@@ -63,6 +79,9 @@ def export_csv(
                         f"{message['speed_sigma_mps']:.4f}",
                     ]
                 )
+
+
+def _write(out: Path, reads: list[list[str]], velocities: list[list[str]], result: Exported) -> None:
     reads.sort(key=lambda row: float(row[0]))
     velocities.sort(key=lambda row: float(row[0]))
     for filename, header, rows in (
@@ -76,4 +95,3 @@ def export_csv(
             writer.writerows(rows)
         result.paths.append(path)
     result.reads, result.velocities = len(reads), len(velocities)
-    return result

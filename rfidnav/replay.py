@@ -18,13 +18,14 @@ from __future__ import annotations
 import json
 import math
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
+from rfidnav.progress import REPORT_EVERY
 from rfidnav.schemas.messages import InputJournal, input_digest
 from rfidnav.schemas.topics import TOPICS_BY_NAME, match_key
 from rfidnav.services.common.config import LoadedProfile
@@ -147,11 +148,13 @@ def replay(
     return result
 
 
-def mcap_records(path: str | Path) -> Iterable[tuple[str, str, bytes]]:
+def mcap_records(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterable[tuple[str, str, bytes]]:
     from mcap.reader import make_reader
 
     with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+        for count, (_, channel, message) in enumerate(make_reader(f).iter_messages(log_time_order=True)):
+            if progress is not None and count % REPORT_EVERY == 0:
+                progress(f.tell())
             matched = match_key(channel.topic)
             if matched:
                 yield channel.topic, matched[0].name, message.data
@@ -170,14 +173,18 @@ class Recorded:
     payload: bytes
 
 
-def recorded_messages(path: str | Path, topics: set[str] | None = None) -> list[Recorded]:
+def recorded_messages(
+    path: str | Path, topics: set[str] | None = None, progress: Callable[[int], None] | None = None
+) -> list[Recorded]:
     """Every message of a recording on a key of the topic table, in log-time order (``topics``:
     only those table names). Keys outside the table are left out: nothing would know them."""
     from mcap.reader import make_reader
 
     out = []
     with open(path, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+        for count, (_, channel, message) in enumerate(make_reader(f).iter_messages(log_time_order=True)):
+            if progress is not None and count % REPORT_EVERY == 0:
+                progress(f.tell())
             matched = match_key(channel.topic)
             if matched and (topics is None or matched[0].name in topics):
                 out.append(Recorded(message.log_time, channel.topic, matched[0].name, message.data))

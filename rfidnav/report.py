@@ -10,13 +10,14 @@ from __future__ import annotations
 import json
 from bisect import bisect_left
 from collections import Counter, defaultdict
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from rfidnav.progress import REPORT_EVERY
 from rfidnav.schemas.topics import match_key
 
 
@@ -174,13 +175,16 @@ def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
     return report
 
 
-def read_mcap(path: str | Path) -> Iterable[tuple[str, dict[str, Any]]]:
-    """Every message of an rfidnav MCAP file as (topic-table name, JSON), via mcap's own reader."""
+def read_mcap(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterable[tuple[str, dict[str, Any]]]:
+    """Every message of an rfidnav MCAP file as (topic-table name, JSON), via mcap's own reader;
+    ``progress`` is told the bytes read so far now and then (``rfidnav.progress``)."""
     from mcap.reader import make_reader
 
     with open(path, "rb") as f:
         reader = make_reader(f)
-        for _schema, channel, message in reader.iter_messages():
+        for count, (_schema, channel, message) in enumerate(reader.iter_messages()):
+            if progress is not None and count % REPORT_EVERY == 0:
+                progress(f.tell())
             matched = match_key(channel.topic)
             name = matched[0].name if matched else channel.topic
             yield name, json.loads(message.data)

@@ -8,6 +8,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from rfidnav.progress import one_file, reading
 from rfidnav.report import ErrorStats, RunReport, read_mcap, summarize
 from rfidnav.schemas.topics import TOPICS
 
@@ -67,6 +68,8 @@ def render(report: RunReport, console: Console) -> None:
 def print_summary(path: str | Path, *more: str | Path) -> RunReport:
     """The summary of one recording, or of several files of one run read as one (a run whose
     recorder was restarted or rotated writes more than one)."""
-    report = summarize(record for p in (path, *more) for record in read_mcap(p))
+    paths = (path, *more)
+    with reading("reading the recording", *paths) as report_progress:
+        report = summarize(record for i, p in enumerate(paths) for record in read_mcap(p, one_file(report_progress, i)))
     render(report, Console(width=None if sys.stdout.isatty() else 140))
     return report

@@ -131,3 +131,21 @@ def test_bus_replay_keeps_the_recorded_timing_scaled_and_loops_until_stopped():
     sent = publish_recording(Session(), messages, 2.0, "p", loops=0, stop=stop, clock=lambda: now[0], sleep=sleep)
     assert sent == 7 and all(k == f"p/{key}" for k, _ in put_at)
     assert [round(t, 6) for _, t in put_at] == [0.0, 0.25, 1.0, 1.0, 1.25, 2.0, 2.0]
+
+
+def test_readers_of_a_recording_report_how_far_they_have_read():
+    """What the progress bars of `report`, `replay` and `export` show: bytes read so far, rising,
+    from every reader of recordings."""
+    from rfidnav.replay import recorded_messages
+    from rfidnav.report import read_mcap
+
+    path = REFERENCES[0].path
+    for read in (
+        lambda report: list(read_mcap(path, report)),
+        lambda report: list(mcap_records(path, report)),
+        lambda report: recorded_messages(path, None, report),
+    ):
+        positions: list[int] = []
+        read(positions.append)
+        assert len(positions) >= 2 and positions == sorted(positions), positions
+        assert 0 <= positions[0] and positions[-1] <= path.stat().st_size
