@@ -538,3 +538,18 @@ def test_tshark_decodes_emulator_and_gateway_traffic_without_malformed_packets(u
     assert not unexplained, unexplained
     assert not [m for m in malformed if m[0] == "1" and str(Msg.RO_ACCESS_REPORT) in m[1]]  # no Doppler: clean
     assert len(phases) == ours  # tshark found every report's Impinj phase
+
+
+def test_the_decode_benchmark_checks_both_decoders_agree_and_prints_the_ratio(capsys):
+    """`python -m rfidnav.benchmarks.llrp_decode`: sllurp's decoder and rfidnav's read the same
+    frames to the same first report, and the table carries all three decoders (figures not
+    judged)."""
+    if _sllurp_python() is None:
+        if os.environ.get("CI"):
+            pytest.fail("sllurp's environment is missing: `make test` creates .venv-sllurp")
+        pytest.skip("no .venv-sllurp (make .venv-sllurp/bin/.installed)")
+    from rfidnav.benchmarks import llrp_decode
+
+    assert llrp_decode.main(["--seconds", "0.2", "--runs", "1"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| rfidnav") or "sllurp 3" in line]
+    assert len(rows) == 3 and all(float(row.split("|")[2].replace(",", "")) > 100 for row in rows)
