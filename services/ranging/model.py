@@ -52,7 +52,9 @@ class MultiFreqParams:
     tracker_phase_floor_rad: float = 0.2
     channel_offset_sigma_rad: float = CHANNEL_OFFSET_SIGMA_RAD
     max_window_s: float = 20.0  # a stopped tag's reads kept for the periodogram
-    min_interval_s: float = 0.05  # a stopped tag is solved again at most at 20 Hz
+    # a stopped tag is solved again at most at 5 Hz (its range does not change; the last solve is
+    # reported with every read between): the periodogram is most of a stopped tag's cost
+    min_interval_s: float = 0.2
     min_channels: int = 3
     offset_slope_rad_per_hz: float = 0.0  # calibrated m of phi_o(f) = m f + b
     rssi_at_1m_dbm: float | None = None  # calibrated P1; None: RSSI says nothing of the range
