@@ -8,6 +8,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from rfidnav.progress import REPORT_EVERY, counting
 from rfidnav.schemas.messages import FusedTrack, RangeEstimate, TagRead, VelocityReport, VelocitySource
 from rfidnav.schemas.site import Site
 from rfidnav.services.fusion.core import FusionCore
@@ -75,10 +76,12 @@ def run_range(
     events.sort(key=lambda e: (e[0], e[1]))
     written = 0
     sequence = 0
-    with open(out, "w", newline="") as f:
+    with open(out, "w", newline="") as f, counting(f"ranging {reads_csv}", len(events)) as report_progress:
         writer = csv.writer(f)
         writer.writerow(OUT_HEADER)
-        for _, kind, index in events:
+        for done, (_, kind, index) in enumerate(events):
+            if done % REPORT_EVERY == 0:
+                report_progress(done)
             if kind == 0:
                 row = velocities[index]
                 sequence += 1

@@ -1,5 +1,6 @@
-"""Progress on long reads of recordings: a transient bar on stderr while a terminal watches,
-nothing otherwise (pipes, CI, tests), so output that scripts read stays clean."""
+"""Progress on long work (reading recordings, ranging a long CSV): a transient bar on stderr
+while a terminal watches, nothing otherwise (pipes, CI, tests), so output that scripts read
+stays clean."""
 
 from __future__ import annotations
 
@@ -14,18 +15,32 @@ REPORT_EVERY = 2000  # messages between reports: a bar update costs more than a 
 @contextmanager
 def reading(description: str, *paths: str | Path) -> Iterator[Callable[[int, int], None]]:
     """A bar over the total size of ``paths``; yields ``report(file_index, bytes_read_in_it)``."""
+    sizes = [Path(p).stat().st_size if Path(p).is_file() else 0 for p in paths]
+    with _bar(description, sum(sizes), in_bytes=True) as update:
+        yield lambda index, position: update(sum(sizes[:index]) + position)
+
+
+@contextmanager
+def counting(description: str, total: int) -> Iterator[Callable[[int], None]]:
+    """A bar over ``total`` items; yields ``report(items_done)``."""
+    with _bar(description, total, in_bytes=False) as update:
+        yield update
+
+
+@contextmanager
+def _bar(description: str, total: int, in_bytes: bool) -> Iterator[Callable[[int], None]]:
     from rich.console import Console
-    from rich.progress import BarColumn, DownloadColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, DownloadColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     console = Console(stderr=True)
-    sizes = [Path(p).stat().st_size if Path(p).is_file() else 0 for p in paths]
-    if not console.is_terminal or not sum(sizes):
-        yield lambda index, position: None
+    if not console.is_terminal or total <= 0:
+        yield lambda done: None
         return
-    columns = (TextColumn("{task.description}"), BarColumn(), DownloadColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=console, transient=True) as bar:
-        task = bar.add_task(description, total=sum(sizes))
-        yield lambda index, position: bar.update(task, completed=sum(sizes[:index]) + position)
+    amount = DownloadColumn() if in_bytes else MofNCompleteColumn()
+    with Progress(TextColumn("{task.description}"), BarColumn(), amount, TimeRemainingColumn(), console=console,
+                  transient=True) as bar:  # fmt: skip
+        task = bar.add_task(description, total=total)
+        yield lambda done: bar.update(task, completed=done)
 
 
 def one_file(report: Callable[[int, int], None] | None, index: int = 0) -> Reporter | None:
