@@ -30,22 +30,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from rfidnav.benchmarks.llrp_throughput import report_frames
+
 REPO = Path(__file__).resolve().parents[1]
 SLLURP_PYTHON = REPO / ".venv-sllurp" / "bin" / "python"
 SLLURP_SCRIPT = REPO / "tests" / "independent" / "sllurp_decode.py"
-
-
-def frames(reports_per_frame: int, count: int = 10) -> list[bytes]:
-    from rfidnav.services.reader_gateway import llrp
-    from rfidnav.sim.reader_emulator import FloodSource
-
-    source = FloodSource(1e6)
-    source.take(0)
-    out = []
-    for i in range(count):
-        reads = source.take(reports_per_frame)
-        out.append(llrp.ro_access_report(i + 1, [llrp.encode_tag_report(r, access_spec_id=15) for r in reads]))
-    return out
 
 
 def time_decoder(decode, data: list[bytes], seconds: float) -> float:
@@ -80,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     if not SLLURP_PYTHON.exists():
         print(f"no sllurp environment at {SLLURP_PYTHON.parent.parent}: `make .venv-sllurp/bin/.installed`")
         return 2
-    data = frames(args.reports_per_frame)
+    data = report_frames(args.reports_per_frame, 10)
     with tempfile.NamedTemporaryFile(suffix=".llrp", delete=False) as f:
         f.write(b"".join(data))
         path = Path(f.name)

@@ -45,23 +45,34 @@ def _write(path: Path, text: str) -> Path:
     return path
 
 
+def report_frames(reports_per_frame: int, count: int = 1) -> list[bytes]:
+    """RO_ACCESS_REPORTs as the emulator floods them: per tag report phase, RSSI, Doppler, channel
+    and 8 user-memory words from an AccessSpec."""
+    from rfidnav.services.reader_gateway import llrp
+    from rfidnav.sim.reader_emulator import FloodSource
+
+    source = FloodSource(1e6)
+    source.take(0)
+    out = []
+    for i in range(count):
+        reads = source.take(reports_per_frame)
+        out.append(llrp.ro_access_report(i + 1, [llrp.encode_tag_report(r, access_spec_id=15) for r in reads]))
+    return out
+
+
 def baseline(reports_per_frame: int = 64, frames: int = 300) -> float:
     from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
     from rfidnav.services.reader_gateway import llrp
     from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
     from rfidnav.services.shell.bus import encode
-    from rfidnav.sim.reader_emulator import FloodSource
 
-    source = FloodSource(1e6)
-    source.take(0)
-    reads = source.take(reports_per_frame)
-    frame = llrp.ro_access_report(1, [llrp.encode_tag_report(r, access_spec_id=15) for r in reads])
+    frame = report_frames(reports_per_frame)[0]
     core = ReaderGatewayCore(readers={"r": ReaderBinding("r", "rsu", "rsu1", FCC_HOP_TABLE_HZ)})
     started = time.perf_counter()
     for _ in range(frames):
         for output in core.convert("r", llrp.parse_tag_reports(frame), 0.0):
             encode(output.message)
-    return frames * len(reads) / (time.perf_counter() - started)
+    return frames * reports_per_frame / (time.perf_counter() - started)
 
 
 def main() -> None:

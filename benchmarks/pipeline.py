@@ -36,16 +36,12 @@ from pathlib import Path
 
 import numpy as np
 
+from rfidnav.benchmarks.llrp_throughput import free_port
+
 SERVICES_UNDER_TEST = ("reader_gateway", "ranging", "fusion")
 SITE = Path(__file__).resolve().parents[1] / "deploy" / "sites" / "demo.toml"
 SETTLE_S = 3.0  # after the first track, before the measured window
 START_TIMEOUT_S = 60.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _router(endpoint: str):

@@ -198,26 +198,11 @@ def _channel_offsets(recording: _Recording, heights, reflection):
     return recording.frequencies, np.unwrap(np.angle(phasor)), recording.counts
 
 
-def _fit_slope(recordings: list[_Recording], heights, reflection):
-    """One slope 2m for every recording, an intercept each: (slope2, weighted RSS, dof, parts)."""
-    parts = [_channel_offsets(recording, heights, reflection) for recording in recordings]
-    num = den = 0.0
-    centred = []
-    for freqs, offsets, counts in parts:
-        fc = freqs - np.average(freqs, weights=counts)
-        yc = offsets - np.average(offsets, weights=counts)
-        centred.append((fc, yc, counts))
-        num += float(np.sum(counts * fc * yc))
-        den += float(np.sum(counts * fc * fc))
-    slope2 = num / den if den > 0 else 0.0
-    rss = sum(float(np.sum(w * (y - slope2 * x) ** 2)) for x, y, w in centred)
-    channels = sum(len(x) for x, _, _ in centred)
-    return slope2, rss, max(channels - len(parts) - 1, 1), den, channels
-
-
-def _fit_slope_batch(recordings: list[_Recording], tag_height_m: float, antenna_height_m: float, gammas: np.ndarray):
-    """``_fit_slope`` for many grounds at once: ``gammas`` is (grounds, recordings), each ground's
-    reflection coefficient at each recording's distance. Returns (slope2, rss) per ground and dof."""
+def _fit_slope(recordings: list[_Recording], tag_height_m: float, antenna_height_m: float, gammas: np.ndarray):
+    """One slope 2m for every recording and an intercept each, for many grounds at once:
+    ``gammas`` is (grounds, recordings), each ground's reflection coefficient at each recording's
+    distance (0: no ground). Returns (slope2, weighted RSS) per ground, dof, and the slope's
+    normal-equation denominator and channel count (for its sigma)."""
     num = np.zeros(gammas.shape[0])
     den = 0.0
     centred = []
@@ -236,7 +221,7 @@ def _fit_slope_batch(recordings: list[_Recording], tag_height_m: float, antenna_
         channels += fc.size
     slope2 = num / den if den > 0 else np.zeros_like(num)
     rss = sum(((y - slope2[:, None] * x[None, :]) ** 2) @ w for x, y, w in centred)
-    return slope2, rss, max(channels - len(recordings) - 1, 1)
+    return slope2, rss, max(channels - len(recordings) - 1, 1), den, channels
 
 
 GAMMA_GRID = np.round(np.arange(-0.95, 0.951, 0.01), 2)
@@ -288,7 +273,7 @@ def _height_group(recordings: list[_Recording], antenna_height_m: float, height:
         labels = GAMMA_GRID[np.abs(GAMMA_GRID) <= ENSEMBLE_MAX_GAMMA]
         gammas = np.repeat(labels[:, None], len(recordings), axis=1)
         params = [None] * labels.size
-    slopes, rss_values, dof = _fit_slope_batch(recordings, height, antenna_height_m, gammas)
+    slopes, rss_values, dof, _, _ = _fit_slope(recordings, height, antenna_height_m, gammas)
     rows: list[_Row] = [
         (float(r), float(m), height, float(g), e) for r, m, g, e in zip(rss_values, slopes, labels, params)
     ]
@@ -400,10 +385,12 @@ def calibrate(
             raise ValueError("need reads on at least 3 channels")
     recordings = [_reduce(rows, distance) for rows, distance in ((reads, distance_m), *more)]
     grid = GAMMA_GRID if heights is not None else np.zeros(1)
-    fits = [_fit_slope(recordings, heights, float(g)) for g in grid]
-    rss = np.array([fit[1] for fit in fits])
+    antenna_h, tag_h = heights if heights is not None else (0.0, 0.0)
+    slopes, rss, dof, den, channels = _fit_slope(
+        recordings, tag_h, antenna_h, np.repeat(grid[:, None], len(recordings), axis=1)
+    )
     best = int(np.argmin(rss))
-    slope2, rss_best, dof, den, channels = fits[best]
+    slope2, rss_best = float(slopes[best]), float(rss[best])
     sigma2 = rss_best / dof
     gamma_sigma = 0.0
     if 0 < best < grid.size - 1:
@@ -417,15 +404,18 @@ def calibrate(
     distances = {round(r.distance_m, 3) for r in recordings}
     if heights is not None and len(distances) >= 2:
         eps_grid = PERMITTIVITY_GRID
-        fresnel_fits = [_fit_slope(recordings, heights, _fresnel_at(*heights, float(e))) for e in eps_grid]
-        f_best = int(np.argmin([fit[1] for fit in fresnel_fits]))
-        residual_fresnel = math.sqrt(fresnel_fits[f_best][1] / reads_total)
+        at_distances = np.array([r.distance_m for r in recordings])
+        f_slopes, f_rss, *_ = _fit_slope(
+            recordings, tag_h, antenna_h, fresnel_reflection(at_distances[None, :], antenna_h, tag_h, eps_grid[:, None])
+        )
+        f_best = int(np.argmin(f_rss))
+        residual_fresnel = math.sqrt(float(f_rss[f_best]) / reads_total)
         # the Fresnel ground only where it explains the phases clearly better (both have one
         # parameter; on a near tie the constant keeps what earlier calibrations gave)
-        if fresnel_fits[f_best][1] < 0.95 * rss_best:
+        if f_rss[f_best] < 0.95 * rss_best:
             model, permittivity = "fresnel", float(eps_grid[f_best])
             reflection = _fresnel_at(*heights, permittivity)
-            slope2, rss_best, dof, den, channels = fresnel_fits[f_best]
+            slope2, rss_best = float(f_slopes[f_best]), float(f_rss[f_best])
             sigma2 = rss_best / dof
             gamma_sigma = 0.0
     separable = heights is None or (len(distances) >= 2 and gamma_sigma < 0.3)
