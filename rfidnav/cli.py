@@ -99,6 +99,8 @@ def _cmd_topics(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
+    if args.out is not None:
+        return _report_pictures(args)
     if args.json:
         from rfidnav.progress import one_file, reading
         from rfidnav.report import read_mcap, summarize
@@ -110,6 +112,32 @@ def _cmd_report(args: argparse.Namespace) -> int:
         from rfidnav.summary import print_summary
 
         print_summary(args.mcap)
+    return 0
+
+
+def _report_pictures(args: argparse.Namespace) -> int:
+    """``rfidnav report RUN.mcap --out DIR``: the summary, plus its figures and an HTML page."""
+    from rfidnav.progress import one_file, reading
+    from rfidnav.report_figures import read_mcap_timed, write_report
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    if (out / "index.html").exists() and not args.force:
+        raise UsageError(f"--out {out}: holds a report already; --force to replace it")
+    if not Path(args.mcap).is_file():
+        raise UsageError(f"{args.mcap}: no such recording")
+    with reading("reading the recording", args.mcap) as report_progress:
+        records = list(read_mcap_timed(args.mcap, one_file(report_progress)))
+    page = write_report(records, out, source=str(args.mcap))
+    if args.json:
+        print(
+            json.dumps({"index": str(page.index), "figures": [f.stem for f in page.figures], "left_out": page.left_out})
+        )
+    else:
+        for title, why in page.left_out:
+            print(f"not drawn: {title} ({why})")
+        print(f"{len(page.figures)} figures; open {page.index}")
     return 0
 
 
@@ -410,9 +438,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("topics", help="print the topic table (markdown)")
     p.set_defaults(func=_cmd_topics)
 
-    p = sub.add_parser("report", help="summary and accuracy of a recorded run")
+    p = sub.add_parser("report", help="summary and accuracy of a recorded run (--out: figures and an HTML page)")
     p.add_argument("mcap")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--out", help="directory for PNG/SVG figures and index.html")
+    p.add_argument("--force", action="store_true", help="replace a report already in --out")
     p.set_defaults(func=_cmd_report)
 
     p = sub.add_parser("design", help="RFID-ANS reader design bounds, read area and h/alpha/theta search")

@@ -50,11 +50,12 @@ def test_recorded_file_reads_back_with_schemas_and_times(tmp_path):
         assert {m.name for m in reader.iter_metadata()} == {"rfidnav"}
 
 
-def test_a_file_cut_short_keeps_its_flushed_chunks(tmp_path):
+def test_a_file_cut_short_keeps_its_flushed_chunks_and_the_runs_metadata(tmp_path):
     path = tmp_path / "cut.mcap"
     key = topic("rsu_tag_read").key(site="demo", rsu="rsu1", antenna=1)
+    run = {"site": {"path": "demo.toml", "toml": "site_id = 'demo'"}, "scenario": {"path": "s.toml", "toml": "x = 1"}}
     with open(path, "wb") as f:
-        rec = McapRecorder(stream=f)
+        rec = McapRecorder(stream=f, metadata=run)
         for i in range(50):
             rec.record(key, READ.model_dump_json().encode(), i)
         rec.flush()
@@ -66,6 +67,7 @@ def test_a_file_cut_short_keeps_its_flushed_chunks(tmp_path):
         reader = make_reader(f)
         assert reader.get_summary().statistics.message_count == 50
         assert {s.name for s in reader.get_summary().schemas.values()} == {"rfidnav.TagRead.v1"}
+        assert {m.name: m.metadata for m in reader.iter_metadata()} == run
 
 
 def test_recordings_rotate_by_size_and_stop_cleanly_before_the_disk_fills(tmp_path):

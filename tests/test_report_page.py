@@ -1,0 +1,85 @@
+"""``rfidnav report RUN.mcap --out DIR``: figures drawn from a recording, and an HTML page that a
+real browser opens with every image loaded."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+
+from rfidnav.cli import main
+from rfidnav.report_figures import read_mcap_timed, write_report
+
+RECORDING = Path(__file__).parent / "data" / "replay-default-seed.mcap"
+FIGURES = ["range_vs_time", "errors", "tracks", "lanes", "rates"]
+
+
+@pytest.fixture(scope="module")
+def report_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report") / "run"
+    assert main(["report", str(RECORDING), "--out", str(out)]) == 0
+    return out
+
+
+def test_a_sim_recording_gets_every_figure_as_png_and_svg(report_dir):
+    import matplotlib.image
+
+    for stem in FIGURES:
+        image = matplotlib.image.imread(report_dir / f"{stem}.png")
+        assert image.shape[0] > 200 and image.shape[1] > 400, stem
+        assert image.std() > 0.01, f"{stem}.png is blank"
+        assert (report_dir / f"{stem}.svg").read_text().lstrip().startswith("<?xml"), stem
+    page = (report_dir / "index.html").read_text()
+    assert all(f'src="{stem}.png"' in page for stem in FIGURES)
+    assert "lane-correct rate" in page and "Not drawn" not in page
+
+
+def test_a_recording_without_ground_truth_says_which_figures_it_left_out(tmp_path):
+    """A field run has no truth: no empty axes, and the page says why."""
+    records = [r for r in read_mcap_timed(RECORDING) if r.name != "truth"]
+    page = write_report(records, tmp_path)
+    drawn = [f.stem for f in page.figures]
+    assert "errors" not in drawn and "range_vs_time" in drawn and "rates" in drawn
+    assert any("ground truth" in why for _, why in page.left_out)
+    assert "Not drawn" in page.index.read_text() and not (tmp_path / "errors.png").exists()
+
+
+def test_an_existing_report_is_kept_unless_forced(report_dir, capsys):
+    before = (report_dir / "index.html").stat().st_mtime_ns
+    assert main(["report", str(RECORDING), "--out", str(report_dir)]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (report_dir / "index.html").stat().st_mtime_ns == before
+    assert main(["report", str(RECORDING), "--out", str(report_dir), "--force"]) == 0
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+def test_the_page_opens_in_a_headless_browser_with_every_image_loaded(report_dir):
+    """Playwright drives the system's Chromium (``.ci/run`` installs it); CI must not skip this."""
+    browser_path = _chromium()
+    if browser_path is None:
+        if os.environ.get("CI"):
+            pytest.fail("no Chromium on a CI machine: .ci/run should have installed it")
+        pytest.skip("no Chromium here (apt install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=browser_path, args=["--no-sandbox"])
+        try:
+            tab = browser.new_page()
+            failed: list[str] = []
+            tab.on("requestfailed", lambda request: failed.append(request.url))
+            tab.goto((report_dir / "index.html").as_uri(), wait_until="load")
+            images = tab.eval_on_selector_all(
+                "img", "els => els.map(e => [e.getAttribute('src'), e.complete, e.naturalWidth, e.naturalHeight])"
+            )
+            title = tab.title()
+        finally:
+            browser.close()
+    assert not failed, failed
+    assert sorted(src for src, *_ in images) == sorted(f"{stem}.png" for stem in FIGURES)
+    assert all(complete and width > 400 and height > 200 for _, complete, width, height in images), images
+    assert "rfidnav report" in title
