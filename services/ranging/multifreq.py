@@ -35,6 +35,7 @@ from rfidnav.services.ranging.tracker import Geometry, PhaseTracker, TrackerPara
 RSSI_MARGIN_DB = 10.0  # shadowing and calibration spread a read may exceed the path-loss line by
 QUIET_MARGIN_DB = 15.0  # ... and fall below it by (fading, polarization, the pattern bound's error)
 DOPPLER_SLACK_MPS = 0.75  # range-rate model error a lock may show against the reader's Doppler
+DOPPLER_SPREAD_SIGMAS = 3.0  # median |Doppler residual| of a lock, in the reads' sigmas, beyond which it is wrong
 # Tag heights the tracker tries about the site's one, when no calibration ensemble gives its own
 TAG_HEIGHT_OFFSETS_M = (-0.6, -0.3, 0.0, 0.3, 0.6)
 TRACKER_MAX_HEIGHTS = 5  # heights from a calibration ensemble (each multiplies the bank)
@@ -245,7 +246,13 @@ class MultiFreqEstimator:
             measured = float(doppler_to_radial_mps(read.doppler_hz, read.frequency_hz))
             residuals.append(measured - sign * v * u_i / r_i)
         sigma = abs(float(doppler_to_radial_mps(self.tracker.params.doppler_sigma_hz, FCC_HOP_TABLE_HZ[0])))
-        return abs(sum(residuals) / len(residuals)) > 3.0 * sigma / math.sqrt(len(residuals)) + DOPPLER_SLACK_MPS
+        biased = abs(sum(residuals) / len(residuals)) > 3.0 * sigma / math.sqrt(len(residuals)) + DOPPLER_SLACK_MPS
+        # ... and so must their spread: across the beam of an across-road antenna the radial speed
+        # swings from +7 to -7 m/s within the last 20 reads, so a lock that thought the car was
+        # crawling (3 m/s against 28) had a mean residual near zero and was flagged ok 3 m off.
+        # The median |residual| of honest reads is 0.67 sigma.
+        spread = float(np.median(np.abs(residuals))) > DOPPLER_SPREAD_SIGMAS * sigma + DOPPLER_SLACK_MPS
+        return biased or spread
 
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
         motion = context.motion

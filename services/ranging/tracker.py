@@ -49,10 +49,21 @@ def doppler_to_radial_mps(doppler_hz, frequency_hz: float):
 class TrackerParams:
     range_step_m: float = 0.4  # initial hypotheses along the road
     max_speed_mps: float = 45.0
+    # phase only: the acquisition periodogram's radial-speed error (a third of its ~1 m/s peak
+    # width over 0.1 s). At 0 the spawn's road speeds were held to 0.15 m/s, and a hypothesis at
+    # the true place with the speed 1-2 m/s off lost to a wrong lane's before it could correct.
+    # Training worlds (108 drawn, phase only): 0.3 and 0.6 gave the same figures.
+    acquisition_radial_sigma_mps: float = 0.3
     jerk_mps3: float = 8.0
     outlier_probability: float = 0.02
     prune_log_likelihood: float = 25.0
-    max_hypotheses: int = 4000
+    # The bank only shrinks after its spawn (every lane and tag height x both sides x ranges
+    # 0.4 m apart, x4 speed candidates without an injected speed: 12,000 for two lanes and five
+    # heights), so the spawn's size bounds it; this cap is a safety bound above that. Capping
+    # lower keeps the top of a spawn whose scores, a few reads in, differ only by noise: at
+    # 4,000, two departing-traffic phase-only passes lost every hypothesis near the truth that
+    # way and locked 3-4 m off in the other lane, flagged ok.
+    max_hypotheses: int = 20000
     merge_u_m: float = 0.03
     diversity_bin_m: float = 1.0
     settle_s: float = 0.0  # an estimate is ok only after the bank has been unambiguous this long
@@ -181,6 +192,7 @@ class PhaseTracker:
         psi: float,
         speed: tuple[float, float] | None,
         radial_candidates: list[float] | None = None,
+        radial_time_s: float = 0.0,
     ) -> None:
         p = self.params
         lo, hi = self.range_limits
@@ -201,12 +213,23 @@ class PhaseTracker:
             bias_var = np.full(u.size, self._speed_bias_var(speed))
         else:
             # phase only: the radial speeds the first dwell's phases cohere at, turned into road
-            # speed through each hypothesis' geometry (v = |v_r| r / u)
+            # speed through each hypothesis' geometry (v = |v_r| r / |u|) where the tag was at
+            # the middle of those reads (``radial_time_s`` after this one). Near the antenna the
+            # radial speed turns fast (v^2 d^2 / r^3: 80 m/s^2 at 30 m/s, 5 m past a 4 m high
+            # antenna), so taken at the first read the true lane's road speed came out 6 m/s
+            # slow, its hypotheses lost to the other lane's, and that lane was tracked 3 m off.
             candidates = np.abs(np.asarray(radial_candidates or [10.0]))
-            r_all = np.hypot(u, d)
-            u, lane, d, r_all = (np.repeat(x, candidates.size) for x in (u, lane, d, r_all))
-            v = np.tile(candidates, u.size // candidates.size) * r_all / np.maximum(np.abs(u), 0.5)
-            speed_var = 0.15**2
+            u, lane, d = (np.repeat(x, candidates.size) for x in (u, lane, d))
+            radial = np.tile(candidates, u.size // candidates.size)
+            sign = -1.0 if self.approaching else 1.0
+            u_mid = u
+            for _ in range(5):  # fixed point of v = |v_r| r(u_mid) / |u_mid|, u_mid = u + sign v t
+                road_per_radial = np.hypot(u_mid, d) / np.maximum(np.abs(u_mid), 0.5)
+                v = radial * road_per_radial
+                u_mid = u + sign * np.minimum(v, p.max_speed_mps) * radial_time_s
+            # the periodogram's radial speed is known to ~its peak width, and the road speed that
+            # it implies to that times r / |u| (near the antenna, where r >> |u|, far worse)
+            speed_var = 0.15**2 + (p.acquisition_radial_sigma_mps * road_per_radial) ** 2
             bias_var = (p.speed_scale_sigma * v) ** 2  # for injected speed that may arrive later
         n = u.size
         r = np.hypot(u, d)
@@ -446,7 +469,7 @@ class PhaseTracker:
                 break
         pending, self._pending = self._pending, []
         t0, f0, phase0, _, _, _ = pending[0]
-        self._spawn(t0, f0, (2.0 * phase0) % TWO_PI, None, peaks)
+        self._spawn(t0, f0, (2.0 * phase0) % TWO_PI, None, peaks, float(np.average(times, weights=weights)))
         result = None
         for tn, fn, phn, sn, rssi, doppler in pending[1:]:
             result = self.update(tn, fn, phn, sn, None, rssi_dbm=rssi, doppler_hz=doppler)
