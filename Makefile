@@ -14,6 +14,13 @@ $(SLLURP)/bin/.installed:
 	$(SLLURP)/bin/pip install --quiet sllurp==3.0.5
 	touch $@
 
+# Foxglove's published JSON Schemas (npm @foxglove/schemas), which tests/test_foxglove.py
+# validates rfidnav's Foxglove messages against; fetched with the machine's npm, not committed.
+FOXGLOVE_SCHEMAS := $(VENV)/foxglove-schemas-2.1.0.json
+$(FOXGLOVE_SCHEMAS):
+	mkdir -p $(VENV)
+	tools/foxglove_schemas.sh 2.1.0 $@
+
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || { echo "rfidnav needs Python >= 3.11"; exit 1; }
 	$(PYTHON) -m venv $(VENV)
@@ -24,7 +31,7 @@ $(BIN)/.installed: pyproject.toml
 demo: $(BIN)/.installed
 	$(BIN)/rfidnav up --profile sim
 
-test: $(BIN)/.installed $(SLLURP)/bin/.installed
+test: $(BIN)/.installed $(SLLURP)/bin/.installed $(FOXGLOVE_SCHEMAS)
 	$(BIN)/python -m pytest
 
 test-fast: $(BIN)/.installed

@@ -277,19 +277,55 @@ class SimReaderReport(Message):
     reports: list[RawTagReport]
 
 
+class FoxgloveTime(BaseModel):
+    """Foxglove's ``time``: whole seconds and nanoseconds since the Unix epoch."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    sec: int = Field(ge=0)
+    nsec: int = Field(ge=0, le=999_999_999)
+
+    @classmethod
+    def of(cls, time_s: float) -> FoxgloveTime:
+        """(Foxglove's time cannot be before the epoch: earlier times are clamped to it.)"""
+        if time_s <= 0:
+            return cls(sec=0, nsec=0)
+        sec = math.floor(time_s)
+        nsec = int(round((time_s - sec) * 1e9))
+        return cls(sec=sec + 1, nsec=0) if nsec >= 1_000_000_000 else cls(sec=sec, nsec=nsec)
+
+
+class FoxgloveVector3(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+    x: float
+    y: float
+    z: float
+
+
+class FoxgloveKeyValue(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    key: str
+    value: str
+
+
 class LocationFix(BaseModel):
-    """Foxglove's well-known foxglove.LocationFix (map panel), derived from fused tracks."""
+    """Foxglove's well-known foxglove.LocationFix (map panel), derived from fused tracks. The
+    fields and their bounds follow Foxglove's published schema (@foxglove/schemas 2.1.0), which
+    ``tests/test_foxglove.py`` validates every fix of a run against."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
     SCHEMA_NAME: ClassVar[str] = "foxglove.LocationFix"
     SCHEMA_VERSION: ClassVar[int] = 1
-    timestamp: dict[str, int]
+    timestamp: FoxgloveTime
     frame_id: str
     latitude: float
     longitude: float
     altitude: float
     position_covariance: list[float] = Field(min_length=9, max_length=9)
     position_covariance_type: int = Field(ge=0, le=3)
+    heading: float | None = Field(default=None, description="yaw, radians clockwise from north")
+    velocity: FoxgloveVector3 | None = Field(default=None, description="east-north-up, m/s")
+    # unique keys: which track this is, and rfidnav's own time stamp (simulated time in a sim run)
+    metadata: list[FoxgloveKeyValue] = Field(default_factory=list)
 
     @classmethod
     def schema_id(cls) -> str:

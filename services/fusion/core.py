@@ -25,7 +25,17 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import BaseModel
 
-from rfidnav.schemas.messages import FusedTrack, LanePosition, LocationFix, RangeEstimate, RangeQuality, VelocityReport
+from rfidnav.schemas.messages import (
+    FoxgloveKeyValue,
+    FoxgloveTime,
+    FoxgloveVector3,
+    FusedTrack,
+    LanePosition,
+    LocationFix,
+    RangeEstimate,
+    RangeQuality,
+    VelocityReport,
+)
 from rfidnav.schemas.site import Antenna, Lane, Road, Site, perpendicular_offset
 from rfidnav.services.common.core import CoreBase, Output
 from rfidnav.services.common.fleet_keys import FleetKeys
@@ -409,13 +419,25 @@ def location_fix(track: FusedTrack, road: Road, lane: Lane) -> LocationFix:
     var_lat = lane.width_m**2 / 12
     en = track.covariance[0][0] * np.outer(along, along) + var_lat * np.outer(left, left)
     cov = [float(en[0, 0]), float(en[0, 1]), 0.0, float(en[1, 0]), float(en[1, 1]), 0.0, 0.0, 0.0, 1.0]
-    sec = math.floor(track.time_s)
+    # the lane's direction of travel (+1: towards increasing s) turns the road's heading into the
+    # vehicle's; the track's speed is ds/dt, signed, so along * speed is its east-north velocity
+    forward = along * (1.0 if lane.direction > 0 else -1.0)
+    heading = math.atan2(forward[0], forward[1]) % (2 * math.pi)
+    velocity = along * track.speed_mps
     return LocationFix(
-        timestamp={"sec": int(sec), "nsec": int((track.time_s - sec) * 1e9)},
+        timestamp=FoxgloveTime.of(track.time_s),
         frame_id=f"road_{road.road_id}",
         latitude=track.position.latitude_deg,
         longitude=track.position.longitude_deg,
         altitude=track.position.altitude_m,
         position_covariance=cov,
         position_covariance_type=3,
+        heading=heading,
+        velocity=FoxgloveVector3(x=float(velocity[0]), y=float(velocity[1]), z=0.0),
+        metadata=[
+            FoxgloveKeyValue(key="epc", value=track.epc),
+            FoxgloveKeyValue(key="track_id", value=track.track_id),
+            FoxgloveKeyValue(key="lane", value=str(track.lane)),
+            FoxgloveKeyValue(key="time_s", value=f"{track.time_s:.6f}"),
+        ],
     )
