@@ -252,6 +252,10 @@ class SimStatus(Message):
     duration_s: float
     finished: bool
     reads_generated: int
+    # the host clock when the live simulator sent this, and its pace: what maps simulated time to
+    # wall-clock time (Foxglove's message time stamps must line up with the recording's log time)
+    wall_time_s: float | None = Field(default=None, ge=0.0, le=MAX_TIME_S, description="host clock, Unix s")
+    speed: float | None = Field(default=None, ge=0.0, le=1000.0, description="sim s per wall s; 0: unpaced")
 
 
 class RawTagReport(BaseModel):

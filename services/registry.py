@@ -311,7 +311,7 @@ SERVICES: dict[str, ServiceEntry] = {
         ServiceEntry(
             "fusion",
             "rfidnav.services.fusion.main",
-            ("range", "velocity", "lane_position"),
+            ("range", "velocity", "lane_position", "sim_status"),
             ("track", "location_fix"),
             ("rsu",),
             "Kalman-filter tracks per vehicle in road coordinates",

@@ -9,10 +9,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 
-from rfidnav.schemas.messages import SimReaderReport
+from rfidnav.schemas.messages import SimReaderReport, SimStatus
 from rfidnav.schemas.scenario import load_scenario
-from rfidnav.services.common.core import CoreBase
+from rfidnav.services.common.core import CoreBase, Output
 from rfidnav.services.registry import SERVICES, SimOptions, reader_endpoints, reader_link, service_options
 from rfidnav.services.shell.cli import add_service_arguments, context_from_args
 from rfidnav.services.shell.service import ServiceShell, log
@@ -36,6 +37,14 @@ class _SimCounters(CoreBase):
             "bumper_planned_attempts": self.world.bumper_planned_attempts,
             "bumper_planned_reads": self.world.bumper_planned_reads,
         }
+
+
+def _stamped(output: Output, speed: float) -> Output:
+    """A status gets the host clock and the pace, so that other services can map simulated
+    time to wall-clock time (the world itself has no clock)."""
+    if not isinstance(output.message, SimStatus):
+        return output
+    return replace(output, message=output.message.model_copy(update={"wall_time_s": time.time(), "speed": speed}))
 
 
 class Emulators:
@@ -171,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
                         if isinstance(output.message, SimReaderReport):
                             emulators.sources[output.message.reader_id].push(output.message.reports)
                     outputs = [o for o in outputs if o.topic != "sim_reader_raw"]
-                shell.publish(outputs)
+                shell.publish([_stamped(o, speed) for o in outputs])
                 shell.last_input = world.time_s
                 if speed > 0:
                     ahead = world.time_s / speed - (time.monotonic() - wall_start)

@@ -76,3 +76,18 @@ def test_foxglove_time_splits_seconds_exactly():
     assert FoxgloveTime.of(1.5) == FoxgloveTime(sec=1, nsec=500_000_000)
     assert FoxgloveTime.of(1_765_000_000.999_999_9999) == FoxgloveTime(sec=1_765_000_001, nsec=0)
     assert FoxgloveTime.of(-3.0) == FoxgloveTime(sec=0, nsec=0)
+
+
+def test_fusion_maps_simulated_time_to_the_host_clock_through_the_simulators_status(sim_profile):
+    from rfidnav.schemas.messages import SimStatus
+    from rfidnav.services.fusion.core import FusionCore
+
+    core = FusionCore(site=sim_profile.site)
+    assert core.wall_time_s(12.5) == 12.5  # no status: the time already is wall-clock time
+    status = dict(scenario="s", seed=1, duration_s=60.0, finished=False, reads_generated=0)
+    assert core.handle("sim_status", {}, SimStatus(time_s=10.0, **status)) == []
+    assert core.wall_time_s(12.5) == 12.5  # a status without a clock (in-process runs) changes nothing
+    core.handle("sim_status", {}, SimStatus(time_s=10.0, wall_time_s=1.7e9, speed=2.0, **status))
+    assert core.wall_time_s(12.0) == pytest.approx(1.7e9 + 1.0)  # 2 simulated s at 2x: 1 wall s
+    core.handle("sim_status", {}, SimStatus(time_s=20.0, wall_time_s=1.7e9 + 9.0, speed=0.0, **status))
+    assert core.wall_time_s(21.0) == pytest.approx(1.7e9 + 10.0)  # unpaced: the offset alone

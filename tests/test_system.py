@@ -144,9 +144,14 @@ def test_demo_runs_end_to_end_and_a_user_script_receives_tracks(endpoint, tmp_pa
         assert summary is not None
         seen = {match_key(c.topic)[0].name for c in summary.channels.values()}
         counts = {}
-        for _, channel, _ in reader.iter_messages():
+        fix_lags = []
+        for _, channel, message in reader.iter_messages():
             name = match_key(channel.topic)[0].name
             counts[name] = counts.get(name, 0) + 1
+            if name == "location_fix":  # Foxglove's message time must line up with the log time
+                stamp = json.loads(message.data)["timestamp"]
+                fix_lags.append(message.log_time / 1e9 - (stamp["sec"] + stamp["nsec"] / 1e9))
+    assert fix_lags and all(-0.5 < lag < 1.0 for lag in fix_lags), (min(fix_lags), max(fix_lags))
     for t in TOPICS:
         if t.logged:
             assert t.name in seen and counts.get(t.name, 0) > 0, f"{t.name} missing from the recording"

@@ -34,6 +34,7 @@ from rfidnav.schemas.messages import (
     LocationFix,
     RangeEstimate,
     RangeQuality,
+    SimStatus,
     VelocityReport,
 )
 from rfidnav.schemas.site import Antenna, Lane, Road, Site, perpendicular_offset
@@ -144,6 +145,9 @@ class FusionCore(CoreBase):
     _velocities: StreamClock[str] = field(init=False)
     _velocity_lags: deque[float] = field(default_factory=lambda: deque(maxlen=200), init=False)
     _stale_window_s: float = field(default=MIN_STALE_WINDOW_S, init=False)
+    # (simulated time, wall-clock time, pace) from the live simulator's latest status; None: the
+    # messages' time is already wall-clock time (a field run, or a simulation without a clock)
+    _sim_clock: tuple[float, float, float] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         self._ranges = StreamClock(max_streams=4 * self.max_tracks, idle_s=self.track_idle_s)
@@ -152,11 +156,26 @@ class FusionCore(CoreBase):
     def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
         if isinstance(message, RangeEstimate):
             return self._on_range(message)
+        if isinstance(message, SimStatus):
+            return self._on_sim_status(message)
         if isinstance(message, VelocityReport):
             return self._on_velocity(message)
         if isinstance(message, LanePosition):
             return self._on_lane_position(message)
         return self.reject("unexpected_topic", topic)
+
+    def _on_sim_status(self, status: SimStatus) -> list[Output]:
+        if status.wall_time_s is not None and status.speed is not None:
+            self._sim_clock = (status.time_s, status.wall_time_s, status.speed)
+        return []
+
+    def wall_time_s(self, time_s: float) -> float:
+        """The wall-clock time of a message time: itself in a field run; in a live simulation,
+        mapped through the simulator's last status (its pace, or its offset when unpaced)."""
+        if self._sim_clock is None:
+            return time_s
+        sim_t, wall_t, speed = self._sim_clock
+        return wall_t + (time_s - sim_t) / (speed if speed > 0 else 1.0)
 
     # -- model --------------------------------------------------------------------------------
     def _predict(self, track: Track, time_s: float) -> None:
@@ -390,7 +409,7 @@ class FusionCore(CoreBase):
         fields = {"rsu": self.publisher_rsu or track.rsu_id, "epc": track.epc}
         return [
             Output("track", fields, fused),
-            Output("location_fix", fields, location_fix(fused, track.road, best.lane)),
+            Output("location_fix", fields, location_fix(fused, track.road, best.lane, self.wall_time_s(fused.time_s))),
         ]
 
     def diagnostics(self) -> dict[str, float | int | str]:
@@ -411,8 +430,10 @@ def _lane_log_weights(hypotheses: list[_Hypothesis], lane: int, probability: flo
     )
 
 
-def location_fix(track: FusedTrack, road: Road, lane: Lane) -> LocationFix:
-    """Foxglove LocationFix with the along-road variance rotated into east/north."""
+def location_fix(track: FusedTrack, road: Road, lane: Lane, wall_time_s: float | None = None) -> LocationFix:
+    """Foxglove LocationFix with the along-road variance rotated into east/north, stamped with
+    ``wall_time_s`` (Foxglove aligns it with the recording's log time); the track's own time goes
+    in the metadata."""
     psi = math.radians(road.heading_deg)
     along = np.array([math.sin(psi), math.cos(psi)])
     left = np.array([-math.cos(psi), math.sin(psi)])
@@ -425,7 +446,7 @@ def location_fix(track: FusedTrack, road: Road, lane: Lane) -> LocationFix:
     heading = math.atan2(forward[0], forward[1]) % (2 * math.pi)
     velocity = along * track.speed_mps
     return LocationFix(
-        timestamp=FoxgloveTime.of(track.time_s),
+        timestamp=FoxgloveTime.of(track.time_s if wall_time_s is None else wall_time_s),
         frame_id=f"road_{road.road_id}",
         latitude=track.position.latitude_deg,
         longitude=track.position.longitude_deg,
