@@ -66,6 +66,7 @@ class TrackerParams:
     max_hypotheses: int = 20000
     merge_u_m: float = 0.03
     diversity_bin_m: float = 1.0
+    keeper_offset_m: float = 0.25  # closest-approach offsets this close share range-bin keepers
     settle_s: float = 0.0  # an estimate is ok only after the bank has been unambiguous this long
     settle_reads: int = 2  # ... and for this many reads
     # a posterior mean that jumps by more than its sigmas allow, between one read and the next,
@@ -161,6 +162,17 @@ class PhaseTracker:
         g = self.geometries
         self._lane_offsets = np.array([x.offset_m for x in g], dtype=float)
         self._geometry_lane = np.array([x.lane_index for x in g], dtype=np.int64)
+        # range-bin keepers (see _prune) are kept per lane and closest-approach offset class: the
+        # tag heights of one lane that put it at about the same offset differ only near the
+        # antenna, where the phases separate them anyway, but under a gantry the heights are the
+        # offset (0.7 m apart), and a lane's one keeper per bin went to whichever height led far
+        # out: training gantry world 2916 lost its true height that way and was flagged ok
+        # 1.5 m off beneath the antenna.
+        if p.keeper_offset_m > 0:
+            offset_class = np.round(self._lane_offsets / p.keeper_offset_m).astype(np.int64)
+            self._keeper_group = self._geometry_lane * 10_000 + offset_class - int(offset_class.min(initial=0))
+        else:
+            self._keeper_group = np.arange(len(g), dtype=np.int64)
         self._geometry_slope = np.array([x.slope_rad_per_hz for x in g], dtype=float)
         self._geometry_height = np.array([x.tag_height_m for x in g], dtype=float)
         grounds = [x.ground if x.ground is not None and x.ground.active else None for x in g]
@@ -274,9 +286,7 @@ class PhaseTracker:
             self.ll,
             self.lane,
             self._lane_offsets,
-            # range-bin keepers per road lane, not per tag height: the heights of one lane differ
-            # only near the antenna, where the phases separate them anyway
-            self._geometry_lane[self.lane],
+            self._keeper_group[self.lane],  # range-bin keepers per lane and offset class
             float(p.prune_log_likelihood),
             float(p.diversity_bin_m),
             float(self.range_limits[1]) + 10.0,
