@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import math
 from enum import Enum
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -336,6 +336,122 @@ class LocationFix(BaseModel):
         return cls.SCHEMA_NAME
 
 
+class _Foxglove(BaseModel):
+    # what we send always carries every field (none of these defaults to None), and Foxglove's
+    # schemas require them: the serialization schema says so
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, frozen=True, json_schema_serialization_defaults_required=True
+    )
+
+
+class FoxgloveQuaternion(_Foxglove):
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    w: float = 1.0
+
+    @classmethod
+    def about_z(cls, angle_rad: float) -> FoxgloveQuaternion:
+        return cls(z=math.sin(angle_rad / 2), w=math.cos(angle_rad / 2))
+
+
+class FoxglovePose(_Foxglove):
+    position: FoxgloveVector3
+    orientation: FoxgloveQuaternion = Field(default_factory=FoxgloveQuaternion)
+
+
+class FoxgloveColor(_Foxglove):
+    r: float = Field(ge=0.0, le=1.0)
+    g: float = Field(ge=0.0, le=1.0)
+    b: float = Field(ge=0.0, le=1.0)
+    a: float = Field(ge=0.0, le=1.0)
+
+
+class FoxgloveCube(_Foxglove):
+    pose: FoxglovePose
+    size: FoxgloveVector3
+    color: FoxgloveColor
+
+
+class FoxgloveCylinder(_Foxglove):
+    pose: FoxglovePose
+    size: FoxgloveVector3
+    bottom_scale: float = 1.0
+    top_scale: float = 1.0
+    color: FoxgloveColor
+
+
+class FoxgloveLine(_Foxglove):
+    type: int = Field(ge=0, le=2)  # 0 line strip, 1 line loop, 2 line list
+    pose: FoxglovePose
+    thickness: float = Field(ge=0.0)
+    scale_invariant: bool = False
+    points: list[FoxgloveVector3]
+    color: FoxgloveColor
+    colors: list[FoxgloveColor] = Field(default_factory=list)
+    indices: list[int] = Field(default_factory=list)
+
+
+class FoxgloveText(_Foxglove):
+    pose: FoxglovePose
+    billboard: bool = True
+    font_size: float = Field(gt=0.0)
+    scale_invariant: bool = True
+    color: FoxgloveColor
+    text: str
+
+
+class FoxgloveDuration(_Foxglove):
+    sec: int
+    nsec: int = Field(ge=0, le=999_999_999)
+
+
+class FoxgloveSceneEntity(_Foxglove):
+    timestamp: FoxgloveTime
+    frame_id: str
+    id: str
+    lifetime: FoxgloveDuration = Field(default_factory=lambda: FoxgloveDuration(sec=0, nsec=0))  # 0: forever
+    frame_locked: bool = True
+    metadata: list[FoxgloveKeyValue] = Field(default_factory=list)
+    arrows: list[dict[str, Any]] = Field(default_factory=list, max_length=0)
+    cubes: list[FoxgloveCube] = Field(default_factory=list)
+    spheres: list[dict[str, Any]] = Field(default_factory=list, max_length=0)
+    cylinders: list[FoxgloveCylinder] = Field(default_factory=list)
+    lines: list[FoxgloveLine] = Field(default_factory=list)
+    triangles: list[dict[str, Any]] = Field(default_factory=list, max_length=0)
+    texts: list[FoxgloveText] = Field(default_factory=list)
+    models: list[dict[str, Any]] = Field(default_factory=list, max_length=0)
+
+
+class SceneUpdate(_Foxglove):
+    """Foxglove's foxglove.SceneUpdate (3D panel): the road, its lanes, the RSU antennas with
+    their beams, and the tracked vehicles with their along-road uncertainty."""
+
+    SCHEMA_NAME: ClassVar[str] = "foxglove.SceneUpdate"
+    deletions: list[dict[str, Any]] = Field(default_factory=list, max_length=0)
+    entities: list[FoxgloveSceneEntity]
+
+    @classmethod
+    def schema_id(cls) -> str:
+        return cls.SCHEMA_NAME
+
+
+class FrameTransform(_Foxglove):
+    """Foxglove's foxglove.FrameTransform: where a road's frame (x along +s, y to the left, z up)
+    sits in the site's local east-north-up frame ``map``."""
+
+    SCHEMA_NAME: ClassVar[str] = "foxglove.FrameTransform"
+    timestamp: FoxgloveTime
+    parent_frame_id: str
+    child_frame_id: str
+    translation: FoxgloveVector3
+    rotation: FoxgloveQuaternion
+
+    @classmethod
+    def schema_id(cls) -> str:
+        return cls.SCHEMA_NAME
+
+
 ALL_MODELS: tuple[type[BaseModel], ...] = (
     TagRead,
     VehicleOdometry,
@@ -351,4 +467,6 @@ ALL_MODELS: tuple[type[BaseModel], ...] = (
     SimStatus,
     SimReaderReport,
     LocationFix,
+    SceneUpdate,
+    FrameTransform,
 )

@@ -312,7 +312,7 @@ SERVICES: dict[str, ServiceEntry] = {
             "fusion",
             "rfidnav.services.fusion.main",
             ("range", "velocity", "lane_position", "sim_status"),
-            ("track", "location_fix"),
+            ("track", "location_fix", "scene", "frame_transform"),
             ("rsu",),
             "Kalman-filter tracks per vehicle in road coordinates",
             FusionOptions,

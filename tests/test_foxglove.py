@@ -31,32 +31,75 @@ def foxglove():
 
 
 @pytest.fixture(scope="module")
-def fixes(sim_profile):
-    pipeline = run_scenario(sim_profile, duration_s=15.0)
-    return [(o.message, o) for o in pipeline.log if o.topic == "location_fix"]
+def run(sim_profile):
+    return run_scenario(sim_profile, duration_s=15.0).log
 
 
-def test_every_location_fix_of_a_run_validates_against_foxgloves_schema(foxglove, fixes):
+@pytest.fixture(scope="module")
+def fixes(run):
+    return [(o.message, o) for o in run if o.topic == "location_fix"]
+
+
+WELL_KNOWN = {
+    "location_fix": "foxglove.LocationFix",
+    "scene": "foxglove.SceneUpdate",
+    "frame_transform": "foxglove.FrameTransform",
+}
+
+
+@pytest.mark.parametrize("name", sorted(WELL_KNOWN))
+def test_every_foxglove_message_of_a_run_validates_against_foxgloves_schema(foxglove, run, name):
     import jsonschema
 
-    validator_class = jsonschema.validators.validator_for(foxglove["foxglove.LocationFix"])
-    validator = validator_class(foxglove["foxglove.LocationFix"])
-    assert len(fixes) > 20
-    for message, _ in fixes:
+    schema = foxglove[WELL_KNOWN[name]]
+    validator = jsonschema.validators.validator_for(schema)(schema)
+    messages = [o.message for o in run if o.topic == name]
+    assert len(messages) >= 3, name
+    for message in messages:
         payload = json.loads(encode(message))  # exactly what goes on the bus and into the MCAP file
         errors = sorted(validator.iter_errors(payload), key=str)
-        assert not errors, f"{payload}: {errors[0].message}"
-        keys = [pair["key"] for pair in payload["metadata"]]
-        assert len(keys) == len(set(keys)), "Foxglove: metadata keys must be unique"
+        assert not errors, f"{name}: {errors[0].message} at {list(errors[0].absolute_path)}"
 
 
-def test_the_recorded_schema_declares_only_what_foxglove_declares_and_all_it_requires(foxglove):
-    ours = json.loads(schema_json(topic("location_fix")))
-    theirs = foxglove["foxglove.LocationFix"]
-    assert set(ours["properties"]) <= set(theirs["properties"])
-    assert set(theirs["required"]) <= set(ours["required"])
-    time_ref = ours["properties"]["timestamp"]["$ref"].rsplit("/", 1)[-1]
-    assert set(ours["$defs"][time_ref]["properties"]) == set(theirs["properties"]["timestamp"]["properties"])
+def test_foxglove_metadata_keys_are_unique(run):
+    for output in run:
+        if output.topic in ("location_fix", "scene"):
+            payload = json.loads(encode(output.message))
+            for item in [payload] if output.topic == "location_fix" else payload["entities"]:
+                keys = [pair["key"] for pair in item["metadata"]]
+                assert len(keys) == len(set(keys)), "Foxglove: metadata keys must be unique"
+
+
+def _resolve(schema: dict, node: dict) -> dict:
+    while "$ref" in node:
+        node = schema["$defs"][node["$ref"].rsplit("/", 1)[-1]]
+    if "anyOf" in node:  # an optional field: the non-null branch
+        node = next(_resolve(schema, n) for n in node["anyOf"] if n.get("type") != "null")
+    if node.get("type") == "array" and "items" in node:
+        return _resolve(schema, node["items"])
+    return node
+
+
+def _declared_within(ours_root: dict, ours: dict, theirs: dict, where: str) -> None:
+    """Every property we declare exists in Foxglove's schema, recursively, and we require all
+    that Foxglove requires."""
+    if theirs.get("type") == "array":
+        theirs = theirs.get("items", {})
+    if "properties" not in theirs or "properties" not in ours:
+        return
+    assert set(ours["properties"]) <= set(theirs["properties"]), (
+        where,
+        set(ours["properties"]) - set(theirs["properties"]),
+    )
+    assert set(theirs.get("required", [])) <= set(ours.get("required", [])), where
+    for key, node in ours["properties"].items():
+        _declared_within(ours_root, _resolve(ours_root, node), theirs["properties"][key], f"{where}.{key}")
+
+
+@pytest.mark.parametrize("name", sorted(WELL_KNOWN))
+def test_the_recorded_schema_declares_only_what_foxglove_declares_and_all_it_requires(foxglove, name):
+    ours = json.loads(schema_json(topic(name)))
+    _declared_within(ours, ours, foxglove[WELL_KNOWN[name]], WELL_KNOWN[name])
 
 
 def test_a_fix_carries_the_heading_and_velocity_of_its_track(fixes, sim_profile):
@@ -91,3 +134,61 @@ def test_fusion_maps_simulated_time_to_the_host_clock_through_the_simulators_sta
     assert core.wall_time_s(12.0) == pytest.approx(1.7e9 + 1.0)  # 2 simulated s at 2x: 1 wall s
     core.handle("sim_status", {}, SimStatus(time_s=20.0, wall_time_s=1.7e9 + 9.0, speed=0.0, **status))
     assert core.wall_time_s(21.0) == pytest.approx(1.7e9 + 10.0)  # unpaced: the offset alone
+
+
+def test_the_layout_in_the_repository_is_the_generated_one_and_names_what_a_run_publishes(run, sim_profile):
+    from rfidnav.foxglove_layout import layout
+    from rfidnav.schemas.topics import match_key
+
+    committed = json.loads((ROOT / "deploy" / "foxglove" / "demo-layout.json").read_text())
+    assert committed == json.loads(json.dumps(layout(sim_profile))), "regenerate: python -m rfidnav.foxglove_layout"
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    panels = committed["configById"]
+    assert sorted(leaves(committed["layout"])) == sorted(panels)
+    assert {p.split("!")[0] for p in panels} == {"map", "3D", "Plot"}
+    site = sim_profile.site.site_id
+    published = {topic(o.topic).key(site=site, **o.fields) for o in run}
+    scenes = set(panels["3D!rfidnav"]["topics"])
+    assert scenes and scenes <= published
+    plotted = {p["value"].split('"')[1] for name in ("Plot!tracks", "Plot!ranges") for p in panels[name]["paths"]}
+    assert all(match_key(key) for key in plotted)
+    tracked = {key for key in published if match_key(key)[0].name == "track"}
+    assert tracked and tracked <= plotted  # every track the run published is plotted
+
+
+def test_the_3d_scene_puts_each_vehicle_where_the_map_does(run, sim_profile):
+    """The 3D panel (road frame, placed in `map` by the frame transform) and the map panel
+    (WGS84 from pyproj) must agree on where a vehicle is."""
+    from pyproj import Geod
+
+    transforms = {o.message.child_frame_id: o.message for o in run if o.topic == "frame_transform"}
+    fixes = {}
+    for o in run:
+        if o.topic == "location_fix":
+            fixes[(o.fields["epc"], o.message.timestamp.sec, o.message.timestamp.nsec)] = o.message
+    origin = sim_profile.site.roads[0].origin
+    geod = Geod(ellps="WGS84")
+    checked = 0
+    for o in run:
+        if o.topic != "scene":
+            continue
+        for entity in o.message.entities:
+            if not entity.id.startswith("vehicle/"):
+                continue
+            fix = fixes.get((entity.id.split("/", 1)[1], entity.timestamp.sec, entity.timestamp.nsec))
+            if fix is None:
+                continue
+            tf = transforms[entity.frame_id]
+            centre = entity.cylinders[0].pose.position
+            angle = 2 * math.atan2(tf.rotation.z, tf.rotation.w)  # rotation about up
+            east = tf.translation.x + centre.x * math.cos(angle) - centre.y * math.sin(angle)
+            north = tf.translation.y + centre.x * math.sin(angle) + centre.y * math.cos(angle)
+            azimuth, _, distance = geod.inv(origin.longitude_deg, origin.latitude_deg, fix.longitude, fix.latitude)
+            map_east = distance * math.sin(math.radians(azimuth))
+            map_north = distance * math.cos(math.radians(azimuth))
+            assert math.hypot(east - map_east, north - map_north) < 0.05, (entity.id, east, north, map_east, map_north)
+            checked += 1
+    assert checked > 10

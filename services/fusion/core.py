@@ -34,6 +34,7 @@ from rfidnav.schemas.messages import (
     LocationFix,
     RangeEstimate,
     RangeQuality,
+    SceneUpdate,
     SimStatus,
     VelocityReport,
 )
@@ -42,6 +43,7 @@ from rfidnav.services.common.core import CoreBase, Output
 from rfidnav.services.common.fleet_keys import FleetKeys
 from rfidnav.services.common.streams import Admission, StreamClock
 from rfidnav.services.common.velocity_auth import check_report
+from rfidnav.services.fusion.scene import frame_transforms, site_scene, vehicle_scene
 
 GATE_CHI2 = 9.0  # 3 sigma on a 1-D innovation
 MIN_RANGE_SIGMA_M = 0.03
@@ -53,6 +55,8 @@ REINIT_AFTER_GATED = 15
 COAST_PUBLISH_INTERVAL_S = 0.1
 DROP_AFTER_S = 120.0
 MIN_STALE_WINDOW_S, MAX_STALE_WINDOW_S = 0.3, 2.0  # velocity report age against its track, see _stale_window
+SITE_SCENE_PERIOD_S = 5.0  # the Foxglove site scene and road frames, resent this often (message time)
+VEHICLE_SCENE_INTERVAL_S = 0.1  # a track's 3D vehicle at most this often (10 Hz is smooth to look at)
 
 
 @dataclass(frozen=True)
@@ -96,6 +100,7 @@ class Track:
     consecutive_gated: int = 0
     last_range_time_s: float = -math.inf
     last_publish_time_s: float = -math.inf
+    last_scene_time_s: float = -math.inf
     # the vehicle's own lane report (RFID-ANS over V2X): its log weight per hypothesis, and until when
     vehicle_lane_log_weights: tuple[float, ...] = ()
     vehicle_lane_until_s: float = -math.inf
@@ -148,6 +153,8 @@ class FusionCore(CoreBase):
     # (simulated time, wall-clock time, pace) from the live simulator's latest status; None: the
     # messages' time is already wall-clock time (a field run, or a simulation without a clock)
     _sim_clock: tuple[float, float, float] | None = field(default=None, init=False)
+    _next_site_scene_s: float = field(default=-math.inf, init=False)
+    _site_scene_cache: SceneUpdate | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         self._ranges = StreamClock(max_streams=4 * self.max_tracks, idle_s=self.track_idle_s)
@@ -168,6 +175,15 @@ class FusionCore(CoreBase):
         if status.wall_time_s is not None and status.speed is not None:
             self._sim_clock = (status.time_s, status.wall_time_s, status.speed)
         return []
+
+    def _site_scene(self, wall_time_s: float) -> SceneUpdate:
+        """The site's static scene (built once: the road tags' geodesy is not free), restamped."""
+        if self._site_scene_cache is None:
+            self._site_scene_cache = site_scene(self.site, 0.0)
+        stamp = FoxgloveTime.of(wall_time_s)
+        return SceneUpdate(
+            entities=[e.model_copy(update={"timestamp": stamp}) for e in self._site_scene_cache.entities]
+        )
 
     def wall_time_s(self, time_s: float) -> float:
         """The wall-clock time of a message time: itself in a field run; in a live simulation,
@@ -407,10 +423,22 @@ class FusionCore(CoreBase):
             updates=track.updates,
         )
         fields = {"rsu": self.publisher_rsu or track.rsu_id, "epc": track.epc}
-        return [
+        wall = self.wall_time_s(fused.time_s)
+        outputs = [
             Output("track", fields, fused),
-            Output("location_fix", fields, location_fix(fused, track.road, best.lane, self.wall_time_s(fused.time_s))),
+            Output("location_fix", fields, location_fix(fused, track.road, best.lane, wall)),
         ]
+        rsu = {"rsu": fields["rsu"]}
+        if track.time_s >= self._next_site_scene_s:
+            # the static scene and the road frames now and then, so that a recording opened at
+            # any point shows them within SITE_SCENE_PERIOD_S
+            self._next_site_scene_s = track.time_s + SITE_SCENE_PERIOD_S
+            outputs.append(Output("scene", rsu, self._site_scene(wall)))
+            outputs += [Output("frame_transform", rsu, tf) for tf in frame_transforms(self.site, wall)]
+        if track.time_s - track.last_scene_time_s >= VEHICLE_SCENE_INTERVAL_S:
+            track.last_scene_time_s = track.time_s
+            outputs.append(Output("scene", rsu, vehicle_scene(fused, track.road, wall)))
+        return outputs
 
     def diagnostics(self) -> dict[str, float | int | str]:
         return {

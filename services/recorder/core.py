@@ -21,7 +21,9 @@ PROFILE = "rfidnav"
 
 
 def schema_json(entry: Topic) -> bytes:
-    return json.dumps(entry.model.model_json_schema()).encode()
+    """The JSON Schema of what is written (serialization mode: a field that is always present is
+    required in it, as Foxglove's own schemas require theirs)."""
+    return json.dumps(entry.model.model_json_schema(mode="serialization")).encode()
 
 
 @dataclass
