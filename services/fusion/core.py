@@ -27,6 +27,7 @@ from pydantic import BaseModel
 
 from rfidnav.schemas.messages import (
     FoxgloveKeyValue,
+    FoxgloveSceneEntity,
     FoxgloveTime,
     FoxgloveVector3,
     FusedTrack,
@@ -43,7 +44,7 @@ from rfidnav.services.common.core import CoreBase, Output
 from rfidnav.services.common.fleet_keys import FleetKeys
 from rfidnav.services.common.streams import Admission, StreamClock
 from rfidnav.services.common.velocity_auth import check_report
-from rfidnav.services.fusion.scene import frame_transforms, site_scene, vehicle_scene
+from rfidnav.services.fusion.scene import frame_transforms, site_scene, vehicle_entity
 
 GATE_CHI2 = 9.0  # 3 sigma on a 1-D innovation
 MIN_RANGE_SIGMA_M = 0.03
@@ -56,7 +57,7 @@ COAST_PUBLISH_INTERVAL_S = 0.1
 DROP_AFTER_S = 120.0
 MIN_STALE_WINDOW_S, MAX_STALE_WINDOW_S = 0.3, 2.0  # velocity report age against its track, see _stale_window
 SITE_SCENE_PERIOD_S = 5.0  # the Foxglove site scene and road frames, resent this often (message time)
-VEHICLE_SCENE_INTERVAL_S = 0.1  # a track's 3D vehicle at most this often (10 Hz is smooth to look at)
+VEHICLE_SCENE_INTERVAL_S = 0.1  # the 3D vehicles of an RSU at most this often (10 Hz is smooth to look at)
 
 
 @dataclass(frozen=True)
@@ -100,7 +101,6 @@ class Track:
     consecutive_gated: int = 0
     last_range_time_s: float = -math.inf
     last_publish_time_s: float = -math.inf
-    last_scene_time_s: float = -math.inf
     # the vehicle's own lane report (RFID-ANS over V2X): its log weight per hypothesis, and until when
     vehicle_lane_log_weights: tuple[float, ...] = ()
     vehicle_lane_until_s: float = -math.inf
@@ -155,6 +155,10 @@ class FusionCore(CoreBase):
     _sim_clock: tuple[float, float, float] | None = field(default=None, init=False)
     _next_site_scene_s: float = field(default=-math.inf, init=False)
     _site_scene_cache: SceneUpdate | None = field(default=None, init=False)
+    # per publishing RSU: the vehicles updated since its last scene (at most one per track), and
+    # when the next scene is due
+    _pending_vehicles: dict[str, dict[str, FoxgloveSceneEntity]] = field(default_factory=dict, init=False)
+    _next_vehicle_scene_s: dict[str, float] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
         self._ranges = StreamClock(max_streams=4 * self.max_tracks, idle_s=self.track_idle_s)
@@ -435,9 +439,16 @@ class FusionCore(CoreBase):
             self._next_site_scene_s = track.time_s + SITE_SCENE_PERIOD_S
             outputs.append(Output("scene", rsu, self._site_scene(wall)))
             outputs += [Output("frame_transform", rsu, tf) for tf in frame_transforms(self.site, wall)]
-        if track.time_s - track.last_scene_time_s >= VEHICLE_SCENE_INTERVAL_S:
-            track.last_scene_time_s = track.time_s
-            outputs.append(Output("scene", rsu, vehicle_scene(fused, track.road, wall)))
+        # the vehicles go out together, one scene per RSU at most every VEHICLE_SCENE_INTERVAL_S
+        # of message time, each with its latest state (one message a track would double the
+        # publications of a busy fusion)
+        pending = self._pending_vehicles.setdefault(fields["rsu"], {})
+        pending[track.epc] = vehicle_entity(fused, track.road, wall)
+        due = self._next_vehicle_scene_s.get(fields["rsu"], -math.inf)
+        if track.time_s >= due:
+            self._next_vehicle_scene_s[fields["rsu"]] = track.time_s + VEHICLE_SCENE_INTERVAL_S
+            outputs.append(Output("scene", rsu, SceneUpdate(entities=list(pending.values()))))
+            pending.clear()
         return outputs
 
     def diagnostics(self) -> dict[str, float | int | str]:

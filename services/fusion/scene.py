@@ -180,7 +180,7 @@ def site_scene(site: Site, time_s: float) -> SceneUpdate:
     return SceneUpdate(entities=entities)
 
 
-def vehicle_scene(track: FusedTrack, road: Road, wall_time_s: float) -> SceneUpdate:
+def vehicle_entity(track: FusedTrack, road: Road, wall_time_s: float) -> FoxgloveSceneEntity:
     """One tracked vehicle: a box in its lane (its tag at the front bumper, so the box extends
     behind the tag along the direction of travel) and its along-road 2-sigma disc."""
     lane = road.lane(track.lane)
@@ -189,40 +189,36 @@ def vehicle_scene(track: FusedTrack, road: Road, wall_time_s: float) -> SceneUpd
     behind = -lane.direction * length / 2
     colour = LANE_COLOURS[track.lane % len(LANE_COLOURS)]
     disc = colour.model_copy(update={"a": 0.35})
-    return SceneUpdate(
-        entities=[
-            FoxgloveSceneEntity(
-                timestamp=FoxgloveTime.of(wall_time_s),
-                frame_id=road_frame(road),
-                id=f"vehicle/{track.epc}",
-                lifetime=FoxgloveDuration(sec=int(VEHICLE_LIFETIME_S), nsec=int(VEHICLE_LIFETIME_S % 1 * 1e9)),
-                cubes=[
-                    FoxgloveCube(
-                        pose=_at(track.s_m + behind, lane.center_offset_m, height / 2),
-                        size=_point(length, width, height),
-                        color=colour,
-                    )
-                ],
-                cylinders=[
-                    FoxgloveCylinder(
-                        pose=_at(track.s_m, lane.center_offset_m, 0.03),
-                        size=_point(max(4 * sigma_s, 0.05), lane.width_m, 0.05),
-                        color=disc,
-                    )
-                ],
-                texts=[
-                    FoxgloveText(
-                        pose=_at(track.s_m + behind, lane.center_offset_m, height + 0.6),
-                        font_size=12.0,
-                        color=colour,
-                        text=f"{track.vehicle_id or track.epc[-8:]} {abs(track.speed_mps):.1f} m/s",
-                    )
-                ],
-                metadata=[
-                    FoxgloveKeyValue(key="epc", value=track.epc),
-                    FoxgloveKeyValue(key="time_s", value=f"{track.time_s:.6f}"),
-                    FoxgloveKeyValue(key="lane_probability", value=f"{track.lane_probability:.3f}"),
-                ],
+    return FoxgloveSceneEntity(
+        timestamp=FoxgloveTime.of(wall_time_s),
+        frame_id=road_frame(road),
+        id=f"vehicle/{track.epc}",
+        lifetime=FoxgloveDuration(sec=int(VEHICLE_LIFETIME_S), nsec=int(VEHICLE_LIFETIME_S % 1 * 1e9)),
+        cubes=[
+            FoxgloveCube(
+                pose=_at(track.s_m + behind, lane.center_offset_m, height / 2),
+                size=_point(length, width, height),
+                color=colour,
             )
-        ]
+        ],
+        cylinders=[
+            FoxgloveCylinder(
+                pose=_at(track.s_m, lane.center_offset_m, 0.03),
+                size=_point(max(4 * sigma_s, 0.05), lane.width_m, 0.05),
+                color=disc,
+            )
+        ],
+        texts=[
+            FoxgloveText(
+                pose=_at(track.s_m + behind, lane.center_offset_m, height + 0.6),
+                font_size=12.0,
+                color=colour,
+                text=f"{track.vehicle_id or track.epc[-8:]} {abs(track.speed_mps):.1f} m/s",
+            )
+        ],
+        metadata=[
+            FoxgloveKeyValue(key="epc", value=track.epc),
+            FoxgloveKeyValue(key="time_s", value=f"{track.time_s:.6f}"),
+            FoxgloveKeyValue(key="lane_probability", value=f"{track.lane_probability:.3f}"),
+        ],
     )
