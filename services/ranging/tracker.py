@@ -52,7 +52,7 @@ class TrackerParams:
     # phase only: the acquisition periodogram's radial-speed error (a third of its ~1 m/s peak
     # width over 0.1 s). At 0 the spawn's road speeds were held to 0.15 m/s, and a hypothesis at
     # the true place with the speed 1-2 m/s off lost to a wrong lane's before it could correct.
-    # Training worlds (108 drawn, phase only): 0.3 and 0.6 gave the same figures.
+    # On 220 drawn training worlds (phase only) 0.3 and 0.6 gave the same figures.
     acquisition_radial_sigma_mps: float = 0.3
     jerk_mps3: float = 8.0
     outlier_probability: float = 0.02
@@ -66,7 +66,7 @@ class TrackerParams:
     max_hypotheses: int = 20000
     merge_u_m: float = 0.03
     diversity_bin_m: float = 1.0
-    keeper_offset_m: float = 0.25  # closest-approach offsets this close share range-bin keepers
+    keeper_offset_m: float = 0.25  # closest-approach offsets this close share range-bin keepers (0: none do)
     settle_s: float = 0.0  # an estimate is ok only after the bank has been unambiguous this long
     settle_reads: int = 2  # ... and for this many reads
     # a posterior mean that jumps by more than its sigmas allow, between one read and the next,
