@@ -228,7 +228,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         site = load_site(args.site)
         rsu = site.rsu(args.rsu) if args.rsu else site.rsus[0]
         heights = {a.antenna_id: (a.height_m, site.vehicle_tag_height_m) for a in rsu.antennas}
-    result = run_calibrate(list(zip(args.reads, args.distance)), args.out, args.per_tag, heights)
+    from rfidnav.progress import fits
+
+    with fits("calibrating") as report:
+        result = run_calibrate(list(zip(args.reads, args.distance)), args.out, args.per_tag, heights, report)
     for antenna, cal in result["antennas"].items():
         line = (
             f"antenna {antenna}: m = {cal['slope_rad_per_hz'] * 1e6:.5f} +- {cal['slope_sigma_rad_per_hz'] * 1e6:.5f} "

@@ -248,6 +248,22 @@ class _Display:
                 )
 
 
+def _compile_kernels(quiet: bool) -> None:
+    """The tracker's numba kernels, compiled here (once per install, ~15 s) or loaded from their
+    cache, with a spinner on a terminal: the ranging service then loads them from the cache
+    instead of sitting silent at "starting"."""
+    from rich.console import Console
+
+    from rfidnav.services.ranging.tracker_kernels import warm_up
+
+    console = Console(stderr=True)
+    if quiet or not console.is_terminal:
+        warm_up()
+        return
+    with console.status("loading the ranging kernels (compiled on the first run after an install: ~15 s)"):
+        warm_up()
+
+
 def _recording_name(out: Path, restart: int) -> Path:
     """The recorder's file: the run's name, then one more per restart (a crash loses nothing else)."""
     return out if restart == 0 else out.with_name(f"{out.stem}.restart{restart}{out.suffix}")
@@ -293,6 +309,8 @@ def up(
         print(f"rfidnav: {out} exists; choose another --name, or --force to overwrite it", file=sys.stderr)
         return 2
     services = [s for s in START_ORDER if s in profile.profile.services]
+    if "ranging" in services:
+        _compile_kernels(quiet)
     me = instance or host_instance(profile)
     state = LiveState()
     supervisor = Supervisor(policy or RestartPolicy())

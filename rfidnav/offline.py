@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -23,10 +24,12 @@ def run_calibrate(
     out: str,
     per_tag: bool = False,
     heights: dict[int, tuple[float, float]] | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Calibrate every antenna in the CSVs (static recordings at known distances). With
     ``heights`` (antenna id -> antenna and tag height, from the site) the ground reflection is
-    fitted too."""
+    fitted too. ``progress(done, total)`` is told after each fit (an antenna, or a tag with
+    ``per_tag``; each takes a few seconds with the ground ensemble)."""
     data = [(read_reads_csv(path), distance) for path, distance in recordings]
     result: dict[str, Any] = {
         "recordings": [{"source": str(p), "distance_m": d} for p, d in recordings],
@@ -42,11 +45,22 @@ def run_calibrate(
         return asdict(cal)
 
     antennas = sorted({r.antenna for reads, _ in data for r in reads})
+    tags = {
+        a: sorted({r.epc for reads, _ in data for r in reads if r.antenna == a}) if per_tag else [] for a in antennas
+    }
+    total, done = len(antennas) + sum(len(t) for t in tags.values()), 0
+    if progress is not None:
+        progress(0, total)
     for antenna in antennas:
         result["antennas"][str(antenna)] = fit(lambda r, a=antenna: r.antenna == a)
-        if per_tag:
-            for epc in sorted({r.epc for reads, _ in data for r in reads if r.antenna == antenna}):
-                result["tags"][f"{antenna}/{epc}"] = fit(lambda r, a=antenna, e=epc: r.antenna == a and r.epc == e)
+        done += 1
+        if progress is not None:
+            progress(done, total)
+        for epc in tags[antenna]:
+            result["tags"][f"{antenna}/{epc}"] = fit(lambda r, a=antenna, e=epc: r.antenna == a and r.epc == e)
+            done += 1
+            if progress is not None:
+                progress(done, total)
     Path(out).write_text(json.dumps(result, indent=2) + "\n")
     return result
 

@@ -43,6 +43,15 @@ def test_calibration_recovers_the_offset_slope(sim_profile, tmp_path):
         check=True,
     )
     assert "rad/MHz" in out.stdout and (tmp_path / "cal.json").exists()
+    assert not out.stderr  # no progress bar when no terminal watches
+    # in process, the progress reporter hears each fit (antenna, then its tag with --per-tag)
+    from rfidnav.offline import run_calibrate
+
+    heard: list[tuple[int, int]] = []
+    run_calibrate([(str(tmp_path / "static.csv"), 2.0)], str(tmp_path / "cal2.json"), True, None,
+                  lambda done, total: heard.append((done, total)))  # fmt: skip
+    assert heard[0] == (0, heard[-1][1]) and heard[-1][0] == heard[-1][1] >= 2
+    assert [d for d, _ in heard] == list(range(len(heard)))
 
 
 def _range_cli(tmp_path, *extra: str) -> list[dict]:
