@@ -27,6 +27,20 @@ def _stats_row(table: Table, label: str, stats: ErrorStats | None) -> None:
         )
 
 
+# Counted by the services but not errors: what a newcomer should not read as something wrong
+BENIGN = {
+    "superseded_velocity": "a speed report that arrived after a newer one (tag memory and V2X race): the newer is used",
+}
+# What an estimate's quality flags mean, one line each
+FLAGS = (
+    ("ok", "unambiguous, with a sigma that covers its error: use it"),
+    ("ambiguous", "the reads fit more than one range (a phase lobe, the antenna's other side, another lane): "
+     "shown, with a sigma as wide as they are apart, not to be used as a position"),
+    ("warming_up", "fewer than 3 channels seen yet: the range is not yet pinned down"),
+    ("no_velocity", "ranged from the phases alone, without the vehicle's injected speed"),
+)  # fmt: skip
+
+
 def render(report: RunReport, console: Console) -> None:
     traffic = Table(title="messages per topic")
     traffic.add_column("topic")
@@ -40,11 +54,24 @@ def render(report: RunReport, console: Console) -> None:
     problems.add_column("service")
     problems.add_column("rejected (by reason)")
     problems.add_column("dropped", justify="right")
+    problems.add_column("benign (not errors)")
+    benign_seen: set[str] = set()
     for who in sorted(set(report.rejected) | set(report.dropped)):
-        reasons = ", ".join(f"{k}={v}" for k, v in sorted(report.rejected.get(who, {}).items())) or "0"
-        problems.add_row(who, reasons, str(report.dropped.get(who, 0)))
-    console.print(problems)
+        counts = report.rejected.get(who, {})
+        reasons = ", ".join(f"{k}={v}" for k, v in sorted(counts.items()) if k not in BENIGN) or "0"
+        benign = ", ".join(f"{k}={v}" for k, v in sorted(counts.items()) if k in BENIGN)
+        benign_seen |= {k for k in counts if k in BENIGN}
+        problems.add_row(who, reasons, str(report.dropped.get(who, 0)), benign or "-")
+    if report.rejected or report.dropped:
+        console.print(problems)
+        for reason in sorted(benign_seen):
+            console.print(f"  {reason}: {BENIGN[reason]}")
+    else:
+        console.print("no service health in this recording: rejections and drops unknown")
 
+    if not report.ranging and report.fused_s is None and report.lane_s is None:
+        console.print("no simulator ground truth in this recording (a field run): no accuracy table")
+        return
     accuracy = Table(title="accuracy against simulator ground truth (metres)")
     for col in ("estimate", "n", "RMSE", "median |e|", "p95 |e|", "max |e|"):
         accuracy.add_column(col, justify="left" if col == "estimate" else "right")
@@ -53,6 +80,9 @@ def render(report: RunReport, console: Console) -> None:
     _stats_row(accuracy, "fused track along-road s", report.fused_s)
     _stats_row(accuracy, "lane positioning along-road s", report.lane_s)
     console.print(accuracy)
+    console.print("quality flags of the range estimates:")
+    for flag, meaning in FLAGS:
+        console.print(f"  {flag}: {meaning}")
 
     def pct(x: float | None) -> str:
         return "-" if x is None else f"{100 * x:.1f} %"

@@ -83,3 +83,26 @@ def test_the_page_opens_in_a_headless_browser_with_every_image_loaded(report_dir
     assert sorted(src for src, *_ in images) == sorted(f"{stem}.png" for stem in FIGURES)
     assert all(complete and width > 400 and height > 200 for _, complete, width, height in images), images
     assert "rfidnav report" in title
+
+
+def test_the_summary_keeps_benign_counts_apart_explains_the_flags_and_skips_what_has_no_data():
+    import io
+
+    from rich.console import Console
+
+    from rfidnav.report import read_mcap, summarize
+    from rfidnav.summary import render
+
+    def text(records) -> str:
+        console = Console(file=io.StringIO(), width=200)
+        render(summarize(records), console)
+        return console.file.getvalue()
+
+    health = {"service": "ranging", "instance": "vm", "rejected": {"superseded_velocity": 7, "duplicate": 2}}
+    sim = text([*read_mcap(RECORDING), ("health", health)])
+    row = next(line for line in sim.splitlines() if "ranging/vm" in line)
+    assert "duplicate=2" in row and row.index("duplicate=2") < row.index("superseded_velocity=7")
+    assert "the newer is used" in sim and "ambiguous:" in sim and "warming_up:" in sim
+    field = text([(n, m) for n, m in read_mcap(RECORDING) if n != "truth"])
+    assert "no simulator ground truth" in field and "RMSE" not in field
+    assert "no service health in this recording" in field
