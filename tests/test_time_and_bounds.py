@@ -29,6 +29,21 @@ def test_a_clock_step_forward_is_confirmed_by_agreeing_messages_and_rebased():
     assert clock.clock_steps == 1 and clock.now_s == pytest.approx(100.2)
 
 
+def test_held_future_messages_come_back_once_the_step_is_confirmed_or_are_dropped_as_outliers():
+    clock: StreamClock[str] = StreamClock(future_tolerance_s=5.0, confirmations=3)
+    clock.admit("a", 0.0, hold="m0")
+    # a quiet road: the next vehicle's reads come 30 s later
+    assert clock.admit("b", 30.0, hold="m1") is Admission.FUTURE_DATED
+    assert clock.admit("b", 30.1, hold="m2") is Admission.FUTURE_DATED
+    assert clock.released() == [] and clock.dropped() == []
+    assert clock.admit("b", 30.2, hold="m3").admitted  # the third confirms: nothing was lost
+    assert clock.released() == ["m1", "m2"] and clock.dropped() == [] and clock.released() == []
+    # one forged time stamp far ahead, then the present goes on: the forged one is dropped
+    assert clock.admit("c", 1000.0, hold="forged") is Admission.FUTURE_DATED
+    assert clock.admit("b", 30.3, hold="m4").admitted
+    assert clock.dropped() == ["forged"] and clock.released() == []
+
+
 def test_a_stream_wedged_in_its_future_or_stepped_back_starts_again():
     clock: StreamClock[str] = StreamClock(step_back_s=2.0, confirmations=3)
     clock.admit("a", 50.0)  # e.g. one read dated ahead of the rest, within the global tolerance
@@ -66,8 +81,9 @@ def test_ranging_survives_a_future_read_and_a_flood_of_new_epcs(site):
     assert _reads(core, 1.0, 50) > 0
     # one read dated +1000 s used to make every later real read "out of order" until restart
     core.handle("rsu_tag_read", {"rsu": "rsu1"}, tag_read(1001.0, reader_id="rsu1-reader"))
-    assert core.rejected["future_dated"] == 1
+    assert core.rejected["future_dated"] == 0  # held, until the next read says it was an outlier
     assert _reads(core, 1.5, 50) > 0
+    assert core.rejected["future_dated"] == 1
     # a flood of fake EPCs: capped, counted; the real tag keeps being ranged
     for n in range(300):
         core.handle("rsu_tag_read", {"rsu": "rsu1"}, tag_read(2.0 + n * 1e-4, epc=f"dead{n:08x}"))
@@ -76,6 +92,17 @@ def test_ranging_survives_a_future_read_and_a_flood_of_new_epcs(site):
     # once they fall silent they are evicted, and new tags are welcome again
     _reads(core, 10.0, 1100, step=0.001)  # (eviction runs every 1000 messages)
     assert core.diagnostics()["tags_tracked"] < 10 and core.diagnostics()["tags_evicted"] >= 99
+
+
+def test_after_a_quiet_road_the_next_vehicles_first_reads_are_ranged_not_rejected(site):
+    """A road quiet for longer than the future tolerance (5 s) used to cost the next vehicle its
+    first four reads at ranging, and four ranges at fusion, as `future_dated` (every demo run)."""
+    core = RangingCore(site=site)
+    _reads(core, 1.0, 50)
+    later = _reads(core, 40.0, 60, epc=EPC[:-1] + "9")
+    assert core.rejected["future_dated"] == 0 and core.diagnostics()["clock_steps"] == 1
+    fresh = RangingCore(site=site)
+    assert later == _reads(fresh, 40.0, 60, epc=EPC[:-1] + "9")  # as if the road had never been quiet
 
 
 def test_ranging_drops_duplicated_reads_and_velocity_from_the_future(site):
@@ -170,3 +197,17 @@ def test_a_full_table_of_idle_streams_makes_room_for_a_new_one():
     assert clock.admit("real2", 2.2) is Admission.ACCEPTED and clock.last_reclaimed == "fake1"
     assert clock.admit("real3", 2.3) is Admission.TABLE_FULL  # fake2, real, real2: all recent
     assert clock.reclaimed == 2
+
+
+def test_fusion_holds_the_ranges_of_the_first_vehicle_after_a_quiet_road(site):
+    def fed(core: FusionCore, times: list[float], epc: str) -> int:
+        """Tracks published from one vehicle's approach, 20 m out at 10 m/s from its first range."""
+        ranges = [_range(t - times[0], epc=epc).model_copy(update={"time_s": t}) for t in times]
+        return sum(len([o for o in core.handle("range", {}, r) if o.topic == "track"]) for r in ranges)
+
+    core = FusionCore(site=site)
+    fed(core, [0.1 * i for i in range(10)], EPC)
+    later = [40.0 + 0.05 * i for i in range(12)]
+    other = EPC[:-1] + "7"
+    tracks = fed(core, later, other)
+    assert core.rejected["future_dated"] == 0 and tracks == fed(FusionCore(site=site), later, other) > 0

@@ -6,8 +6,11 @@ every later real read of its tag "out of order" until restart. ``StreamClock`` a
 message at a time and says why it will not:
 
 - ``future_dated``: more than ``future_tolerance_s`` ahead of the newest time the core has
-  accepted. A real clock step forward (a reader rebooted onto GNSS time) is confirmed by
-  ``confirmations`` consecutive future messages that agree with one another, and re-bases.
+  accepted. A real clock step forward (a reader rebooted onto GNSS time, or only a road quiet for
+  longer than the tolerance) is confirmed by ``confirmations`` consecutive future messages that
+  agree with one another, and re-bases; a caller that passes the message (``hold``) gets the
+  ones before the confirmation back (``released``) instead of losing them, or, when the present
+  resumes, back as outliers to count (``dropped``).
 - ``duplicate``: the same stream at exactly its last time (a read or range delivered twice).
 - ``out_of_order``: older than the stream's last time. A stream that keeps arriving more than
   ``step_back_s`` in its own past (``confirmations`` times in a row) has had its clock stepped
@@ -29,7 +32,7 @@ from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 K = TypeVar("K", bound=Hashable)
 
@@ -63,12 +66,23 @@ class StreamClock(Generic[K]):
     _last: OrderedDict[K, float] = field(default_factory=OrderedDict, init=False)  # least recently heard first
     _behind: dict[K, int] = field(default_factory=dict, init=False)  # consecutive reads far in the stream's past
     _ahead: list[float] = field(default_factory=list, init=False)  # consecutive future-dated times
+    # the messages behind those times, when the caller gave them (``admit(..., hold=...)``): once
+    # the step is confirmed they are released in order, else dropped as the outliers they were
+    _held: list[tuple[K, float, Any]] = field(default_factory=list, init=False)
+    _released: list[Any] = field(default_factory=list, init=False)
+    _dropped: list[Any] = field(default_factory=list, init=False)
     _since_sweep: int = field(default=0, init=False)
 
     def __len__(self) -> int:
         return len(self._last)
 
-    def admit(self, key: K, time_s: float) -> Admission:
+    def admit(self, key: K, time_s: float, hold: Any = None) -> Admission:
+        """Whether a message of stream ``key`` at ``time_s`` may be used now. With ``hold`` (the
+        message), a future-dated one is kept rather than lost: a quiet road longer than the
+        tolerance makes the next vehicle's first reads look like a clock step, and once
+        ``confirmations`` agreeing ones confirm it, the held ones come back from ``released``
+        (use them before this message); if the present resumes instead they come back from
+        ``dropped`` (count them as rejected then)."""
         self.last_reclaimed = None
         if self.now_s is not None and time_s > self.now_s + self.future_tolerance_s:
             self._ahead.append(time_s)
@@ -76,10 +90,36 @@ class StreamClock(Generic[K]):
             if len(self._ahead) < self.confirmations or not agreeing:
                 if not agreeing:
                     self._ahead = [time_s]
+                    self._drop_held()
+                if hold is not None:
+                    self._held.append((key, time_s, hold))
                 return Admission.FUTURE_DATED
             self.now_s = min(self._ahead)  # a confirmed step forward: the clock moved, not one message
             self.clock_steps += 1
+            self._ahead.clear()
+            held, self._held = self._held, []
+            for held_key, held_time, message in held:
+                (self._released if self._admit_stream(held_key, held_time).admitted else self._dropped).append(message)
+            return self._admit_stream(key, time_s)
         self._ahead.clear()
+        self._drop_held()  # the present goes on: the future-dated ones were outliers
+        return self._admit_stream(key, time_s)
+
+    def _drop_held(self) -> None:
+        self._dropped += [message for _, _, message in self._held]
+        self._held.clear()
+
+    def released(self) -> list[Any]:
+        """Held messages whose clock step was confirmed, oldest first (taken: each once)."""
+        out, self._released = self._released, []
+        return out
+
+    def dropped(self) -> list[Any]:
+        """Held messages that turned out to be outliers (taken: each once)."""
+        out, self._dropped = self._dropped, []
+        return out
+
+    def _admit_stream(self, key: K, time_s: float) -> Admission:
         last = self._last.get(key)
         verdict = Admission.ACCEPTED
         if last is not None and time_s <= last:

@@ -282,16 +282,31 @@ class FusionCore(CoreBase):
     def _on_range(self, estimate: RangeEstimate) -> list[Output]:
         if RangeQuality.WARMING_UP in estimate.quality or RangeQuality.AMBIGUOUS in estimate.quality:
             return []  # a range that may be another lobe's would start or drag a track wrongly
-        try:
-            antenna = self.site.antenna(estimate.rsu_id, estimate.antenna_id)
-            road = self.site.road(self.site.rsu(estimate.rsu_id).road_id)
+        try:  # (checked here, before the range can be held)
+            self.site.road(self.site.rsu(estimate.rsu_id).road_id)
+            self.site.antenna(estimate.rsu_id, estimate.antenna_id)
         except KeyError:
             return self.reject("unknown_antenna", f"{estimate.rsu_id}/{estimate.antenna_id}")
         for _ in self._ranges.evictions_due():
             self._forget_idle_tracks()
-        admission = self._ranges.admit((estimate.rsu_id, estimate.antenna_id, estimate.epc), estimate.time_s)
+        # held when future-dated, as ranging holds reads (see StreamClock.admit)
+        key = (estimate.rsu_id, estimate.antenna_id, estimate.epc)
+        admission = self._ranges.admit(key, estimate.time_s, hold=estimate)
+        for outlier in self._ranges.dropped():
+            self.reject(Admission.FUTURE_DATED.value, f"range {outlier.epc} t={outlier.time_s}")
+        outputs: list[Output] = []
+        for held in self._ranges.released():
+            outputs += self._fuse(held)
+        if admission is Admission.FUTURE_DATED:
+            return outputs  # held (rejected, and counted, only if the present resumes instead)
         if not admission.admitted:
-            return self.reject(admission.value, f"range {estimate.epc} t={estimate.time_s}")
+            return outputs + self.reject(admission.value, f"range {estimate.epc} t={estimate.time_s}")
+        return outputs + self._fuse(estimate)
+
+    def _fuse(self, estimate: RangeEstimate) -> list[Output]:
+        """One admitted range into its vehicle's track."""
+        antenna = self.site.antenna(estimate.rsu_id, estimate.antenna_id)
+        road = self.site.road(self.site.rsu(estimate.rsu_id).road_id)
         track = self.tracks.get(estimate.epc)
         if track is not None and estimate.time_s < track.time_s - 0.5:
             return self.reject("out_of_order", f"range {estimate.epc} t={estimate.time_s}")

@@ -155,15 +155,30 @@ class RangingCore(CoreBase):
         key = (rsu_id, read.antenna_id, read.epc)
         for gone in self._reads.evictions_due():
             self._rangers.pop(gone, None)
-        admission = self._reads.admit(key, read.time_s)
+        # a future-dated read is held, not lost: after a quiet road longer than the tolerance the
+        # next vehicle's first reads look like a clock step until enough of them confirm it
+        admission = self._reads.admit(key, read.time_s, hold=(rsu_id, read))
         if self._reads.last_reclaimed is not None:
             self._rangers.pop(self._reads.last_reclaimed, None)
+        for _, outlier in self._reads.dropped():
+            self.reject(Admission.FUTURE_DATED.value, f"read {outlier.epc} t={outlier.time_s}")
+        outputs: list[Output] = []
+        for held_rsu, held in self._reads.released():
+            outputs += self._range(held_rsu, held, self._antenna(held_rsu, held.antenna_id))
         if admission is Admission.REBASED:
             self._rangers.pop(
                 key, None
             )  # its clock stepped back (or one bad time stamp wedged it): counted in clock_steps
+        elif admission is Admission.FUTURE_DATED:
+            return outputs  # held (rejected, and counted, only if the present resumes instead)
         elif not admission.admitted:
-            return self.reject(admission.value, f"read {read.epc} t={read.time_s}")
+            return outputs + self.reject(admission.value, f"read {read.epc} t={read.time_s}")
+        return outputs + self._range(rsu_id, read, antenna)
+
+    def _range(self, rsu_id: str, read: TagRead, antenna: Antenna | None) -> list[Output]:
+        """One admitted read through its tag's ranger."""
+        assert antenna is not None  # (checked before admission)
+        key = (rsu_id, read.antenna_id, read.epc)
         ranger = self._rangers.get(key)
         if ranger is None:
             ranger = self._rangers[key] = self._new_ranger(antenna, read.epc)
