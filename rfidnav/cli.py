@@ -118,7 +118,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _report_pictures(args: argparse.Namespace) -> int:
     """``rfidnav report RUN.mcap --out DIR``: the summary, plus its figures and an HTML page."""
     from rfidnav.progress import one_file, reading
-    from rfidnav.report_figures import read_mcap_timed, write_report
+    from rfidnav.report import read_mcap_timed
+    from rfidnav.report_figures import write_report
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():

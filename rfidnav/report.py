@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from bisect import bisect_left
 from collections import Counter, defaultdict
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,7 +70,7 @@ class RunReport:
         }
 
 
-class _Truth:
+class Truth:
     """Ground truth per vehicle, interpolated to any time."""
 
     def __init__(self, samples: list[dict[str, Any]]):
@@ -110,6 +110,47 @@ class _Truth:
         return a if w < 0.5 else b
 
 
+def range_errors_against(estimates: Iterable[dict[str, Any]], truth: Truth) -> Iterator[tuple[dict, float, float]]:
+    """(estimate, range error, true speed) of each range estimate past its warm-up that the
+    truth covers."""
+    for est in estimates:
+        if "warming_up" in est.get("quality", []):
+            continue
+        series = truth.by_epc.get(est["epc"])
+        key = f"{est['rsu_id']}/{est['antenna_id']}"
+        true_range = truth.value(series, est["time_s"], lambda m, key=key: m["ranges_m"].get(key))
+        if true_range is None:
+            continue
+        speed = truth.value(series, est["time_s"], lambda m: m["speed_mps"]) or 0.0
+        yield est, est["range_m"] - true_range, speed
+
+
+def track_errors_against(tracks: Iterable[dict[str, Any]], truth: Truth) -> Iterator[tuple[dict, float, dict]]:
+    """(track, along-road error, the nearest truth sample) of each fused track point that is
+    not coasting and that the truth covers."""
+    for trk in tracks:
+        series = truth.by_epc.get(trk["epc"])
+        true_s = truth.value(series, trk["time_s"], lambda m: m["s_m"])
+        near = truth.nearest(series, trk["time_s"])
+        if true_s is None or near is None or trk.get("coasting"):
+            continue
+        yield trk, trk["s_m"] - true_s, near
+
+
+def lane_position_errors_against(
+    positions: Iterable[dict[str, Any]], truth: Truth
+) -> Iterator[tuple[dict, float, dict]]:
+    """(lane position, along-road error, the nearest truth sample) of each vehicle's position
+    that the truth covers."""
+    for pos in positions:
+        series = truth.by_vehicle.get(pos["vehicle_id"])
+        true_s = truth.value(series, pos["time_s"], lambda m: m["s_m"])
+        near = truth.nearest(series, pos["time_s"])
+        if true_s is None or near is None:
+            continue
+        yield pos, pos["s_m"] - true_s, near
+
+
 def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
     """records: (topic-table name, decoded JSON message) in any order."""
     report = RunReport()
@@ -126,20 +167,11 @@ def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
     for who, h in sorted(health.items()):
         report.rejected[who] = dict(h.get("rejected", {}))
         report.dropped[who] = int(h.get("dropped", 0))
-    truth = _Truth(by_topic["truth"])
+    truth = Truth(by_topic["truth"])
 
     range_errors: dict[str, list[float]] = defaultdict(list)
-    for est in by_topic["range"]:
-        if "warming_up" in est.get("quality", []):
-            continue
-        series = truth.by_epc.get(est["epc"])
-        key = f"{est['rsu_id']}/{est['antenna_id']}"
-        true_range = truth.value(series, est["time_s"], lambda m, key=key: m["ranges_m"].get(key))
-        if true_range is None:
-            continue
-        speed = truth.value(series, est["time_s"], lambda m: m["speed_mps"]) or 0.0
-        regime = "static" if abs(speed) < 0.05 else "moving"
-        error = est["range_m"] - true_range
+    for est, error, true_speed in range_errors_against(by_topic["range"], truth):
+        regime = "static" if abs(true_speed) < 0.05 else "moving"
         range_errors[f"{est['method']} all"].append(error)
         range_errors[f"{est['method']} {regime}"].append(error)
         if "ambiguous" not in est.get("quality", []):
@@ -147,47 +179,49 @@ def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
     report.ranging = {k: ErrorStats.of(v) for k, v in sorted(range_errors.items())}
 
     s_errors, lane_hits = [], []
-    for trk in by_topic["track"]:
-        series = truth.by_epc.get(trk["epc"])
-        true_s = truth.value(series, trk["time_s"], lambda m: m["s_m"])
-        near = truth.nearest(series, trk["time_s"])
-        if true_s is None or near is None or trk.get("coasting"):
-            continue
-        s_errors.append(trk["s_m"] - true_s)
+    for trk, error, near in track_errors_against(by_topic["track"], truth):
+        s_errors.append(error)
         lane_hits.append(trk["lane"] == near["lane"])
     report.fused_s = ErrorStats.of(s_errors)
     report.fused_lane_correct = float(np.mean(lane_hits)) if lane_hits else None
 
     lane_errors, lane_ok, within = [], [], []
-    for pos in by_topic["lane_position"]:
-        series = truth.by_vehicle.get(pos["vehicle_id"])
-        true_s = truth.value(series, pos["time_s"], lambda m: m["s_m"])
-        near = truth.nearest(series, pos["time_s"])
-        if true_s is None or near is None:
-            continue
-        err = pos["s_m"] - true_s
-        lane_errors.append(err)
+    for pos, error, near in lane_position_errors_against(by_topic["lane_position"], truth):
+        lane_errors.append(error)
         lane_ok.append(pos["lane"] == near["lane"])
-        within.append(abs(err) <= pos["error_bound_m"] + 1e-6)
+        within.append(abs(error) <= pos["error_bound_m"] + 1e-6)
     report.lane_s = ErrorStats.of(lane_errors)
     report.lane_correct = float(np.mean(lane_ok)) if lane_ok else None
     report.lane_within_bound = float(np.mean(within)) if within else None
     return report
 
 
-def read_mcap(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterable[tuple[str, dict[str, Any]]]:
-    """Every message of an rfidnav MCAP file as (topic-table name, JSON), via mcap's own reader;
-    ``progress`` is told the bytes read so far now and then (``rfidnav.progress``)."""
+@dataclass
+class TimedRecord:
+    name: str  # topic-table name
+    message: dict[str, Any]
+    log_time_s: float
+
+
+def read_mcap_timed(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterator[TimedRecord]:
+    """Every message of an rfidnav MCAP file in log-time order, with its log time, via mcap's own
+    reader; ``progress`` is told the bytes read so far now and then (``rfidnav.progress``)."""
     from mcap.reader import make_reader
 
     with open(path, "rb") as f:
         reader = make_reader(f)
-        for count, (_schema, channel, message) in enumerate(reader.iter_messages()):
+        for count, (_schema, channel, message) in enumerate(reader.iter_messages(log_time_order=True)):
             if progress is not None and count % REPORT_EVERY == 0:
                 progress(f.tell())
             matched = match_key(channel.topic)
             name = matched[0].name if matched else channel.topic
-            yield name, json.loads(message.data)
+            yield TimedRecord(name, json.loads(message.data), message.log_time / 1e9)
+
+
+def read_mcap(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterable[tuple[str, dict[str, Any]]]:
+    """Every message of an rfidnav MCAP file as (topic-table name, JSON)."""
+    for record in read_mcap_timed(path, progress):
+        yield record.name, record.message
 
 
 def records_from_pipeline(log) -> Iterable[tuple[str, dict[str, Any]]]:

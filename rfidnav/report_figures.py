@@ -20,43 +20,27 @@ from __future__ import annotations
 
 import html
 import io
-import json
 from collections import defaultdict
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rfidnav.progress import REPORT_EVERY
-from rfidnav.report import RunReport, _Truth, summarize
-from rfidnav.schemas.topics import TOPICS, match_key
+from rfidnav.report import (
+    RunReport,
+    TimedRecord,
+    Truth,
+    lane_position_errors_against,
+    range_errors_against,
+    summarize,
+    track_errors_against,
+)
+from rfidnav.schemas.topics import TOPICS
 
 MAX_RANGE_PANELS = 4  # tags x antennas drawn in range_vs_time (the busiest ones)
 RATE_BIN_S = 1.0
-
-
-@dataclass
-class TimedRecord:
-    name: str  # topic-table name
-    message: dict[str, Any]
-    log_time_s: float
-
-
-def read_mcap_timed(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterable[TimedRecord]:
-    """Every message of an rfidnav MCAP file with its log time, via mcap's own reader."""
-    from mcap.reader import make_reader
-
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        for count, (_schema, channel, message) in enumerate(reader.iter_messages(log_time_order=True)):
-            if progress is not None and count % REPORT_EVERY == 0:
-                progress(f.tell())
-            matched = match_key(channel.topic)
-            yield TimedRecord(
-                matched[0].name if matched else channel.topic, json.loads(message.data), message.log_time / 1e9
-            )
 
 
 @dataclass
@@ -94,7 +78,7 @@ def _save(plt, fig, page: ReportPage, stem: str, title: str, caption: str) -> No
     page.figures.append(Figure(stem, title, caption))
 
 
-def _range_figure(plt, records: dict[str, list[TimedRecord]], truth: _Truth, page: ReportPage) -> None:
+def _range_figure(plt, records: dict[str, list[TimedRecord]], truth: Truth, page: ReportPage) -> None:
     title = "Range against time"
     by_link: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for record in records["range"]:
@@ -136,31 +120,17 @@ def _range_figure(plt, records: dict[str, list[TimedRecord]], truth: _Truth, pag
     _save(plt, fig, page, "range_vs_time", title, caption)
 
 
-def _errors(records: dict[str, list[TimedRecord]], truth: _Truth) -> dict[str, list[float]]:
+def _errors(records: dict[str, list[TimedRecord]], truth: Truth) -> dict[str, list[float]]:
     out: dict[str, list[float]] = defaultdict(list)
-    for record in records["range"]:
-        m = record.message
-        if "warming_up" in m.get("quality", []):
-            continue
-        key = f"{m['rsu_id']}/{m['antenna_id']}"
-        true_range = truth.value(truth.by_epc.get(m["epc"]), m["time_s"], lambda s, key=key: s["ranges_m"].get(key))
-        if true_range is not None:
-            ok = "ok" in m.get("quality", [])
-            out["range, ok" if ok else "range, flagged"].append(m["range_m"] - true_range)
-    for record in records["track"]:
-        m = record.message
-        true_s = truth.value(truth.by_epc.get(m["epc"]), m["time_s"], lambda s: s["s_m"])
-        if true_s is not None and not m.get("coasting"):
-            out["fused track s"].append(m["s_m"] - true_s)
-    for record in records["lane_position"]:
-        m = record.message
-        true_s = truth.value(truth.by_vehicle.get(m["vehicle_id"]), m["time_s"], lambda s: s["s_m"])
-        if true_s is not None:
-            out["lane positioning s"].append(m["s_m"] - true_s)
+    for est, error, _ in range_errors_against((r.message for r in records["range"]), truth):
+        out["range, ok" if "ok" in est.get("quality", []) else "range, flagged"].append(error)
+    out["fused track s"] = [e for _, e, _ in track_errors_against((r.message for r in records["track"]), truth)]
+    positions = (r.message for r in records["lane_position"])
+    out["lane positioning s"] = [e for _, e, _ in lane_position_errors_against(positions, truth)]
     return out
 
 
-def _error_figure(plt, records: dict[str, list[TimedRecord]], truth: _Truth, page: ReportPage) -> None:
+def _error_figure(plt, records: dict[str, list[TimedRecord]], truth: Truth, page: ReportPage) -> None:
     title = "Error histograms"
     errors = {k: np.asarray(v) for k, v in _errors(records, truth).items() if v}
     if not errors:
@@ -198,7 +168,7 @@ def _lane_colors(plt):
     return plt.get_cmap("tab10")
 
 
-def _track_figure(plt, records: dict[str, list[TimedRecord]], truth: _Truth, page: ReportPage) -> None:
+def _track_figure(plt, records: dict[str, list[TimedRecord]], truth: Truth, page: ReportPage) -> None:
     title = "Fused tracks along the road"
     tracks: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for record in records["track"]:
@@ -233,7 +203,7 @@ def _track_figure(plt, records: dict[str, list[TimedRecord]], truth: _Truth, pag
     _save(plt, fig, page, "tracks", title, caption)
 
 
-def _lane_figure(plt, records: dict[str, list[TimedRecord]], truth: _Truth, page: ReportPage) -> None:
+def _lane_figure(plt, records: dict[str, list[TimedRecord]], truth: Truth, page: ReportPage) -> None:
     title = "Lane timeline"
     by_vehicle: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for record in records["lane_position"]:
@@ -390,7 +360,7 @@ def write_report(records: Iterable[TimedRecord], directory: str | Path, source: 
     for record in records:
         by_name[record.name].append(record)
     known = {t.name for t in TOPICS}
-    truth = _Truth([r.message for r in by_name["truth"]])
+    truth = Truth([r.message for r in by_name["truth"]])
     report = summarize((r.name, r.message) for name in by_name for r in by_name[name])
     plt = _plt()
     _range_figure(plt, by_name, truth, page)

@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from rfidnav.cli import main
-from rfidnav.report_figures import read_mcap_timed, write_report
+from rfidnav.report import read_mcap_timed
+from rfidnav.report_figures import write_report
 
 RECORDING = Path(__file__).parent / "data" / "replay-default-seed.mcap"
 FIGURES = ["range_vs_time", "errors", "tracks", "lanes", "rates"]
