@@ -281,10 +281,17 @@ class SimReaderReport(Message):
     reports: list[RawTagReport]
 
 
-class FoxgloveTime(BaseModel):
+class _Foxglove(BaseModel):
+    # what we send always carries every field (none of these defaults to None), and Foxglove's
+    # schemas require them: the serialization schema says so
+    model_config = ConfigDict(
+        extra="forbid", allow_inf_nan=False, frozen=True, json_schema_serialization_defaults_required=True
+    )
+
+
+class FoxgloveTime(_Foxglove):
     """Foxglove's ``time``: whole seconds and nanoseconds since the Unix epoch."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
     sec: int = Field(ge=0)
     nsec: int = Field(ge=0, le=999_999_999)
 
@@ -298,15 +305,13 @@ class FoxgloveTime(BaseModel):
         return cls(sec=sec + 1, nsec=0) if nsec >= 1_000_000_000 else cls(sec=sec, nsec=nsec)
 
 
-class FoxgloveVector3(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+class FoxgloveVector3(_Foxglove):
     x: float
     y: float
     z: float
 
 
-class FoxgloveKeyValue(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class FoxgloveKeyValue(_Foxglove):
     key: str
     value: str
 
@@ -334,14 +339,6 @@ class LocationFix(BaseModel):
     @classmethod
     def schema_id(cls) -> str:
         return cls.SCHEMA_NAME
-
-
-class _Foxglove(BaseModel):
-    # what we send always carries every field (none of these defaults to None), and Foxglove's
-    # schemas require them: the serialization schema says so
-    model_config = ConfigDict(
-        extra="forbid", allow_inf_nan=False, frozen=True, json_schema_serialization_defaults_required=True
-    )
 
 
 class FoxgloveQuaternion(_Foxglove):
