@@ -69,12 +69,21 @@ class TrackerParams:
     keeper_offset_m: float = 0.25  # closest-approach offsets this close share range-bin keepers (0: none do)
     settle_s: float = 0.0  # an estimate is ok only after the bank has been unambiguous this long
     settle_reads: int = 2  # ... and for this many reads
+    # ... and, without an injected speed, across this many channel hops: within one dwell a range
+    # error trades against the unknown speed and phase offset almost freely, and only the next
+    # channel tests the absolute range (a 61 reads/s gantry pass settled 11.7 m long mid-dwell,
+    # flagged ok, and the next hop threw it out)
+    settle_hops_phase_only: int = 1
     # a posterior mean that jumps by more than its sigmas allow, between one read and the next,
     # was overconfident before the jump or is now: no estimate is ok until it has held this long
     jump_sigmas: float = 3.0
     jump_min_m: float = 0.5
     jump_settle_s: float = 0.25
     jump_settle_reads: int = 15
+    # a best lane that changes away from one the bank held at least this surely is a jump too:
+    # the bank's lane posterior was overconfident then, or is now (its likelihoods share a model
+    # error the reads do not average away)
+    lane_flip_probability: float = 0.99
     side_log_likelihood: float = 30.0  # a side of the antenna this far behind keeps no range-bin keepers
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
     max_predicted_phase_sigma_rad: float = 1.0  # doubled phase; beyond it a read cannot be unwrapped
@@ -144,8 +153,11 @@ class PhaseTracker:
     channels: set = field(default_factory=set, init=False)
     _speed_time: float | None = field(default=None, init=False)
     _pending: list = field(default_factory=list, init=False)
-    _settled_since: tuple[float, int] | None = field(default=None, init=False)  # (time, reads) unambiguous since
-    _last_lock: tuple[float, ...] | None = field(default=None, init=False)  # t, r, rate, sigma
+    _settled_since: tuple[float, int, int] | None = field(default=None, init=False)  # (time, reads, hops) unambiguous since
+    _hops: int = field(default=0, init=False)  # channel hops since the bank was spawned
+    _phase_only: bool = field(default=False, init=False)  # spawned without an injected speed
+    # the last unambiguous result: t, range, along, speed, offset, sigma, lane, lane probability
+    _last_lock: tuple[float, ...] | None = field(default=None, init=False)
     _resettle_until: tuple[float, int] = field(default=(-math.inf, 0), init=False)  # (time, reads) after a jump
     _last_channel: int | None = field(default=None, init=False)
     _lane_offsets: np.ndarray = field(init=False)
@@ -268,6 +280,7 @@ class PhaseTracker:
         self.lane, self.ll = lane, np.array([self.geometries[i].log_prior for i in lane], dtype=float).reshape(n)
         self.time_s = t
         self._settled_since = None
+        self._phase_only = speed is None
         self.channels = {round(f / 1e5)}
         self._last_channel = round(f / 1e5)
         self.reads = 1
@@ -345,6 +358,7 @@ class PhaseTracker:
         age = 0.0
         if fresh:
             self._speed_time = speed_time_s
+            self._phase_only = False
             # the report measured v at its own time: v(t - age) = v - a * age
             age = 0.0 if speed_time_s is None else max(t - speed_time_s, 0.0)
         channel = round(f / 1e5)
@@ -355,6 +369,7 @@ class PhaseTracker:
         # and absorb a range error of a few decimetres.
         hop = channel != self._last_channel
         self._last_channel = channel
+        self._hops += hop
         p = self.params
         sign = -1.0 if self.approaching else 1.0
         # (every argument as the kernels were compiled for: float64 scalars, C-contiguous arrays)
@@ -422,9 +437,11 @@ class PhaseTracker:
         if result.ambiguous:
             self._settled_since = None
         elif self._settled_since is None:
-            self._settled_since = (t, self.reads)
+            self._settled_since = (t, self.reads, self._hops)
         settled = self._settled_since is not None and (
-            t - self._settled_since[0] >= p.settle_s and self.reads - self._settled_since[1] >= p.settle_reads
+            t - self._settled_since[0] >= p.settle_s
+            and self.reads - self._settled_since[1] >= p.settle_reads
+            and (not self._phase_only or self._hops - self._settled_since[2] >= p.settle_hops_phase_only)
         )
         return result if settled else replace(result, ambiguous=True)
 
@@ -436,10 +453,21 @@ class PhaseTracker:
         own track (the range rate swings through zero at closest approach), loosened by 0.5 m/s."""
         previous = self._last_lock
         if not result.ambiguous:
-            self._last_lock = (t, result.range_m, result.along_m, result.speed_mps, result.offset_m, result.sigma_m)
+            self._last_lock = (
+                t,
+                result.range_m,
+                result.along_m,
+                result.speed_mps,
+                result.offset_m,
+                result.sigma_m,
+                result.lane_index,
+                result.lane_probability,
+            )
         if previous is None or t - previous[0] > 1.0:
             return False
-        t0, r0, u0, v0, d0, sigma0 = previous
+        t0, r0, u0, v0, d0, sigma0, lane0, lane_probability0 = previous
+        if result.lane_index != lane0 and lane_probability0 >= self.params.lane_flip_probability:
+            return True
         sign = -1.0 if self.approaching else 1.0
         dt = t - t0
         predicted = r0 + math.hypot(u0 + sign * v0 * dt, d0) - math.hypot(u0, d0)  # du/dt = sign v
