@@ -40,10 +40,11 @@ from typing import Any
 import numpy as np
 
 from rfidnav.benchmarks.ranging_accuracy import as_csv_reads, range_bounds
-from rfidnav.schemas.messages import RangeEstimate
+from rfidnav.schemas.messages import FusedTrack, RangeEstimate
 from rfidnav.schemas.scenario import RfParams
 from rfidnav.schemas.site import Site
 from rfidnav.services.common.config import load_profile
+from rfidnav.services.fusion.core import FusionCore
 from rfidnav.services.ranging.calibration import AntennaCalibration, calibrate
 from rfidnav.services.ranging.core import RangingCore
 from rfidnav.sim.ranging_scenarios import (
@@ -165,19 +166,45 @@ def calibrate_world(
 OVERRIDES: dict[str, Any] = {}
 
 
-def range_recording(recording: Recording, calibration: AntennaCalibration, use_velocity: bool) -> list[RangeEstimate]:
+def range_recording(
+    recording: Recording, calibration: AntennaCalibration, use_velocity: bool, tracks: list[FusedTrack] | None = None
+) -> list[RangeEstimate]:
+    """The recording's range estimates; with ``tracks``, also fused as the RSU's fusion would
+    (its velocity reports too when they are injected), the fused tracks appended there."""
     antenna = recording.site.rsus[0].antennas[0]
     core = RangingCore(
         site=recording.site, use_velocity=use_velocity, calibration={str(antenna.antenna_id): calibration}
     )
     if OVERRIDES:
         core.multifreq = replace(core.multifreq, **OVERRIDES)
+    fusion = FusionCore(site=recording.site) if tracks is not None else None
     out: list[RangeEstimate] = []
     for output in as_outputs(recording):
-        for produced in core.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message):
-            if isinstance(produced.message, RangeEstimate):
-                out.append(produced.message)
+        produced = [
+            p.message
+            for p in core.handle(output.topic, {k: str(v) for k, v in output.fields.items()}, output.message)
+            if isinstance(p.message, RangeEstimate)
+        ]
+        out += produced
+        if fusion is None or tracks is None:
+            continue
+        if output.topic == "velocity" and use_velocity:
+            fusion.handle("velocity", {}, output.message)
+        for estimate in produced:
+            tracks += [o.message for o in fusion.handle("range", {}, estimate) if isinstance(o.message, FusedTrack)]
     return out
+
+
+def score_fused(recording: Recording, tracks: list[FusedTrack]) -> dict[str, list]:
+    """Each fused track point's along-road error against the truth and its published sigma
+    (coasting points left out: they are predictions, flagged as such)."""
+    truth_t = np.array([x.time_s for x in recording.truth])
+    truth_s = np.array([x.s_m for x in recording.truth])
+    points = [t for t in tracks if not t.coasting]
+    return {
+        "fused_err": [t.s_m - float(np.interp(t.time_s, truth_t, truth_s)) for t in points],
+        "fused_sigma": [math.sqrt(max(t.covariance[0][0], 0.0)) for t in points],
+    }
 
 
 BOUND_SAMPLES = 200  # estimates per case the Cramer-Rao bound is evaluated at (it is smooth in time)
@@ -257,7 +284,9 @@ def run_world(
         (30.0, False, "phase only 30 m/s"),
     ):
         rec = world_pass(world, base, speed, world.seed * 100 + 80 + int(speed) + inject, inject)
-        cases[name] = score(rec, range_recording(rec, calibration, inject), 0.0, 40.0, world, True, inject)
+        tracks: list[FusedTrack] = []
+        cases[name] = score(rec, range_recording(rec, calibration, inject, tracks), 0.0, 40.0, world, True, inject)
+        cases[name].update(score_fused(rec, tracks))
     return cases
 
 
@@ -277,6 +306,21 @@ def summarize(scores: list[dict[str, list]]) -> dict[str, float]:
         "rmse": float(np.sqrt(np.mean(e**2))) if e.size else math.nan,
         "within_2_sigma": float(np.mean(np.abs(e) <= 2 * s)) if e.size else math.nan,
         "ok_far_off": float(np.mean((np.abs(e) > 0.5) & (np.abs(e) > 3 * s))) if e.size else math.nan,
+    }
+
+
+def summarize_fused(scores: list[dict[str, list]]) -> dict[str, float]:
+    """Fused along-road position: RMSE, the share of points off by more than 1 m and the share
+    within 2 published sigma, over every non-coasting point of the passes."""
+    err = np.concatenate([np.asarray(s.get("fused_err", []), dtype=float) for s in scores]) if scores else np.zeros(0)
+    sigma = (
+        np.concatenate([np.asarray(s.get("fused_sigma", []), dtype=float) for s in scores]) if scores else np.zeros(0)
+    )
+    return {
+        "points": int(err.size),
+        "rmse": float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
+        "off_1m": float(np.mean(np.abs(err) > 1.0)) if err.size else math.nan,
+        "within_2_sigma": float(np.mean(np.abs(err) <= 2 * sigma)) if err.size else math.nan,
     }
 
 
@@ -316,8 +360,21 @@ def main() -> None:
             by_case[case].append((world.seed, score_))
     rows = [(f"{m} / {k}", summarize([x for _, x in v]), worst(v)) for (m, k), v in sorted(by_family.items())]
     rows += [(f"all worlds / {case}", summarize([x for _, x in v]), worst(v)) for case, v in by_case.items()]
+    moving = lambda name: "static" not in name  # noqa: E731
+    fused_rows = [
+        (f"{m} / {k}", summarize_fused([x for _, x in v])) for (m, k), v in sorted(by_family.items()) if moving(k)
+    ]
+    fused_rows += [(f"all worlds / {c}", summarize_fused([x for _, x in v])) for c, v in by_case.items() if moving(c)]
     if args.json:
-        print(json.dumps({name: {**row, "worst": bad} for name, row, bad in rows}, indent=2))
+        print(
+            json.dumps(
+                {
+                    "ranging": {name: {**row, "worst": bad} for name, row, bad in rows},
+                    "fused": dict(fused_rows),
+                },
+                indent=2,
+            )
+        )
         return
     print()
     print(
@@ -331,6 +388,16 @@ def main() -> None:
             f"| {name} | {row['estimates']} | {100 * row['unflagged']:.0f} % | {row['rmse']:.3f} | "
             f"{row['rmse_over_bound']:.2f} | "
             f"{100 * row['within_2_sigma']:.0f} % | {100 * row['ok_far_off']:.1f} % | {worst_text} |"
+        )
+    print()
+    print("Fused along-road position (the RSU's fusion on the same passes' ranges, coasting points left out):")
+    print()
+    print("| family / case | points | RMSE m | off by > 1 m | within 2 sigma |")
+    print("| --- | --- | --- | --- | --- |")
+    for name, row in fused_rows:
+        print(
+            f"| {name} | {row['points']} | {row['rmse']:.3f} | {100 * row['off_1m']:.1f} % | "
+            f"{100 * row['within_2_sigma']:.0f} % |"
         )
 
 

@@ -133,6 +133,13 @@ class RangeEstimate(Message):
     lane_probability: float | None = Field(
         default=None, ge=0.0, le=1.0, description="the estimator's posterior probability of that lane"
     )
+    along_road_m: float | None = Field(
+        default=None,
+        ge=-1e5,
+        le=1e5,
+        description="where the estimator puts a moving tag along the road: its s minus the antenna's s, m",
+    )
+    along_sigma_m: float | None = Field(default=None, gt=0.0, le=1e7, description="1-sigma of along_road_m")
 
 
 class GeodeticPosition(BaseModel):

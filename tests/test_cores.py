@@ -324,6 +324,51 @@ def test_fusion_takes_the_estimators_lane_posterior_without_counting_it_twice(si
     assert 0.6 <= core.tracks[EPC].probabilities()[1] < 0.8
 
 
+def _along_estimate(antenna, t, range_m, along_road_m, along_sigma_m):
+    return RangeEstimate(
+        rsu_id="rsu1",
+        antenna_id=antenna.antenna_id,
+        epc=EPC,
+        time_s=t,
+        range_m=range_m,
+        sigma_m=0.05,
+        method="test",
+        reads_used=30,
+        quality=[RangeQuality.OK],
+        along_road_m=along_road_m,
+        along_sigma_m=along_sigma_m,
+    )
+
+
+def test_fusion_puts_a_track_on_the_side_of_the_antenna_the_estimator_found(site):
+    """One range is two places on the road; an antenna facing oncoming traffic would put the
+    tag before it. An estimate that says it is 6 m past the foot starts the track there."""
+    antenna = site.antenna("rsu1", 1)
+    road = site.road(101)
+    s_true = antenna.s_m + 6.0 * road.lane(1).direction * (1 if math.cos(math.radians(antenna.yaw_deg)) > 0 else -1)
+    r = slant_range(antenna, s_true, road.lane(1).center_offset_m, site.vehicle_tag_height_m)
+    core = FusionCore(site=site)
+    track = next(
+        o.message
+        for o in core.handle("range", {}, _along_estimate(antenna, 0.0, r, s_true - antenna.s_m, 0.1))
+        if o.topic == "track"
+    )
+    assert abs(track.s_m - s_true) < 0.3
+
+
+def test_fusing_one_antennas_estimates_never_makes_a_track_surer_than_they_are(site):
+    """Its estimates are one filter's output and share its error: 200 of them in 2 s must leave
+    the track's position sigma at the estimates' own (0.2 m), not 0.2 / sqrt(200)."""
+    antenna = site.antenna("rsu1", 1)
+    core = FusionCore(site=site)
+    along = 20.0
+    for i in range(200):
+        t = i * 0.01
+        core.handle("range", {}, _along_estimate(antenna, t, 25.0, along, 0.2))
+    best = core.tracks[EPC].best()[0]
+    assert math.sqrt(best.ekf.P[0, 0]) >= 0.2 - 1e-9
+
+
 def test_fusion_takes_the_vehicles_own_lane_while_it_is_fresh(site):
     """A vehicle stopped 28 m from the antenna gives ranges that fit both lanes equally; its own
     RFID-ANS lane, reported over V2X, decides it, until the report is too old to say so."""

@@ -33,4 +33,6 @@ def test_a_phase_only_gantry_pass_is_never_ok_and_far_off(seed):
     err, sigma, ok = (np.asarray(scores[k]) for k in ("err", "sigma", "valid"))
     assert len(err) >= 50, "the pass should be ranged"
     far_off = ok & (np.abs(err) > 0.5) & (np.abs(err) > 3 * sigma)
-    assert not far_off.any(), f"{far_off.sum()} estimates flagged ok and off by up to {np.abs(err[far_off]).max():.1f} m"
+    assert not far_off.any(), (
+        f"{far_off.sum()} estimates flagged ok and off by up to {np.abs(err[far_off]).max():.1f} m"
+    )

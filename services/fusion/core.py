@@ -70,6 +70,11 @@ class FusionParams:
     # with lane changes), and for how long after its time a report still says where it is
     vehicle_lane_reliability: float = 0.98
     vehicle_lane_max_age_s: float = 2.0
+    # A ranging estimate is a filter's output: one antenna's successive estimates share most of
+    # their error (at 5 m/s a correlation of 0.56 after 1 s), so counted as independent at the
+    # read rate they made the fused covariance far too small. Each antenna's stream is weighted
+    # as one independent estimate per this long.
+    estimate_correlation_s: float = 1.0
 
 
 def _ekf(s: float, v: float, var_s: float, var_v: float) -> ExtendedKalmanFilter:
@@ -101,6 +106,10 @@ class Track:
     consecutive_gated: int = 0
     last_range_time_s: float = -math.inf
     last_publish_time_s: float = -math.inf
+    # per (RSU, antenna): when its last estimate updated the track (see estimate_correlation_s)
+    last_estimate_time_s: dict[tuple[str, int], float] = field(default_factory=dict)
+    # per (RSU, antenna): its latest along-road variance and when (see _along_update)
+    along_variance: dict[tuple[str, int], tuple[float, float]] = field(default_factory=dict)
     # the vehicle's own lane report (RFID-ANS over V2X): its log weight per hypothesis, and until when
     vehicle_lane_log_weights: tuple[float, ...] = ()
     vehicle_lane_until_s: float = -math.inf
@@ -223,10 +232,59 @@ class FusionCore(CoreBase):
         for h, weight in zip(track.hypotheses, _lane_log_weights(track.hypotheses, estimate.lane, p)):
             h.estimator_log_weight = weight
 
+    def _correlation_inflation(self, track: Track, estimate: RangeEstimate) -> float:
+        """How many of this antenna's estimates count as one (at least 1)."""
+        key = (estimate.rsu_id, estimate.antenna_id)
+        previous = track.last_estimate_time_s.get(key)
+        track.last_estimate_time_s[key] = estimate.time_s
+        if previous is None or self.params.estimate_correlation_s <= 0:
+            return 1.0
+        return max(1.0, self.params.estimate_correlation_s / max(estimate.time_s - previous, 1e-3))
+
+    def _along_update(self, track: Track, antenna: Antenna, estimate: RangeEstimate) -> bool:
+        """The estimator's own along-road position of a moving tag: linear in s, on the right side
+        of the antenna and at the tag height the estimator found (a range alone is two places on
+        the road, and its offset assumes the site's tag height)."""
+        assert estimate.along_road_m is not None and estimate.along_sigma_m is not None
+        self._apply_lane_hint(track, estimate)
+        variance = max(estimate.along_sigma_m, MIN_RANGE_SIGMA_M) ** 2 * self._correlation_inflation(track, estimate)
+        z = antenna.s_m + estimate.along_road_m
+        accepted = False
+        for h in track.hypotheses:
+            innovation_var = float(h.ekf.P[0, 0]) + variance
+            if (z - float(h.ekf.x[0, 0])) ** 2 / innovation_var > GATE_CHI2:
+                continue
+            h.ekf.update(
+                np.array([[z]]),
+                lambda x: np.array([[1.0, 0.0]]),
+                lambda x: np.array([[float(x[0, 0])]]),
+                R=np.array([[variance]]),
+            )
+            accepted = True
+        # One antenna's along-road estimates are one filter's output: they share a bias (a ground
+        # or height error that lasts the pass), so fusing many of them must not make the track
+        # surer than that filter itself is. The track's position variance is kept at or above
+        # the independent combination of its antennas' current variances (those heard within
+        # the last correlation time or two).
+        key = (estimate.rsu_id, estimate.antenna_id)
+        track.along_variance[key] = (estimate.time_s, max(estimate.along_sigma_m, MIN_RANGE_SIGMA_M) ** 2)
+        horizon = estimate.time_s - 2 * max(self.params.estimate_correlation_s, 0.1)
+        information = sum(1.0 / var for when, var in track.along_variance.values() if when >= horizon)
+        floor = 1.0 / information
+        for h in track.hypotheses:
+            p_ss = float(h.ekf.P[0, 0])
+            if 0.0 < p_ss < floor:
+                scale = math.sqrt(floor / p_ss)
+                h.ekf.P[0, :] *= scale
+                h.ekf.P[:, 0] *= scale
+        return accepted
+
     def _range_update(self, track: Track, antenna: Antenna, estimate: RangeEstimate) -> bool:
+        if estimate.along_road_m is not None and estimate.along_sigma_m is not None:
+            return self._along_update(track, antenna, estimate)
         self._apply_lane_hint(track, estimate)
         sigma = max(estimate.sigma_m, MIN_RANGE_SIGMA_M)
-        r_var = np.array([[sigma**2]])
+        r_var = np.array([[sigma**2 * self._correlation_inflation(track, estimate)]])
         accepted = False
         moving = abs(float(track.best()[0].ekf.x[1, 0])) > STOPPED_SPEED_MPS
         for h in track.hypotheses:
@@ -269,14 +327,20 @@ class FusionCore(CoreBase):
         )
         hypotheses = []
         for lane in road.lanes:
-            d_perp = perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
-            along = math.sqrt(max(estimate.range_m**2 - d_perp**2, 0.0))
-            # The tag is in the antenna's beam: upstream of it when it faces oncoming traffic.
-            facing = math.cos(math.radians(antenna.yaw_deg))
-            s0 = antenna.s_m + (along if facing > 0 else -along) * lane.direction
-            var_s = max(estimate.sigma_m, MIN_RANGE_SIGMA_M) ** 2 * 4 + 1.0
+            if estimate.along_road_m is not None and estimate.along_sigma_m is not None:
+                s0 = antenna.s_m + estimate.along_road_m  # where the estimator has it
+                var_s = max(estimate.along_sigma_m, MIN_RANGE_SIGMA_M) ** 2 * 4 + 1.0
+            else:
+                d_perp = perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
+                along = math.sqrt(max(estimate.range_m**2 - d_perp**2, 0.0))
+                # The tag is in the antenna's beam: upstream of it when it faces oncoming traffic.
+                facing = math.cos(math.radians(antenna.yaw_deg))
+                s0 = antenna.s_m + (along if facing > 0 else -along) * lane.direction
+                var_s = max(estimate.sigma_m, MIN_RANGE_SIGMA_M) ** 2 * 4 + 1.0
             hypotheses.append(_Hypothesis(lane, _ekf(s0, speed * lane.direction, var_s, speed_sigma**2)))
-        return Track(estimate.epc, road, estimate.time_s, hypotheses)
+        track = Track(estimate.epc, road, estimate.time_s, hypotheses)
+        track.last_estimate_time_s[(estimate.rsu_id, estimate.antenna_id)] = estimate.time_s
+        return track
 
     # -- handlers -----------------------------------------------------------------------------
     def _on_range(self, estimate: RangeEstimate) -> list[Output]:

@@ -205,6 +205,8 @@ class RangingCore(CoreBase):
             raw_range_m=result.raw_range_m,
             lane=lane,
             lane_probability=None if lane is None else result.lane_probability,
+            along_road_m=result.along_road_m,
+            along_sigma_m=result.along_sigma_m,
         )
         self.estimates += 1
         return [

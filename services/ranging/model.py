@@ -157,3 +157,5 @@ class MultiFreqResult:
     along_m: float | None = None  # a moving tag's along-road distance from the antenna's foot (tracker's u)
     speed_mps: float | None = None  # ... and its along-road speed (tracker's v)
     offset_m: float | None = None  # ... and its closest-approach distance from the antenna
+    along_mean_m: float | None = None  # the tracker's posterior mean of u, and its sigma
+    along_sigma_m: float | None = None

@@ -201,6 +201,8 @@ class MultiFreqEstimator:
             lane_index=result.lane_index,
             lane_probability=result.lane_probability,
             along_m=result.along_m,
+            along_mean_m=result.along_mean_m,
+            along_sigma_m=result.along_sigma_m,
             speed_mps=result.speed_mps,
             offset_m=result.offset_m,
         )
@@ -319,4 +321,11 @@ class MultiFreqEstimator:
             used_velocity=context.motion.speed_mps is not None,
             lane_index=result.lane_index,
             lane_probability=result.lane_probability,
+            # on the road's own axis (s of the tag minus s of the antenna's foot), as fusion wants it
+            along_road_m=(
+                None
+                if result.along_mean_m is None
+                else motion.radial_sign * motion.road_direction * result.along_mean_m
+            ),
+            along_sigma_m=result.along_sigma_m,
         )

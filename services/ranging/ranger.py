@@ -42,6 +42,8 @@ class Estimate:
     raw_range_m: float | None = None  # the thesis method's unfiltered range
     lane_index: int | None = None  # index into the motion prior's lane offsets
     lane_probability: float | None = None
+    along_road_m: float | None = None  # a moving tag's s minus the antenna's s, where the estimator has it
+    along_sigma_m: float | None = None
 
 
 class Ranger(Protocol):

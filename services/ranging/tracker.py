@@ -38,6 +38,7 @@ from rfidnav.services.ranging.multipath import GroundPath, doubled_phase_rows
 
 N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b, tau
 AMBIGUOUS_MIXTURE_SIGMA_M = 1.0
+ALONG_PER_RANGE_CAP = 2.0
 
 
 def doppler_to_radial_mps(doppler_hz, frequency_hz: float):
@@ -132,6 +133,10 @@ class TrackerResult:
     hypotheses: int
     ambiguous: bool
     offset_m: float = 0.0  # the best hypothesis' closest-approach distance (its lane and tag height)
+    # where the whole bank puts the tag along the road (its u, posterior mean) and how surely:
+    # the mixture's spread with the range's systematic part, which moves u as much far out
+    along_mean_m: float | None = None
+    along_sigma_m: float | None = None
 
 
 @dataclass
@@ -153,7 +158,9 @@ class PhaseTracker:
     channels: set = field(default_factory=set, init=False)
     _speed_time: float | None = field(default=None, init=False)
     _pending: list = field(default_factory=list, init=False)
-    _settled_since: tuple[float, int, int] | None = field(default=None, init=False)  # (time, reads, hops) unambiguous since
+    _settled_since: tuple[float, int, int] | None = field(
+        default=None, init=False
+    )  # (time, reads, hops) unambiguous since
     _hops: int = field(default=0, init=False)  # channel hops since the bank was spawned
     _phase_only: bool = field(default=False, init=False)  # spawned without an injected speed
     # the last unambiguous result: t, range, along, speed, offset, sigma, lane, lane probability
@@ -550,6 +557,11 @@ class PhaseTracker:
         sigma = math.sqrt(mixture_var + self._systematic_floor() ** 2 + ground_sigma**2)
         weights = np.exp(ll - ll[best])
         lane_probability = min(float(weights[self._geometry_lane[lane] == lane_index].sum() / weights.sum()), 1.0)
+        along_mean = float(np.average(x[:, 0], weights=weights))
+        along_var = float(np.average(P[:, 0, 0] + np.square(x[:, 0] - along_mean), weights=weights))
+        # a range bias moves u by dr r / |u| (under a gantry r / |u| is large for metres either
+        # side of the foot); the pass's dynamics carry u through the foot, hence the cap
+        along_per_range = min(r_best / max(abs(u), 1e-3), ALONG_PER_RANGE_CAP)
         sign = -1.0 if self.approaching else 1.0
         return TrackerResult(
             range_m=r,
@@ -561,6 +573,8 @@ class PhaseTracker:
             lane_probability=lane_probability,
             hypotheses=int(x.shape[0]),
             offset_m=float(self._lane_offsets[lane[best]]),
+            along_mean_m=along_mean,
+            along_sigma_m=math.sqrt(along_var + (self._systematic_floor() ** 2 + ground_sigma**2) * along_per_range**2),
             # rivals near the best that disagree, or much of the posterior far from it (a lock
             # whose mixture spans more than a metre is a lobe winning by luck among many)
             ambiguous=spread > 0.5 or mixture_var > AMBIGUOUS_MIXTURE_SIGMA_M**2,
