@@ -9,7 +9,7 @@ services would see.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -34,6 +34,7 @@ class Recording:
     velocities: list[VelocityReport]
     truth: list[VehicleTruth]
     site: Site
+    read_rsus: list[str] = field(default_factory=list)  # the RSU of each read (a site may have several)
 
     def true_range(self, times: np.ndarray, key: str = "rsu1/1") -> np.ndarray:
         t = np.array([x.time_s for x in self.truth])
@@ -93,9 +94,13 @@ def _record(
         road_tag_deployment_error=False,
     )
     world = World(site, scenario)
-    rsu = site.rsus[0]
     gateway = ReaderGatewayCore(
-        readers={rsu.reader_id: ReaderBinding(rsu.reader_id, "rsu", rsu.rsu_id, FCC_HOP_TABLE_HZ, frozenset({1}))}
+        readers={
+            rsu.reader_id: ReaderBinding(
+                rsu.reader_id, "rsu", rsu.rsu_id, FCC_HOP_TABLE_HZ, frozenset(a.antenna_id for a in rsu.antennas)
+            )
+            for rsu in site.rsus
+        }
     )
     keys = simulator_keys([vehicle.vehicle_id])
     velocity = VelocityInjectionCore(
@@ -103,7 +108,7 @@ def _record(
         rsu=RsuVelocityCore(fleet={vehicle.epc: vehicle.vehicle_id}, keys=keys),
     )
     pipeline = Pipeline({"reader_gateway": gateway, "velocity_injection": velocity})
-    reads, velocities, truth = [], [], []
+    reads, velocities, truth, read_rsus = [], [], [], []
     while not world.finished:
         for output in world.step():
             message = output.message
@@ -114,12 +119,13 @@ def _record(
                     world.apply(item.message)
                 elif item.topic == "rsu_tag_read" and isinstance(item.message, TagRead):
                     reads.append(item.message)
+                    read_rsus.append(str(item.fields["rsu"]))
                 elif isinstance(item.message, VelocityReport) and item.fields["source"] == "tag_memory":
                     if inject_velocity:
                         velocities.append(item.message)
                 elif isinstance(item.message, VehicleTruth):
                     truth.append(item.message)
-    return Recording(reads, velocities, truth, site)
+    return Recording(reads, velocities, truth, site, read_rsus)
 
 
 def static_recording(
@@ -162,8 +168,9 @@ def moving_recording(
     past_m: float = 10.0,
     site: Site | None = None,
     tag_height_m: float | None = None,
+    max_duration_s: float = 40.0,
 ) -> Recording:
-    """A pass from ``zone_m`` before the antenna to ``past_m`` beyond it. With any mounting but
+    """A pass from ``zone_m`` before the antenna to ``past_m`` beyond it (or ``max_duration_s``). With any mounting but
     facing oncoming traffic the tag is one that is also read from behind (the whole pass)."""
     site = site or bench_site(base, in_lane=False, mounting=mounting)
     antenna = site.rsus[0].antennas[0]
@@ -187,12 +194,16 @@ def moving_recording(
         tag_seen_from_behind=mounting != "facing_oncoming",
         tag_height_m=tag_height_m or site.vehicle_tag_height_m,
     )
-    return _record(site, vehicle, min(duration, 40.0), seed, rf, inject_velocity)
+    return _record(site, vehicle, min(duration, max_duration_s), seed, rf, inject_velocity)
 
 
 def as_outputs(recording: Recording) -> list[Output]:
     """The recording as bus messages in time order, ready for a ranging core."""
-    items = [(r.time_s, Output("rsu_tag_read", {"rsu": "rsu1", "antenna": "1"}, r)) for r in recording.reads]
+    rsus = recording.read_rsus or ["rsu1"] * len(recording.reads)
+    items = [
+        (r.time_s, Output("rsu_tag_read", {"rsu": rsu, "antenna": str(r.antenna_id)}, r))
+        for r, rsu in zip(recording.reads, rsus)
+    ]
     items += [
         (v.time_s, Output("velocity", {"vehicle": v.vehicle_id, "source": v.source.value}, v))
         for v in recording.velocities

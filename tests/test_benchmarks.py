@@ -80,3 +80,16 @@ def test_the_pipeline_benchmark_measures_a_real_pipeline_against_bare_zenoh(caps
     assert float(cells[2]) > 5  # reads/s received of the 20 offered
     assert float(cells[5]) > 0.8 and float(cells[6]) > 0.5  # ranges and tracks per read
     assert 0 < float(cells[8].split("/")[0]) < 1000  # read -> track p50, ms
+
+
+def test_corridor_fusion_benchmark_hands_a_track_over_between_two_rsus(monkeypatch, capsys):
+    from rfidnav.benchmarks import fusion_worlds
+
+    monkeypatch.setattr(sys, "argv", ["fusion_worlds", "--corridors", "1", "--seed-base", "100", "--jobs", "1"])
+    fusion_worlds.main()
+    out = capsys.readouterr().out
+    assert out.startswith("corridor 100: ")
+    row = next(line for line in out.splitlines() if line.startswith("| 30 m/s |")).split("|")
+    assert float(row[3]) < 0.5  # fused RMSE, m
+    assert float(row[5].strip(" %")) >= 80  # within 2 sigma, percent
+    assert row[9].strip() == "1 / 1"  # one track through both RSUs

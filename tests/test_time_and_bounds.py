@@ -119,9 +119,47 @@ def test_ranging_drops_duplicated_reads_and_velocity_from_the_future(site):
 
     core.handle("velocity", {}, velocity(1.0, 1))
     core.handle("velocity", {}, velocity(61.0, 2))  # 60 s ahead: forged or a broken clock
-    assert core.rejected["velocity_future_dated"] == 1
+    assert core.rejected["velocity_future_dated"] == 0  # held, until the next report says it was an outlier
     core.handle("velocity", {}, velocity(1.1, 3))
+    assert core.rejected["velocity_future_dated"] == 1
     assert core.rejected["superseded_velocity"] == 0  # the real reports still count
+
+
+def test_a_clock_that_another_clock_of_the_core_moved_on_releases_what_it_held():
+    velocities: StreamClock[str] = StreamClock(future_tolerance_s=5.0, confirmations=5)
+    velocities.admit("car", 14.0)
+    # the car was out of range for 9 s: its first report after the gap is held ...
+    assert velocities.admit("car", 22.95, hold="v1") is Admission.FUTURE_DATED
+    # ... until its reads, admitted by the core's read clock, say the present is 23.02
+    velocities.follow(23.02)
+    assert velocities.released() == ["v1"] and velocities.now_s == pytest.approx(23.02)
+    assert velocities.admit("car", 23.05).admitted
+    velocities.admit("car", 1000.0, hold="forged")
+    velocities.follow(23.1)  # a forged report far ahead stays held (and is dropped later)
+    assert velocities.released() == []
+
+
+def test_a_speed_that_resumes_after_a_gap_reaches_the_first_reads_of_the_next_rsu(site):
+    """Between two RSUs nobody hears the tag's memory: its speed reports stop, and resume with
+    the next RSU's reads. They used to be held as a clock step until five agreed, so the pass's
+    first reads were ranged without a speed (and a 5 m/s pass in a drawn corridor never
+    recovered: every later estimate ambiguous)."""
+    core = RangingCore(site=site)
+
+    def velocity(t: float, sequence: int) -> VelocityReport:
+        return VelocityReport(
+            vehicle_id="v", epc=EPC, time_s=t, speed_mps=10.0, speed_sigma_mps=0.1, source="v2x", sequence=sequence
+        )
+
+    for i in range(10):
+        core.handle("velocity", {}, velocity(5.0 + 0.1 * i, i))
+    core.handle("velocity", {}, velocity(14.9, 20))  # 9 s later: ahead of this core's clock
+    produced = []
+    for i in range(30):
+        read = tag_read(15.0 + i * 0.01, reader_id="rsu1-reader", phase_rad=(i * 0.37) % 6.28, channel_index=1 + i % 50)
+        produced += [o.message for o in core.handle("rsu_tag_read", {"rsu": "rsu1"}, read)]
+    assert produced and all("no_velocity" not in e.quality for e in produced)
+    assert core.rejected["velocity_future_dated"] == 0
 
 
 def _range(t: float, antenna: int = 1, epc: str = EPC) -> RangeEstimate:

@@ -105,6 +105,23 @@ class StreamClock(Generic[K]):
         self._drop_held()  # the present goes on: the future-dated ones were outliers
         return self._admit_stream(key, time_s)
 
+    def follow(self, now_s: float | None) -> None:
+        """Another clock of the same core (its reads', say) has admitted ``now_s``: this one's
+        present is at least that. A core's velocity reports fall silent while a vehicle is out
+        of range and resume with its reads, which already moved the core's present on; held
+        messages that are no longer ahead of it are released (``released``)."""
+        if now_s is None or (self.now_s is not None and now_s <= self.now_s):
+            return
+        self.now_s = now_s
+        keep = []
+        for key, time_s, message in self._held:
+            if time_s <= now_s + self.future_tolerance_s:
+                (self._released if self._admit_stream(key, time_s).admitted else self._dropped).append(message)
+            else:
+                keep.append((key, time_s, message))
+        self._held = keep
+        self._ahead = [time_s for _, time_s, _ in keep]
+
     def _drop_held(self) -> None:
         self._dropped += [message for _, _, message in self._held]
         self._held.clear()

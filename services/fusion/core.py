@@ -62,7 +62,14 @@ VEHICLE_SCENE_INTERVAL_S = 0.1  # the 3D vehicles of an RSU at most this often (
 
 @dataclass(frozen=True)
 class FusionParams:
-    accel_noise_mps2: float = 1.5
+    # The vehicle's acceleration as continuous white noise of this spectral density (m^2/s^3):
+    # the position and speed uncertainty it adds over a time does not depend on how often the
+    # track is predicted. (A piecewise-constant acceleration per prediction step, as before, adds
+    # almost nothing at 200 estimates a second, and over a gap between RSUs one random
+    # acceleration for the whole gap ties position to speed, so the first speed report after it
+    # claimed to know the position to 0.46 m when it was 2.6 m off.) 2.25: +-1.5 m/s^2 held for
+    # about a second, as in ordinary driving.
+    accel_psd_m2ps3: float = 2.25
     initial_speed_mps: float = 25.0
     initial_speed_sigma_mps: float = 15.0
     velocity_latency_s: float = 0.0
@@ -72,8 +79,9 @@ class FusionParams:
     vehicle_lane_max_age_s: float = 2.0
     # A ranging estimate is a filter's output: one antenna's successive estimates share most of
     # their error (at 5 m/s a correlation of 0.56 after 1 s), so counted as independent at the
-    # read rate they made the fused covariance far too small. Each antenna's stream is weighted
-    # as one independent estimate per this long.
+    # read rate they made the fused covariance far too small. Each antenna's stream adds only
+    # the information its estimator gained since its previous estimate (its variance shrinking)
+    # plus, as the estimator's dynamics forget, one whole estimate's worth per this long.
     estimate_correlation_s: float = 1.0
 
 
@@ -106,8 +114,9 @@ class Track:
     consecutive_gated: int = 0
     last_range_time_s: float = -math.inf
     last_publish_time_s: float = -math.inf
-    # per (RSU, antenna): when its last estimate updated the track (see estimate_correlation_s)
-    last_estimate_time_s: dict[tuple[str, int], float] = field(default_factory=dict)
+    # per (RSU, antenna): when its last estimate updated the track, and that estimate's variance
+    # (see estimate_correlation_s)
+    last_estimate: dict[tuple[str, int], tuple[float, float]] = field(default_factory=dict)
     # per (RSU, antenna): its latest along-road variance and when (see _along_update)
     along_variance: dict[tuple[str, int], tuple[float, float]] = field(default_factory=dict)
     # the vehicle's own lane report (RFID-ANS over V2X): its log weight per hypothesis, and until when
@@ -211,10 +220,10 @@ class FusionCore(CoreBase):
         dt = time_s - track.time_s
         if dt <= 0:
             return
-        q = self.params.accel_noise_mps2**2
+        q = self.params.accel_psd_m2ps3
         for h in track.hypotheses:
             h.ekf.F = np.array([[1.0, dt], [0.0, 1.0]])
-            h.ekf.Q = q * np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]])
+            h.ekf.Q = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
             h.ekf.predict()
         track.time_s = time_s
 
@@ -232,14 +241,21 @@ class FusionCore(CoreBase):
         for h, weight in zip(track.hypotheses, _lane_log_weights(track.hypotheses, estimate.lane, p)):
             h.estimator_log_weight = weight
 
-    def _correlation_inflation(self, track: Track, estimate: RangeEstimate) -> float:
-        """How many of this antenna's estimates count as one (at least 1)."""
+    def _new_information_variance(self, track: Track, estimate: RangeEstimate, variance: float) -> float:
+        """The variance of the measurement that carries only what this antenna's estimator has
+        learnt since its previous estimate (information decorrelation of a filter's output): its
+        information gain 1/var - 1/var_previous, and, for what its dynamics forgot meanwhile,
+        dt / estimate_correlation_s of a whole estimate's. The first estimate of a stream counts
+        whole."""
         key = (estimate.rsu_id, estimate.antenna_id)
-        previous = track.last_estimate_time_s.get(key)
-        track.last_estimate_time_s[key] = estimate.time_s
+        previous = track.last_estimate.get(key)
+        track.last_estimate[key] = (estimate.time_s, variance)
         if previous is None or self.params.estimate_correlation_s <= 0:
-            return 1.0
-        return max(1.0, self.params.estimate_correlation_s / max(estimate.time_s - previous, 1e-3))
+            return variance
+        dt = max(estimate.time_s - previous[0], 0.0)
+        information = max(1.0 / variance - 1.0 / previous[1], 0.0)
+        information += min(dt / self.params.estimate_correlation_s, 1.0) / variance
+        return 1.0 / max(information, 1e-12)
 
     def _along_update(self, track: Track, antenna: Antenna, estimate: RangeEstimate) -> bool:
         """The estimator's own along-road position of a moving tag: linear in s, on the right side
@@ -247,7 +263,7 @@ class FusionCore(CoreBase):
         the road, and its offset assumes the site's tag height)."""
         assert estimate.along_road_m is not None and estimate.along_sigma_m is not None
         self._apply_lane_hint(track, estimate)
-        variance = max(estimate.along_sigma_m, MIN_RANGE_SIGMA_M) ** 2 * self._correlation_inflation(track, estimate)
+        variance = self._new_information_variance(track, estimate, max(estimate.along_sigma_m, MIN_RANGE_SIGMA_M) ** 2)
         z = antenna.s_m + estimate.along_road_m
         accepted = False
         for h in track.hypotheses:
@@ -284,7 +300,7 @@ class FusionCore(CoreBase):
             return self._along_update(track, antenna, estimate)
         self._apply_lane_hint(track, estimate)
         sigma = max(estimate.sigma_m, MIN_RANGE_SIGMA_M)
-        r_var = np.array([[sigma**2 * self._correlation_inflation(track, estimate)]])
+        r_var = np.array([[self._new_information_variance(track, estimate, sigma**2)]])
         accepted = False
         moving = abs(float(track.best()[0].ekf.x[1, 0])) > STOPPED_SPEED_MPS
         for h in track.hypotheses:
@@ -339,7 +355,11 @@ class FusionCore(CoreBase):
                 var_s = max(estimate.sigma_m, MIN_RANGE_SIGMA_M) ** 2 * 4 + 1.0
             hypotheses.append(_Hypothesis(lane, _ekf(s0, speed * lane.direction, var_s, speed_sigma**2)))
         track = Track(estimate.epc, road, estimate.time_s, hypotheses)
-        track.last_estimate_time_s[(estimate.rsu_id, estimate.antenna_id)] = estimate.time_s
+        sigma = estimate.along_sigma_m if estimate.along_sigma_m is not None else estimate.sigma_m
+        track.last_estimate[(estimate.rsu_id, estimate.antenna_id)] = (
+            estimate.time_s,
+            max(sigma, MIN_RANGE_SIGMA_M) ** 2,
+        )
         return track
 
     # -- handlers -----------------------------------------------------------------------------
@@ -365,7 +385,8 @@ class FusionCore(CoreBase):
             return outputs  # held (rejected, and counted, only if the present resumes instead)
         if not admission.admitted:
             return outputs + self.reject(admission.value, f"range {estimate.epc} t={estimate.time_s}")
-        return outputs + self._fuse(estimate)
+        self._velocities.follow(self._ranges.now_s)  # (a vehicle back in range: its speed resumes too)
+        return outputs + self._take_held_velocities() + self._fuse(estimate)
 
     def _fuse(self, estimate: RangeEstimate) -> list[Output]:
         """One admitted range into its vehicle's track."""
@@ -429,9 +450,28 @@ class FusionCore(CoreBase):
             return []  # the same measurement delivered by the other path (tag memory and V2X)
         for epc in self._velocities.evictions_due():
             self._last_velocity_sequence.pop(epc, None)
-        admission = self._velocities.admit(report.epc, report.time_s)
-        if admission in (Admission.FUTURE_DATED, Admission.TABLE_FULL):
-            return self.reject(f"velocity_{admission.value}", f"{report.epc} t={report.time_s}")
+        # held when future-dated, as ranges are: after a gap longer than the tolerance (a vehicle
+        # between two RSUs, whose tag memory no reader hears) the next reports look like a
+        # clock step until enough of them confirm it
+        self._velocities.follow(self._ranges.now_s)
+        admission = self._velocities.admit(report.epc, report.time_s, hold=report)
+        outputs = self._take_held_velocities()
+        if admission is Admission.FUTURE_DATED:
+            return outputs
+        if admission is Admission.TABLE_FULL:
+            return outputs + self.reject(f"velocity_{admission.value}", f"{report.epc} t={report.time_s}")
+        return outputs + self._apply_velocity(report)
+
+    def _take_held_velocities(self) -> list[Output]:
+        for outlier in self._velocities.dropped():
+            self.reject(f"velocity_{Admission.FUTURE_DATED.value}", f"{outlier.epc} t={outlier.time_s}")
+        outputs: list[Output] = []
+        for held in self._velocities.released():
+            outputs += self._apply_velocity(held)
+        return outputs
+
+    def _apply_velocity(self, report: VelocityReport) -> list[Output]:
+        """One admitted velocity report into its vehicle's track."""
         self._last_velocity_sequence[report.epc] = report.sequence
         self._speed_hint[report.epc] = (report.speed_mps, report.speed_sigma_mps)
         if report.vehicle_id != report.epc:

@@ -91,15 +91,28 @@ class RangingCore(CoreBase):
             return []  # the same measurement delivered by the other path (tag memory and V2X)
         for epc in self._velocities.evictions_due():
             self._velocity.pop(epc, None)
-        admission = self._velocities.admit(report.epc, report.time_s)
+        # held when future-dated, as reads are: after a gap longer than the tolerance (the vehicle
+        # out of this RSU's range, its tag memory unheard) the next reports look like a clock step
+        # until enough of them confirm it; dropped, the first reads of its pass had no speed
+        self._velocities.follow(self._reads.now_s)
+        admission = self._velocities.admit(report.epc, report.time_s, hold=report)
         if self._velocities.last_reclaimed is not None:
             self._velocity.pop(self._velocities.last_reclaimed, None)
+        self._take_held_velocities()
+        if admission is Admission.FUTURE_DATED:
+            return []
         if admission is Admission.OUT_OF_ORDER:
             return self.reject("superseded_velocity", f"{report.epc} t={report.time_s} is older than the last report")
         if not admission.admitted:
             return self.reject(f"velocity_{admission.value}", f"{report.epc} t={report.time_s}")
         self._velocity[report.epc] = _Velocity(report.time_s, report.speed_mps, report.speed_sigma_mps, report.sequence)
         return []
+
+    def _take_held_velocities(self) -> None:
+        for outlier in self._velocities.dropped():
+            self.reject(f"velocity_{Admission.FUTURE_DATED.value}", f"{outlier.epc} t={outlier.time_s}")
+        for held in self._velocities.released():
+            self._velocity[held.epc] = _Velocity(held.time_s, held.speed_mps, held.speed_sigma_mps, held.sequence)
 
     def _antenna(self, rsu_id: str, antenna_id: int) -> Antenna | None:
         try:
@@ -178,6 +191,8 @@ class RangingCore(CoreBase):
     def _range(self, rsu_id: str, read: TagRead, antenna: Antenna | None) -> list[Output]:
         """One admitted read through its tag's ranger."""
         assert antenna is not None  # (checked before admission)
+        self._velocities.follow(self._reads.now_s)  # (a vehicle back in range: its speed resumes too)
+        self._take_held_velocities()
         key = (rsu_id, read.antenna_id, read.epc)
         ranger = self._rangers.get(key)
         if ranger is None:

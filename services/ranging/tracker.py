@@ -38,7 +38,6 @@ from rfidnav.services.ranging.multipath import GroundPath, doubled_phase_rows
 
 N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b, tau
 AMBIGUOUS_MIXTURE_SIGMA_M = 1.0
-ALONG_PER_RANGE_CAP = 2.0
 
 
 def doppler_to_radial_mps(doppler_hz, frequency_hz: float):
@@ -559,9 +558,6 @@ class PhaseTracker:
         lane_probability = min(float(weights[self._geometry_lane[lane] == lane_index].sum() / weights.sum()), 1.0)
         along_mean = float(np.average(x[:, 0], weights=weights))
         along_var = float(np.average(P[:, 0, 0] + np.square(x[:, 0] - along_mean), weights=weights))
-        # a range bias moves u by dr r / |u| (under a gantry r / |u| is large for metres either
-        # side of the foot); the pass's dynamics carry u through the foot, hence the cap
-        along_per_range = min(r_best / max(abs(u), 1e-3), ALONG_PER_RANGE_CAP)
         sign = -1.0 if self.approaching else 1.0
         return TrackerResult(
             range_m=r,
@@ -574,7 +570,7 @@ class PhaseTracker:
             hypotheses=int(x.shape[0]),
             offset_m=float(self._lane_offsets[lane[best]]),
             along_mean_m=along_mean,
-            along_sigma_m=math.sqrt(along_var + (self._systematic_floor() ** 2 + ground_sigma**2) * along_per_range**2),
+            along_sigma_m=math.sqrt(along_var + self._systematic_floor() ** 2 + ground_sigma**2),
             # rivals near the best that disagree, or much of the posterior far from it (a lock
             # whose mixture spans more than a metre is a lobe winning by luck among many)
             ambiguous=spread > 0.5 or mixture_var > AMBIGUOUS_MIXTURE_SIGMA_M**2,

@@ -1,0 +1,215 @@
+"""Fusion along a corridor of two RSUs drawn from the world families, reported on held-out seeds.
+
+    python -m rfidnav.benchmarks.fusion_worlds [--corridors 24] [--seed-base 1000] [--json]
+
+Each corridor puts two roadside units 40-100 m apart on the demo road, each antenna drawn as one
+world of ``benchmarks.ranging_worlds`` draws it (mounting, height, offset, tilt), with one link,
+ground, hardware and tag height for the corridor (the first world's). Each antenna is
+calibrated from its own static recordings, as a deployment would; then a vehicle drives
+through both at 5 and 30 m/s with injected speed and at 30 m/s without it. Each RSU ranges
+its own reads (as its host would) and one fusion core takes both RSUs' ranges and the vehicle's
+speed, as the sim profile's fusion does, so a track is handed over from one RSU to the next.
+
+Printed per case: the fused along-road error of every track point that a range updated (RMSE,
+share off by more than 1 m, share within 2 published sigma), the same for the handover (the
+first such point at the second RSU, where the track arrives on the motion model and the
+speed reports alone), and how many passes kept one track from the first RSU through the second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, draw_world
+from rfidnav.schemas.messages import FusedTrack, RangeEstimate
+from rfidnav.schemas.site import Site
+from rfidnav.services.common.config import load_profile
+from rfidnav.services.fusion.core import FusionCore
+from rfidnav.services.ranging.calibration import AntennaCalibration
+from rfidnav.services.ranging.core import RangingCore
+from rfidnav.sim.ranging_scenarios import Recording, as_outputs, moving_recording
+
+SECOND_WORLD_SEED_OFFSET = 7919  # the second RSU's antenna is drawn from another seed's world
+SPACING_M = (40.0, 100.0)
+CASES = ((5.0, True, "5 m/s"), (30.0, True, "30 m/s"), (30.0, False, "phase only 30 m/s"))
+
+
+@dataclass(frozen=True)
+class Corridor:
+    seed: int
+    site: Site  # both RSUs
+    worlds: tuple[World, World]  # each RSU's antenna as a one-antenna world, for its calibration
+    spacing_m: float
+
+    def describe(self) -> str:
+        first, second = self.worlds
+        return f"{first.mounting} + {second.mounting} {self.spacing_m:.0f} m on; {first.describe()}"
+
+
+def draw_corridor(base: Site, seed: int) -> Corridor:
+    first = draw_world(base, seed)
+    drawn = draw_world(base, seed + SECOND_WORLD_SEED_OFFSET)
+    spacing = float(np.random.default_rng(seed).uniform(*SPACING_M))
+    rsu1 = first.site.rsus[0]
+    antenna2 = drawn.site.rsus[0].antennas[0].model_copy(update={"s_m": rsu1.antennas[0].s_m + spacing})
+    # the second antenna's own one-antenna world (for its calibration): the corridor's link,
+    # ground and tag, as one reader model and one vehicle would have
+    second = World(
+        drawn.seed,
+        drawn.mounting,
+        first.site.model_copy(update={"rsus": [rsu1.model_copy(update={"antennas": [antenna2]})]}),
+        first.tag_height_m,
+        first.rf,
+    )
+    rsu2 = base.rsus[1].model_copy(update={"antennas": [antenna2], "road_id": rsu1.road_id})
+    site = first.site.model_copy(update={"rsus": [rsu1, rsu2]})
+    return Corridor(seed, site, (first, second), spacing)
+
+
+def corridor_pass(corridor: Corridor, base: Site, speed_mps: float, seed: int, inject: bool) -> Recording:
+    first = corridor.worlds[0]
+    return moving_recording(
+        base,
+        speed_mps,
+        seed,
+        inject_velocity=inject,
+        rf=first.rf,
+        mounting="across",  # (any mounting but facing oncoming: the tag is read from behind too)
+        past_m=1.6 * (corridor.spacing_m + 30.0),  # (at least 30 m past the second RSU, whatever the speed does)
+        site=corridor.site,
+        tag_height_m=first.tag_height_m,
+        max_duration_s=120.0,  # a slow pass whose speed dips takes up to ~60 s to clear the second RSU
+    )
+
+
+def fuse_corridor(
+    recording: Recording, calibrations: dict[str, AntennaCalibration], use_velocity: bool
+) -> list[FusedTrack]:
+    """Each RSU's ranging core on its own reads, one fusion core on all of their ranges."""
+    rangers = {
+        rsu.rsu_id: RangingCore(
+            site=recording.site,
+            use_velocity=use_velocity,
+            calibration={str(rsu.antennas[0].antenna_id): calibrations[rsu.rsu_id]},
+        )
+        for rsu in recording.site.rsus
+    }
+    fusion = FusionCore(site=recording.site)
+    tracks: list[FusedTrack] = []
+    for output in as_outputs(recording):
+        fields = {k: str(v) for k, v in output.fields.items()}
+        if output.topic == "velocity":
+            if use_velocity:
+                fusion.handle("velocity", {}, output.message)
+            cores = list(rangers.values())
+        else:
+            cores = [rangers[fields["rsu"]]]
+        for core in cores:
+            for produced in core.handle(output.topic, fields, output.message):
+                if isinstance(produced.message, RangeEstimate):
+                    tracks += [
+                        o.message
+                        for o in fusion.handle("range", {}, produced.message)
+                        if isinstance(o.message, FusedTrack)
+                    ]
+    return tracks
+
+
+def score_tracks(recording: Recording, tracks: list[FusedTrack]) -> dict[str, list]:
+    """Every track point a range updated: its along-road error and published sigma; the first
+    such point past the midpoint between the RSUs (the handover: the track arrives at the second
+    RSU on the motion model and the speed reports alone); and whether one track went through."""
+    truth_t = np.array([x.time_s for x in recording.truth])
+    truth_s = np.array([x.s_m for x in recording.truth])
+    s1, s2 = (rsu.antennas[0].s_m for rsu in recording.site.rsus)
+    out: dict[str, list] = {"err": [], "sigma": [], "handover_err": [], "handover_sigma": []}
+    track_ids = set()
+    for track in tracks:
+        if track.coasting:
+            continue
+        err = track.s_m - float(np.interp(track.time_s, truth_t, truth_s))
+        sigma = math.sqrt(max(track.covariance[0][0], 0.0))
+        out["err"].append(err)
+        out["sigma"].append(sigma)
+        track_ids.add(track.track_id)
+        if not out["handover_err"] and track.s_m > (s1 + s2) / 2:
+            out["handover_err"].append(err)
+            out["handover_sigma"].append(sigma)
+    out["one_track_through"] = [len(track_ids) == 1 and bool(out["handover_err"])]
+    return out
+
+
+def run_corridor(corridor: Corridor, base: Site) -> dict[str, dict[str, list]]:
+    calibrations = {rsu.rsu_id: calibrate_world(world, base) for rsu, world in zip(corridor.site.rsus, corridor.worlds)}
+    cases = {}
+    for speed, inject, name in CASES:
+        recording = corridor_pass(corridor, base, speed, corridor.seed * 100 + 60 + int(speed) + inject, inject)
+        cases[name] = score_tracks(recording, fuse_corridor(recording, calibrations, inject))
+    return cases
+
+
+def summarize(scores: list[dict[str, list]], prefix: str = "") -> dict[str, float]:
+    err = np.concatenate([np.asarray(s[prefix + "err"], dtype=float) for s in scores]) if scores else np.zeros(0)
+    sigma = np.concatenate([np.asarray(s[prefix + "sigma"], dtype=float) for s in scores]) if scores else np.zeros(0)
+    return {
+        "points": int(err.size),
+        "rmse": float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
+        "off_1m": float(np.mean(np.abs(err) > 1.0)) if err.size else math.nan,
+        "within_2_sigma": float(np.mean(np.abs(err) <= 2 * sigma)) if err.size else math.nan,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--corridors", type=int, default=24)
+    parser.add_argument("--seed-base", type=int, default=1000, help="first seed of the report set")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="corridors run in parallel")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    base = load_profile("sim").site
+    corridors = [draw_corridor(base, args.seed_base + i) for i in range(args.corridors)]
+    for corridor in corridors:
+        print(f"corridor {corridor.seed}: {corridor.describe()}", flush=True)
+    with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
+        results = list(pool.map(run_corridor, corridors, [base] * len(corridors)))
+    rows = {}
+    for _, _, name in CASES:
+        scores = [r[name] for r in results]
+        rated = [(c.seed, summarize([s])["rmse"]) for c, s in zip(corridors, scores)]
+        rated = [(seed, rmse) for seed, rmse in rated if not math.isnan(rmse)]
+        rows[name] = {
+            "worst": max(rated, key=lambda item: item[1]) if rated else None,
+            "updated": summarize(scores),
+            "handover": summarize(scores, "handover_"),
+            "passes_with_one_track_through": sum(1 for s in scores if s["one_track_through"] == [True]),
+            "passes": len(scores),
+        }
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return
+    print()
+    print(
+        "| case | points | RMSE m | off by > 1 m | within 2 sigma | handovers | handover RMSE m "
+        "| handover within 2 sigma | passes with one track through both RSUs | worst corridor: RMSE m |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, row in rows.items():
+        u, h = row["updated"], row["handover"]
+        print(
+            f"| {name} | {u['points']} | {u['rmse']:.3f} | {100 * u['off_1m']:.1f} % | "
+            f"{100 * u['within_2_sigma']:.0f} % | {h['points']} | {h['rmse']:.3f} | "
+            f"{100 * h['within_2_sigma']:.0f} % | {row['passes_with_one_track_through']} / {row['passes']} | "
+            + ("-" if row["worst"] is None else f"{row['worst'][0]}: {row['worst'][1]:.3f}")
+            + " |"
+        )
+
+
+if __name__ == "__main__":
+    main()
