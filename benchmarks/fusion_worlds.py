@@ -24,6 +24,7 @@ import math
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -179,7 +180,7 @@ def main() -> None:
         print(f"corridor {corridor.seed}: {corridor.describe()}", flush=True)
     with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
         results = list(pool.map(run_corridor, corridors, [base] * len(corridors)))
-    rows = {}
+    rows: dict[str, dict[str, Any]] = {}
     for _, _, name in CASES:
         scores = [r[name] for r in results]
         rated = [(c.seed, summarize([s])["rmse"]) for c, s in zip(corridors, scores)]
