@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, draw_world
+from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, draw_world, summarize_fused
 from rfidnav.schemas.messages import FusedTrack, RangeEstimate
 from rfidnav.schemas.site import Site
 from rfidnav.services.common.config import load_profile
@@ -156,17 +156,6 @@ def run_corridor(corridor: Corridor, base: Site) -> dict[str, dict[str, list]]:
     return cases
 
 
-def summarize(scores: list[dict[str, list]], prefix: str = "") -> dict[str, float]:
-    err = np.concatenate([np.asarray(s[prefix + "err"], dtype=float) for s in scores]) if scores else np.zeros(0)
-    sigma = np.concatenate([np.asarray(s[prefix + "sigma"], dtype=float) for s in scores]) if scores else np.zeros(0)
-    return {
-        "points": int(err.size),
-        "rmse": float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
-        "off_1m": float(np.mean(np.abs(err) > 1.0)) if err.size else math.nan,
-        "within_2_sigma": float(np.mean(np.abs(err) <= 2 * sigma)) if err.size else math.nan,
-    }
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--corridors", type=int, default=24)
@@ -183,12 +172,12 @@ def main() -> None:
     rows: dict[str, dict[str, Any]] = {}
     for _, _, name in CASES:
         scores = [r[name] for r in results]
-        rated = [(c.seed, summarize([s])["rmse"]) for c, s in zip(corridors, scores)]
+        rated = [(c.seed, summarize_fused([s], "")["rmse"]) for c, s in zip(corridors, scores)]
         rated = [(seed, rmse) for seed, rmse in rated if not math.isnan(rmse)]
         rows[name] = {
             "worst": max(rated, key=lambda item: item[1]) if rated else None,
-            "updated": summarize(scores),
-            "handover": summarize(scores, "handover_"),
+            "updated": summarize_fused(scores, ""),
+            "handover": summarize_fused(scores, "handover_"),
             "passes_with_one_track_through": sum(1 for s in scores if s["one_track_through"] == [True]),
             "passes": len(scores),
         }

@@ -309,12 +309,17 @@ def summarize(scores: list[dict[str, list]]) -> dict[str, float]:
     }
 
 
-def summarize_fused(scores: list[dict[str, list]]) -> dict[str, float]:
+def summarize_fused(scores: list[dict[str, list]], prefix: str = "fused_") -> dict[str, float]:
     """Fused along-road position: RMSE, the share of points off by more than 1 m and the share
-    within 2 published sigma, over every non-coasting point of the passes."""
-    err = np.concatenate([np.asarray(s.get("fused_err", []), dtype=float) for s in scores]) if scores else np.zeros(0)
+    within 2 published sigma, over every point of the passes (``prefix + "err"`` and
+    ``prefix + "sigma"`` of each score)."""
+    err = (
+        np.concatenate([np.asarray(s.get(prefix + "err", []), dtype=float) for s in scores]) if scores else np.zeros(0)
+    )
     sigma = (
-        np.concatenate([np.asarray(s.get("fused_sigma", []), dtype=float) for s in scores]) if scores else np.zeros(0)
+        np.concatenate([np.asarray(s.get(prefix + "sigma", []), dtype=float) for s in scores])
+        if scores
+        else np.zeros(0)
     )
     return {
         "points": int(err.size),
