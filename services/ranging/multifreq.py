@@ -88,10 +88,14 @@ def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Ge
             # well as the truth: both must be in), then the rest evenly spread, for vehicles
             # whose tag sits elsewhere than the calibration tag did
             by_fit = sorted(heights, key=lambda h: -best_at[h].weight)
-            picked = set(by_fit[:TRACKER_FITTING_HEIGHTS])
-            rest = [h for h in heights if h not in picked]
-            spread = TRACKER_MAX_HEIGHTS - len(picked)
-            picked |= {rest[round(i * (len(rest) - 1) / max(spread - 1, 1))] for i in range(spread)}
+            picked = list(by_fit[:TRACKER_FITTING_HEIGHTS])
+            # ... each next one where the picked leave the widest gap (farthest from all of
+            # them): the ends of the range alone left a hole between them and the best fits,
+            # and a tag 0.8 m lower than the best-fitting aliases (1.55-1.79 m, truth 0.76 m)
+            # was ranged 0.5-0.8 m short near the antenna's foot with sigma 0.1 m, flagged ok
+            while len(picked) < TRACKER_MAX_HEIGHTS:
+                rest = [h for h in heights if h not in picked]
+                picked.append(max(rest, key=lambda h: min(abs(h - p) for p in picked)))
             heights = sorted(picked)
         options = [
             (h, best_at[h].slope_rad_per_hz, best_at[h].ground, math.log(max(best_at[h].weight, 1e-12)))
