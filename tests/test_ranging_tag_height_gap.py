@@ -25,4 +25,5 @@ def test_a_tag_between_the_calibrations_best_heights_and_the_ends_is_ranged_hone
     err, sigma, ok = (np.asarray(scores[k]) for k in ("err", "sigma", "valid"))
     assert ok.sum() >= 250, "the pass should be ranged"
     far_off = ok & (np.abs(err) > 0.5) & (np.abs(err) > 3 * sigma)
-    assert not far_off.any(), f"{far_off.sum()} estimates flagged ok and off by up to {np.abs(err[far_off]).max():.2f} m"
+    worst = float(np.abs(err[far_off]).max()) if far_off.any() else 0.0
+    assert not far_off.any(), f"{far_off.sum()} estimates flagged ok and off by up to {worst:.2f} m"
