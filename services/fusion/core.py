@@ -1,13 +1,17 @@
 """Fusion core: per-vehicle tracks in road coordinates from ranges and velocity reports.
 
 The thesis's 2-state filter (eqs. 2.12-2.18) tracks range and range rate. Here the state is kept
-in road coordinates instead, x = [s, v] (along-road position and speed), with the same
-constant-velocity model and a range measurement h(x) = sqrt((s - s_a)^2 + d_perp^2) from the
-site's antenna pose, so velocity reports (speed along the road) apply directly and several
-antennas and RSUs feed one track. The lane is not observable from one range, but it is from the
-shape of r(s) along a pass: each track runs one extended Kalman filter per lane hypothesis and
-weights them by their innovation likelihoods. Innovations beyond a chi-square gate are
-rejected and counted; a track coasts through gaps with growing covariance.
+in road coordinates instead, x = [s, v] (along-road position and speed), with a
+constant-velocity model driven by continuous white-noise acceleration, so velocity reports
+(speed along the road) apply directly and several antennas and RSUs feed one track. A moving
+tag's estimate says where along the road the estimator has it (``along_road_m``, on the right
+side of the antenna and at the tag height it found), and fusion takes that as a measurement of
+s; a stopped tag's is a range, h(x) = sqrt((s - s_a)^2 + d_perp^2) from the site's antenna pose.
+Each estimate counts for what its estimator learnt since its previous one (the estimates are a
+filter's output, not independent measurements). The lane is not observable from one range, but
+it is from the shape of r(s) along a pass and from the estimator's lane posterior: each track
+runs one extended Kalman filter per lane hypothesis and weights them. Innovations beyond a
+chi-square gate are rejected and counted; a track coasts through gaps with growing covariance.
 
 A vehicle that runs RFID-ANS knows its own lane from the road tags under it (right at ~99 % of
 tag passages in the lane-positioning study), and its ``lane_position`` reaches the RSU over V2X
