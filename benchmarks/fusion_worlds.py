@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, draw_world, summarize_fused
+from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, draw_world, score_fused, summarize_fused
 from rfidnav.schemas.messages import FusedTrack, RangeEstimate
 from rfidnav.schemas.site import Site
 from rfidnav.services.common.config import load_profile
@@ -124,27 +124,22 @@ def fuse_corridor(
 
 
 def score_tracks(recording: Recording, tracks: list[FusedTrack]) -> dict[str, list]:
-    """Every track point a range updated: its along-road error and published sigma; the first
-    such point past the midpoint between the RSUs (the handover: the track arrives at the second
-    RSU on the motion model and the speed reports alone); and whether one track went through."""
-    truth_t = np.array([x.time_s for x in recording.truth])
-    truth_s = np.array([x.s_m for x in recording.truth])
+    """Every track point a range updated: its along-road error and published sigma (as the
+    worlds benchmark scores them); the first such point past the midpoint between the RSUs (the
+    handover: the track arrives at the second RSU on the motion model and the speed reports
+    alone); and whether one track went through."""
+    fused = score_fused(recording, tracks)
+    points = [t for t in tracks if not t.coasting]  # (the points score_fused scored, in order)
     s1, s2 = (rsu.antennas[0].s_m for rsu in recording.site.rsus)
-    out: dict[str, list] = {"err": [], "sigma": [], "handover_err": [], "handover_sigma": []}
-    track_ids = set()
-    for track in tracks:
-        if track.coasting:
-            continue
-        err = track.s_m - float(np.interp(track.time_s, truth_t, truth_s))
-        sigma = math.sqrt(max(track.covariance[0][0], 0.0))
-        out["err"].append(err)
-        out["sigma"].append(sigma)
-        track_ids.add(track.track_id)
-        if not out["handover_err"] and track.s_m > (s1 + s2) / 2:
-            out["handover_err"].append(err)
-            out["handover_sigma"].append(sigma)
-    out["one_track_through"] = [len(track_ids) == 1 and bool(out["handover_err"])]
-    return out
+    handover = next((i for i, t in enumerate(points) if t.s_m > (s1 + s2) / 2), None)
+    picked = [] if handover is None else [handover]
+    return {
+        "err": fused["fused_err"],
+        "sigma": fused["fused_sigma"],
+        "handover_err": [fused["fused_err"][i] for i in picked],
+        "handover_sigma": [fused["fused_sigma"][i] for i in picked],
+        "one_track_through": [len({t.track_id for t in points}) == 1 and handover is not None],
+    }
 
 
 def run_corridor(corridor: Corridor, base: Site) -> dict[str, dict[str, list]]:
