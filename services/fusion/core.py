@@ -268,17 +268,22 @@ class FusionCore(CoreBase):
         assert estimate.along_road_m is not None and estimate.along_sigma_m is not None
         self._apply_lane_hint(track, estimate)
         variance = self._new_information_variance(track, estimate, max(estimate.along_sigma_m, MIN_RANGE_SIGMA_M) ** 2)
-        z = antenna.s_m + estimate.along_road_m
+        # a late estimate (older than the track, within the out-of-order tolerance: a loaded host
+        # delivers ranges after newer speed reports) said where the tag was then: carried to the
+        # track's time along its own speed, with that speed's uncertainty over the lag
+        lag = max(track.time_s - estimate.time_s, 0.0)
         accepted = False
         for h in track.hypotheses:
-            innovation_var = float(h.ekf.P[0, 0]) + variance
+            z = antenna.s_m + estimate.along_road_m + float(h.ekf.x[1, 0]) * lag
+            variance_now = variance + float(h.ekf.P[1, 1]) * lag**2
+            innovation_var = float(h.ekf.P[0, 0]) + variance_now
             if (z - float(h.ekf.x[0, 0])) ** 2 / innovation_var > GATE_CHI2:
                 continue
             h.ekf.update(
                 np.array([[z]]),
                 lambda x: np.array([[1.0, 0.0]]),
                 lambda x: np.array([[float(x[0, 0])]]),
-                R=np.array([[variance]]),
+                R=np.array([[variance_now]]),
             )
             accepted = True
         # One antenna's along-road estimates are one filter's output: they share a bias (a ground
