@@ -291,7 +291,14 @@ def test_static_window_sums_match_the_reads_still_in_the_window():
         assert sums[5] == on.sum() and sums[2] == pytest.approx(w[on].sum(), rel=1e-9)
         assert abs(sums[1] - np.sum(w[on] * np.exp(1j * psi[on]))) < 1e-9 * w[on].sum()
     assert len(ranger._channels) == np.unique(np.round(f / 1e5)).size
-    assert result.range_m == pytest.approx(periodogram_peak(f, psi, w, 0.0, 80.0, ranger._log_prior).range_m, abs=1e-9)
+    # the lobe search weighs each channel's reads down to its offset jitter's saturation
+    jitter = 4.0 * ranger.params.channel_offset_sigma_rad**2
+    saturation = np.empty_like(w)
+    for key in np.unique(np.round(f / 1e5)):
+        on = np.round(f / 1e5) == key
+        saturation[on] = 1.0 / (1.0 + jitter * w[on].sum())
+    peak = periodogram_peak(f, psi, w * saturation, 0.0, 80.0, ranger._log_prior)
+    assert result.range_m == pytest.approx(peak.range_m, abs=1e-9)
 
 
 def _pass_reads(seed: int, n: int, duration_s: float = 8.0):

@@ -129,6 +129,13 @@ def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Ge
     return tuple(geometries)
 
 
+def stopped_limits(range_limits: tuple[float, float]) -> tuple[float, float]:
+    """The ranges a stopped tag may be at: a moving tag is on the road, no nearer than its
+    lanes, but a stopped one may be anywhere in the beam (a tag on the verge 2 m from the antenna,
+    searched only beyond the lanes' 4 m, took the best of the wrong ranges, 30-50 m, flagged ok)."""
+    return (0.0, range_limits[1])
+
+
 @dataclass
 class MultiFreqEstimator:
     """rfidnav's default ranging: a stopped tag gets the zero-velocity periodogram of
@@ -162,7 +169,7 @@ class MultiFreqEstimator:
     ) -> MultiFreqResult | None:
         if motion.stopped:
             self.tracker = None
-            return self.static.update(time_s, frequency_hz, phase_rad, rssi_dbm, range_limits)
+            return self.static.update(time_s, frequency_hz, phase_rad, rssi_dbm, stopped_limits(range_limits))
         self.static.reset()  # the tag moves: the stopped tag's reads belong to another range
         if self.tracker is None:
             self.tracker = PhaseTracker(
@@ -280,7 +287,7 @@ class MultiFreqEstimator:
                             earlier.frequency_hz,
                             earlier.phase_rad,
                             earlier.rssi_dbm,
-                            context.range_limits_m,
+                            stopped_limits(context.range_limits_m),
                         )
         result = self.update(
             read.time_s,

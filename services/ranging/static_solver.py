@@ -101,7 +101,14 @@ class StaticRanger:
         z_jitter = np.array([c[3] for c in sums]) * slope
         w_jitter = float(sum(c[4] for c in sums))
         reads = len(self.reads)
-        peak = channel_periodogram_peak(f, z, range_limits[0], range_limits[1], self._log_prior, self.params.ground)
+        # the lobe search weighs each channel as the bound does: its reads share one offset
+        # jitter, so a channel's weight saturates at 1 / jitter^2 however many reads it holds
+        # (with full read weights six channels of 200 reads made a lobe 26 m off look 3
+        # log-likelihood units clear of the truth: ranged 3.6 m for 29.4, flagged ok)
+        saturated = 1.0 / (1.0 / w + 4.0 * self.params.channel_offset_sigma_rad**2)
+        peak = channel_periodogram_peak(
+            f, z * (saturated / w), range_limits[0], range_limits[1], self._log_prior, self.params.ground
+        )
         r0, ambiguous, plateau_m = peak
         if r0 is None:
             return None
