@@ -117,10 +117,11 @@ def draw_installation(seed: int, index: int) -> Installation:
 
 
 def _run(*argv: str) -> None:
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+    errors = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(errors):
         code = rfidnav(list(argv))
     if code:
-        raise RuntimeError(f"rfidnav {' '.join(argv)} exited {code}")
+        raise RuntimeError(f"rfidnav {' '.join(argv)} exited {code}: {errors.getvalue().strip()}")
 
 
 def _estimates(path: Path) -> list[dict]:
@@ -147,7 +148,11 @@ def score_rows(rows: list[dict], truth, start_s: float, settle_s: float, max_ran
     return out
 
 
-def run_installation(index: int, seed: int, calibrate_at: tuple[float, ...]) -> tuple[str, dict[str, dict]]:
+def run_installation(
+    index: int, seed: int, calibrate_at: tuple[float, ...], only: tuple[str, ...] | None = None
+) -> tuple[str, dict[str, dict]]:
+    """Every case of one installation (or the cases named in ``only``: the recordings are drawn
+    all the same, so each case sees the reads it sees in a full run)."""
     world = draw_installation(seed, index)
     rng = np.random.default_rng(seed + 7919)
     reader = FieldReader(world.link, world.geometry, rng)
@@ -171,9 +176,16 @@ def run_installation(index: int, seed: int, calibrate_at: tuple[float, ...]) -> 
         common = ("--site", str(site), "--calibration", str(d / "cal.json"))
         for distance in STATIC_DISTANCES_M:
             reads = d / "static.csv"
-            write_reads(reads, static_reads(reader, EPC, distance, 100.0, STATIC_DURATION_S))
+            rows = static_reads(reader, EPC, distance, 100.0, STATIC_DURATION_S)
+            write_reads(reads, rows)
+            name = f"static {distance:g} m"
+            if only is not None and name not in only:
+                continue
+            if not rows:  # out of the link's reach: no estimate to score
+                results[name] = score_rows([], None, 0.0, 0.0, 0.0)
+                continue
             _run("range", str(reads), *common, "--out", str(d / "out.csv"))
-            results[f"static {distance:g} m"] = score_rows(
+            results[name] = score_rows(
                 _estimates(d / "out.csv"), lambda t, r=distance: (r, math.nan), 100.0, SETTLE_S, 1e9
             )
         for speed, inject in [(v, True) for v in SPEEDS_MPS] + [(30.0, False)]:
@@ -185,6 +197,12 @@ def run_installation(index: int, seed: int, calibrate_at: tuple[float, ...]) -> 
             if inject:
                 write_velocity(vel, velocity_rows(EPC, drive, 100.0, duration, rng))
                 argv += ["--velocity", str(vel)]
+            name = f"moving {speed:g} m/s" if inject else f"phase only {speed:g} m/s"
+            if only is not None and name not in only:
+                continue
+            if not rows:
+                results[name] = score_rows([], None, 0.0, 0.0, 0.0)
+                continue
             _run(*argv)
 
             def truth(t: float, drive: Pass = drive) -> tuple[float, float]:
@@ -192,7 +210,6 @@ def run_installation(index: int, seed: int, calibrate_at: tuple[float, ...]) -> 
                 tag = np.array([x, drive.lateral_m, world.geometry.tag_height_m])
                 return float(np.linalg.norm(tag - antenna)), ANTENNA_S_M + x
 
-            name = f"moving {speed:g} m/s" if inject else f"phase only {speed:g} m/s"
             results[name] = score_rows(_estimates(d / "out.csv"), truth, 100.0, 0.0, 40.0)
     return world.describe(), results
 

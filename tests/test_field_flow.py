@@ -67,3 +67,14 @@ def test_the_issue_world_through_the_whole_flow():
     for case, scores in results.items():
         row = summarize([scores])
         assert not row["ok_far_off"] > 0.01, case
+
+
+@pytest.mark.parametrize("index, seed", [(12, 112), (2, 102)])
+def test_a_lock_that_lives_on_the_outlier_floor_is_not_ok(index, seed):
+    """Training worlds 112 and 102: 30 m/s passes with a 0.3-0.4 s dwell (four channels in the
+    beam) kept a lobe 7-14 m long through closest approach, a third of its reads 3-10 sigma off,
+    flagged ok (73 % and 91 % of the ok estimates far off)."""
+    _, results = run_installation(index, seed, (10.0,), only=("moving 30 m/s",))
+    row = summarize([results["moving 30 m/s"]])
+    assert row["estimates"] > 50
+    assert not row["ok_far_off"] > 0.01

@@ -27,6 +27,7 @@ own time (its white part as noise, its persistent part as b), never as truth.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -84,6 +85,13 @@ class TrackerParams:
     # the bank's lane posterior was overconfident then, or is now (its likelihoods share a model
     # error the reads do not average away)
     lane_flip_probability: float = 0.99
+    # the best explanation's recent fit: of its last ``fit_window`` phase reads (its innovation
+    # against its own predicted spread), at most ``fit_outliers`` may fall beyond 3 sigma for an
+    # estimate to be ok. A lock that lives on the outlier floor is not one: a 30 m/s pass with a
+    # 0.3-0.4 s dwell (four channels in the beam) kept a lobe 10-14 m long through closest
+    # approach, a third of its reads 3-10 sigma off, and was flagged ok with sigma 0.23 m.
+    fit_window: int = 20
+    fit_outliers: int = 3
     side_log_likelihood: float = 30.0  # a side of the antenna this far behind keeps no range-bin keepers
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
     max_predicted_phase_sigma_rad: float = 1.0  # doubled phase; beyond it a read cannot be unwrapped
@@ -169,6 +177,7 @@ class PhaseTracker:
     _lane_offsets: np.ndarray = field(init=False)
     _floor: tuple[int, float] = field(default=(0, 0.0), init=False)  # (channels seen, range floor)
     _channel_offset_var: float = field(default=0.0, init=False)
+    _misfits: deque = field(default_factory=deque, init=False)  # the best's recent reads: beyond 3 sigma?
 
     def __post_init__(self) -> None:
         p = self.params
@@ -225,6 +234,7 @@ class PhaseTracker:
         radial_time_s: float = 0.0,
     ) -> None:
         p = self.params
+        self._misfits.clear()  # a new bank: the old best's fit says nothing of it
         lo, hi = self.range_limits
         us, lanes = [], []
         for index, offset in enumerate(self._lane_offsets):
@@ -398,6 +408,7 @@ class PhaseTracker:
         d = self._lane_offsets[geometry]
         offset = np.ascontiguousarray(self._model_offset(f, np.hypot(self.x[:, 0], d), geometry), dtype=np.float64)
         use_doppler = doppler_hz is not None and p.doppler_sigma_hz > 0
+        self._record_fit(d, offset, K * f, psi, r_var)
         kernels.phase_read(
             self.x,
             self.P,
@@ -433,6 +444,8 @@ class PhaseTracker:
             result.range_m > self.range_limits[1]
         ):
             result = replace(result, ambiguous=True)
+        if sum(self._misfits) > p.fit_outliers:
+            result = replace(result, ambiguous=True)
         if self._jumped(t, result):
             self._resettle_until = (t + p.jump_settle_s, self.reads + p.jump_settle_reads)
         if t < self._resettle_until[0] or self.reads < self._resettle_until[1]:
@@ -450,6 +463,26 @@ class PhaseTracker:
             and (not self._phase_only or self._hops - self._settled_since[2] >= p.settle_hops_phase_only)
         )
         return result if settled else replace(result, ambiguous=True)
+
+    def _record_fit(self, d: np.ndarray, offset: np.ndarray, k_f: float, psi: float, r_var: float) -> None:
+        """Whether this read falls beyond 3 sigma of the best hypothesis' predicted phase (before
+        the read updates it). A read whose predicted phase is too loose to unwrap tests nothing."""
+        assert self.x is not None and self.P is not None and self.ll is not None
+        best = int(np.argmax(self.ll))
+        u = float(self.x[best, 0])
+        r = math.hypot(u, float(d[best]))
+        h = np.zeros(self.x.shape[1])
+        h[0], h[3], h[4] = -k_f * u / max(r, 1e-3), 1.0, 1.0
+        spread = float(h @ self.P[best] @ h)
+        if spread > float(self.params.max_predicted_phase_sigma_rad) ** 2:
+            misfit = False
+        else:
+            predicted = -k_f * r + self.x[best, 3] + self.x[best, 4] + offset[best]
+            innovation = (psi - predicted + math.pi) % TWO_PI - math.pi
+            misfit = innovation * innovation > 9.0 * (spread + r_var)
+        self._misfits.append(misfit)
+        if len(self._misfits) > self.params.fit_window:
+            self._misfits.popleft()
 
     def _jumped(self, t: float, result: TrackerResult) -> bool:
         """Whether the posterior mean left the last confident lock's prediction by more than both
