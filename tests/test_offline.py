@@ -139,6 +139,30 @@ def test_a_stillness_detector_finds_stops_and_never_a_moving_tag():
             assert not any(found), speed
 
 
+@pytest.mark.parametrize("dwell_s", [0.2, 0.3, 0.4])
+def test_a_weak_stopped_tag_stays_stopped_and_a_moving_one_never_is(dwell_s):
+    """Weak reads (0.35 rad of phase noise, 0.7 rad doubled, at 100 reads/s): a stopped tag's
+    streak used to end whenever a dwell's unwrapping slipped a turn or its residual crossed
+    0.8 rad; it must hold from the first five dwells to the end. Tags moving as slowly as 0.3 m/s
+    radial, with the same noise, must never be found stopped."""
+    from rfidnav.services.ranging.stillness import StillnessDetector
+
+    rng = np.random.default_rng(11)
+    hop = rng.permutation(50)
+    for speed in (0.0, 0.3, 1.0, 5.0, 30.0):
+        detector, found, t, r = StillnessDetector(), [], 0.0, 20.0
+        while t < 8.0:
+            f = 902.75e6 + 0.5e6 * hop[int(t / dwell_s) % 50]
+            phase = (-4 * np.pi * f * r / 299_792_458.0 + rng.normal(0, 0.35) + np.pi * rng.integers(2)) % np.pi
+            found.append((t, detector.update(t, f, phase)))
+            dt = float(rng.exponential(0.01))
+            t, r = t + dt, r - speed * dt
+        if speed == 0.0:
+            assert all(still for when, still in found if when > 6 * dwell_s + 0.1), dwell_s
+        else:
+            assert not any(still for _, still in found), (speed, dwell_s)
+
+
 def test_csv_format_errors_are_clear(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("time_s,antenna,epc\n1,1,ab\n")

@@ -32,6 +32,7 @@ from rfidnav.services.ranging.static_solver import StaticRanger
 from rfidnav.services.ranging.stillness import StillnessDetector
 from rfidnav.services.ranging.tracker import Geometry, PhaseTracker, TrackerParams, doppler_to_radial_mps
 
+NEAREST_STOPPED_TAG_M = 0.5
 RSSI_MARGIN_DB = 10.0  # shadowing and calibration spread a read may exceed the path-loss line by
 QUIET_MARGIN_DB = 15.0  # ... and fall below it by (fading, polarization, the pattern bound's error)
 DOPPLER_SLACK_MPS = 0.75  # range-rate model error a lock may show against the reader's Doppler
@@ -132,8 +133,9 @@ def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Ge
 def stopped_limits(range_limits: tuple[float, float]) -> tuple[float, float]:
     """The ranges a stopped tag may be at: a moving tag is on the road, no nearer than its
     lanes, but a stopped one may be anywhere in the beam (a tag on the verge 2 m from the antenna,
-    searched only beyond the lanes' 4 m, took the best of the wrong ranges, 30-50 m, flagged ok)."""
-    return (0.0, range_limits[1])
+    searched only beyond the lanes' 4 m, took the best of the wrong ranges, 30-50 m, flagged ok),
+    though not inside the antenna's own near field."""
+    return (NEAREST_STOPPED_TAG_M, range_limits[1])
 
 
 @dataclass
