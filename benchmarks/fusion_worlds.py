@@ -1,6 +1,6 @@
 """Fusion along a corridor of two RSUs drawn from the world families, reported on held-out seeds.
 
-    python -m rfidnav.benchmarks.fusion_worlds [--corridors 24] [--seed-base 1000] [--json]
+    python -m rfidnav.benchmarks.fusion_worlds [--corridors 24] [--seed-base 1000] [--layout pole] [--json]
 
 Each corridor puts two roadside units 40-100 m apart on the demo road, each antenna drawn as one
 world of ``benchmarks.ranging_worlds`` draws it (mounting, height, offset, tilt), with one link,
@@ -14,6 +14,10 @@ Printed per case: the fused along-road error of every track point that a range u
 share off by more than 1 m, share within 2 published sigma), the same for the handover (the
 first such point at the second RSU, where the track arrives on the motion model and the
 speed reports alone), and how many passes kept one track from the first RSU through the second.
+
+``--layout pole`` puts both antennas on one RSU at the same place along the road instead (one
+ranging core, two antennas, two calibrations): a track then fuses two antennas' estimates of
+one pass at once, each its own estimator's output (no handover).
 """
 
 from __future__ import annotations
@@ -45,13 +49,19 @@ CASES = ((5.0, True, "5 m/s"), (30.0, True, "30 m/s"), (30.0, False, "phase only
 @dataclass(frozen=True)
 class Corridor:
     seed: int
-    site: Site  # both RSUs
-    worlds: tuple[World, World]  # each RSU's antenna as a one-antenna world, for its calibration
-    spacing_m: float
+    site: Site  # both RSUs (or, on one pole, one RSU with both antennas)
+    worlds: tuple[World, World]  # each antenna as a one-antenna world, for its calibration
+    spacing_m: float  # 0: both antennas on one RSU's pole
+
+    @property
+    def antennas(self) -> tuple[tuple[str, int], ...]:
+        """(RSU, antenna id) of each antenna, in the order of ``worlds``."""
+        return tuple((rsu.rsu_id, a.antenna_id) for rsu in self.site.rsus for a in rsu.antennas)
 
     def describe(self) -> str:
         first, second = self.worlds
-        return f"{first.mounting} + {second.mounting} {self.spacing_m:.0f} m on; {first.describe()}"
+        where = "on one pole" if self.spacing_m == 0 else f"{self.spacing_m:.0f} m on"
+        return f"{first.mounting} + {second.mounting} {where}; {first.describe()}"
 
 
 def draw_corridor(base: Site, seed: int) -> Corridor:
@@ -74,6 +84,28 @@ def draw_corridor(base: Site, seed: int) -> Corridor:
     return Corridor(seed, site, (first, second), spacing)
 
 
+def draw_pole(base: Site, seed: int) -> Corridor:
+    """One RSU with two antennas at the same place along the road, each drawn as a world draws it
+    (mounting, height, offset, tilt: e.g. one facing oncoming and one departing traffic, or a
+    pole antenna and a gantry one), sharing the first world's link, ground and tag."""
+    first = draw_world(base, seed)
+    drawn = draw_world(base, seed + SECOND_WORLD_SEED_OFFSET)
+    rsu1 = first.site.rsus[0]
+    antenna1 = rsu1.antennas[0]
+    antenna2 = (
+        drawn.site.rsus[0].antennas[0].model_copy(update={"s_m": antenna1.s_m, "antenna_id": antenna1.antenna_id + 1})
+    )
+    second = World(
+        drawn.seed,
+        drawn.mounting,
+        first.site.model_copy(update={"rsus": [rsu1.model_copy(update={"antennas": [antenna2]})]}),
+        first.tag_height_m,
+        first.rf,
+    )
+    site = first.site.model_copy(update={"rsus": [rsu1.model_copy(update={"antennas": [antenna1, antenna2]})]})
+    return Corridor(seed, site, (first, second), 0.0)
+
+
 def corridor_pass(corridor: Corridor, base: Site, speed_mps: float, seed: int, inject: bool) -> Recording:
     first = corridor.worlds[0]
     return moving_recording(
@@ -91,14 +123,15 @@ def corridor_pass(corridor: Corridor, base: Site, speed_mps: float, seed: int, i
 
 
 def fuse_corridor(
-    recording: Recording, calibrations: dict[str, AntennaCalibration], use_velocity: bool
+    recording: Recording, calibrations: dict[tuple[str, int], AntennaCalibration], use_velocity: bool
 ) -> list[FusedTrack]:
-    """Each RSU's ranging core on its own reads, one fusion core on all of their ranges."""
+    """Each RSU's ranging core on its own reads, one fusion core on all of their ranges.
+    ``calibrations``: per (RSU, antenna id)."""
     rangers = {
         rsu.rsu_id: RangingCore(
             site=recording.site,
             use_velocity=use_velocity,
-            calibration={str(rsu.antennas[0].antenna_id): calibrations[rsu.rsu_id]},
+            calibration={str(a.antenna_id): calibrations[(rsu.rsu_id, a.antenna_id)] for a in rsu.antennas},
         )
         for rsu in recording.site.rsus
     }
@@ -130,20 +163,23 @@ def score_tracks(recording: Recording, tracks: list[FusedTrack]) -> dict[str, li
     alone); and whether one track went through."""
     fused = score_fused(recording, tracks)
     points = [t for t in tracks if not t.coasting]  # (the points score_fused scored, in order)
-    s1, s2 = (rsu.antennas[0].s_m for rsu in recording.site.rsus)
-    handover = next((i for i, t in enumerate(points) if t.s_m > (s1 + s2) / 2), None)
+    handover: int | None = None
+    if len(recording.site.rsus) > 1:
+        s1, s2 = (rsu.antennas[0].s_m for rsu in recording.site.rsus)
+        handover = next((i for i, t in enumerate(points) if t.s_m > (s1 + s2) / 2), None)
     picked = [] if handover is None else [handover]
+    one_rsu = len(recording.site.rsus) == 1
     return {
         "err": fused["fused_err"],
         "sigma": fused["fused_sigma"],
         "handover_err": [fused["fused_err"][i] for i in picked],
         "handover_sigma": [fused["fused_sigma"][i] for i in picked],
-        "one_track_through": [len({t.track_id for t in points}) == 1 and handover is not None],
+        "one_track_through": [len({t.track_id for t in points}) == 1 and (one_rsu or handover is not None)],
     }
 
 
 def run_corridor(corridor: Corridor, base: Site) -> dict[str, dict[str, list]]:
-    calibrations = {rsu.rsu_id: calibrate_world(world, base) for rsu, world in zip(corridor.site.rsus, corridor.worlds)}
+    calibrations = {antenna: calibrate_world(world, base) for antenna, world in zip(corridor.antennas, corridor.worlds)}
     cases = {}
     for speed, inject, name in CASES:
         recording = corridor_pass(corridor, base, speed, corridor.seed * 100 + 60 + int(speed) + inject, inject)
@@ -156,10 +192,17 @@ def main() -> None:
     parser.add_argument("--corridors", type=int, default=24)
     parser.add_argument("--seed-base", type=int, default=1000, help="first seed of the report set")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="corridors run in parallel")
+    parser.add_argument(
+        "--layout",
+        choices=("corridor", "pole"),
+        default="corridor",
+        help="two RSUs 40-100 m apart, or one RSU with both antennas on one pole",
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     base = load_profile("sim").site
-    corridors = [draw_corridor(base, args.seed_base + i) for i in range(args.corridors)]
+    draw = draw_corridor if args.layout == "corridor" else draw_pole
+    corridors = [draw(base, args.seed_base + i) for i in range(args.corridors)]
     for corridor in corridors:
         print(f"corridor {corridor.seed}: {corridor.describe()}", flush=True)
     with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
@@ -180,19 +223,30 @@ def main() -> None:
         print(json.dumps(rows, indent=2))
         return
     print()
-    print(
-        "| case | points | RMSE m | off by > 1 m | within 2 sigma | handovers | handover RMSE m "
-        "| handover within 2 sigma | passes with one track through both RSUs | worst corridor: RMSE m |"
-    )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    if args.layout == "pole":
+        print("| case | points | RMSE m | off by > 1 m | within 2 sigma | passes with one track | worst pole: RMSE m |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
+    else:
+        print(
+            "| case | points | RMSE m | off by > 1 m | within 2 sigma | handovers | handover RMSE m "
+            "| handover within 2 sigma | passes with one track through both RSUs | worst corridor: RMSE m |"
+        )
+        print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, row in rows.items():
         u, h = row["updated"], row["handover"]
+        worst = "-" if row["worst"] is None else f"{row['worst'][0]}: {row['worst'][1]:.3f}"
+        if args.layout == "pole":
+            print(
+                f"| {name} | {u['points']} | {u['rmse']:.3f} | {100 * u['off_1m']:.1f} % | "
+                f"{100 * u['within_2_sigma']:.0f} % | {row['passes_with_one_track_through']} / {row['passes']} "
+                f"| {worst} |"
+            )
+            continue
         print(
             f"| {name} | {u['points']} | {u['rmse']:.3f} | {100 * u['off_1m']:.1f} % | "
             f"{100 * u['within_2_sigma']:.0f} % | {h['points']} | {h['rmse']:.3f} | "
             f"{100 * h['within_2_sigma']:.0f} % | {row['passes_with_one_track_through']} / {row['passes']} | "
-            + ("-" if row["worst"] is None else f"{row['worst'][0]}: {row['worst'][1]:.3f}")
-            + " |"
+            f"{worst} |"
         )
 
 

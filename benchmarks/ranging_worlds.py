@@ -151,7 +151,8 @@ def calibrate_world(
             tag_seen_from_behind=world.mounting != "facing_oncoming",
         )
         if len(recording.reads) >= 10:
-            distance = float(recording.true_range(np.array([recording.reads[0].time_s]))[0])
+            key = f"{world.site.rsus[0].rsu_id}/{antenna.antenna_id}"
+            distance = float(recording.true_range(np.array([recording.reads[0].time_s]), key)[0])
             recordings.append((as_csv_reads(recording), distance))
     if not recordings:  # the antenna never heard the calibration tag: ranging runs uncalibrated
         return AntennaCalibration(calibrated=False)

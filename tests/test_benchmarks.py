@@ -93,3 +93,17 @@ def test_corridor_fusion_benchmark_hands_a_track_over_between_two_rsus(monkeypat
     assert float(row[3]) < 0.5  # fused RMSE, m
     assert float(row[5].strip(" %")) >= 80  # within 2 sigma, percent
     assert row[9].strip() == "1 / 1"  # one track through both RSUs
+
+
+def test_two_antennas_on_one_pole_fuse_into_one_track(monkeypatch, capsys):
+    from rfidnav.benchmarks import fusion_worlds
+
+    argv = ["fusion_worlds", "--layout", "pole", "--corridors", "1", "--seed-base", "101", "--jobs", "1"]
+    monkeypatch.setattr(sys, "argv", argv)
+    fusion_worlds.main()
+    out = capsys.readouterr().out
+    assert "on one pole" in out.splitlines()[0]
+    row = next(line for line in out.splitlines() if line.startswith("| 5 m/s |")).split("|")
+    assert float(row[3]) < 0.5  # fused RMSE, m
+    assert float(row[5].strip(" %")) >= 80  # within 2 sigma, percent
+    assert row[6].strip() == "1 / 1"  # one track
