@@ -34,7 +34,7 @@ import numpy as np
 
 from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, draw_world, score_fused, summarize_fused
 from rfidnav.schemas.messages import FusedTrack, RangeEstimate
-from rfidnav.schemas.site import Site
+from rfidnav.schemas.site import Antenna, Site
 from rfidnav.services.common.config import load_profile
 from rfidnav.services.fusion.core import FusionCore
 from rfidnav.services.ranging.calibration import AntennaCalibration
@@ -64,14 +64,14 @@ class Corridor:
         return f"{first.mounting} + {second.mounting} {where}; {first.describe()}"
 
 
-def draw_corridor(base: Site, seed: int) -> Corridor:
+def _two_antennas(base: Site, seed: int, update: dict[str, Any]) -> tuple[World, World, Antenna]:
+    """The first world, and a second antenna drawn from another seed's world (moved by
+    ``update``) as its own one-antenna world for its calibration: with the first world's link,
+    ground and tag, as one reader model and one vehicle would have."""
     first = draw_world(base, seed)
     drawn = draw_world(base, seed + SECOND_WORLD_SEED_OFFSET)
-    spacing = float(np.random.default_rng(seed).uniform(*SPACING_M))
     rsu1 = first.site.rsus[0]
-    antenna2 = drawn.site.rsus[0].antennas[0].model_copy(update={"s_m": rsu1.antennas[0].s_m + spacing})
-    # the second antenna's own one-antenna world (for its calibration): the corridor's link,
-    # ground and tag, as one reader model and one vehicle would have
+    antenna2 = drawn.site.rsus[0].antennas[0].model_copy(update=update)
     second = World(
         drawn.seed,
         drawn.mounting,
@@ -79,6 +79,14 @@ def draw_corridor(base: Site, seed: int) -> Corridor:
         first.tag_height_m,
         first.rf,
     )
+    return first, second, antenna2
+
+
+def draw_corridor(base: Site, seed: int) -> Corridor:
+    spacing = float(np.random.default_rng(seed).uniform(*SPACING_M))
+    s_m = draw_world(base, seed).site.rsus[0].antennas[0].s_m
+    first, second, antenna2 = _two_antennas(base, seed, {"s_m": s_m + spacing})
+    rsu1 = first.site.rsus[0]
     rsu2 = base.rsus[1].model_copy(update={"antennas": [antenna2], "road_id": rsu1.road_id})
     site = first.site.model_copy(update={"rsus": [rsu1, rsu2]})
     return Corridor(seed, site, (first, second), spacing)
@@ -88,20 +96,9 @@ def draw_pole(base: Site, seed: int) -> Corridor:
     """One RSU with two antennas at the same place along the road, each drawn as a world draws it
     (mounting, height, offset, tilt: e.g. one facing oncoming and one departing traffic, or a
     pole antenna and a gantry one), sharing the first world's link, ground and tag."""
-    first = draw_world(base, seed)
-    drawn = draw_world(base, seed + SECOND_WORLD_SEED_OFFSET)
+    antenna1 = draw_world(base, seed).site.rsus[0].antennas[0]
+    first, second, antenna2 = _two_antennas(base, seed, {"s_m": antenna1.s_m, "antenna_id": antenna1.antenna_id + 1})
     rsu1 = first.site.rsus[0]
-    antenna1 = rsu1.antennas[0]
-    antenna2 = (
-        drawn.site.rsus[0].antennas[0].model_copy(update={"s_m": antenna1.s_m, "antenna_id": antenna1.antenna_id + 1})
-    )
-    second = World(
-        drawn.seed,
-        drawn.mounting,
-        first.site.model_copy(update={"rsus": [rsu1.model_copy(update={"antennas": [antenna2]})]}),
-        first.tag_height_m,
-        first.rf,
-    )
     site = first.site.model_copy(update={"rsus": [rsu1.model_copy(update={"antennas": [antenna1, antenna2]})]})
     return Corridor(seed, site, (first, second), 0.0)
 
