@@ -100,3 +100,30 @@ def test_without_a_calibration_the_unknown_offset_slope_is_in_the_sigma():
     assert error > 3.0 and error < 2 * unknown.sigma_m, (error, unknown.sigma_m)
     known = range_recording(recording, AntennaCalibration(2e-7), True)[-1]
     assert known.sigma_m < 0.5
+
+
+def test_after_one_calibration_distance_a_static_range_elsewhere_owns_its_ground():
+    """Training world 238 (across the road, antenna 6.7 m up, tag 1.6 m, Fresnel ground),
+    calibrated from one recording at 10 m: a tag at the same range seen at another angle was
+    ranged 2.3 m short by every calibration explanation alike, sigma 0.28 m, flagged ok. One
+    distance says nothing of the ground elsewhere; the sigma must say so."""
+    from rfidnav.benchmarks.ranging_worlds import ACROSS_STATIC_M, STATIC_DISTANCES_M, _along, draw_world
+
+    base = load_profile("sim").site
+    world = draw_world(base, 238)
+    calibration = calibrate_world(world, base, (10.0,))
+    assert not calibration.separable
+    distance = _along(world, STATIC_DISTANCES_M, ACROSS_STATIC_M)[STATIC_DISTANCES_M.index(35.0)]
+    rec = static_recording(
+        base,
+        distance,
+        world.seed * 100 + 50 + 35,
+        rf=world.rf,
+        site=world.site,
+        tag_height_m=world.tag_height_m,
+        duration_s=12.0,
+        tag_seen_from_behind=True,
+    )
+    scores = score(rec, range_recording(rec, calibration, True), 2.0, 45.0, world)
+    _, within, far_off = _honesty(scores)
+    assert far_off == 0.0 and within > 0.9

@@ -24,6 +24,9 @@ ENSEMBLE_INTERVAL_S = 1.0
 GROUND_WINDOW_M = 1.5  # the ground bias the coarse (free-space) peak may carry, at least
 GROUND_WINDOW_MAX_M = 4.0
 GROUND_STEP_M = 0.02
+# after a calibration that could not tell ground from slope, a static range's sigma is at least this
+# share of the reflection's excess path: |Gamma| / (1 - |Gamma|) for a ground of |Gamma| = 0.5
+UNSEPARATED_GROUND_SHARE = 1.0
 
 
 @dataclass
@@ -152,6 +155,15 @@ class StaticRanger:
             else:
                 reach = ground.range_bias_bound(r0)
             var += (self.params.ground_range_error * reach) ** 2
+            if not self.params.ground_separable:
+                # One calibration distance: every member was fitted to say the calibration's range
+                # at the calibration's place, so they agree near it and say nothing of the ground
+                # elsewhere: a tag at the same range seen at another angle (an across-road antenna
+                # 6.7 m up) was ranged 2.3 m short by all of them alike, sigma 0.28 m, flagged ok.
+                # The reflection's excess path bounds what an unknown ground of |Gamma| <= 0.5
+                # can do to the apparent range.
+                excess = _excess_path_m(self.params.ground_ensemble, ground, r0)
+                var = max(var, (UNSEPARATED_GROUND_SHARE * excess) ** 2)
         var += self.params.slope_range_sigma_m**2  # an uncalibrated offset slope is a range bias
         warming = f.size < self.params.min_channels
         if warming or ambiguous:
@@ -174,6 +186,15 @@ class StaticRanger:
         mean = sum(self._rssi) / len(self._rssi)
         model = self.params.rssi_at_1m_dbm - 40 * np.log10(np.maximum(ranges, 0.5))
         return -0.5 * ((mean - model) / self.params.rssi_sigma_db) ** 2
+
+
+def _excess_path_m(members: tuple[GroundMember, ...], ground: GroundPath, range_m: float) -> float:
+    """The reflected path's excess length d2 - d1 at this range, weighted over the calibration's
+    explanations (each its own tag height), or of the one ground without an ensemble."""
+    paths = [(m.ground, m.weight) for m in members] or [(ground, 1.0)]
+    total = sum(w for _, w in paths) or 1.0
+    r = max(range_m, 1e-3)
+    return sum(w * (math.sqrt(r * r + 4.0 * g.antenna_height_m * g.tag_height_m) - r) for g, w in paths) / total
 
 
 class Peak(NamedTuple):
