@@ -127,3 +127,19 @@ def test_after_one_calibration_distance_a_static_range_elsewhere_owns_its_ground
     scores = score(rec, range_recording(rec, calibration, True), 2.0, 45.0, world)
     _, within, far_off = _honesty(scores)
     assert far_off == 0.0 and within > 0.9
+
+
+def test_after_one_calibration_distance_a_pass_owns_its_ground_too():
+    """Training world 240 (a gantry), calibrated from one recording at 10 m: its 30 m/s pass was
+    40 % flagged ok but far off (1.7 m RMSE) with the free-space tracker's own sigmas."""
+    from rfidnav.benchmarks.ranging_worlds import draw_world
+
+    base = load_profile("sim").site
+    world = draw_world(base, 240)
+    calibration = calibrate_world(world, base, (10.0,))
+    rec = world_pass(world, base, 30.0, world.seed * 100 + 80 + 30 + 1, True)
+    scores = score(rec, range_recording(rec, calibration, True), 0.0, 40.0, world, True, True)
+    err, sigma, ok = (np.asarray(scores[k]) for k in ("err", "sigma", "valid"))
+    e, s = err[ok], sigma[ok]
+    assert e.size >= 10
+    assert not np.any((np.abs(e) > 0.5) & (np.abs(e) > 3 * s))

@@ -28,11 +28,12 @@ from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
 from rfidnav.services.ranging.model import GroundMember, K, MotionPrior, MultiFreqParams, MultiFreqResult
 from rfidnav.services.ranging.multipath import GroundPath
 from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
-from rfidnav.services.ranging.static_solver import StaticRanger
+from rfidnav.services.ranging.static_solver import UNSEPARATED_GROUND_SHARE, StaticRanger, excess_path_m
 from rfidnav.services.ranging.stillness import StillnessDetector
 from rfidnav.services.ranging.tracker import Geometry, PhaseTracker, TrackerParams, doppler_to_radial_mps
 
 NEAREST_STOPPED_TAG_M = 0.5
+MAX_ALONG_STRETCH = 3.0  # of a range error into along-road error (r / |u|), near closest approach
 RSSI_MARGIN_DB = 10.0  # shadowing and calibration spread a read may exceed the path-loss line by
 QUIET_MARGIN_DB = 15.0  # ... and fall below it by (fading, polarization, the pattern bound's error)
 DOPPLER_SLACK_MPS = 0.75  # range-rate model error a lock may show against the reader's Doppler
@@ -202,9 +203,24 @@ class MultiFreqEstimator:
             return None
         channels = len(self.tracker.channels)
         spread = ensemble_spread_m(self.params.ground_ensemble, result.range_m)
+        sigma = math.sqrt(result.sigma_m**2 + spread**2 + self.params.slope_range_sigma_m**2)
+        along_sigma = result.along_sigma_m
+        ground = self.params.ground
+        if not self.params.ground_separable and (self.params.ground_ensemble or ground is not None):
+            # the tracker took no ground from a calibration that could not tell it from the slope:
+            # the unknown reflection moves the apparent range by up to its excess path, as for a
+            # stopped tag (see the stopped-tag solver)
+            first = self.params.ground_ensemble[0].ground if self.params.ground_ensemble else ground
+            assert first is not None
+            excess = UNSEPARATED_GROUND_SHARE * excess_path_m(self.params.ground_ensemble, first, result.range_m)
+            sigma = max(sigma, excess)
+            if along_sigma is not None and result.along_m is not None:
+                # a range error dr is an along-road error dr r / |u| (capped near closest approach)
+                stretch = min(result.range_m / max(abs(result.along_m), 1e-3), MAX_ALONG_STRETCH)
+                along_sigma = max(along_sigma, excess * stretch)
         return MultiFreqResult(
             range_m=result.range_m,
-            sigma_m=math.sqrt(result.sigma_m**2 + spread**2 + self.params.slope_range_sigma_m**2),
+            sigma_m=sigma,
             range_rate_mps=result.range_rate_mps,
             reads_used=self.tracker.reads,
             channels=channels,
@@ -215,7 +231,7 @@ class MultiFreqEstimator:
             lane_probability=result.lane_probability,
             along_m=result.along_m,
             along_mean_m=result.along_mean_m,
-            along_sigma_m=result.along_sigma_m,
+            along_sigma_m=along_sigma,
             speed_mps=result.speed_mps,
             offset_m=result.offset_m,
         )

@@ -162,7 +162,7 @@ class StaticRanger:
                 # 6.7 m up) was ranged 2.3 m short by all of them alike, sigma 0.28 m, flagged ok.
                 # The reflection's excess path bounds what an unknown ground of |Gamma| <= 0.5
                 # can do to the apparent range.
-                excess = _excess_path_m(self.params.ground_ensemble, ground, r0)
+                excess = excess_path_m(self.params.ground_ensemble, ground, r0)
                 var = max(var, (UNSEPARATED_GROUND_SHARE * excess) ** 2)
         var += self.params.slope_range_sigma_m**2  # an uncalibrated offset slope is a range bias
         warming = f.size < self.params.min_channels
@@ -188,7 +188,7 @@ class StaticRanger:
         return -0.5 * ((mean - model) / self.params.rssi_sigma_db) ** 2
 
 
-def _excess_path_m(members: tuple[GroundMember, ...], ground: GroundPath, range_m: float) -> float:
+def excess_path_m(members: tuple[GroundMember, ...], ground: GroundPath, range_m: float) -> float:
     """The reflected path's excess length d2 - d1 at this range, weighted over the calibration's
     explanations (each its own tag height), or of the one ground without an ensemble."""
     paths = [(m.ground, m.weight) for m in members] or [(ground, 1.0)]
