@@ -129,13 +129,16 @@ def test_after_one_calibration_distance_a_static_range_elsewhere_owns_its_ground
     assert far_off == 0.0 and within > 0.9
 
 
-def test_after_one_calibration_distance_a_pass_owns_its_ground_too():
-    """Training world 240 (a gantry), calibrated from one recording at 10 m: its 30 m/s pass was
-    40 % flagged ok but far off (1.7 m RMSE) with the free-space tracker's own sigmas."""
+@pytest.mark.parametrize("seed", [240, 201])
+def test_after_one_calibration_distance_a_pass_owns_its_ground_too(seed):
+    """Training worlds calibrated from one recording at 10 m. 240 (a gantry): its 30 m/s pass was
+    40 % flagged ok but far off (1.7 m RMSE) with the free-space tracker's own sigmas. 201
+    (departing traffic, antenna 3.9 m up): 2.0 m long at 26-30 m with sigma 0.68 m, the bias of
+    the slope fitted where the ground was strong (10 m), not of the ground where the tag is."""
     from rfidnav.benchmarks.ranging_worlds import draw_world
 
     base = load_profile("sim").site
-    world = draw_world(base, 240)
+    world = draw_world(base, seed)
     calibration = calibrate_world(world, base, (10.0,))
     rec = world_pass(world, base, 30.0, world.seed * 100 + 80 + 30 + 1, True)
     scores = score(rec, range_recording(rec, calibration, True), 0.0, 40.0, world, True, True)

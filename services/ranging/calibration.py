@@ -133,6 +133,7 @@ class AntennaCalibration:
     ensemble: tuple[GroundHypothesis, ...] = ()  # every explanation of the recordings that fits (may be empty)
     separable: bool = True  # False: the recordings could not tell the slope from the ground
     calibrated: bool = True  # False: nothing measured this antenna's offset slope (see model.UNCALIBRATED_...)
+    distances_m: tuple[float, ...] = ()  # the recordings' distances (where the fitted slope holds its ground)
 
 
 @dataclass(frozen=True)
@@ -154,6 +155,7 @@ class OffsetCalibration:
     residual_fresnel_rad: float | None = None
     separable: bool = True  # False: the recordings cannot tell the slope from the ground
     ensemble: tuple[GroundHypothesis, ...] = ()  # the (tag height, ground, slope) sets that fit as well
+    distances_m: tuple[float, ...] = ()  # the recordings' distances
 
     def for_ranging(self) -> AntennaCalibration:
         return AntennaCalibration(
@@ -163,6 +165,7 @@ class OffsetCalibration:
             self.ground_permittivity,
             self.ensemble,
             self.separable,
+            distances_m=self.distances_m,
         )
 
 
@@ -444,6 +447,7 @@ def calibrate(
         residual_fresnel_rad=residual_fresnel,
         separable=separable,
         ensemble=ensemble,
+        distances_m=(float(distance_m), *(float(d) for _, d in more)),
     )
 
 
@@ -475,6 +479,7 @@ def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
             value.get("ground_permittivity"),
             tuple(GroundHypothesis(**member) for member in value.get("ensemble", ())),
             value.get("separable", True),
+            distances_m=tuple(value.get("distances_m", ())),
         )
         for key, value in entries.items()
     }

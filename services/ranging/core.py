@@ -273,6 +273,7 @@ class RangingCore(CoreBase):
                 ground=ground or self.multifreq.ground,
                 ground_ensemble=ensemble or self.multifreq.ground_ensemble,
                 ground_separable=cal.separable,
+                calibration_distances_m=cal.distances_m,
                 offset_slope_sigma_rad_per_hz=0.0 if cal.calibrated else UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ,
                 rssi_at_1m_dbm=self.multifreq.rssi_at_1m_dbm if cal.rssi_at_1m_dbm is None else cal.rssi_at_1m_dbm,
             )

@@ -63,6 +63,7 @@ class MultiFreqParams:
     # what else explains the calibration as well; the stopped-tag solver marginalizes over it
     ground_ensemble: tuple[GroundMember, ...] = ()
     ground_separable: bool = True  # False: the calibration could not tell its ground from its slope
+    calibration_distances_m: tuple[float, ...] = ()  # where that calibration's recordings were made
     # what is known of the offset slope m beyond its value: 0 when calibrated, else the spread of
     # readers and cables (UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ), counted in every sigma as range
     offset_slope_sigma_rad_per_hz: float = 0.0

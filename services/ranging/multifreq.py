@@ -28,7 +28,7 @@ from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
 from rfidnav.services.ranging.model import GroundMember, K, MotionPrior, MultiFreqParams, MultiFreqResult
 from rfidnav.services.ranging.multipath import GroundPath
 from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
-from rfidnav.services.ranging.static_solver import UNSEPARATED_GROUND_SHARE, StaticRanger, excess_path_m
+from rfidnav.services.ranging.static_solver import StaticRanger, unseparated_ground_sigma_m
 from rfidnav.services.ranging.stillness import StillnessDetector
 from rfidnav.services.ranging.tracker import Geometry, PhaseTracker, TrackerParams, doppler_to_radial_mps
 
@@ -212,7 +212,7 @@ class MultiFreqEstimator:
             # stopped tag (see the stopped-tag solver)
             first = self.params.ground_ensemble[0].ground if self.params.ground_ensemble else ground
             assert first is not None
-            excess = UNSEPARATED_GROUND_SHARE * excess_path_m(self.params.ground_ensemble, first, result.range_m)
+            excess = unseparated_ground_sigma_m(self.params, first, result.range_m)
             sigma = max(sigma, excess)
             if along_sigma is not None and result.along_m is not None:
                 # a range error dr is an along-road error dr r / |u| (capped near closest approach)

@@ -162,8 +162,8 @@ class StaticRanger:
                 # 6.7 m up) was ranged 2.3 m short by all of them alike, sigma 0.28 m, flagged ok.
                 # The reflection's excess path bounds what an unknown ground of |Gamma| <= 0.5
                 # can do to the apparent range.
-                excess = excess_path_m(self.params.ground_ensemble, ground, r0)
-                var = max(var, (UNSEPARATED_GROUND_SHARE * excess) ** 2)
+                floor = unseparated_ground_sigma_m(self.params, ground, r0)
+                var = max(var, floor**2)
         var += self.params.slope_range_sigma_m**2  # an uncalibrated offset slope is a range bias
         warming = f.size < self.params.min_channels
         if warming or ambiguous:
@@ -195,6 +195,17 @@ def excess_path_m(members: tuple[GroundMember, ...], ground: GroundPath, range_m
     total = sum(w for _, w in paths) or 1.0
     r = max(range_m, 1e-3)
     return sum(w * (math.sqrt(r * r + 4.0 * g.antenna_height_m * g.tag_height_m) - r) for g, w in paths) / total
+
+
+def unseparated_ground_sigma_m(params: MultiFreqParams, ground: GroundPath, range_m: float) -> float:
+    """After a calibration that could not tell ground from slope, what the unknown ground can do
+    to a range: at the range itself (the reflection's excess path there), and through the slope,
+    which absorbed whatever the ground did at the calibration's own distance (a departing pass at
+    27 m, where the excess is 0.19 m, was ranged 2.0 m long with sigma 0.68 m, flagged ok: its
+    slope was fitted at 10 m, where the excess is 0.51 m and the ground strong)."""
+    here = excess_path_m(params.ground_ensemble, ground, range_m)
+    there = max((excess_path_m(params.ground_ensemble, ground, d) for d in params.calibration_distances_m), default=0.0)
+    return UNSEPARATED_GROUND_SHARE * math.hypot(here, there)
 
 
 class Peak(NamedTuple):
