@@ -40,6 +40,27 @@ class ErrorStats:
 
 
 @dataclass
+class BumperStats:
+    """One vehicle's bumper reader, from the attempts its gateway reported (``read_attempt``)
+    and, in a simulation, the tags the simulator says it passed."""
+
+    attempts: int = 0
+    attempts_read: int = 0
+    planned: int = 0
+    planned_read: int = 0
+    tags_read: int = 0
+    tags_passed: int | None = None
+
+    @property
+    def success(self) -> float | None:
+        return self.attempts_read / self.attempts if self.attempts else None
+
+    @property
+    def planned_success(self) -> float | None:
+        return self.planned_read / self.planned if self.planned else None
+
+
+@dataclass
 class RunReport:
     messages: Counter = field(default_factory=Counter)
     rejected: dict[str, dict[str, int]] = field(default_factory=dict)
@@ -50,6 +71,7 @@ class RunReport:
     lane_s: ErrorStats | None = None
     lane_correct: float | None = None
     lane_within_bound: float | None = None
+    bumper: dict[str, BumperStats] = field(default_factory=dict)
     sim_finished: bool = False
 
     def as_dict(self) -> dict[str, Any]:
@@ -66,6 +88,7 @@ class RunReport:
             "lane_s": stats(self.lane_s),
             "lane_correct": self.lane_correct,
             "lane_within_bound": self.lane_within_bound,
+            "bumper": {v: b.__dict__ for v, b in self.bumper.items()},
             "sim_finished": self.sim_finished,
         }
 
@@ -156,10 +179,19 @@ def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
     report = RunReport()
     by_topic: dict[str, list[dict[str, Any]]] = defaultdict(list)
     health: dict[str, dict[str, Any]] = {}
+    tags_read: dict[str, set[str]] = defaultdict(set)
     for name, message in records:
         report.messages[name] += 1
         if name in ("truth", "range", "track", "lane_position"):
             by_topic[name].append(message)
+        elif name == "read_attempt":
+            bumper = report.bumper.setdefault(message["vehicle_id"], BumperStats())
+            read = bool(message.get("epcs"))
+            bumper.attempts += 1
+            bumper.attempts_read += read
+            bumper.planned += bool(message.get("planned"))
+            bumper.planned_read += bool(message.get("planned")) and read
+            tags_read[message["vehicle_id"]].update(message.get("epcs", []))
         elif name == "health":
             health[f"{message['service']}/{message['instance']}"] = message
         elif name == "sim_status" and message.get("finished"):
@@ -167,6 +199,13 @@ def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
     for who, h in sorted(health.items()):
         report.rejected[who] = dict(h.get("rejected", {}))
         report.dropped[who] = int(h.get("dropped", 0))
+        if who.startswith("sim/"):
+            for key, value in h.get("detail", {}).items():
+                vehicle, _, what = key.partition(".")
+                if what == "bumper_tags_passed" and vehicle in report.bumper:
+                    report.bumper[vehicle].tags_passed = int(value)
+    for vehicle, epcs in tags_read.items():
+        report.bumper[vehicle].tags_read = len(epcs)
     truth = Truth(by_topic["truth"])
 
     range_errors: dict[str, list[float]] = defaultdict(list)

@@ -33,7 +33,15 @@ from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, ROOT, TOPICS, VERSION, t
 from rfidnav.services.common.config import LoadedProfile
 
 BACKOFFICE = "backoffice"
-VEHICLE_TOPICS = ("odometry", "velocity", "bumper_tag_read", "read_command", "lane_position", "tag_memory_write")
+VEHICLE_TOPICS = (
+    "odometry",
+    "velocity",
+    "bumper_tag_read",
+    "read_command",
+    "read_attempt",
+    "lane_position",
+    "tag_memory_write",
+)
 RSU_TOPICS = ("rsu_tag_read", "range", "track", "location_fix", "scene", "frame_transform")
 PUBLISH = ["put", "delete", "liveliness_token", "declare_queryable", "reply"]
 # Declaring interest is allowed anywhere in the site (the recorder subscribes to all of it, a back

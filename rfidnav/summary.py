@@ -93,6 +93,12 @@ def render(report: RunReport, console: Console) -> None:
         f"lane positions within their error bound {pct(report.lane_within_bound)}; "
         f"scenario finished: {'yes' if report.sim_finished else 'no'}"
     )
+    for vehicle, bumper in sorted(report.bumper.items()):
+        passed = f" of {bumper.tags_passed} passed" if bumper.tags_passed is not None else ""
+        console.print(
+            f"bumper reader {vehicle}: {bumper.attempts} attempts, {pct(bumper.success)} read a tag "
+            f"(planned {pct(bumper.planned_success)}); {bumper.tags_read} tags read{passed}"
+        )
 
 
 def print_summary(path: str | Path, *more: str | Path) -> RunReport:

@@ -199,6 +199,27 @@ class ReadCommand(Message):
     attempt_spacing_m: float = Field(ge=0.0)
     attempt_times_s: list[float] = Field(default_factory=list, max_length=64)
     target_epc: str | None = Field(None, pattern=EPC_PATTERN, description="the map tag the plan aims at")
+    attempt_period_s: float | None = Field(
+        None, gt=0.0, le=3600.0, description="a search's attempt spacing as time at the current speed"
+    )
+    attempt_duration_s: float | None = Field(
+        None, gt=0.0, le=10.0, description="how long one attempt keeps the reader inventorying (eq. 17's T)"
+    )
+
+
+class ReadAttempt(Message):
+    """One read attempt the bumper reader made (a timed ROSpec that ran), as its gateway saw it:
+    when it started on the common time base, how long it ran, and the tags it read (none: the
+    attempt failed). Planned attempts and search attempts alike."""
+
+    SCHEMA_NAME: ClassVar[str] = "rfidnav.ReadAttempt"
+    vehicle_id: str
+    reader_id: str
+    time_s: float = Field(ge=-MAX_TIME_S, le=MAX_TIME_S, description="the attempt's start")
+    duration_s: float = Field(ge=0.0, le=3600.0)
+    epcs: list[str] = Field(default_factory=list, max_length=64, description="tags read during the attempt")
+    planned: bool = Field(description="part of a plan aimed at a map tag (false: a search attempt)")
+    target_epc: str | None = Field(None, pattern=EPC_PATTERN)
 
 
 class ServiceHealth(Message):
@@ -465,6 +486,7 @@ ALL_MODELS: tuple[type[BaseModel], ...] = (
     FusedTrack,
     LanePosition,
     ReadCommand,
+    ReadAttempt,
     ServiceHealth,
     InputJournal,
     VehicleTruth,

@@ -136,6 +136,16 @@ TOPICS: tuple[Topic, ...] = (
         across_hosts="block",
     ),
     Topic(
+        "read_attempt",
+        _P + "/vehicle/{vehicle}/bumper/read_attempt",
+        m.ReadAttempt,
+        40.0,
+        True,
+        "every read attempt the bumper reader made and what it read (from the reader's own ROSpec events)",
+        priority="data_high",
+        across_hosts="drop",
+    ),
+    Topic(
         "lane_position",
         _P + "/vehicle/{vehicle}/lane_position",
         m.LanePosition,

@@ -158,7 +158,7 @@ def _gateway(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
         for vehicle_id in _vehicles(profile, vehicle):
             reader = bumper_reader_id(vehicle_id)
             readers[reader] = ReaderBinding(reader, "vehicle", vehicle_id, FCC_HOP_TABLE_HZ, frozenset({1}))
-    return ReaderGatewayCore(readers=readers)
+    return ReaderGatewayCore(readers=readers, attempt_duration_s=site.bumper_reader.attempt_time_s)
 
 
 def _host_roles(profile: LoadedProfile) -> set[str]:
@@ -271,8 +271,8 @@ SERVICES: dict[str, ServiceEntry] = {
         ServiceEntry(
             "reader_gateway",
             "rfidnav.services.reader_gateway.main",
-            ("sim_reader_raw",),
-            ("rsu_tag_read", "bumper_tag_read"),
+            ("sim_reader_raw", "read_command"),
+            ("rsu_tag_read", "bumper_tag_read", "read_attempt"),
             ("rsu", "vehicle"),
             "reader link (LLRP, or the sim air interface) -> tag reads in physical units",
             ReaderGatewayOptions,
@@ -321,7 +321,7 @@ SERVICES: dict[str, ServiceEntry] = {
         ServiceEntry(
             "lane_positioning",
             "rfidnav.services.lane_positioning.main",
-            ("bumper_tag_read", "odometry", "track"),
+            ("bumper_tag_read", "odometry", "track", "read_attempt"),
             ("lane_position", "read_command"),
             ("vehicle",),
             "RFID-ANS lane-level position on the vehicle",

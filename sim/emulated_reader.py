@@ -9,11 +9,14 @@ drives it message by message. It follows LLRP 1.0.1 for what a client may ask of
   properties and configuration, RO and access report specs, event notification states,
   keepalive, GPI and GPO state, events-and-reports, the configuration state value;
 - ROSpecs: Disabled / Inactive / Active, priority preemption, start triggers Null, Immediate,
-  Periodic and GPI, stop triggers Null, Duration and GPI-with-timeout, one AISpec with stop
+  Periodic (with or without a UTCTimestamp, started on time however late the loop notices) and
+  GPI, stop triggers Null, Duration and GPI-with-timeout, one AISpec with stop
   triggers Null, Duration, GPI-with-timeout and tag observation; reports upon N tags or at the
   end of the AISpec / ROSpec, or held for GET_REPORT; ROSpec and AISpec events when enabled;
 - AccessSpecs with a C1G2Read (target-tag matching on the EPC bank, operation-count stop);
-- the right LLRPStatus code for every refusal, each refusal logged and counted by reason.
+- the right LLRPStatus code for every refusal, each refusal logged and counted by reason;
+- an optional air model for readers whose reads depend on when they run (a bumper reader's timed
+  attempts): asked, as each Duration-bounded ROSpec starts, what that run will singulate.
 
 The TCP shell (one client at a time, idle timeout, frame caps, keepalives) is
 ``rfidnav.sim.reader_emulator``.
@@ -24,6 +27,7 @@ from __future__ import annotations
 import binascii
 import logging
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
@@ -114,6 +118,7 @@ class RoSpec:
     start_kind: int = 0  # 0 Null, 1 Immediate, 2 Periodic, 3 GPI
     offset_ms: int = 0
     period_ms: int = 0
+    first_start_utc_us: int | None = None  # a periodic trigger's UTCTimestamp, if it has one
     start_gpi: GpiTrigger | None = None
     stop_kind: int = 0  # 0 Null, 1 Duration, 2 GPI with timeout
     stop_duration_ms: int = 0
@@ -130,6 +135,7 @@ class RoSpec:
     ai_started_us: int = 0
     next_start_us: int | None = None
     seen: set[str] = field(default_factory=set)
+    air_reads: list = field(default_factory=list)  # what the air model says this timed run singulates
     observations: int = 0
     attempts: int = 0
     last_new_us: int = 0
@@ -176,6 +182,9 @@ def _target_matches(target, epc: str) -> bool:
     return equal == match
 
 
+AirModel = Callable[[int, int], list]
+
+
 @dataclass
 class EmulatedReader:
     hop_table_hz: tuple[float, ...] = FCC_HOP_TABLE_HZ
@@ -201,6 +210,13 @@ class EmulatedReader:
     held_dropped: int = 0
     reads_offered: int = 0  # tag reads the air interface produced while connected
     reads_reported: int = 0  # of those, reads an active ROSpec took into its reports
+    # For readers whose reads depend on when they inventory (a bumper reader's attempts: a tag
+    # is read only if it stays in the read area for the whole run): (start, stop) reader time in
+    # microseconds -> the tag reads of a Duration-bounded ROSpec that runs then.
+    air: AirModel | None = None
+    reports_enabled: bool = False  # the client sent ENABLE_EVENTS_AND_REPORTS: it is listening
+    timed_runs: int = 0  # Duration-bounded ROSpec runs (a bumper reader's attempts)
+    timed_runs_cut: int = 0  # of those, runs stopped early that would have read a tag
     _config_state: int = 1
     _held: deque = field(default_factory=lambda: deque(maxlen=MAX_HELD_REPORTS))
     _pending: list[bytes] = field(default_factory=list)
@@ -242,9 +258,21 @@ class EmulatedReader:
     def keepalive(self) -> bytes:
         return llrp.encode_message(Message(Msg.KEEPALIVE, self._msg_id()))
 
+    def next_timer_us(self) -> int | None:
+        """When the next periodic start or Duration stop is due (the shell wakes for it)."""
+        due = [s.next_start_us for s in self.rospecs.values() if s.state == INACTIVE and s.next_start_us is not None]
+        due += [
+            s.started_us + s.stop_duration_ms * 1000
+            for s in self.rospecs.values()
+            if s.state == ACTIVE and s.stop_kind == 1
+        ]
+        return min(due, default=None)
+
     def handle(self, m: Message, now_us: int) -> list[bytes]:
         """One client message -> the frames a reader answers with (its response, then any reports
-        or events the request caused, such as a ROSpec starting or ending)."""
+        or events the request caused, such as a ROSpec starting or ending). Timers that fell due
+        before the message run first: the reader's clock does not wait for its loop."""
+        self._run_timers(now_us)
         try:
             answer = self._answer(m, now_us)
         except Refused as refusal:
@@ -268,7 +296,7 @@ class EmulatedReader:
     def advance(self, now_us: int, reads: list) -> list[bytes]:
         """Time passes to ``now_us`` and the antennas singulated ``reads`` (tag reads with the
         tag's whole user memory): triggers fire, reads go into reports, due reports go out."""
-        self._fire_periodic(now_us)
+        self._run_timers(now_us)
         spec = self._active()
         self.reads_offered += len(reads)
         if spec is not None:
@@ -345,6 +373,7 @@ class EmulatedReader:
             self._flush_held()
             return None  # the answer is the RO_ACCESS_REPORT itself
         if kind == Msg.ENABLE_EVENTS_AND_REPORTS:
+            self.reports_enabled = True
             return None  # no response is defined for it
         if kind == Msg.CLOSE_CONNECTION:
             for spec in self.rospecs.values():
@@ -551,6 +580,8 @@ class EmulatedReader:
             if not isinstance(periodic, Param):
                 raise Refused(Status.MISSING_PARAMETER, "a periodic start trigger needs a PeriodicTriggerValue")
             spec.offset_ms, spec.period_ms = periodic.fields
+            utc = periodic.find(P.UTC_TIMESTAMP)
+            spec.first_start_utc_us = utc.fields[0] if isinstance(utc, Param) else None
         elif spec.start_kind == 3:
             spec.start_gpi = self._gpi(start, "start trigger")
         spec.stop_kind, spec.stop_duration_ms = stop.fields
@@ -623,7 +654,7 @@ class EmulatedReader:
                 if spec.start_kind == 1:
                     self._start(spec, now_us)
                 elif spec.start_kind == 2:
-                    spec.next_start_us = now_us + spec.offset_ms * 1000
+                    spec.next_start_us = self._first_periodic_start(spec, now_us)
         elif kind == Msg.START_ROSPEC:
             if spec.state == DISABLED:
                 raise Refused(Status.FIELD_ERROR, f"ROSpec {spec.spec_id} is disabled")
@@ -658,20 +689,66 @@ class EmulatedReader:
         spec.state = ACTIVE
         spec.started_us = now_us
         self._begin_aispec(spec, now_us)
+        if spec.stop_kind == 1:
+            self.timed_runs += 1
+            if self.air is not None:
+                spec.air_reads = list(self.air(now_us, now_us + spec.stop_duration_ms * 1000))
         self._event(now_us, Param(P.ROSPEC_EVENT, (0, spec.spec_id, 0)), Event.ROSPEC)
 
     def _end(self, spec: RoSpec, now_us: int, preempted_by: int = 0) -> None:
         spec.state = INACTIVE
+        if spec.air_reads:  # stopped or preempted before its end: what it would have read is lost
+            self.timed_runs_cut += 1
+            spec.air_reads = []
         report = spec.report or self.report_spec
         if report.trigger in (1, 2):
             self._flush(report)
         self._event(now_us, Param(P.ROSPEC_EVENT, (2 if preempted_by else 1, spec.spec_id, preempted_by)), Event.ROSPEC)
 
-    def _fire_periodic(self, now_us: int) -> None:
-        for spec in list(self.rospecs.values()):
-            if spec.state == INACTIVE and spec.next_start_us is not None and now_us >= spec.next_start_us:
-                spec.next_start_us = now_us + spec.period_ms * 1000 if spec.period_ms else None
-                self._start(spec, now_us)
+    @staticmethod
+    def _first_periodic_start(spec: RoSpec, now_us: int) -> int | None:
+        """(UTCTimestamp, or the time of enabling) + Offset; a start already past is the next
+        one of the period still to come, or, with no period, at once."""
+        first = (spec.first_start_utc_us if spec.first_start_utc_us is not None else now_us) + spec.offset_ms * 1000
+        if first < now_us and spec.period_ms:
+            missed = -(-(now_us - first) // (spec.period_ms * 1000))
+            first += missed * spec.period_ms * 1000
+        return max(first, now_us) if spec.period_ms == 0 else first
+
+    def _run_timers(self, now_us: int) -> None:
+        """Periodic starts and Duration stops due by ``now_us``, each at its own time and in time
+        order: a reader runs them on its own timer, however late the emulator's loop looks."""
+        for _ in range(10_000):  # bounded: a long stall of the loop cannot spin it for ever
+            active = self._active()
+            stop_at = (
+                active.started_us + active.stop_duration_ms * 1000
+                if active is not None and active.stop_kind == 1
+                else None
+            )
+            waiting = [s for s in self.rospecs.values() if s.state == INACTIVE and s.next_start_us is not None]
+            starter = min(waiting, key=lambda s: (s.next_start_us, s.priority), default=None)
+            start_at = starter.next_start_us if starter is not None else None
+            if active is not None and stop_at is not None and stop_at <= now_us:
+                if start_at is None or stop_at <= start_at:
+                    self._observe_air(active, stop_at)
+                    if active.state == ACTIVE:
+                        self._end(active, stop_at)
+                    continue
+            if starter is None or start_at is None or start_at > now_us:
+                return
+            period_us = starter.period_ms * 1000
+            starter.next_start_us = start_at + period_us if period_us else None
+            self._start(starter, start_at)
+
+    def _observe_air(self, spec: RoSpec, now_us: int) -> None:
+        """The reads the air model gave this timed run, reported as it ends."""
+        reads, spec.air_reads = spec.air_reads, []
+        for r in reads:
+            self._observe(spec, r, now_us)
+            if self._observation_done(spec):
+                self._aispec_done(spec, r.first_seen_us)
+                if spec.state != ACTIVE:
+                    return
 
     def _check_stops(self, spec: RoSpec, now_us: int) -> None:
         """Time-based stops: the ROSpec's, then its AISpec's."""

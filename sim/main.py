@@ -1,13 +1,17 @@
 """Zenoh shell of the simulator: steps the world, paced against the wall clock.
 
 ``--speed`` is simulated seconds per wall second (0: as fast as it can). What the services send
-to hardware (tag-memory writes, read commands) is applied between steps.
+to hardware (tag-memory writes; read commands when the readers are not LLRP) is applied between
+steps. With the LLRP link every reader, the bumper readers included, is an emulated LLRP reader:
+the vehicles' gateways turn read commands into the readers' own timed ROSpecs, and each attempt
+asks the world, under a lock, what it reads.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import threading
 import time
 from dataclasses import replace
 
@@ -26,7 +30,10 @@ class _SimCounters(CoreBase):
         self.world = world
 
     def diagnostics(self) -> dict[str, float | int | str]:
-        return {
+        passed: dict[str, float | int | str] = {
+            f"{vehicle}.bumper_tags_passed": n for vehicle, n in self.world.bumper_tags_passed_by.items()
+        }
+        return passed | {
             "sim_time_s": round(self.world.time_s, 3),
             "duration_s": self.world.scenario.duration_s,
             "reads_generated": self.world.reads_generated,
@@ -51,11 +58,20 @@ class Emulators:
     """One emulated LLRP reader per simulated reader, served from a background asyncio thread.
     Reader time is the simulation clock, so reports carry sim time like the rest of the bus."""
 
-    def __init__(self, endpoints: dict[str, tuple[str, int, int]], world: World):
+    def __init__(self, endpoints: dict[str, tuple[str, int, int]], world: World, world_lock: threading.Lock):
         import asyncio
-        import threading
 
+        from rfidnav.schemas.site import bumper_reader_id
         from rfidnav.sim.reader_emulator import EmulatedReader, EmulatorServer, QueueTagSource, serve
+
+        bumpers = {bumper_reader_id(vehicle_id): vehicle_id for vehicle_id in world.vehicles}
+
+        def air_of(vehicle_id: str):
+            def attempt(start_us: int, stop_us: int) -> list:
+                with world_lock:
+                    return world.bumper_attempt(vehicle_id, start_us / 1e6, (stop_us - start_us) / 1e6)
+
+            return attempt
 
         self.sources = {reader_id: QueueTagSource() for reader_id in endpoints}
         self.states: dict[str, list[EmulatedReader]] = {reader_id: [] for reader_id in endpoints}
@@ -65,9 +81,11 @@ class Emulators:
 
         async def start() -> None:
             for reader_id, (host, port, _) in endpoints.items():
+                vehicle = bumpers.get(reader_id)
+                air = None if vehicle is None else air_of(vehicle)
 
-                def factory(states=self.states[reader_id]) -> EmulatedReader:
-                    states.append(EmulatedReader())
+                def factory(states=self.states[reader_id], air=air) -> EmulatedReader:
+                    states.append(EmulatedReader(air=air))
                     return states[-1]
 
                 self.servers.append(
@@ -93,10 +111,11 @@ class Emulators:
         log.info("sim: LLRP readers on %s", ", ".join(f"{r}@{h}:{p}" for r, (h, p, _) in endpoints.items()))
 
     def wait_until_inventorying(self, timeout_s: float) -> bool:
-        """True once every reader has a client whose ROSpec is running (a gateway is listening)."""
+        """True once every reader has a client that is listening for its reports (an RSU
+        reader's ROSpec runs; a bumper reader waits for its first read command)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if all(any(s.running is not None for s in states) for states in self.states.values()):
+            if all(any(s.running is not None or s.reports_enabled for s in states) for states in self.states.values()):
                 return True
             time.sleep(0.05)
         return False
@@ -107,8 +126,11 @@ class Emulators:
         for reader_id, states in self.states.items():
             offered = sum(s.reads_offered for s in states)
             reported = sum(s.reads_reported for s in states)
-            log.info("sim: reader %s: %d connection(s), %d reads while connected, %d reported, %d dropped unsent",
-                     reader_id, len(states), offered, reported, self.sources[reader_id].dropped)  # fmt: skip
+            attempts = sum(s.timed_runs for s in states)
+            cut = sum(s.timed_runs_cut for s in states)
+            log.info("sim: reader %s: %d connection(s), %d reads while connected, %d reported, %d dropped unsent%s",
+                     reader_id, len(states), offered, reported, self.sources[reader_id].dropped,
+                     f", {attempts} timed attempts ({cut} with a read cut short)" if attempts else "")  # fmt: skip
 
         async def shutdown() -> None:
             for server in self.servers:
@@ -124,8 +146,8 @@ class Emulators:
         self.thread.join(timeout=2)
 
 
-def start_emulators(profile, port_base: int, world: World) -> Emulators:
-    return Emulators(reader_endpoints(profile, port_base), world)
+def start_emulators(profile, port_base: int, world: World, world_lock: threading.Lock) -> Emulators:
+    return Emulators(reader_endpoints(profile, port_base), world, world_lock)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -151,14 +173,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.duration:
         scenario = scenario.model_copy(update={"duration_s": args.duration})
     speed = args.speed if args.speed is not None else service_options(profile, "sim", SimOptions).speed
-    world = World(profile.site, scenario, args.seed)
+    over_llrp = (args.link or reader_link(profile)) == "llrp"
+    world = World(profile.site, scenario, args.seed, bumper_over_llrp=over_llrp)
+    world_lock = threading.Lock()  # the emulators' threads ask the world what an attempt reads
     counters = _SimCounters(world)
-    emulators = (
-        start_emulators(profile, args.llrp_port_base, world) if (args.link or reader_link(profile)) == "llrp" else None
-    )
+    emulators = start_emulators(profile, args.llrp_port_base, world, world_lock) if over_llrp else None
+    # over LLRP the read commands are the vehicles' gateways' to carry out, not the world's
+    inputs = tuple(t for t in SERVICES["sim"].inputs if not (over_llrp and t == "read_command"))
 
     try:
-        with ServiceShell(ctx, counters, SERVICES["sim"].inputs) as shell:
+        with ServiceShell(ctx, counters, inputs) as shell:
             time.sleep(args.start_delay)
             if emulators is not None and not emulators.wait_until_inventorying(args.wait_for_readers):
                 log.warning(
@@ -172,9 +196,11 @@ def main(argv: list[str] | None = None) -> int:
                 while item is not None:
                     accepted = shell.accept(item)
                     if accepted is not None:
-                        shell.guarded(item.key, world.apply, accepted[1])
+                        with world_lock:
+                            shell.guarded(item.key, world.apply, accepted[1])
                     item = shell.next_input()
-                outputs = world.step()
+                with world_lock:
+                    outputs = world.step()
                 if emulators is not None:  # the readers' air interface goes out as LLRP over TCP
                     for output in outputs:
                         if isinstance(output.message, SimReaderReport):

@@ -212,7 +212,13 @@ async def serve_connection(
         nonlocal reason
         last_keepalive = time.monotonic()
         while not closing.is_set():
-            await asyncio.sleep(limits.report_period_s)
+            # wake for the reader's next timer too (a timed attempt's start or end is an event
+            # the client waits for), never later than the report period
+            timer_us = state.next_timer_us()
+            wait_s = limits.report_period_s
+            if timer_us is not None:
+                wait_s = min(wait_s, max((timer_us - clock_us()) / 1e6, 0.001))
+            await asyncio.sleep(wait_s)
             now = time.monotonic()
             out = state.advance(clock_us(), source.take(clock_us()))
             if state.keepalive_ms and now - last_keepalive > state.keepalive_ms / 1000:

@@ -8,7 +8,7 @@ hardware would have produced (reader reports in reader units, odometry, ground t
 from __future__ import annotations
 
 import math
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,6 +44,7 @@ class VehicleState:
     speed_scale: float = 1.0
     tag_memory: list[int] = field(default_factory=lambda: [0] * velocity_block.WORDS)
     speed_history: deque = field(default_factory=lambda: deque(maxlen=200))
+    track_history: deque = field(default_factory=lambda: deque(maxlen=400))  # (t, s, lateral): ~2 s
     # bumper reader
     reading: bool = True
     attempt_spacing_m: float | None = None  # None: back-to-back attempts
@@ -71,8 +72,13 @@ class _RoadTag:
 
 
 class World:
-    def __init__(self, site: Site, scenario: Scenario, seed: int | None = None):
+    """``bumper_over_llrp``: the bumper readers are emulated LLRP readers run by the vehicles'
+    gateways, which decide when each attempt runs (``bumper_attempt`` answers what it reads);
+    otherwise the world runs the attempts itself from the read commands it is given."""
+
+    def __init__(self, site: Site, scenario: Scenario, seed: int | None = None, bumper_over_llrp: bool = False):
         self.site = site
+        self.bumper_over_llrp = bumper_over_llrp
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else seed
         self.rng = np.random.default_rng(self.seed)
@@ -113,6 +119,7 @@ class World:
         self.bumper_attempts = 0
         self.bumper_reads = 0
         self.bumper_tags_passed = 0
+        self.bumper_tags_passed_by: Counter[str] = Counter()  # per vehicle
         self.bumper_planned_attempts = 0
         self.bumper_planned_reads = 0
 
@@ -125,7 +132,7 @@ class World:
                 if len(vehicle.tag_memory) < end:
                     vehicle.tag_memory.extend([0] * (end - len(vehicle.tag_memory)))
                 vehicle.tag_memory[message.word_offset : end] = message.words
-        elif isinstance(message, ReadCommand):
+        elif isinstance(message, ReadCommand) and not self.bumper_over_llrp:
             vehicle = self.vehicles.get(message.vehicle_id)
             if vehicle is not None:
                 vehicle.reading = message.reading
@@ -153,8 +160,9 @@ class World:
             self._move(vehicle, dt)
         for rsu in self.site.rsus:
             self._roadside_reads(rsu, dt)
-        for vehicle in self.vehicles.values():
-            self._bumper_reads(vehicle)
+        if not self.bumper_over_llrp:
+            for vehicle in self.vehicles.values():
+                self._bumper_reads(vehicle)
         if self.time_s + 1e-9 >= self._next_report:
             self._next_report += self.scenario.report_interval_s
             outputs.extend(self._flush_reports())
@@ -202,7 +210,9 @@ class World:
             tag = self.road_tags[index]
             if tag.road_id == v.spec.road_id and abs(tag.lateral_m - v.lateral_m) <= half:
                 self.bumper_tags_passed += 1
+                self.bumper_tags_passed_by[v.spec.vehicle_id] += 1
         v.speed_history.append((self.time_s, speed))
+        v.track_history.append((self.time_s, v.s_m, v.lateral_m))
         from_lane = v.spec.lane
         v.lateral_m = road.lane(from_lane).center_offset_m
         for change in v.spec.lane_changes:
@@ -280,7 +290,7 @@ class World:
             while v.planned_attempts and v.planned_attempts[0] <= self.time_s + 1e-9:
                 v.planned_attempts.pop(0)
             self.bumper_planned_attempts += 1
-            read = self._attempt(v)
+            read = self._queue_attempt(v)
             if read is not None:
                 self.bumper_planned_reads += 1
             if read == v.plan_target:
@@ -294,38 +304,65 @@ class World:
         travel_during_attempt = v.speed_mps * design.attempt_time_s
         spacing = v.attempt_spacing_m if v.attempt_spacing_m else travel_during_attempt
         v.next_attempt_odometer_m = v.odometer_m + max(spacing, 1e-3)
-        self._attempt(v)
+        self._queue_attempt(v)
 
-    def _attempt(self, v: VehicleState) -> str | None:
-        """One attempt from now: the EPC it reads (reported when the attempt ends), or None."""
-        design = self.site.bumper_reader
-        attempt_time = design.attempt_time_s
-        travel_during_attempt = v.speed_mps * attempt_time
-        self.bumper_attempts += 1
+    def _queue_attempt(self, v: VehicleState) -> str | None:
+        """One attempt from now, run by the world: the EPC it reads (reported when the attempt
+        ends), or None."""
+        attempt_time = self.site.bumper_reader.attempt_time_s
         v.attempt_busy_until_s = self.time_s + attempt_time
-        rear, front, width = design.read_area
+        report = self._attempt(v, self.time_s, attempt_time, v.s_m, v.lateral_m, v.speed_mps)
+        if report is None:
+            return None
+        v.pending_reads.append((self.time_s + attempt_time, report))
+        return report.epc
+
+    def bumper_attempt(self, vehicle_id: str, start_s: float, duration_s: float) -> list[RawTagReport]:
+        """What vehicle ``vehicle_id``'s bumper reader reads in an attempt that its gateway ran
+        from ``start_s`` for ``duration_s`` (the emulated reader asks as the attempt starts, a
+        step or a few after the world passed that time, so the vehicle is put back where it was)."""
+        v = self.vehicles.get(vehicle_id)
+        if v is None or not v.track_history:
+            return []
+        times = np.fromiter((h[0] for h in v.track_history), float)
+        stations = np.fromiter((h[1] for h in v.track_history), float)
+        laterals = np.fromiter((h[2] for h in v.track_history), float)
+        s_m = float(np.interp(start_s, times, stations))
+        lateral_m = float(np.interp(start_s, times, laterals))
+        speed = _interp_speed(v.spec.speed_profile, start_s)
+        report = self._attempt(v, start_s, duration_s, s_m, lateral_m, speed)
+        return [] if report is None else [report]
+
+    def _attempt(
+        self, v: VehicleState, start_s: float, duration_s: float, s_m: float, lateral_m: float, speed_mps: float
+    ) -> RawTagReport | None:
+        """The air interface of one attempt: the tag in reach that stays in the read area for the
+        attempt's whole duration (eq. 17), if any."""
+        if speed_mps <= 0:
+            return None  # a stopped reader does not read (2.3), and the area's edges need motion
+        self.bumper_attempts += 1
+        rear, front, width = self.site.bumper_reader.read_area
+        travel_during_attempt = speed_mps * duration_s
         direction = self.site.road(v.spec.road_id).lane(v.lane).direction
-        lo = int(np.searchsorted(self._tag_s, v.s_m - 10.0))
-        hi = int(np.searchsorted(self._tag_s, v.s_m + 10.0))
+        lo = int(np.searchsorted(self._tag_s, s_m - 10.0))
+        hi = int(np.searchsorted(self._tag_s, s_m + 10.0))
         for index in range(lo, hi):
             tag = self.road_tags[index]
-            x = (tag.s_m - v.s_m) * direction
-            if tag.road_id != v.spec.road_id or abs(tag.lateral_m - v.lateral_m) > width / 2:
+            x = (tag.s_m - s_m) * direction
+            if tag.road_id != v.spec.road_id or abs(tag.lateral_m - lateral_m) > width / 2:
                 continue
             if rear + travel_during_attempt <= x <= front:
-                report = RawTagReport(
+                self.reads_generated += 1
+                self.bumper_reads += 1
+                v.last_read_epc = tag.epc
+                return RawTagReport(  # the design guarantees at most one tag in the read area
                     antenna_id=1,
                     epc=tag.epc,
-                    first_seen_us=int(round(self.time_s * 1e6)),
+                    first_seen_us=int(round(start_s * 1e6)),
                     channel_index=int(self.rng.integers(1, 51)),
                     phase_raw=int(self.rng.integers(0, 4096)),
                     rssi_centi_dbm=int(BUMPER_RSSI_DBM * 100),
                 )
-                v.pending_reads.append((self.time_s + attempt_time, report))
-                self.reads_generated += 1
-                self.bumper_reads += 1
-                v.last_read_epc = tag.epc
-                return tag.epc  # the design guarantees at most one tag in the read area
         return None
 
     def _flush_reports(self, final: bool = False) -> list[Output]:

@@ -16,6 +16,10 @@ knows where it is, it plans the attempts for the next tag of the map with the pa
 (``schedule.paper_offsets``, shared with the study: from the rear of +-(bound + E), D' apart, until
 the tag is read or its window has passed) and sends their start times. Reading stops when the
 vehicle is stopped (2.3), and a tag of another lane marks a lane change.
+
+The bumper reader's gateway reports every attempt it ran (``ReadAttempt``): those reports, not
+the plan, are what the attempt counts say; without them (the simulator's own air interface)
+only the planned attempts that fell due are counted.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel
 
-from rfidnav.schemas.messages import FusedTrack, LanePosition, ReadCommand, TagRead, VehicleOdometry
+from rfidnav.schemas.messages import FusedTrack, LanePosition, ReadAttempt, ReadCommand, TagRead, VehicleOdometry
 from rfidnav.schemas.road_tag import RoadTagError, decode_epc
 from rfidnav.schemas.site import Site, road_tag_map
 from rfidnav.services.common.core import CoreBase, Output
@@ -35,7 +39,7 @@ from rfidnav.services.lane_positioning.schedule import attempt_positions, paper_
 STOPPED_SPEED_MPS = 0.2
 DEAD_RECKONING_SCALE_ERROR = 0.02
 PUBLISH_INTERVAL_S = 0.1
-SPACING_CHANGE_TO_REPUBLISH = 0.1
+PERIOD_CHANGE_TO_REPUBLISH = 0.1  # a search's attempt period (D' / speed) that moved 10 % is re-sent
 LANE_CHANGE_MEMORY_S = 5.0
 MAX_PLANNED_ATTEMPTS = 32
 REPLAN_SHIFT_S = 0.002  # a plan whose attempt times moved less than this is not sent again
@@ -64,9 +68,10 @@ class _VehicleState:
     lane_change_time_s: float = -math.inf
     last_publish_s: float = -math.inf
     reading: bool | None = None
-    spacing_m: float = 0.0
+    period_s: float = 0.0
     plan_target: str | None = None
     plan_times: list[float] = field(default_factory=list)
+    passed_target: str | None = None  # the last target whose window passed unread: never planned again
     plan_counted_s: float = -math.inf  # planned attempts up to this time are counted as made
 
 
@@ -81,6 +86,10 @@ class LanePositioningCore(CoreBase):
     planned_attempts_made: int = 0
     plans_sent: int = 0
     tags_missed: int = 0
+    attempts_reported: int = 0  # attempts the bumper reader says it ran
+    attempts_read: int = 0  # of those, attempts that read a tag
+    planned_attempts_reported: int = 0
+    planned_attempts_read: int = 0
     _state: dict[str, _VehicleState] = field(default_factory=dict, init=False)
     _tags: dict[str, tuple[int, int, float]] = field(default_factory=dict, init=False)
     _lane_tags: dict[tuple[int, int], list[tuple[float, str]]] = field(default_factory=dict, init=False)
@@ -105,6 +114,12 @@ class LanePositioningCore(CoreBase):
             return self._on_odometry(vehicle, state, message)
         if isinstance(message, TagRead):
             return self._on_road_tag(vehicle, state, message)
+        if isinstance(message, ReadAttempt):
+            self.attempts_reported += 1
+            self.attempts_read += bool(message.epcs)
+            self.planned_attempts_reported += message.planned
+            self.planned_attempts_read += message.planned and bool(message.epcs)
+            return []
         return self.reject("unexpected_topic", topic)
 
     def _advance(self, state: _VehicleState, time_s: float) -> None:
@@ -135,9 +150,12 @@ class LanePositioningCore(CoreBase):
         reading = abs(state.speed_mps) > STOPPED_SPEED_MPS
         l_success, _ = success_strip(self.site, state.speed_mps)
         spacing = 0.9 * l_success if reading else 0.0  # D' = 0.9 * L_success
+        period = spacing / abs(state.speed_mps) if reading else 0.0
         now = state.time_s or 0.0
         self._count_due(state, now)
         target, times = self._plan(state, l_success) if reading else (None, [])
+        if target is not None and target == state.plan_target and not times:
+            return []  # its last attempt is under way: the plan holds until that attempt ends
         moved = len(times) != len(state.plan_times) or any(
             abs(a - b) > REPLAN_SHIFT_S for a, b in zip(times, state.plan_times)
         )
@@ -146,7 +164,7 @@ class LanePositioningCore(CoreBase):
             or (
                 not times
                 and reading
-                and abs(spacing - state.spacing_m) > SPACING_CHANGE_TO_REPUBLISH * max(state.spacing_m, 1e-6)
+                and abs(period - state.period_s) > PERIOD_CHANGE_TO_REPUBLISH * max(state.period_s, 1e-6)
             )
             or target != state.plan_target
             or moved
@@ -155,7 +173,8 @@ class LanePositioningCore(CoreBase):
             return []
         if state.plan_target is not None and target != state.plan_target and state.plan_target != state.last_tag_epc:
             self.tags_missed += 1  # its window passed without a read
-        state.reading, state.spacing_m = reading, spacing
+            state.passed_target = state.plan_target
+        state.reading, state.period_s = reading, period
         state.plan_target, state.plan_times = target, times
         self.plans_sent += bool(times)
         return [
@@ -169,6 +188,8 @@ class LanePositioningCore(CoreBase):
                     attempt_spacing_m=spacing,
                     attempt_times_s=times,
                     target_epc=target,
+                    attempt_period_s=period if reading and period > 0 else None,
+                    attempt_duration_s=self.site.bumper_reader.attempt_time_s,
                 ),
             )
         ]
@@ -191,18 +212,25 @@ class LanePositioningCore(CoreBase):
             return None, []
         rear, front, _ = self.site.bumper_reader.read_area
         direction = self._lane_direction(state)
-        uncertainty = min(state.bound_m, front - rear)  # beyond a read area the search covers it anyway
-        first, step, count = paper_offsets(l_success, self._survey_error_m, uncertainty)
-        offsets = float(first) + float(step) * np.arange(min(int(count), MAX_PLANNED_ATTEMPTS))
+        attempt_s = self.site.bumper_reader.attempt_time_s
         ordered = tags if direction > 0 else tags[::-1]
+        behind_m = (front - rear) + self._survey_error_m + 1.0  # no plan reaches a tag further behind
         for s_tag, epc in ordered:
-            if epc == state.last_tag_epc or (s_tag - state.s_m) * direction < rear:
+            if epc in (state.last_tag_epc, state.passed_target) or (s_tag - state.s_m) * direction < rear - behind_m:
                 continue
+            # the bound the vehicle will have when it reaches the tag (dead reckoning grows it on
+            # the way), so that the plan does not creep rearward with every speed report
+            at_tag = state.bound_m + abs(s_tag - state.s_m) * DEAD_RECKONING_SCALE_ERROR
+            uncertainty = min(at_tag, front - rear)  # beyond a read area the search covers it anyway
+            first, step, count = paper_offsets(l_success, self._survey_error_m, uncertainty)
+            offsets = float(first) + float(step) * np.arange(min(int(count), MAX_PLANNED_ATTEMPTS))
             starts = attempt_positions(s_tag, direction, front, offsets)
             times = state.time_s + (starts - state.s_m) * direction / speed
-            upcoming = [round(float(t), 6) for t in times if t >= state.time_s]
-            if upcoming:
-                return epc, upcoming
+            last = max(times[-1], state.plan_times[-1]) if epc == state.plan_target and state.plan_times else times[-1]
+            if last + attempt_s < state.time_s:
+                continue  # its window has passed (by the plan the reader was given, if it is the target)
+            # (empty while the last attempt is under way: the target stays until it has ended)
+            return epc, [round(float(t), 6) for t in times if t >= state.time_s]
         return None, []
 
     def _on_road_tag(self, vehicle: str, state: _VehicleState, read: TagRead) -> list[Output]:
@@ -225,6 +253,9 @@ class LanePositioningCore(CoreBase):
             s_tag, _ = road.from_geodetic(tag.latitude_deg, tag.longitude_deg)
             extra_bound += 1.9
         self._advance(state, read.time_s)
+        if read.epc == state.passed_target:
+            self.tags_missed -= 1  # its read was on the way when the window was judged passed
+            state.passed_target = None
         l_success, centre = success_strip(self.site, state.speed_mps)
         direction = road.lane(tag.lane).direction
         if state.lane is not None and state.road_id == tag.road_id and state.lane != tag.lane:
@@ -286,6 +317,10 @@ class LanePositioningCore(CoreBase):
             "planned_attempts_made": self.planned_attempts_made,
             "plans_sent": self.plans_sent,
             "tags_missed": self.tags_missed,
+            "attempts_reported": self.attempts_reported,
+            "attempts_read": self.attempts_read,
+            "planned_attempts_reported": self.planned_attempts_reported,
+            "planned_attempts_read": self.planned_attempts_read,
             "error_bound_max_m": round(max(bounds), 3) if bounds else -1.0,
             "vehicles": len(self._state),
         }

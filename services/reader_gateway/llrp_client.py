@@ -8,6 +8,12 @@ Then: reports go to ``on_reports``, KEEPALIVEs are answered, silence longer than
 ``silence_timeout_s`` or a malformed frame resets the connection, and it reconnects with
 exponential backoff, re-applying the configuration. Optional steps that a reader refuses are
 warnings (see ../shared/notes/llrp.md "Real readers differ").
+
+A bumper reader (``timed_attempts``) gets no inventory ROSpec: it waits for an ``AttemptPlan``
+(``set_plan``, from the loop's thread) and runs it as one timed ROSpec that the reader starts by
+its own clock (``llrp.attempt_rospec``). ROSpec start and end events mark each attempt: the reads
+between them are its result (``on_attempt``), and a plan ends after its count of attempts or once
+its target tag is read.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from rfidnav.services.reader_gateway import llrp
+from rfidnav.services.reader_gateway.core import AttemptPlan
 from rfidnav.services.reader_gateway.llrp import Message, Msg
 
 log = logging.getLogger("rfidnav.llrp")
@@ -40,6 +47,7 @@ class ClientConfig:
     backoff_initial_s: float = 0.2
     # a TCP connect every second costs a LAN nothing and bounds recovery after an outage to ~1 s
     backoff_max_s: float = 1.0
+    timed_attempts: bool = False  # a bumper reader: attempts as lane positioning plans them
 
 
 @dataclass
@@ -59,6 +67,9 @@ class ClientStats:
     last_input_at: float | None = None  # monotonic time of the last bytes from the reader
     disconnected_at: float | None = None
     last_error: str = ""
+    plans_applied: int = 0
+    attempts: int = 0  # attempts the reader reported running (ROSpec start/end events)
+    attempts_read: int = 0  # of those, attempts that read a tag
 
 
 class SessionError(Exception):
@@ -70,10 +81,28 @@ class LLRPClient:
     config: ClientConfig
     on_reports: Callable[[list, float], None]
     on_hop_table: Callable[[tuple[float, ...]], None] = lambda table: None
+    # (start, end reader-clock microseconds, EPCs read, the plan it belonged to) per attempt
+    on_attempt: Callable[[int, int, list[str], AttemptPlan | None], None] = lambda *attempt: None
     stats: ClientStats = field(default_factory=ClientStats)
     _next_id: int = 1
     _waiting: dict[int, asyncio.Future] = field(default_factory=dict)
     _writer: asyncio.StreamWriter | None = None
+    _plan: AttemptPlan | None = None
+    _plan_done: bool = False  # its attempts ran, or its target was read: the reader is to stop
+    _plan_wake: asyncio.Event | None = None
+    _attempts_in_plan: int = 0
+    _open_attempt: tuple[int, list[str], AttemptPlan | None] | None = None
+    _rospec_added: bool = False
+    _power_index: int | None = None
+
+    def set_plan(self, plan: AttemptPlan) -> None:
+        """A new plan replaces the last (call on the client's event loop); carried out at once
+        if connected, else once the reader is."""
+        if self._plan is not None and not self._plan_done and plan.continues(self._plan):
+            return  # the same attempts again (a scheduler re-sends its plan): the running ones stay
+        self._plan, self._plan_done, self._attempts_in_plan = plan, False, 0
+        if self._plan_wake is not None:
+            self._plan_wake.set()
 
     async def run(self, stop: asyncio.Event) -> None:
         """Connect, configure, receive, until ``stop``; whatever ends a session (a reader going
@@ -157,8 +186,13 @@ class LLRPClient:
         frames = llrp.FrameBuffer()
         listener = asyncio.create_task(self._listen(reader, frames))
         listener.add_done_callback(self._fail_waiting)
+        planner: asyncio.Task | None = None
         try:
             await self._configure()
+            if c.timed_attempts:
+                self._plan_wake = asyncio.Event()
+                self._plan_wake.set()  # the plan that came while disconnected, if any
+                planner = asyncio.create_task(self._carry_out_plans())
             self.stats.connected = True
             self.stats.connections += 1
             if self.stats.disconnected_at is not None:
@@ -166,22 +200,30 @@ class LLRPClient:
                 self.stats.disconnected_at = None
             log.info("LLRP %s:%d: inventory running", c.host, c.port)
             stopper = asyncio.create_task(stop.wait())
-            done, _ = await asyncio.wait({listener, stopper}, return_when=asyncio.FIRST_COMPLETED)
+            watched = {listener, stopper} | ({planner} if planner is not None else set())
+            done, _ = await asyncio.wait(watched, return_when=asyncio.FIRST_COMPLETED)
             stopper.cancel()
             if listener in done:
                 listener.result()  # re-raise what ended the stream
                 raise SessionError("reader closed the connection")
+            if planner is not None and planner in done:
+                planner.result()
+                raise SessionError("the plan task ended")
             try:  # a polite goodbye, like a real client
                 writer.write(llrp.encode_message(llrp.simple(Msg.CLOSE_CONNECTION, self._id())))
                 await asyncio.wait_for(writer.drain(), 0.5)
             except (TimeoutError, OSError):
                 pass
         finally:
-            listener.cancel()
-            try:
-                await listener
-            except BaseException:  # noqa: BLE001 - the listener's fate is already accounted for
-                pass
+            self._plan_wake, self._open_attempt, self._rospec_added = None, None, False
+            for task in (listener, planner):
+                if task is None:
+                    continue
+                task.cancel()
+                try:
+                    await task
+                except BaseException:  # noqa: BLE001 - the task's fate is already accounted for
+                    pass
             for future in self._waiting.values():
                 future.cancel()
             self._waiting.clear()
@@ -195,7 +237,10 @@ class LLRPClient:
         hop_table = llrp.hop_table_hz(caps) if caps is not None else ()
         if hop_table:
             self.on_hop_table(hop_table)
-        await self._request(llrp.set_reader_config(self._id(), reset=True, keepalive_ms=c.keepalive_ms), optional=True)
+        events = (llrp.ROSPEC_EVENTS,) if c.timed_attempts else ()
+        await self._request(
+            llrp.set_reader_config(self._id(), reset=True, keepalive_ms=c.keepalive_ms, events=events), optional=True
+        )
         await self._request(llrp.simple(Msg.DELETE_ACCESSSPEC, self._id(), 0), optional=True)
         answer = await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), 0), optional=True)
         if answer is None or llrp.status_of(answer)[0] != 0:  # some readers refuse "all": delete ours
@@ -208,6 +253,11 @@ class LLRPClient:
                 power_index = (
                     max(below, key=power_table.__getitem__) if below else min(power_table, key=power_table.__getitem__)
                 )
+        if c.timed_attempts:  # nothing runs until a plan comes (``_carry_out_plans``)
+            self._power_index = power_index
+            self.stats.power_index = power_index
+            self._send(llrp.simple(Msg.ENABLE_EVENTS_AND_REPORTS, self._id()))
+            return
         answer = await self._request(
             llrp.add_rospec(
                 self._id(), llrp.rospec(c.rospec_id, c.antennas, c.report_every_n, power_index=power_index)
@@ -230,6 +280,67 @@ class LLRPClient:
         self._send(llrp.simple(Msg.ENABLE_EVENTS_AND_REPORTS, self._id()))
         await self._request(llrp.simple(Msg.START_ROSPEC, self._id(), c.rospec_id))
 
+    async def _carry_out_plans(self) -> None:
+        """Apply the latest plan whenever it changes or ends: the old attempt ROSpec goes, the new
+        one is added and enabled, and the reader starts each attempt by its own clock. A plan the
+        reader refuses is counted and logged, and the session goes on."""
+        c = self.config
+        assert self._plan_wake is not None
+        while True:
+            await self._plan_wake.wait()
+            self._plan_wake.clear()
+            # An attempt under way is not cut short for a new plan: it ends first (deleting the
+            # ROSpec would end it, and a read it was about to make would be lost).
+            deadline = time.monotonic() + 0.05 + 2 * (self._open_attempt_ms() / 1000)
+            while self._open_attempt is not None and time.monotonic() < deadline:
+                await asyncio.sleep(0.002)
+            plan = self._plan
+            if plan is None:
+                continue
+            if self._rospec_added:
+                await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), c.rospec_id), optional=True)
+                self._rospec_added = False
+            if not plan.reading or self._plan_done:
+                continue
+            spec = llrp.attempt_rospec(
+                c.rospec_id, c.antennas, plan.duration_ms, plan.period_ms, plan.first_start_us, self._power_index
+            )
+            answer = await self._request(llrp.add_rospec(self._id(), spec), optional=True)
+            if answer is None or llrp.status_of(answer)[0] != 0:
+                continue
+            self._rospec_added = True
+            await self._request(llrp.simple(Msg.ENABLE_ROSPEC, self._id(), c.rospec_id), optional=True)
+            self.stats.plans_applied += 1
+
+    def _open_attempt_ms(self) -> int:
+        plan = self._open_attempt[2] if self._open_attempt is not None else None
+        return plan.duration_ms if plan is not None else 0
+
+    def _on_rospec_event(self, utc_us: int, kind: int, spec_id: int) -> None:
+        """Start (0) and end (1; 2: preempted) of the attempt ROSpec: one attempt each."""
+        if spec_id != self.config.rospec_id or not self.config.timed_attempts:
+            return
+        if kind == 0:
+            self._open_attempt = (utc_us, [], self._plan)
+            return
+        if self._open_attempt is None:
+            return
+        start_us, epcs, plan = self._open_attempt
+        self._open_attempt = None
+        self.stats.attempts += 1
+        self.stats.attempts_read += bool(epcs)
+        self.on_attempt(start_us, utc_us, epcs, plan)
+        if plan is not None and plan is self._plan and plan.count is not None:
+            self._attempts_in_plan += 1
+            if self._attempts_in_plan >= plan.count:
+                self._finish_plan()
+
+    def _finish_plan(self) -> None:
+        if not self._plan_done:
+            self._plan_done = True
+            if self._plan_wake is not None:
+                self._plan_wake.set()
+
     def _fail_waiting(self, listener: asyncio.Task) -> None:
         """The stream ended (a refusal, a bad frame, the reader gone): every request still
         waiting for an answer fails now with the same reason, instead of at its timeout."""
@@ -244,7 +355,16 @@ class LLRPClient:
         later instead of waiting out a response timeout. Status 4 tells the client that holds the
         reader that someone else tried: logged and counted, the session goes on."""
         for data in llrp.iter_params(message.params, llrp.P.READER_EVENT_NOTIFICATION_DATA):
-            for event in llrp.iter_params(getattr(data, "children", ()), llrp.P.CONNECTION_ATTEMPT_EVENT):
+            children = getattr(data, "children", ())
+            stamps: list[tuple] = [
+                tuple(getattr(p, "fields", ())) for p in llrp.iter_params(children, llrp.P.UTC_TIMESTAMP)
+            ]
+            utc_us = int(stamps[0][0]) if stamps and stamps[0] else 0
+            for event in llrp.iter_params(children, llrp.P.ROSPEC_EVENT):
+                values: tuple = tuple(getattr(event, "fields", ()))
+                if len(values) >= 2:
+                    self._on_rospec_event(utc_us, int(values[0]), int(values[1]))
+            for event in llrp.iter_params(children, llrp.P.CONNECTION_ATTEMPT_EVENT):
                 fields = getattr(event, "fields", ())
                 status = int(fields[0]) if fields else 0
                 if status == 4:
@@ -295,4 +415,10 @@ class LLRPClient:
 
     def _deliver(self, reports: list, host_time: float) -> None:
         self.stats.reports += len(reports)
+        if self._open_attempt is not None:
+            epcs = self._open_attempt[1]
+            epcs.extend(r.epc for r in reports)
+            plan = self._open_attempt[2]
+            if plan is not None and plan is self._plan and plan.target_epc in epcs:
+                self._finish_plan()  # the tag it was sent for is read: the rest is moot
         self.on_reports(reports, host_time)

@@ -1,8 +1,11 @@
 """Zenoh shell of the reader gateway: `rfidnav run reader_gateway --profile ...`.
 
 With the LLRP link (the default) one asyncio LLRP client per reader runs in a background thread;
-its reports are handed to the pure core on the main thread, which publishes them. With the
-"zenoh" link the simulator's air-interface messages are consumed from the bus instead.
+its reports are handed to the pure core on the main thread, which publishes them. A vehicle's
+bumper reader also takes lane positioning's read commands: the core turns each into a plan on
+the reader's clock, its client runs it as timed ROSpecs, and every attempt the reader ran is
+published (``read_attempt``). With the "zenoh" link the simulator's air-interface messages are
+consumed from the bus instead (and the simulator carries out the read commands itself).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ import sys
 import threading
 import time
 
-from rfidnav.schemas.messages import ServiceHealth
+from rfidnav.schemas.messages import ReadCommand, ServiceHealth
 from rfidnav.services.reader_gateway.core import ReaderGatewayCore
 from rfidnav.services.reader_gateway.llrp_client import ClientConfig, LLRPClient
 from rfidnav.services.registry import SERVICES, build_core, reader_endpoints, reader_link, reader_settings
@@ -51,6 +54,7 @@ def run_llrp(
     dropped = [0]
     clients: dict[str, LLRPClient] = {}
     hop_tables: queue.Queue = queue.Queue()
+    attempts: queue.Queue = queue.Queue(maxsize=100_000)
 
     def make_client(reader_id: str, host: str, port: int, words: int) -> LLRPClient:
         def on_reports(reports: list, host_time: float) -> None:
@@ -58,6 +62,12 @@ def run_llrp(
                 inbox.put_nowait((reader_id, reports, host_time))
             except queue.Full:
                 dropped[0] += len(reports)
+
+        def on_attempt(start_us: int, stop_us: int, epcs: list[str], plan) -> None:
+            try:
+                attempts.put_nowait((reader_id, start_us, stop_us, epcs, plan))
+            except queue.Full:
+                dropped[0] += 1
 
         antennas, every_n, power = settings.get(reader_id, ((0,), 64, None))
         return LLRPClient(
@@ -68,9 +78,11 @@ def run_llrp(
                 user_memory_words=words,
                 report_every_n=every_n,
                 tx_power_dbm=power,
+                timed_attempts=core.readers[reader_id].kind == "vehicle",
             ),
             on_reports,
             lambda table: hop_tables.put((reader_id, table)),
+            on_attempt,
         )
 
     for reader_id, (host, port, words) in endpoints.items():
@@ -114,9 +126,17 @@ def run_llrp(
             state = "degraded"
         return health.model_copy(update={"detail": detail, "state": state, "dropped": dropped[0]})
 
+    def carry_out(fields: dict[str, str], command: ReadCommand) -> None:
+        planned = core.plan_for(command, fields.get("vehicle"))
+        if planned is not None and planned[0] in clients:
+            loop.call_soon_threadsafe(clients[planned[0]].set_plan, planned[1])
+
+    bumpers = any(b.kind == "vehicle" for b in core.readers.values())
     # The LLRP reports are not bus messages a recording holds, so there is nothing to journal.
     try:
-        with ServiceShell(ctx, core, journal=False, health_hook=link_health) as shell:
+        with ServiceShell(
+            ctx, core, ("read_command",) if bumpers else (), journal=False, health_hook=link_health
+        ) as shell:
             log.info("reader_gateway: LLRP to %s", ", ".join(f"{r}@{h}:{p}" for r, (h, p, _) in endpoints.items()))
             while shell.running():
                 if not thread.is_alive():  # the LLRP loop itself ended: exit, and be restarted
@@ -125,9 +145,22 @@ def run_llrp(
                 while not hop_tables.empty():
                     reader_id, table = hop_tables.get_nowait()
                     shell.guarded(f"{reader_id} hop table", core.set_hop_table, reader_id, table)
+                item = shell.next_input() if bumpers else None
+                while item is not None:  # read commands first: their attempts are due soonest
+                    accepted = shell.accept(item)
+                    if accepted is not None and isinstance(accepted[1], ReadCommand):
+                        shell.guarded(f"{item.key} read command", carry_out, *accepted)
+                    item = shell.next_input()
+                while not attempts.empty():
+                    reader_id, start_us, stop_us, epcs, plan = attempts.get_nowait()
+                    outputs = shell.guarded(
+                        f"{reader_id} attempt", core.attempt, reader_id, start_us, stop_us, epcs, plan
+                    )
+                    if outputs:
+                        shell.publish(outputs)
                 batch = []
                 try:
-                    batch.append(inbox.get(timeout=0.05))
+                    batch.append(inbox.get(timeout=0.01 if bumpers else 0.05))
                     while len(batch) < 200:
                         batch.append(inbox.get_nowait())
                 except queue.Empty:

@@ -181,9 +181,18 @@ def get_reader_capabilities(msg_id: int) -> Message:
     return Message(Msg.GET_READER_CAPABILITIES, msg_id, (0,))  # 0: all capabilities
 
 
-def set_reader_config(msg_id: int, reset: bool = True, keepalive_ms: int = 5000) -> Message:
-    keepalive = Param(P.KEEPALIVE_SPEC, (1, keepalive_ms))  # 1: periodic
-    return Message(Msg.SET_READER_CONFIG, msg_id, (0x80 if reset else 0,), (keepalive,))
+ROSPEC_EVENTS = 2  # EventNotificationState type of ROSpec start and end events
+
+
+def set_reader_config(
+    msg_id: int, reset: bool = True, keepalive_ms: int = 5000, events: tuple[int, ...] = ()
+) -> Message:
+    """Reset (optionally), periodic keepalives, and the reader event types to enable."""
+    params: tuple[Param, ...] = (Param(P.KEEPALIVE_SPEC, (1, keepalive_ms)),)  # 1: periodic
+    if events:
+        states = tuple(Param(P.EVENT_NOTIFICATION_STATE, (kind, 0x80)) for kind in events)
+        params += (Param(P.READER_EVENT_NOTIFICATION_SPEC, (), states),)
+    return Message(Msg.SET_READER_CONFIG, msg_id, (0x80 if reset else 0,), params)
 
 
 def simple(kind: int, msg_id: int, spec_id: int | None = None) -> Message:
@@ -198,15 +207,19 @@ def rospec(
     peak_rssi: bool = True,
     doppler: bool = True,
     power_index: int | None = None,
+    start: Param | None = None,
+    stop: Param | None = None,
 ) -> Param:
     """A ROSpec that inventories until stopped and reports every read with what ranging needs.
 
     Start trigger Null (0) and START_ROSPEC sent explicitly: some readers ignore Immediate.
     ``power_index`` (an index of the reader's transmit power table) adds an AntennaConfiguration
-    with an RFTransmitter for each antenna (0: all of them).
+    with an RFTransmitter for each antenna (0: all of them). ``start`` and ``stop`` replace the
+    triggers (see ``attempt_rospec``).
     """
     boundary = Param(
-        P.RO_BOUNDARY_SPEC, children=(Param(P.ROSPEC_START_TRIGGER, (0,)), Param(P.ROSPEC_STOP_TRIGGER, (0, 0)))
+        P.RO_BOUNDARY_SPEC,
+        children=(start or Param(P.ROSPEC_START_TRIGGER, (0,)), stop or Param(P.ROSPEC_STOP_TRIGGER, (0, 0))),
     )
     configs = (
         ()
@@ -234,6 +247,25 @@ def rospec(
     )
     report = Param(P.RO_REPORT_SPEC, (2, report_every_n), (selector, impinj))  # 2: upon N tags or end of ROSpec
     return Param(P.ROSPEC, (rospec_id, 0, 0), (boundary, aispec, report))
+
+
+def attempt_rospec(
+    rospec_id: int,
+    antennas: tuple[int, ...],
+    duration_ms: int,
+    period_ms: int,
+    first_start_utc_us: int | None = None,
+    power_index: int | None = None,
+) -> Param:
+    """Timed read attempts, scheduled by the reader itself: a Periodic start trigger (first at
+    ``first_start_utc_us`` on the reader's UTC clock, or when enabled if None; then every
+    ``period_ms``, 0: once) and a Duration stop trigger of ``duration_ms``. Each read is reported
+    as it is made (N = 1). The reader's own timer, not a START_ROSPEC per attempt, so that the
+    start does not wait on the host or the network (at 30 m/s 10 ms is 0.3 m of road)."""
+    utc = () if first_start_utc_us is None else (Param(P.UTC_TIMESTAMP, (first_start_utc_us,)),)
+    start = Param(P.ROSPEC_START_TRIGGER, (2,), (Param(P.PERIODIC_TRIGGER_VALUE, (0, period_ms), utc),))
+    stop = Param(P.ROSPEC_STOP_TRIGGER, (1, duration_ms))
+    return rospec(rospec_id, antennas, 1, power_index=power_index, start=start, stop=stop)
 
 
 def add_rospec(msg_id: int, spec: Param) -> Message:

@@ -1,0 +1,221 @@
+"""The bumper reader over LLRP: lane positioning's read commands become plans on the reader's
+clock (gateway core), timed ROSpecs that the reader starts by itself (codec and emulator), and
+attempts reported back from the reader's own ROSpec events (client over real TCP)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+
+from rfidnav.schemas.messages import ReadCommand, VehicleOdometry
+from rfidnav.schemas.site import road_tag_map
+from rfidnav.services.lane_positioning.core import LanePositioningCore
+from rfidnav.services.reader_gateway import llrp
+from rfidnav.services.reader_gateway.core import AttemptPlan, ReaderBinding, ReaderGatewayCore
+from rfidnav.services.reader_gateway.llrp import Msg, P, TagReport
+from rfidnav.services.reader_gateway.llrp_client import ClientConfig, LLRPClient
+from rfidnav.sim.reader_emulator import EmulatedReader, QueueTagSource, serve
+from tests.factories import tag_read
+
+TAG = "3a0e0537d60c59906500003d"
+OTHER = "3a0e0537d60c57d06500003e"
+
+
+def bumper_read(epc: str, start_us: int) -> TagReport:
+    return TagReport(1, epc, start_us, 3, 1000, -4800, None, None)
+
+
+def frames_of(chunks: list[bytes]) -> tuple[list[tuple[int, int, int]], list[TagReport]]:
+    """(ROSpec events as (kind, spec id, UTC us), tag reports) in the frames a reader sent."""
+    events, reads = [], []
+    for frame in chunks:
+        kind = ((frame[0] << 8) | frame[1]) & 0x3FF
+        if kind == Msg.RO_ACCESS_REPORT:
+            reads += llrp.parse_tag_reports(frame)
+            continue
+        message = llrp.decode_message(frame)
+        for data in llrp.iter_params(message.params, P.READER_EVENT_NOTIFICATION_DATA):
+            utc = next(llrp.iter_params(data.children, P.UTC_TIMESTAMP)).fields[0]
+            for event in llrp.iter_params(data.children, P.ROSPEC_EVENT):
+                events.append((event.fields[0], event.fields[1], utc))
+    return events, reads
+
+
+def configured_reader(air) -> EmulatedReader:
+    reader = EmulatedReader(air=air)
+    reader.handle(llrp.impinj_enable_extensions(1), 0)
+    reader.handle(llrp.set_reader_config(2, events=(llrp.ROSPEC_EVENTS,)), 0)
+    reader.handle(llrp.simple(Msg.ENABLE_EVENTS_AND_REPORTS, 3), 0)
+    return reader
+
+
+def test_the_reader_starts_each_attempt_on_its_own_clock_however_late_its_loop_runs():
+    asked = []
+
+    def air(start_us: int, stop_us: int) -> list:
+        asked.append((start_us, stop_us))
+        return [bumper_read(TAG, start_us)] if len(asked) == 2 else []  # the second attempt reads the tag
+
+    reader = configured_reader(air)
+    spec = llrp.attempt_rospec(20, (1,), duration_ms=25, period_ms=40, first_start_utc_us=1_000_000)
+    out = reader.handle(llrp.add_rospec(4, spec), 500_000)
+    out += reader.handle(llrp.simple(Msg.ENABLE_ROSPEC, 5, 20), 500_000)
+    assert reader.next_timer_us() == 1_000_000
+    assert reader.advance(990_000, []) == []  # not due yet
+    events, reads = frames_of(reader.advance(1_090_000, []))  # the loop wakes 90 ms late
+    # three attempts ran, each from its own start for exactly its duration, in order
+    assert asked == [(1_000_000, 1_025_000), (1_040_000, 1_065_000), (1_080_000, 1_105_000)]
+    assert events == [
+        (0, 20, 1_000_000),
+        (1, 20, 1_025_000),
+        (0, 20, 1_040_000),
+        (1, 20, 1_065_000),
+        (0, 20, 1_080_000),
+    ]
+    assert [(r.epc, r.first_seen_us) for r in reads] == [(TAG, 1_040_000)]
+    assert reader.timed_runs == 3 and reader.timed_runs_cut == 0
+    # a DELETE during an attempt that would read ends it, and what it would have read is lost
+    asked.clear()
+    reader.air = lambda start, stop: [bumper_read(OTHER, start)]
+    events, reads = frames_of(
+        reader.advance(1_120_000, []) + reader.handle(llrp.simple(Msg.DELETE_ROSPEC, 6, 20), 1_130_000)
+    )
+    assert reads == [] and reader.timed_runs_cut == 1 and 20 not in reader.rospecs
+    assert (1, 20, 1_105_000) in events and (0, 20, 1_120_000) in events and (1, 20, 1_130_000) in events
+
+
+def test_a_one_shot_plan_in_the_past_runs_at_once_and_a_periodic_one_at_its_next_slot():
+    reader = configured_reader(lambda start, stop: [])
+    reader.handle(llrp.add_rospec(4, llrp.attempt_rospec(20, (1,), 25, 0, 1_000_000)), 0)
+    reader.handle(llrp.simple(Msg.ENABLE_ROSPEC, 5, 20), 1_200_000)
+    assert reader.rospecs[20].next_start_us == 1_200_000
+    reader.handle(llrp.simple(Msg.DELETE_ROSPEC, 6, 20), 1_200_000)
+    reader.handle(llrp.add_rospec(7, llrp.attempt_rospec(20, (1,), 25, 100, 1_000_000)), 0)
+    reader.handle(llrp.simple(Msg.ENABLE_ROSPEC, 8, 20), 1_250_000)
+    assert reader.rospecs[20].next_start_us == 1_300_000
+
+
+def bumper_core() -> ReaderGatewayCore:
+    binding = ReaderBinding("veh1-bumper", "vehicle", "veh1", tuple(902.75e6 + 0.5e6 * i for i in range(50)))
+    return ReaderGatewayCore(readers={"veh1-bumper": binding}, attempt_duration_s=0.025)
+
+
+def command(**kw) -> ReadCommand:
+    base = dict(vehicle_id="veh1", time_s=10.0, reading=True, attempt_spacing_m=1.2)
+    base.update(kw)
+    return ReadCommand(**base)
+
+
+def test_read_commands_become_plans_on_the_readers_clock():
+    core = bumper_core()
+    assert core.plan_for(command(reading=False)) == ("veh1-bumper", AttemptPlan(False))
+    search = core.plan_for(command(attempt_period_s=0.064))
+    assert search == ("veh1-bumper", AttemptPlan(True, 25, 64))
+    planned = core.plan_for(command(attempt_times_s=[10.5, 10.564, 10.628], target_epc=TAG))
+    assert planned == ("veh1-bumper", AttemptPlan(True, 25, 64, 10_500_000, 3, TAG))
+    # spacing shorter than an attempt: back to back, never overlapping
+    tight = core.plan_for(command(attempt_times_s=[10.5, 10.51], target_epc=TAG))
+    assert tight is not None and tight[1].period_ms == 25
+    # not ours, the key of another vehicle, a plan for the tag just read, a plan of times past
+    assert core.plan_for(command(vehicle_id="veh9")) is None
+    assert core.plan_for(command(), key_vehicle="veh2") is None
+    core.attempt("veh1-bumper", 10_300_000, 10_325_000, [TAG], None)
+    assert core.plan_for(command(attempt_times_s=[10.5], target_epc=TAG)) is None
+    assert core.plan_for(command(attempt_times_s=[9.0], target_epc=OTHER)) is None
+    assert core.rejected == {"unknown_vehicle": 1, "vehicle_mismatch": 1, "stale_or_far_plan": 1}
+
+
+def test_a_replan_that_only_drops_attempts_already_due_keeps_the_running_plan():
+    running = AttemptPlan(True, 25, 64, 10_500_000, 3, TAG)
+    assert AttemptPlan(True, 25, 64, 10_502_000, 3, TAG).continues(running)  # 2 ms of drift
+    assert AttemptPlan(True, 25, 64, 10_564_000, 2, TAG).continues(running)  # the first is due
+    assert AttemptPlan(True, 25, 0, 10_629_000, 1, TAG).continues(running)  # the last one left
+    assert not AttemptPlan(True, 25, 64, 10_520_000, 3, TAG).continues(running)  # moved 20 ms
+    assert not AttemptPlan(True, 25, 64, 10_500_000, 4, TAG).continues(running)  # one more attempt
+    assert not AttemptPlan(True, 25, 64, 10_500_000, 3, OTHER).continues(running)
+    assert not AttemptPlan(False).continues(running)
+
+
+def test_attempts_are_published_for_the_vehicle_on_the_common_time_base():
+    core = bumper_core()
+    plan = AttemptPlan(True, 25, 64, 10_500_000, 3, TAG)
+    (output,) = core.attempt("veh1-bumper", 10_500_000, 10_525_000, [TAG.upper()], plan)
+    assert output.topic == "read_attempt" and output.fields == {"vehicle": "veh1"}
+    attempt = output.message
+    assert (attempt.time_s, attempt.duration_s, attempt.epcs, attempt.planned) == (10.5, 0.025, [TAG], True)
+    (failed,) = core.attempt("veh1-bumper", 10_564_000, 10_589_000, [], plan)
+    assert failed.message.epcs == []
+    assert core.diagnostics()["bumper_attempts"] == 2 and core.diagnostics()["bumper_attempts_read"] == 1
+
+
+def test_a_gateway_client_runs_a_plan_on_an_emulated_bumper_reader_over_tcp(unused_port):
+    """The plan's attempts start at the planned reader times to the microsecond; the attempt that
+    reads the target ends the plan, so the rest never run."""
+    starts: list[int] = []
+
+    def air(start_us: int, stop_us: int) -> list:
+        starts.append(start_us)
+        return [bumper_read(TAG, start_us)] if len(starts) == 2 else []
+
+    async def scenario():
+        server = await serve("127.0.0.1", unused_port, QueueTagSource(), reader_factory=lambda: EmulatedReader(air=air))
+        attempts: list[tuple[int, int, list[str], AttemptPlan | None]] = []
+        reads: list = []
+        client = LLRPClient(
+            ClientConfig("127.0.0.1", unused_port, antennas=(1,), report_every_n=1, timed_attempts=True),
+            lambda batch, host_time: reads.extend(batch),
+            on_attempt=lambda *attempt: attempts.append(attempt),
+        )
+        stop = asyncio.Event()
+        task = asyncio.create_task(client.run(stop))
+        try:
+            deadline = time.monotonic() + 5
+            while not client.stats.connected and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            first = int(time.time() * 1e6) + 300_000
+            plan = AttemptPlan(True, 25, 150, first, 4, TAG)
+            client.set_plan(plan)
+            await asyncio.sleep(1.2)
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 5)
+            server.kill()
+        return first, plan, attempts, reads, client
+
+    first, plan, attempts, reads, client = asyncio.run(scenario())
+    assert starts == [first, first + 150_000]
+    assert [(a[0], a[1], a[2]) for a in attempts] == [
+        (first, first + 25_000, []),
+        (first + 150_000, first + 175_000, [TAG]),
+    ]
+    assert all(a[3] == plan for a in attempts)
+    assert [r.epc for r in reads] == [TAG]
+    assert client.stats.attempts == 2 and client.stats.attempts_read == 1 and client.stats.plans_applied == 1
+
+
+@pytest.mark.parametrize("speed_mps", [10.0, 30.0])
+def test_lane_positioning_keeps_its_target_until_the_last_attempt_has_ended(site, speed_mps):
+    """A plan for the next tag replaces the reader's ROSpec, which would cut the attempt under way."""
+    core = LanePositioningCore(site=site, vehicles={"veh1"})
+    first_tag = [t for t in road_tag_map(site) if t.lane == 0][20]
+    targets = []
+    for step in range(300):
+        t = step * 0.01
+        odometry = VehicleOdometry(vehicle_id="veh1", time_s=t, speed_mps=speed_mps, speed_sigma_mps=0.05)
+        outputs = core.handle("odometry", {"vehicle": "veh1"}, odometry)
+        if step == 5:  # the vehicle learns where it is from a road tag
+            read = tag_read(t, reader_id="veh1-bumper", epc=first_tag.epc, peak_rssi_dbm=-48)
+            outputs += core.handle("bumper_tag_read", {"vehicle": "veh1"}, read)
+        targets += [
+            (t, o.message.target_epc, list(o.message.attempt_times_s))
+            for o in outputs
+            if o.topic == "read_command" and o.message.target_epc is not None
+        ]
+    assert len({epc for _, epc, _ in targets}) >= 3
+    duration = site.bumper_reader.attempt_time_s
+    for (_, epc, times), (t_next, next_epc, _) in zip(targets, targets[1:]):
+        assert times  # a command never names a target without attempts
+        if next_epc != epc:
+            assert t_next >= times[-1] + duration - 1e-9
