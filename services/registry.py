@@ -65,6 +65,8 @@ class FusionOptions(StateBounds):
 
 class LanePositioningOptions(_Options):
     combine_rsu_tracks: bool = False
+    # "bayes": the study's posterior scheduler; "paper": the supplement's rule (see the README)
+    scheduler: Literal["bayes", "paper"] = "bayes"
 
 
 class SimOptions(_Options):
@@ -249,7 +251,10 @@ def _lane(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
 
     options = service_options(profile, "lane_positioning", LanePositioningOptions)
     return LanePositioningCore(
-        site=profile.site, vehicles=set(_vehicles(profile, vehicle)), combine_rsu_tracks=options.combine_rsu_tracks
+        site=profile.site,
+        vehicles=set(_vehicles(profile, vehicle)),
+        combine_rsu_tracks=options.combine_rsu_tracks,
+        scheduler=options.scheduler,
     )
 
 

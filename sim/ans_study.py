@@ -19,7 +19,8 @@ Assumptions where the supplement is silent (its main paper is not available):
 - Ours ("interval"): the vehicle keeps the set of positions consistent with everything it knows
   (eq. (18)'s strip, the tag survey error E, and the attempts that failed), places each attempt so
   the attempts cover that set with as few as possible, and reports the set's centre.
-- Ours ("bayes"): a grid posterior over the position error, see ``_PositionPosterior``.
+- Ours ("bayes"): a grid posterior over the position error, ``PositionPosterior``, shared with
+  the live lane-positioning service.
 - Beyond the supplement: the bumper reader wanders across its lane (lane keeping, 1 ft sigma)
   past a second lane of tags 12 ft away; a tag is read only when it is within W_read / 2 of the
   reader sideways, so reads can miss for a reason no scheduler models, and each read's lane is
@@ -40,18 +41,11 @@ import numpy as np
 
 from rfidnav.schemas.site import FEET, read_area_edges
 from rfidnav.services.lane_positioning.design import MPH
-from rfidnav.services.lane_positioning.schedule import paper_offsets, two_attempt_offsets
+from rfidnav.services.lane_positioning.schedule import PositionPosterior, paper_offsets, two_attempt_offsets
 
 MS = 0.001
 SETTLE_READS = 30
-PROBE_SUCCESS = 0.90
-# While the posterior is wide (its 1-sigma above WIDE_POSTERIOR_FT) the first attempt at a tag
-# probes deeper into it: a failure costs an attempt (the tag is still ahead), but the outcome
-# cuts the posterior harder. Without this a run whose first attempts all succeed keeps a wide
-# posterior for tens of tags (measured: up to 2 ft after 30 reads).
-PROBE_SUCCESS_WIDE = 0.70
-WIDE_POSTERIOR_FT = 0.25
-UNEXPLAINED_MISS = 0.01
+WIDE_POSTERIOR_FT = 0.25  # the posterior's 1-sigma above which its first attempt probes deeper
 
 
 @dataclass(frozen=True)
@@ -520,64 +514,17 @@ def write_outputs(results: list[PointResult], out: Path, elapsed_s: float, runs:
     return written
 
 
-class _PositionPosterior:
-    """The "bayes" scheduler: a grid posterior over the vehicle's position error (exact odometry
-    keeps it constant between tags), updated by every attempt's outcome.
-
-    With a tag's deployment error d uniform in +-E, an attempt at offset o succeeds with
-    probability P(d + error in [o - L_success, o]); the posterior of U = error + d is the error's
-    posterior convolved with that box, so every candidate o is scored with two cumulative sums.
-    The first attempt at each tag is the earliest that succeeds with PROBE_SUCCESS probability
-    (PROBE_SUCCESS_WIDE while the posterior is wide), so its outcome cuts the posterior and a
-    failure leaves the tag ahead, where a later attempt still reads it.
-    """
+class _PositionPosterior(PositionPosterior):
+    """The shared "bayes" posterior (``services/lane_positioning/schedule.py``), in feet, with the
+    study's air interface: each run's true error is known, so each attempt's outcome is drawn
+    here (exact odometry keeps the error constant between tags)."""
 
     def __init__(
         self, runs: int, true_error: np.ndarray, l_read: float, half_width_ft: float = 12.0, cell_ft: float = 0.08
     ):
+        super().__init__(runs, half_width_ft, cell_ft, 9.0, 0.15, WIDE_POSTERIOR_FT)  # starts within +-9 ft
         self.l_read = l_read
-        self.grid = np.arange(-half_width_ft, half_width_ft + cell_ft / 2, cell_ft)
-        self.cell = cell_ft
-        self.post = np.zeros((runs, self.grid.size))
-        self.post[:, np.abs(self.grid) <= 9.0] = 1.0  # it starts somewhere in (0, 18) ft: error within +-9
-        self.post /= self.post.sum(axis=1, keepdims=True)
         self.error = true_error  # estimate - truth, before correction; the estimate is p_hat - mean
-        self.rows = np.arange(runs)
-
-    def _u_cdf(self, e_max: float, post: np.ndarray) -> np.ndarray:
-        width = max(int(round(2 * e_max / self.cell)), 1)
-        cdf = np.cumsum(post, axis=1)
-        shifted = np.concatenate([np.zeros((cdf.shape[0], width)), cdf[:, :-width]], axis=1)
-        return (cdf - shifted) / width  # density of U = error + d on the grid (shifted by -E)
-
-    def _u_cumulative(self, e_max: float, post: np.ndarray) -> np.ndarray:
-        """P(U < x) on the grid (shifted by -E), for each run of ``post``: what both questions
-        below need, computed once per attempt."""
-        return np.cumsum(self._u_cdf(e_max, post), axis=1)
-
-    def _cdf_at(self, cdf: np.ndarray, x: np.ndarray, e_max: float) -> np.ndarray:
-        index = np.clip(((x - (self.grid[0] - e_max)) / self.cell).astype(int), 0, self.grid.size - 1)
-        return np.take_along_axis(cdf, index, axis=1)
-
-    def _success_probability(
-        self, cdf: np.ndarray, offsets: np.ndarray, l_success: np.ndarray, e_max: float
-    ) -> np.ndarray:
-        """P(success) for each run (rows) and candidate offset (columns)."""
-        return self._cdf_at(cdf, offsets, e_max) - self._cdf_at(cdf, offsets - l_success[:, None], e_max)
-
-    def _u_cdf_at(self, cdf: np.ndarray, candidates: np.ndarray, l_success: np.ndarray, e_max: float) -> np.ndarray:
-        """P(U < o - L_success) for each run and candidate o: mass an attempt at o would skip."""
-        return self._cdf_at(cdf, candidates[None, :] - l_success[:, None], e_max)
-
-    def _likelihood(self, o: np.ndarray, l_success: np.ndarray, e_max: float, success: np.ndarray) -> np.ndarray:
-        e = max(e_max, self.cell / 2)
-        lo = o[:, None] - l_success[:, None] - self.grid[None, :]
-        hi = o[:, None] - self.grid[None, :]
-        overlap = np.clip(np.minimum(hi, e) - np.maximum(lo, -e), 0.0, None) / (2 * e)
-        # an attempt can also fail for reasons the position does not explain (the reader off to
-        # the side, interference): without this floor one such miss would wreck the posterior
-        p_success = (1.0 - UNEXPLAINED_MISS) * overlap
-        return np.where(success[:, None], p_success, 1.0 - p_success)
 
     def read_tag(
         self,
@@ -597,7 +544,6 @@ class _PositionPosterior:
         runs = d.size
         done = np.zeros(runs, dtype=bool)
         attempts = np.zeros(runs)
-        candidates = np.linspace(-12.0, 12.0, 161)
         earliest = np.full(runs, -np.inf)  # the vehicle only moves forward: later attempts, larger o
         l_min = np.maximum(self.l_read - l_success, 0.0)
         limit = np.full(runs, 12) if manoeuvre is None else np.where(manoeuvre, 2, 12)
@@ -606,40 +552,18 @@ class _PositionPosterior:
             rows = np.nonzero(~done & (i < limit))[0]
             if rows.size == 0:
                 break
-            post, ls = self.post[rows], l_success[rows]
-            cdf = self._u_cumulative(e_max, post)
-            prob = self._success_probability(cdf, np.broadcast_to(candidates, (rows.size, candidates.size)), ls, e_max)
-            allowed = candidates[None, :] >= earliest[rows, None]
-            prob = np.where(allowed, prob, -1.0)
-            # Only the earliest attempt that is likely to succeed is safe: if it fails the tag is
-            # still ahead (U > o) and a later attempt can read it; its outcome cuts the posterior
-            # from above (success) or below (failure). When no attempt is that likely, start
-            # where the uncertain region starts, so nothing is skipped.
-            mean = post @ self.grid
-            spread = np.sqrt(np.maximum(post @ self.grid**2 - mean**2, 0.0))
-            threshold = np.where(spread > WIDE_POSTERIOR_FT, PROBE_SUCCESS_WIDE, PROBE_SUCCESS)
-            good = prob >= threshold[:, None]
-            earliest_good = good.argmax(axis=1)
-            below = self._u_cdf_at(cdf, candidates, ls, e_max)
-            start_cover = np.where(allowed & (below > 0.005), 1, 0).argmax(axis=1) - 1
-            start_cover = np.clip(np.maximum(start_cover, allowed.argmax(axis=1)), 0, candidates.size - 1)
-            idx = np.where(good.any(axis=1), earliest_good, start_cover)
-            o = candidates[idx]
+            ls = l_success[rows]
+            o = self.choose(rows, ls, e_max, earliest[rows])
             u = d[rows] + self.error[rows] - o
             success = (u >= -ls) & (u <= 0.0)
             if visible is not None:
                 success &= visible[rows]
             attempts[rows] += 1
-            like = self._likelihood(o, ls, e_max, success)
-            learn = slice(None) if manoeuvre is None else success | ~manoeuvre[rows]
-            updated = post.copy()
-            updated[learn] = post[learn] * like[learn]
-            total = updated.sum(axis=1, keepdims=True)
-            self.post[rows] = np.where(total > 0, updated / np.maximum(total, 1e-300), post)
+            learn = None if manoeuvre is None else success | ~manoeuvre[rows]
+            self.update(rows, o, ls, e_max, success, learn)
             earliest[rows] = o + l_min[rows] + 1e-6
             done[rows] |= success
-        mean = self.post @ self.grid
-        return done, attempts, np.abs(self.error - mean)
+        return done, attempts, np.abs(self.error - self.mean())
 
 
 SPEED_LIMITS_MPH = (50, 60, 70, 80, 90, 100)

@@ -17,6 +17,7 @@ from pydantic import BaseModel
 from rfidnav.schemas import velocity_block
 from rfidnav.schemas.messages import (
     RawTagReport,
+    ReadAttempt,
     ReadCommand,
     SimReaderReport,
     SimStatus,
@@ -47,6 +48,7 @@ class VehicleState:
     track_history: deque = field(default_factory=lambda: deque(maxlen=400))  # (t, s, lateral): ~2 s
     # bumper reader
     reading: bool = True
+    searching: bool = True  # no plan: an attempt every attempt_spacing_m
     attempt_spacing_m: float | None = None  # None: back-to-back attempts
     next_attempt_odometer_m: float = 0.0
     planned_attempts: list[float] = field(default_factory=list)  # start times of a planned series
@@ -55,6 +57,7 @@ class VehicleState:
     attempt_busy_until_s: float = -1.0  # one reader: an attempt starts after the last one ended
     last_read_epc: str | None = None
     pending_reads: list[tuple[float, RawTagReport]] = field(default_factory=list)
+    pending_attempts: list[tuple[float, ReadAttempt]] = field(default_factory=list)
 
 
 def _interp_speed(profile: list[tuple[float, float]], t: float) -> float:
@@ -141,6 +144,7 @@ class World:
                 # scheduler) is moot: the reader knows what it read
                 if message.target_epc is not None and message.target_epc == vehicle.last_read_epc:
                     return
+                vehicle.searching = not message.attempt_times_s  # a plan, when done, is not followed by a search
                 vehicle.planned_attempts = sorted(t for t in message.attempt_times_s if t >= self.time_s - 1e-9)
                 vehicle.plan_target = message.target_epc
                 vehicle.plan_until_s = (
@@ -290,7 +294,7 @@ class World:
             while v.planned_attempts and v.planned_attempts[0] <= self.time_s + 1e-9:
                 v.planned_attempts.pop(0)
             self.bumper_planned_attempts += 1
-            read = self._queue_attempt(v)
+            read = self._queue_attempt(v, v.plan_target)
             if read is not None:
                 self.bumper_planned_reads += 1
             if read == v.plan_target:
@@ -299,19 +303,31 @@ class World:
                 v.planned_attempts = []
                 v.plan_until_s = math.inf
             return
-        if self.time_s < max(v.plan_until_s, v.attempt_busy_until_s) or v.odometer_m < v.next_attempt_odometer_m:
+        if not v.searching or self.time_s < max(v.plan_until_s, v.attempt_busy_until_s):
+            return
+        if v.odometer_m < v.next_attempt_odometer_m:
             return
         travel_during_attempt = v.speed_mps * design.attempt_time_s
         spacing = v.attempt_spacing_m if v.attempt_spacing_m else travel_during_attempt
         v.next_attempt_odometer_m = v.odometer_m + max(spacing, 1e-3)
-        self._queue_attempt(v)
+        self._queue_attempt(v, None)
 
-    def _queue_attempt(self, v: VehicleState) -> str | None:
-        """One attempt from now, run by the world: the EPC it reads (reported when the attempt
-        ends), or None."""
+    def _queue_attempt(self, v: VehicleState, target_epc: str | None) -> str | None:
+        """One attempt from now, run by the world (it is the reader and its gateway here): the
+        EPC it reads, or None; the read and the attempt are reported when the attempt ends."""
         attempt_time = self.site.bumper_reader.attempt_time_s
         v.attempt_busy_until_s = self.time_s + attempt_time
         report = self._attempt(v, self.time_s, attempt_time, v.s_m, v.lateral_m, v.speed_mps)
+        attempt = ReadAttempt(
+            vehicle_id=v.spec.vehicle_id,
+            reader_id=bumper_reader_id(v.spec.vehicle_id),
+            time_s=self.time_s,
+            duration_s=attempt_time,
+            epcs=[] if report is None else [report.epc],
+            planned=target_epc is not None,
+            target_epc=target_epc,
+        )
+        v.pending_attempts.append((self.time_s + attempt_time, attempt))
         if report is None:
             return None
         v.pending_reads.append((self.time_s + attempt_time, report))
@@ -389,6 +405,10 @@ class World:
                         SimReaderReport(reader_id=reader_id, time_s=self.time_s, reports=due),
                     )
                 )
+            ended = [a for t, a in v.pending_attempts if t <= self.time_s or final]
+            if ended:
+                v.pending_attempts = [(t, a) for t, a in v.pending_attempts if not (t <= self.time_s or final)]
+                outputs += [Output("read_attempt", {"vehicle": v.spec.vehicle_id}, a) for a in ended]
         return outputs
 
     def _odometry(self, v: VehicleState) -> Output:

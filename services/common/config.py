@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
@@ -74,6 +74,11 @@ class LoadedProfile:
 
     def options(self, service: str) -> dict[str, Any]:
         return dict(self.profile.options.get(service, {}))
+
+    def with_options(self, service: str, **values: Any) -> LoadedProfile:
+        """This profile with ``values`` set in ``[options.<service>]`` (for a comparison run)."""
+        options = {**self.profile.options, service: {**self.options(service), **values}}
+        return replace(self, profile=self.profile.model_copy(update={"options": options}))
 
     def fleet(self) -> dict[str, str]:
         """vehicle id -> EPC: from the profile, and in the sim from the scenario's vehicles."""

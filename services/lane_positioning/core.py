@@ -18,13 +18,23 @@ the tag is read or its window has passed) and sends their start times. Reading s
 vehicle is stopped (2.3), and a tag of another lane marks a lane change.
 
 The bumper reader's gateway reports every attempt it ran (``ReadAttempt``): those reports, not
-the plan, are what the attempt counts say; without them (the simulator's own air interface)
-only the planned attempts that fell due are counted.
+the plan, are what the attempt counts say; without them only the planned attempts that fell due
+are counted.
+
+**The "bayes" scheduler** (the default; ``scheduler = "paper"`` selects the rule above) is the
+study's (``schedule.PositionPosterior``, the same code): once the vehicle has placed itself with
+eq. (18) and its reader reports attempts, it keeps a grid posterior over its along-road error,
+which every attempt's outcome updates (a read: the tag was in the success strip; a failure: it
+was not), and which dead reckoning blurs by the odometry's scale error. The estimate is the
+posterior's mean, its bound the posterior's support; each plan's first attempt is the earliest
+that reads the tag with 90 % probability, retries D' apart cover the rest of the support, and
+each outcome re-plans the rest.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +44,7 @@ from rfidnav.schemas.messages import FusedTrack, LanePosition, ReadAttempt, Read
 from rfidnav.schemas.road_tag import RoadTagError, decode_epc
 from rfidnav.schemas.site import Site, road_tag_map
 from rfidnav.services.common.core import CoreBase, Output
-from rfidnav.services.lane_positioning.schedule import attempt_positions, paper_offsets
+from rfidnav.services.lane_positioning.schedule import DriftingPosterior, attempt_positions, paper_offsets
 
 STOPPED_SPEED_MPS = 0.2
 DEAD_RECKONING_SCALE_ERROR = 0.02
@@ -43,6 +53,25 @@ PERIOD_CHANGE_TO_REPUBLISH = 0.1  # a search's attempt period (D' / speed) that 
 LANE_CHANGE_MEMORY_S = 5.0
 MAX_PLANNED_ATTEMPTS = 32
 REPLAN_SHIFT_S = 0.002  # a plan whose attempt times moved less than this is not sent again
+PLAN_FREEZE_S = 0.03  # a plan whose next attempt starts within this is held as it is
+# An attempt's start is known to the reader's clock, synchronised with the vehicle's to a few
+# milliseconds (the simulator's own air interface starts attempts on its 5 ms step): the bound
+# adds that much travel. Without it the posterior's support, honest otherwise, was 5 mm short
+# once in 1,690 positions after 60 s of reads had narrowed it to 0.15 m.
+ATTEMPT_TIMING_TOLERANCE_S = 0.005
+MISSES_BEFORE_FALLBACK = 2  # map tags missed in a row before the bayes scheduler gives way
+# The bayes posterior (metres): wide enough for eq. (18)'s first fix with an unmapped tag's 1.9 m,
+# fine enough for a 2 cm position; beyond LOST_HALF_WIDTH_M of support it is dropped (paper rule
+# until the next read).
+POSTERIOR_HALF_WIDTH_M = 4.0
+POSTERIOR_CELL_M = 0.02
+CANDIDATE_STEP_M = 0.04
+WIDE_POSTERIOR_M = 0.3
+LIVE_PROBE_SUCCESS = 0.95  # the study's; its 0.7 probe while wide costs live attempts for little (measured)
+LOST_HALF_WIDTH_M = 3.5
+# 1-sigma speedometer scale error the posterior is blurred by (the bound above uses twice it)
+ODOMETRY_SCALE_SIGMA = DEAD_RECKONING_SCALE_ERROR / 2
+ODOMETER_HISTORY = 64  # (time, odometer) samples: where the vehicle was when an attempt started
 
 
 def success_strip(site: Site, speed_mps: float) -> tuple[float, float]:
@@ -73,6 +102,18 @@ class _VehicleState:
     plan_times: list[float] = field(default_factory=list)
     passed_target: str | None = None  # the last target whose window passed unread: never planned again
     plan_counted_s: float = -math.inf  # planned attempts up to this time are counted as made
+    # bayes
+    reports_attempts: bool = False  # its reader reports attempts: their outcomes can be learnt from
+    posterior: DriftingPosterior | None = None
+    kept_posterior: DriftingPosterior | None = None  # what it learnt of its scale error, kept across fixes
+    # (target, joint, estimate, odometer) before the first failure at the target: a tag missed
+    # entirely says less than its failures claim (a lane change: the reader out of reach)
+    before_failures: tuple[str, np.ndarray, float, float] | None = None
+    misses_in_a_row: int = 0
+    odometer_m: float = 0.0
+    odometer: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=ODOMETER_HISTORY))
+    blurred_over_m: float = 0.0  # dead reckoning since the last outcome, already blurred in
+    attempt_busy_until_s: float = -math.inf  # the last reported attempt's end
 
 
 @dataclass
@@ -82,6 +123,7 @@ class LanePositioningCore(CoreBase):
     # Off by default: an RSU track is only worth combining when its covariance is honest, which
     # the thesis-method ranging does not guarantee on moving vehicles.
     combine_rsu_tracks: bool = False
+    scheduler: str = "bayes"  # or "paper"
     positions_from_tags: int = 0
     planned_attempts_made: int = 0
     plans_sent: int = 0
@@ -90,12 +132,15 @@ class LanePositioningCore(CoreBase):
     attempts_read: int = 0  # of those, attempts that read a tag
     planned_attempts_reported: int = 0
     planned_attempts_read: int = 0
+    fallbacks: int = 0  # the bayes posterior given up for the paper's rule until the next read
     _state: dict[str, _VehicleState] = field(default_factory=dict, init=False)
     _tags: dict[str, tuple[int, int, float]] = field(default_factory=dict, init=False)
     _lane_tags: dict[tuple[int, int], list[tuple[float, str]]] = field(default_factory=dict, init=False)
     _survey_error_m: float = field(default=0.0, init=False)
 
     def __post_init__(self) -> None:
+        if self.scheduler not in ("bayes", "paper"):
+            raise ValueError(f"scheduler {self.scheduler!r}: 'bayes' or 'paper'")
         self._tags = {t.epc: (t.road_id, t.lane, t.s_m) for t in road_tag_map(self.site)}
         for epc, (road, lane, s_m) in self._tags.items():
             self._lane_tags.setdefault((road, lane), []).append((s_m, epc))
@@ -115,21 +160,126 @@ class LanePositioningCore(CoreBase):
         if isinstance(message, TagRead):
             return self._on_road_tag(vehicle, state, message)
         if isinstance(message, ReadAttempt):
-            self.attempts_reported += 1
-            self.attempts_read += bool(message.epcs)
-            self.planned_attempts_reported += message.planned
-            self.planned_attempts_read += message.planned and bool(message.epcs)
-            return []
+            return self._on_attempt(vehicle, state, message)
         return self.reject("unexpected_topic", topic)
 
     def _advance(self, state: _VehicleState, time_s: float) -> None:
-        if state.time_s is not None and state.s_m is not None and time_s > state.time_s:
+        if state.time_s is not None and time_s > state.time_s:
             travelled = state.speed_mps * (time_s - state.time_s)
-            direction = self._lane_direction(state)
-            state.s_m += travelled * direction
-            state.bound_m += abs(travelled) * DEAD_RECKONING_SCALE_ERROR
+            state.odometer_m += abs(travelled)
+            if state.s_m is not None:
+                state.s_m += travelled * self._lane_direction(state)
+                if state.posterior is not None:
+                    self._blur(state, abs(travelled))
+                else:
+                    state.bound_m += abs(travelled) * DEAD_RECKONING_SCALE_ERROR
         if state.time_s is None or time_s > state.time_s:
             state.time_s = time_s
+            state.odometer.append((time_s, state.odometer_m))
+
+    # -- bayes ---------------------------------------------------------------------------------
+    def _bayes(self, state: _VehicleState) -> bool:
+        return self.scheduler == "bayes" and state.reports_attempts and state.posterior is not None
+
+    def _blur(self, state: _VehicleState, travelled_m: float) -> None:
+        """Dead reckoning: each scale-error hypothesis drifts the position error its own way."""
+        assert state.posterior is not None
+        state.blurred_over_m += travelled_m
+        state.posterior.travel(travelled_m)
+        self._bound_from_posterior(state)
+
+    def _bound_from_posterior(self, state: _VehicleState) -> None:
+        assert state.posterior is not None
+        lo, hi = state.posterior.support()
+        state.bound_m = max(-lo, hi) + abs(state.speed_mps) * ATTEMPT_TIMING_TOLERANCE_S
+        if state.bound_m > LOST_HALF_WIDTH_M:
+            state.posterior = None  # no longer a posterior the grid can hold: the paper rule until a read
+
+    def _odometer_at(self, state: _VehicleState, time_s: float) -> float:
+        if not state.odometer:
+            return state.odometer_m
+        times = [t for t, _ in state.odometer]
+        if time_s >= times[-1]:
+            return float(state.odometer_m + abs(state.speed_mps) * (time_s - times[-1]))
+        return float(np.interp(time_s, times, [o for _, o in state.odometer]))
+
+    def _offset_of(self, state: _VehicleState, time_s: float, s_tag: float, direction: int) -> float:
+        """The attempt offset (the study's o) of an attempt that started at ``time_s`` at the map
+        tag ``s_tag``, relative to the estimate now: the expected tag was then ``front - o`` ahead."""
+        assert state.s_m is not None
+        _, front, _ = self.site.bumper_reader.read_area
+        since = state.odometer_m - self._odometer_at(state, time_s)
+        xi_then = state.s_m * direction - since
+        return xi_then - s_tag * direction + front
+
+    def _learn(self, state: _VehicleState, offset: float, success: bool, e_max: float) -> None:
+        """An attempt's outcome into the posterior; the estimate moves to its new mean."""
+        assert state.posterior is not None and state.s_m is not None
+        l_success, _ = success_strip(self.site, state.speed_mps)
+        state.posterior.update(offset, l_success, e_max, success)
+        mean = state.posterior.mean()
+        state.s_m -= mean * self._lane_direction(state)
+        state.posterior.shift(-mean)
+        state.blurred_over_m = 0.0
+        if success:
+            state.misses_in_a_row, state.before_failures = 0, None
+        self._bound_from_posterior(state)
+
+    def _missed(self, state: _VehicleState, epc: str) -> None:
+        """A target's window passed unread: its failures are undone (they more likely mean the
+        reader was out of reach than that the vehicle was elsewhere), and the next tag gets one
+        attempt until a read says the reader is back in reach."""
+        state.misses_in_a_row += 1
+        snapshot, state.before_failures = state.before_failures, None
+        if state.misses_in_a_row >= MISSES_BEFORE_FALLBACK and state.posterior is not None:
+            # two tags in a row unread: the posterior may be wrong, not the reader out of reach;
+            # the paper's rule, over a read area either side, until a read places the vehicle
+            rear, front, _ = self.site.bumper_reader.read_area
+            state.posterior, state.bound_m = None, max(state.bound_m, front - rear)
+            self.fallbacks += 1
+            return
+        if snapshot is None or snapshot[0] != epc or state.posterior is None or state.s_m is None:
+            return
+        _, joint, s_then, odometer_then = snapshot
+        driven = state.odometer_m - odometer_then
+        state.posterior.joint = joint
+        state.posterior.travel(driven)
+        state.s_m = s_then + driven * self._lane_direction(state)
+        self._bound_from_posterior(state)
+
+    def _start_posterior(self, state: _VehicleState, l_success: float, e_max: float) -> None:
+        """After eq. (18)'s fix: the error is the strip's (uniform +-L_success/2) plus the tag's
+        survey error (uniform +-E)."""
+        posterior = state.kept_posterior or DriftingPosterior(
+            POSTERIOR_HALF_WIDTH_M, POSTERIOR_CELL_M, CANDIDATE_STEP_M, WIDE_POSTERIOR_M, ODOMETRY_SCALE_SIGMA
+        )
+        posterior.start(l_success / 2, e_max)
+        state.posterior, state.kept_posterior, state.blurred_over_m = posterior, posterior, 0.0
+        self._bound_from_posterior(state)
+
+    def _on_attempt(self, vehicle: str, state: _VehicleState, attempt: ReadAttempt) -> list[Output]:
+        self.attempts_reported += 1
+        self.attempts_read += bool(attempt.epcs)
+        self.planned_attempts_reported += attempt.planned
+        self.planned_attempts_read += attempt.planned and bool(attempt.epcs)
+        if self.scheduler != "bayes":
+            return []
+        state.reports_attempts = True
+        state.attempt_busy_until_s = max(state.attempt_busy_until_s, attempt.time_s + attempt.duration_s)
+        road_tags = [e for e in attempt.epcs if e in self._tags]
+        if road_tags:
+            return self._tag_fix(vehicle, state, road_tags[0], attempt.time_s, attempt)
+        if state.posterior is None or state.s_m is None or attempt.target_epc not in self._tags:
+            return []
+        if attempt.duration_s + 1e-3 < self.site.bumper_reader.attempt_time_s:
+            return []  # ended early (its plan replaced): a failure that says nothing of the position
+        self._advance(state, attempt.time_s)
+        if state.before_failures is None or state.before_failures[0] != attempt.target_epc:
+            state.before_failures = (attempt.target_epc, state.posterior.joint.copy(), state.s_m, state.odometer_m)
+        _, _, s_tag = self._tags[attempt.target_epc]
+        offset = self._offset_of(state, attempt.time_s, s_tag, self._lane_direction(state))
+        self._learn(state, offset, False, self._survey_error_m)
+        return self._schedule(vehicle, state)
 
     def _lane_direction(self, state: _VehicleState) -> int:
         if state.road_id is None or state.lane is None:
@@ -152,10 +302,20 @@ class LanePositioningCore(CoreBase):
         spacing = 0.9 * l_success if reading else 0.0  # D' = 0.9 * L_success
         period = spacing / abs(state.speed_mps) if reading else 0.0
         now = state.time_s or 0.0
+        attempt_s = self.site.bumper_reader.attempt_time_s
         self._count_due(state, now)
         target, times = self._plan(state, l_success) if reading else (None, [])
+        if state.plan_target is not None and target != state.plan_target and state.plan_target != state.last_tag_epc:
+            self.tags_missed += 1  # its window passed without a read
+            state.passed_target = state.plan_target
+            self._missed(state, state.plan_target)
+            target, times = self._plan(state, l_success)  # with what the miss says
         if target is not None and target == state.plan_target and not times:
             return []  # its last attempt is under way: the plan holds until that attempt ends
+        if target == state.plan_target and any(now - attempt_s <= t <= now + PLAN_FREEZE_S for t in state.plan_times):
+            # an attempt under way or about to start is not re-planned: the reader's ROSpec would
+            # be replaced as it runs and the attempt cut short (measured: 1 attempt in 12 live)
+            return []
         moved = len(times) != len(state.plan_times) or any(
             abs(a - b) > REPLAN_SHIFT_S for a, b in zip(times, state.plan_times)
         )
@@ -171,9 +331,6 @@ class LanePositioningCore(CoreBase):
         )
         if not changed:
             return []
-        if state.plan_target is not None and target != state.plan_target and state.plan_target != state.last_tag_epc:
-            self.tags_missed += 1  # its window passed without a read
-            state.passed_target = state.plan_target
         state.reading, state.period_s = reading, period
         state.plan_target, state.plan_times = target, times
         self.plans_sent += bool(times)
@@ -218,12 +375,17 @@ class LanePositioningCore(CoreBase):
         for s_tag, epc in ordered:
             if epc in (state.last_tag_epc, state.passed_target) or (s_tag - state.s_m) * direction < rear - behind_m:
                 continue
-            # the bound the vehicle will have when it reaches the tag (dead reckoning grows it on
-            # the way), so that the plan does not creep rearward with every speed report
-            at_tag = state.bound_m + abs(s_tag - state.s_m) * DEAD_RECKONING_SCALE_ERROR
-            uncertainty = min(at_tag, front - rear)  # beyond a read area the search covers it anyway
-            first, step, count = paper_offsets(l_success, self._survey_error_m, uncertainty)
-            offsets = float(first) + float(step) * np.arange(min(int(count), MAX_PLANNED_ATTEMPTS))
+            if self._bayes(state):
+                offsets = self._bayes_offsets(state, epc, s_tag, direction, l_success, speed)
+                if offsets is None:
+                    continue  # the posterior says the tag is behind: its window has passed
+            else:
+                # the bound the vehicle will have when it reaches the tag (dead reckoning grows it
+                # on the way), so that the plan does not creep rearward with every speed report
+                at_tag = state.bound_m + abs(s_tag - state.s_m) * DEAD_RECKONING_SCALE_ERROR
+                uncertainty = min(at_tag, front - rear)  # beyond a read area the search covers it anyway
+                first, step, count = paper_offsets(l_success, self._survey_error_m, uncertainty)
+                offsets = float(first) + float(step) * np.arange(min(int(count), MAX_PLANNED_ATTEMPTS))
             starts = attempt_positions(s_tag, direction, front, offsets)
             times = state.time_s + (starts - state.s_m) * direction / speed
             last = max(times[-1], state.plan_times[-1]) if epc == state.plan_target and state.plan_times else times[-1]
@@ -233,14 +395,49 @@ class LanePositioningCore(CoreBase):
             return epc, [round(float(t), 6) for t in times if t >= state.time_s]
         return None, []
 
+    def _bayes_offsets(
+        self, state: _VehicleState, epc: str, s_tag: float, direction: int, l_success: float, speed: float
+    ) -> np.ndarray | None:
+        """The posterior's plan at one tag: its next attempt (``PositionPosterior.choose``), then
+        retries D' apart to the end of its support; None if no attempt can still read the tag."""
+        assert state.posterior is not None and state.s_m is not None and state.time_s is not None
+        _, front, _ = self.site.bumper_reader.read_area
+        attempt_s = self.site.bumper_reader.attempt_time_s
+        # not before the attempt under way (reported, or planned and due) has ended
+        busy = max([state.attempt_busy_until_s] + [t + attempt_s for t in state.plan_times if t <= state.time_s])
+        earliest_s = max(state.time_s, busy if epc == state.plan_target else state.attempt_busy_until_s)
+        o_min = (state.s_m - s_tag) * direction + front + speed * (earliest_s - state.time_s)
+        _, hi = state.posterior.support()
+        u_hi = hi + self._survey_error_m
+        if o_min - l_success > u_hi:
+            return None
+        first = state.posterior.choose(l_success, self._survey_error_m, o_min, LIVE_PROBE_SUCCESS)
+        step = 0.9 * l_success  # D'
+        count = max(int(np.ceil((u_hi - first) / step)) + 1, 1) if u_hi > first else 1
+        if state.misses_in_a_row:  # the last tag was missed entirely: one probe per tag until a read
+            if state.before_failures is not None and state.before_failures[0] == epc:
+                return None  # this tag's probe failed: on to the next
+            count = 1
+        return first + step * np.arange(min(count, MAX_PLANNED_ATTEMPTS))
+
     def _on_road_tag(self, vehicle: str, state: _VehicleState, read: TagRead) -> list[Output]:
+        if self._bayes(state) and read.epc in self._tags:
+            return []  # its attempt's report (``read_attempt``) places the vehicle
+        return self._tag_fix(vehicle, state, read.epc, read.time_s, None)
+
+    def _tag_fix(
+        self, vehicle: str, state: _VehicleState, epc: str, time_s: float, attempt: ReadAttempt | None
+    ) -> list[Output]:
+        """A road tag read at ``time_s`` (the attempt's start): with the posterior, a success at
+        the attempt's offset; without, eq. (18) (and the posterior starts from it)."""
         try:
-            tag = decode_epc(read.epc)
+            tag = decode_epc(epc)
         except RoadTagError:
-            return self.reject("not_road_tag", read.epc)
-        if state.time_s is not None and read.time_s < state.last_tag_time_s:
-            return self.reject("out_of_order", f"road tag {read.epc} t={read.time_s}")
-        surveyed = self._tags.get(read.epc)
+            return self.reject("not_road_tag", epc)
+        if state.time_s is not None and time_s < state.last_tag_time_s:
+            return self.reject("out_of_order", f"road tag {epc} t={time_s}")
+        same_read = epc == state.last_tag_epc and time_s == state.last_tag_time_s
+        surveyed = self._tags.get(epc)
         try:
             road = self.site.road(tag.road_id)
             road.lane(tag.lane)
@@ -252,21 +449,31 @@ class LanePositioningCore(CoreBase):
         else:  # not in the map: fall back on the coordinates the tag itself carries (0.001')
             s_tag, _ = road.from_geodetic(tag.latitude_deg, tag.longitude_deg)
             extra_bound += 1.9
-        self._advance(state, read.time_s)
-        if read.epc == state.passed_target:
+        self._advance(state, time_s)
+        if epc == state.passed_target:
             self.tags_missed -= 1  # its read was on the way when the window was judged passed
             state.passed_target = None
         l_success, centre = success_strip(self.site, state.speed_mps)
         direction = road.lane(tag.lane).direction
         if state.lane is not None and state.road_id == tag.road_id and state.lane != tag.lane:
-            state.lane_change_time_s = read.time_s
-        # eq. (18) places the vehicle at the attempt's start (the read's first-seen time); the
-        # report reaches us later, so carry the estimate forward to our current time.
-        since_attempt = max((state.time_s or read.time_s) - read.time_s, 0.0)
-        state.s_m = s_tag - centre * direction + state.speed_mps * since_attempt * direction
-        state.bound_m = l_success / 2 + extra_bound
+            state.lane_change_time_s = time_s
+        same_lane = state.road_id == tag.road_id and state.lane == tag.lane
+        if attempt is not None and state.posterior is not None and surveyed is not None and same_lane and not same_read:
+            self._learn(state, self._offset_of(state, time_s, s_tag, direction), True, extra_bound)
+        elif not same_read or state.s_m is None:
+            # eq. (18) places the vehicle at the attempt's start (the read's first-seen time); the
+            # report reaches us later, so carry the estimate forward to our current time.
+            since = state.odometer_m - self._odometer_at(state, time_s)
+            state.s_m = s_tag - centre * direction + since * direction
+            state.bound_m = l_success / 2 + extra_bound
+            state.posterior = None
+        if attempt is not None and state.posterior is None and self.scheduler == "bayes":
+            self._start_posterior(state, l_success, extra_bound)
         state.road_id, state.lane, state.direction = tag.road_id, tag.lane, tag.direction
-        state.last_tag_epc, state.last_tag_time_s = read.epc, read.time_s
+        state.misses_in_a_row, state.before_failures = 0, None  # the reader reads
+        if same_read:
+            return self._schedule(vehicle, state)
+        state.last_tag_epc, state.last_tag_time_s = epc, time_s
         self.positions_from_tags += 1
         return [self._position(vehicle, state, "road_tag"), *self._schedule(vehicle, state)]
 
@@ -321,6 +528,7 @@ class LanePositioningCore(CoreBase):
             "attempts_read": self.attempts_read,
             "planned_attempts_reported": self.planned_attempts_reported,
             "planned_attempts_read": self.planned_attempts_read,
+            "bayes_fallbacks": self.fallbacks,
             "error_bound_max_m": round(max(bounds), 3) if bounds else -1.0,
             "vehicles": len(self._state),
         }

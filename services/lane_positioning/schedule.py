@@ -50,3 +50,236 @@ def attempt_positions(tag_s_m: float, direction: int, front_m: float, offsets) -
     """Where the vehicle (its estimate, along the road) starts each attempt: the expected tag is
     then ``front - o`` ahead of the antenna foot point."""
     return tag_s_m - (front_m - np.asarray(offsets, dtype=float)) * direction
+
+
+PROBE_SUCCESS = 0.90
+# While the posterior is wide (its 1-sigma above ``wide_spread``) the first attempt at a tag
+# probes deeper into it: a failure costs an attempt (the tag is still ahead), but the outcome
+# cuts the posterior harder. Without this a run whose first attempts all succeed keeps a wide
+# posterior for tens of tags (measured in the study: up to 2 ft after 30 reads).
+PROBE_SUCCESS_WIDE = 0.70
+# An attempt can also fail for reasons the position does not explain (the reader off to the
+# side, interference): without this floor one such miss would wreck the posterior.
+UNEXPLAINED_MISS = 0.01
+
+
+class PositionPosterior:
+    """**The "bayes" scheduler**: a grid posterior over the vehicle's position error (estimate -
+    truth, along its direction of travel), one row per vehicle (the study: one per run), updated
+    by every attempt's outcome. Units are the caller's (the study's feet, the live metres).
+
+    With a tag's deployment error d uniform in +-E, an attempt at offset o succeeds with
+    probability P(d + error in [o - L_success, o]); the posterior of U = error + d is the error's
+    posterior convolved with that box, so every candidate o is scored with two cumulative sums.
+    The next attempt at a tag (``choose``) is the earliest that succeeds with PROBE_SUCCESS
+    probability (PROBE_SUCCESS_WIDE while the posterior is wide), so its outcome cuts the
+    posterior and a failure leaves the tag ahead, where a later attempt still reads it; when no
+    attempt is that likely, it starts where the uncertain region starts, so nothing is skipped.
+    """
+
+    def __init__(
+        self,
+        runs: int,
+        half_width: float,
+        cell: float,
+        start_half_width: float,
+        candidate_step: float,
+        wide_spread: float,
+    ):
+        self.grid = np.arange(-half_width, half_width + cell / 2, cell)
+        self.cell = cell
+        self.half_width = half_width
+        self.candidates = np.linspace(-half_width, half_width, int(round(2 * half_width / candidate_step)) + 1)
+        self.wide_spread = wide_spread
+        self.post = np.zeros((runs, self.grid.size))
+        self.reset(np.arange(runs), start_half_width)
+
+    def reset(self, rows, start_half_width: float) -> None:
+        """Rows that know only that their error is within +-start_half_width."""
+        self.post[rows] = 0.0
+        self.post[np.ix_(np.atleast_1d(rows), np.abs(self.grid) <= start_half_width)] = 1.0
+        self.post[rows] /= self.post[rows].sum(axis=-1, keepdims=True)
+
+    # -- U = error + d ---------------------------------------------------------------------------
+    def _u_cdf(self, e_max: float, post: np.ndarray) -> np.ndarray:
+        width = max(int(round(2 * e_max / self.cell)), 1)
+        cdf = np.cumsum(post, axis=1)
+        shifted = np.concatenate([np.zeros((cdf.shape[0], width)), cdf[:, :-width]], axis=1)
+        return (cdf - shifted) / width  # density of U = error + d on the grid (shifted by -E)
+
+    def _u_cumulative(self, e_max: float, post: np.ndarray) -> np.ndarray:
+        """P(U < x) on the grid (shifted by -E), for each row of ``post``: what both questions
+        of ``choose`` need, computed once per attempt."""
+        return np.cumsum(self._u_cdf(e_max, post), axis=1)
+
+    def _cdf_at(self, cdf: np.ndarray, x: np.ndarray, e_max: float) -> np.ndarray:
+        index = np.clip(((x - (self.grid[0] - e_max)) / self.cell).astype(int), 0, self.grid.size - 1)
+        return np.take_along_axis(cdf, index, axis=1)
+
+    def success_probability(self, cdf: np.ndarray, offsets: np.ndarray, l_success: np.ndarray, e_max: float):
+        """P(success) for each row and candidate offset (columns), from ``_u_cumulative``."""
+        return self._cdf_at(cdf, offsets, e_max) - self._cdf_at(cdf, offsets - l_success[:, None], e_max)
+
+    # -- what to do next, and what an outcome says -------------------------------------------------
+    def choose(
+        self,
+        rows: np.ndarray,
+        l_success: np.ndarray,
+        e_max: float,
+        earliest: np.ndarray,
+        probe_success: float = PROBE_SUCCESS,
+        probe_success_wide: float = PROBE_SUCCESS_WIDE,
+    ) -> np.ndarray:
+        """The offset of the next attempt for each of ``rows`` (none before ``earliest``: the
+        vehicle only moves forward, and one attempt ends before the next starts)."""
+        post = self.post[rows]
+        cdf = self._u_cumulative(e_max, post)
+        candidates = self.candidates
+        prob = self.success_probability(
+            cdf, np.broadcast_to(candidates, (rows.size, candidates.size)), l_success, e_max
+        )
+        allowed = candidates[None, :] >= earliest[:, None]
+        prob = np.where(allowed, prob, -1.0)
+        mean = post @ self.grid
+        spread = np.sqrt(np.maximum(post @ self.grid**2 - mean**2, 0.0))
+        threshold = np.where(spread > self.wide_spread, probe_success_wide, probe_success)
+        good = prob >= threshold[:, None]
+        earliest_good = good.argmax(axis=1)
+        below = self._cdf_at(cdf, candidates[None, :] - l_success[:, None], e_max)  # mass an attempt would skip
+        start_cover = np.where(allowed & (below > 0.005), 1, 0).argmax(axis=1) - 1
+        start_cover = np.clip(np.maximum(start_cover, allowed.argmax(axis=1)), 0, candidates.size - 1)
+        return candidates[np.where(good.any(axis=1), earliest_good, start_cover)]
+
+    def likelihood(self, o: np.ndarray, l_success: np.ndarray, e_max: float, success: np.ndarray) -> np.ndarray:
+        e = max(e_max, self.cell / 2)
+        lo = o[:, None] - l_success[:, None] - self.grid[None, :]
+        hi = o[:, None] - self.grid[None, :]
+        overlap = np.clip(np.minimum(hi, e) - np.maximum(lo, -e), 0.0, None) / (2 * e)
+        p_success = (1.0 - UNEXPLAINED_MISS) * overlap
+        return np.where(success[:, None], p_success, 1.0 - p_success)
+
+    def update(self, rows: np.ndarray, o: np.ndarray, l_success: np.ndarray, e_max: float, success, learn=None) -> None:
+        """An attempt at offset ``o`` succeeded or failed (``learn`` False: say nothing of it)."""
+        post = self.post[rows]
+        like = self.likelihood(o, l_success, e_max, np.asarray(success))
+        chosen = slice(None) if learn is None else learn
+        updated = post.copy()
+        updated[chosen] = post[chosen] * like[chosen]
+        total = updated.sum(axis=1, keepdims=True)
+        self.post[rows] = np.where(total > 0, updated / np.maximum(total, 1e-300), post)
+
+    def mean(self) -> np.ndarray:
+        return self.post @ self.grid
+
+    def shift(self, row: int, by: float) -> None:
+        """The estimate the error is relative to moved by ``by``: the error moves with it."""
+        moved = np.interp(self.grid - by, self.grid, self.post[row], left=0.0, right=0.0)
+        total = moved.sum()
+        self.post[row] = moved / total if total > 0 else self.post[row]
+
+    def smear(self, row: int, half_width: float) -> None:
+        """Add an error uniform in +-``half_width`` (a tag's survey error)."""
+        width = int(round(2 * half_width / self.cell)) + 1
+        if width > 1:
+            smeared = np.convolve(self.post[row], np.ones(width) / width, mode="same")
+            self.post[row] = smeared / smeared.sum()
+
+    def blur(self, row: int, sigma: float) -> None:
+        """Dead reckoning since the last update: the error may have wandered by ~``sigma``."""
+        if sigma < self.cell / 4:
+            return
+        half = int(np.ceil(3 * sigma / self.cell))
+        kernel = np.exp(-0.5 * (np.arange(-half, half + 1) * self.cell / sigma) ** 2)
+        blurred = np.convolve(self.post[row], kernel / kernel.sum(), mode="same")
+        self.post[row] = blurred / blurred.sum()
+
+    def support(self, row: int, mass: float = 1e-6) -> tuple[float, float]:
+        """The error interval outside which the posterior holds less than ``mass``."""
+        cdf = np.cumsum(self.post[row])
+        lo = self.grid[min(int(np.searchsorted(cdf, mass)), self.grid.size - 1)]
+        hi = self.grid[min(int(np.searchsorted(cdf, 1.0 - mass)), self.grid.size - 1)]
+        return float(lo) - self.cell / 2, float(hi) + self.cell / 2
+
+
+class DriftingPosterior:
+    """The live vehicle's posterior: the study's (``PositionPosterior``) over the position error,
+    jointly with the speedometer's scale error k, which the study leaves out (its odometry is
+    exact). A scale error drifts the error by k per metre driven, so between tags each k-row's
+    error moves by k times the distance; every attempt's outcome weighs the rows, so the drift is
+    learnt and the next tag's attempts aim where the vehicle will be, not where it was. The next
+    attempt and the bound come from the marginal over the error, with the study's rule."""
+
+    def __init__(
+        self,
+        half_width: float,
+        cell: float,
+        candidate_step: float,
+        wide_spread: float,
+        scale_sigma: float,
+        scale_cells: int = 25,
+    ):
+        self.scales = np.linspace(-3 * scale_sigma, 3 * scale_sigma, scale_cells)
+        self.rows = PositionPosterior(scale_cells, half_width, cell, half_width, candidate_step, wide_spread)
+        self.marginal = PositionPosterior(1, half_width, cell, half_width, candidate_step, wide_spread)
+        self.prior_k = np.exp(-0.5 * (self.scales / scale_sigma) ** 2)
+        self.prior_k /= self.prior_k.sum()
+        self.joint = np.zeros_like(self.rows.post)
+
+    @property
+    def grid(self) -> np.ndarray:
+        return self.rows.grid
+
+    def start(self, half_width: float, e_max: float) -> None:
+        """The error uniform in +-half_width plus a survey error uniform in +-e_max (eq. 18's
+        fix); the scale error keeps what earlier tags taught, or its prior on the first fix."""
+        box = PositionPosterior(1, self.rows.half_width, self.rows.cell, half_width, 1.0, 1.0)
+        box.smear(0, e_max)
+        weights = self.joint.sum(axis=1) if self.joint.sum() > 0 else self.prior_k
+        self.joint = weights[:, None] * box.post[0][None, :]
+        self._normalise()
+
+    def _normalise(self) -> None:
+        total = self.joint.sum()
+        if total > 0:
+            self.joint /= total
+        self.marginal.post[0] = self.joint.sum(axis=0)
+
+    def travel(self, distance: float) -> None:
+        """The vehicle drove ``distance`` by its own odometry: each row's error drifts by k times it."""
+        grid = self.rows.grid
+        for i, k in enumerate(self.scales):
+            self.joint[i] = np.interp(grid - k * distance, grid, self.joint[i], left=0.0, right=0.0)
+        self._normalise()
+
+    def update(self, o: float, l_success: float, e_max: float, success: bool) -> None:
+        like = self.rows.likelihood(np.array([o]), np.array([l_success]), e_max, np.array([success]))[0]
+        updated = self.joint * like[None, :]
+        if updated.sum() > 0:
+            self.joint = updated
+        self._normalise()
+
+    def shift(self, by: float) -> None:
+        """The estimate moved by ``by``: so does every row's error."""
+        grid = self.rows.grid
+        self.joint = np.array([np.interp(grid - by, grid, row, left=0.0, right=0.0) for row in self.joint])
+        self._normalise()
+
+    def mean(self) -> float:
+        return float(self.marginal.mean()[0])
+
+    def scale_mean(self) -> float:
+        return float(self.joint.sum(axis=1) @ self.scales)
+
+    def support(self, mass: float = 1e-6) -> tuple[float, float]:
+        return self.marginal.support(0, mass)
+
+    def choose(self, l_success: float, e_max: float, earliest: float, probe_success: float = PROBE_SUCCESS) -> float:
+        """The study's rule on the marginal; ``probe_success`` for both of its thresholds."""
+        o = self.marginal.choose(
+            np.array([0]), np.array([l_success]), e_max, np.array([earliest]), probe_success, probe_success
+        )
+        return float(o[0])
+
+    def drift_until(self, distance: float) -> float:
+        """The error's expected drift over the next ``distance`` (the learnt scale error)."""
+        return self.scale_mean() * distance

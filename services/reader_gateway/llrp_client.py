@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -29,6 +30,10 @@ from rfidnav.services.reader_gateway.core import AttemptPlan
 from rfidnav.services.reader_gateway.llrp import Message, Msg
 
 log = logging.getLogger("rfidnav.llrp")
+
+# A plan is not replaced when the reader's next attempt is due within this: DELETE, ADD and
+# ENABLE take a few round trips, and an attempt started meanwhile would be cut short.
+REPLACE_GUARD_US = 15_000
 
 
 @dataclass(frozen=True)
@@ -94,6 +99,10 @@ class LLRPClient:
     _open_attempt: tuple[int, list[str], AttemptPlan | None] | None = None
     _rospec_added: bool = False
     _power_index: int | None = None
+    _applied: AttemptPlan | None = None  # the plan the reader holds
+    _last_start_us: int | None = None  # the reader's time of the last attempt start
+    # reader clock - host clock, from recent events (each a lower bound: events arrive late)
+    _clock_offsets: deque = field(default_factory=lambda: deque(maxlen=16))
 
     def set_plan(self, plan: AttemptPlan) -> None:
         """A new plan replaces the last (call on the client's event loop); carried out at once
@@ -216,6 +225,7 @@ class LLRPClient:
                 pass
         finally:
             self._plan_wake, self._open_attempt, self._rospec_added = None, None, False
+            self._applied = None
             for task in (listener, planner):
                 if task is None:
                     continue
@@ -289,17 +299,14 @@ class LLRPClient:
         while True:
             await self._plan_wake.wait()
             self._plan_wake.clear()
-            # An attempt under way is not cut short for a new plan: it ends first (deleting the
-            # ROSpec would end it, and a read it was about to make would be lost).
-            deadline = time.monotonic() + 0.05 + 2 * (self._open_attempt_ms() / 1000)
-            while self._open_attempt is not None and time.monotonic() < deadline:
-                await asyncio.sleep(0.002)
+            if not self._plan_done and self._plan is not None and self._plan.reading:
+                await self._not_during_an_attempt()  # (a plan that is done stops at once: the rest is moot)
             plan = self._plan
             if plan is None:
                 continue
             if self._rospec_added:
                 await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), c.rospec_id), optional=True)
-                self._rospec_added = False
+                self._rospec_added, self._applied = False, None
             if not plan.reading or self._plan_done:
                 continue
             spec = llrp.attempt_rospec(
@@ -310,18 +317,52 @@ class LLRPClient:
                 continue
             self._rospec_added = True
             await self._request(llrp.simple(Msg.ENABLE_ROSPEC, self._id(), c.rospec_id), optional=True)
+            self._applied = plan
             self.stats.plans_applied += 1
 
-    def _open_attempt_ms(self) -> int:
-        plan = self._open_attempt[2] if self._open_attempt is not None else None
-        return plan.duration_ms if plan is not None else 0
+    def _reader_now_us(self) -> int | None:
+        if not self._clock_offsets:
+            return None
+        return int(time.time() * 1e6) + max(self._clock_offsets)
+
+    def _next_start_us(self, now_us: int) -> int | None:
+        """When the reader's running plan starts its next attempt (or started the one that may
+        be under way), by its clock; None if nothing is due."""
+        plan = self._applied
+        if plan is None or not plan.reading or not self._rospec_added:
+            return None
+        anchor = plan.first_start_us if plan.first_start_us is not None else self._last_start_us
+        if anchor is None:
+            return None
+        period_us = plan.period_ms * 1000
+        if period_us <= 0:
+            return anchor if anchor + plan.duration_ms * 1000 >= now_us else None
+        k = max(0, -(-(now_us - plan.duration_ms * 1000 - anchor) // period_us))
+        return anchor + k * period_us
+
+    async def _not_during_an_attempt(self) -> None:
+        """Replacing the reader's ROSpec ends the attempt it runs, and a read it was about to make
+        is lost: wait while one is under way (its start event came) or due within the time the
+        replacement takes (by the reader's clock, estimated from its events)."""
+        deadline = time.monotonic() + 0.2
+        while time.monotonic() < deadline:
+            if self._open_attempt is not None:
+                await asyncio.sleep(0.002)
+                continue
+            now_us = self._reader_now_us()
+            start_us = None if now_us is None else self._next_start_us(now_us)
+            if now_us is None or start_us is None or not (start_us - now_us < REPLACE_GUARD_US):
+                return
+            duration_us = self._applied.duration_ms * 1000 if self._applied is not None else 0
+            await asyncio.sleep(max(start_us + duration_us - now_us, 0) / 1e6 + 0.002)
 
     def _on_rospec_event(self, utc_us: int, kind: int, spec_id: int) -> None:
         """Start (0) and end (1; 2: preempted) of the attempt ROSpec: one attempt each."""
         if spec_id != self.config.rospec_id or not self.config.timed_attempts:
             return
+        self._clock_offsets.append(utc_us - int(time.time() * 1e6))
         if kind == 0:
-            self._open_attempt = (utc_us, [], self._plan)
+            self._open_attempt, self._last_start_us = (utc_us, [], self._applied), utc_us
             return
         if self._open_attempt is None:
             return
@@ -419,6 +460,12 @@ class LLRPClient:
             epcs = self._open_attempt[1]
             epcs.extend(r.epc for r in reports)
             plan = self._open_attempt[2]
-            if plan is not None and plan is self._plan and plan.target_epc in epcs:
+            latest = self._plan
+            if (
+                plan is not None
+                and latest is not None
+                and latest.target_epc == plan.target_epc
+                and plan.target_epc in epcs
+            ):
                 self._finish_plan()  # the tag it was sent for is read: the rest is moot
         self.on_reports(reports, host_time)
