@@ -121,6 +121,10 @@ def run_llrp(
             detail[f"{reader_id}.last_gap_s"] = round(stats.last_gap_s, 3)
             if stats.power_index is not None:
                 detail[f"{reader_id}.power_index"] = stats.power_index
+            if client.config.timed_attempts:  # a bumper reader: the plans it was given and ran
+                detail[f"{reader_id}.plans_applied"] = stats.plans_applied
+                detail[f"{reader_id}.attempts"] = stats.attempts
+                detail[f"{reader_id}.attempts_read"] = stats.attempts_read
         state = health.state
         if state == "running" and (stale or not all(c.stats.connected for c in clients.values())):
             state = "degraded"
