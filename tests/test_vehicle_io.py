@@ -299,3 +299,90 @@ def test_vehicle_io_service_publishes_can_speed_and_writes_the_tag(tmp_path):
     assert health and health[-1]["detail"]["tag_writes"] == 1 and health[-1]["detail"]["speeds_decoded"] == 20, (
         health[-1] if health else output[-2000:]
     )
+
+
+def test_a_vehicle_host_on_a_virtual_can_bus_reads_road_tags_with_an_emulated_bumper_reader(site, unused_port):
+    """The vehicle host end to end: speed from a virtual CAN bus -> lane positioning (the bayes
+    scheduler) -> read commands -> the gateway's plans on an emulated LLRP bumper reader, which
+    reads the road tags the vehicle really passes -> attempts and reads back into lane
+    positioning, which then knows where the vehicle is within its bound."""
+    from rfidnav.schemas.site import road_tag_map
+    from rfidnav.services.lane_positioning.core import LanePositioningCore
+
+    rear, front, width = site.bumper_reader.read_area
+    lane_tags = [t for t in road_tag_map(site) if t.lane == 0]
+    direction = site.road(lane_tags[0].road_id).lane(0).direction
+    speed_kmh = 72.0
+    speed, t0 = speed_kmh / 3.6, time.time()
+    s0 = lane_tags[10].s_m - 3.0 * direction  # 3 m before a tag
+    passed = [t for t in lane_tags if 0 < (t.s_m - s0) * direction < speed * 3.0]
+
+    def s_at(t: float) -> float:  # the vehicle's true station (a 1 % fast speedometer below)
+        return s0 + speed * (t - t0) * direction
+
+    def air(start_us: int, stop_us: int) -> list:
+        s = s_at(start_us / 1e6)
+        for tag in passed:
+            x = (tag.s_m - s) * direction
+            if rear + speed * (stop_us - start_us) / 1e6 <= x <= front:
+                return [llrp.TagReport(1, tag.epc, start_us, 5, 1000, -4800, None, None)]
+        return []
+
+    lane = LanePositioningCore(site=site, vehicles={"veh1"})
+    gateway = ReaderGatewayCore(
+        readers={"veh1-bumper": ReaderBinding("veh1-bumper", "vehicle", "veh1", FCC_HOP_TABLE_HZ, frozenset({1}))},
+        attempt_duration_s=site.bumper_reader.attempt_time_s,
+    )
+    frame = cantools.database.load_string(DBC, "dbc").get_message_by_name("WheelSpeed")
+    decoder = _can_decoder()
+    positions: list = []
+
+    async def scenario():
+        from rfidnav.sim.emulated_reader import EmulatedReader
+        from rfidnav.sim.reader_emulator import QueueTagSource
+
+        server = await serve("127.0.0.1", unused_port, QueueTagSource(), reader_factory=lambda: EmulatedReader(air=air))
+        stop = asyncio.Event()
+
+        def to_lane(outputs) -> None:
+            for output in outputs:
+                for out in lane.handle(output.topic, dict(output.fields), output.message):
+                    if out.topic == "lane_position":
+                        positions.append(out.message)
+                    elif out.topic == "read_command":
+                        planned = gateway.plan_for(out.message, "veh1")
+                        if planned is not None:
+                            client.set_plan(planned[1])
+
+        client = LLRPClient(
+            ClientConfig("127.0.0.1", unused_port, antennas=(1,), report_every_n=1, timed_attempts=True),
+            lambda reports, host_time: to_lane(gateway.convert("veh1-bumper", reports, host_time)),
+            on_attempt=lambda start, end, epcs, plan: to_lane(gateway.attempt("veh1-bumper", start, end, epcs, plan)),
+        )
+        task = asyncio.create_task(client.run(stop))
+        deadline = time.monotonic() + 5
+        while not client.stats.connected and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        with (
+            can.Bus(interface="virtual", channel="rfidnav-bumper") as ecu,
+            can.Bus(interface="virtual", channel="rfidnav-bumper") as host,
+        ):
+            while time.time() - t0 < 3.0:
+                signal = {"VehicleSpeed": speed_kmh * 1.01, "Counter": int((time.time() - t0) * 10) % 256}
+                ecu.send(can.Message(arbitration_id=frame.frame_id, data=frame.encode(signal), is_extended_id=False))
+                message = host.recv(timeout=1)
+                odometry = decoder.decode(message.arbitration_id, bytes(message.data), time.time())
+                to_lane([type("Out", (), {"topic": "odometry", "fields": {"vehicle": "veh1"}, "message": odometry})])
+                await asyncio.sleep(0.02)
+        stop.set()
+        await asyncio.wait_for(task, 5)
+        server.kill()
+        return client
+
+    client = asyncio.run(scenario())
+    read = {p.last_tag_epc for p in positions if p.source == "road_tag"}
+    assert len(passed) >= 8 and len(read & {t.epc for t in passed}) >= len(passed) - 2, (len(read), len(passed))
+    assert client.stats.attempts >= len(read) and client.stats.plans_applied >= 5
+    settled = [p for p in positions if p.last_tag_epc is not None]
+    assert settled and all(abs(p.s_m - s_at(p.time_s)) <= p.error_bound_m for p in settled)
+    assert lane.diagnostics()["attempts_reported"] == client.stats.attempts
