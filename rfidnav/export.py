@@ -70,7 +70,7 @@ def _collect(
                         "" if doppler is None else f"{doppler:.4f}",
                     ]
                 )
-            elif name == "velocity":
+            elif name in ("velocity", "rsu_velocity"):
                 velocities.append(
                     [
                         f"{message['time_s']:.6f}",

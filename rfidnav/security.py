@@ -42,7 +42,7 @@ VEHICLE_TOPICS = (
     "lane_position",
     "tag_memory_write",
 )
-RSU_TOPICS = ("rsu_tag_read", "range", "track", "location_fix", "scene", "frame_transform")
+RSU_TOPICS = ("rsu_tag_read", "rsu_velocity", "range", "track", "location_fix", "scene", "frame_transform")
 PUBLISH = ["put", "delete", "liveliness_token", "declare_queryable", "reply"]
 # Declaring interest is allowed anywhere in the site (the recorder subscribes to all of it, a back
 # office to every track); what is then delivered is limited key by key by each subject's "receive"
@@ -106,9 +106,7 @@ def access_control(profile: LoadedProfile, instance: str) -> dict[str, Any]:
             {"rules": ["declare", f"{vehicle}-publish", f"{vehicle}-receive"], "subjects": [f"vehicle-{vehicle}"]}
         )
     for rsu in profile.site.rsus:
-        own = [topic(t).selector(site=site, rsu=rsu.rsu_id) for t in RSU_TOPICS] + [
-            topic("velocity").selector(site=site, source="tag_memory")
-        ]
+        own = [topic(t).selector(site=site, rsu=rsu.rsu_id) for t in RSU_TOPICS]
         rules.append(_rule(f"{rsu.rsu_id}-publish", PUBLISH, ["ingress"], own + _own_keys(site, rsu.rsu_id)))
         rules.append(_rule(f"{rsu.rsu_id}-receive", RECEIVE, ["egress"], everything_real))
         subjects.append({"id": f"rsu-{rsu.rsu_id}", "cert_common_names": [rsu.rsu_id]})

@@ -297,7 +297,7 @@ SERVICES: dict[str, ServiceEntry] = {
             "velocity_injection",
             "rfidnav.services.velocity_injection.main",
             ("odometry", "rsu_tag_read"),
-            ("velocity", "tag_memory_write"),
+            ("velocity", "rsu_velocity", "tag_memory_write"),
             ("rsu", "vehicle"),
             "vehicle speed -> EM4325 user memory / V2X; decoded again at the RSU",
             VelocityInjectionOptions,
@@ -306,7 +306,7 @@ SERVICES: dict[str, ServiceEntry] = {
         ServiceEntry(
             "ranging",
             "rfidnav.services.ranging.main",
-            ("rsu_tag_read", "velocity"),
+            ("rsu_tag_read", "velocity", "rsu_velocity"),
             ("range",),
             ("rsu",),
             "RF phase -> antenna-to-tag range (multi-frequency phase tracker; the thesis method selectable)",
@@ -316,7 +316,7 @@ SERVICES: dict[str, ServiceEntry] = {
         ServiceEntry(
             "fusion",
             "rfidnav.services.fusion.main",
-            ("range", "velocity", "lane_position", "sim_status"),
+            ("range", "velocity", "rsu_velocity", "lane_position", "sim_status"),
             ("track", "location_fix", "scene", "frame_transform"),
             ("rsu",),
             "Kalman-filter tracks per vehicle in road coordinates",

@@ -120,7 +120,7 @@ def _record(
                 elif item.topic == "rsu_tag_read" and isinstance(item.message, TagRead):
                     reads.append(item.message)
                     read_rsus.append(str(item.fields["rsu"]))
-                elif isinstance(item.message, VelocityReport) and item.fields["source"] == "tag_memory":
+                elif isinstance(item.message, VelocityReport) and item.topic == "rsu_velocity":
                     if inject_velocity:
                         velocities.append(item.message)
                 elif isinstance(item.message, VehicleTruth):

@@ -341,7 +341,9 @@ def test_export_turns_a_recording_into_the_csvs_calibrate_and_range_take(tmp_pat
     result = export_csv([recording], tmp_path)
     reads, velocities = read_reads_csv(tmp_path / "reads.csv"), read_velocity_csv(tmp_path / "velocity.csv")
     assert len(reads) == result.reads == sum(name == "rsu_tag_read" for name, _ in messages) > 100
-    assert len(velocities) == result.velocities == sum(name == "velocity" for name, _ in messages) > 10
+    assert (
+        len(velocities) == result.velocities == sum(name in ("velocity", "rsu_velocity") for name, _ in messages) > 10
+    )
     assert all(v.speed_sigma_mps is not None for v in velocities)
     rsu1 = export_csv([recording], tmp_path / "rsu1", reader="rsu1-reader")
     assert 0 < rsu1.reads < result.reads and rsu1.skipped["other_reader"] == result.reads - rsu1.reads

@@ -34,8 +34,12 @@ def test_full_scenario_through_every_core(sim_profile):
         "location_fix",
     ):
         assert report.messages[name] > 0, name
-    sources = {json.loads(o.message.model_dump_json())["source"] for o in pipeline.log if o.topic == "velocity"}
-    assert sources == {"v2x", "tag_memory"}
+    sources = {
+        (o.topic, json.loads(o.message.model_dump_json())["source"])
+        for o in pipeline.log
+        if o.topic in ("velocity", "rsu_velocity")
+    }
+    assert sources == {("velocity", "v2x"), ("rsu_velocity", "tag_memory")}
     # The stopped vehicle (veh3 queued 28 m from rsu2) is ranged to centimetres ...
     assert report.ranging["multifreq static"].median_abs < 0.2
     # ... RFID-ANS keeps every vehicle in its lane, inside the eq. (18) bound

@@ -75,7 +75,7 @@ ATTEMPTS = [
     "rfidnav/v1/demo/vehicle/veh1/velocity/v2x",  # its own: allowed
     "rfidnav/v1/demo/vehicle/veh1/odometry",  # its own: allowed
     "rfidnav/v1/demo/vehicle/veh2/velocity/v2x",  # another vehicle's
-    "rfidnav/v1/demo/vehicle/veh1/velocity/tag_memory",  # only an RSU decodes tag memory
+    "rfidnav/v1/demo/rsu/rsu1/velocity/veh1",  # only an RSU decodes tag memory
     "rfidnav/v1/demo/rsu/rsu1/track/300833b2ddd9014000000001",  # an RSU's output
     "rfidnav/v1/demo/rsu/rsu1/antenna/1/range/300833b2ddd9014000000001",  # an RSU's output
     "rfidnav/v1/demo/health/fusion/rsu1",  # another host's health
@@ -88,6 +88,7 @@ RSU_ATTEMPTS = [
     "rfidnav/v1/demo/rsu/rsu1/track/300833b2ddd9014000000001/location_fix",  # rsu1's
     "rfidnav/v1/demo/rsu/rsu1/antenna/1/range/300833b2ddd9014000000001",  # rsu1's range
     "rfidnav/v1/demo/vehicle/veh1/velocity/v2x",  # a vehicle's
+    "rfidnav/v1/demo/rsu/rsu1/velocity/veh1",  # what rsu1 decoded
 ]
 
 

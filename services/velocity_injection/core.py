@@ -142,10 +142,13 @@ class RsuVelocityCore(CoreBase):
         self.decoded += 1
         if vehicle is None:  # (only when MACs go unchecked: a replay)
             vehicle = epc
+        # Published under this RSU's key (its reader's id where the key gave none: a replay), so
+        # that access control lets each RSU write only what it decoded itself.
+        rsu = fields.get("rsu") or message.reader_id
         return [
             Output(
-                "velocity",
-                {"vehicle": vehicle, "source": VelocitySource.TAG_MEMORY.value},
+                "rsu_velocity",
+                {"rsu": rsu, "vehicle": vehicle},
                 VelocityReport(
                     vehicle_id=vehicle,
                     epc=epc,
