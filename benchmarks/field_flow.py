@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from rfidnav.cli import main as rfidnav
+from rfidnav.progress import pool_map
 from rfidnav.sim.field_model import (
     FieldGeometry,
     FieldLink,
@@ -244,7 +245,7 @@ def main() -> None:
     indices = list(range(args.worlds))
     seeds = [args.seed_base + i for i in indices]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        runs = list(pool.map(run_installation, indices, seeds, [calibrate_at] * len(indices)))
+        runs = pool_map(pool, run_installation, indices, seeds, [calibrate_at] * len(indices), description="worlds")
     for description, _ in runs:
         print(" ", description)
     cases = list(runs[0][1])

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, draw_world, score_fused, summarize_fused
+from rfidnav.progress import pool_map
 from rfidnav.schemas.messages import FusedTrack, RangeEstimate
 from rfidnav.schemas.site import Antenna, Site
 from rfidnav.services.common.config import load_profile
@@ -203,7 +204,7 @@ def main() -> None:
     for corridor in corridors:
         print(f"corridor {corridor.seed}: {corridor.describe()}", flush=True)
     with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
-        results = list(pool.map(run_corridor, corridors, [base] * len(corridors)))
+        results = pool_map(pool, run_corridor, corridors, [base] * len(corridors), description="corridors")
     rows: dict[str, dict[str, Any]] = {}
     for _, _, name in CASES:
         scores = [r[name] for r in results]

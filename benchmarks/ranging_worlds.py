@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from rfidnav.benchmarks.ranging_accuracy import as_csv_reads, range_bounds
+from rfidnav.progress import pool_map
 from rfidnav.schemas.messages import FusedTrack, RangeEstimate
 from rfidnav.schemas.scenario import RfParams
 from rfidnav.schemas.site import Site
@@ -358,7 +359,9 @@ def main() -> None:
     with ProcessPoolExecutor(
         max_workers=max(args.jobs, 1), initializer=OVERRIDES.update, initargs=(OVERRIDES,)
     ) as pool:
-        results = list(pool.map(run_world, worlds, [base] * len(worlds), [calibration_distances] * len(worlds)))
+        results = pool_map(
+            pool, run_world, worlds, [base] * len(worlds), [calibration_distances] * len(worlds), description="worlds"
+        )
     for world, cases in zip(worlds, results):
         for case, score_ in cases.items():
             kind = case.split(" ")[0] if not case.startswith("phase") else "phase only"

@@ -65,3 +65,15 @@ def one_file(report: Callable[[int, int], None] | None, index: int = 0) -> Repor
     if report is None:
         return None
     return lambda position: report(index, position)
+
+
+def pool_map(pool, function: Callable, *iterables, description: str) -> list:
+    """``list(pool.map(function, *iterables))`` with a bar over the items as they finish (the
+    benchmarks' worlds take minutes, and ``map`` says nothing until the last)."""
+    from concurrent.futures import as_completed
+
+    futures = [pool.submit(function, *args) for args in zip(*iterables)]
+    with counting(description, len(futures)) as report:
+        for done, _ in enumerate(as_completed(futures), 1):
+            report(done)
+    return [future.result() for future in futures]

@@ -149,3 +149,33 @@ def test_readers_of_a_recording_report_how_far_they_have_read():
         read(positions.append)
         assert len(positions) >= 2 and positions == sorted(positions), positions
         assert 0 <= positions[0] and positions[-1] <= path.stat().st_size
+
+
+def test_the_benchmarks_pool_map_keeps_the_order_and_reports_each_item_as_it_finishes(monkeypatch):
+    """The world benchmarks' bar: results in input order whatever order the workers finish in."""
+    import time as clock
+    from concurrent.futures import ThreadPoolExecutor
+
+    from rfidnav import progress
+
+    reports: list[int] = []
+
+    class Counting:
+        def __init__(self, description: str, total: int):
+            assert total == 4
+
+        def __enter__(self):
+            return reports.append
+
+        def __exit__(self, *exc):
+            return False
+
+    monkeypatch.setattr(progress, "counting", Counting)
+
+    def slow_first(x: int, y: int) -> int:
+        clock.sleep(0.05 if x == 0 else 0.0)
+        return x * y
+
+    with ThreadPoolExecutor(4) as pool:
+        results = progress.pool_map(pool, slow_first, [0, 1, 2, 3], [10, 10, 10, 10], description="items")
+    assert results == [0, 10, 20, 30] and reports == [1, 2, 3, 4]
