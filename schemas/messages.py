@@ -60,7 +60,7 @@ class TagRead(Message):
     @field_validator("user_memory")
     @classmethod
     def _words_are_u16(cls, words: list[int] | None) -> list[int] | None:
-        if words is not None and any(not 0 <= w <= 0xFFFF for w in words):
+        if words and (min(words) < 0 or max(words) > 0xFFFF):
             raise ValueError("user memory words must be 16-bit unsigned")
         return words
 

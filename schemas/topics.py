@@ -12,6 +12,7 @@ from __future__ import annotations
 import re
 import string
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 from pydantic import BaseModel
@@ -22,6 +23,8 @@ ROOT = "rfidnav"
 VERSION = "v1"
 JSON_ENCODING = "application/json"
 MAX_PAYLOAD_BYTES = 1 << 20  # no bus message is near this; services and the recorder refuse bigger ones unparsed
+MAX_REMEMBERED_KEYS = 50_000
+_KEYS: dict[tuple[str, tuple[tuple[str, Any], ...]], str] = {}  # (topic, field items) -> key, see Topic.key
 
 
 @dataclass(frozen=True)
@@ -39,11 +42,18 @@ class Topic:
     # "block" (low-rate messages whose loss is worse than their delay). Within a host it blocks.
     across_hosts: str = "drop"
 
-    @property
+    @cached_property
     def fields(self) -> tuple[str, ...]:
         return tuple(f for _, f, _, _ in string.Formatter().parse(self.key_template) if f)
 
     def key(self, **fields: Any) -> str:
+        """The key for these field values, each checked to be a plain chunk. Keys already made
+        are remembered (a gateway publishes thousands of reads a second under a few keys; the
+        checks and the formatting were an eighth of its time)."""
+        memo = (self.name, tuple(fields.items()))
+        known = _KEYS.get(memo)
+        if known is not None:
+            return known
         missing = set(self.fields) - set(fields)
         if missing:
             raise KeyError(f"{self.name}: missing key fields {sorted(missing)}")
@@ -51,7 +61,11 @@ class Topic:
             text = str(value)
             if not text or any(c in text for c in "/*$?#@ "):
                 raise ValueError(f"{self.name}: key field {name}={text!r} is not a plain chunk")
-        return self.key_template.format(**{k: fields[k] for k in self.fields})
+        key = self.key_template.format(**{k: fields[k] for k in self.fields})
+        if len(_KEYS) >= MAX_REMEMBERED_KEYS:
+            _KEYS.clear()  # bounded: a flood of distinct keys costs the checks again, never memory
+        _KEYS[memo] = key
+        return key
 
     def selector(self, **fields: Any) -> str:
         """Key expression matching this topic, with '*' for every field not given."""

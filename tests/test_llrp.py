@@ -492,3 +492,24 @@ def test_recovery_after_each_of_several_outages_stays_within_a_second(unused_por
     recoveries, stats = asyncio.run(scenario())
     assert stats.connections == 4
     assert recoveries[0] < 1.0, recoveries
+
+
+def test_the_gateways_unvalidated_tag_reads_are_valid_and_out_of_range_reports_are_refused():
+    """The gateway builds TagRead without validating it again (its hot path): whatever it
+    publishes must still pass the schema, and a report outside the schema's ranges is refused."""
+    from rfidnav.schemas.messages import TagRead
+    from rfidnav.services.reader_gateway.core import ReaderBinding, ReaderGatewayCore
+
+    core = ReaderGatewayCore(readers={"r": ReaderBinding("r", "rsu", "rsu1", FCC_HOP_TABLE_HZ)})
+    good = [report(first_seen_us=1_000_000 + i, user_memory=[0, 0xFFFF, 7]) for i in range(3)]
+    good.append(report(first_seen_us=1_000_010, phase_raw=None, doppler_raw=None, user_memory=None))
+    outputs = core.convert("r", good, 1.0)
+    assert len(outputs) == 4
+    for output in outputs:
+        assert TagRead.model_validate_json(output.message.model_dump_json(exclude_none=True)) == output.message
+    bad = [
+        report(first_seen_us=2_000_000, rssi_centi_dbm=-30_000),  # -300 dBm
+        report(first_seen_us=2_000_001, antenna_id=0),
+        report(first_seen_us=2_000_002, doppler_raw=200_000),
+    ]
+    assert core.convert("r", bad, 2.0) == [] and core.rejected == {"bad_report": 3}

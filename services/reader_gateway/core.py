@@ -18,7 +18,7 @@ from typing import Literal, Protocol
 
 from pydantic import BaseModel
 
-from rfidnav.schemas.messages import ReadAttempt, ReadCommand, SimReaderReport, TagRead
+from rfidnav.schemas.messages import MAX_TIME_S, ReadAttempt, ReadCommand, SimReaderReport, TagRead
 from rfidnav.schemas.rf_bands import PHASE_RAW_FULL_SCALE
 from rfidnav.services.common.core import CoreBase, Output
 
@@ -252,8 +252,17 @@ class ReaderGatewayCore(CoreBase):
                 time_s = report.first_seen_us / 1e6 + clock.offset_s
             else:  # reads reported a little out of order (antennas, report batching)
                 time_s = clock.last_time_s + 1e-6
+        rssi_dbm = report.rssi_centi_dbm / 100
+        doppler_ok = report.doppler_raw is None or abs(report.doppler_raw) <= 16 * 10_000
+        in_range = -200.0 <= rssi_dbm <= 50.0 and 1 <= report.antenna_id <= 65535 and abs(time_s) <= MAX_TIME_S
+        if not (in_range and doppler_ok and report.first_seen_us >= 0):
+            self.reject("bad_report", f"{binding.reader_id}: antenna {report.antenna_id}, {rssi_dbm} dBm, t={time_s}")
+            return None
         clock.last_time_s = time_s
-        return TagRead(
+        # Every field is checked above or comes typed from the codec (u16 words, s16 Doppler), so
+        # the model is built without validating it again: that was a fifth of the gateway's time
+        # at 20,000 reads/s. (Consumers validate what they receive.)
+        return TagRead.model_construct(
             reader_id=binding.reader_id,
             antenna_id=report.antenna_id,
             epc=epc,
@@ -264,7 +273,7 @@ class ReaderGatewayCore(CoreBase):
             frequency_hz=binding.hop_table_hz[report.channel_index - 1],
             phase_rad=0.0 if report.phase_raw is None else report.phase_raw * 2 * math.pi / PHASE_RAW_FULL_SCALE,
             phase_missing=True if phase_missing else None,
-            peak_rssi_dbm=report.rssi_centi_dbm / 100,
+            peak_rssi_dbm=rssi_dbm,
             doppler_hz=None if report.doppler_raw is None else report.doppler_raw / 16,
             user_memory=report.user_memory,
         )
