@@ -25,10 +25,11 @@ are counted.
 study's (``schedule.PositionPosterior``, the same code): once the vehicle has placed itself with
 eq. (18) and its reader reports attempts, it keeps a grid posterior over its along-road error,
 which every attempt's outcome updates (a read: the tag was in the success strip; a failure: it
-was not), and which dead reckoning blurs by the odometry's scale error. The estimate is the
-posterior's mean, its bound the posterior's support; each plan's first attempt is the earliest
-that reads the tag with 90 % probability, retries D' apart cover the rest of the support, and
-each outcome re-plans the rest.
+was not), and which dead reckoning drifts by each hypothesis of the speedometer's scale error
+(``schedule.DriftingPosterior``). The estimate is the posterior's mean, its bound the
+posterior's support; each plan's first attempt is the earliest that reads the tag with 95 %
+probability (``LIVE_PROBE_SUCCESS``; the study's 90 % and 70 %), retries D' apart cover the rest
+of the support, and each outcome re-plans the rest.
 """
 
 from __future__ import annotations
@@ -67,7 +68,11 @@ POSTERIOR_HALF_WIDTH_M = 4.0
 POSTERIOR_CELL_M = 0.02
 CANDIDATE_STEP_M = 0.04
 WIDE_POSTERIOR_M = 0.3
-LIVE_PROBE_SUCCESS = 0.95  # the study's; its 0.7 probe while wide costs live attempts for little (measured)
+# The first attempt at a tag is the earliest with this predicted success, wide posterior or
+# narrow: the study's 90 % (70 % while wide) costs live attempts, where the posterior stays
+# wider and attempts start exactly on the reader's clock (in-process with exact starts: 90 %
+# gave 84 / 82 / 87 % of attempts, 95 % gave 87 / 85 / 94 %).
+LIVE_PROBE_SUCCESS = 0.95
 LOST_HALF_WIDTH_M = 3.5
 # 1-sigma speedometer scale error the posterior is blurred by (the bound above uses twice it)
 ODOMETRY_SCALE_SIGMA = DEAD_RECKONING_SCALE_ERROR / 2
