@@ -307,6 +307,7 @@ def test_a_vehicle_host_on_a_virtual_can_bus_reads_road_tags_with_an_emulated_bu
     reads the road tags the vehicle really passes -> attempts and reads back into lane
     positioning, which then knows where the vehicle is within its bound."""
     from rfidnav.schemas.site import road_tag_map
+    from rfidnav.services.common.core import Output
     from rfidnav.services.lane_positioning.core import LanePositioningCore
 
     rear, front, width = site.bumper_reader.read_area
@@ -372,7 +373,7 @@ def test_a_vehicle_host_on_a_virtual_can_bus_reads_road_tags_with_an_emulated_bu
                 ecu.send(can.Message(arbitration_id=frame.frame_id, data=frame.encode(signal), is_extended_id=False))
                 message = host.recv(timeout=1)
                 odometry = decoder.decode(message.arbitration_id, bytes(message.data), time.time())
-                to_lane([type("Out", (), {"topic": "odometry", "fields": {"vehicle": "veh1"}, "message": odometry})])
+                to_lane([Output("odometry", {"vehicle": "veh1"}, odometry)])
                 await asyncio.sleep(0.02)
         stop.set()
         await asyncio.wait_for(task, 5)

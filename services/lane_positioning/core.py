@@ -117,7 +117,6 @@ class _VehicleState:
     misses_in_a_row: int = 0
     odometer_m: float = 0.0
     odometer: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=ODOMETER_HISTORY))
-    blurred_over_m: float = 0.0  # dead reckoning since the last outcome, already blurred in
     attempt_busy_until_s: float = -math.inf  # the last reported attempt's end
 
 
@@ -175,7 +174,7 @@ class LanePositioningCore(CoreBase):
             if state.s_m is not None:
                 state.s_m += travelled * self._lane_direction(state)
                 if state.posterior is not None:
-                    self._blur(state, abs(travelled))
+                    self._drift(state, abs(travelled))
                 else:
                     state.bound_m += abs(travelled) * DEAD_RECKONING_SCALE_ERROR
         if state.time_s is None or time_s > state.time_s:
@@ -186,10 +185,9 @@ class LanePositioningCore(CoreBase):
     def _bayes(self, state: _VehicleState) -> bool:
         return self.scheduler == "bayes" and state.reports_attempts and state.posterior is not None
 
-    def _blur(self, state: _VehicleState, travelled_m: float) -> None:
+    def _drift(self, state: _VehicleState, travelled_m: float) -> None:
         """Dead reckoning: each scale-error hypothesis drifts the position error its own way."""
         assert state.posterior is not None
-        state.blurred_over_m += travelled_m
         state.posterior.travel(travelled_m)
         self._bound_from_posterior(state)
 
@@ -225,7 +223,6 @@ class LanePositioningCore(CoreBase):
         mean = state.posterior.mean()
         state.s_m -= mean * self._lane_direction(state)
         state.posterior.shift(-mean)
-        state.blurred_over_m = 0.0
         if success:
             state.misses_in_a_row, state.before_failures = 0, None
         self._bound_from_posterior(state)
@@ -259,7 +256,7 @@ class LanePositioningCore(CoreBase):
             POSTERIOR_HALF_WIDTH_M, POSTERIOR_CELL_M, CANDIDATE_STEP_M, WIDE_POSTERIOR_M, ODOMETRY_SCALE_SIGMA
         )
         posterior.start(l_success / 2, e_max)
-        state.posterior, state.kept_posterior, state.blurred_over_m = posterior, posterior, 0.0
+        state.posterior, state.kept_posterior = posterior, posterior
         self._bound_from_posterior(state)
 
     def _on_attempt(self, vehicle: str, state: _VehicleState, attempt: ReadAttempt) -> list[Output]:

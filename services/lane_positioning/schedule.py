@@ -171,27 +171,12 @@ class PositionPosterior:
     def mean(self) -> np.ndarray:
         return self.post @ self.grid
 
-    def shift(self, row: int, by: float) -> None:
-        """The estimate the error is relative to moved by ``by``: the error moves with it."""
-        moved = np.interp(self.grid - by, self.grid, self.post[row], left=0.0, right=0.0)
-        total = moved.sum()
-        self.post[row] = moved / total if total > 0 else self.post[row]
-
     def smear(self, row: int, half_width: float) -> None:
         """Add an error uniform in +-``half_width`` (a tag's survey error)."""
         width = int(round(2 * half_width / self.cell)) + 1
         if width > 1:
             smeared = np.convolve(self.post[row], np.ones(width) / width, mode="same")
             self.post[row] = smeared / smeared.sum()
-
-    def blur(self, row: int, sigma: float) -> None:
-        """Dead reckoning since the last update: the error may have wandered by ~``sigma``."""
-        if sigma < self.cell / 4:
-            return
-        half = int(np.ceil(3 * sigma / self.cell))
-        kernel = np.exp(-0.5 * (np.arange(-half, half + 1) * self.cell / sigma) ** 2)
-        blurred = np.convolve(self.post[row], kernel / kernel.sum(), mode="same")
-        self.post[row] = blurred / blurred.sum()
 
     def support(self, row: int, mass: float = 1e-6) -> tuple[float, float]:
         """The error interval outside which the posterior holds less than ``mass``."""
@@ -244,12 +229,16 @@ class DriftingPosterior:
             self.joint /= total
         self.marginal.post[0] = self.joint.sum(axis=0)
 
+    def _move_rows(self, by: np.ndarray) -> None:
+        """Each row's error moves by its own ``by`` (what falls off the grid is gone)."""
+        grid = self.rows.grid
+        for i, offset in enumerate(by):
+            self.joint[i] = np.interp(grid - offset, grid, self.joint[i], left=0.0, right=0.0)
+        self._normalise()
+
     def travel(self, distance: float) -> None:
         """The vehicle drove ``distance`` by its own odometry: each row's error drifts by k times it."""
-        grid = self.rows.grid
-        for i, k in enumerate(self.scales):
-            self.joint[i] = np.interp(grid - k * distance, grid, self.joint[i], left=0.0, right=0.0)
-        self._normalise()
+        self._move_rows(self.scales * distance)
 
     def update(self, o: float, l_success: float, e_max: float, success: bool) -> None:
         like = self.rows.likelihood(np.array([o]), np.array([l_success]), e_max, np.array([success]))[0]
@@ -260,9 +249,7 @@ class DriftingPosterior:
 
     def shift(self, by: float) -> None:
         """The estimate moved by ``by``: so does every row's error."""
-        grid = self.rows.grid
-        self.joint = np.array([np.interp(grid - by, grid, row, left=0.0, right=0.0) for row in self.joint])
-        self._normalise()
+        self._move_rows(np.full(self.scales.size, by))
 
     def mean(self) -> float:
         return float(self.marginal.mean()[0])
@@ -279,7 +266,3 @@ class DriftingPosterior:
             np.array([0]), np.array([l_success]), e_max, np.array([earliest]), probe_success, probe_success
         )
         return float(o[0])
-
-    def drift_until(self, distance: float) -> float:
-        """The error's expected drift over the next ``distance`` (the learnt scale error)."""
-        return self.scale_mean() * distance
