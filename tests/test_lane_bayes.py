@@ -3,15 +3,10 @@ speedometer's scale error learnt alongside, driving the lane-positioning core.""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
-from rfidnav.report import summarize
-from rfidnav.services.common.config import load_profile
 from rfidnav.services.lane_positioning.schedule import DriftingPosterior
-from rfidnav.sim.in_process import run_scenario
 
 
 def test_the_posterior_learns_a_speedometer_scale_error_and_aims_where_the_vehicle_will_be():
@@ -51,13 +46,9 @@ def test_the_posterior_learns_a_speedometer_scale_error_and_aims_where_the_vehic
 
 @pytest.fixture(scope="module")
 def both_schedulers():
-    profile = load_profile("sim")
-    runs = {}
-    for scheduler in ("paper", "bayes"):
-        pipeline = run_scenario(profile.with_options("lane_positioning", scheduler=scheduler))
-        assert pipeline.cores["lane_positioning"].scheduler == scheduler
-        runs[scheduler] = summarize((o.topic, json.loads(o.message.model_dump_json())) for o in pipeline.log)
-    return runs
+    from rfidnav.benchmarks.lane_schedulers import compare
+
+    return compare()
 
 
 def test_bayes_reads_every_tag_with_fewer_attempts_and_a_better_position_than_the_paper_rule(both_schedulers):
