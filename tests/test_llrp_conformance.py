@@ -445,8 +445,9 @@ def test_sllurp_inventories_the_emulator_with_phase_rssi_channel_and_user_memory
 
 def test_tshark_decodes_emulator_and_gateway_traffic_without_malformed_packets(unused_port, tmp_path):
     """Wireshark's LLRP dissector (tshark, from Debian's packages) reads a live capture of the
-    gateway's whole conversation with the emulator and of a second client asking for the
-    configuration and specs: nothing malformed, except reports carrying the Impinj Doppler
+    gateway's whole conversation with the emulator, of a second client asking for the
+    configuration and specs, and of a third running a bumper reader's timed attempts (Periodic
+    start with a UTCTimestamp, Duration stop, ROSpec events): nothing malformed, except reports carrying the Impinj Doppler
     parameter, which the dissector does not know (the capture is taken on loopback, as root)."""
     import shutil
 
@@ -493,10 +494,31 @@ def test_tshark_decodes_emulator_and_gateway_traffic_without_malformed_packets(u
             while data := await asyncio.wait_for(reader.read(65536), 5):
                 frames += buffer.feed(data)
             writer.close()
+            # stream 2: a bumper reader's timed attempt (Periodic start with a UTCTimestamp,
+            # Duration stop) and the ROSpec events that bound it
+            await asyncio.sleep(0.2)
+            reader, writer = await asyncio.open_connection("127.0.0.1", unused_port)
+            first_start = int(time.time() * 1e6) + 100_000
+            writer.write(
+                b"".join(
+                    llrp.encode_message(m)
+                    for m in (
+                        llrp.set_reader_config(1, events=(llrp.ROSPEC_EVENTS,)),
+                        llrp.add_rospec(2, llrp.attempt_rospec(10, (1,), 25, 50, first_start)),
+                        llrp.simple(Msg.ENABLE_ROSPEC, 3, 10),
+                    )
+                )
+            )
+            await asyncio.sleep(0.4)
+            writer.write(llrp.encode_message(llrp.simple(Msg.CLOSE_CONNECTION, 4)))
+            timed, buffer = [], llrp.FrameBuffer()
+            while data := await asyncio.wait_for(reader.read(65536), 5):
+                timed += buffer.feed(data)
+            writer.close()
             server.kill()
-            return got, frames
+            return got, frames, timed, first_start
 
-        got, frames = asyncio.run(conversation())
+        got, frames, timed, first_start_us = asyncio.run(conversation())
         time.sleep(0.5)  # let the capture catch the last packets
     finally:
         tshark.terminate()
@@ -519,6 +541,16 @@ def test_tshark_decodes_emulator_and_gateway_traffic_without_malformed_packets(u
         assert ("0", kind) in types, (kind, sorted(types))
     for kind in (Msg.GET_READER_CONFIG_RESPONSE, Msg.GET_ROSPECS_RESPONSE, Msg.RO_ACCESS_REPORT):
         assert ("1", kind) in types, (kind, sorted(types))
+    for kind in (Msg.ADD_ROSPEC_RESPONSE, Msg.ENABLE_ROSPEC_RESPONSE, Msg.READER_EVENT_NOTIFICATION):
+        assert ("2", kind) in types, (kind, sorted(types))
+    starts = []  # the timed attempt's start events: on the planned UTC time, then every 50 ms
+    for frame in timed:
+        if ((frame[0] << 8) | frame[1]) & 0x3FF != Msg.READER_EVENT_NOTIFICATION:
+            continue
+        data = llrp.decode_message(frame).params[0]
+        utc = next(llrp.iter_params(data.children, P.UTC_TIMESTAMP)).fields[0]
+        starts += [utc for e in llrp.iter_params(data.children, P.ROSPEC_EVENT) if e.fields[:2] == (0, 10)]
+    assert len(starts) >= 3 and [t - first_start_us for t in starts[:3]] == [0, 50_000, 100_000], starts
     # What tshark 4.0 flags, and why it is the dissector's gap, not our bytes:
     # - the Impinj Doppler parameter (14 bytes), a subtype it does not know: it decodes the 12 of
     #   the custom header only (only the gateway's stream asks for Doppler);
