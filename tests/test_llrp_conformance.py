@@ -447,8 +447,9 @@ def test_tshark_decodes_emulator_and_gateway_traffic_without_malformed_packets(u
     """Wireshark's LLRP dissector (tshark, from Debian's packages) reads a live capture of the
     gateway's whole conversation with the emulator, of a second client asking for the
     configuration and specs, and of a third running a bumper reader's timed attempts (Periodic
-    start with a UTCTimestamp, Duration stop, ROSpec events): nothing malformed, except reports carrying the Impinj Doppler
-    parameter, which the dissector does not know (the capture is taken on loopback, as root)."""
+    start with a UTCTimestamp, Duration stop, ROSpec events): nothing malformed, except reports
+    carrying the Impinj Doppler parameter, which the dissector does not know (the capture is
+    taken on loopback, as root)."""
     import shutil
 
     if shutil.which("tshark") is None or os.geteuid() != 0:
