@@ -202,8 +202,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if missing:
         print(f"rfidnav export: no such file: {missing[0]}", file=sys.stderr)
         return 2
+    from rfidnav.recording import RecordingError
+
     try:
         result = export_csv(args.mcap, args.out, args.reader, args.antenna)
+    except RecordingError as exc:
+        print(f"rfidnav export: {exc}", file=sys.stderr)
+        return 2
     except Exception as exc:  # noqa: BLE001 - an unreadable recording is the user's error, in one line
         print(f"rfidnav export: cannot read {' '.join(args.mcap)}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
@@ -326,6 +331,47 @@ def _replay_onto_bus(args: argparse.Namespace) -> int:
     return 0
 
 
+def _replay_through_chain(args: argparse.Namespace) -> int:
+    """``rfidnav replay RUN.mcap --through ranging,fusion --out NEW.mcap``: the recording again,
+    with what those cores produce from its inputs (under ``--profile``) in place of what it holds."""
+    from rfidnav.progress import one_file, reading
+    from rfidnav.replay import check_replayable, recorded_messages, replay_chain
+    from rfidnav.services.recorder.core import McapRecorder
+
+    services = tuple(name.strip() for name in args.through.split(",") if name.strip())
+    try:
+        check_replayable(services)
+    except ValueError as exc:
+        raise UsageError(f"--through: {exc}") from exc
+    if not args.out:
+        raise UsageError("--through needs --out NEW.mcap (the recording with the chain's outputs)")
+    out = Path(args.out)
+    if out.resolve() == Path(args.mcap).resolve():
+        raise UsageError("--out: give a new file, not the recording being read")
+    profile = load_profile(args.profile)
+    with reading(f"replaying through {', '.join(services)}", args.mcap) as report_progress:
+        messages = recorded_messages(args.mcap, progress=one_file(report_progress))
+    outputs = replay_chain([(m.key, m.topic, m.payload) for m in messages], profile, services)
+    replaced = {topic for name in services for topic in SERVICES[name].outputs}
+    by_input: dict[int, list] = {}
+    for output in outputs:
+        by_input.setdefault(output.input_index, []).append(output)
+    counts: dict[str, int] = {}
+    with open(out, "wb") as f:
+        recorder = McapRecorder(stream=f, metadata={"replay": {"source": str(args.mcap), "through": args.through}})
+        for index, message in enumerate(messages):
+            if message.topic not in replaced:
+                recorder.record(message.key, message.payload, message.log_time_ns)
+            for output in by_input.get(index, ()):  # logged when the input that caused it was
+                recorder.record(output.key, json.dumps(output.message).encode(), message.log_time_ns)
+                counts[output.topic] = counts.get(output.topic, 0) + 1
+        recorder.finish()
+    made = ", ".join(f"{counts[t]} {t}" for t in sorted(counts)) or "no outputs"
+    print(f"{len(messages)} recorded messages through {', '.join(services)}: {made}; written to {out}")
+    print(f"  `rfidnav report {out}` scores it against the recording's truth, where it has one")
+    return 0
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from rfidnav.progress import one_file, reading
     from rfidnav.replay import mcap_records, replay
@@ -333,8 +379,12 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     if args.publish:
         return _replay_onto_bus(args)
+    if args.through:
+        return _replay_through_chain(args)
     if not args.service:
-        raise UsageError("give --service (through a service core) or --publish (back onto the bus)")
+        raise UsageError(
+            "give --service (through a service core), --through (a chain of cores) or --publish (back onto the bus)"
+        )
     profile = load_profile(args.profile)
     try:
         with reading(f"replaying through {args.service}", args.mcap) as report_progress:
@@ -366,12 +416,13 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     """What a user's files and flags can raise: each is reported in one line, exit code 2."""
     import tomllib
 
+    from rfidnav.recording import RecordingError
     from rfidnav.schemas.site import SiteError
     from rfidnav.services.ranging.calibration import CsvFormatError
 
     return (
         ProfileError, SiteError, CsvFormatError, OSError, ValidationError, tomllib.TOMLDecodeError, UnicodeDecodeError,
-        UsageError,
+        UsageError, RecordingError,
     )  # fmt: skip
 
 
@@ -536,6 +587,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--service", choices=[n for n, e in SERVICES.items() if e.replayable], help="feed this service's core"
     )
+    p.add_argument(
+        "--through",
+        help="instead: a chain of cores, comma-separated (ranging,fusion), each one's outputs fed to the next; "
+        "writes the recording with their outputs in place of the recorded ones to --out",
+    )
+    p.add_argument("--out", help="with --through: the new recording")
     p.add_argument("--publish", action="store_true", help="instead: put the recording back on the bus with its timing")
     p.add_argument("--topics", help="with --publish: only these table topics (comma-separated names)")
     p.add_argument("--speed", type=float, default=1.0, help="with --publish: x real time (0: as fast as possible)")

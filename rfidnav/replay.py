@@ -21,11 +21,11 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from pydantic import ValidationError
 
-from rfidnav.progress import REPORT_EVERY
+from rfidnav.recording import mcap_messages
 from rfidnav.schemas.messages import InputJournal, input_digest
 from rfidnav.schemas.topics import TOPICS_BY_NAME, match_key
 from rfidnav.services.common.config import LoadedProfile
@@ -148,16 +148,71 @@ def replay(
     return result
 
 
-def mcap_records(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterable[tuple[str, str, bytes]]:
-    from mcap.reader import make_reader
+def check_replayable(services: Iterable[str]) -> None:
+    """ValueError naming every one of ``services`` whose core cannot be replayed, and those that can."""
+    unknown = [name for name in services if name not in SERVICES or not SERVICES[name].replayable]
+    if unknown:
+        replayable = ", ".join(name for name, entry in SERVICES.items() if entry.replayable)
+        raise ValueError(f"{', '.join(unknown)} cannot be replayed (these can: {replayable})")
 
-    with open(path, "rb") as f:
-        for count, (_, channel, message) in enumerate(make_reader(f).iter_messages(log_time_order=True)):
-            if progress is not None and count % REPORT_EVERY == 0:
-                progress(f.tell())
-            matched = match_key(channel.topic)
-            if matched:
-                yield channel.topic, matched[0].name, message.data
+
+class ChainOutput(NamedTuple):
+    key: str
+    topic: str
+    message: dict[str, Any]
+    input_index: int  # the recorded input (its index in ``records``) that this output followed
+
+
+def replay_chain(
+    records: Iterable[tuple[str, str, bytes]],
+    profile: LoadedProfile,
+    services: tuple[str, ...],
+    keep: Callable[[str, str, bytes], bool] | None = None,
+) -> list[ChainOutput]:
+    """Feed a recording through several service cores in turn, in receive order, each core's
+    outputs straight into the later ones (``("ranging", "fusion")``: recorded reads to tracks).
+    A topic that a core of the chain produces is taken from the chain, never from the recording;
+    ``keep`` chooses which recorded inputs are fed (say, all but a test's injected traffic).
+    Returns every output of the chain, in the order produced.
+
+    Unlike ``replay`` this reproduces no recorded output exactly (the receive order differs a
+    little from each service's own); it answers what the same recorded inputs give through a
+    calm pipeline, or through a changed profile."""
+    check_replayable(services)
+    cores = [(SERVICES[name], build_core(name, profile, live=False)) for name in services]
+    produced_here = {topic for entry, _ in cores for topic in entry.outputs}
+    outputs: list[ChainOutput] = []
+
+    def feed(start: int, name: str, fields: dict[str, str], message: Any, input_index: int) -> None:
+        for index in range(start, len(cores)):
+            entry, core = cores[index]
+            if name not in entry.inputs:
+                continue
+            for output in core.handle(name, fields, message):
+                key = TOPICS_BY_NAME[output.topic].key(site=profile.site.site_id, **output.fields)
+                as_json = json.loads(output.message.model_dump_json(exclude_none=True))
+                outputs.append(ChainOutput(key, output.topic, as_json, input_index))
+                feed(index + 1, output.topic, output.fields, output.message, input_index)
+
+    for input_index, (key, name, payload) in enumerate(records):
+        if name in produced_here or not any(name in entry.inputs for entry, _ in cores):
+            continue
+        if keep is not None and not keep(key, name, payload):
+            continue
+        topic = TOPICS_BY_NAME[name]
+        try:
+            message = topic.model.model_validate_json(payload)
+        except ValidationError:
+            continue  # a live service refuses it at its shell; its core never sees it
+        feed(0, name, topic.parse_key(key) or {}, message, input_index)
+    return outputs
+
+
+def mcap_records(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterable[tuple[str, str, bytes]]:
+    for channel, message in mcap_messages(path, progress):
+        matched = match_key(channel.topic)
+        if matched:
+            yield channel.topic, matched[0].name, message.data
 
 
 # -- replay onto the bus ---------------------------------------------------------------------
@@ -178,16 +233,11 @@ def recorded_messages(
 ) -> list[Recorded]:
     """Every message of a recording on a key of the topic table, in log-time order (``topics``:
     only those table names). Keys outside the table are left out: nothing would know them."""
-    from mcap.reader import make_reader
-
     out = []
-    with open(path, "rb") as f:
-        for count, (_, channel, message) in enumerate(make_reader(f).iter_messages(log_time_order=True)):
-            if progress is not None and count % REPORT_EVERY == 0:
-                progress(f.tell())
-            matched = match_key(channel.topic)
-            if matched and (topics is None or matched[0].name in topics):
-                out.append(Recorded(message.log_time, channel.topic, matched[0].name, message.data))
+    for channel, message in mcap_messages(path, progress):
+        matched = match_key(channel.topic)
+        if matched and (topics is None or matched[0].name in topics):
+            out.append(Recorded(message.log_time, channel.topic, matched[0].name, message.data))
     return out
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from rfidnav.progress import REPORT_EVERY
+from rfidnav.recording import mcap_messages
 from rfidnav.schemas.topics import match_key
 
 
@@ -245,16 +245,10 @@ class TimedRecord:
 def read_mcap_timed(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterator[TimedRecord]:
     """Every message of an rfidnav MCAP file in log-time order, with its log time, via mcap's own
     reader; ``progress`` is told the bytes read so far now and then (``rfidnav.progress``)."""
-    from mcap.reader import make_reader
-
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        for count, (_schema, channel, message) in enumerate(reader.iter_messages(log_time_order=True)):
-            if progress is not None and count % REPORT_EVERY == 0:
-                progress(f.tell())
-            matched = match_key(channel.topic)
-            name = matched[0].name if matched else channel.topic
-            yield TimedRecord(name, json.loads(message.data), message.log_time / 1e9)
+    for channel, message in mcap_messages(path, progress):
+        matched = match_key(channel.topic)
+        name = matched[0].name if matched else channel.topic
+        yield TimedRecord(name, json.loads(message.data), message.log_time / 1e9)
 
 
 def read_mcap(path: str | Path, progress: Callable[[int], None] | None = None) -> Iterable[tuple[str, dict[str, Any]]]:

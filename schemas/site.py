@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 from typing import Any, Literal
 
@@ -42,13 +42,85 @@ class Lane(_Strict):
     direction_code: int = Field(0, ge=0, le=7, description="3-bit RFID-ANS lane direction")
 
 
+class RoadVertex(_Strict):
+    latitude_deg: float = Field(ge=-90, le=90)
+    longitude_deg: float = Field(ge=-180, le=180)
+
+
+@dataclass(frozen=True)
+class RoadSegment:
+    """One straight (geodesic) piece of a road's centre line, from station ``start_s_m`` on."""
+
+    start_s_m: float
+    latitude_deg: float
+    longitude_deg: float
+    azimuth_deg: float  # of +s where the segment starts, clockwise from north
+    # the segment's start and direction in the road's own plane (the 3-D scene's road frame:
+    # x along the first segment's geodesic, y to its left), where it is drawn
+    plane_x_m: float
+    plane_y_m: float
+    plane_turn_rad: float  # +s against the frame's x axis, counter-clockwise
+
+    def plane_xy(self, s_m: float, lateral_m: float) -> tuple[float, float]:
+        """A road point of this segment in the road frame's plane."""
+        c, n = math.cos(self.plane_turn_rad), math.sin(self.plane_turn_rad)
+        ds = s_m - self.start_s_m
+        return self.plane_x_m + ds * c - lateral_m * n, self.plane_y_m + ds * n + lateral_m * c
+
+
 class Road(_Strict):
     road_id: int = Field(ge=0, le=2047, description="11-bit RFID-ANS road name")
     name: str
     length_m: float = Field(gt=0)
-    heading_deg: float = Field(description="azimuth of +s, degrees clockwise from north")
+    heading_deg: float = Field(description="azimuth of +s at the origin, degrees clockwise from north")
     origin: GeodeticOrigin
     lanes: list[Lane] = Field(min_length=1)
+    vertices: list[RoadVertex] = Field(
+        default_factory=list,
+        description="where the centre line bends: WGS84 points it passes through after the origin, in order "
+        "(straight geodesic segments between them, and on past the last); none: one geodesic at heading_deg",
+    )
+
+    @model_validator(mode="after")
+    def _vertices_agree(self) -> Road:
+        if self.vertices:
+            first = self.vertices[0]
+            azimuth, _, _ = _WGS84.inv(
+                self.origin.longitude_deg, self.origin.latitude_deg, first.longitude_deg, first.latitude_deg
+            )
+            off = (azimuth - self.heading_deg + 180.0) % 360.0 - 180.0
+            if abs(off) > 0.5:
+                raise ValueError(
+                    f"road {self.road_id}: heading_deg {self.heading_deg:g} disagrees with the azimuth "
+                    f"{azimuth % 360.0:.2f} from the origin to its first vertex"
+                )
+        return self
+
+    @property
+    def segments(self) -> tuple[RoadSegment, ...]:
+        """The centre line's straight pieces, the first leaving the origin at ``heading_deg``.
+        (Cached by the geometry, not on the model: ``model_copy`` would carry a cached value over
+        to a copy with another origin or heading.)"""
+        vertices = tuple((v.latitude_deg, v.longitude_deg) for v in self.vertices)
+        return _road_segments(self.origin.latitude_deg, self.origin.longitude_deg, self.heading_deg, vertices)
+
+    def segment_at(self, s_m: float) -> RoadSegment:
+        """The straight piece holding station ``s`` (the first one before the origin too)."""
+        chosen = self.segments[0]
+        for segment in self.segments[1:]:
+            if segment.start_s_m > s_m:
+                break
+            chosen = segment
+        return chosen
+
+    def straight_around(self, s_m: float, reach_m: float) -> bool:
+        """Whether the road is one straight piece from ``s - reach`` to ``s + reach``."""
+        return self.segment_at(s_m - reach_m) is self.segment_at(s_m + reach_m)
+
+    def heading_at(self, s_m: float) -> float:
+        """Azimuth of +s at station ``s``, degrees clockwise from north."""
+        segment = self.segment_at(s_m)
+        return _segment_point(segment, s_m - segment.start_s_m, 0.0)[2]
 
     def lane(self, index: int) -> Lane:
         for lane in self.lanes:
@@ -61,34 +133,88 @@ class Road(_Strict):
 
     def to_geodetic(self, s_m: float, lateral_m: float, height_m: float = 0.0) -> GeodeticPosition:
         """WGS84 position of a road point: the road line is the geodesic leaving the origin at
-        ``heading_deg``, ``s`` the distance along it and ``lateral`` the distance along the
-        geodesic at right angles to it there (positive to the left of +s), both on the
-        ellipsoid, computed with pyproj (Karney's geodesics, nanometre-exact over any road)."""
-        lon, lat, back = _WGS84.fwd(self.origin.longitude_deg, self.origin.latitude_deg, self.heading_deg, s_m)
-        if lateral_m:
-            left = back + 180.0 - 90.0  # the road's azimuth at that point, turned to the left
-            lon, lat, _ = _WGS84.fwd(lon, lat, left, lateral_m)
+        ``heading_deg`` (and, past each vertex, the geodesic to the next), ``s`` the distance along
+        it and ``lateral`` the distance along the geodesic at right angles to it there (positive to
+        the left of +s), both on the ellipsoid, computed with pyproj (Karney's geodesics,
+        nanometre-exact over any road)."""
+        segment = self.segment_at(s_m)
+        lon, lat, _ = _segment_point(segment, s_m - segment.start_s_m, lateral_m)
         return GeodeticPosition(latitude_deg=lat, longitude_deg=lon, altitude_m=self.origin.altitude_m + height_m)
 
     def from_geodetic(self, latitude_deg: float, longitude_deg: float) -> tuple[float, float]:
-        """(s, lateral) of a geodetic point, the inverse of ``to_geodetic``: a local flat guess,
-        then Newton steps on the ellipsoid until the point is matched to well under a millimetre."""
-        azimuth, _, distance = _WGS84.inv(
-            self.origin.longitude_deg, self.origin.latitude_deg, longitude_deg, latitude_deg
-        )
-        turn = math.radians(azimuth - self.heading_deg)
-        s_m, lateral_m = distance * math.cos(turn), -distance * math.sin(turn)
-        for _ in range(8):
-            here = self.to_geodetic(s_m, lateral_m)
-            az, _, miss = _WGS84.inv(here.longitude_deg, here.latitude_deg, longitude_deg, latitude_deg)
-            if miss < 1e-5:
-                break
-            # the road frame is locally a rotation of east/north: step along it
-            _, _, back = _WGS84.fwd(self.origin.longitude_deg, self.origin.latitude_deg, self.heading_deg, s_m)
-            turn = math.radians(az - (back + 180.0))
-            s_m += miss * math.cos(turn)
-            lateral_m -= miss * math.sin(turn)
-        return s_m, lateral_m
+        """(s, lateral) of a geodetic point, the inverse of ``to_geodetic``: on the straight piece
+        whose stations hold the point's foot, the nearest such. Beside a vertex a bend covers the
+        inside twice (closer than |lateral| tan(turn / 2) to the vertex, a point is beside both
+        pieces: the nearer one is taken) and leaves a wedge outside (the nearer piece's end)."""
+        best: tuple[float, float, float] | None = None
+        for index, segment in enumerate(self.segments):
+            along, lateral_m = _straight_from_geodetic(segment, latitude_deg, longitude_deg)
+            s_m = segment.start_s_m + along
+            low = segment.start_s_m if index > 0 else -math.inf
+            high = self.segments[index + 1].start_s_m if index + 1 < len(self.segments) else math.inf
+            outside = max(low - s_m, s_m - high, 0.0)
+            score = abs(lateral_m) + outside
+            if best is None or score < best[0]:
+                best = (score, s_m, lateral_m)
+        assert best is not None
+        return best[1], best[2]
+
+
+@lru_cache(maxsize=256)
+def _road_segments(
+    latitude_deg: float, longitude_deg: float, heading_deg: float, vertices: tuple[tuple[float, float], ...]
+) -> tuple[RoadSegment, ...]:
+    """A road's straight pieces from its origin, heading and vertices (``Road.segments``)."""
+    lon, lat = longitude_deg, latitude_deg
+    first = RoadSegment(0.0, lat, lon, heading_deg, 0.0, 0.0, 0.0)
+    segments = [first]
+    start_s = 0.0
+    for index, vertex in enumerate(vertices):
+        previous = segments[-1]
+        _, back, length = _WGS84.inv(previous.longitude_deg, previous.latitude_deg, vertex[1], vertex[0])
+        start_s += length
+        if index + 1 < len(vertices):
+            after = vertices[index + 1]
+            azimuth, _, _ = _WGS84.inv(vertex[1], vertex[0], after[1], after[0])
+        else:
+            azimuth = back + 180.0  # on past the last vertex as the last piece arrived
+        # where it starts and which way it runs, in the first segment's geodesic coordinates
+        x, y = _straight_from_geodetic(first, vertex[0], vertex[1])
+        ahead_lon, ahead_lat, _ = _WGS84.fwd(vertex[1], vertex[0], azimuth, 10.0)
+        ax, ay = _straight_from_geodetic(first, ahead_lat, ahead_lon)
+        turn = math.atan2(ay - y, ax - x)
+        segments.append(RoadSegment(start_s, vertex[0], vertex[1], azimuth, x, y, turn))
+    return tuple(segments)
+
+
+def _segment_point(segment: RoadSegment, along_m: float, lateral_m: float) -> tuple[float, float, float]:
+    """(longitude, latitude, the road's azimuth there) of the point ``along_m`` down a segment's
+    geodesic and ``lateral_m`` to its left, along the geodesic at right angles to it."""
+    lon, lat, back = _WGS84.fwd(segment.longitude_deg, segment.latitude_deg, segment.azimuth_deg, along_m)
+    heading = float((back + 180.0) % 360.0)
+    if lateral_m:
+        lon, lat, _ = _WGS84.fwd(lon, lat, heading - 90.0, lateral_m)  # turned to the left
+    return lon, lat, heading
+
+
+def _straight_from_geodetic(segment: RoadSegment, latitude_deg: float, longitude_deg: float) -> tuple[float, float]:
+    """(distance along, lateral) of a point against one segment's geodesic, extended both ways:
+    a local flat guess, then Newton steps on the ellipsoid until the point is matched to well
+    under a millimetre."""
+    lon0, lat0, az0 = segment.longitude_deg, segment.latitude_deg, segment.azimuth_deg
+    azimuth, _, distance = _WGS84.inv(lon0, lat0, longitude_deg, latitude_deg)
+    turn = math.radians(azimuth - az0)
+    s_m, lateral_m = distance * math.cos(turn), -distance * math.sin(turn)
+    for _ in range(8):
+        lon, lat, heading = _segment_point(segment, s_m, lateral_m)
+        az, _, miss = _WGS84.inv(lon, lat, longitude_deg, latitude_deg)
+        if miss < 1e-5:
+            break
+        # the road frame is locally a rotation of east/north: step along it
+        turn = math.radians(az - heading)
+        s_m += miss * math.cos(turn)
+        lateral_m -= miss * math.sin(turn)
+    return s_m, lateral_m
 
 
 _WGS84 = Geod(ellps="WGS84")
@@ -220,6 +346,16 @@ class Site(_Strict):
                 raise ValueError(f"rsu {rsu.rsu_id} refers to unknown road {rsu.road_id}")
             if len({a.antenna_id for a in rsu.antennas}) != len(rsu.antennas):
                 raise ValueError(f"rsu {rsu.rsu_id} has duplicate antenna ids")
+            road = next(r for r in self.roads if r.road_id == rsu.road_id)
+            for antenna in rsu.antennas:
+                # ranging, fusion and the simulator measure a tag's distance in road coordinates,
+                # which are Cartesian only along one straight piece
+                if not road.straight_around(antenna.s_m, antenna.max_range_m):
+                    raise ValueError(
+                        f"rsu {rsu.rsu_id} antenna {antenna.antenna_id}: road {road.road_id} has a vertex within "
+                        f"its read range (s {antenna.s_m:g} +- {antenna.max_range_m:g} m); ranging needs one "
+                        "straight piece there (move the vertex, or shorten max_range_m)"
+                    )
         if len({r.rsu_id for r in self.rsus}) != len(self.rsus):
             raise ValueError("rsu ids must be unique")
         for layout in self.road_tags:

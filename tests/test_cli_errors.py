@@ -34,6 +34,11 @@ def cases(tmp):
         ),  # fmt: skip
         "binary CSV": (["range", str(tmp / "binary.csv"), "--out", out], "binary.csv"),
         "missing recording": (["report", str(tmp / "nope.mcap")], "nope.mcap"),
+        "not a recording": (["report", str(tmp / "good.csv")], "good.csv: not an MCAP recording"),
+        "not a recording to replay": (
+            ["replay", str(tmp / "good.csv"), "--through", "ranging,fusion", "--out", out],
+            "good.csv: not an MCAP recording",
+        ),  # fmt: skip
         "missing export input": (["export", str(tmp / "nope.mcap"), "--out", out], "nope.mcap"),
         "missing velocity file": (
             ["range", str(tmp / "good.csv"), "--velocity", str(tmp / "v.csv"), "--out", out],
@@ -45,7 +50,8 @@ def cases(tmp):
 @pytest.mark.parametrize(
     "case",
     ["missing reads file", "header only", "missing column", "text in a number", "invalid site", "site not TOML",
-     "binary CSV", "missing recording", "missing export input", "missing velocity file"],
+     "binary CSV", "missing recording", "not a recording", "not a recording to replay", "missing export input",
+     "missing velocity file"],
 )  # fmt: skip
 def test_user_errors_are_one_line_with_exit_code_2(case, tmp_path, capsys):
     argv, expected = cases(tmp_path)[case]

@@ -110,8 +110,12 @@ def test_a_fix_carries_the_heading_and_velocity_of_its_track(fixes, sim_profile)
         assert 0.0 <= message.heading < 2 * math.pi and speed < 60.0
         meta = {pair.key: pair.value for pair in message.metadata}
         assert meta["epc"] == output.fields["epc"] and float(meta["time_s"]) >= 0.0
-        # the demo road runs east-west: a vehicle's heading is east or west
-        headings = [math.radians(h) % (2 * math.pi) for h in (road.heading_deg, road.heading_deg + 180)]
+        # the demo road runs east-west: a vehicle's heading is east or west, as the road's geodesic
+        # runs where it is (its azimuth turns by 0.005 deg per km at this latitude)
+        s_m = road.from_geodetic(message.latitude, message.longitude)[0]
+        azimuth = road.heading_at(s_m)
+        assert abs(azimuth - road.heading_deg) < 0.05
+        headings = [math.radians(h) % (2 * math.pi) for h in (azimuth, azimuth + 180)]
         assert min(abs(message.heading - h) for h in headings) < 1e-6
 
 
@@ -159,19 +163,53 @@ def test_the_layout_in_the_repository_is_the_generated_one_and_names_what_a_run_
     assert tracked and tracked <= plotted  # every track the run published is plotted
 
 
-def test_the_3d_scene_puts_each_vehicle_where_the_map_does(run, sim_profile):
-    """The 3D panel (road frame, placed in `map` by the frame transform) and the map panel
-    (WGS84 from pyproj) must agree on where a vehicle is."""
+def bent_site(site):
+    """The demo site with its road bending left 30 deg at s = 800 m, right 45 deg at 1000 m and
+    left 20 deg at 1500 m (four vertices: the last one only a point the road runs on through):
+    rsu1 (s 500) and rsu2 (s 1100) on the first and the third straight piece."""
     from pyproj import Geod
 
+    geod = Geod(ellps="WGS84")
+    road = site.roads[0]
+    lon, lat, back = geod.fwd(road.origin.longitude_deg, road.origin.latitude_deg, road.heading_deg, 800.0)
+    lon2, lat2, _ = geod.fwd(lon, lat, back + 180.0 - 30.0, 200.0)
+    vertices = [{"latitude_deg": lat, "longitude_deg": lon}, {"latitude_deg": lat2, "longitude_deg": lon2}]
+    after_first = geod.inv(lon, lat, lon2, lat2)[0]
+    lon3, lat3, back3 = geod.fwd(lon2, lat2, after_first + 45.0, 500.0)
+    vertices.append({"latitude_deg": lat3, "longitude_deg": lon3})
+    lon4, lat4, _ = geod.fwd(lon3, lat3, back3 + 180.0 - 20.0, 300.0)
+    vertices.append({"latitude_deg": lat4, "longitude_deg": lon4})
+    bent = type(road).model_validate({**road.model_dump(), "vertices": vertices})
+    return type(site).model_validate({**site.model_dump(), "roads": [bent]})
+
+
+@pytest.fixture(scope="module")
+def bent_run(sim_profile):
+    from dataclasses import replace
+
+    profile = replace(sim_profile, site=bent_site(sim_profile.site))
+    return profile, run_scenario(profile, duration_s=40.0).log
+
+
+@pytest.mark.parametrize("road", ["straight", "bent"])
+def test_the_3d_scene_puts_each_vehicle_where_the_map_does(run, bent_run, sim_profile, road):
+    """The 3D panel (road frame, placed in `map` by the frame transform) and the map panel
+    (WGS84 from pyproj) must agree on where a vehicle is: on the demo's straight road and on
+    the same road bent three times, with vehicles on the first three pieces."""
+    from pyproj import Geod
+
+    site = sim_profile.site
+    if road == "bent":
+        profile, run = bent_run
+        site = profile.site
     transforms = {o.message.child_frame_id: o.message for o in run if o.topic == "frame_transform"}
     fixes = {}
     for o in run:
         if o.topic == "location_fix":
             fixes[(o.fields["epc"], o.message.timestamp.sec, o.message.timestamp.nsec)] = o.message
-    origin = sim_profile.site.roads[0].origin
+    origin = site.roads[0].origin
     geod = Geod(ellps="WGS84")
-    checked = 0
+    checked, pieces = 0, set()
     for o in run:
         if o.topic != "scene":
             continue
@@ -190,5 +228,8 @@ def test_the_3d_scene_puts_each_vehicle_where_the_map_does(run, sim_profile):
             map_east = distance * math.sin(math.radians(azimuth))
             map_north = distance * math.cos(math.radians(azimuth))
             assert math.hypot(east - map_east, north - map_north) < 0.05, (entity.id, east, north, map_east, map_north)
+            s_m = site.roads[0].from_geodetic(fix.latitude, fix.longitude)[0]
+            pieces.add(site.roads[0].segments.index(site.roads[0].segment_at(s_m)))
             checked += 1
     assert checked > 10
+    assert pieces == ({0} if road == "straight" else {0, 1, 2}), pieces

@@ -13,8 +13,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from rfidnav.replay import mcap_records, replay_chain
 from rfidnav.report import read_mcap, summarize
 from rfidnav.schemas.topics import TOPICS_BY_NAME
+from rfidnav.services.common.config import load_profile
 from rfidnav.services.registry import SERVICES
 from rfidnav.services.shell.bus import ZenohSettings, open_session
 from tests.factories import tag_read_fields
@@ -70,8 +72,9 @@ def wait_for_sim(launcher) -> None:
         time.sleep(0.2)
 
 
-def fuzz(endpoint: str) -> dict[str, int]:
-    """Everything bad, on every input key of every service; then a flood of new EPCs."""
+def fuzz(endpoint: str, sent_payloads: set[bytes]) -> dict[str, int]:
+    """Everything bad, on every input key of every service; then a flood of new EPCs. Every payload
+    put is added to ``sent_payloads``, so that the real traffic can be told from it afterwards."""
     sent: dict[str, int] = {}
     inputs = sorted({t for entry in SERVICES.values() for t in entry.inputs})
     huge = b"[" * (10 << 20)
@@ -84,37 +87,45 @@ def fuzz(endpoint: str) -> dict[str, int]:
         for payload in (b"not json", b"{}", b'{"time_s": NaN}', b'{"time_s": 1e11}', b"\xff\xfe", huge):
             for name, key in keys.items():
                 session.put(key, payload, congestion_control=block)
+                sent_payloads.add(payload)
                 sent[name] = sent.get(name, 0) + 1
         # valid reads: of enrolled vehicles' tags, one far in the future and one twice (veh2 and veh3
         # are not at rsu1 then); then 50,000 of 20,000 tags no vehicle of the fleet carries
         reads = TOPICS_BY_NAME["rsu_tag_read"].key(site="demo", rsu="rsu1", antenna="1")
         publisher = session.declare_publisher(reads, congestion_control=block)
-        future = tag_read_fields(1e6, reader_id="rsu1-reader", epc="300833b2ddd9014000000002")
-        publisher.put(json.dumps(future))
+
+        def put(fields: dict) -> None:
+            payload = json.dumps(fields).encode()
+            sent_payloads.add(payload)
+            publisher.put(payload)
+
+        put(tag_read_fields(1e6, reader_id="rsu1-reader", epc="300833b2ddd9014000000002"))
         twice = tag_read_fields(3.0, reader_id="rsu1-reader", epc="300833b2ddd9014000000003")
-        publisher.put(json.dumps(twice))
-        publisher.put(json.dumps(twice))
+        put(twice)
+        put(twice)
         for i in range(50_000):
-            fake = tag_read_fields(
-                3.0 + i * 1e-4, reader_id="rsu1-reader", epc=f"beef{i % 20_000:020x}", phase_rad=(i * 0.7) % 6.28
+            put(
+                tag_read_fields(
+                    3.0 + i * 1e-4, reader_id="rsu1-reader", epc=f"beef{i % 20_000:020x}", phase_rad=(i * 0.7) % 6.28
+                )
             )
-            publisher.put(json.dumps(fake))
             if i % 250 == 0:
                 time.sleep(0.1)  # ~2,500 reads/s offered for 20 s, in bursts of 250
         time.sleep(0.5)
     return sent
 
 
-def run(endpoint: str, run_dir: Path, attack: bool) -> tuple[int, str, dict[str, float], dict]:
+def run(endpoint: str, run_dir: Path, attack: set[bytes] | None) -> tuple[int, str, dict[str, float], dict]:
+    """One live demo run; ``attack``: fuzz it, and collect what was sent there."""
     launcher = launch(endpoint, run_dir, duration=DURATION_S, speed=1.0)
     watch = Watch(launcher.pid)
     try:
         wait_for_port(endpoint)
         wait_for_sim(launcher)
         watch.start()
-        if attack:
+        if attack is not None:
             time.sleep(3.0)
-            fuzz(endpoint)
+            fuzz(endpoint, attack)
         out, _ = launcher.communicate(timeout=180)
     finally:
         watch.done.set()
@@ -124,12 +135,22 @@ def run(endpoint: str, run_dir: Path, attack: bool) -> tuple[int, str, dict[str,
     return launcher.returncode, out, watch.peak, summarize(read_mcap(run_dir / "t.mcap")).as_dict()
 
 
+def calm_pipeline_on(mcap_path: Path, keep) -> dict:
+    """The report of a recording's inputs (those ``keep`` passes) through ranging and fusion in
+    process, scored against the recording's truth."""
+    records = list(mcap_records(mcap_path))
+    outputs = replay_chain(records, load_profile("sim"), ("ranging", "fusion"), keep)
+    truth = [(name, json.loads(payload)) for _, name, payload in records if name == "truth"]
+    return summarize(truth + [(o.topic, o.message) for o in outputs]).as_dict()
+
+
 def test_fuzzing_every_input_key_stops_nothing_and_costs_the_real_traffic_little(tmp_path):
     from tests.conftest import free_tcp_port
 
-    code, out, calm_rss, calm = run(f"tcp/127.0.0.1:{free_tcp_port()}", tmp_path / "calm", attack=False)
+    code, out, calm_rss, calm = run(f"tcp/127.0.0.1:{free_tcp_port()}", tmp_path / "calm", attack=None)
     assert code == 0, out[-2000:]
-    code, out, rss, report = run(f"tcp/127.0.0.1:{free_tcp_port()}", tmp_path / "fuzzed", attack=True)
+    fuzzed: set[bytes] = set()
+    code, out, rss, report = run(f"tcp/127.0.0.1:{free_tcp_port()}", tmp_path / "fuzzed", attack=fuzzed)
     assert code == 0, out[-3000:]  # finished, and nothing was restarted (exit 3 would say so)
     assert "restart(s)" not in out
     rejected: dict[str, int] = {}
@@ -143,17 +164,22 @@ def test_fuzzing_every_input_key_stops_nothing_and_costs_the_real_traffic_little
     )  # fmt: skip
     for expected in expected_reasons:
         assert rejected.get(expected, 0) > 0, (expected, sorted(rejected.items()))
-    # the real vehicles: their tracks keep rate and accuracy within 10 %
+    # the real vehicles: their tracks keep rate and accuracy within 10 %. The rate against the
+    # calm run (which also catches real traffic lost before the recorder); the accuracy against
+    # the same run's own real traffic through a calm ranging + fusion pipeline in process. Two
+    # live runs do not read the same phases (the emulated reader hops on its own clock), and the
+    # fused median, mostly the stopped vehicle's one static solution, measured 0.014-0.26 m over
+    # 13 calm runs: against a second live run the check failed ~1 run in 10 with nothing wrong.
+    # The in-process chain reproduces a calm live run's median to 1 mm and its track count to 1.
     calm_tracks, tracks = calm["messages"].get("track", 0), report["messages"].get("track", 0)
     assert tracks >= 0.9 * calm_tracks, (tracks, calm_tracks)
-    # Accuracy: the typical error (median) within 10 % plus 5 cm of the calm run, and no lost
-    # track (RMSE under 1 m). The RMSE itself is not held to 10 %: under this load on 2 cores a
-    # few late ranges are gated and the track coasts, and it measured 0.06-0.26 m against
-    # 0.054-0.067 m calm (the README says so); two calm runs differ by about 1 cm, since message
-    # timing is not seeded.
-    calm_median, median = calm["fused_s"]["median_abs"], report["fused_s"]["median_abs"]
-    detail = (report["fused_s"], calm["fused_s"], sorted(rejected.items()))
-    assert median <= 1.1 * calm_median + 0.05, detail
+    baseline = calm_pipeline_on(tmp_path / "fuzzed" / "t.mcap", lambda key, name, payload: payload not in fuzzed)
+    assert tracks >= 0.9 * baseline["messages"]["track"], (tracks, baseline["messages"])
+    # The RMSE is not held to 10 %: under this load on 2 cores a few late ranges are gated and
+    # the track coasts (0.06-0.26 m against 0.054-0.067 m calm, the README says so); no track is lost.
+    median, calm_median = report["fused_s"]["median_abs"], baseline["fused_s"]["median_abs"]
+    detail = (report["fused_s"], baseline["fused_s"], sorted(rejected.items()))
+    assert median <= 1.1 * calm_median + 0.03, detail
     assert math.isfinite(report["fused_s"]["rmse"]) and report["fused_s"]["rmse"] < 1.0, detail
     for name, peak in rss.items():
         assert peak < RSS_BOUND_MB, (name, peak, calm_rss.get(name))

@@ -9,7 +9,7 @@ from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ, SPEED_OF_LIGHT_MPS
 from rfidnav.schemas.scenario import RfParams
 from rfidnav.services.ranging.bounds import crlb_range_variance
 from rfidnav.services.ranging.model import K
-from rfidnav.services.ranging.static_solver import StaticRanger, periodogram_peak
+from rfidnav.services.ranging.static_solver import StaticRanger, grid_phasors, periodogram_peak
 from rfidnav.sim.rf import RoadsideLink
 
 
@@ -371,3 +371,19 @@ def test_two_ray_fold_makes_2_m_unidentifiable_whatever_the_estimator(sim_profil
         mean = posterior @ ranges
         widths[distance] = float(np.sqrt(posterior @ (ranges - mean) ** 2))
     assert widths[2.0] > 0.10 and widths[10.0] < 0.05
+
+
+def test_grid_phasors_equal_the_direct_exponentials():
+    """The stopped-tag ensemble solve raises each row's phasor along the hop table's grid by
+    multiplication: the same numbers as one exponential per element, on the grid (any subset of
+    the FCC channels, in hop order, a channel repeated) and off it (the direct form is used)."""
+    rng = np.random.default_rng(5)
+    phase_per_hz = K * rng.uniform(0.5, 60.0, 400)
+    table = np.array(FCC_HOP_TABLE_HZ)
+    for f in (
+        rng.permutation(table)[:7],
+        np.concatenate([rng.permutation(table)[:20], table[:1]]),
+        table + rng.normal(0.0, 3e3, table.size),  # a reader reporting frequencies off any grid
+    ):
+        direct = np.exp(1j * np.outer(phase_per_hz, f))
+        assert np.max(np.abs(grid_phasors(phase_per_hz, f) - direct)) < 1e-9

@@ -1,11 +1,13 @@
 import json
 
+import pytest
 from mcap.reader import make_reader
 
 from rfidnav.schemas.messages import SimStatus, TagRead
 from rfidnav.schemas.topics import topic
 from rfidnav.services.recorder.core import McapRecorder
 from rfidnav.services.recorder.recover import recover
+from tests.conftest import REPO
 from tests.factories import tag_read
 
 READ = tag_read(1.5, reader_time_us=1, host_time_s=0.0, frequency_hz=902.75e6, phase_rad=1.0)
@@ -90,3 +92,24 @@ def test_recordings_rotate_by_size_and_stop_cleanly_before_the_disk_fills(tmp_pa
     for path in segments.finished:  # both complete, readable files
         with open(path, "rb") as f:
             assert make_reader(f).get_summary() is not None
+
+
+def test_a_recording_cut_at_any_byte_is_recovered_and_otherwise_refused_in_one_line(tmp_path):
+    """A crash can cut the file anywhere, also inside a record's fixed-width fields (that once
+    escaped `rfidnav recover` as a struct.error); what comes back only grows with the cut, and the
+    readers name the file instead of failing in mcap's internals."""
+    from rfidnav.recording import RecordingError
+    from rfidnav.report import read_mcap
+
+    whole = (REPO / "tests" / "data" / "replay-seed-99.mcap").read_bytes()
+    counts = []
+    for cut in range(8, len(whole), len(whole) // 97):
+        part = tmp_path / "run.mcap.part"
+        part.write_bytes(whole[:cut])
+        counts.append(recover(part, tmp_path / "fixed.mcap"))
+        with pytest.raises(RecordingError, match="run.mcap.part: not a readable MCAP recording"):
+            list(read_mcap(part))
+    assert counts == sorted(counts) and counts[-1] > 1000
+    (tmp_path / "reads.csv").write_text("time_s,antenna\n1.0,1\n")
+    with pytest.raises(RecordingError, match="reads.csv: not an MCAP recording"):
+        list(read_mcap(tmp_path / "reads.csv"))

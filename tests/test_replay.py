@@ -1,8 +1,10 @@
 """Deterministic replay: a recording's inputs through a core reproduce the recorded outputs."""
 
+import json
+
 import pytest
 
-from rfidnav.replay import mcap_records, replay
+from rfidnav.replay import mcap_records, replay, replay_chain
 from rfidnav.schemas.topics import topic
 from rfidnav.services.recorder.core import McapRecorder
 from rfidnav.services.registry import SERVICES
@@ -37,6 +39,71 @@ def test_an_edited_recording_changes_the_outputs(recording, sim_profile, tmp_pat
     records = [r for r in mcap_records(recording) if r[1] != "velocity"]
     result = replay(records, sim_profile, "ranging")
     assert result.recorded > 0 and result.matched < result.recorded
+
+
+def test_a_chain_of_cores_turns_the_recorded_reads_into_the_recorded_tracks(recording, sim_profile):
+    """Ranging then fusion, each core's ranges fed straight to the next: the recorded ranges are
+    never used, and every recorded track comes out again, to a millimetre: the ranges are the
+    recorded ones exactly, but the chain hands each to fusion at once, between the same two
+    velocity reports or not quite (fusion alone on the recorded ranges reproduces them exactly)."""
+    records = list(mcap_records(recording))
+    recorded = [json.loads(payload) for _, name, payload in records if name == "track"]
+    outputs = replay_chain(records, sim_profile, ("ranging", "fusion"))
+    tracks = [o.message for o in outputs if o.topic == "track"]
+    assert len(recorded) > 50 and len(tracks) == len(recorded)
+    for made, logged in zip(tracks, recorded):
+        assert made["epc"] == logged["epc"] and made["s_m"] == pytest.approx(logged["s_m"], abs=1e-3)
+    # fusion alone takes the recorded ranges instead, and gives the same tracks
+    alone = [o.message for o in replay_chain(records, sim_profile, ("fusion",)) if o.topic == "track"]
+    assert [m["s_m"] for m in alone] == pytest.approx([m["s_m"] for m in tracks], abs=1e-3)
+    # what ``keep`` leaves out never enters: without one tag's reads, that tag gets no track
+    gone = recorded[0]["epc"]
+    kept = replay_chain(
+        records, sim_profile, ("ranging", "fusion"), lambda key, name, payload: gone.encode() not in payload
+    )
+    left = [o.message for o in kept if o.topic == "track"]
+    assert left and all(m["epc"] != gone for m in left)
+
+
+def test_replay_through_a_chain_writes_the_recording_again_with_the_chains_outputs(
+    recording, sim_profile, tmp_path, capsys
+):
+    """``rfidnav replay RUN.mcap --through ranging,fusion --out NEW.mcap``: every recorded message
+    but the chain's outputs comes through unchanged, and the chain's outputs take their place,
+    read back by the mcap library's own reader."""
+    from mcap.reader import make_reader
+
+    from rfidnav.cli import main
+
+    out = tmp_path / "again.mcap"
+    assert main(["replay", str(recording), "--through", "ranging,fusion", "--out", str(out)]) == 0
+    assert "written to" in capsys.readouterr().out
+
+    def by_topic(path):
+        counts, tracks = {}, []
+        with open(path, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
+                name = channel.metadata["rfidnav_topic"]
+                counts[name] = counts.get(name, 0) + 1
+                if name == "track":
+                    tracks.append(json.loads(message.data)["s_m"])
+        return counts, tracks
+
+    (before, _), (after, tracks) = by_topic(recording), by_topic(out)
+    produced = set(SERVICES["ranging"].outputs + SERVICES["fusion"].outputs)
+    assert {t: n for t, n in before.items() if t not in produced} == {
+        t: n for t, n in after.items() if t not in produced
+    }
+    chain = [
+        o.message["s_m"]
+        for o in replay_chain(list(mcap_records(recording)), sim_profile, ("ranging", "fusion"))
+        if o.topic == "track"
+    ]
+    assert after["track"] == len(chain) > 50 and tracks == pytest.approx(chain)
+    # a service that cannot be replayed, or no --out: a one-line usage error
+    assert main(["replay", str(recording), "--through", "ranging,recorder", "--out", str(tmp_path / "x.mcap")]) == 2
+    assert main(["replay", str(recording), "--through", "ranging"]) == 2
+    assert "--through needs --out" in capsys.readouterr().err
 
 
 # Tolerance of the stored-reference comparison: floats agree to 1e-6 (relative or absolute), which

@@ -7,7 +7,7 @@ from pydantic import ValidationError
 from rfidnav.schemas import road_tag, velocity_block
 from rfidnav.schemas.export import export_json_schemas
 from rfidnav.schemas.messages import ALL_MODELS, TagRead
-from rfidnav.schemas.site import FEET, Site, load_site
+from rfidnav.schemas.site import FEET, Road, Site, load_site
 from tests.conftest import REPO
 from tests.factories import tag_read_fields
 
@@ -127,3 +127,70 @@ def test_road_geodesy_on_the_wgs84_ellipsoid_to_a_millimetre_over_10_km(site, la
                 assert left == pytest.approx(-90.0 if lateral_m > 0 else 90.0, abs=1e-6)  # left of +s
                 s_back, lateral_back = road.from_geodetic(point.latitude_deg, point.longitude_deg)
                 assert s_back == pytest.approx(s_m, abs=1e-3) and lateral_back == pytest.approx(lateral_m, abs=1e-3)
+
+
+@pytest.mark.parametrize("latitude", [30.628, -45.0, 64.0])
+def test_a_road_with_vertices_runs_through_them_in_geodesic_pieces_to_a_millimetre(site, latitude):
+    """A road given as a polyline: each piece is the geodesic from one vertex to the next (and on
+    past the last one), s counts the distance along them, and from_geodetic undoes to_geodetic
+    on every piece; checked with pyproj's inverse, over 10 km with bends both ways."""
+    from pyproj import Geod
+
+    geod = Geod(ellps="WGS84")
+    base = site.roads[0]
+    lon, lat = base.origin.longitude_deg, latitude
+    vertices, azimuth, stations, start = [], 70.0, [0.0], 0.0
+    for length, turn in ((1500.0, 25.0), (800.0, -60.0), (4000.0, 10.0), (2500.0, 0.0)):
+        lon, lat, back = geod.fwd(lon, lat, azimuth, length)
+        vertices.append({"latitude_deg": lat, "longitude_deg": lon})
+        start += length
+        stations.append(start)
+        azimuth = back + 180.0 + turn
+    origin = base.origin.model_copy(update={"latitude_deg": latitude})
+    road = Road.model_validate(
+        {**base.model_dump(), "origin": origin.model_dump(), "heading_deg": 70.0, "vertices": vertices}
+    )
+    assert [seg.start_s_m for seg in road.segments] == pytest.approx(stations, abs=1e-6)
+    corners = [(origin.latitude_deg, origin.longitude_deg)] + [
+        (v["latitude_deg"], v["longitude_deg"]) for v in vertices
+    ]
+    for index, (segment, corner) in enumerate(zip(road.segments, corners)):
+        on = road.to_geodetic(segment.start_s_m, 0.0)
+        assert geod.inv(corner[1], corner[0], on.longitude_deg, on.latitude_deg)[2] < 1e-3  # through each vertex
+        # (beside a vertex, closer than |lateral| tan(turn / 2), a point on the inside of the bend is
+        # beside both pieces, and from_geodetic takes the one it is nearer: 12 m and 60 deg, 7 m)
+        for along in (30.0, 400.0, 790.0):
+            s_m = segment.start_s_m + along
+            point = road.to_geodetic(s_m, 0.0)
+            leave, _, distance = geod.inv(corner[1], corner[0], point.longitude_deg, point.latitude_deg)
+            assert distance == pytest.approx(along, abs=1e-3)
+            if index + 1 < len(corners):  # on the geodesic to the next vertex
+                towards = geod.inv(corner[1], corner[0], corners[index + 1][1], corners[index + 1][0])[0]
+                assert (leave - towards + 180) % 360 - 180 == pytest.approx(0.0, abs=1e-6)
+            for lateral_m in (-7.3, 1.83, 12.0):
+                beside = road.to_geodetic(s_m, lateral_m)
+                assert geod.inv(point.longitude_deg, point.latitude_deg, beside.longitude_deg, beside.latitude_deg)[
+                    2
+                ] == pytest.approx(abs(lateral_m), abs=1e-3)
+                s_back, lateral_back = road.from_geodetic(beside.latitude_deg, beside.longitude_deg)
+                assert s_back == pytest.approx(s_m, abs=1e-3) and lateral_back == pytest.approx(lateral_m, abs=1e-3)
+    # the heading follows the pieces: 25 deg left of the first after the first vertex
+    turned = (road.heading_at(stations[1] + 10.0) - road.heading_at(stations[1] - 10.0) + 180) % 360 - 180
+    assert turned == pytest.approx(25.0, abs=0.05)
+
+
+def test_a_road_that_disagrees_with_its_vertices_or_bends_in_a_read_range_is_refused():
+    raw = load_site(REPO / "deploy/sites/demo.toml").model_dump()
+    road = Road.model_validate(raw["roads"][0])
+    bend = road.to_geodetic(1300.0, 0.0)
+    vertex = {"latitude_deg": bend.latitude_deg, "longitude_deg": bend.longitude_deg}
+    raw["roads"][0]["vertices"] = [vertex]
+    Site.model_validate(raw)  # rsu2 at s 1100 reads to 50 m: 150 m clear of the vertex
+    raw["roads"][0]["heading_deg"] = 80.0
+    with pytest.raises(ValidationError, match="disagrees with the azimuth"):
+        Site.model_validate(raw)
+    raw["roads"][0]["heading_deg"] = road.heading_deg
+    near = road.to_geodetic(1130.0, 0.0)
+    raw["roads"][0]["vertices"] = [{"latitude_deg": near.latitude_deg, "longitude_deg": near.longitude_deg}]
+    with pytest.raises(ValidationError, match="rsu2 antenna 1: road 101 has a vertex within its read range"):
+        Site.model_validate(raw)

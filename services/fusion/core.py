@@ -145,8 +145,10 @@ class Track:
         the along-road estimate sits between them, with their spread in its covariance."""
         probs = self.probabilities()
         states = [h.ekf.x[:, 0] for h in self.hypotheses]
-        mean = sum(p * x for p, x in zip(probs, states))
-        cov = sum(p * (h.ekf.P + np.outer(x - mean, x - mean)) for p, h, x in zip(probs, self.hypotheses, states))
+        mean: np.ndarray = np.sum([p * x for p, x in zip(probs, states)], axis=0)
+        cov: np.ndarray = np.sum(
+            [p * (h.ekf.P + np.outer(x - mean, x - mean)) for p, h, x in zip(probs, self.hypotheses, states)], axis=0
+        )
         return mean, cov
 
 
@@ -601,7 +603,7 @@ def location_fix(track: FusedTrack, road: Road, lane: Lane, wall_time_s: float |
     """Foxglove LocationFix with the along-road variance rotated into east/north, stamped with
     ``wall_time_s`` (Foxglove aligns it with the recording's log time); the track's own time goes
     in the metadata."""
-    psi = math.radians(road.heading_deg)
+    psi = math.radians(road.heading_at(track.s_m))  # the road's azimuth where the vehicle is
     along = np.array([math.sin(psi), math.cos(psi)])
     left = np.array([-math.cos(psi), math.sin(psi)])
     var_lat = lane.width_m**2 / 12

@@ -64,6 +64,25 @@ def _at(x: float, y: float, z: float = 0.0, yaw_rad: float = 0.0) -> FoxglovePos
     return FoxglovePose(position=_point(x, y, z), orientation=FoxgloveQuaternion.about_z(yaw_rad))
 
 
+def _on_road(road: Road, s_m: float, lateral_m: float, z: float = 0.0, yaw_rad: float = 0.0) -> FoxglovePose:
+    """A pose given in road coordinates (station, lateral, up; yaw against +s) in the road's
+    frame: on a straight road the same numbers, past a vertex turned and moved with its piece."""
+    segment = road.segment_at(s_m)
+    x, y = segment.plane_xy(s_m, lateral_m)
+    return _at(x, y, z, yaw_rad + segment.plane_turn_rad)
+
+
+def _road_line(road: Road, lateral_m: float) -> list[FoxgloveVector3]:
+    """A line at a fixed lateral offset along the whole road, as line-list pairs, one per piece."""
+    stations = [0.0] + [seg.start_s_m for seg in road.segments[1:] if 0.0 < seg.start_s_m < road.length_m]
+    stations.append(road.length_m)
+    points: list[FoxgloveVector3] = []
+    for start, end in zip(stations, stations[1:]):
+        segment = road.segment_at(start)
+        points += [_point(*segment.plane_xy(start, lateral_m)), _point(*segment.plane_xy(end, lateral_m))]
+    return points
+
+
 def frame_transforms(site: Site, time_s: float) -> list[FrameTransform]:
     """Each road frame in ``map``: its origin's east/north offset from the first road's origin
     (through the first road's geodesy) and its heading as a rotation about up."""
@@ -93,10 +112,10 @@ def _road_entity(road: Road, stamp: FoxgloveTime, tag_positions: list[tuple[floa
     centres: list[FoxgloveVector3] = []
     for lane in road.lanes:
         for lateral in (lane.center_offset_m - lane.width_m / 2, lane.center_offset_m + lane.width_m / 2):
-            edges += [_point(0.0, lateral), _point(road.length_m, lateral)]
-        centres += [_point(0.0, lane.center_offset_m), _point(road.length_m, lane.center_offset_m)]
+            edges += _road_line(road, lateral)
+        centres += _road_line(road, lane.center_offset_m)
     cubes = [
-        FoxgloveCube(pose=_at(s, lateral, 0.01), size=_point(0.3, 0.3, 0.02), color=TAG)
+        FoxgloveCube(pose=_on_road(road, s, lateral, 0.01), size=_point(0.3, 0.3, 0.02), color=TAG)
         for s, lateral in tag_positions[:MAX_SCENE_ROAD_TAGS]
     ]
     return FoxgloveSceneEntity(
@@ -113,8 +132,9 @@ def _road_entity(road: Road, stamp: FoxgloveTime, tag_positions: list[tuple[floa
     )
 
 
-def _beam(antenna: Antenna) -> FoxgloveLine:
-    """Rays from the antenna at half the beamwidth around its boresight, to its read range."""
+def _beam(antenna: Antenna, road: Road) -> FoxgloveLine:
+    """Rays from the antenna at half the beamwidth around its boresight, to its read range (in
+    road coordinates, then into the road frame with the straight piece the antenna stands on)."""
     yaw = math.radians(antenna.yaw_deg)
     tilt = math.radians(antenna.down_tilt_deg or 0.0)
     boresight = (math.cos(yaw) * math.cos(tilt), math.sin(yaw) * math.cos(tilt), -math.sin(tilt))
@@ -140,7 +160,9 @@ def _beam(antenna: Antenna) -> FoxgloveLine:
         else:
             reach_k = reach
         points += [origin, _point(*(c + reach_k * r for c, r in zip((origin.x, origin.y, origin.z), ray)))]
-    return FoxgloveLine(type=2, pose=_at(0, 0), thickness=0.04, points=points, color=BEAM)
+    segment = road.segment_at(antenna.s_m)
+    placed = [_point(*segment.plane_xy(p.x, p.y), p.z) for p in points]
+    return FoxgloveLine(type=2, pose=_at(0, 0), thickness=0.04, points=placed, color=BEAM)
 
 
 def site_scene(site: Site, time_s: float) -> SceneUpdate:
@@ -161,15 +183,17 @@ def site_scene(site: Site, time_s: float) -> SceneUpdate:
                     id=f"antenna/{rsu.rsu_id}/{antenna.antenna_id}",
                     cubes=[
                         FoxgloveCube(
-                            pose=_at(antenna.s_m, antenna.lateral_m, antenna.height_m, math.radians(antenna.yaw_deg)),
+                            pose=_on_road(
+                                road, antenna.s_m, antenna.lateral_m, antenna.height_m, math.radians(antenna.yaw_deg)
+                            ),
                             size=_point(0.1, 0.4, 0.4),
                             color=ANTENNA,
                         )
                     ],
-                    lines=[_beam(antenna)],
+                    lines=[_beam(antenna, road)],
                     texts=[
                         FoxgloveText(
-                            pose=_at(antenna.s_m, antenna.lateral_m, antenna.height_m + 0.8),
+                            pose=_on_road(road, antenna.s_m, antenna.lateral_m, antenna.height_m + 0.8),
                             font_size=12.0,
                             color=ANTENNA,
                             text=f"{rsu.rsu_id}/{antenna.antenna_id}",
@@ -196,21 +220,21 @@ def vehicle_entity(track: FusedTrack, road: Road, wall_time_s: float) -> Foxglov
         lifetime=FoxgloveDuration(sec=int(VEHICLE_LIFETIME_S), nsec=int(VEHICLE_LIFETIME_S % 1 * 1e9)),
         cubes=[
             FoxgloveCube(
-                pose=_at(track.s_m + behind, lane.center_offset_m, height / 2),
+                pose=_on_road(road, track.s_m + behind, lane.center_offset_m, height / 2),
                 size=_point(length, width, height),
                 color=colour,
             )
         ],
         cylinders=[
             FoxgloveCylinder(
-                pose=_at(track.s_m, lane.center_offset_m, 0.03),
+                pose=_on_road(road, track.s_m, lane.center_offset_m, 0.03),
                 size=_point(max(4 * sigma_s, 0.05), lane.width_m, 0.05),
                 color=disc,
             )
         ],
         texts=[
             FoxgloveText(
-                pose=_at(track.s_m + behind, lane.center_offset_m, height + 0.6),
+                pose=_on_road(road, track.s_m + behind, lane.center_offset_m, height + 0.6),
                 font_size=12.0,
                 color=colour,
                 text=f"{track.vehicle_id or track.epc[-8:]} {abs(track.speed_mps):.1f} m/s",

@@ -134,6 +134,7 @@ class AntennaCalibration:
     separable: bool = True  # False: the recordings could not tell the slope from the ground
     calibrated: bool = True  # False: nothing measured this antenna's offset slope (see model.UNCALIBRATED_...)
     distances_m: tuple[float, ...] = ()  # the recordings' distances (where the fitted slope holds its ground)
+    free_space_slope_rad_per_hz: float | None = None  # the slope fitted with no ground (None: an older file)
 
 
 @dataclass(frozen=True)
@@ -156,6 +157,8 @@ class OffsetCalibration:
     separable: bool = True  # False: the recordings cannot tell the slope from the ground
     ensemble: tuple[GroundHypothesis, ...] = ()  # the (tag height, ground, slope) sets that fit as well
     distances_m: tuple[float, ...] = ()  # the recordings' distances
+    # the slope fitted with no ground (Gamma 0): the whole of the recordings' frequency tilt
+    free_space_slope_rad_per_hz: float | None = None
 
     def for_ranging(self) -> AntennaCalibration:
         return AntennaCalibration(
@@ -166,6 +169,7 @@ class OffsetCalibration:
             self.ensemble,
             self.separable,
             distances_m=self.distances_m,
+            free_space_slope_rad_per_hz=self.free_space_slope_rad_per_hz,
         )
 
 
@@ -448,6 +452,7 @@ def calibrate(
         separable=separable,
         ensemble=ensemble,
         distances_m=(float(distance_m), *(float(d) for _, d in more)),
+        free_space_slope_rad_per_hz=float(slopes[int(np.argmin(np.abs(grid)))]) / 2,  # the grid holds Gamma 0
     )
 
 
@@ -480,6 +485,7 @@ def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
             tuple(GroundHypothesis(**member) for member in value.get("ensemble", ())),
             value.get("separable", True),
             distances_m=tuple(value.get("distances_m", ())),
+            free_space_slope_rad_per_hz=value.get("free_space_slope_rad_per_hz"),
         )
         for key, value in entries.items()
     }

@@ -274,6 +274,7 @@ class RangingCore(CoreBase):
                 ground_ensemble=ensemble or self.multifreq.ground_ensemble,
                 ground_separable=cal.separable,
                 calibration_distances_m=cal.distances_m,
+                free_space_slope_rad_per_hz=cal.free_space_slope_rad_per_hz,
                 offset_slope_sigma_rad_per_hz=0.0 if cal.calibrated else UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ,
                 rssi_at_1m_dbm=self.multifreq.rssi_at_1m_dbm if cal.rssi_at_1m_dbm is None else cal.rssi_at_1m_dbm,
             )

@@ -64,6 +64,11 @@ class MultiFreqParams:
     ground_ensemble: tuple[GroundMember, ...] = ()
     ground_separable: bool = True  # False: the calibration could not tell its ground from its slope
     calibration_distances_m: tuple[float, ...] = ()  # where that calibration's recordings were made
+    # the offset slope that explains that calibration with no ground at all (None: an older file).
+    # After a calibration that could not separate the two, the stopped-tag solver ranges with it
+    # in free space: exact where the calibration was recorded, off elsewhere only by how much the
+    # ground's bias changes, which its sigma floor covers (see ``StaticRanger._solve``)
+    free_space_slope_rad_per_hz: float | None = None
     # what is known of the offset slope m beyond its value: 0 when calibrated, else the spread of
     # readers and cables (UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ), counted in every sigma as range
     offset_slope_sigma_rad_per_hz: float = 0.0

@@ -27,6 +27,13 @@ GROUND_STEP_M = 0.02
 # after a calibration that could not tell ground from slope, a static range's sigma is at least this
 # share of the reflection's excess path: |Gamma| / (1 - |Gamma|) for a ground of |Gamma| = 0.5
 UNSEPARATED_GROUND_SHARE = 1.0
+# Even a calibration that does separate them fits a one-parameter ground, which a real road (and
+# the way a tilted tag dipole and a circularly polarized antenna see it) need not follow between
+# the recorded distances: on the second physical model's training worlds, calibrated at 3, 5, 7 and
+# 12 m, every explanation of one world put a tag at 8 m 0.38 m short with sigma 0.11 m (8 m: 92 %
+# of errors within 2 sigma). This share of the reflection's excess path, in quadrature, took every
+# distance there to 100 %, for a median sigma of 0.33 m instead of 0.20 m (errors unchanged).
+SEPARATED_GROUND_SHARE = 0.5
 
 
 @dataclass
@@ -98,7 +105,22 @@ class StaticRanger:
     def _solve(self, range_limits: tuple[float, float]) -> MultiFreqResult | None:
         sums = [self._channels[key] for key in sorted(self._channels)]
         f = np.array([c[0] for c in sums])
-        slope = np.exp(-2j * self.params.offset_slope_rad_per_hz * f)  # the calibrated offset slope
+        # After a calibration that could not tell its ground from its slope (one distance), every
+        # (tag height, ground) explains it with its own slope, and they part ways elsewhere. The
+        # free-space slope holds the whole tilt the ground gave at the calibration's distance, so
+        # ranging in free space with it is exact there and off elsewhere only by how much the
+        # ground's bias changes (which the sigma floor below covers). On the second physical
+        # model's training worlds (one recording at 10 m) it gave 0.03-0.34 m RMSE by distance
+        # against 0.27-0.59 m for the posterior over the calibration's explanations, whose
+        # likelihood a mis-modelled ground flattens (tempered by its chi-square) until the window
+        # shape sets the mean: 0.2-0.5 m off at the calibration's own distance.
+        # (With recordings at several distances the free-space slope is only their compromise,
+        # exact at none of them: there the posterior stays, 0.01 m better on the simulator's worlds.)
+        one_distance = not self.params.ground_separable and len(set(self.params.calibration_distances_m)) <= 1
+        free_slope = self.params.free_space_slope_rad_per_hz if one_distance else None
+        free_space = free_slope is not None
+        offset_slope = self.params.offset_slope_rad_per_hz if free_slope is None else free_slope
+        slope = np.exp(-2j * offset_slope * f)  # the calibrated offset slope
         z = np.array([c[1] for c in sums]) * slope
         w = np.array([c[2] for c in sums])
         z_jitter = np.array([c[3] for c in sums]) * slope
@@ -110,7 +132,12 @@ class StaticRanger:
         # log-likelihood units clear of the truth: ranged 3.6 m for 29.4, flagged ok)
         saturated = 1.0 / (1.0 / w + 4.0 * self.params.channel_offset_sigma_rad**2)
         peak = channel_periodogram_peak(
-            f, z * (saturated / w), range_limits[0], range_limits[1], self._log_prior, self.params.ground
+            f,
+            z * (saturated / w),
+            range_limits[0],
+            range_limits[1],
+            self._log_prior,
+            None if free_space else self.params.ground,
         )
         r0, ambiguous, plateau_m = peak
         if r0 is None:
@@ -122,7 +149,7 @@ class StaticRanger:
             # dropped the whole ensemble, and a tag under a 5.9 m antenna over a wet road was
             # ranged 0.8 m short with sigma 0.25 m)
             ground = max(self.params.ground_ensemble, key=lambda m: m.weight).ground
-        if ground is not None and ground.active:
+        if ground is not None and ground.active and not free_space:
             # channel means with their own weight: reads on one channel share its offset jitter,
             # so a channel's weight saturates at 1 / jitter^2 however many reads it holds
             raw_mean = np.array([c[1] for c in sums]) / w
@@ -138,7 +165,7 @@ class StaticRanger:
         # the residual angles (2 - 2 cos, ~angle^2, from the channel sums), each read weighted
         # with its channel's offset jitter added, as the bound counts it.
         model = K * f * r0
-        if ground is not None:
+        if ground is not None and not free_space:
             model = model - ground.doubled_phase(f, r0)
         coherent = abs(complex(np.sum(z_jitter * np.exp(1j * model))))
         chi2 = 2.0 * max(w_jitter - coherent, 0.0) / max(reads - 2, 1)
@@ -164,6 +191,8 @@ class StaticRanger:
                 # can do to the apparent range.
                 floor = unseparated_ground_sigma_m(self.params, ground, r0)
                 var = max(var, floor**2)
+            else:
+                var += (SEPARATED_GROUND_SHARE * excess_path_m(self.params.ground_ensemble, ground, r0)) ** 2
         var += self.params.slope_range_sigma_m**2  # an uncalibrated offset slope is a range bias
         warming = f.size < self.params.min_channels
         if warming or ambiguous:
@@ -295,21 +324,58 @@ def channel_periodogram_peak(
     return Peak(float(fine[i]), ambiguous)
 
 
+def grid_phasors(phase_per_hz: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """exp(j outer(phase_per_hz, f)), shape (rows, channels). Channels on a common grid (a
+    reader's hop table: the FCC band's 500 kHz) are raised from two exponentials per row by
+    repeated multiplication, equal to the direct form to ~1e-12 with a tenth of its
+    transcendental calls; frequencies on no grid take np.exp element by element."""
+    steps = _grid_index(f)
+    if steps is None:
+        return np.exp(1j * np.outer(phase_per_hz, f))
+    low, spacing, index = steps
+    step = np.exp(1j * phase_per_hz * spacing)
+    powers = np.empty((phase_per_hz.size, int(index.max()) + 1), dtype=complex)
+    powers[:, 0] = np.exp(1j * phase_per_hz * low)
+    for k in range(1, powers.shape[1]):
+        powers[:, k] = powers[:, k - 1] * step
+    return powers[:, index]
+
+
+def _grid_index(f: np.ndarray) -> tuple[float, float, np.ndarray] | None:
+    """(lowest frequency, spacing, each channel's index on the grid) when the channels lie on one
+    grid no more than four times as wide as there are channels, else None."""
+    if f.size < 2:
+        return None
+    low = float(f.min())
+    gaps = np.diff(np.unique(f))
+    spacing = float(gaps.min()) if gaps.size else 0.0
+    if spacing <= 0.0:
+        return None
+    position = (f - low) / spacing
+    index = np.rint(position).astype(np.int64)
+    if np.max(np.abs(position - index)) > 1e-6 or index.max() > 4 * f.size:
+        return None
+    return low, spacing, index
+
+
 def _member_models(members: tuple[GroundMember, ...], ranges: np.ndarray, f: np.ndarray) -> np.ndarray:
     """exp(j model) of every member over ``ranges`` x ``f``, shape (members, ranges, channels),
     the member's offset slope folded in. In complex arithmetic: the reflection's doubled phase
-    -4 arg(1 + g e^{-j turn}) enters as (conj(z) / |z|)^4, one complex exponential per element
-    instead of the four transcendental calls of ``doubled_phase`` (this is most of a solve)."""
-    direct = np.exp(1j * K * np.outer(ranges, f))
+    -4 arg(1 + g e^{-j turn}) enters as conj(z)^4 / |z|^4, with no transcendental call but the
+    turn's phasor (``grid_phasors``), instead of the four of ``doubled_phase`` (this is most of a
+    solve: 83 % of a calibrated stopped tag's cost before the grid phasors)."""
+    direct = grid_phasors(K * ranges, f)
     models = np.empty((len(members), ranges.size, f.size), dtype=complex)
     for i, member in enumerate(members):
         ground = member.ground
         reflected = np.sqrt(ranges**2 + 4.0 * ground.antenna_height_m * ground.tag_height_m)
         g = np.asarray(ground.coefficient(ranges), dtype=float) * ranges / reflected
-        z = 1.0 + g[:, None] * np.exp(np.outer(reflected - ranges, (-2j * math.pi / C) * f))
-        z = np.conj(z) / np.maximum(np.abs(z), 1e-9)
+        z = 1.0 + g[:, None] * grid_phasors((-2.0 * math.pi / C) * (reflected - ranges), f)
+        norm = z.real * z.real + z.imag * z.imag
+        z = np.conj(z)
         z *= z
         z *= z
+        z /= np.maximum(norm * norm, 1e-36)
         models[i] = direct * z * np.exp(-2j * member.slope_rad_per_hz * f)[None, :]
     return models
 

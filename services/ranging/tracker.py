@@ -75,6 +75,12 @@ class TrackerParams:
     # channel tests the absolute range (a 61 reads/s gantry pass settled 11.7 m long mid-dwell,
     # flagged ok, and the next hop threw it out)
     settle_hops_phase_only: int = 1
+    # ... and, with one, across a hop after a rival this far away in range last stood near the
+    # best: lobes metres apart are told apart by the next channel, hardly within a dwell (a
+    # 30 m/s pass with three channels seen had the true lobe 1 log-likelihood unit behind one
+    # 10 m long; one read moved it 5 units back, mid-dwell, and the long lobe was flagged ok
+    # with sigma 0.4 m for eight estimates until the next hop)
+    lobe_rival_m: float = 2.0
     # a posterior mean that jumps by more than its sigmas allow, between one read and the next,
     # was overconfident before the jump or is now: no estimate is ok until it has held this long
     jump_sigmas: float = 3.0
@@ -144,6 +150,7 @@ class TrackerResult:
     # the mixture's spread with the range's systematic part, which moves u as much far out
     along_mean_m: float | None = None
     along_sigma_m: float | None = None
+    rival_spread_m: float = 0.0  # how far in range the rivals near the best lie from it
 
 
 @dataclass
@@ -169,6 +176,7 @@ class PhaseTracker:
         default=None, init=False
     )  # (time, reads, hops) unambiguous since
     _hops: int = field(default=0, init=False)  # channel hops since the bank was spawned
+    _lobe_rival_hop: int = field(default=-1, init=False)  # the hop count when a far rival last stood near
     _phase_only: bool = field(default=False, init=False)  # spawned without an injected speed
     # the last unambiguous result: t, range, along, speed, offset, sigma, lane, lane probability
     _last_lock: tuple[float, ...] | None = field(default=None, init=False)
@@ -450,6 +458,11 @@ class PhaseTracker:
             self._resettle_until = (t + p.jump_settle_s, self.reads + p.jump_settle_reads)
         if t < self._resettle_until[0] or self.reads < self._resettle_until[1]:
             result = replace(result, ambiguous=True)
+        # (after the jump test, which must see the bank's own lock: a rival lobe's wait hides none)
+        if result.rival_spread_m > p.lobe_rival_m:
+            self._lobe_rival_hop = self._hops
+        if not self._phase_only and self._lobe_rival_hop == self._hops:
+            result = replace(result, ambiguous=True)
         # Ambiguity with hysteresis: a bank whose rivals agree for one read after a long ambiguous
         # spell (weak far-out phases, a slow pass) has not settled; it must stay settled for
         # ``settle_s`` and ``settle_reads`` before an estimate may be ok.
@@ -607,4 +620,5 @@ class PhaseTracker:
             # rivals near the best that disagree, or much of the posterior far from it (a lock
             # whose mixture spans more than a metre is a lobe winning by luck among many)
             ambiguous=spread > 0.5 or mixture_var > AMBIGUOUS_MIXTURE_SIGMA_M**2,
+            rival_spread_m=spread,
         )

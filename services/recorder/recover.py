@@ -6,6 +6,7 @@ records in order and stops at the damage (only the chunk that was open is lost).
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 from mcap.exceptions import McapError
@@ -46,7 +47,7 @@ def recover(damaged: str | Path, out: str | Path) -> int:
                     writer.add_attachment(
                         record.create_time, record.log_time, record.name, record.media_type, record.data
                     )
-        except (McapError, EOFError, ValueError):
-            pass  # the damage: everything before it is kept
+        except (McapError, EOFError, ValueError, struct.error):
+            pass  # the damage (struct.error: cut inside a fixed-width field): everything before it is kept
         writer.finish()
     return count
