@@ -39,13 +39,14 @@ from typing import Any
 
 import numpy as np
 
-from rfidnav.benchmarks.ranging_accuracy import as_csv_reads, range_bounds
+from rfidnav.benchmarks.ranging_accuracy import as_csv_reads, range_bounds, read_channels_and_sigmas
 from rfidnav.progress import pool_map
 from rfidnav.schemas.messages import FusedTrack, RangeEstimate
 from rfidnav.schemas.scenario import RfParams
 from rfidnav.schemas.site import Site
 from rfidnav.services.common.config import load_profile
 from rfidnav.services.fusion.core import FusionCore
+from rfidnav.services.ranging.bounds import ChannelSet, channel_set, crlb_calibrated_static_variance
 from rfidnav.services.ranging.calibration import AntennaCalibration, calibrate
 from rfidnav.services.ranging.core import RangingCore
 from rfidnav.sim.ranging_scenarios import (
@@ -134,9 +135,11 @@ def draw_world(base: Site, seed: int) -> World:
     return World(seed, mounting, site, float(rng.uniform(0.5, 1.6)), rf)
 
 
-def calibrate_world(
+def calibration_recordings(
     world: World, base: Site, distances: tuple[float, ...] = CALIBRATION_DISTANCES_M
-) -> AntennaCalibration:
+) -> list[tuple[Recording, float]]:
+    """The static recordings a user would calibrate this world's antenna from, each with its
+    true (slant) range; those the antenna barely heard are left out."""
     antenna = world.site.rsus[0].antennas[0]
     recordings = []
     across = ACROSS_CALIBRATION_M if distances == CALIBRATION_DISTANCES_M else ACROSS_CALIBRATION_M[: len(distances)]
@@ -154,13 +157,24 @@ def calibrate_world(
         if len(recording.reads) >= 10:
             key = f"{world.site.rsus[0].rsu_id}/{antenna.antenna_id}"
             distance = float(recording.true_range(np.array([recording.reads[0].time_s]), key)[0])
-            recordings.append((as_csv_reads(recording), distance))
+            recordings.append((recording, distance))
+    return recordings
+
+
+def calibrate_recordings(world: World, recordings: list[tuple[Recording, float]]) -> AntennaCalibration:
+    """`rfidnav calibrate` on the recordings, with the site's heights (not the world's)."""
     if not recordings:  # the antenna never heard the calibration tag: ranging runs uncalibrated
         return AntennaCalibration(calibrated=False)
-    cal = calibrate(
-        recordings[0][0], recordings[0][1], (antenna.height_m, world.site.vehicle_tag_height_m), tuple(recordings[1:])
-    )
+    antenna = world.site.rsus[0].antennas[0]
+    rows = [(as_csv_reads(recording), distance) for recording, distance in recordings]
+    cal = calibrate(rows[0][0], rows[0][1], (antenna.height_m, world.site.vehicle_tag_height_m), tuple(rows[1:]))
     return cal.for_ranging()
+
+
+def calibrate_world(
+    world: World, base: Site, distances: tuple[float, ...] = CALIBRATION_DISTANCES_M
+) -> AntennaCalibration:
+    return calibrate_recordings(world, calibration_recordings(world, base, distances))
 
 
 # Estimator parameters to try instead of the defaults (``--set name=value``): for tuning, on
@@ -220,9 +234,11 @@ def score(
     world: World | None = None,
     moving: bool = False,
     use_velocity: bool = True,
+    calibration_sets: tuple[ChannelSet, ...] | None = None,
 ) -> dict[str, list]:
     """Each estimate's error, sigma and flag in the zone; with the ``world``, also the bound
-    (variance) at a sample of the unflagged ones."""
+    (variance) at a sample of the unflagged ones, and for a stopped tag with the
+    ``calibration_sets`` the bound with its slope and ground known only from them."""
     if not estimates or not recording.reads:
         return {"err": [], "sigma": [], "valid": [], "bound": []}
     t0 = recording.reads[0].time_s
@@ -245,7 +261,37 @@ def score(
             ground=None,
             channel_jitter_rad=world.rf.channel_jitter_rad,
         ).tolist()
-    return {"err": err[zone].tolist(), "sigma": sigma[zone].tolist(), "valid": valid[zone].tolist(), "bound": bound}
+    result = {"err": err[zone].tolist(), "sigma": sigma[zone].tolist(), "valid": valid[zone].tolist(), "bound": bound}
+    if world is not None and calibration_sets is not None and not moving and picked.size:
+        result["bound_ground"] = ground_unknown_bounds(recording, world, times[picked], truth[picked], calibration_sets)
+    return result
+
+
+def ground_unknown_bounds(
+    recording: Recording,
+    world: World,
+    times: np.ndarray,
+    ranges: np.ndarray,
+    calibration_sets: tuple[ChannelSet, ...],
+) -> list[float]:
+    """The stopped tag's range bound at each time from its reads so far, with the offset slope,
+    the tag height and the ground unknown but for what the calibration recordings say of them
+    (the world's own ground taken as the estimator's two-ray family: roughness left out)."""
+    freqs, sig = read_channels_and_sigmas(recording)
+    read_t = np.array([r.time_s for r in recording.reads])
+    antenna = world.site.rsus[0].antennas[0]
+    return [
+        crlb_calibrated_static_variance(
+            channel_set(freqs[read_t <= t], sig[read_t <= t], float(r)),
+            calibration_sets,
+            antenna.height_m,
+            world.tag_height_m,
+            world.rf.two_ray_reflection,
+            world.rf.ground_permittivity,
+            world.rf.channel_jitter_rad,
+        )
+        for t, r in zip(times, ranges)
+    ]
 
 
 def world_pass(world: World, base: Site, speed_mps: float, seed: int, inject_velocity: bool) -> Recording:
@@ -266,7 +312,9 @@ def world_pass(world: World, base: Site, speed_mps: float, seed: int, inject_vel
 def run_world(
     world: World, base: Site, calibration_distances: tuple[float, ...] = CALIBRATION_DISTANCES_M
 ) -> dict[str, dict[str, list]]:
-    calibration = calibrate_world(world, base, calibration_distances)
+    recordings = calibration_recordings(world, base, calibration_distances)
+    calibration = calibrate_recordings(world, recordings)
+    sets = tuple(channel_set(*read_channels_and_sigmas(recording), distance) for recording, distance in recordings)
     cases: dict[str, dict[str, list]] = {}
     for nominal, distance in zip(STATIC_DISTANCES_M, _along(world, STATIC_DISTANCES_M, ACROSS_STATIC_M)):
         rec = static_recording(
@@ -279,7 +327,9 @@ def run_world(
             duration_s=12.0,
             tag_seen_from_behind=world.mounting != "facing_oncoming",
         )
-        cases[f"static {nominal:g} m"] = score(rec, range_recording(rec, calibration, True), 2.0, 45.0, world)
+        cases[f"static {nominal:g} m"] = score(
+            rec, range_recording(rec, calibration, True), 2.0, 45.0, world, calibration_sets=sets
+        )
     for speed, inject, name in (
         (5.0, True, "moving 5 m/s"),
         (30.0, True, "moving 30 m/s"),
@@ -299,9 +349,17 @@ def summarize(scores: list[dict[str, list]]) -> dict[str, float]:
     e, s = err[valid], sigma[valid]
     bounds = np.concatenate([np.asarray(x.get("bound", []), dtype=float) for x in scores]) if scores else np.zeros(0)
     bounds = bounds[np.isfinite(bounds)]
+    ground = [np.asarray(x["bound_ground"], dtype=float) for x in scores if "bound_ground" in x]
+    ground_bounds = np.concatenate(ground) if ground else np.zeros(0)
+    ground_bounds = ground_bounds[np.isfinite(ground_bounds)]
     return {
         "rmse_over_bound": (
             float(np.sqrt(np.mean(e**2)) / np.sqrt(np.mean(bounds))) if e.size and bounds.size else math.nan
+        ),
+        # static only: the bound with the slope and ground known just from the calibration
+        "ground_bound_m": float(np.sqrt(np.mean(ground_bounds))) if ground_bounds.size else math.nan,
+        "rmse_over_ground_bound": (
+            float(np.sqrt(np.mean(e**2) / np.mean(ground_bounds))) if e.size and ground_bounds.size else math.nan
         ),
         "estimates": int(err.size),
         "unflagged": float(valid.mean()) if valid.size else math.nan,
@@ -387,15 +445,17 @@ def main() -> None:
         return
     print()
     print(
-        "| family / case | estimates | unflagged | RMSE of unflagged m | RMSE / sqrt(CRLB) | within 2 sigma "
+        "| family / case | estimates | unflagged | RMSE of unflagged m | RMSE / sqrt(CRLB) "
+        "| bound, ground unknown m | RMSE / that bound | within 2 sigma "
         "| ok but > 0.5 m and 3 sigma | worst world: ok but far off, RMSE m |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, row, bad in rows:
         worst_text = "-" if bad is None else f"{bad[0]}: {100 * bad[1]['ok_far_off']:.1f} %, {bad[1]['rmse']:.3f}"
         print(
             f"| {name} | {row['estimates']} | {100 * row['unflagged']:.0f} % | {row['rmse']:.3f} | "
-            f"{row['rmse_over_bound']:.2f} | "
+            f"{row['rmse_over_bound']:.2f} | {_figure(row['ground_bound_m'], 3)} | "
+            f"{_figure(row['rmse_over_ground_bound'], 2)} | "
             f"{100 * row['within_2_sigma']:.0f} % | {100 * row['ok_far_off']:.1f} % | {worst_text} |"
         )
     print()
@@ -408,6 +468,10 @@ def main() -> None:
             f"| {name} | {row['points']} | {row['rmse']:.3f} | {100 * row['off_1m']:.1f} % | "
             f"{100 * row['within_2_sigma']:.0f} % |"
         )
+
+
+def _figure(value: float, digits: int) -> str:
+    return "-" if math.isnan(value) else f"{value:.{digits}f}"
 
 
 def worst(scores: list[tuple[int, dict[str, list]]]) -> tuple[int, dict[str, float]] | None:

@@ -190,3 +190,98 @@ def crlb_moving_range_variance(
             continue
         out[k] = (u_k / max(r_k, 1e-3)) ** 2 * var_u
     return out
+
+
+@dataclass(frozen=True)
+class ChannelSet:
+    """One static recording as a bound sees it: its distinct channel frequencies, each channel's
+    information sum 1/sigma^2 (reported phase), and the tag's range (for the ranged tag: its true
+    range, where the bound is taken)."""
+
+    frequencies_hz: np.ndarray
+    information: np.ndarray
+    range_m: float | None
+
+
+def channel_set(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray, range_m: float | None) -> ChannelSet:
+    channels, inverse = np.unique(np.asarray(frequencies_hz, dtype=float), return_inverse=True)
+    info = np.bincount(inverse, weights=1.0 / np.square(np.asarray(phase_sigmas_rad, dtype=float)))
+    return ChannelSet(channels, info, range_m)
+
+
+# What the estimator assumes of a ground before any recording, as a Gaussian prior on each
+# nuisance parameter (the calibration ensemble's span: tag heights 0.3-2 m, Gamma within +-0.9,
+# permittivity 1.5-40): it keeps the information matrix invertible where a parameter has no
+# effect (a ground too weak to show its height) and the bound is a Bayesian (van Trees) one there.
+PRIOR_TAG_HEIGHT_SIGMA_M = 0.4
+# the phases are modelled about the band's centre: a frequency-independent part is any c_j, and
+# the information matrix stays well conditioned
+REFERENCE_FREQUENCY_HZ = 915e6
+PRIOR_GAMMA_SIGMA = 0.5
+PRIOR_LOG_PERMITTIVITY_SIGMA = 1.0
+
+
+def crlb_calibrated_static_variance(
+    tag: ChannelSet,
+    calibration: tuple[ChannelSet, ...],
+    antenna_height_m: float,
+    tag_height_m: float,
+    reflection: float,
+    permittivity: float | None,
+    channel_jitter_rad: float = 0.0,
+) -> float:
+    """Cramer-Rao bound on a stopped tag's range when the offset slope, the tag height and the
+    ground (a constant Gamma, or a Fresnel ground's permittivity) are unknown too, and known only
+    through static calibration recordings at known ranges, as `rfidnav calibrate` learns them.
+
+    Every recording j (the tag's own and each calibration one) has its own common offset c_j; the
+    doubled phase of channel n is -K f_n d_j + 2 m f_n + c_j + mp(f_n, d_j; h, ground), with
+    noise of variance 4 (jitter^2 + 1 / information) per channel mean, as in
+    ``crlb_range_variance``. The parameters are (R, m, h, ground, c_0..c_J); the bound is the
+    range's entry of the inverse Fisher information. This is what the phases can say once the
+    estimator's own two-ray family is the truth: a ground it cannot fit (rough, lossy, a tilted
+    dipole) adds a bias that no bound of this kind shows."""
+    sets = (tag, *calibration)
+    fresnel = permittivity is not None
+    ground_value = math.log(permittivity) if permittivity is not None else reflection
+
+    def model(index: int, theta: np.ndarray) -> np.ndarray:
+        s = sets[index]
+        distance = float(theta[0]) if index == 0 else float(s.range_m or 0.0)
+        slope, height, value = theta[1], theta[2], theta[3]
+        f = s.frequencies_hz
+        centred = f - REFERENCE_FREQUENCY_HZ  # what is constant across the band joins c_j
+        ground = GroundPath(
+            antenna_height_m, float(height), 0.0 if fresnel else float(value), math.exp(value) if fresnel else None
+        )
+        mp = ground.doubled_phase(f, distance) if ground.active else np.zeros_like(f)
+        return -K * centred * distance + 2.0e-9 * slope * centred + mp
+
+    theta0 = np.array([tag.range_m or 0.0, 0.0, tag_height_m, ground_value])
+    # central differences: metres, 1e-9 rad/Hz (the slope's unit here), metres, Gamma or log eps
+    steps = np.array([1e-4, 1e-3, 1e-4, 1e-4])
+    n_params = 4 + len(sets)
+    info = np.zeros((n_params, n_params))
+    for j, s in enumerate(sets):
+        if s.frequencies_hz.size < 2:
+            continue
+        w = 1.0 / (4.0 * (channel_jitter_rad**2 + 1.0 / s.information))
+        jac = np.zeros((s.frequencies_hz.size, n_params))
+        for p in range(4):
+            if p == 0 and j > 0:
+                continue  # a calibration recording's range is known
+            delta = np.zeros(4)
+            delta[p] = steps[p]
+            jac[:, p] = (model(j, theta0 + delta) - model(j, theta0 - delta)) / (2.0 * delta[p])
+        jac[:, 4 + j] = 1.0  # this recording's common offset
+        info += jac.T @ (w[:, None] * jac)
+    info[2, 2] += 1.0 / PRIOR_TAG_HEIGHT_SIGMA_M**2
+    info[3, 3] += 1.0 / (PRIOR_LOG_PERMITTIVITY_SIGMA if fresnel else PRIOR_GAMMA_SIGMA) ** 2
+    used = [i for i in range(n_params) if info[i, i] > 0]
+    if not used or used[0] != 0:
+        return math.inf
+    try:
+        variance = float(np.linalg.inv(info[np.ix_(used, used)])[0, 0])
+    except np.linalg.LinAlgError:
+        return math.inf
+    return variance if variance > 0 else math.inf
