@@ -24,6 +24,15 @@ ENSEMBLE_INTERVAL_S = 1.0
 GROUND_WINDOW_M = 1.5  # the ground bias the coarse (free-space) peak may carry, at least
 GROUND_WINDOW_MAX_M = 4.0
 GROUND_STEP_M = 0.02
+# The stopped-tag range under the calibration's grounds is the mean of the posterior's main mode:
+# the connected ranges around its peak where it stays above this share of the peak. The posterior
+# over the whole window is often two- or three-moded near the antenna (members a few hundredths
+# apart in Gamma put a tag 1.2 m apart under a gantry; each member's profile has side lobes ~1 m
+# off), and its mean fell between the modes, where no explanation puts the tag: on the
+# simulator's training worlds 200-223, static RMSE 0.35 / 0.28 / 0.30 / 0.28 m at 3 / 10 / 20 /
+# 35 m against 0.22 / 0.16 / 0.25 / 0.31 m with the main mode's mean (floors of 0.01 and 0.2
+# gave 0.23-0.30 and 0.16-0.33 m). The sigma still spans every mode.
+POSTERIOR_MODE_FLOOR = 0.05
 # after a calibration that could not tell ground from slope, a static range's sigma is at least this
 # share of the reflection's excess path: |Gamma| / (1 - |Gamma|) for a ground of |Gamma| = 0.5
 UNSEPARATED_GROUND_SHARE = 1.0
@@ -383,7 +392,8 @@ def _member_models(members: tuple[GroundMember, ...], ranges: np.ndarray, f: np.
 def ground_posterior_range(
     f: np.ndarray, raw_mean: np.ndarray, weight: np.ndarray, coarse_m: float, members: tuple[GroundMember, ...]
 ) -> tuple[float, float]:
-    """Posterior mean and sigma of the range under the two-ray model near ``coarse_m``, over
+    """The range (the mean of the posterior's main mode, ``main_mode_mean``) and its sigma (the
+    posterior's spread about it, every mode counted) under the two-ray model near ``coarse_m``, over
     every explanation of the calibration (each member its own tag height, ground and slope,
     weighted by how well it fit the calibration). ``raw_mean`` is each channel's mean doubled
     phasor before any slope is removed, ``weight`` its weight. The likelihood is the channel-mean
@@ -409,5 +419,26 @@ def ground_posterior_range(
     prior = np.array([member.weight for member in members])[:, None]
     posterior = (prior * np.exp((log_like - best) / max(reduced_chi2, 1.0))).sum(axis=0)
     posterior /= posterior.sum()
-    mean = float(posterior @ ranges)
+    mean = main_mode_mean(posterior, ranges)
     return mean, math.sqrt(max(float(posterior @ (ranges - mean) ** 2), 0.0))
+
+
+def main_mode_mean(posterior: np.ndarray, ranges: np.ndarray) -> float:
+    """The posterior mean over its main mode: the run of ranges around the peak where the
+    posterior stays above ``POSTERIOR_MODE_FLOOR`` of the peak's value. (Holding on to the mode
+    of the previous solve while its peak stayed within half of the highest did worse: 3 / 10 m
+    RMSE 0.21 / 0.18 m against 0.22 / 0.16 m; a tag's early solves keep a wrong mode.)"""
+    peak = int(np.argmax(posterior))
+    lo, hi = _run_above(posterior, peak, POSTERIOR_MODE_FLOOR * float(posterior[peak])) or (peak, peak + 1)
+    mode = posterior[lo:hi]
+    return float(mode @ ranges[lo:hi] / mode.sum())
+
+
+def _run_above(values: np.ndarray, index: int, floor: float) -> tuple[int, int] | None:
+    """[lo, hi) of the run of values at or above ``floor`` that holds ``index`` (None: it is below)."""
+    if values[index] < floor:
+        return None
+    below = np.flatnonzero(values < floor)
+    lo = int(below[below < index].max()) + 1 if np.any(below < index) else 0
+    hi = int(below[below > index].min()) if np.any(below > index) else values.size
+    return lo, hi
