@@ -309,6 +309,21 @@ def world_pass(world: World, base: Site, speed_mps: float, seed: int, inject_vel
     )
 
 
+def world_static_recording(world: World, base: Site, nominal_m: float, along_m: float) -> Recording:
+    """The stopped tag of one static case: ``along_m`` before the antenna (the place ``_along``
+    gives for the case's ``nominal_m``), 12 s of reads, its seed from the case."""
+    return static_recording(
+        base,
+        along_m,
+        world.seed * 100 + 50 + int(nominal_m),
+        rf=world.rf,
+        site=world.site,
+        tag_height_m=world.tag_height_m,
+        duration_s=12.0,
+        tag_seen_from_behind=world.mounting != "facing_oncoming",
+    )
+
+
 def run_world(
     world: World, base: Site, calibration_distances: tuple[float, ...] = CALIBRATION_DISTANCES_M
 ) -> dict[str, dict[str, list]]:
@@ -317,16 +332,7 @@ def run_world(
     sets = tuple(channel_set(*read_channels_and_sigmas(recording), distance) for recording, distance in recordings)
     cases: dict[str, dict[str, list]] = {}
     for nominal, distance in zip(STATIC_DISTANCES_M, _along(world, STATIC_DISTANCES_M, ACROSS_STATIC_M)):
-        rec = static_recording(
-            base,
-            distance,
-            world.seed * 100 + 50 + int(nominal),
-            rf=world.rf,
-            site=world.site,
-            tag_height_m=world.tag_height_m,
-            duration_s=12.0,
-            tag_seen_from_behind=world.mounting != "facing_oncoming",
-        )
+        rec = world_static_recording(world, base, nominal, distance)
         cases[f"static {nominal:g} m"] = score(
             rec, range_recording(rec, calibration, True), 2.0, 45.0, world, calibration_sets=sets
         )

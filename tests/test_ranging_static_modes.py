@@ -18,7 +18,7 @@ from rfidnav.benchmarks.ranging_worlds import (
     draw_world,
     range_recording,
     score,
-    static_recording,
+    world_static_recording,
 )
 from rfidnav.services.common.config import load_profile
 from rfidnav.services.ranging.static_solver import main_mode_mean
@@ -40,17 +40,7 @@ def test_a_tag_near_a_departing_antennas_foot_is_ranged_in_its_main_mode():
     assert world.mounting == "facing_departing"
     calibration = calibrate_world(world, base)
     nominal = STATIC_DISTANCES_M[0]
-    along = _along(world, STATIC_DISTANCES_M, ACROSS_STATIC_M)[0]
-    recording = static_recording(
-        base,
-        along,
-        world.seed * 100 + 50 + int(nominal),
-        rf=world.rf,
-        site=world.site,
-        tag_height_m=world.tag_height_m,
-        duration_s=12.0,
-        tag_seen_from_behind=True,
-    )
+    recording = world_static_recording(world, base, nominal, _along(world, STATIC_DISTANCES_M, ACROSS_STATIC_M)[0])
     scores = score(recording, range_recording(recording, calibration, True), 2.0, 45.0)
     err, sigma, ok = (np.asarray(scores[k]) for k in ("err", "sigma", "valid"))
     assert ok.mean() > 0.95

@@ -214,11 +214,11 @@ def channel_set(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray, range_
 # permittivity 1.5-40): it keeps the information matrix invertible where a parameter has no
 # effect (a ground too weak to show its height) and the bound is a Bayesian (van Trees) one there.
 PRIOR_TAG_HEIGHT_SIGMA_M = 0.4
+PRIOR_GAMMA_SIGMA = 0.5
+PRIOR_LOG_PERMITTIVITY_SIGMA = 1.0
 # the phases are modelled about the band's centre: a frequency-independent part is any c_j, and
 # the information matrix stays well conditioned
 REFERENCE_FREQUENCY_HZ = 915e6
-PRIOR_GAMMA_SIGMA = 0.5
-PRIOR_LOG_PERMITTIVITY_SIGMA = 1.0
 
 
 def crlb_calibrated_static_variance(
