@@ -41,10 +41,21 @@ def test_world_families_benchmark_prints_its_table(monkeypatch, capsys):
     ranging_worlds.main()
     out = capsys.readouterr().out
     assert out.startswith("world 1000: ")
-    row = next(line for line in out.splitlines() if line.startswith("| all worlds / moving 5 m/s |"))
-    assert float(row.split("|")[4]) < 0.3  # RMSE of the unflagged estimates
-    assert float(row.split("|")[5]) > 0.0  # RMSE over the bound
-    assert float(row.split("|")[7].strip(" %")) < 1.0  # flagged ok and far off, percent
+    lines = out.splitlines()
+    header = [cell.strip() for cell in next(line for line in lines if line.startswith("| family / case |")).split("|")]
+
+    def cells(case: str) -> dict[str, str]:
+        row = next(line for line in lines if line.startswith(f"| {case} |"))
+        return dict(zip(header, (cell.strip() for cell in row.split("|"))))
+
+    moving = cells("all worlds / moving 5 m/s")
+    assert float(moving["RMSE of unflagged m"]) < 0.3
+    assert float(moving["RMSE / sqrt(CRLB)"]) > 0.0
+    assert float(moving["ok but > 0.5 m and 3 sigma"].strip(" %")) < 1.0  # flagged ok and far off, percent
+    assert moving["bound, ground unknown m"] == "-"  # a stopped tag's bound only
+    static = cells("all worlds / static 10 m")
+    assert 0.0 < float(static["bound, ground unknown m"]) < 1.0
+    assert float(static["RMSE / that bound"]) > 0.0
 
 
 def test_worlds_are_drawn_from_their_families():
