@@ -30,6 +30,7 @@ def test_the_range_is_the_main_modes_mean_not_a_point_between_modes():
     posterior /= posterior.sum()
     assert abs(float(posterior @ ranges) - 5.64) < 0.01  # the mean: where neither mode is
     assert abs(main_mode_mean(posterior, ranges) - 6.0) < 0.01
+    assert abs(main_mode_mean(posterior, ranges, floor=0.0) - 5.64) < 0.01  # floor 0: the whole mean
     flat_topped = np.where(np.abs(ranges - 3.0) < 0.5, 1.0, 0.0) + 1e-6
     assert abs(main_mode_mean(flat_topped, ranges) - 3.0) < 0.01
 

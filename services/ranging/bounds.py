@@ -32,12 +32,11 @@ def crlb_range_variance(
     4 (jitter^2 + 1 / sum 1/sigma_n^2).
     """
     f = np.asarray(frequencies_hz, dtype=float)
-    w = 1.0 / np.square(np.asarray(phase_sigmas_rad, dtype=float))
     if f.size < 2:
         return math.inf
-    channels, inverse = np.unique(f, return_inverse=True)
-    info_per_channel = np.bincount(inverse, weights=w, minlength=channels.size)  # sum 1/sigma^2 (reported)
-    w_psi = 1.0 / (4.0 * (channel_jitter_rad**2 + 1.0 / info_per_channel))
+    per_channel = channel_set(f, np.asarray(phase_sigmas_rad, dtype=float), range_m)
+    channels = per_channel.frequencies_hz
+    w_psi = 1.0 / (4.0 * (channel_jitter_rad**2 + 1.0 / per_channel.information))
     if ground is not None and ground.active and range_m is not None:
         slope = -K * channels + ground.doubled_phase_slope(channels, range_m)
     else:
@@ -200,10 +199,10 @@ class ChannelSet:
 
     frequencies_hz: np.ndarray
     information: np.ndarray
-    range_m: float | None
+    range_m: float | None = None
 
 
-def channel_set(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray, range_m: float | None) -> ChannelSet:
+def channel_set(frequencies_hz: np.ndarray, phase_sigmas_rad: np.ndarray, range_m: float | None = None) -> ChannelSet:
     channels, inverse = np.unique(np.asarray(frequencies_hz, dtype=float), return_inverse=True)
     info = np.bincount(inverse, weights=1.0 / np.square(np.asarray(phase_sigmas_rad, dtype=float)))
     return ChannelSet(channels, info, range_m)
@@ -242,12 +241,15 @@ def crlb_calibrated_static_variance(
     estimator's own two-ray family is the truth: a ground it cannot fit (rough, lossy, a tilted
     dipole) adds a bias that no bound of this kind shows."""
     sets = (tag, *calibration)
+    distances = [s.range_m for s in sets if s.range_m is not None]
+    if len(distances) != len(sets):
+        raise ValueError("every recording of the bound needs its range (the ranged tag: its true one)")
     fresnel = permittivity is not None
     ground_value = math.log(permittivity) if permittivity is not None else reflection
 
     def model(index: int, theta: np.ndarray) -> np.ndarray:
         s = sets[index]
-        distance = float(theta[0]) if index == 0 else float(s.range_m or 0.0)
+        distance = float(theta[0]) if index == 0 else distances[index]
         slope, height, value = theta[1], theta[2], theta[3]
         f = s.frequencies_hz
         centred = f - REFERENCE_FREQUENCY_HZ  # what is constant across the band joins c_j
@@ -257,7 +259,7 @@ def crlb_calibrated_static_variance(
         mp = ground.doubled_phase(f, distance) if ground.active else np.zeros_like(f)
         return -K * centred * distance + 2.0e-9 * slope * centred + mp
 
-    theta0 = np.array([tag.range_m or 0.0, 0.0, tag_height_m, ground_value])
+    theta0 = np.array([distances[0], 0.0, tag_height_m, ground_value])
     # central differences: metres, 1e-9 rad/Hz (the slope's unit here), metres, Gamma or log eps
     steps = np.array([1e-4, 1e-3, 1e-4, 1e-4])
     n_params = 4 + len(sets)

@@ -82,6 +82,9 @@ class MultiFreqParams:
     # lossy and not flat, none of which a one-parameter fit holds; the stopped-tag solver turns it
     # into per-channel phase uncertainty (largest near a two-ray null)
     ground_model_error: float = 0.25
+    # the stopped-tag range is the mean of the ground posterior's main mode, the run of ranges
+    # around its peak above this share of it (0: the whole posterior's mean; see static_solver)
+    posterior_mode_floor: float = 0.05
     # the share of the reflection's range bias bound (``GroundPath.range_bias_bound``) that stays
     # after calibration: the reflected path's carrier phase turns once per ~0.1 m of tag height
     # under a high antenna, and no vehicle's tag height is known to centimetres

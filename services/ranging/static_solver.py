@@ -24,15 +24,6 @@ ENSEMBLE_INTERVAL_S = 1.0
 GROUND_WINDOW_M = 1.5  # the ground bias the coarse (free-space) peak may carry, at least
 GROUND_WINDOW_MAX_M = 4.0
 GROUND_STEP_M = 0.02
-# The stopped-tag range under the calibration's grounds is the mean of the posterior's main mode:
-# the connected ranges around its peak where it stays above this share of the peak. The posterior
-# over the whole window is often two- or three-moded near the antenna (members a few hundredths
-# apart in Gamma put a tag 1.2 m apart under a gantry; each member's profile has side lobes ~1 m
-# off), and its mean fell between the modes, where no explanation puts the tag: on the
-# simulator's training worlds 200-223, static RMSE 0.35 / 0.28 / 0.30 / 0.28 m at 3 / 10 / 20 /
-# 35 m against 0.22 / 0.16 / 0.25 / 0.31 m with the main mode's mean (floors of 0.01 and 0.2
-# gave 0.23-0.30 and 0.16-0.33 m). The sigma still spans every mode.
-POSTERIOR_MODE_FLOOR = 0.05
 # after a calibration that could not tell ground from slope, a static range's sigma is at least this
 # share of the reflection's excess path: |Gamma| / (1 - |Gamma|) for a ground of |Gamma| = 0.5
 UNSEPARATED_GROUND_SHARE = 1.0
@@ -165,7 +156,9 @@ class StaticRanger:
             model_sigma = np.minimum(self.params.ground_model_error * ground.phase_sensitivity(f, r0), math.pi)
             channel_weight = 1.0 / (1.0 / w + 4.0 * self.params.channel_offset_sigma_rad**2 + model_sigma**2)
             members = self.params.ground_ensemble or (GroundMember(ground, self.params.offset_slope_rad_per_hz, 1.0),)
-            r0, plateau_m = ground_posterior_range(f, raw_mean, channel_weight, r0, members)
+            r0, plateau_m = ground_posterior_range(
+                f, raw_mean, channel_weight, r0, members, self.params.posterior_mode_floor
+            )
         self.last_range_m = r0
         crlb = crlb_range_variance(
             f, 1.0 / np.sqrt(w) / 2.0, self.params.ground, r0, self.params.channel_offset_sigma_rad
@@ -390,7 +383,12 @@ def _member_models(members: tuple[GroundMember, ...], ranges: np.ndarray, f: np.
 
 
 def ground_posterior_range(
-    f: np.ndarray, raw_mean: np.ndarray, weight: np.ndarray, coarse_m: float, members: tuple[GroundMember, ...]
+    f: np.ndarray,
+    raw_mean: np.ndarray,
+    weight: np.ndarray,
+    coarse_m: float,
+    members: tuple[GroundMember, ...],
+    mode_floor: float = 0.05,
 ) -> tuple[float, float]:
     """The range (the mean of the posterior's main mode, ``main_mode_mean``) and its sigma (the
     posterior's spread about it, every mode counted) under the two-ray model near ``coarse_m``, over
@@ -419,26 +417,26 @@ def ground_posterior_range(
     prior = np.array([member.weight for member in members])[:, None]
     posterior = (prior * np.exp((log_like - best) / max(reduced_chi2, 1.0))).sum(axis=0)
     posterior /= posterior.sum()
-    mean = main_mode_mean(posterior, ranges)
+    mean = main_mode_mean(posterior, ranges, mode_floor)
     return mean, math.sqrt(max(float(posterior @ (ranges - mean) ** 2), 0.0))
 
 
-def main_mode_mean(posterior: np.ndarray, ranges: np.ndarray) -> float:
+def main_mode_mean(posterior: np.ndarray, ranges: np.ndarray, floor: float = 0.05) -> float:
     """The posterior mean over its main mode: the run of ranges around the peak where the
-    posterior stays above ``POSTERIOR_MODE_FLOOR`` of the peak's value. (Holding on to the mode
-    of the previous solve while its peak stayed within half of the highest did worse: 3 / 10 m
-    RMSE 0.21 / 0.18 m against 0.22 / 0.16 m; a tag's early solves keep a wrong mode.)"""
+    posterior stays at or above ``floor`` of the peak's value (0: the whole posterior's mean).
+
+    Why: near the antenna the posterior over the whole window is often two- or three-moded
+    (members a few hundredths apart in Gamma put a tag 1.2 m apart under a gantry; each member's
+    profile has side lobes ~1 m off), and its mean fell between the modes, where no explanation
+    puts the tag. On the simulator's training worlds (`python -m rfidnav.benchmarks.ranging_worlds
+    --seed-base 200`, against `--set posterior_mode_floor=0`) static RMSE at 3 / 10 / 20 / 35 m
+    went 0.349 / 0.328 / 0.254 / 0.264 -> 0.167 / 0.170 / 0.144 / 0.312 m, honesty unchanged; on
+    the report seeds far less (README, "The main mode"). The sigma still spans every mode.
+    Holding on to the previous solve's mode did worse there: a tag's early solves keep a wrong
+    one."""
     peak = int(np.argmax(posterior))
-    lo, hi = _run_above(posterior, peak, POSTERIOR_MODE_FLOOR * float(posterior[peak])) or (peak, peak + 1)
+    below = np.flatnonzero(posterior < floor * float(posterior[peak]))
+    lo = int(below[below < peak].max()) + 1 if np.any(below < peak) else 0
+    hi = int(below[below > peak].min()) if np.any(below > peak) else posterior.size
     mode = posterior[lo:hi]
     return float(mode @ ranges[lo:hi] / mode.sum())
-
-
-def _run_above(values: np.ndarray, index: int, floor: float) -> tuple[int, int] | None:
-    """[lo, hi) of the run of values at or above ``floor`` that holds ``index`` (None: it is below)."""
-    if values[index] < floor:
-        return None
-    below = np.flatnonzero(values < floor)
-    lo = int(below[below < index].max()) + 1 if np.any(below < index) else 0
-    hi = int(below[below > index].min()) if np.any(below > index) else values.size
-    return lo, hi
