@@ -324,17 +324,17 @@ class MultiFreqEstimator:
         if result.along_m is not None and result.lane_index is not None:
             gain = motion.pattern_gain_db(result.along_m, result.lane_index)
         ambiguous = result.ambiguous or (self.tracker is not None and self._link_disagrees(result.range_m, gain))
-        # Phase alone, with no speed from the vehicle and no Doppler from the reader, leaves speed
-        # free: each hop's range-dependent phase step (4 pi df dr / c, 0.2 rad for 10 m at a
-        # 500 kHz hop) is absorbed by a few millimetres of along-road motion, so a lobe 6-10 m off
-        # fits as well as the truth and was flagged ok in 3 of 4 such drawn worlds. Ranged, but
-        # never ok.
-        if self.tracker is not None and motion.speed_mps is None and read.doppler_hz is None:
-            ambiguous = True
+        # Phase alone (no injected speed, no Doppler) is judged by the tracker's own tests, with a
+        # stricter fit test and a least speed (``TrackerParams.fit_outliers_blind``,
+        # ``blind_min_speed_mps``). It used to be never ok: a lobe 6-10 m off, its speed a few
+        # millimetres per hop different, fitted as well as the truth; the fit window, jump and
+        # lobe-rival tests since then catch those on the training worlds of both models.
         # Phase only after a calibration that could not tell slope from ground (one recording
         # distance): a departing pass's two lanes then fit alike, and the wrong one was flagged
         # ok 4 m off with sigma 0.3 m (66 % of such estimates on held-out departing worlds).
-        # Ranged, but not ok; a calibration at three or more distances lifts this.
+        # Ranged, but not ok; a calibration at three or more distances lifts this. (Lifted
+        # without it, the training worlds showed nothing ok and far off, the second model's
+        # report worlds 8 % of the phase-only estimates, up to 3.9 m RMSE in a world.)
         if self.tracker is not None and motion.speed_mps is None and not self.params.ground_separable:
             ambiguous = True
         ambiguous = ambiguous or self._doppler_disagrees(read.time_s, result)

@@ -98,6 +98,17 @@ class TrackerParams:
     # approach, a third of its reads 3-10 sigma off, and was flagged ok with sigma 0.23 m.
     fit_window: int = 20
     fit_outliers: int = 3
+    # The same with neither an injected speed nor the reader's Doppler: speed is then free, and
+    # a lock whose speed is a few per cent off lags or leads the tag by a few per cent of its
+    # range, its phases straying from the prediction one by one (field world 113: 31.3 m/s for
+    # 30, ranged 0.5-0.8 m long at 8 m with sigma 0.2 m while 3 of 20 reads were misfits).
+    # 1 kept every such estimate honest on 48 training worlds of both physical models.
+    fit_outliers_blind: int = 1
+    # ... and only while it moves: blind, the range comes from how the phases bend along the
+    # pass, and a tag that hardly moves shows no bend. A stopped tag whose stillness the
+    # detector missed was locked at 0.2-0.4 m/s and 52.9 m for 25 m, flagged ok with sigma
+    # 0.35 m (field world 143, calibrated at four distances)
+    blind_min_speed_mps: float = 3.0
     side_log_likelihood: float = 30.0  # a side of the antenna this far behind keeps no range-bin keepers
     systematic_phase_rad: float = 0.1  # per-channel phase error the model does not carry
     max_predicted_phase_sigma_rad: float = 1.0  # doubled phase; beyond it a read cannot be unwrapped
@@ -178,6 +189,7 @@ class PhaseTracker:
     _hops: int = field(default=0, init=False)  # channel hops since the bank was spawned
     _lobe_rival_hop: int = field(default=-1, init=False)  # the hop count when a far rival last stood near
     _phase_only: bool = field(default=False, init=False)  # spawned without an injected speed
+    _doppler_reads: int = field(default=0, init=False)  # reads that carried the reader's Doppler
     # the last unambiguous result: t, range, along, speed, offset, sigma, lane, lane probability
     _last_lock: tuple[float, ...] | None = field(default=None, init=False)
     _resettle_until: tuple[float, int] = field(default=(-math.inf, 0), init=False)  # (time, reads) after a jump
@@ -416,6 +428,7 @@ class PhaseTracker:
         d = self._lane_offsets[geometry]
         offset = np.ascontiguousarray(self._model_offset(f, np.hypot(self.x[:, 0], d), geometry), dtype=np.float64)
         use_doppler = doppler_hz is not None and p.doppler_sigma_hz > 0
+        self._doppler_reads += use_doppler
         self._record_fit(d, offset, K * f, psi, r_var)
         kernels.phase_read(
             self.x,
@@ -452,7 +465,10 @@ class PhaseTracker:
             result.range_m > self.range_limits[1]
         ):
             result = replace(result, ambiguous=True)
-        if sum(self._misfits) > p.fit_outliers:
+        blind = self._phase_only and self._doppler_reads == 0
+        if sum(self._misfits) > (p.fit_outliers_blind if blind else p.fit_outliers):
+            result = replace(result, ambiguous=True)
+        if blind and result.speed_mps < p.blind_min_speed_mps:
             result = replace(result, ambiguous=True)
         if self._jumped(t, result):
             self._resettle_until = (t + p.jump_settle_s, self.reads + p.jump_settle_reads)
