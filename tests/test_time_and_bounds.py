@@ -44,6 +44,38 @@ def test_held_future_messages_come_back_once_the_step_is_confirmed_or_are_droppe
     assert clock.dropped() == ["forged"] and clock.released() == []
 
 
+def test_a_forged_first_time_stamp_does_not_become_the_cores_present():
+    """The fuzz test's race: its read dated 1e6 s sometimes reached ranging before any real one,
+    became the core's present, and every real stream was then idle by it and evicted at each
+    sweep. Five admitted messages far behind a present only one message vouched for re-base it,
+    and the forged stream is handed back for the core to forget."""
+    clock: StreamClock[str] = StreamClock(future_tolerance_s=5.0, confirmations=5)
+    assert clock.admit("forged", 1e6) is Admission.ACCEPTED  # nothing to judge the first one by
+    for i in range(5):
+        assert clock.admit(f"real{i % 2}", 3.0 + i * 0.1).admitted
+    assert clock.now_s == pytest.approx(3.4) and clock.clock_steps == 1
+    assert clock.evictions_due() == ["forged"] and "forged" not in clock._last
+    assert clock.sweep() == []  # the real streams are not idle
+    # a present that many messages vouch for is not moved by a stream far behind it (a second
+    # reader whose clock runs 10 s late)
+    steady: StreamClock[str] = StreamClock(future_tolerance_s=5.0, confirmations=5)
+    for i in range(10):
+        steady.admit("a", 100.0 + i * 0.1)
+    for i in range(10):
+        assert steady.admit("late", 90.0 + i * 0.1).admitted
+    assert steady.now_s == pytest.approx(100.9) and steady.clock_steps == 0
+
+
+def test_ranging_forgets_a_tag_a_forged_first_read_dated_far_ahead(site):
+    core = RangingCore(site=site)
+    other = "300833b2ddd9014000000002"
+    core.handle("rsu_tag_read", {"rsu": "rsu1"}, tag_read(1e6, epc=other, reader_id="rsu1-reader"))
+    _reads(core, 1.0, 1100, step=0.001)  # (a sweep runs every 1000 messages)
+    assert core.diagnostics()["tags_evicted"] == 0, "the real tag was evicted as idle"
+    assert _reads(core, 3.0, 20, epc=other) > 0  # that tag's real reads are its own again
+    assert core.rejected.get("out_of_order", 0) == 0
+
+
 def test_a_stream_wedged_in_its_future_or_stepped_back_starts_again():
     clock: StreamClock[str] = StreamClock(step_back_s=2.0, confirmations=3)
     clock.admit("a", 50.0)  # e.g. one read dated ahead of the rest, within the global tolerance

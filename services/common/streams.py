@@ -72,6 +72,14 @@ class StreamClock(Generic[K]):
     _released: list[Any] = field(default_factory=list, init=False)
     _dropped: list[Any] = field(default_factory=list, init=False)
     _since_sweep: int = field(default=0, init=False)
+    # How many admitted messages stand within the tolerance of the present since it last leapt
+    # (the first message, or a confirmed step), and the consecutive admitted ones far behind
+    # it. A present that few messages vouch for and the traffic keeps arriving far behind was
+    # one message's doing: the core's first message, dated 1e6 s by a forger, had set it, and
+    # every real stream was then "idle" and evicted at each sweep.
+    _support: int = field(default=0, init=False)
+    _far_behind: list[float] = field(default_factory=list, init=False)
+    _voided: list[K] = field(default_factory=list, init=False)  # streams dated ahead of a re-based present
 
     def __len__(self) -> int:
         return len(self._last)
@@ -96,6 +104,7 @@ class StreamClock(Generic[K]):
                 return Admission.FUTURE_DATED
             self.now_s = min(self._ahead)  # a confirmed step forward: the clock moved, not one message
             self.clock_steps += 1
+            self._support = len(self._ahead)
             self._ahead.clear()
             held, self._held = self._held, []
             for held_key, held_time, message in held:
@@ -113,6 +122,8 @@ class StreamClock(Generic[K]):
         if now_s is None or (self.now_s is not None and now_s <= self.now_s):
             return
         self.now_s = now_s
+        self._support = max(self._support, self.confirmations)  # the other clock's messages vouch for it
+        self._far_behind.clear()
         keep = []
         for key, time_s, message in self._held:
             if time_s <= now_s + self.future_tolerance_s:
@@ -160,13 +171,42 @@ class StreamClock(Generic[K]):
         self._behind.pop(key, None)
         self._last[key] = time_s
         self._last.move_to_end(key)
-        self.now_s = time_s if self.now_s is None else max(self.now_s, time_s)
+        self._follow_present(time_s)
         return verdict
+
+    def _follow_present(self, time_s: float) -> None:
+        """The core's present after admitting a message at ``time_s`` (see ``_support``)."""
+        if self.now_s is None:
+            self.now_s, self._support = time_s, 1
+            return
+        if time_s >= self.now_s - self.future_tolerance_s:
+            self._support += 1
+            self._far_behind.clear()
+            self.now_s = max(self.now_s, time_s)
+            return
+        if self._support >= self.confirmations:
+            return  # a well-founded present: a stream behind it is that stream's business
+        self._far_behind.append(time_s)
+        if len(self._far_behind) < self.confirmations:
+            return
+        self.now_s = max(self._far_behind)
+        self._support = len(self._far_behind)
+        self._far_behind.clear()
+        self.clock_steps += 1
+        # the streams the void present came from are void too: the core forgets them
+        # (``evictions_due`` hands them back)
+        void = [key for key, last in self._last.items() if last > self.now_s + self.future_tolerance_s]
+        for key in void:
+            self.forget(key)
+        self._voided += void
 
     def evictions_due(self, every: int = 1000) -> list[K]:
         """Call before each ``admit``: every ``every`` messages, or when the table is full, the
         streams to evict (see ``sweep``); otherwise nothing."""
         self._since_sweep += 1
+        if self._voided:
+            void, self._voided = self._voided, []
+            return void
         full = len(self._last) >= self.max_streams
         if self._since_sweep >= (every // 10 if full else every):  # full: sweep sooner, never per message
             return self.sweep()
