@@ -56,6 +56,14 @@ def test_a_forged_first_time_stamp_does_not_become_the_cores_present():
     assert clock.now_s == pytest.approx(3.4) and clock.clock_steps == 1
     assert clock.evictions_due() == ["forged"] and "forged" not in clock._last
     assert clock.sweep() == []  # the real streams are not idle
+    # a second clock of the core (its velocity reports') that followed the forged present is
+    # re-based by its own messages the same way
+    speeds: StreamClock[str] = StreamClock(future_tolerance_s=5.0, confirmations=5)
+    speeds.admit("veh1", 2.0)
+    speeds.follow(1e6)
+    for i in range(5):
+        assert speeds.admit("veh1", 3.0 + i * 0.1).admitted
+    assert speeds.now_s == pytest.approx(3.4) and speeds.sweep() == []
     # a present that many messages vouch for is not moved by a stream far behind it (a second
     # reader whose clock runs 10 s late)
     steady: StreamClock[str] = StreamClock(future_tolerance_s=5.0, confirmations=5)

@@ -121,9 +121,9 @@ class StreamClock(Generic[K]):
         messages that are no longer ahead of it are released (``released``)."""
         if now_s is None or (self.now_s is not None and now_s <= self.now_s):
             return
+        if self.now_s is None or now_s > self.now_s + self.future_tolerance_s:
+            self._support = 0  # a leap none of this clock's own messages vouch for (yet)
         self.now_s = now_s
-        self._support = max(self._support, self.confirmations)  # the other clock's messages vouch for it
-        self._far_behind.clear()
         keep = []
         for key, time_s, message in self._held:
             if time_s <= now_s + self.future_tolerance_s:
