@@ -99,6 +99,24 @@ def _journal_order(
     return ordered
 
 
+def journal_ordered(
+    records: list[tuple[str, str, bytes]], service: str, instance: str | None = None
+) -> list[tuple[str, str, bytes]]:
+    """``records`` with ``service``'s inputs put in the order its journal gives, each in a place
+    one of them held (everything else stays where it was received): a chain replay
+    (``replay_chain``) then feeds that service what it consumed live, in the order it did.
+    Inputs the journal does not name (its message was lost) are left out."""
+    inputs = SERVICES[service].inputs
+    places = [i for i, record in enumerate(records) if record[1] in inputs]
+    ordered = _journal_order(records, [records[i] for i in places], service, instance, ReplayResult(service))
+    out: list[tuple[str, str, bytes] | None] = list(records)
+    for i in places:
+        out[i] = None
+    for i, record in zip(places, ordered):
+        out[i] = record
+    return [record for record in out if record is not None]
+
+
 def replay(
     records: Iterable[tuple[str, str, bytes]],
     profile: LoadedProfile,

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from rfidnav.replay import mcap_records, replay_chain
+from rfidnav.replay import journal_ordered, mcap_records, replay_chain
 from rfidnav.report import read_mcap, summarize
 from rfidnav.schemas.topics import TOPICS_BY_NAME
 from rfidnav.services.common.config import load_profile
@@ -138,7 +138,10 @@ def run(endpoint: str, run_dir: Path, attack: set[bytes] | None) -> tuple[int, s
 def calm_pipeline_on(mcap_path: Path, keep) -> dict:
     """The report of a recording's inputs (those ``keep`` passes) through ranging and fusion in
     process, scored against the recording's truth."""
-    records = list(mcap_records(mcap_path))
+    # ranging's inputs in the order it consumed them live (its journal): the recorder receives
+    # the reads and the speeds interleaved a little differently under the fuzzer's load, and the
+    # stopped vehicle's range, most of the fused median, moved 0.16 -> 0.32 m with that order
+    records = journal_ordered(list(mcap_records(mcap_path)), "ranging")
     outputs = replay_chain(records, load_profile("sim"), ("ranging", "fusion"), keep)
     truth = [(name, json.loads(payload)) for _, name, payload in records if name == "truth"]
     return summarize(truth + [(o.topic, o.message) for o in outputs]).as_dict()

@@ -50,10 +50,11 @@ def test_a_forged_first_time_stamp_does_not_become_the_cores_present():
     sweep. Five admitted messages far behind a present only one message vouched for re-base it,
     and the forged stream is handed back for the core to forget."""
     clock: StreamClock[str] = StreamClock(future_tolerance_s=5.0, confirmations=5)
-    assert clock.admit("forged", 1e6) is Admission.ACCEPTED  # nothing to judge the first one by
+    assert clock.admit("forged", 1e6, hold="the forged read") is Admission.ACCEPTED  # nothing to judge it by
     for i in range(5):
         assert clock.admit(f"real{i % 2}", 3.0 + i * 0.1).admitted
     assert clock.now_s == pytest.approx(3.4) and clock.clock_steps == 1
+    assert clock.dropped() == ["the forged read"]  # future-dated after all: the core counts it
     assert clock.evictions_due() == ["forged"] and "forged" not in clock._last
     assert clock.sweep() == []  # the real streams are not idle
     # a second clock of the core (its velocity reports') that followed the forged present is
@@ -82,6 +83,7 @@ def test_ranging_forgets_a_tag_a_forged_first_read_dated_far_ahead(site):
     assert core.diagnostics()["tags_evicted"] == 0, "the real tag was evicted as idle"
     assert _reads(core, 3.0, 20, epc=other) > 0  # that tag's real reads are its own again
     assert core.rejected.get("out_of_order", 0) == 0
+    assert core.rejected["future_dated"] == 1  # the forged read, once judged
 
 
 def test_a_stream_wedged_in_its_future_or_stepped_back_starts_again():

@@ -80,6 +80,9 @@ class StreamClock(Generic[K]):
     _support: int = field(default=0, init=False)
     _far_behind: list[float] = field(default_factory=list, init=False)
     _voided: list[K] = field(default_factory=list, init=False)  # streams dated ahead of a re-based present
+    # the first message's time and what the caller held it as: if the present it set is voided,
+    # it comes back from ``dropped`` (it was future-dated after all: count it)
+    _founder: tuple[float, Any] | None = field(default=None, init=False)
 
     def __len__(self) -> int:
         return len(self._last)
@@ -112,6 +115,8 @@ class StreamClock(Generic[K]):
             return self._admit_stream(key, time_s)
         self._ahead.clear()
         self._drop_held()  # the present goes on: the future-dated ones were outliers
+        if self.now_s is None:
+            self._founder = (time_s, hold)
         return self._admit_stream(key, time_s)
 
     def follow(self, now_s: float | None) -> None:
@@ -185,6 +190,7 @@ class StreamClock(Generic[K]):
             self.now_s = max(self.now_s, time_s)
             return
         if self._support >= self.confirmations:
+            self._founder = None
             return  # a well-founded present: a stream behind it is that stream's business
         self._far_behind.append(time_s)
         if len(self._far_behind) < self.confirmations:
@@ -199,6 +205,10 @@ class StreamClock(Generic[K]):
         for key in void:
             self.forget(key)
         self._voided += void
+        if self._founder is not None and self._founder[0] > self.now_s + self.future_tolerance_s:
+            if self._founder[1] is not None:
+                self._dropped.append(self._founder[1])
+        self._founder = None
 
     def evictions_due(self, every: int = 1000) -> list[K]:
         """Call before each ``admit``: every ``every`` messages, or when the table is full, the
