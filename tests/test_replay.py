@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from rfidnav.replay import mcap_records, replay, replay_chain
+from rfidnav.replay import journal_ordered, mcap_records, replay, replay_chain
+from rfidnav.schemas.messages import InputJournal, input_digest
 from rfidnav.schemas.topics import topic
 from rfidnav.services.recorder.core import McapRecorder
 from rfidnav.services.registry import SERVICES
@@ -63,6 +64,23 @@ def test_a_chain_of_cores_turns_the_recorded_reads_into_the_recorded_tracks(reco
     )
     left = [o.message for o in kept if o.topic == "track"]
     assert left and all(m["epc"] != gone for m in left)
+
+
+def test_journal_order_puts_a_services_inputs_in_the_order_it_consumed_them():
+    """Ranging consumed a speed before a read that the recorder received first: the chain is fed
+    ranging's order, in the places its inputs held; other topics stay where they were."""
+    read = ("rfidnav/v1/demo/rsu/rsu1/antenna/1/tag_read", "rsu_tag_read", b'{"r": 1}')
+    speed = ("rfidnav/v1/demo/vehicle/veh1/velocity/v2x", "velocity", b'{"v": 1}')
+    truth = ("rfidnav/v1/demo/truth/veh1", "truth", b'{"t": 1}')
+    journal = InputJournal(
+        service="ranging",
+        instance="vm",
+        first_index=0,
+        entries=[input_digest(speed[0], speed[2]), input_digest(read[0], read[2])],
+    )
+    logged = ("rfidnav/v1/demo/journal/ranging/vm", "input_journal", journal.model_dump_json().encode())
+    assert journal_ordered([read, truth, speed, logged], "ranging") == [speed, truth, read, logged]
+    assert journal_ordered([read, truth, speed], "ranging") == [read, truth, speed]  # no journal: as received
 
 
 def test_replay_through_a_chain_writes_the_recording_again_with_the_chains_outputs(
