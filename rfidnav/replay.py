@@ -107,14 +107,15 @@ def journal_ordered(
     (``replay_chain``) then feeds that service what it consumed live, in the order it did.
     Inputs the journal does not name (its message was lost) are left out."""
     inputs = SERVICES[service].inputs
-    places = [i for i, record in enumerate(records) if record[1] in inputs]
-    ordered = _journal_order(records, [records[i] for i in places], service, instance, ReplayResult(service))
-    out: list[tuple[str, str, bytes] | None] = list(records)
-    for i in places:
-        out[i] = None
-    for i, record in zip(places, ordered):
-        out[i] = record
-    return [record for record in out if record is not None]
+    consumed = [r for r in records if r[1] in inputs]
+    ordered = iter(_journal_order(records, consumed, service, instance, ReplayResult(service)))
+    out = []
+    for record in records:
+        if record[1] not in inputs:
+            out.append(record)
+        elif (consumed_next := next(ordered, None)) is not None:
+            out.append(consumed_next)
+    return out
 
 
 def replay(

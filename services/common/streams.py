@@ -76,7 +76,7 @@ class StreamClock(Generic[K]):
     # (the first message, or a confirmed step), and the consecutive admitted ones far behind
     # it. A present that few messages vouch for and the traffic keeps arriving far behind was
     # one message's doing: the core's first message, dated 1e6 s by a forger, had set it, and
-    # every real stream was then "idle" and evicted at each sweep.
+    # every real stream was then "idle" by it, due for eviction at the next sweep.
     _support: int = field(default=0, init=False)
     _far_behind: list[float] = field(default_factory=list, init=False)
     _voided: list[K] = field(default_factory=list, init=False)  # streams dated ahead of a re-based present
@@ -205,10 +205,9 @@ class StreamClock(Generic[K]):
         for key in void:
             self.forget(key)
         self._voided += void
-        if self._founder is not None and self._founder[0] > self.now_s + self.future_tolerance_s:
-            if self._founder[1] is not None:
-                self._dropped.append(self._founder[1])
-        self._founder = None
+        founder, self._founder = self._founder, None
+        if founder is not None and founder[1] is not None and founder[0] > self.now_s + self.future_tolerance_s:
+            self._dropped.append(founder[1])
 
     def evictions_due(self, every: int = 1000) -> list[K]:
         """Call before each ``admit``: every ``every`` messages, or when the table is full, the

@@ -189,7 +189,7 @@ class PhaseTracker:
     _hops: int = field(default=0, init=False)  # channel hops since the bank was spawned
     _lobe_rival_hop: int = field(default=-1, init=False)  # the hop count when a far rival last stood near
     _phase_only: bool = field(default=False, init=False)  # spawned without an injected speed
-    _doppler_reads: int = field(default=0, init=False)  # reads that carried the reader's Doppler
+    _heard_doppler: bool = field(default=False, init=False)  # a read carried the reader's Doppler
     # the last unambiguous result: t, range, along, speed, offset, sigma, lane, lane probability
     _last_lock: tuple[float, ...] | None = field(default=None, init=False)
     _resettle_until: tuple[float, int] = field(default=(-math.inf, 0), init=False)  # (time, reads) after a jump
@@ -428,7 +428,7 @@ class PhaseTracker:
         d = self._lane_offsets[geometry]
         offset = np.ascontiguousarray(self._model_offset(f, np.hypot(self.x[:, 0], d), geometry), dtype=np.float64)
         use_doppler = doppler_hz is not None and p.doppler_sigma_hz > 0
-        self._doppler_reads += use_doppler
+        self._heard_doppler = self._heard_doppler or use_doppler
         self._record_fit(d, offset, K * f, psi, r_var)
         kernels.phase_read(
             self.x,
@@ -465,7 +465,7 @@ class PhaseTracker:
             result.range_m > self.range_limits[1]
         ):
             result = replace(result, ambiguous=True)
-        blind = self._phase_only and self._doppler_reads == 0
+        blind = self._phase_only and not self._heard_doppler
         if sum(self._misfits) > (p.fit_outliers_blind if blind else p.fit_outliers):
             result = replace(result, ambiguous=True)
         if blind and result.speed_mps < p.blind_min_speed_mps:
