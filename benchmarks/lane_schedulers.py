@@ -2,9 +2,13 @@
 the paper's rule against the bayes scheduler, per vehicle.
 
     python -m rfidnav.benchmarks.lane_schedulers [--seed N]
+    python -m rfidnav.benchmarks.lane_schedulers --seeds 11-18
 
-The simulator's world runs each attempt on its 5 ms step (the live system runs them on the
-reader's clock over LLRP: ``rfidnav up --profile sim`` prints the same lines for a live run).
+The simulator's world starts each planned attempt at its planned time, as the live reader does
+on its own clock over LLRP (``rfidnav up --profile sim`` prints the same lines for a live run).
+``--seeds`` runs a world per seed (each draws the vehicles' speedometer errors, the tags'
+deployment errors and the radio's noise anew) and prints the bayes scheduler's figures per seed,
+then the worst vehicle and the mean over all of them.
 """
 
 from __future__ import annotations
@@ -30,10 +34,48 @@ def compare(seed: int | None = None) -> dict[str, RunReport]:
     return reports
 
 
+def bayes_on(seed: int) -> RunReport:
+    pipeline = run_scenario(load_profile("sim").with_options("lane_positioning", scheduler="bayes"), seed=seed)
+    return summarize((o.topic, json.loads(o.message.model_dump_json())) for o in pipeline.log)
+
+
+def seed_list(text: str) -> list[int]:
+    """``11-18`` or ``1,4,9``."""
+    if "-" in text:
+        first, last = (int(part) for part in text.split("-", 1))
+        return list(range(first, last + 1))
+    return [int(part) for part in text.split(",")]
+
+
+def across_seeds(seeds: list[int]) -> None:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from rfidnav.progress import pool_map
+
+    with ProcessPoolExecutor(2) as pool:
+        reports = pool_map(pool, bayes_on, seeds, description="worlds")
+    print("| seed | attempts that read a tag (per vehicle) | tags read | lane position RMSE m | within bound |")
+    print("| --- | --- | --- | --- | --- |")
+    rates = []
+    for seed, report in zip(seeds, reports):
+        vehicles = sorted(report.bumper)
+        rates += [report.bumper[v].success or 0.0 for v in vehicles]
+        success = " / ".join(f"{100 * (report.bumper[v].success or 0):.1f}" for v in vehicles)
+        tags = ", ".join(str(report.bumper[v].tags_read) for v in vehicles)
+        rmse = "-" if report.lane_s is None else f"{report.lane_s.rmse:.3f}"
+        within = "-" if report.lane_within_bound is None else f"{100 * report.lane_within_bound:.1f} %"
+        print(f"| {seed} | {success} % | {tags} | {rmse} | {within} |")
+    print(f"worst vehicle {100 * min(rates):.1f} %, mean {100 * sum(rates) / len(rates):.1f} % of attempts read a tag")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=int, help="the world's seed (default: the scenario's)")
+    parser.add_argument("--seeds", type=seed_list, help="the bayes scheduler on a world per seed: 11-18 or 1,4,9")
     args = parser.parse_args()
+    if args.seeds:
+        across_seeds(args.seeds)
+        return
     reports = compare(args.seed)
     vehicles = sorted(reports["bayes"].bumper)
     print("| scheduler | attempts that read a tag (" + " / ".join(vehicles) + ") | tags read | lane position RMSE m"

@@ -291,10 +291,13 @@ class World:
         if v.planned_attempts:
             if v.planned_attempts[0] > self.time_s + 1e-9 or self.time_s < v.attempt_busy_until_s:
                 return  # not due, or the reader is still busy with the last attempt (then it is late)
+            start_s = v.planned_attempts[0]
             while v.planned_attempts and v.planned_attempts[0] <= self.time_s + 1e-9:
                 v.planned_attempts.pop(0)
             self.bumper_planned_attempts += 1
-            read = self._queue_attempt(v, v.plan_target)
+            # at its planned time, as a reader's own timer starts it (not on this step, up to
+            # 5 ms later: that lateness made in-process attempts succeed more than live ones)
+            read = self._queue_attempt(v, v.plan_target, max(start_s, v.attempt_busy_until_s))
             if read is not None:
                 self.bumper_planned_reads += 1
             if read == v.plan_target:
@@ -312,25 +315,30 @@ class World:
         v.next_attempt_odometer_m = v.odometer_m + max(spacing, 1e-3)
         self._queue_attempt(v, None)
 
-    def _queue_attempt(self, v: VehicleState, target_epc: str | None) -> str | None:
-        """One attempt from now, run by the world (it is the reader and its gateway here): the
-        EPC it reads, or None; the read and the attempt are reported when the attempt ends."""
+    def _queue_attempt(self, v: VehicleState, target_epc: str | None, start_s: float | None = None) -> str | None:
+        """One attempt from ``start_s`` (this step's time unless given: a time since the last
+        step), run by the world (it is the reader and its gateway here): the EPC it reads, or
+        None; the read and the attempt are reported when the attempt ends."""
         attempt_time = self.site.bumper_reader.attempt_time_s
-        v.attempt_busy_until_s = self.time_s + attempt_time
-        report = self._attempt(v, self.time_s, attempt_time, v.s_m, v.lateral_m, v.speed_mps)
+        if start_s is None or start_s >= self.time_s:
+            start_s, s_m, lateral_m, speed = self.time_s, v.s_m, v.lateral_m, v.speed_mps
+        else:
+            s_m, lateral_m, speed = self._where_at(v, start_s)
+        v.attempt_busy_until_s = start_s + attempt_time
+        report = self._attempt(v, start_s, attempt_time, s_m, lateral_m, speed)
         attempt = ReadAttempt(
             vehicle_id=v.spec.vehicle_id,
             reader_id=bumper_reader_id(v.spec.vehicle_id),
-            time_s=self.time_s,
+            time_s=start_s,
             duration_s=attempt_time,
             epcs=[] if report is None else [report.epc],
             planned=target_epc is not None,
             target_epc=target_epc,
         )
-        v.pending_attempts.append((self.time_s + attempt_time, attempt))
+        v.pending_attempts.append((start_s + attempt_time, attempt))
         if report is None:
             return None
-        v.pending_reads.append((self.time_s + attempt_time, report))
+        v.pending_reads.append((start_s + attempt_time, report))
         return report.epc
 
     def bumper_attempt(self, vehicle_id: str, start_s: float, duration_s: float) -> list[RawTagReport]:
@@ -340,14 +348,15 @@ class World:
         v = self.vehicles.get(vehicle_id)
         if v is None or not v.track_history:
             return []
-        times = np.fromiter((h[0] for h in v.track_history), float)
-        stations = np.fromiter((h[1] for h in v.track_history), float)
-        laterals = np.fromiter((h[2] for h in v.track_history), float)
-        s_m = float(np.interp(start_s, times, stations))
-        lateral_m = float(np.interp(start_s, times, laterals))
-        speed = _interp_speed(v.spec.speed_profile, start_s)
-        report = self._attempt(v, start_s, duration_s, s_m, lateral_m, speed)
+        report = self._attempt(v, start_s, duration_s, *self._where_at(v, start_s))
         return [] if report is None else [report]
+
+    def _where_at(self, v: VehicleState, time_s: float) -> tuple[float, float, float]:
+        """The vehicle's station, lateral offset and speed at ``time_s``, a time it has passed."""
+        times = np.fromiter((h[0] for h in v.track_history), float)
+        s_m = float(np.interp(time_s, times, np.fromiter((h[1] for h in v.track_history), float)))
+        lateral_m = float(np.interp(time_s, times, np.fromiter((h[2] for h in v.track_history), float)))
+        return s_m, lateral_m, _interp_speed(v.spec.speed_profile, time_s)
 
     def _attempt(
         self, v: VehicleState, start_s: float, duration_s: float, s_m: float, lateral_m: float, speed_mps: float

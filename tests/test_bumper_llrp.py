@@ -127,6 +127,18 @@ def test_read_commands_become_plans_on_the_readers_clock():
     assert core.rejected == {"unknown_vehicle": 1, "vehicle_mismatch": 1, "stale_or_far_plan": 1}
 
 
+def test_a_search_resent_with_a_new_period_keeps_its_phase():
+    # a vehicle pulling away re-sends its search as its speed grows: the next attempt comes one
+    # new period after the last one, not at once (each re-sent search used to start with one)
+    core = bumper_core()
+    core.attempt("veh1-bumper", 30_290_000, 30_315_000, [], None)
+    _, search = core.plan_for(command(attempt_period_s=2.0))
+    assert search == AttemptPlan(True, 25, 2000, 32_290_000)
+    running = AttemptPlan(True, 25, 2040, 32_330_000)
+    assert search.continues(running)  # a 2 % change of period: the running search stays
+    assert not AttemptPlan(True, 25, 1500, 31_790_000).continues(running)
+
+
 def test_a_replan_that_only_drops_attempts_already_due_keeps_the_running_plan():
     running = AttemptPlan(True, 25, 64, 10_500_000, 3, TAG)
     assert AttemptPlan(True, 25, 64, 10_502_000, 3, TAG).continues(running)  # 2 ms of drift

@@ -150,7 +150,7 @@ def calm_pipeline_on(mcap_path: Path, keep) -> dict:
 def test_fuzzing_every_input_key_stops_nothing_and_costs_the_real_traffic_little(tmp_path):
     from tests.conftest import free_tcp_port
 
-    code, out, calm_rss, calm = run(f"tcp/127.0.0.1:{free_tcp_port()}", tmp_path / "calm", attack=None)
+    code, out, calm_rss, _ = run(f"tcp/127.0.0.1:{free_tcp_port()}", tmp_path / "calm", attack=None)
     assert code == 0, out[-2000:]
     fuzzed: set[bytes] = set()
     code, out, rss, report = run(f"tcp/127.0.0.1:{free_tcp_port()}", tmp_path / "fuzzed", attack=fuzzed)
@@ -167,22 +167,31 @@ def test_fuzzing_every_input_key_stops_nothing_and_costs_the_real_traffic_little
     )  # fmt: skip
     for expected in expected_reasons:
         assert rejected.get(expected, 0) > 0, (expected, sorted(rejected.items()))
-    # the real vehicles: their tracks keep rate and accuracy within 10 %. The rate against the
-    # calm run (which also catches real traffic lost before the recorder); the accuracy against
-    # the same run's own real traffic through a calm ranging + fusion pipeline in process. Two
-    # live runs do not read the same phases (the emulated reader hops on its own clock), and the
-    # fused median, mostly the stopped vehicle's one static solution, measured 0.014-0.26 m over
-    # 13 calm runs: against a second live run the check failed ~1 run in 10 with nothing wrong.
-    # The in-process chain reproduces a calm live run's median to 1 mm and its track count to 1.
-    calm_tracks, tracks = calm["messages"].get("track", 0), report["messages"].get("track", 0)
-    assert tracks >= 0.9 * calm_tracks, (tracks, calm_tracks)
+
+    # The real vehicles keep their rate and accuracy within 10 %. What the attack could cost
+    # before the recorder (a gateway or the bus choked) shows in the real reads against the calm
+    # run's; what it costs after, in ranging and fusion, against the same run's own real reads
+    # through a calm ranging + fusion pipeline in process. Two live runs do not read the same
+    # phases (the emulated reader hops on its own clock), so their tracks differ without any
+    # attack: over 13 calm runs the fused median, mostly the stopped vehicle's one static
+    # solution, measured 0.014-0.26 m, and one fuzzed run made 848 tracks against a calm run's
+    # 962 while its own reads gave 846 through the calm pipeline. The in-process chain
+    # reproduces a live run's track count to 2 and its fused RMSE to 1 mm.
+    def real_reads(path: Path, keep) -> int:
+        return sum(1 for _, name, payload in mcap_records(path) if name == "rsu_tag_read" and keep(payload))
+
+    reads = real_reads(tmp_path / "fuzzed" / "t.mcap", lambda payload: payload not in fuzzed)
+    calm_reads = real_reads(tmp_path / "calm" / "t.mcap", lambda payload: True)
+    assert reads >= 0.9 * calm_reads, (reads, calm_reads)
+    tracks = report["messages"].get("track", 0)
     baseline = calm_pipeline_on(tmp_path / "fuzzed" / "t.mcap", lambda key, name, payload: payload not in fuzzed)
     assert tracks >= 0.9 * baseline["messages"]["track"], (tracks, baseline["messages"])
-    # The RMSE is not held to 10 %: under this load on 2 cores a few late ranges are gated and
-    # the track coasts (0.06-0.26 m against 0.054-0.067 m calm, the README says so); no track is lost.
-    median, calm_median = report["fused_s"]["median_abs"], baseline["fused_s"]["median_abs"]
+    # Accuracy: the fused along-road RMSE and median of the real vehicles within 10 % of what the
+    # same real inputs give through a calm pipeline (1 cm allowed for rounding at small errors).
     detail = (report["fused_s"], baseline["fused_s"], sorted(rejected.items()))
-    assert median <= 1.1 * calm_median + 0.03, detail
-    assert math.isfinite(report["fused_s"]["rmse"]) and report["fused_s"]["rmse"] < 1.0, detail
+    for figure in ("rmse", "median_abs"):
+        attacked, calm_figure = report["fused_s"][figure], baseline["fused_s"][figure]
+        assert math.isfinite(attacked) and attacked <= 1.1 * calm_figure + 0.01, (figure, detail)
+    assert report["fused_s"]["count"] >= 0.9 * baseline["fused_s"]["count"], detail
     for name, peak in rss.items():
         assert peak < RSS_BOUND_MB, (name, peak, calm_rss.get(name))

@@ -44,19 +44,20 @@ def test_an_edited_recording_changes_the_outputs(recording, sim_profile, tmp_pat
 
 def test_a_chain_of_cores_turns_the_recorded_reads_into_the_recorded_tracks(recording, sim_profile):
     """Ranging then fusion, each core's ranges fed straight to the next: the recorded ranges are
-    never used, and every recorded track comes out again, to a millimetre: the ranges are the
+    never used, and every recorded track comes out again, to millimetres: the ranges are the
     recorded ones exactly, but the chain hands each to fusion at once, between the same two
-    velocity reports or not quite (fusion alone on the recorded ranges reproduces them exactly)."""
+    velocity reports or not quite (fusion alone on the recorded ranges reproduces them exactly;
+    the largest difference seen was 1.8 mm, hence 5 mm)."""
     records = list(mcap_records(recording))
     recorded = [json.loads(payload) for _, name, payload in records if name == "track"]
     outputs = replay_chain(records, sim_profile, ("ranging", "fusion"))
     tracks = [o.message for o in outputs if o.topic == "track"]
     assert len(recorded) > 50 and len(tracks) == len(recorded)
     for made, logged in zip(tracks, recorded):
-        assert made["epc"] == logged["epc"] and made["s_m"] == pytest.approx(logged["s_m"], abs=1e-3)
+        assert made["epc"] == logged["epc"] and made["s_m"] == pytest.approx(logged["s_m"], abs=5e-3)
     # fusion alone takes the recorded ranges instead, and gives the same tracks
     alone = [o.message for o in replay_chain(records, sim_profile, ("fusion",)) if o.topic == "track"]
-    assert [m["s_m"] for m in alone] == pytest.approx([m["s_m"] for m in tracks], abs=1e-3)
+    assert [m["s_m"] for m in alone] == pytest.approx([m["s_m"] for m in tracks], abs=5e-3)
     # what ``keep`` leaves out never enters: without one tag's reads, that tag gets no track
     gone = recorded[0]["epc"]
     kept = replay_chain(

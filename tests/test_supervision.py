@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from rfidnav.replay import recorded_messages
 from rfidnav.services.shell.bus import ZenohSettings, open_session
 from tests.test_system import launch, wait_for_port
 
@@ -88,6 +89,7 @@ def test_killed_stopped_and_exited_services_are_restarted_and_forged_status_stop
         assert refused.get("ranging") == 20 and refused.get("fusion") == 20, refused
         assert launcher.poll() is None
         outages = {}
+        windows: dict[str, tuple[float, float]] = {}  # wall clock, as the recorder logs: signal -> back
         for service, how in (
             ("ranging", signal.SIGKILL),
             ("fusion", signal.SIGSTOP),
@@ -99,8 +101,10 @@ def test_killed_stopped_and_exited_services_are_restarted_and_forged_status_stop
             pid = service_pid(service, launcher.pid)
             assert pid is not None, service
             others = {s: service_pid(s, launcher.pid) for s in ("sim", "ranging", "recorder") if s != service}
+            signalled = time.time()
             os.kill(pid, how)
             outages[service] = wait_new_pid(service, launcher.pid, pid, timeout_s=5.0)
+            windows[service] = (signalled, time.time())
             # nobody else went down with it
             assert {s: service_pid(s, launcher.pid) for s in others} == others
             time.sleep(2.0)
@@ -126,3 +130,21 @@ def test_killed_stopped_and_exited_services_are_restarted_and_forged_status_stop
         with open(path, "rb") as f:
             summary = make_reader(f).get_summary()
             assert summary is not None and summary.statistics.message_count > 100
+    # the recording has a gap only during an outage: each service's 1 Hz health misses more than
+    # 2.5 s only while that service, or the recorder, was down (a restarted service takes up to
+    # 8 s, its imports and zenoh session, to publish again)
+    health = [m for path in sorted(run_dir.glob("t*.mcap")) for m in recorded_messages(path, {"health"})]
+    by_service: dict[str, list[float]] = {}
+    for message in health:
+        by_service.setdefault(json.loads(message.payload)["service"], []).append(message.log_time_ns / 1e9)
+    for service in windows:
+        times = sorted(by_service[service])
+        for before, after in zip(times, times[1:]):
+            if after - before <= 2.5:
+                continue
+            down = [windows[s] for s in (service, "recorder")]
+            assert any(before >= start - 2.5 and after <= end + 8.0 for start, end in down), (
+                service,
+                before - windows["ranging"][0],
+                after - windows["ranging"][0],
+            )

@@ -48,7 +48,13 @@ from rfidnav.services.common.core import CoreBase, Output
 from rfidnav.services.lane_positioning.schedule import DriftingPosterior, attempt_positions, paper_offsets
 
 STOPPED_SPEED_MPS = 0.2
-DEAD_RECKONING_SCALE_ERROR = 0.02
+# 1-sigma speedometer scale error the posterior is blurred by, and the scale error a bound
+# without the posterior grows by (3 sigma). Wheel speed is off by the tyres' wear, pressure and
+# load, a few per cent; at 1 % (the simulator's own sigma) and 2 %, a vehicle whose speedometer
+# read 2.6 % low left its bound (94 % of positions within it, seed 3) and lost its tags for 15 s.
+ODOMETRY_SCALE_SIGMA = 0.02
+DEAD_RECKONING_SCALE_ERROR = 3 * ODOMETRY_SCALE_SIGMA
+ODOMETRY_SCALE_CELLS = 49  # the posterior's scale-error rows over +-3 sigma (0.25 % apart)
 PUBLISH_INTERVAL_S = 0.1
 PERIOD_CHANGE_TO_REPUBLISH = 0.1  # a search's attempt period (D' / speed) that moved 10 % is re-sent
 LANE_CHANGE_MEMORY_S = 5.0
@@ -69,13 +75,13 @@ POSTERIOR_CELL_M = 0.02
 CANDIDATE_STEP_M = 0.04
 WIDE_POSTERIOR_M = 0.3
 # The first attempt at a tag is the earliest with this predicted success, wide posterior or
-# narrow: the study's 90 % (70 % while wide) costs live attempts, where the posterior stays
-# wider and attempts start exactly on the reader's clock (in-process with exact starts: 90 %
-# gave 84 / 82 / 87 % of attempts, 95 % gave 87 / 85 / 94 %).
-LIVE_PROBE_SUCCESS = 0.95
+# narrow. The study's 90 % (70 % while wide) costs live attempts: the posterior stays wider, and
+# it is overconfident (a tag's deployment error is counted afresh in each attempt at it). With
+# attempts started exactly when planned, as the reader does, over 16 worlds (seeds 1-8 to choose,
+# 11-18 to report): 95 % gave a worst vehicle of 59 / 50 % and a mean of 83.9 / 84.6 % of
+# attempts; 99 % gave 85.0 / 85.0 % and 89.4 / 88.6 % (99.5 %: no better).
+LIVE_PROBE_SUCCESS = 0.99
 LOST_HALF_WIDTH_M = 3.5
-# 1-sigma speedometer scale error the posterior is blurred by (the bound above uses twice it)
-ODOMETRY_SCALE_SIGMA = DEAD_RECKONING_SCALE_ERROR / 2
 ODOMETER_HISTORY = 64  # (time, odometer) samples: where the vehicle was when an attempt started
 
 
@@ -253,7 +259,12 @@ class LanePositioningCore(CoreBase):
         """After eq. (18)'s fix: the error is the strip's (uniform +-L_success/2) plus the tag's
         survey error (uniform +-E)."""
         posterior = state.kept_posterior or DriftingPosterior(
-            POSTERIOR_HALF_WIDTH_M, POSTERIOR_CELL_M, CANDIDATE_STEP_M, WIDE_POSTERIOR_M, ODOMETRY_SCALE_SIGMA
+            POSTERIOR_HALF_WIDTH_M,
+            POSTERIOR_CELL_M,
+            CANDIDATE_STEP_M,
+            WIDE_POSTERIOR_M,
+            ODOMETRY_SCALE_SIGMA,
+            ODOMETRY_SCALE_CELLS,
         )
         posterior.start(l_success / 2, e_max)
         state.posterior, state.kept_posterior = posterior, posterior
@@ -385,8 +396,14 @@ class LanePositioningCore(CoreBase):
                 # the bound the vehicle will have when it reaches the tag (dead reckoning grows it
                 # on the way), so that the plan does not creep rearward with every speed report
                 at_tag = state.bound_m + abs(s_tag - state.s_m) * DEAD_RECKONING_SCALE_ERROR
-                uncertainty = min(at_tag, front - rear)  # beyond a read area the search covers it anyway
-                first, step, count = paper_offsets(l_success, self._survey_error_m, uncertainty)
+                if at_tag > front - rear:
+                    # lost by more than a read area: no plan at one tag could find it (a plan
+                    # replaces the reader's search), so the search reads every D' until a tag
+                    # places the vehicle again. (Planned at a capped bound, a vehicle whose
+                    # speedometer read 2.6 % low aimed every attempt 3-6 m behind its tags and
+                    # read none for 15 s.)
+                    return None, []
+                first, step, count = paper_offsets(l_success, self._survey_error_m, at_tag)
                 offsets = float(first) + float(step) * np.arange(min(int(count), MAX_PLANNED_ATTEMPTS))
             starts = attempt_positions(s_tag, direction, front, offsets)
             times = state.time_s + (starts - state.s_m) * direction / speed

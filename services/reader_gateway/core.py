@@ -97,6 +97,8 @@ class AttemptPlan:
         last_one = self.count == 1  # the last attempt left has no spacing of its own to compare
         if not last_one and abs(self.period_ms - running.period_ms) > max(1, 0.02 * running.period_ms):
             return False
+        if self.count is None and running.count is None:
+            return True  # one search, its period as good as the same: its phase is its own
         if self.first_start_us is None or running.first_start_us is None:
             return self.first_start_us is None and running.first_start_us is None and not self.planned
         if self.count is None or running.count is None or running.period_ms == 0:
@@ -125,6 +127,7 @@ class ReaderGatewayCore(CoreBase):
     attempts_read: int = 0
     _clocks: dict[str, _ReaderClock] = field(default_factory=dict, init=False)
     _last_read: dict[str, str] = field(default_factory=dict, init=False)  # bumper reader -> last EPC read
+    _last_start_us: dict[str, int] = field(default_factory=dict, init=False)  # bumper reader -> last attempt start
 
     def bumper_reader_of(self, vehicle_id: str) -> str | None:
         return next((b.reader_id for b in self.readers.values() if b.kind == "vehicle" and b.owner == vehicle_id), None)
@@ -163,7 +166,12 @@ class ReaderGatewayCore(CoreBase):
         period_s = command.attempt_period_s
         period_ms = max(round(period_s * 1000), duration_ms) if period_s else duration_ms
         self.plans += 1
-        return reader_id, AttemptPlan(True, duration_ms, period_ms)
+        # a search keeps its phase: its next attempt one period after the last one, not at once
+        # (a vehicle pulling away re-sent its search at every 10 % of speed, and each new one
+        # started with an attempt: 14 attempts in 1.4 s that could read nothing)
+        last = self._last_start_us.get(reader_id)
+        next_us = None if last is None else last + period_ms * 1000
+        return reader_id, AttemptPlan(True, duration_ms, period_ms, next_us)
 
     def attempt(
         self, reader_id: str, start_us: int, stop_us: int, epcs: Sequence[str], plan: AttemptPlan | None
@@ -176,6 +184,7 @@ class ReaderGatewayCore(CoreBase):
         read = sorted({e.lower() for e in epcs if _HEX.match(e.lower())})
         self.attempts += 1
         self.attempts_read += bool(read)
+        self._last_start_us[reader_id] = start_us
         if read:
             self._last_read[reader_id] = read[-1]
         message = ReadAttempt(
