@@ -231,3 +231,43 @@ def test_lane_positioning_keeps_its_target_until_the_last_attempt_has_ended(site
         assert times  # a command never names a target without attempts
         if next_epc != epc:
             assert t_next >= times[-1] + duration - 1e-9
+
+
+def test_a_failed_attempt_is_retried_within_the_papers_spacing(site):
+    """After a failed attempt at a tag the next one at it comes D' of road on at the latest,
+    where the paper's spacing makes the two success strips overlap: the posterior alone may wait
+    for a 99 % attempt that one failure cannot give (live, a tag 4 cm short of the front edge
+    passed the whole strip before a retry 2.3 m on)."""
+    from rfidnav.schemas.messages import ReadAttempt
+    from rfidnav.services.lane_positioning.core import success_strip
+
+    speed = 10.0
+    core = LanePositioningCore(site=site, vehicles={"veh1"})
+    tags = [t for t in road_tag_map(site) if t.lane == 0]
+    for step in range(10):
+        odometry = VehicleOdometry(vehicle_id="veh1", time_s=step * 0.01, speed_mps=speed, speed_sigma_mps=0.05)
+        core.handle("odometry", {"vehicle": "veh1"}, odometry)
+    placed = ReadAttempt(
+        vehicle_id="veh1", reader_id="veh1-bumper", time_s=0.06, duration_s=site.bumper_reader.attempt_time_s,
+        epcs=[tags[20].epc], planned=False,
+    )  # fmt: skip
+    core.handle("read_attempt", {"vehicle": "veh1"}, placed)
+    state = core._state["veh1"]
+    assert state.posterior is not None and state.s_m is not None
+    target = tags[21]
+    _, front, _ = site.bumper_reader.read_area
+    l_success, _ = success_strip(site, speed)
+
+    def first_attempt() -> float:
+        offsets = core._bayes_offsets(state, target.epc, target.s_m, 1, l_success, speed)
+        assert offsets is not None
+        return float(offsets[0])
+
+    # a posterior that puts the vehicle well behind its estimate: its first sure attempt is late
+    state.posterior.shift(-1.0)
+    unsure = first_attempt()
+    # an attempt at the target failed just now, at offset ...
+    failed = (state.s_m - target.s_m) + front
+    state.last_failure = (target.epc, state.odometer_m)
+    assert unsure > failed + 0.9 * l_success  # (the posterior alone would wait past D')
+    assert first_attempt() <= failed + 0.9 * l_success + 1e-9

@@ -120,6 +120,9 @@ class _VehicleState:
     # (target, joint, estimate, odometer) before the first failure at the target: a tag missed
     # entirely says less than its failures claim (a lane change: the reader out of reach)
     before_failures: tuple[str, np.ndarray, float, float] | None = None
+    # (target, odometer at its start) of the last failed attempt: the next at that tag comes at
+    # most D' of road after it, where the paper's spacing guarantees the strips overlap
+    last_failure: tuple[str, float] | None = None
     misses_in_a_row: int = 0
     odometer_m: float = 0.0
     odometer: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=ODOMETER_HISTORY))
@@ -291,6 +294,7 @@ class LanePositioningCore(CoreBase):
             state.before_failures = (attempt.target_epc, state.posterior.joint.copy(), state.s_m, state.odometer_m)
         _, _, s_tag = self._tags[attempt.target_epc]
         offset = self._offset_of(state, attempt.time_s, s_tag, self._lane_direction(state))
+        state.last_failure = (attempt.target_epc, self._odometer_at(state, attempt.time_s))
         self._learn(state, offset, False, self._survey_error_m)
         return self._schedule(vehicle, state)
 
@@ -432,6 +436,16 @@ class LanePositioningCore(CoreBase):
             return None
         first = state.posterior.choose(l_success, self._survey_error_m, o_min, LIVE_PROBE_SUCCESS)
         step = 0.9 * l_success  # D'
+        if state.last_failure is not None and state.last_failure[0] == epc:
+            # a retry: D' after the attempt that failed, where the paper's spacing makes the two
+            # strips overlap, unless the posterior has an earlier attempt as likely as a probe.
+            # (Without: when no attempt was that likely it tried at once, re-planned "at once"
+            # on every speed report, and its attempts were cut short or came late; a tag just
+            # short of the front edge passed the whole strip before a retry 2.3 m on, live.)
+            failed_o = (state.s_m - s_tag) * direction + front - (state.odometer_m - state.last_failure[1])
+            retry = max(failed_o + step, o_min)
+            likely = state.posterior.success_at(l_success, self._survey_error_m, first) >= LIVE_PROBE_SUCCESS
+            first = first if likely and first < retry else retry
         count = max(int(np.ceil((u_hi - first) / step)) + 1, 1) if u_hi > first else 1
         if state.misses_in_a_row:  # the last tag was missed entirely: one probe per tag until a read
             if state.before_failures is not None and state.before_failures[0] == epc:

@@ -266,3 +266,8 @@ class DriftingPosterior:
             np.array([0]), np.array([l_success]), e_max, np.array([earliest]), probe_success, probe_success
         )
         return float(o[0])
+
+    def success_at(self, l_success: float, e_max: float, offset: float) -> float:
+        """The predicted success of an attempt at ``offset``."""
+        cdf = self.marginal._u_cumulative(e_max, self.marginal.post)
+        return float(self.marginal.success_probability(cdf, np.array([[offset]]), np.array([l_success]), e_max)[0, 0])
