@@ -67,6 +67,9 @@ class LanePositioningOptions(_Options):
     combine_rsu_tracks: bool = False
     # "bayes": the study's posterior scheduler; "paper": the supplement's rule (see the README)
     scheduler: Literal["bayes", "paper"] = "bayes"
+    # how old a speed report's speed is when it arrives (the speed source's filtering and the bus);
+    # the speed is carried forward by this, and half the reports' spacing, at its measured trend
+    speed_latency_s: float = Field(0.05, ge=0.0, le=1.0)
 
 
 class SimOptions(_Options):
@@ -255,6 +258,7 @@ def _lane(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
         vehicles=set(_vehicles(profile, vehicle)),
         combine_rsu_tracks=options.combine_rsu_tracks,
         scheduler=options.scheduler,
+        speed_latency_s=options.speed_latency_s,
     )
 
 

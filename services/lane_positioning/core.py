@@ -83,6 +83,7 @@ WIDE_POSTERIOR_M = 0.3
 LIVE_PROBE_SUCCESS = 0.99
 LOST_HALF_WIDTH_M = 3.5
 ODOMETER_HISTORY = 64  # (time, odometer) samples: where the vehicle was when an attempt started
+SPEED_TREND_REPORTS = 10  # speed reports the trend (the acceleration) is fitted to: 0.5 s at 20 Hz
 
 
 def success_strip(site: Site, speed_mps: float) -> tuple[float, float]:
@@ -127,6 +128,7 @@ class _VehicleState:
     odometer_m: float = 0.0
     odometer: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=ODOMETER_HISTORY))
     attempt_busy_until_s: float = -math.inf  # the last reported attempt's end
+    speed_reports: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=SPEED_TREND_REPORTS))
 
 
 @dataclass
@@ -137,6 +139,7 @@ class LanePositioningCore(CoreBase):
     # the thesis-method ranging does not guarantee on moving vehicles.
     combine_rsu_tracks: bool = False
     scheduler: str = "bayes"  # or "paper"
+    speed_latency_s: float = 0.05  # how old a report's speed is when it arrives (see _current_speed)
     positions_from_tags: int = 0
     planned_attempts_made: int = 0
     plans_sent: int = 0
@@ -298,6 +301,22 @@ class LanePositioningCore(CoreBase):
         self._learn(state, offset, False, self._survey_error_m)
         return self._schedule(vehicle, state)
 
+    def _current_speed(self, state: _VehicleState, reported: float) -> float:
+        """The speed over the interval to the next report. A report's speed is ``speed_latency_s``
+        old when it arrives and is held until the next one, half a spacing on average: while the
+        vehicle accelerates, dead reckoning on the bare report falls behind. Carried forward at
+        the trend of the last reports (fitted, as one report's noise would swamp it). Seed 11's
+        vehicle pulling away learnt a speedometer error of 2.8 % for a true 1.2 % without it."""
+        if reported <= 0.0 or len(state.speed_reports) < SPEED_TREND_REPORTS // 2:
+            return reported
+        times = np.fromiter((t for t, _ in state.speed_reports), float)
+        speeds = np.fromiter((v for _, v in state.speed_reports), float)
+        if times[-1] - times[0] <= 0:
+            return reported
+        trend = float(np.polyfit(times - times[-1], speeds, 1)[0])
+        lag = self.speed_latency_s + float(np.median(np.diff(times))) / 2
+        return max(reported + trend * lag, 0.0)
+
     def _lane_direction(self, state: _VehicleState) -> int:
         if state.road_id is None or state.lane is None:
             return 1
@@ -307,7 +326,8 @@ class LanePositioningCore(CoreBase):
         if state.time_s is not None and odo.time_s < state.time_s:
             return self.reject("out_of_order", f"odometry {vehicle} t={odo.time_s}")
         self._advance(state, odo.time_s)
-        state.speed_mps = odo.speed_mps
+        state.speed_reports.append((odo.time_s, odo.speed_mps))
+        state.speed_mps = self._current_speed(state, odo.speed_mps)
         outputs = self._schedule(vehicle, state)
         if state.s_m is not None and odo.time_s - state.last_publish_s >= PUBLISH_INTERVAL_S:
             outputs.append(self._position(vehicle, state, "dead_reckoning"))
