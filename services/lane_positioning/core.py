@@ -221,10 +221,13 @@ class LanePositioningCore(CoreBase):
     def _offset_of(self, state: _VehicleState, time_s: float, s_tag: float, direction: int) -> float:
         """The attempt offset (the study's o) of an attempt that started at ``time_s`` at the map
         tag ``s_tag``, relative to the estimate now: the expected tag was then ``front - o`` ahead."""
+        return self._offset_at_odometer(state, self._odometer_at(state, time_s), s_tag, direction)
+
+    def _offset_at_odometer(self, state: _VehicleState, odometer_m: float, s_tag: float, direction: int) -> float:
+        """``_offset_of`` for an attempt that started when the odometer read ``odometer_m``."""
         assert state.s_m is not None
         _, front, _ = self.site.bumper_reader.read_area
-        since = state.odometer_m - self._odometer_at(state, time_s)
-        xi_then = state.s_m * direction - since
+        xi_then = state.s_m * direction - (state.odometer_m - odometer_m)
         return xi_then - s_tag * direction + front
 
     def _learn(self, state: _VehicleState, offset: float, success: bool, e_max: float) -> None:
@@ -462,7 +465,7 @@ class LanePositioningCore(CoreBase):
             # (Without: when no attempt was that likely it tried at once, re-planned "at once"
             # on every speed report, and its attempts were cut short or came late; a tag just
             # short of the front edge passed the whole strip before a retry 2.3 m on, live.)
-            failed_o = (state.s_m - s_tag) * direction + front - (state.odometer_m - state.last_failure[1])
+            failed_o = self._offset_at_odometer(state, state.last_failure[1], s_tag, direction)
             retry = max(failed_o + step, o_min)
             likely = state.posterior.success_at(l_success, self._survey_error_m, first) >= LIVE_PROBE_SUCCESS
             first = first if likely and first < retry else retry
