@@ -15,6 +15,11 @@ share off by more than 1 m, share within 2 published sigma), the same for the ha
 first such point at the second RSU, where the track arrives on the motion model and the
 speed reports alone), and how many passes kept one track from the first RSU through the second.
 
+``--fusion per-rsu`` gives each RSU its own fusion core instead, as one service set per RSU
+runs (`rsu_service_sets`, or one host per RSU): the second RSU's track starts from the first's
+latest track (the handover; both take the vehicle's speed), and ``per-rsu-no-handover`` shows what
+the second RSU does when it starts from its own first range alone.
+
 ``--layout pole`` puts both antennas on one RSU at the same place along the road instead (one
 ranging core, two antennas, two calibrations): a track then fuses two antennas' estimates of
 one pass at once, each its own estimator's output (no handover).
@@ -120,11 +125,18 @@ def corridor_pass(corridor: Corridor, base: Site, speed_mps: float, seed: int, i
     )
 
 
+FUSION_MODES = ("site", "per-rsu", "per-rsu-no-handover")
+
+
 def fuse_corridor(
-    recording: Recording, calibrations: dict[tuple[str, int], AntennaCalibration], use_velocity: bool
+    recording: Recording,
+    calibrations: dict[tuple[str, int], AntennaCalibration],
+    use_velocity: bool,
+    fusion_mode: str = "site",
 ) -> list[FusedTrack]:
-    """Each RSU's ranging core on its own reads, one fusion core on all of their ranges.
-    ``calibrations``: per (RSU, antenna id)."""
+    """Each RSU's ranging core on its own reads; one fusion core on all of their ranges
+    (``fusion_mode`` "site"), or one per RSU, each publishing under its RSU and (unless
+    "per-rsu-no-handover") taking the other's tracks. ``calibrations``: per (RSU, antenna id)."""
     rangers = {
         rsu.rsu_id: RangingCore(
             site=recording.site,
@@ -133,24 +145,35 @@ def fuse_corridor(
         )
         for rsu in recording.site.rsus
     }
-    fusion = FusionCore(site=recording.site)
+    if fusion_mode == "site":
+        site_wide = FusionCore(site=recording.site)
+        fusions = {rsu.rsu_id: site_wide for rsu in recording.site.rsus}
+    else:
+        fusions = {rsu.rsu_id: FusionCore(site=recording.site, publisher_rsu=rsu.rsu_id) for rsu in recording.site.rsus}
     tracks: list[FusedTrack] = []
+
+    def fuse(rsu_id: str, topic: str, message: Any) -> None:
+        for o in fusions[rsu_id].handle(topic, {}, message):
+            if isinstance(o.message, FusedTrack):
+                tracks.append(o.message)
+                if fusion_mode == "per-rsu":  # (as the bus delivers it to the neighbours' fusion)
+                    for other, core in fusions.items():
+                        if other != rsu_id:
+                            core.handle("track", {"rsu": rsu_id, "epc": o.message.epc}, o.message)
+
     for output in as_outputs(recording):
         fields = {k: str(v) for k, v in output.fields.items()}
         if output.topic == "velocity":
             if use_velocity:
-                fusion.handle("velocity", {}, output.message)
-            cores = list(rangers.values())
+                for rsu_id in {id(f): rsu_id for rsu_id, f in fusions.items()}.values():
+                    fuse(rsu_id, "velocity", output.message)
+            rsus = list(rangers)
         else:
-            cores = [rangers[fields["rsu"]]]
-        for core in cores:
-            for produced in core.handle(output.topic, fields, output.message):
+            rsus = [fields["rsu"]]
+        for rsu_id in rsus:
+            for produced in rangers[rsu_id].handle(output.topic, fields, output.message):
                 if isinstance(produced.message, RangeEstimate):
-                    tracks += [
-                        o.message
-                        for o in fusion.handle("range", {}, produced.message)
-                        if isinstance(o.message, FusedTrack)
-                    ]
+                    fuse(rsu_id, "range", produced.message)
     return tracks
 
 
@@ -176,12 +199,12 @@ def score_tracks(recording: Recording, tracks: list[FusedTrack]) -> dict[str, li
     }
 
 
-def run_corridor(corridor: Corridor, base: Site) -> dict[str, dict[str, list]]:
+def run_corridor(corridor: Corridor, base: Site, fusion_mode: str = "site") -> dict[str, dict[str, list]]:
     calibrations = {antenna: calibrate_world(world, base) for antenna, world in zip(corridor.antennas, corridor.worlds)}
     cases = {}
     for speed, inject, name in CASES:
         recording = corridor_pass(corridor, base, speed, corridor.seed * 100 + 60 + int(speed) + inject, inject)
-        cases[name] = score_tracks(recording, fuse_corridor(recording, calibrations, inject))
+        cases[name] = score_tracks(recording, fuse_corridor(recording, calibrations, inject, fusion_mode))
     return cases
 
 
@@ -196,6 +219,12 @@ def main() -> None:
         default="corridor",
         help="two RSUs 40-100 m apart, or one RSU with both antennas on one pole",
     )
+    parser.add_argument(
+        "--fusion",
+        choices=FUSION_MODES,
+        default="site",
+        help="one fusion core for the corridor, or one per RSU (with or without the handover)",
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     base = load_profile("sim").site
@@ -204,7 +233,14 @@ def main() -> None:
     for corridor in corridors:
         print(f"corridor {corridor.seed}: {corridor.describe()}", flush=True)
     with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
-        results = pool_map(pool, run_corridor, corridors, [base] * len(corridors), description="corridors")
+        results = pool_map(
+            pool,
+            run_corridor,
+            corridors,
+            [base] * len(corridors),
+            [args.fusion] * len(corridors),
+            description="corridors",
+        )
     rows: dict[str, dict[str, Any]] = {}
     for _, _, name in CASES:
         scores = [r[name] for r in results]

@@ -139,7 +139,7 @@ def bare_zenoh(seconds: float, pings: int = 2000) -> BareFigures:
             elapsed = time.monotonic() - started
             throughput = (count[0] - first) / max(elapsed, 1e-9)
         finally:
-            _stop([publisher])
+            stop_processes([publisher])
         pong = _role_process("pong", endpoint, 60.0)
         try:
             assert pong.stdout is not None and pong.stdout.readline().strip() == "ready"
@@ -155,7 +155,7 @@ def bare_zenoh(seconds: float, pings: int = 2000) -> BareFigures:
                 if arrived.wait(1.0):
                     rtts.append(time.perf_counter() - sent)
         finally:
-            _stop([pong])
+            stop_processes([pong])
     ms = np.array(rtts) * 1e3 if rtts else np.array([np.nan])
     return BareFigures(throughput, float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), len(payload))
 
@@ -168,7 +168,7 @@ def _role_process(role: str, endpoint: str, seconds: float) -> subprocess.Popen:
     )
 
 
-def _stop(processes: list[subprocess.Popen]) -> None:
+def stop_processes(processes: list[subprocess.Popen]) -> None:
     for p in processes:
         if p.poll() is None:
             p.terminate()
@@ -290,7 +290,7 @@ def pipeline(tags: int, rate_hz: float, seconds: float) -> PipelineFigures:
             cpu = {name: _cpu_seconds(p.pid) - cpu_start[name] for name, p in services.items()}
             time.sleep(1.0)  # outputs of the window's last reads
         finally:
-            _stop([*services.values(), reader])
+            stop_processes([*services.values(), reader])
     return _figures(tags, rate_hz, arrivals, window_start, window_end, cpu)
 
 
@@ -363,6 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=10.0, help="measured window per point")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--role", nargs=3, help=argparse.SUPPRESS)
+    parser.epilog = "rfidnav bench --corridor: the corridor study instead (rfidnav bench --corridor --help)"
     args = parser.parse_args(argv)
     if args.role:
         role, endpoint, seconds = args.role

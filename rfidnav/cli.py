@@ -698,6 +698,10 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(SERVICES[argv[1]].module)
         return int(module.main(argv[2:]))
     if argv[:1] == ["bench"]:  # its own parser (it also runs its helper processes)
+        if "--corridor" in argv:
+            from rfidnav.benchmarks.corridor import main as corridor
+
+            return corridor([a for a in argv[1:] if a != "--corridor"])
         from rfidnav.benchmarks.pipeline import main as bench
 
         return bench(argv[1:])

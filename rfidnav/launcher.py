@@ -24,7 +24,14 @@ import zenoh
 from rfidnav import router as host_router
 from rfidnav.schemas.topics import LIVELINESS_TEMPLATE, topic
 from rfidnav.services.common.config import LoadedProfile
-from rfidnav.services.registry import START_ORDER, load_profile, reader_endpoints, reader_link
+from rfidnav.services.registry import (
+    START_ORDER,
+    host_roles,
+    load_profile,
+    reader_endpoints,
+    reader_link,
+    serves_bumper_readers,
+)
 from rfidnav.services.shell.bus import ZenohSettings
 from rfidnav.supervisor import RestartPolicy, Supervised, Supervisor
 
@@ -33,6 +40,39 @@ if TYPE_CHECKING:
 
 READY_TIMEOUT_S = 60.0
 STOP_GRACE_S = 1.0
+RECORDER_GRACE_S = 20.0  # the recorder writes what it already received, then its index: a busy run takes seconds
+# with ``rsu_service_sets``, these run once per RSU of the site (as on one host per RSU)
+RSU_SET_SERVICES = ("reader_gateway", "ranging", "fusion")
+
+
+@dataclass(frozen=True)
+class Child:
+    """One process the launcher runs: a service, for the whole host or for one RSU's service set."""
+
+    service: str
+    instance: str  # its health, liveliness and journal name
+    args: tuple[str, ...] = ()  # what narrows it (``--rsu ID``, ``--role vehicle``)
+    label: str = ""  # "service" or "service@rsu": the supervisor's and the display's name
+
+    @property
+    def name(self) -> str:
+        return self.label or self.service
+
+
+def host_children(profile: LoadedProfile, services: list[str], me: str) -> list[Child]:
+    """The processes of a host, in start order. With ``rsu_service_sets`` the gateway, ranging and
+    fusion run once per RSU (each with its RSU's instance name), and a vehicle-side gateway once
+    for the bumper readers where the host also runs lane positioning."""
+    children: list[Child] = []
+    for service in services:
+        if not (profile.profile.rsu_service_sets and service in RSU_SET_SERVICES):
+            children.append(Child(service, me))
+            continue
+        for rsu in profile.site.rsus:
+            children.append(Child(service, rsu.rsu_id, ("--rsu", rsu.rsu_id), f"{service}@{rsu.rsu_id}"))
+        if service == "reader_gateway" and serves_bumper_readers(profile) and "vehicle" in host_roles(profile):
+            children.append(Child(service, me, ("--role", "vehicle"), f"{service}@vehicles"))
+    return children
 
 
 @dataclass
@@ -41,9 +81,11 @@ class LiveState:
     health: dict[str, dict[str, Any]] = field(default_factory=dict)
     previous: dict[str, tuple[float, int, int]] = field(default_factory=dict)
     rates: dict[str, tuple[float, float]] = field(default_factory=dict)
-    heard: dict[str, float] = field(default_factory=dict)  # service -> monotonic time of its last health
+    heard: dict[str, float] = field(default_factory=dict)  # child name -> monotonic time of its last health
     sim_time_s: float = 0.0
     sim_duration_s: float = 0.0
+    # (service, instance) -> the child's name, for this host's children; None: by service name
+    children: dict[tuple[str, str], str] | None = None
 
     def on_health(self, sample: zenoh.Sample) -> None:
         try:
@@ -51,6 +93,11 @@ class LiveState:
         except ValueError:
             return
         who = h.get("service", "?")
+        if self.children is not None:
+            named = self.children.get((who, h.get("instance", "")))
+            if named is None:
+                return  # another host's service (or another RSU set's), not this host's to watch
+            who = named
         with self.lock:
             received, published = sum(h.get("received", {}).values()), sum(h.get("published", {}).values())
             prev = self.previous.get(who)
@@ -150,28 +197,32 @@ def _child_command(name: str, profile: LoadedProfile, endpoint: str, extra: list
 
 
 def _wait_alive(
-    session: zenoh.Session, site: str, instance: str, names: set[str], deadline: float, supervisor: Supervisor
+    session: zenoh.Session, site: str, expected: list[Child], deadline: float, supervisor: Supervisor
 ) -> None:
-    selector = LIVELINESS_TEMPLATE.format(site=site, service="*", instance=instance)
-    alive: set[str] = set()
+    """Until every expected child holds its liveliness token (service and instance)."""
+    selector = LIVELINESS_TEMPLATE.format(site=site, service="*", instance="*")
+    wanted = {(c.service, c.instance): c.name for c in expected}
+    alive: set[tuple[str, str]] = set()
     while time.monotonic() < deadline:
         for reply in session.liveliness().get(selector, timeout=1.0):
             if reply.ok is not None:
-                alive.add(str(reply.ok.key_expr).split("/")[-2])
-        if names <= alive:
+                parts = str(reply.ok.key_expr).split("/")
+                alive.add((parts[-2], parts[-1]))
+        if set(wanted) <= alive:
             return
         dead = [name for name, process in supervisor.processes() if process.poll() is not None]
         if dead:
             raise RuntimeError(f"service(s) exited during start-up: {', '.join(dead)} (see their logs)")
         time.sleep(0.1)
-    raise RuntimeError(f"services not alive after {READY_TIMEOUT_S:.0f} s: {', '.join(sorted(names - alive))}")
+    missing = sorted(name for key, name in wanted.items() if key not in alive)
+    raise RuntimeError(f"services not alive after {READY_TIMEOUT_S:.0f} s: {', '.join(missing)}")
 
 
 def stop_children(children: list[tuple[str, subprocess.Popen]], grace_s: float = STOP_GRACE_S) -> None:
     """Producers first, the recorder last (so it can finish its file), then nothing is left."""
     producers = [p for name, p in children if name != "recorder"]
     recorders = [p for name, p in children if name == "recorder"]
-    for group, grace in ((producers, grace_s), (recorders, grace_s * 1.5)):
+    for group, grace in ((producers, grace_s), (recorders, RECORDER_GRACE_S)):
         for process in group:
             if process.poll() is None:
                 process.send_signal(signal.SIGCONT)  # a stopped process cannot act on SIGTERM
@@ -312,7 +363,8 @@ def up(
     if "ranging" in services:
         _compile_kernels(quiet)
     me = instance or host_instance(profile)
-    state = LiveState()
+    children = host_children(profile, services, me)
+    state = LiveState(children={(c.service, c.instance): c.name for c in children})
     supervisor = Supervisor(policy or RestartPolicy())
     interrupted = False
     sim_failed: int | None = None
@@ -353,7 +405,7 @@ def up(
     try:
         site_id = profile.site.site_id
         # only this host's services: another host's health must not keep a dead one "alive"
-        subs = [router.declare_subscriber(topic("health").selector(site=site_id, instance=me), state.on_health)]
+        subs = [router.declare_subscriber(topic("health").selector(site=site_id), state.on_health)]
         if "sim" in services:
             subs.append(router.declare_subscriber(topic("sim_status").selector(site=site_id), state.on_status))
         try:
@@ -370,27 +422,32 @@ def up(
                 sim_extra += ["--seed", str(seed)]
             extras["sim"] = sim_extra + extras.get("reader_gateway", [])
 
-            def command_for(service: str) -> Callable[[int], list[str]]:
+            def command_for(child: Child) -> Callable[[int], list[str]]:
                 def command(restart: int) -> list[str]:
-                    extra = list(extras.get(service, []))
-                    if service == "recorder":
+                    extra = list(extras.get(child.service, [])) + list(child.args)
+                    if child.service == "recorder":
                         extra += ["--out", str(_recording_name(out, restart))]
-                    return _child_command(service, profile, endpoint, extra, me)
+                    return _child_command(child.service, profile, endpoint, extra, child.instance)
 
                 return command
 
             deadline = time.monotonic() + READY_TIMEOUT_S
-            for service in services:
-                if service == "sim":
-                    _wait_alive(router, site_id, me, set(services) - {"sim"}, deadline, supervisor)
+            for child in children:
+                if child.service == "sim":
+                    _wait_alive(router, site_id, [c for c in children if c.service != "sim"], deadline, supervisor)
                 supervisor.start(
-                    Supervised(service, command_for(service), log_dir / f"{service}.log", restartable=service != "sim")
+                    Supervised(
+                        child.name,
+                        command_for(child),
+                        log_dir / f"{child.name}.log",
+                        restartable=child.service != "sim",
+                    )
                 )
-                if service == "recorder":  # nothing may be published before the recorder listens
-                    _wait_alive(router, site_id, me, {"recorder"}, deadline, supervisor)
+                if child.service == "recorder":  # nothing may be published before the recorder listens
+                    _wait_alive(router, site_id, [child], deadline, supervisor)
             if not quiet:
-                print(f"rfidnav: {len(services)} services up on {endpoint} as {me}; recording {out}", flush=True)
-            with _Display(state, services, quiet) as display:
+                print(f"rfidnav: {len(children)} services up on {endpoint} as {me}; recording {out}", flush=True)
+            with _Display(state, [c.name for c in children], quiet) as display:
                 while True:
                     display.tick()
                     if "sim" in services and not supervisor.alive("sim"):

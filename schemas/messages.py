@@ -166,6 +166,9 @@ class FusedTrack(Message):
     position: GeodeticPosition
     coasting: bool = False
     updates: int = Field(ge=0)
+    handed_over_from: str | None = Field(
+        None, description="the neighbouring RSU whose track of the vehicle this one was started from"
+    )
 
 
 class LanePosition(Message):

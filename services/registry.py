@@ -8,7 +8,7 @@ from ``SERVICES``; a profile naming an unknown service or option is refused by `
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -60,7 +60,9 @@ class RangingOptions(StateBounds):
 
 
 class FusionOptions(StateBounds):
-    pass
+    handover_radius_m: float = Field(
+        3000.0, ge=0, description="RSUs on the same road this close hand tracks over (one service set per RSU)"
+    )
 
 
 class LanePositioningOptions(_Options):
@@ -80,6 +82,18 @@ class RecorderOptions(_Options):
     max_file_mb: float = Field(1024.0, gt=0, description="start a new file beyond this size")
     max_file_age_s: float = Field(3600.0, gt=0, description="... or this age")
     min_free_mb: float = Field(512.0, ge=0, description="end the recording cleanly when the disk has less free")
+    topics: list[str] | None = Field(
+        None,
+        description="record only these topics of the table (a back office: tracks and health, not every "
+        "RSU's reads across the network); default: every logged topic",
+    )
+
+    @model_validator(mode="after")
+    def _known_topics(self) -> RecorderOptions:
+        unknown = [t for t in self.topics or () if t not in TOPICS_BY_NAME or not TOPICS_BY_NAME[t].logged]
+        if unknown:
+            raise ValueError(f"no logged topic {', '.join(unknown)}")
+        return self
 
 
 class CanOdometryOptions(_Options):
@@ -138,6 +152,13 @@ class ServiceEntry:
     description: str
     options: type[_Options]
     build_core: Callable[[LoadedProfile, str | None], CoreBase] | None  # None: a custom shell
+    # inputs taken from the neighbouring RSUs (and only by a process that serves one RSU): a
+    # neighbour's tracks, to hand a vehicle over; every other RSU-keyed input is its own RSU's
+    neighbour_inputs: tuple[str, ...] = ()
+    # inputs a process that serves one RSU takes on demand, per vehicle, for the vehicles its core
+    # says it wants (``CoreBase.wanted``): a vehicle's V2X speed only while it is near this RSU,
+    # not every vehicle's of the site at 10 Hz in every RSU's processes
+    on_demand_inputs: tuple[str, ...] = ()
 
     @property
     def replayable(self) -> bool:
@@ -153,20 +174,29 @@ def _gateway(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
     readers: dict[str, ReaderBinding] = {}
     site = profile.site
     rsu_ids = [profile.profile.rsu_id] if profile.profile.rsu_id else [r.rsu_id for r in site.rsus]
-    if "rsu" in _host_roles(profile):
+    if "rsu" in host_roles(profile):
         for rsu in site.rsus:
             if rsu.rsu_id in rsu_ids:
                 readers[rsu.reader_id] = ReaderBinding(
                     rsu.reader_id, "rsu", rsu.rsu_id, FCC_HOP_TABLE_HZ, frozenset(a.antenna_id for a in rsu.antennas)
                 )
-    if "vehicle" in _host_roles(profile):
+    if "vehicle" in host_roles(profile):
         for vehicle_id in _vehicles(profile, vehicle):
             reader = bumper_reader_id(vehicle_id)
             readers[reader] = ReaderBinding(reader, "vehicle", vehicle_id, FCC_HOP_TABLE_HZ, frozenset({1}))
     return ReaderGatewayCore(readers=readers, attempt_duration_s=site.bumper_reader.attempt_time_s)
 
 
-def _host_roles(profile: LoadedProfile) -> set[str]:
+def serves_bumper_readers(profile: LoadedProfile) -> bool:
+    """Whether a gateway of this profile serves the vehicles' bumper readers: always, except with
+    one service set per RSU and no lane positioning (the corridor study: no bumper gateway runs,
+    so the simulator emulates no bumper readers either)."""
+    return not profile.profile.rsu_service_sets or "lane_positioning" in profile.profile.services
+
+
+def host_roles(profile: LoadedProfile) -> set[str]:
+    if profile.role is not None:
+        return {profile.role}
     name = profile.profile.profile
     return {"rsu", "vehicle"} if name == "sim" or profile.scenario_path else {name}
 
@@ -206,7 +236,7 @@ def _velocity(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
     options = service_options(profile, "velocity_injection", VelocityInjectionOptions)
     fleet = profile.fleet()
     keys = fleet_keys(profile)
-    roles = _host_roles(profile)
+    roles = host_roles(profile)
     vehicle_core = rsu_core = None
     if "vehicle" in roles:
         mine = {v: fleet[v] for v in _vehicles(profile, vehicle) if v in fleet}
@@ -233,6 +263,7 @@ def _ranging(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
         tag_idle_s=options.tag_idle_s,
         velocity_keys=fleet_keys(profile),
         enrolled=frozenset(profile.fleet().values()) if options.tags == "fleet" and profile.fleet() else None,
+        fleet_vehicles={epc: vehicle for vehicle, epc in profile.fleet().items()},
     )
 
 
@@ -246,6 +277,7 @@ def _fusion(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
         track_idle_s=options.tag_idle_s,
         velocity_keys=fleet_keys(profile),
         publisher_rsu=profile.profile.rsu_id,
+        fleet_vehicles={epc: vehicle for vehicle, epc in profile.fleet().items()},
     )
 
 
@@ -316,16 +348,19 @@ SERVICES: dict[str, ServiceEntry] = {
             "RF phase -> antenna-to-tag range (multi-frequency phase tracker; the thesis method selectable)",
             RangingOptions,
             _ranging,
+            on_demand_inputs=("velocity",),
         ),
         ServiceEntry(
             "fusion",
             "rfidnav.services.fusion.main",
-            ("range", "velocity", "rsu_velocity", "lane_position", "sim_status"),
+            ("range", "velocity", "rsu_velocity", "lane_position", "sim_status", "track"),
             ("track", "location_fix", "scene", "frame_transform"),
             ("rsu",),
             "Kalman-filter tracks per vehicle in road coordinates",
             FusionOptions,
             _fusion,
+            neighbour_inputs=("track",),
+            on_demand_inputs=("velocity",),
         ),
         ServiceEntry(
             "lane_positioning",
@@ -396,6 +431,62 @@ def load_profile(
     return check_profile(config.load_profile(name_or_path, site_override, scenario_override))
 
 
+def neighbour_rsus(profile: LoadedProfile, radius_m: float) -> list[str]:
+    """This host's RSU's neighbours: on its road, the nearest RSU on either side along it (and any
+    at the same place), within ``radius_m``. A vehicle reaches an RSU from one of them; the RSUs
+    further on would only add their tracks' traffic."""
+    site, own = profile.site, profile.profile.rsu_id
+    if own is None:
+        return []
+    mine = site.rsu(own)
+    centre = sum(a.s_m for a in mine.antennas) / len(mine.antennas)
+    offsets = {
+        other.rsu_id: sum(a.s_m for a in other.antennas) / len(other.antennas) - centre
+        for other in site.rsus
+        if other.rsu_id != own and other.road_id == mine.road_id
+    }
+    near = {rsu: d for rsu, d in offsets.items() if abs(d) <= radius_m}
+    behind = max((d for d in near.values() if d < 0), default=None)
+    ahead = min((d for d in near.values() if d > 0), default=None)
+    return [rsu for rsu, d in near.items() if d in (behind, ahead) or d == 0]
+
+
+def input_selectors(name: str, profile: LoadedProfile) -> dict[str, tuple[str, ...]]:
+    """The key expressions a service subscribes to, per input topic. A process that serves one RSU
+    (an RSU host, or one RSU's service set) takes its own RSU's reads, ranges and decoded speeds
+    only, and its neighbours' tracks; a whole host's takes every RSU's and no tracks."""
+    entry, site = SERVICES[name], profile.site.site_id
+    own = profile.profile.rsu_id if "rsu" in host_roles(profile) else None
+    selectors: dict[str, tuple[str, ...]] = {}
+    for input_name in entry.inputs:
+        table = TOPICS_BY_NAME[input_name]
+        if own is not None and input_name in entry.on_demand_inputs:
+            selectors[input_name] = ()  # (subscribed per vehicle by the shell: ``on_demand``)
+        elif input_name in entry.neighbour_inputs:
+            if own is not None:
+                options = entry.options.model_validate(profile.options(name))
+                radius = float(getattr(options, "handover_radius_m", 3000.0))
+                selectors[input_name] = tuple(
+                    table.selector(site=site, rsu=rsu) for rsu in neighbour_rsus(profile, radius)
+                )
+            else:
+                selectors[input_name] = ()
+        elif "reader" in table.fields and (profile.role or profile.profile.rsu_id or profile.profile.vehicle_id):
+            # (the simulator's air interface) only the readers this process serves
+            selectors[input_name] = tuple(table.selector(site=site, reader=r) for r in reader_endpoints(profile))
+        elif own is not None and "rsu" in table.fields:
+            selectors[input_name] = (table.selector(site=site, rsu=own),)
+        else:
+            selectors[input_name] = (table.selector(site=site),)
+    return selectors
+
+
+def on_demand(name: str, profile: LoadedProfile) -> tuple[str, ...]:
+    """The inputs this process takes per vehicle, on demand (only a process that serves one RSU)."""
+    own = profile.profile.rsu_id if "rsu" in host_roles(profile) else None
+    return SERVICES[name].on_demand_inputs if own is not None else ()
+
+
 def service_options(profile: LoadedProfile, name: str, kind: type[_O]) -> _O:
     """The typed options of one service (its defaults where the profile sets none)."""
     options = SERVICES[name].options.model_validate(profile.options(name))
@@ -440,17 +531,19 @@ def reader_endpoints(
     from rfidnav.schemas.site import bumper_reader_id
 
     readers: dict[str, tuple[str, int, int]] = {}
-    roles = _host_roles(profile)
+    roles = host_roles(profile)
     if "rsu" in roles:
         for rsu in profile.site.rsus:
             if not profile.profile.rsu_id or rsu.rsu_id == profile.profile.rsu_id:
                 readers[rsu.reader_id] = (rsu.reader.host, rsu.reader.port, rsu.reader.user_memory_words)
-    if "vehicle" in roles:
+    if "vehicle" in roles and serves_bumper_readers(profile):
         bumper = service_options(profile, "reader_gateway", ReaderGatewayOptions).bumper_reader
         for vehicle_id in _vehicles(profile, vehicle):
             readers[bumper_reader_id(vehicle_id)] = (bumper.host, bumper.port, 0)
     if port_base is not None:
-        readers = {
-            rid: ("127.0.0.1", port_base + i, words) for i, (rid, (_, _, words)) in enumerate(sorted(readers.items()))
-        }
+        # numbered over every reader of the simulation, whichever of them this process serves
+        # (one gateway per RSU service set, say), so each finds its own emulator's port
+        everyone = replace(profile, role=None, profile=profile.profile.model_copy(update={"rsu_id": None}))
+        index = {rid: i for i, rid in enumerate(sorted(reader_endpoints(everyone)))}
+        readers = {rid: ("127.0.0.1", port_base + index[rid], words) for rid, (_, _, words) in readers.items()}
     return readers

@@ -7,6 +7,7 @@ hardware would have produced (reader reports in reader units, odometry, ground t
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import Counter, deque
 from dataclasses import dataclass, field
@@ -82,6 +83,7 @@ class World:
     def __init__(self, site: Site, scenario: Scenario, seed: int | None = None, bumper_over_llrp: bool = False):
         self.site = site
         self.bumper_over_llrp = bumper_over_llrp
+        self._speed_knots: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else seed
         self.rng = np.random.default_rng(self.seed)
@@ -114,6 +116,7 @@ class World:
             )
         self.road_tags.sort(key=lambda tag: tag.s_m)
         self._tag_s = np.array([t.s_m for t in self.road_tags])
+        self._tag_s_list = self._tag_s.tolist()  # (bisect on a list: numpy's per-call cost, every vehicle every step)
         self._pending_rsu: dict[str, list[RawTagReport]] = {r.reader_id: [] for r in site.rsus}
         self._next_report = scenario.report_interval_s
         self._next_truth = 0.0
@@ -199,7 +202,15 @@ class World:
         return outputs
 
     def _move(self, v: VehicleState, dt: float) -> None:
-        speed = _interp_speed(v.spec.speed_profile, self.time_s)
+        # (the profile's knots as arrays, made once: a hundred vehicles move every 5 ms step)
+        knots = self._speed_knots.get(v.spec.vehicle_id)
+        if knots is None:
+            profile = v.spec.speed_profile
+            knots = self._speed_knots[v.spec.vehicle_id] = (
+                np.array([p[0] for p in profile], dtype=float),
+                np.array([p[1] for p in profile], dtype=float),
+            )
+        speed = float(np.interp(self.time_s, knots[0], knots[1]))
         v.accel_mps2 = (speed - v.speed_mps) / dt
         v.speed_mps = speed
         road = self.site.road(v.spec.road_id)
@@ -210,7 +221,7 @@ class World:
         # tags of the vehicle's own lane whose station the bumper antenna passed: what it could read
         lo, hi = sorted((before, v.s_m))
         half = self.site.bumper_reader.read_area[2] / 2
-        for index in range(int(np.searchsorted(self._tag_s, lo)), int(np.searchsorted(self._tag_s, hi))):
+        for index in range(bisect.bisect_left(self._tag_s_list, lo), bisect.bisect_left(self._tag_s_list, hi)):
             tag = self.road_tags[index]
             if tag.road_id == v.spec.road_id and abs(tag.lateral_m - v.lateral_m) <= half:
                 self.bumper_tags_passed += 1
@@ -232,6 +243,8 @@ class World:
     def _in_view(self, antenna: Antenna, v: VehicleState) -> tuple[float, float] | None:
         """(range, angle off boresight) when the antenna can see the vehicle's forward-facing tag."""
         ds = v.s_m - antenna.s_m
+        if abs(ds) > antenna.max_range_m:
+            return None  # (the slant range is at least this: most of a corridor's vehicles, cheaply)
         dy = v.lateral_m - antenna.lateral_m
         direction = self.site.road(v.spec.road_id).lane(v.lane).direction
         if ds * direction >= 0 and not v.spec.tag_seen_from_behind:

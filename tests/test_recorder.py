@@ -113,3 +113,67 @@ def test_a_recording_cut_at_any_byte_is_recovered_and_otherwise_refused_in_one_l
     (tmp_path / "reads.csv").write_text("time_s,antenna\n1.0,1\n")
     with pytest.raises(RecordingError, match="reads.csv: not an MCAP recording"):
         list(read_mcap(tmp_path / "reads.csv"))
+
+
+def test_a_back_office_records_the_tracks_and_health_it_is_told_to_and_pulls_nothing_else(tmp_path, endpoint):
+    """`[options.recorder] topics` (the backoffice profile): a real recorder process records an
+    RSU's track and a health message, and never subscribes to (or records) its tag reads."""
+    import subprocess
+    import sys
+    import time
+
+    from rfidnav.services.shell.bus import ZenohSettings, open_session
+
+    out = tmp_path / "office.mcap"
+    track = {
+        "track_id": "trk-1",
+        "epc": "300833b2ddd9014000000001",
+        "time_s": 1.0,
+        "road_id": 101,
+        "lane": 0,
+        "lane_probability": 0.9,
+        "s_m": 480.0,
+        "speed_mps": 25.0,
+        "covariance": [[0.04, 0.0], [0.0, 0.01]],
+        "position": {"latitude_deg": 30.6, "longitude_deg": -96.3, "altitude_m": 100.0},
+        "updates": 3,
+    }
+    track_key = topic("track").key(site="demo", rsu="rsu1", epc=track["epc"])
+    read_key = topic("rsu_tag_read").key(site="demo", rsu="rsu1", antenna=1)
+    with open_session(ZenohSettings(mode="router", listen=[endpoint])) as session:
+        healths: list[bytes] = []
+        session.declare_subscriber("rfidnav/v1/demo/health/recorder/*", lambda s: healths.append(b""))
+        recorder = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "rfidnav",
+                "run",
+                "recorder",
+                "--profile",
+                "backoffice",
+                "--connect",
+                endpoint,
+                "--out",
+                str(out),
+                "--log-level",
+                "WARNING",
+            ],
+            cwd=REPO,
+        )
+        try:
+            deadline = time.monotonic() + 30
+            while not healths and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert healths, "the recorder never came up"
+            for i in range(5):
+                session.put(track_key, json.dumps({**track, "time_s": 1.0 + i}))
+                session.put(read_key, READ.model_copy(update={"time_s": 1.0 + i}).model_dump_json())
+            time.sleep(1.5)
+        finally:
+            recorder.terminate()
+            assert recorder.wait(timeout=30) == 0
+    with open(out, "rb") as f:
+        topics = [channel.topic for _, channel, _ in make_reader(f).iter_messages()]
+    assert topics.count(track_key) == 5
+    assert read_key not in topics and all(t == track_key or "/health/" in t for t in topics)

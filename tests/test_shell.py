@@ -89,3 +89,78 @@ def test_the_shell_closes_its_session_when_entering_fails(endpoint, monkeypatch)
     # the port is free again: a new session can listen on it
     with open_session(ZenohSettings(mode="peer", listen=[endpoint])):
         pass
+
+
+class _WantingCore(CoreBase):
+    """Wants the V2X speed of whichever vehicles ``want`` names; keeps what it was handed."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.want: set[str] = set()
+        self.seen: list[str] = []
+
+    def wanted(self, topic: str) -> set[str]:
+        return set(self.want) if topic == "velocity" else set()
+
+    def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:
+        self.seen.append(fields["vehicle"])
+        return []
+
+
+def _velocity(vehicle: str, t: float) -> bytes:
+    return json.dumps(
+        {
+            "vehicle_id": vehicle,
+            "epc": "300833b2ddd9014000000001",
+            "time_s": t,
+            "speed_mps": 20.0,
+            "speed_sigma_mps": 0.1,
+            "sequence": int(t * 10),
+            "source": "v2x",
+        }
+    ).encode()
+
+
+def test_an_on_demand_input_is_subscribed_per_wanted_vehicle_and_dropped_after_it_is_not(endpoint, monkeypatch):
+    """A one-RSU process takes a vehicle's V2X speed only while its core wants that vehicle: none
+    before, the wanted vehicle's and not another's while, none once the subscription lapsed."""
+    from rfidnav.services.shell import service as shell_module
+
+    monkeypatch.setattr(shell_module, "WANTED_LINGER_S", 0.5)
+    core = _WantingCore()
+    ctx = ServiceContext(
+        name="probe", instance="w", site_id="demo", zenoh=ZenohSettings(mode="client", connect=[endpoint])
+    )
+    health: list[dict] = []
+    args = (ctx, core, ("velocity",))
+    kwargs = {"selectors": {"velocity": ()}, "on_demand": ("velocity",)}
+    with open_session(ZenohSettings(mode="router", listen=[endpoint])) as session:
+        session.declare_subscriber("rfidnav/v1/demo/health/probe/w", lambda s: health.append(1))
+        service = threading.Thread(target=run_message_service, args=args, kwargs=kwargs, daemon=True)
+        service.start()
+        try:
+            assert _wait(lambda: bool(health)), "no health from the shell"
+
+            def send(t: float) -> None:
+                for vehicle in ("veh1", "veh2"):
+                    session.put(f"rfidnav/v1/demo/vehicle/{vehicle}/velocity/v2x", _velocity(vehicle, t))
+
+            send(1.0)
+            time.sleep(0.5)
+            assert core.seen == []  # nobody wanted yet: not subscribed
+            core.want = {"veh1"}
+            t = 2.0
+            while not core.seen and t < 60.0:  # (until the subscription is declared and routed)
+                send(t)
+                t += 0.1
+                time.sleep(0.1)
+            assert set(core.seen) == {"veh1"}
+            core.want = set()
+            time.sleep(1.5)  # (past the linger)
+            before = len(core.seen)
+            send(t + 1.0)
+            time.sleep(0.5)
+            assert len(core.seen) == before
+        finally:
+            ctx.stop.set()
+            service.join(timeout=10)

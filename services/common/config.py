@@ -53,6 +53,11 @@ class Profile(_Strict):
         "runs", description="where recordings go; a relative path is taken from the current directory"
     )
     options: dict[str, dict[str, Any]] = Field(default_factory=dict, description="per-service options")
+    rsu_service_sets: bool = Field(
+        False,
+        description="start the reader gateway, ranging and fusion once per RSU of the site (each its own "
+        "processes, as on one host per RSU) instead of once for the whole host",
+    )
 
 
 @dataclass
@@ -63,6 +68,8 @@ class LoadedProfile:
     site_path: Path
     scenario_path: Path | None
     extra: dict[str, Any] = field(default_factory=dict)
+    # one process of an RSU service set (`rfidnav run ... --rsu ID`) serves that role only
+    role: str | None = None
 
     def resolve(self, relative: str) -> Path:
         return (self.path.parent / relative).resolve()
@@ -79,6 +86,15 @@ class LoadedProfile:
         """This profile with ``values`` set in ``[options.<service>]`` (for a comparison run)."""
         options = {**self.profile.options, service: {**self.options(service), **values}}
         return replace(self, profile=self.profile.model_copy(update={"options": options}))
+
+    def serving(self, rsu_id: str | None = None, role: str | None = None) -> LoadedProfile:
+        """This profile narrowed to one RSU of the site (its service set) or one role of the host."""
+        if rsu_id is not None:
+            if rsu_id not in {r.rsu_id for r in self.site.rsus}:
+                known = ", ".join(r.rsu_id for r in self.site.rsus)
+                raise ValueError(f"site {self.site.site_id!r} has no RSU {rsu_id!r}; known: {known}")
+            return replace(self, profile=self.profile.model_copy(update={"rsu_id": rsu_id}), role="rsu")
+        return replace(self, role=role) if role is not None else self
 
     def fleet(self) -> dict[str, str]:
         """vehicle id -> EPC: from the profile, and in the sim from the scenario's vehicles."""

@@ -44,5 +44,10 @@ class CoreBase:
     def diagnostics(self) -> dict[str, float | int | str]:
         return {}
 
+    def wanted(self, topic: str) -> set[str]:
+        """For an input taken on demand (one subscription per vehicle, see ``on_demand_inputs`` in
+        the registry): the vehicle ids whose messages this core wants now."""
+        return set()
+
     def handle(self, topic: str, fields: dict[str, str], message: BaseModel) -> list[Output]:  # pragma: no cover
         raise NotImplementedError

@@ -59,6 +59,8 @@ STOPPED_SPEED_MPS = 0.5
 REINIT_AFTER_GATED = 15
 COAST_PUBLISH_INTERVAL_S = 0.1
 DROP_AFTER_S = 120.0
+WANTED_FOR_S = 5.0  # a vehicle's V2X speed is wanted while its track was ranged this recently
+NEAR_ANTENNA_M = 60.0  # ... or while a neighbour has it this close to one of this RSU's antennas
 MIN_STALE_WINDOW_S, MAX_STALE_WINDOW_S = 0.3, 2.0  # velocity report age against its track, see _stale_window
 SITE_SCENE_PERIOD_S = 5.0  # the Foxglove site scene and road frames, resent this often (message time)
 VEHICLE_SCENE_INTERVAL_S = 0.1  # the 3D vehicles of an RSU at most this often (10 Hz is smooth to look at)
@@ -87,6 +89,9 @@ class FusionParams:
     # the information its estimator gained since its previous estimate (its variance shrinking)
     # plus, as the estimator's dynamics forget, one whole estimate's worth per this long.
     estimate_correlation_s: float = 1.0
+    # A neighbouring RSU's track of the vehicle seeds this RSU's track when its first range
+    # arrives (the vehicle's state travels with it along the corridor), if it is no older than this.
+    handover_max_age_s: float = 30.0
 
 
 def _ekf(s: float, v: float, var_s: float, var_v: float) -> ExtendedKalmanFilter:
@@ -126,6 +131,7 @@ class Track:
     # the vehicle's own lane report (RFID-ANS over V2X): its log weight per hypothesis, and until when
     vehicle_lane_log_weights: tuple[float, ...] = ()
     vehicle_lane_until_s: float = -math.inf
+    handed_over_from: str | None = None  # the neighbouring RSU whose track this one started from
 
     def probabilities(self) -> np.ndarray:
         logs = np.array([h.log_weight + h.estimator_log_weight for h in self.hypotheses])
@@ -153,16 +159,27 @@ class Track:
 
 
 @dataclass
+class _NeighbourTrack:
+    rsu: str
+    track: FusedTrack
+    last_ranged_s: float  # the time of its latest update by a range there (not coasting)
+
+
+@dataclass
 class FusionCore(CoreBase):
     site: Site
     params: FusionParams = field(default_factory=FusionParams)
     tracks: dict[str, Track] = field(default_factory=dict, init=False)
     gated: int = 0
     reinitialized: int = 0
+    handovers: int = 0  # tracks started from a neighbouring RSU's track
+    handovers_refused: int = 0  # ... whose first range here disagreed with it (started afresh)
     _speed_hint: dict[str, tuple[float, float]] = field(default_factory=dict, init=False)
     _vehicle_ids: dict[str, str] = field(default_factory=dict, init=False)  # EPC -> vehicle id (from V2X)
     _last_velocity_sequence: dict[str, int] = field(default_factory=dict, init=False)
     _vehicle_lanes: dict[str, LanePosition] = field(default_factory=dict, init=False)  # vehicle id -> latest
+    # EPC -> the neighbouring RSUs' latest track of the tag (least recently heard first)
+    _neighbour_tracks: dict[str, _NeighbourTrack] = field(default_factory=dict, init=False)
     max_tracks: int = 5000  # a new tag beyond it is rejected (table_full), counted
     track_idle_s: float = 60.0  # a track with no range this long (message time) is forgotten
     velocity_keys: FleetKeys | None = None  # V2X velocity must carry a valid MAC (None: not checked)
@@ -170,6 +187,7 @@ class FusionCore(CoreBase):
     # it write only there, whichever RSU's ranges it fuses); None (one fusion for a whole site, as
     # in the sim profile): the RSU whose range updated the track last
     publisher_rsu: str | None = None
+    fleet_vehicles: dict[str, str] = field(default_factory=dict)  # EPC -> vehicle id, where enrolled
     _ranges: StreamClock[tuple[str, int, str]] = field(init=False)
     _velocities: StreamClock[str] = field(init=False)
     _velocity_lags: deque[float] = field(default_factory=lambda: deque(maxlen=200), init=False)
@@ -197,6 +215,8 @@ class FusionCore(CoreBase):
             return self._on_velocity(message)
         if isinstance(message, LanePosition):
             return self._on_lane_position(message)
+        if isinstance(message, FusedTrack):
+            return self._on_neighbour_track(fields.get("rsu", ""), message)
         return self.reject("unexpected_topic", topic)
 
     def _on_sim_status(self, status: SimStatus) -> list[Output]:
@@ -410,7 +430,21 @@ class FusionCore(CoreBase):
             self._forget_idle_tracks()
             if len(self.tracks) >= self.max_tracks:
                 return self.reject("table_full", f"{len(self.tracks)} tracks; {estimate.epc} not started")
-        if track is None or track.road.road_id != road.road_id or track.consecutive_gated >= REINIT_AFTER_GATED:
+        handed = self._handover(estimate, road, track)
+        if handed is not None:
+            # the neighbour's state, predicted to this range: the range must agree with it (else
+            # one of them is wrong, and the range alone starts the track, as with no neighbour)
+            self.tracks[estimate.epc] = handed
+            if self._range_update(handed, antenna, estimate):
+                self.handovers += 1
+                track = handed
+            else:
+                self.handovers_refused += 1
+                self.reject("handover_disagrees", f"{estimate.epc} from {handed.handed_over_from}")
+                track = None
+        if handed is not None and track is handed:
+            track.consecutive_gated = 0
+        elif track is None or track.road.road_id != road.road_id or track.consecutive_gated >= REINIT_AFTER_GATED:
             if track is not None:
                 self.reinitialized += 1
             track = self.tracks[estimate.epc] = self._new_track(estimate, antenna, road)
@@ -430,11 +464,101 @@ class FusionCore(CoreBase):
         track.rsu_id = estimate.rsu_id
         return self._publish(track, coasting=False)
 
+    def wanted(self, topic: str) -> set[str]:
+        """The vehicles whose V2X speed this RSU's fusion wants: those it ranged in the last
+        ``WANTED_FOR_S``, and those a neighbour's track has coming towards its antennas (within
+        the handover age, at their speed)."""
+        now = self._ranges.now_s
+        if topic != "velocity" or now is None:
+            return set()
+        vehicles = set()
+        for track in self.tracks.values():
+            vehicle = track.vehicle_id or self.fleet_vehicles.get(track.epc)
+            if vehicle is not None and track.last_range_time_s >= now - WANTED_FOR_S:
+                vehicles.add(vehicle)
+        if self.publisher_rsu is not None:
+            antennas = [a.s_m for a in self.site.rsu(self.publisher_rsu).antennas]
+            reach = self.params.handover_max_age_s
+            for neighbour in self._neighbour_tracks.values():
+                fused = neighbour.track
+                vehicle = fused.vehicle_id or self.fleet_vehicles.get(fused.epc)
+                if vehicle is None or fused.time_s < now - reach:
+                    continue
+                for d in (s - fused.s_m for s in antennas):
+                    coming = d * fused.speed_mps > 0 and abs(d) < abs(fused.speed_mps) * reach
+                    if coming or abs(d) < NEAR_ANTENNA_M:
+                        vehicles.add(vehicle)
+        return vehicles
+
+    def _on_neighbour_track(self, rsu: str, fused: FusedTrack) -> list[Output]:
+        """A neighbouring RSU's track, kept (the latest per tag) to hand the vehicle over when it
+        reaches this RSU. A fusion that serves the whole site hands over within itself and
+        ignores tracks, as this one ignores its own."""
+        if self.publisher_rsu is None or rsu == self.publisher_rsu:
+            return []
+        try:
+            road = self.site.road(fused.road_id)
+        except KeyError:
+            return self.reject("unknown_road", f"track {fused.epc} from {rsu}: road {fused.road_id}")
+        if fused.lane not in {lane.index for lane in road.lanes}:
+            return self.reject("unknown_lane", f"track {fused.epc} from {rsu}: lane {fused.lane}")
+        cov = np.array(fused.covariance, dtype=float)
+        if (
+            cov.shape != (2, 2)
+            or not np.all(np.isfinite(cov))
+            or cov[0, 0] <= 0
+            or cov[1, 1] <= 0
+            or cov[0, 0] * cov[1, 1] - cov[0, 1] * cov[1, 0] < -1e-9 * cov[0, 0] * cov[1, 1]
+        ):
+            return self.reject("invalid_covariance", f"track {fused.epc} from {rsu}")
+        previous = self._neighbour_tracks.pop(fused.epc, None)
+        if previous is not None and fused.time_s < previous.track.time_s:
+            self._neighbour_tracks[fused.epc] = previous  # (two neighbours: the newer state stays)
+            return []
+        last_ranged = fused.time_s if not fused.coasting else previous.last_ranged_s if previous else -math.inf
+        self._neighbour_tracks[fused.epc] = _NeighbourTrack(rsu, fused, last_ranged)
+        while len(self._neighbour_tracks) > self.max_tracks:
+            del self._neighbour_tracks[next(iter(self._neighbour_tracks))]
+        return []
+
+    def _handover(self, estimate: RangeEstimate, road: Road, track: Track | None) -> Track | None:
+        """A track started from the neighbouring RSU's latest track of this tag, predicted to the
+        range's time: when this RSU has no track of it, or one whose last range is older than the
+        neighbour's (the vehicle went there and came back; the neighbour coasting on the
+        vehicle's speed reports after it left does not count). The lanes keep the neighbour's lane
+        probability; each lane filter starts from its mean and covariance (the covariance spans
+        the lanes' spread while the lane is undecided)."""
+        entry = self._neighbour_tracks.get(estimate.epc)
+        if entry is None:
+            return None
+        rsu, fused = entry.rsu, entry.track
+        age = estimate.time_s - fused.time_s
+        if fused.road_id != road.road_id or not -0.5 <= age <= self.params.handover_max_age_s:
+            return None
+        if track is not None and track.road.road_id == road.road_id and track.last_range_time_s >= entry.last_ranged_s:
+            return None
+        others = max(len(road.lanes) - 1, 1)
+        p = min(max(fused.lane_probability, LANE_PROBABILITY_RANGE[0]), LANE_PROBABILITY_RANGE[1])
+        hypotheses = []
+        for lane in road.lanes:
+            ekf = _ekf(fused.s_m, fused.speed_mps, 1.0, 1.0)
+            ekf.P = np.array(fused.covariance, dtype=float)
+            weight = math.log(p if lane.index == fused.lane else (1.0 - p) / others)
+            hypotheses.append(_Hypothesis(lane, ekf, log_weight=weight))
+        handed = Track(estimate.epc, road, min(fused.time_s, estimate.time_s), hypotheses)
+        handed.vehicle_id = fused.vehicle_id or self._vehicle_ids.get(estimate.epc)
+        handed.handed_over_from = rsu
+        self._predict(handed, estimate.time_s)
+        self._apply_vehicle_lane(handed)
+        return handed
+
     def _forget_idle_tracks(self) -> None:
         """Tracks, and what is kept per tag, with no range for ``track_idle_s``."""
         now = self._ranges.now_s
         if now is None:
             return
+        for epc in [e for e, n in self._neighbour_tracks.items() if n.track.time_s < now - self.track_idle_s]:
+            del self._neighbour_tracks[epc]
         for epc in [e for e, t in self.tracks.items() if t.last_range_time_s < now - self.track_idle_s]:
             del self.tracks[epc]
             for per_tag in (self._speed_hint, self._vehicle_ids, self._last_velocity_sequence):
@@ -555,6 +679,7 @@ class FusionCore(CoreBase):
             position=position,
             coasting=coasting,
             updates=track.updates,
+            handed_over_from=track.handed_over_from,
         )
         fields = {"rsu": self.publisher_rsu or track.rsu_id, "epc": track.epc}
         wall = self.wall_time_s(fused.time_s)
@@ -586,6 +711,8 @@ class FusionCore(CoreBase):
             "tracks": len(self.tracks),
             "gated": self.gated,
             "reinitialized": self.reinitialized,
+            "handovers": self.handovers,
+            "handovers_refused": self.handovers_refused,
             "clock_steps": self._ranges.clock_steps + self._velocities.clock_steps,
             "stale_window_s": round(self._stale_window_s, 3),
         }

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import TypeVar
 
 from pydantic import BaseModel
 
@@ -34,6 +35,8 @@ from rfidnav.services.ranging.ranger import PhaseRead, Ranger, ReadContext
 from rfidnav.services.ranging.thesis import ThesisParams, ThesisRanger
 
 VELOCITY_MAX_AGE_S = 1.0
+_V = TypeVar("_V")
+WANTED_FOR_S = 5.0  # a vehicle's V2X speed is wanted while its tag was read this recently
 METHODS = ("multifreq", "thesis")
 
 
@@ -61,11 +64,15 @@ class RangingCore(CoreBase):
     # (toll tags, freight, anyone's) cost a tracker each and range no vehicle of ours; refused
     # first, before any state is kept for them, a flood of them costs almost nothing.
     enrolled: frozenset[str] | None = None
+    fleet_vehicles: dict[str, str] = field(default_factory=dict)  # EPC -> vehicle id, where enrolled
     estimates: int = 0
     _rangers: dict[tuple[str, int, str], Ranger] = field(default_factory=dict, init=False)
     _velocity: dict[str, _Velocity] = field(default_factory=dict, init=False)
     _reads: StreamClock[tuple[str, int, str]] = field(init=False)
     _velocities: StreamClock[str] = field(init=False)
+    # for ``wanted``: each tag's latest read (message time) and the vehicle its speed reports name
+    _last_read_s: dict[str, float] = field(default_factory=dict, init=False)
+    _vehicle_of: dict[str, str] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -106,7 +113,21 @@ class RangingCore(CoreBase):
         if not admission.admitted:
             return self.reject(f"velocity_{admission.value}", f"{report.epc} t={report.time_s}")
         self._velocity[report.epc] = _Velocity(report.time_s, report.speed_mps, report.speed_sigma_mps, report.sequence)
+        _remember(self._vehicle_of, report.epc, report.vehicle_id, self.max_tags)
         return []
+
+    def wanted(self, topic: str) -> set[str]:
+        """The vehicles whose V2X speed this RSU wants: those whose tag it read in the last
+        ``WANTED_FOR_S`` (named by the fleet, or by their tag-memory speed reports)."""
+        now = self._reads.now_s
+        if topic != "velocity" or now is None:
+            return set()
+        vehicles = set()
+        for epc, last in self._last_read_s.items():
+            vehicle = self.fleet_vehicles.get(epc) or self._vehicle_of.get(epc)
+            if vehicle is not None and last >= now - WANTED_FOR_S:
+                vehicles.add(vehicle)
+        return vehicles
 
     def _take_held_velocities(self) -> None:
         for outlier in self._velocities.dropped():
@@ -193,6 +214,7 @@ class RangingCore(CoreBase):
         assert antenna is not None  # (checked before admission)
         self._velocities.follow(self._reads.now_s)  # (a vehicle back in range: its speed resumes too)
         self._take_held_velocities()
+        _remember(self._last_read_s, read.epc, read.time_s, self.max_tags)
         key = (rsu_id, read.antenna_id, read.epc)
         ranger = self._rangers.get(key)
         if ranger is None:
@@ -289,3 +311,11 @@ class RangingCore(CoreBase):
             "clock_steps": self._reads.clock_steps + self._velocities.clock_steps,
             "method": self.method,
         }
+
+
+def _remember(table: dict[str, _V], key: str, value: _V, limit: int) -> None:
+    """``table[key] = value``, most recent last, the least recent forgotten beyond ``limit``."""
+    table.pop(key, None)
+    table[key] = value
+    while len(table) > limit:
+        del table[next(iter(table))]

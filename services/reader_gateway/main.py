@@ -20,7 +20,14 @@ import time
 from rfidnav.schemas.messages import ReadCommand, ServiceHealth
 from rfidnav.services.reader_gateway.core import ReaderGatewayCore
 from rfidnav.services.reader_gateway.llrp_client import ClientConfig, LLRPClient
-from rfidnav.services.registry import SERVICES, build_core, reader_endpoints, reader_link, reader_settings
+from rfidnav.services.registry import (
+    SERVICES,
+    build_core,
+    input_selectors,
+    reader_endpoints,
+    reader_link,
+    reader_settings,
+)
 from rfidnav.services.shell.cli import add_service_arguments, context_from_args
 from rfidnav.services.shell.service import ServiceShell, log, run_message_service
 
@@ -36,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     core = build_core("reader_gateway", profile, args.vehicle)
     assert isinstance(core, ReaderGatewayCore)
     if (args.link or reader_link(profile)) == "zenoh":
-        run_message_service(ctx, core, entry.inputs)
+        run_message_service(ctx, core, entry.inputs, selectors=input_selectors("reader_gateway", profile))
         return 0
     run_llrp(
         ctx, core, reader_endpoints(profile, args.llrp_port_base, args.vehicle), reader_settings(profile, args.vehicle)

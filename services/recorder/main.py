@@ -23,7 +23,7 @@ from typing import IO
 
 import zenoh
 
-from rfidnav.schemas.topics import ROOT, VERSION
+from rfidnav.schemas.topics import ROOT, VERSION, topic
 from rfidnav.services.recorder.core import McapRecorder
 from rfidnav.services.registry import RecorderOptions, service_options
 from rfidnav.services.shell.cli import add_service_arguments, context_from_args
@@ -130,7 +130,12 @@ def main(argv: list[str] | None = None) -> int:
             if segments.recorder is not None:
                 shell.guarded(key, segments.recorder.record, key, payload, received_ns)
 
-        subscriber = shell.session.declare_subscriber(f"{ROOT}/{VERSION}/{ctx.site_id}/**", on_sample)
+        selectors = (
+            [topic(name).selector(site=ctx.site_id) for name in options.topics]
+            if options.topics is not None
+            else [f"{ROOT}/{VERSION}/{ctx.site_id}/**"]
+        )
+        subscribers = [shell.session.declare_subscriber(selector, on_sample) for selector in selectors]
         log.info("recorder writing %s", out)
         next_flush = time.monotonic()
         try:
@@ -148,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
                         shell.core = segments.recorder  # rejections and health follow the open file
                 shell.tick()
         finally:
-            subscriber.undeclare()
+            for subscriber in subscribers:
+                subscriber.undeclare()
             while True:  # what already arrived still belongs in the file
                 try:
                     key, payload, received_ns = samples.get_nowait()

@@ -102,14 +102,24 @@ class Inbox:
         self.dropped = 0
         self._subscribers: list[zenoh.Subscriber] = []
 
-    def subscribe(self, entry: Topic, selector: str) -> None:
+    def subscribe(self, entry: Topic, selector: str) -> zenoh.Subscriber:
         def on_sample(sample: zenoh.Sample) -> None:
             try:
                 self.queue.put_nowait(Received(entry, str(sample.key_expr), sample.payload.to_bytes()))
             except queue.Full:
                 self.dropped += 1
 
-        self._subscribers.append(self.session.declare_subscriber(selector, on_sample))
+        subscriber = self.session.declare_subscriber(selector, on_sample)
+        self._subscribers.append(subscriber)
+        return subscriber
+
+    def unsubscribe(self, subscriber: zenoh.Subscriber) -> None:
+        if subscriber in self._subscribers:
+            self._subscribers.remove(subscriber)
+        try:
+            subscriber.undeclare()
+        except zenoh.ZError:
+            pass
 
     def close(self) -> None:
         for sub in self._subscribers:

@@ -19,6 +19,8 @@ def add_service_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", help="scenario file (sim; overrides the profile's)")
     parser.add_argument("--instance", help="instance name (default: the host's)")
     parser.add_argument("--vehicle", help="serve only this vehicle (vehicle hosts)")
+    parser.add_argument("--rsu", help="serve only this RSU of the site (one RSU's service set)")
+    parser.add_argument("--role", choices=["rsu", "vehicle"], help="serve only this role of the host")
     parser.add_argument("--mode", choices=["client", "peer", "router"], help="zenoh mode")
     parser.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to")
     parser.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on")
@@ -47,6 +49,10 @@ def setup_logging(level: str) -> None:
 def context_from_args(name: str, args: argparse.Namespace) -> tuple[ServiceContext, LoadedProfile]:
     setup_logging(args.log_level)
     profile = load_profile(args.profile, site_override=args.site, scenario_override=args.scenario)
+    try:
+        profile = profile.serving(getattr(args, "rsu", None), getattr(args, "role", None))
+    except ValueError as exc:
+        raise SystemExit(f"rfidnav run {name}: {exc}") from None
     instance = (
         args.instance
         or args.vehicle

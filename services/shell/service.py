@@ -33,6 +33,9 @@ log = logging.getLogger("rfidnav")
 HEALTH_PERIOD_S = 1.0
 LOG_FIRST_REJECTIONS = 10
 JOURNAL_BATCH = 500  # digests per input_journal message at most (~10 kB of JSON)
+WANTED_PERIOD_S = 0.2  # how often the on-demand subscriptions follow what the core wants
+WANTED_LINGER_S = 5.0  # ... and how long one is kept after it is no longer wanted
+MAX_WANTED = 5000
 _T = TypeVar("_T")
 
 
@@ -118,8 +121,16 @@ class ServiceShell:
         *,
         journal: bool = True,
         health_hook: Callable[[ServiceHealth], ServiceHealth] | None = None,
+        selectors: dict[str, tuple[str, ...]] | None = None,
+        on_demand: tuple[str, ...] = (),
     ):
         self.ctx, self.core, self.inputs = ctx, core, inputs
+        # per input: the key expressions subscribed to (default: the topic on every RSU, vehicle, ...)
+        self.selectors = selectors or {}
+        # inputs subscribed per vehicle, for the vehicles the core wants (see ``_follow_wanted``)
+        self.on_demand = on_demand
+        self._wanted: dict[tuple[str, str], tuple[Any, float]] = {}  # (topic, vehicle) -> (subscriber, last wanted)
+        self._next_wanted = 0.0
         self.journal = journal
         self.health_hook = health_hook
         self.last_input: float | None = None
@@ -138,7 +149,8 @@ class ServiceShell:
             token = self.session.liveliness().declare_token(liveliness_key(ctx.site_id, ctx.name, ctx.instance))
             stack.callback(token.undeclare)
             for name in self.inputs:
-                self.inbox.subscribe(topic(name), topic(name).selector(site=ctx.site_id))
+                for selector in self.selectors.get(name, (topic(name).selector(site=ctx.site_id),)):
+                    self.inbox.subscribe(topic(name), selector)
             self._stack = stack.pop_all()
         log.info("%s/%s running, inputs %s", ctx.name, ctx.instance, ", ".join(self.inputs) or "none")
         return self
@@ -235,9 +247,32 @@ class ServiceShell:
             health = self.health_hook(health)
         self.bus.put("health", health, service=self.ctx.name, instance=self.ctx.instance)
 
+    def _follow_wanted(self) -> None:
+        """The on-demand inputs' subscriptions follow what the core wants: one per wanted vehicle,
+        declared when it is first wanted and undeclared ``WANTED_LINGER_S`` after it no longer is
+        (at most ``MAX_WANTED`` at a time)."""
+        now = time.monotonic()
+        if not self.on_demand or now < self._next_wanted:
+            return
+        self._next_wanted = now + WANTED_PERIOD_S
+        for name in self.on_demand:
+            entry = topic(name)
+            for vehicle in sorted(self.guarded("wanted", self.core.wanted, name) or ()):
+                key = (name, vehicle)
+                if key in self._wanted:
+                    self._wanted[key] = (self._wanted[key][0], now)
+                elif len(self._wanted) < MAX_WANTED:
+                    selector = entry.selector(site=self.ctx.site_id, vehicle=vehicle)
+                    self._wanted[key] = (self.inbox.subscribe(entry, selector), now)
+        for key, (subscriber, last) in list(self._wanted.items()):
+            if now - last > WANTED_LINGER_S:
+                self.inbox.unsubscribe(subscriber)
+                del self._wanted[key]
+
     def tick(self) -> None:
         """Housekeeping between inputs: rejections logged, the journal sent in batches, health once
-        per ``HEALTH_PERIOD_S``."""
+        per ``HEALTH_PERIOD_S``, the on-demand subscriptions brought up to date."""
+        self._follow_wanted()
         self.ctx.log_rejections(self.core)
         if self.journal and len(self.ctx.journal) >= JOURNAL_BATCH:
             self.ctx.publish_journal(self.bus)
@@ -249,10 +284,15 @@ class ServiceShell:
 
 
 def run_message_service(
-    ctx: ServiceContext, core: CoreBase, inputs: tuple[str, ...], on_idle: Callable[[Bus], None] | None = None
+    ctx: ServiceContext,
+    core: CoreBase,
+    inputs: tuple[str, ...],
+    on_idle: Callable[[Bus], None] | None = None,
+    selectors: dict[str, tuple[str, ...]] | None = None,
+    on_demand: tuple[str, ...] = (),
 ) -> None:
     """Drive a message-driven core from the bus until asked to stop."""
-    with ServiceShell(ctx, core, inputs) as shell:
+    with ServiceShell(ctx, core, inputs, selectors=selectors, on_demand=on_demand) as shell:
         while shell.running():
             shell.pump()
             if on_idle is not None:
