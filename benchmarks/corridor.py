@@ -1,6 +1,6 @@
 """The corridor at 1x real time: eight RSUs and a hundred vehicles, as the whole launcher runs it.
 
-    rfidnav bench --corridor [--sets both|per-rsu|site] [--duration 90] [--json]
+    rfidnav bench --corridor [--sets both|per-rsu|site] [--duration 90] [--speed 1] [--json]
 
 Runs ``rfidnav up --profile corridor`` (the simulator, eight emulated LLRP readers, and either one
 service set per RSU, ``rsu_service_sets``, or one gateway, ranging and fusion for the whole site,
@@ -35,6 +35,7 @@ SITE_ID = "corridor"
 @dataclass
 class CorridorFigures:
     sets: str  # "per-rsu" or "site"
+    speed: float  # simulated seconds per wall second
     processes: int
     reads_per_s: float
     tracks_per_read: float
@@ -95,7 +96,7 @@ def _machine_cpu() -> tuple[float, float]:
     return sum(fields) - idle, sum(fields)
 
 
-def run_corridor(per_rsu: bool, duration_s: float, settle_s: float) -> CorridorFigures:
+def run_corridor(per_rsu: bool, duration_s: float, settle_s: float, speed: float = 1.0) -> CorridorFigures:
     import zenoh
 
     from rfidnav.report import read_mcap, summarize
@@ -118,7 +119,7 @@ def run_corridor(per_rsu: bool, duration_s: float, settle_s: float) -> CorridorF
         profile = _profile(Path(tmp), per_rsu, endpoint)
         launcher = subprocess.Popen(
             [sys.executable, "-m", "rfidnav", "up", "--profile", str(profile), "--quiet", "--name", "corridor"]
-            + ["--runs-dir", tmp, "--duration", str(duration_s)],
+            + ["--runs-dir", tmp, "--duration", str(duration_s), "--speed", str(speed)],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -145,7 +146,8 @@ def run_corridor(per_rsu: bool, duration_s: float, settle_s: float) -> CorridorF
                 cpu_start = {pid: _cpu_seconds(pid) for pid in children}
                 machine_start = _machine_cpu()
                 window_start = time.monotonic()
-                while launcher.poll() is None and time.monotonic() - window_start < duration_s - settle_s - 2.0:
+                wall_s = duration_s / speed
+                while launcher.poll() is None and time.monotonic() - window_start < wall_s - settle_s - 2.0:
                     time.sleep(0.5)
                 window_end = time.monotonic()
                 cpu = {pid: _cpu_seconds(pid) - cpu_start[pid] for pid in children}
@@ -180,6 +182,7 @@ def run_corridor(per_rsu: bool, duration_s: float, settle_s: float) -> CorridorF
     n = max(len(reads), 1)
     return CorridorFigures(
         sets="per-rsu" if per_rsu else "site",
+        speed=speed,
         processes=len(children),
         reads_per_s=len(reads) / seconds,
         tracks_per_read=len(latency) / n,
@@ -198,17 +201,18 @@ def run_corridor(per_rsu: bool, duration_s: float, settle_s: float) -> CorridorF
 def print_table(runs: list[CorridorFigures]) -> None:
     services = sorted({name for r in runs for name in r.cpu_share})
     print(
-        "| service sets | processes | RSU reads/s | tracks / read | read -> track p50 / p99 / max ms "
+        "| service sets | sim speed | processes | RSU reads/s (wall) | tracks / read "
+        "| read -> track p50 / p99 / max ms "
         "| dropped | fused along-road RMSE m | fused lane-correct | handovers (refused) | gated ranges "
         f"| machine busy | CPU of a core: {' / '.join(services)} |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in runs:
         rmse = "-" if r.fused_rmse_m is None else f"{r.fused_rmse_m:.3f}"
         lane = "-" if r.fused_lane_correct is None else f"{100 * r.fused_lane_correct:.1f} %"
         cpu = " / ".join(f"{100 * r.cpu_share.get(s, 0.0):.0f} %" for s in services)
         print(
-            f"| {r.sets} | {r.processes} | {r.reads_per_s:,.0f} | {r.tracks_per_read:.2f} | "
+            f"| {r.sets} | {r.speed:g}x | {r.processes} | {r.reads_per_s:,.0f} | {r.tracks_per_read:.2f} | "
             f"{' / '.join(f'{x:.1f}' for x in r.read_to_track_ms)} | "
             f"{r.dropped} | {rmse} | {lane} | {r.handovers} ({r.handovers_refused}) | {r.gated} | "
             f"{100 * r.machine_busy:.0f} % | {cpu} |"
@@ -222,12 +226,20 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--sets", choices=("both", "per-rsu", "site"), default="both")
-    parser.add_argument("--duration", type=float, default=90.0, help="simulated (= wall) seconds per run")
+    parser.add_argument("--duration", type=float, default=90.0, help="simulated seconds per run")
+    parser.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="simulated seconds per wall second (below 1: the same traffic spread out, on a machine it saturates)",
+    )
     parser.add_argument("--settle", type=float, default=10.0, help="seconds left out at the start")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     modes = {"both": (True, False), "per-rsu": (True,), "site": (False,)}[args.sets]
-    runs = [run_corridor(per_rsu, args.duration, args.settle) for per_rsu in modes]
+    if args.speed <= 0:
+        parser.error("--speed must be positive (the benchmark times the run against wall time)")
+    runs = [run_corridor(per_rsu, args.duration, args.settle, args.speed) for per_rsu in modes]
     if args.json:
         print(json.dumps([asdict(r) for r in runs], indent=2))
     else:

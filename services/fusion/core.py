@@ -31,7 +31,6 @@ from pydantic import BaseModel
 
 from rfidnav.schemas.messages import (
     FoxgloveKeyValue,
-    FoxgloveSceneEntity,
     FoxgloveTime,
     FoxgloveVector3,
     FusedTrack,
@@ -92,6 +91,25 @@ class FusionParams:
     # A neighbouring RSU's track of the vehicle seeds this RSU's track when its first range
     # arrives (the vehicle's state travels with it along the corridor), if it is no older than this.
     handover_max_age_s: float = 30.0
+
+
+_POSITION = np.array([[1.0, 0.0]])  # the measurement rows of s and of v
+_SPEED = np.array([[0.0, 1.0]])
+_IDENTITY = np.eye(2)
+
+
+def _update_1d(ekf: ExtendedKalmanFilter, h: np.ndarray, z: float, predicted: float, r: float) -> None:
+    """filterpy's ``update`` for one scalar measurement (row ``h``, its prediction at the prior
+    state, variance ``r``), the same operations in the same order: the gain through 1/S and the
+    Joseph-form covariance. Without the general case's overhead (a 1x1 inverse through scipy, the
+    callbacks, the bookkeeping arrays) it is ~5x cheaper: a busy RSU's fusion does this for every
+    range and every speed report of every lane hypothesis."""
+    p = ekf.P
+    pht = p @ h.T
+    k = pht * (1.0 / (float((h @ pht)[0, 0]) + r))
+    ekf.x = ekf.x + k * (z - predicted)
+    i_kh = _IDENTITY - k @ h
+    ekf.P = (i_kh @ p) @ i_kh.T + (k * r) @ k.T
 
 
 def _ekf(s: float, v: float, var_s: float, var_v: float) -> ExtendedKalmanFilter:
@@ -199,7 +217,8 @@ class FusionCore(CoreBase):
     _site_scene_cache: SceneUpdate | None = field(default=None, init=False)
     # per publishing RSU: the vehicles updated since its last scene (at most one per track), and
     # when the next scene is due
-    _pending_vehicles: dict[str, dict[str, FoxgloveSceneEntity]] = field(default_factory=dict, init=False)
+    # (what each entity is made from: built only when the scene goes out, the latest per track)
+    _pending_vehicles: dict[str, dict[str, tuple[FusedTrack, Road, float]]] = field(default_factory=dict, init=False)
     _next_vehicle_scene_s: dict[str, float] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
@@ -301,12 +320,7 @@ class FusionCore(CoreBase):
             innovation_var = float(h.ekf.P[0, 0]) + variance_now
             if (z - float(h.ekf.x[0, 0])) ** 2 / innovation_var > GATE_CHI2:
                 continue
-            h.ekf.update(
-                np.array([[z]]),
-                lambda x: np.array([[1.0, 0.0]]),
-                lambda x: np.array([[float(x[0, 0])]]),
-                R=np.array([[variance_now]]),
-            )
+            _update_1d(h.ekf, _POSITION, z, float(h.ekf.x[0, 0]), variance_now)
             accepted = True
         # One antenna's along-road estimates are one filter's output: they share a bias (a ground
         # or height error that lasts the pass), so fusing many of them must not make the track
@@ -355,18 +369,13 @@ class FusionCore(CoreBase):
                 h.log_weight = LANE_FORGETTING * h.log_weight - 0.5 * (min(nis, 25.0) + math.log(innovation_var))
             if nis > GATE_CHI2:
                 continue
-            h.ekf.update(np.array([[estimate.range_m]]), jacobian, hx, R=r_var)
+            _update_1d(h.ekf, jac, estimate.range_m, predicted, float(r_var[0, 0]))
             accepted = True
         return accepted
 
     def _speed_update(self, track: Track, speed: float, sigma: float) -> None:
         for h in track.hypotheses:
-            h.ekf.update(
-                np.array([[speed]]),
-                lambda x: np.array([[0.0, 1.0]]),
-                lambda x: np.array([[float(x[1, 0])]]),
-                R=np.array([[sigma**2]]),
-            )
+            _update_1d(h.ekf, _SPEED, speed, float(h.ekf.x[1, 0]), sigma**2)
 
     def _new_track(self, estimate: RangeEstimate, antenna: Antenna, road: Road) -> Track:
         speed, speed_sigma = self._speed_hint.get(
@@ -698,11 +707,12 @@ class FusionCore(CoreBase):
         # of message time, each with its latest state (one message a track would double the
         # publications of a busy fusion)
         pending = self._pending_vehicles.setdefault(fields["rsu"], {})
-        pending[track.epc] = vehicle_entity(fused, track.road, wall)
+        pending[track.epc] = (fused, track.road, wall)
         due = self._next_vehicle_scene_s.get(fields["rsu"], -math.inf)
         if track.time_s >= due:
             self._next_vehicle_scene_s[fields["rsu"]] = track.time_s + VEHICLE_SCENE_INTERVAL_S
-            outputs.append(Output("scene", rsu, SceneUpdate(entities=list(pending.values()))))
+            entities = [vehicle_entity(*made_from) for made_from in pending.values()]
+            outputs.append(Output("scene", rsu, SceneUpdate(entities=entities)))
             pending.clear()
         return outputs
 
