@@ -31,7 +31,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -195,6 +195,8 @@ class PipelineFigures:
     read_to_track_ms: tuple[float, float, float]
     cpu_ms_per_read: dict[str, float]  # per service
     cpu_share: dict[str, float]  # of one core, per service
+    # per service: resident memory (MB) sampled every SOAK_SAMPLE_S through the window (a soak)
+    rss_mb: dict[str, list[float]] | None = None
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -248,7 +250,20 @@ def _percentiles(values: list[float]) -> tuple[float, float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), float(ms.max())
 
 
-def pipeline(tags: int, rate_hz: float, seconds: float) -> PipelineFigures:
+SOAK_SAMPLE_S = 10.0
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def pipeline(tags: int, rate_hz: float, seconds: float, soak: bool = False) -> PipelineFigures:
     from rfidnav.schemas.topics import topic
 
     endpoint, llrp_port = f"tcp/127.0.0.1:{free_port()}", free_port()
@@ -285,13 +300,23 @@ def pipeline(tags: int, rate_hz: float, seconds: float) -> PipelineFigures:
             time.sleep(SETTLE_S)
             cpu_start = {name: _cpu_seconds(p.pid) for name, p in services.items()}
             window_start = time.monotonic()
-            time.sleep(seconds)
+            rss: dict[str, list[float]] = {name: [] for name in services}
+            while soak and time.monotonic() - window_start < seconds:
+                for name, p in services.items():
+                    rss[name].append(_rss_mb(p.pid))
+                time.sleep(min(SOAK_SAMPLE_S, max(seconds - (time.monotonic() - window_start), 0.0)))
+            if soak:
+                for name, p in services.items():
+                    rss[name].append(_rss_mb(p.pid))
+            else:
+                time.sleep(seconds)
             window_end = time.monotonic()
             cpu = {name: _cpu_seconds(p.pid) - cpu_start[name] for name, p in services.items()}
             time.sleep(1.0)  # outputs of the window's last reads
         finally:
             stop_processes([*services.values(), reader])
-    return _figures(tags, rate_hz, arrivals, window_start, window_end, cpu)
+    figures = _figures(tags, rate_hz, arrivals, window_start, window_end, cpu)
+    return replace(figures, rss_mb=rss) if soak else figures
 
 
 def _figures(tags, rate_hz, arrivals, window_start, window_end, cpu) -> PipelineFigures:
@@ -354,6 +379,24 @@ def print_tables(bare: BareFigures, runs: list[PipelineFigures]) -> None:
         )
 
 
+def print_soak(run: PipelineFigures, seconds: float) -> None:
+    assert run.rss_mb is not None
+    print(
+        f"soak: {run.tags} tags at {run.offered_reads_per_s / run.tags:g} reads/s each for {seconds:.0f} s: "
+        f"{run.reads_per_s:,.0f} reads/s received, {100 * run.reads_without_range:.2f} % of reads without a range, "
+        f"read -> track p50 / p99 / max {' / '.join(f'{x:.1f}' for x in run.read_to_track_ms)} ms"
+    )
+    print()
+    print("| service | resident MB at start | at end | peak | growth | CPU of a core |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name, samples in run.rss_mb.items():
+        start, end = samples[0], samples[-1]
+        print(
+            f"| {name} | {start:.1f} | {end:.1f} | {max(samples):.1f} | {100 * (end - start) / start:+.1f} % "
+            f"| {100 * run.cpu_share[name]:.0f} % |"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="rfidnav bench", description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
@@ -361,6 +404,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tags", default="1,10,100,500", help="tag counts of the scaling curve")
     parser.add_argument("--rate", type=float, default=20.0, help="reads/s per tag")
     parser.add_argument("--seconds", type=float, default=10.0, help="measured window per point")
+    parser.add_argument(
+        "--soak",
+        type=float,
+        help="instead: one point (the first of --tags) for this many seconds, resident memory sampled",
+    )
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--role", nargs=3, help=argparse.SUPPRESS)
     parser.epilog = "rfidnav bench --corridor: the corridor study instead (rfidnav bench --corridor --help)"
@@ -368,6 +416,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.role:
         role, endpoint, seconds = args.role
         {"publish": _publisher_role, "pong": _pong_role}[role](endpoint, float(seconds))
+        return 0
+    if args.soak:
+        run = pipeline(int(args.tags.split(",")[0]), args.rate, args.soak, soak=True)
+        if args.json:
+            print(json.dumps(asdict(run), indent=2))
+        else:
+            print_soak(run, args.soak)
         return 0
     bare = bare_zenoh(args.seconds)
     runs = [pipeline(int(n), args.rate, args.seconds) for n in args.tags.split(",")]

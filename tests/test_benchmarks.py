@@ -93,6 +93,23 @@ def test_the_pipeline_benchmark_measures_a_real_pipeline_against_bare_zenoh(caps
     assert 0 < float(cells[8].split("/")[0]) < 1000  # read -> track p50, ms
 
 
+@pytest.mark.slow
+def test_the_soak_samples_each_services_resident_memory_through_its_window(capsys, monkeypatch):
+    """`rfidnav bench --soak`: one point held for its window, every service's memory sampled from
+    start to end (a few samples here), and a row per service."""
+    from rfidnav.benchmarks import pipeline
+
+    monkeypatch.setattr(pipeline, "SOAK_SAMPLE_S", 1.0)
+    assert pipeline.main(["--tags", "2", "--soak", "4"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("soak: 2 tags at 20 reads/s each for 4 s")
+    rows = {line.split("|")[1].strip(): line for line in out.splitlines() if line.startswith("| ") and "MB" not in line}
+    assert set(rows) >= set(pipeline.SERVICES_UNDER_TEST)
+    for row in (rows[name] for name in pipeline.SERVICES_UNDER_TEST):
+        start, end = (float(c) for c in row.split("|")[2:4])
+        assert 20 < start < 2000 and 20 < end < 2000  # MB: a real process's, not a placeholder
+
+
 def test_corridor_fusion_benchmark_hands_a_track_over_between_two_rsus(monkeypatch, capsys):
     from rfidnav.benchmarks import fusion_worlds
 
