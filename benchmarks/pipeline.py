@@ -253,7 +253,8 @@ def _percentiles(values: list[float]) -> tuple[float, float, float]:
 SOAK_SAMPLE_S = 10.0
 
 
-def _rss_mb(pid: int) -> float:
+def resident_mb(pid: int) -> float:
+    """A process's resident memory in MB (NaN once it is gone)."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):
@@ -303,11 +304,11 @@ def pipeline(tags: int, rate_hz: float, seconds: float, soak: bool = False) -> P
             rss: dict[str, list[float]] = {name: [] for name in services}
             while soak and time.monotonic() - window_start < seconds:
                 for name, p in services.items():
-                    rss[name].append(_rss_mb(p.pid))
+                    rss[name].append(resident_mb(p.pid))
                 time.sleep(min(SOAK_SAMPLE_S, max(seconds - (time.monotonic() - window_start), 0.0)))
             if soak:
                 for name, p in services.items():
-                    rss[name].append(_rss_mb(p.pid))
+                    rss[name].append(resident_mb(p.pid))
             else:
                 time.sleep(seconds)
             window_end = time.monotonic()

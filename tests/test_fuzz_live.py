@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from rfidnav.benchmarks.pipeline import resident_mb
 from rfidnav.replay import journal_ordered, mcap_records, replay_chain
 from rfidnav.report import read_mcap, summarize
 from rfidnav.schemas.topics import TOPICS_BY_NAME
@@ -39,16 +40,6 @@ KEY_FIELDS = {
 }
 
 
-def rss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
-
-
 class Watch(threading.Thread):
     """Peak resident memory of each service of a launcher, sampled every 0.2 s."""
 
@@ -61,7 +52,7 @@ class Watch(threading.Thread):
             for name in SERVICES:
                 pid = service_pid(name, self.launcher_pid)
                 if pid is not None:
-                    self.peak[name] = max(self.peak.get(name, 0.0), rss_mb(pid))
+                    self.peak[name] = max(self.peak.get(name, 0.0), resident_mb(pid))
             time.sleep(0.2)
 
 
