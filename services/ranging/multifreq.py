@@ -34,8 +34,19 @@ from rfidnav.services.ranging.tracker import Geometry, PhaseTracker, TrackerPara
 
 NEAREST_STOPPED_TAG_M = 0.5
 MAX_ALONG_STRETCH = 3.0  # of a range error into along-road error (r / |u|), near closest approach
-RSSI_MARGIN_DB = 10.0  # shadowing and calibration spread a read may exceed the path-loss line by
-QUIET_MARGIN_DB = 15.0  # ... and fall below it by (fading, polarization, the pattern bound's error)
+# Shadowing and calibration spread a read may exceed the path-loss line by (on top of what the
+# ground adds there). 10 dB before the ground term; with it, 8 is the widest of 8 / 9 / 10 dB that
+# left nothing flagged ok and far off on training worlds 200-223 and 300-347 (at 9 and 10 dB
+# world 303's 5 m/s lock 3 m long, 12 dB too loud for it, went through).
+RSSI_MARGIN_DB = 8.0
+# The most the ground's reflection adds in phase with the direct path: 20 log10((1 + |Gamma|)^2)
+# on the round trip, 12 dB as |Gamma| -> 1 at grazing angles
+GROUND_GAIN_BOUND_DB = 12.0
+# ... and where no calibrated ground says what it adds: the check as it was before the ground
+# term (10 dB in all). A one-distance calibration leaves the tracker in free space, and 8 dB there
+# flagged good estimates of the second model's README flow (5 m/s: 62 -> 60 % unflagged)
+UNKNOWN_GROUND_GAIN_DB = 2.0
+QUIET_MARGIN_DB = 15.0  # what a read may fall below the line by (fading, polarization, the pattern bound's error)
 DOPPLER_SLACK_MPS = 0.75  # range-rate model error a lock may show against the reader's Doppler
 DOPPLER_SPREAD_SIGMAS = 3.0  # median |Doppler residual| of a lock, in the reads' sigmas, beyond which it is wrong
 # Tag heights the tracker tries about the site's one, when no calibration ensemble gives its own
@@ -236,14 +247,22 @@ class MultiFreqEstimator:
             offset_m=result.offset_m,
         )
 
-    def _link_disagrees(self, range_m: float, pattern_gain_db: float = 0.0) -> bool:
+    def _link_disagrees(self, range_m: float, pattern_gain_db: float = 0.0, ground_gain_db: float = 0.0) -> bool:
         """A sanity check with a calibrated link: the mean RSSI of the recent reads against the
         path-loss line at ``range_m`` with the antenna's off-axis gain bound there,
         P1 - 40 log10 r + gain.
 
-        - Far louder (> RSSI_MARGIN_DB above): fading only ever makes a read weaker than the line,
-          so the tag is nearer (or nearer the beam) than the estimate. This catches an across-road
-          antenna's pass tracked 45 m down the road, 80 degrees out of its beam.
+        - Far louder (> RSSI_MARGIN_DB above the line plus what the ground adds there): fading
+          only ever makes a read weaker, and the ground's reflection louder only where it arrives
+          in phase with the direct path (``ground_gain_db``: the estimate's own explanation's two-ray
+          gain, 0 where it predicts none or a null), so the tag is nearer (or nearer the beam) than
+          the estimate. This catches an across-road antenna's pass tracked 45 m down the road, 80
+          degrees out of its beam, and a departing pass ranged 3 m long where the beam gives
+          -10 dB (training world 303, 15 dB too loud). Without the ground term, departing passes
+          25-50 m out under a 4 m high antenna, where the reflection is in phase and adds 11 dB,
+          were flagged at the true range: 14 % of the 30 m/s estimates of training worlds 200-223,
+          0.03 m RMSE. A bound of 12 dB everywhere (a reflection with |Gamma| -> 1 in phase) let
+          world 303's through.
         - Far quieter (> QUIET_MARGIN_DB below): a deep fade averages out over 20 reads on several
           channels (a blocked line of sight is flagged too, which only costs an estimate); e.g. a
           30 m/s phase-only departure tracked at 8 m while 25 m away, 20 dB too quiet.
@@ -255,7 +274,18 @@ class MultiFreqEstimator:
             return False
         line = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5)) + pattern_gain_db
         mean = sum(recent) / len(recent)
-        return mean > line + RSSI_MARGIN_DB or mean < line - QUIET_MARGIN_DB
+        return mean > line + ground_gain_db + RSSI_MARGIN_DB or mean < line - QUIET_MARGIN_DB
+
+    def _ground_gain_db(self, range_m: float) -> float:
+        """What the tracker's best explanation's ground adds to the round trip's power at this
+        range, over the recent reads' channels: 0 to GROUND_GAIN_BOUND_DB (a predicted null is not
+        trusted to make the link check stricter); UNKNOWN_GROUND_GAIN_DB without a ground."""
+        ground = self.tracker.best_ground() if self.tracker is not None else None
+        if ground is None:
+            return UNKNOWN_GROUND_GAIN_DB
+        freqs = np.array([r.frequency_hz for r in list(self._recent)[-20:]], dtype=float)
+        gain = float(np.mean(ground.power_gain_db(freqs, range_m)))
+        return min(max(gain, 0.0), GROUND_GAIN_BOUND_DB)
 
     def _doppler_disagrees(self, time_s: float, result: MultiFreqResult) -> bool:
         """The lock's range rate against the reader's Doppler of the last 20 reads, each compared
@@ -323,7 +353,10 @@ class MultiFreqEstimator:
         gain = 0.0
         if result.along_m is not None and result.lane_index is not None:
             gain = motion.pattern_gain_db(result.along_m, result.lane_index)
-        ambiguous = result.ambiguous or (self.tracker is not None and self._link_disagrees(result.range_m, gain))
+        ambiguous = result.ambiguous or (
+            self.tracker is not None
+            and self._link_disagrees(result.range_m, gain, self._ground_gain_db(result.range_m))
+        )
         # Phase alone (no injected speed, no Doppler) is judged by the tracker's own tests, with a
         # stricter fit test and a least speed (``TrackerParams.fit_outliers_blind``,
         # ``blind_min_speed_mps``). It used to be never ok: a lobe 6-10 m off, its speed a few

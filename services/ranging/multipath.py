@@ -68,6 +68,14 @@ class GroundPath:
         turn = 2.0 * math.pi * np.asarray(frequency_hz, dtype=float) * excess / C
         return 4.0 * abs(g) / np.maximum(np.abs(1.0 + g * np.exp(-1j * turn)), 1e-3)
 
+    def power_gain_db(self, frequency_hz, range_m: float):
+        """What the reflection does to a read's power (dB, round trip: |H|^2 twice), against the
+        direct path alone: up to 20 log10((1 + |g|)^2) where the two arrive in phase, far below 0
+        in a null."""
+        excess, g = self._path(range_m)
+        turn = 2.0 * math.pi * np.asarray(frequency_hz, dtype=float) * excess / C
+        return 40.0 * np.log10(np.maximum(np.abs(1.0 + g * np.exp(-1j * turn)), 1e-6))
+
     def range_bias_bound(self, range_m: float) -> float:
         """How far the reflection can move the apparent range at this range: the doubled phase's
         slope across frequency, as range, is (d arg / d turn) (d2 - d1), and d arg / d turn

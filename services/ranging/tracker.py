@@ -493,6 +493,13 @@ class PhaseTracker:
         )
         return result if settled else replace(result, ambiguous=True)
 
+    def best_ground(self) -> GroundPath | None:
+        """The ground (with its tag height) of the best hypothesis' geometry; None in free space."""
+        if self.ll is None or self.lane is None:
+            return None
+        ground = self.geometries[int(self.lane[int(np.argmax(self.ll))])].ground
+        return ground if ground is not None and ground.active else None
+
     def _record_fit(self, d: np.ndarray, offset: np.ndarray, k_f: float, psi: float, r_var: float) -> None:
         """Whether this read falls beyond 3 sigma of the best hypothesis' predicted phase (before
         the read updates it). A read whose predicted phase is too loose to unwrap tests nothing."""
