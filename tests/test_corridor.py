@@ -204,3 +204,22 @@ def test_each_rsus_gateway_finds_its_own_emulated_reader_and_the_launcher_runs_a
     assert [c.name for c in host_children(sim, sim.profile.services, "host")] == sim.profile.services  # unchanged
     demo = sim.with_options("reader_gateway")
     assert len(reader_endpoints(demo, port_base=40000)) == len(demo.site.rsus) + len(demo.fleet())
+
+
+def test_a_track_coasting_on_speed_reports_grows_as_unsure_as_the_speedometers_scale(site):
+    """Between RSUs a track coasts on V2X speed. A report's error is mostly the speedometer's
+    scale, common to all of them (the filter's bias state), so 200 reports must not make the
+    coasting position surer than that scale error over the distance driven: at 1 % of 25 m/s,
+    2.5 m after 10 s. Counted as independent reports, the position sigma was 0.42 m."""
+    core = FusionCore(site=site)
+    s_antenna = site.rsu("rsu1").antennas[0].s_m
+    for i in range(20):  # ranged on the approach, 25 m/s
+        core.handle("range", {}, _estimate_at(site, "rsu1", 10.0 + 0.05 * i, s_antenna - 40.0 + 1.25 * i))
+    track = core.tracks[EPC]
+    for i in range(1, 201):  # then 10 s on speed reports alone, 20 a second
+        report = _velocity(11.0 + 0.05 * i).model_copy(update={"speed_sigma_mps": 0.35, "sequence": 1000 + i})
+        core.handle("velocity", {"vehicle": "veh9", "source": "tag_memory"}, report)
+    ekf = track.best()[0].ekf
+    driven_error = core.params.speed_scale_sigma * 25.0 * 10.0
+    assert math.sqrt(ekf.P[0, 0]) >= 0.8 * driven_error
+    assert math.sqrt(ekf.P[0, 0]) <= 2.0 * driven_error, "and no looser than that"

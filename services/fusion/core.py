@@ -91,11 +91,19 @@ class FusionParams:
     # A neighbouring RSU's track of the vehicle seeds this RSU's track when its first range
     # arrives (the vehicle's state travels with it along the corridor), if it is no older than this.
     handover_max_age_s: float = 30.0
+    # A speed report's error is mostly the speedometer's scale (tyre wear, pressure, load), the
+    # same in every report of a pass: a bias b, a state of the track's filter ([s, v, b]; a report
+    # measures v + b), its prior this share of the speed (as ranging's tracker holds it,
+    # ``TrackerParams.speed_scale_sigma``), the rest of the report's variance white. Counted as
+    # independent, 20 reports a second made a coasting track sure of its place to 0.4 m after
+    # 10 s when a 1 % scale error moves it 2.5 m, and the next RSU refused the handover.
+    speed_scale_sigma: float = 0.01
 
 
-_POSITION = np.array([[1.0, 0.0]])  # the measurement rows of s and of v
-_SPEED = np.array([[0.0, 1.0]])
-_IDENTITY = np.eye(2)
+# The filter's state is [s, v, b]: along-road position, speed, and the speed reports' bias.
+_POSITION = np.array([[1.0, 0.0, 0.0]])  # the measurement rows of s and of a speed report (v + b)
+_SPEED_REPORT = np.array([[0.0, 1.0, 1.0]])
+_IDENTITY = np.eye(3)
 
 
 def _update_1d(ekf: ExtendedKalmanFilter, h: np.ndarray, z: float, predicted: float, r: float) -> None:
@@ -112,10 +120,10 @@ def _update_1d(ekf: ExtendedKalmanFilter, h: np.ndarray, z: float, predicted: fl
     ekf.P = (i_kh @ p) @ i_kh.T + (k * r) @ k.T
 
 
-def _ekf(s: float, v: float, var_s: float, var_v: float) -> ExtendedKalmanFilter:
-    ekf = ExtendedKalmanFilter(dim_x=2, dim_z=1)
-    ekf.x = np.array([[s], [v]])
-    ekf.P = np.diag([var_s, var_v])
+def _ekf(s: float, v: float, var_s: float, var_v: float, var_b: float) -> ExtendedKalmanFilter:
+    ekf = ExtendedKalmanFilter(dim_x=3, dim_z=1)
+    ekf.x = np.array([[s], [v], [0.0]])
+    ekf.P = np.diag([var_s, var_v, var_b])
     return ekf
 
 
@@ -267,8 +275,8 @@ class FusionCore(CoreBase):
             return
         q = self.params.accel_psd_m2ps3
         for h in track.hypotheses:
-            h.ekf.F = np.array([[1.0, dt], [0.0, 1.0]])
-            h.ekf.Q = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+            h.ekf.F = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+            h.ekf.Q = q * np.array([[dt**3 / 3, dt**2 / 2, 0.0], [dt**2 / 2, dt, 0.0], [0.0, 0.0, 0.0]])
             h.ekf.predict()
         track.time_s = time_s
 
@@ -356,7 +364,7 @@ class FusionCore(CoreBase):
 
             def jacobian(x: np.ndarray, a: Antenna = antenna, d: float = d_perp) -> np.ndarray:
                 along = float(x[0, 0]) - a.s_m
-                return np.array([[along / max(math.hypot(along, d), 1e-3), 0.0]])
+                return np.array([[along / max(math.hypot(along, d), 1e-3), 0.0, 0.0]])
 
             predicted = float(hx(h.ekf.x)[0, 0])
             jac = jacobian(h.ekf.x)
@@ -373,9 +381,15 @@ class FusionCore(CoreBase):
             accepted = True
         return accepted
 
+    def _speed_bias_var(self, speed: float, sigma: float) -> float:
+        """Of a report's stated variance, the part that repeats in every report of the pass."""
+        return min((self.params.speed_scale_sigma * speed) ** 2, 0.8 * sigma**2)
+
     def _speed_update(self, track: Track, speed: float, sigma: float) -> None:
+        white_var = max(sigma**2 - self._speed_bias_var(speed, sigma), 0.02**2)
         for h in track.hypotheses:
-            _update_1d(h.ekf, _SPEED, speed, float(h.ekf.x[1, 0]), sigma**2)
+            x = h.ekf.x
+            _update_1d(h.ekf, _SPEED_REPORT, speed, float(x[1, 0] + x[2, 0]), white_var)
 
     def _new_track(self, estimate: RangeEstimate, antenna: Antenna, road: Road) -> Track:
         speed, speed_sigma = self._speed_hint.get(
@@ -393,7 +407,8 @@ class FusionCore(CoreBase):
                 facing = math.cos(math.radians(antenna.yaw_deg))
                 s0 = antenna.s_m + (along if facing > 0 else -along) * lane.direction
                 var_s = max(estimate.sigma_m, MIN_RANGE_SIGMA_M) ** 2 * 4 + 1.0
-            hypotheses.append(_Hypothesis(lane, _ekf(s0, speed * lane.direction, var_s, speed_sigma**2)))
+            ekf = _ekf(s0, speed * lane.direction, var_s, speed_sigma**2, self._speed_bias_var(speed, speed_sigma))
+            hypotheses.append(_Hypothesis(lane, ekf))
         track = Track(estimate.epc, road, estimate.time_s, hypotheses)
         sigma = estimate.along_sigma_m if estimate.along_sigma_m is not None else estimate.sigma_m
         track.last_estimate[(estimate.rsu_id, estimate.antenna_id)] = (
@@ -550,8 +565,10 @@ class FusionCore(CoreBase):
         p = min(max(fused.lane_probability, LANE_PROBABILITY_RANGE[0]), LANE_PROBABILITY_RANGE[1])
         hypotheses = []
         for lane in road.lanes:
-            ekf = _ekf(fused.s_m, fused.speed_mps, 1.0, 1.0)
-            ekf.P = np.array(fused.covariance, dtype=float)
+            # (the neighbour's bias is not handed over: this RSU learns it afresh from its prior)
+            hint = self._speed_hint.get(estimate.epc, (fused.speed_mps, self.params.initial_speed_sigma_mps))
+            ekf = _ekf(fused.s_m, fused.speed_mps, 1.0, 1.0, self._speed_bias_var(*hint))
+            ekf.P[:2, :2] = np.array(fused.covariance, dtype=float)
             weight = math.log(p if lane.index == fused.lane else (1.0 - p) / others)
             hypotheses.append(_Hypothesis(lane, ekf, log_weight=weight))
         handed = Track(estimate.epc, road, min(fused.time_s, estimate.time_s), hypotheses)
