@@ -563,11 +563,12 @@ class FusionCore(CoreBase):
             return None
         others = max(len(road.lanes) - 1, 1)
         p = min(max(fused.lane_probability, LANE_PROBABILITY_RANGE[0]), LANE_PROBABILITY_RANGE[1])
+        # (the neighbour's bias is not handed over: this RSU learns it afresh from its prior)
+        hint = self._speed_hint.get(estimate.epc, (fused.speed_mps, self.params.initial_speed_sigma_mps))
+        bias_var = self._speed_bias_var(*hint)
         hypotheses = []
         for lane in road.lanes:
-            # (the neighbour's bias is not handed over: this RSU learns it afresh from its prior)
-            hint = self._speed_hint.get(estimate.epc, (fused.speed_mps, self.params.initial_speed_sigma_mps))
-            ekf = _ekf(fused.s_m, fused.speed_mps, 1.0, 1.0, self._speed_bias_var(*hint))
+            ekf = _ekf(fused.s_m, fused.speed_mps, 1.0, 1.0, bias_var)
             ekf.P[:2, :2] = np.array(fused.covariance, dtype=float)
             weight = math.log(p if lane.index == fused.lane else (1.0 - p) / others)
             hypotheses.append(_Hypothesis(lane, ekf, log_weight=weight))

@@ -247,15 +247,15 @@ class MultiFreqEstimator:
             offset_m=result.offset_m,
         )
 
-    def _link_disagrees(self, range_m: float, pattern_gain_db: float = 0.0, ground_gain_db: float = 0.0) -> bool:
+    def _link_disagrees(self, range_m: float, pattern_gain_db: float = 0.0) -> bool:
         """A sanity check with a calibrated link: the mean RSSI of the recent reads against the
         path-loss line at ``range_m`` with the antenna's off-axis gain bound there,
         P1 - 40 log10 r + gain.
 
         - Far louder (> RSSI_MARGIN_DB above the line plus what the ground adds there): fading
           only ever makes a read weaker, and the ground's reflection louder only where it arrives
-          in phase with the direct path (``ground_gain_db``: the estimate's own explanation's two-ray
-          gain, 0 where it predicts none or a null), so the tag is nearer (or nearer the beam) than
+          in phase with the direct path (``_ground_gain_db``: the estimate's own explanation's
+          two-ray gain, 0 where it predicts none or a null), so the tag is nearer (or nearer the beam) than
           the estimate. This catches an across-road antenna's pass tracked 45 m down the road, 80
           degrees out of its beam, and a departing pass ranged 3 m long where the beam gives
           -10 dB (training world 303, 15 dB too loud). Without the ground term, departing passes
@@ -274,7 +274,7 @@ class MultiFreqEstimator:
             return False
         line = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5)) + pattern_gain_db
         mean = sum(recent) / len(recent)
-        return mean > line + ground_gain_db + RSSI_MARGIN_DB or mean < line - QUIET_MARGIN_DB
+        return mean > line + self._ground_gain_db(range_m) + RSSI_MARGIN_DB or mean < line - QUIET_MARGIN_DB
 
     def _ground_gain_db(self, range_m: float) -> float:
         """What the tracker's best explanation's ground adds to the round trip's power at this
@@ -353,10 +353,7 @@ class MultiFreqEstimator:
         gain = 0.0
         if result.along_m is not None and result.lane_index is not None:
             gain = motion.pattern_gain_db(result.along_m, result.lane_index)
-        ambiguous = result.ambiguous or (
-            self.tracker is not None
-            and self._link_disagrees(result.range_m, gain, self._ground_gain_db(result.range_m))
-        )
+        ambiguous = result.ambiguous or (self.tracker is not None and self._link_disagrees(result.range_m, gain))
         # Phase alone (no injected speed, no Doppler) is judged by the tracker's own tests, with a
         # stricter fit test and a least speed (``TrackerParams.fit_outliers_blind``,
         # ``blind_min_speed_mps``). It used to be never ok: a lobe 6-10 m off, its speed a few
