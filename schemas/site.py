@@ -106,8 +106,9 @@ class Road(_Strict):
 
     def segment_at(self, s_m: float) -> RoadSegment:
         """The straight piece holding station ``s`` (the first one before the origin too)."""
-        chosen = self.segments[0]
-        for segment in self.segments[1:]:
+        segments = self.segments
+        chosen = segments[0]
+        for segment in segments[1:]:
             if segment.start_s_m > s_m:
                 break
             chosen = segment

@@ -12,7 +12,7 @@ from __future__ import annotations
 import re
 import string
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cache, cached_property
 from typing import Any
 
 from pydantic import BaseModel
@@ -81,6 +81,7 @@ class Topic:
         return match.groupdict() if match else None
 
 
+@cache  # one pattern per template (a few dozen): every received message parses its key
 def _template_regex(template: str) -> re.Pattern[str]:
     pattern = ""
     for literal, field, _, _ in string.Formatter().parse(template):

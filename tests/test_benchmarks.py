@@ -135,3 +135,15 @@ def test_two_antennas_on_one_pole_fuse_into_one_track(monkeypatch, capsys):
     assert float(row[3]) < 0.5  # fused RMSE, m
     assert float(row[5].strip(" %")) >= 80  # within 2 sigma, percent
     assert row[6].strip() == "1 / 1"  # one track
+
+
+def test_fusion_cost_benchmark_counts_what_each_range_publishes(monkeypatch, capsys):
+    from rfidnav.benchmarks import fusion_cost
+
+    monkeypatch.setattr(sys, "argv", ["fusion_cost", "--tags", "3", "--seconds", "1", "--repeat", "1"])
+    fusion_cost.main()
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| 3 |"))
+    cells = [cell.strip() for cell in row.split("|")[1:-1]]
+    assert cells[1] == "60"  # 3 tags x 20 ranges a second x 1 s
+    assert float(cells[2]) > float(cells[4]) > 0.0  # the service costs more than its filters alone
+    assert 2.0 <= float(cells[3]) < 3.0  # a track and a location fix per range, and some scenes

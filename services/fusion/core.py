@@ -45,6 +45,7 @@ from rfidnav.schemas.messages import (
 from rfidnav.schemas.site import Antenna, Lane, Road, Site, perpendicular_offset
 from rfidnav.services.common.core import CoreBase, Output
 from rfidnav.services.common.fleet_keys import FleetKeys
+from rfidnav.services.common.speed_report import speed_bias_var, speed_white_var
 from rfidnav.services.common.streams import Admission, StreamClock
 from rfidnav.services.common.velocity_auth import check_report
 from rfidnav.services.fusion.scene import frame_transforms, site_scene, vehicle_entity
@@ -159,28 +160,37 @@ class Track:
     vehicle_lane_until_s: float = -math.inf
     handed_over_from: str | None = None  # the neighbouring RSU whose track this one started from
 
-    def probabilities(self) -> np.ndarray:
-        logs = np.array([h.log_weight + h.estimator_log_weight for h in self.hypotheses])
+    def _log_weights(self) -> list[float]:
+        logs = [h.log_weight + h.estimator_log_weight for h in self.hypotheses]
         if self.vehicle_lane_log_weights and self.time_s <= self.vehicle_lane_until_s:
-            logs = logs + np.array(self.vehicle_lane_log_weights)
+            logs = [a + b for a, b in zip(logs, self.vehicle_lane_log_weights)]
+        return logs
+
+    def probabilities(self) -> np.ndarray:
+        logs = np.array(self._log_weights())
         probs: np.ndarray = np.exp(logs - logs.max())
         normalised: np.ndarray = probs / probs.sum()
         return normalised
 
-    def best(self) -> tuple[_Hypothesis, float]:
-        probs = self.probabilities()
+    def best_hypothesis(self) -> _Hypothesis:
+        """The most probable lane's filter (the largest log weight: no normalising needed)."""
+        logs = self._log_weights()
+        return self.hypotheses[logs.index(max(logs))]
+
+    def best(self, probs: np.ndarray | None = None) -> tuple[_Hypothesis, float]:
+        probs = self.probabilities() if probs is None else probs
         index = int(np.argmax(probs))
         return self.hypotheses[index], float(probs[index])
 
-    def mixture(self) -> tuple[np.ndarray, np.ndarray]:
+    def mixture(self, probs: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Mean and covariance of [s, v] over the lane hypotheses: while the lane is undecided
         the along-road estimate sits between them, with their spread in its covariance."""
-        probs = self.probabilities()
-        states = [h.ekf.x[:, 0] for h in self.hypotheses]
-        mean: np.ndarray = np.sum([p * x for p, x in zip(probs, states)], axis=0)
-        cov: np.ndarray = np.sum(
-            [p * (h.ekf.P + np.outer(x - mean, x - mean)) for p, h, x in zip(probs, self.hypotheses, states)], axis=0
-        )
+        probs = self.probabilities() if probs is None else probs
+        states = np.array([h.ekf.x[:, 0] for h in self.hypotheses])
+        mean: np.ndarray = (probs[:, None] * states).sum(axis=0)
+        spread = states - mean
+        covariances = np.array([h.ekf.P for h in self.hypotheses]) + spread[:, :, None] * spread[:, None, :]
+        cov: np.ndarray = (probs[:, None, None] * covariances).sum(axis=0)
         return mean, cov
 
 
@@ -274,10 +284,13 @@ class FusionCore(CoreBase):
         if dt <= 0:
             return
         q = self.params.accel_psd_m2ps3
+        # filterpy's predict, its operations in its order, without the prior copies it keeps
+        # (nothing reads them): one F and Q for every lane of the track
+        f = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        q_matrix = q * np.array([[dt**3 / 3, dt**2 / 2, 0.0], [dt**2 / 2, dt, 0.0], [0.0, 0.0, 0.0]])
         for h in track.hypotheses:
-            h.ekf.F = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-            h.ekf.Q = q * np.array([[dt**3 / 3, dt**2 / 2, 0.0], [dt**2 / 2, dt, 0.0], [0.0, 0.0, 0.0]])
-            h.ekf.predict()
+            h.ekf.x = np.dot(f, h.ekf.x)
+            h.ekf.P = np.dot(f, h.ekf.P).dot(f.T) + q_matrix
         track.time_s = time_s
 
     @staticmethod
@@ -355,19 +368,13 @@ class FusionCore(CoreBase):
         sigma = max(estimate.sigma_m, MIN_RANGE_SIGMA_M)
         r_var = np.array([[self._new_information_variance(track, estimate, sigma**2)]])
         accepted = False
-        moving = abs(float(track.best()[0].ekf.x[1, 0])) > STOPPED_SPEED_MPS
+        moving = abs(float(track.best_hypothesis().ekf.x[1, 0])) > STOPPED_SPEED_MPS
         for h in track.hypotheses:
             d_perp = perpendicular_offset(antenna, h.lane.center_offset_m, self.site.vehicle_tag_height_m)
-
-            def hx(x: np.ndarray, a: Antenna = antenna, d: float = d_perp) -> np.ndarray:
-                return np.array([[math.hypot(float(x[0, 0]) - a.s_m, d)]])
-
-            def jacobian(x: np.ndarray, a: Antenna = antenna, d: float = d_perp) -> np.ndarray:
-                along = float(x[0, 0]) - a.s_m
-                return np.array([[along / max(math.hypot(along, d), 1e-3), 0.0, 0.0]])
-
-            predicted = float(hx(h.ekf.x)[0, 0])
-            jac = jacobian(h.ekf.x)
+            # h(x) = sqrt((s - s_a)^2 + d_perp^2) and its Jacobian row (d/ds only)
+            along = float(h.ekf.x[0, 0]) - antenna.s_m
+            predicted = math.hypot(along, d_perp)
+            jac = np.array([[along / max(predicted, 1e-3), 0.0, 0.0]])
             innovation_var = float((jac @ h.ekf.P @ jac.T + r_var)[0, 0])
             innovation = estimate.range_m - predicted
             nis = innovation**2 / innovation_var
@@ -382,11 +389,10 @@ class FusionCore(CoreBase):
         return accepted
 
     def _speed_bias_var(self, speed: float, sigma: float) -> float:
-        """Of a report's stated variance, the part that repeats in every report of the pass."""
-        return min((self.params.speed_scale_sigma * speed) ** 2, 0.8 * sigma**2)
+        return speed_bias_var(speed, sigma, self.params.speed_scale_sigma)
 
     def _speed_update(self, track: Track, speed: float, sigma: float) -> None:
-        white_var = max(sigma**2 - self._speed_bias_var(speed, sigma), 0.02**2)
+        white_var = speed_white_var(speed, sigma, self.params.speed_scale_sigma)
         for h in track.hypotheses:
             x = h.ekf.x
             _update_1d(h.ekf, _SPEED_REPORT, speed, float(x[1, 0] + x[2, 0]), white_var)
@@ -651,7 +657,7 @@ class FusionCore(CoreBase):
             del self.tracks[report.epc]
             return []
         self._predict(track, max(measured_at, track.time_s))
-        self._speed_update(track, report.speed_mps * track.best()[0].lane.direction, report.speed_sigma_mps)
+        self._speed_update(track, report.speed_mps * track.best_hypothesis().lane.direction, report.speed_sigma_mps)
         return self._maybe_publish(track, coasting=report.time_s - track.last_range_time_s > 0.5)
 
     def _on_lane_position(self, position: LanePosition) -> list[Output]:
@@ -687,8 +693,9 @@ class FusionCore(CoreBase):
         return self._publish(track, coasting)
 
     def _publish(self, track: Track, coasting: bool) -> list[Output]:
-        best, probability = track.best()
-        mean, cov = track.mixture()
+        probs = track.probabilities()
+        best, probability = track.best(probs)
+        mean, cov = track.mixture(probs)
         s, v = float(mean[0]), float(mean[1])
         position = track.road.to_geodetic(s, best.lane.center_offset_m, self.site.vehicle_tag_height_m)
         track.last_publish_time_s = track.time_s
@@ -759,16 +766,16 @@ def location_fix(track: FusedTrack, road: Road, lane: Lane, wall_time_s: float |
     ``wall_time_s`` (Foxglove aligns it with the recording's log time); the track's own time goes
     in the metadata."""
     psi = math.radians(road.heading_at(track.s_m))  # the road's azimuth where the vehicle is
-    along = np.array([math.sin(psi), math.cos(psi)])
-    left = np.array([-math.cos(psi), math.sin(psi)])
-    var_lat = lane.width_m**2 / 12
-    en = track.covariance[0][0] * np.outer(along, along) + var_lat * np.outer(left, left)
-    cov = [float(en[0, 0]), float(en[0, 1]), 0.0, float(en[1, 0]), float(en[1, 1]), 0.0, 0.0, 0.0, 1.0]
+    east, north = math.sin(psi), math.cos(psi)  # along the road; its left is (-north, east)
+    var_s, var_lat = track.covariance[0][0], lane.width_m**2 / 12
+    en_ee = var_s * (east * east) + var_lat * (north * north)
+    en_en = var_s * (east * north) + var_lat * (-north * east)
+    en_nn = var_s * (north * north) + var_lat * (east * east)
+    cov = [en_ee, en_en, 0.0, en_en, en_nn, 0.0, 0.0, 0.0, 1.0]
     # the lane's direction of travel (+1: towards increasing s) turns the road's heading into the
     # vehicle's; the track's speed is ds/dt, signed, so along * speed is its east-north velocity
-    forward = along * (1.0 if lane.direction > 0 else -1.0)
-    heading = math.atan2(forward[0], forward[1]) % (2 * math.pi)
-    velocity = along * track.speed_mps
+    forward = 1.0 if lane.direction > 0 else -1.0
+    heading = math.atan2(east * forward, north * forward) % (2 * math.pi)
     return LocationFix(
         timestamp=FoxgloveTime.of(track.time_s if wall_time_s is None else wall_time_s),
         frame_id=f"road_{road.road_id}",
@@ -778,7 +785,7 @@ def location_fix(track: FusedTrack, road: Road, lane: Lane, wall_time_s: float |
         position_covariance=cov,
         position_covariance_type=3,
         heading=heading,
-        velocity=FoxgloveVector3(x=float(velocity[0]), y=float(velocity[1]), z=0.0),
+        velocity=FoxgloveVector3(x=east * track.speed_mps, y=north * track.speed_mps, z=0.0),
         metadata=[
             FoxgloveKeyValue(key="epc", value=track.epc),
             FoxgloveKeyValue(key="track_id", value=track.track_id),

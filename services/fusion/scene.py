@@ -50,6 +50,8 @@ LANE_COLOURS = (
     FoxgloveColor(r=0.6, g=0.3, b=0.8, a=0.9),
     FoxgloveColor(r=0.9, g=0.6, b=0.1, a=0.9),
 )
+DISC_COLOURS = tuple(colour.model_copy(update={"a": 0.35}) for colour in LANE_COLOURS)  # the 2-sigma discs
+VEHICLE_LIFETIME = FoxgloveDuration(sec=int(VEHICLE_LIFETIME_S), nsec=int(VEHICLE_LIFETIME_S % 1 * 1e9))
 
 
 def road_frame(road: Road) -> str:
@@ -212,12 +214,12 @@ def vehicle_entity(track: FusedTrack, road: Road, wall_time_s: float) -> Foxglov
     length, width, height = VEHICLE_SIZE_M
     behind = -lane.direction * length / 2
     colour = LANE_COLOURS[track.lane % len(LANE_COLOURS)]
-    disc = colour.model_copy(update={"a": 0.35})
+    disc = DISC_COLOURS[track.lane % len(DISC_COLOURS)]
     return FoxgloveSceneEntity(
         timestamp=FoxgloveTime.of(wall_time_s),
         frame_id=road_frame(road),
         id=f"vehicle/{track.epc}",
-        lifetime=FoxgloveDuration(sec=int(VEHICLE_LIFETIME_S), nsec=int(VEHICLE_LIFETIME_S % 1 * 1e9)),
+        lifetime=VEHICLE_LIFETIME,
         cubes=[
             FoxgloveCube(
                 pose=_on_road(road, track.s_m + behind, lane.center_offset_m, height / 2),

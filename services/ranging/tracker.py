@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.services.common.speed_report import speed_bias_var, speed_white_var
 from rfidnav.services.ranging import tracker_kernels as kernels
 from rfidnav.services.ranging.model import CHANNEL_OFFSET_SIGMA_RAD, TWO_PI, K
 from rfidnav.services.ranging.multipath import GroundPath, doubled_phase_rows
@@ -322,11 +323,10 @@ class PhaseTracker:
         self.reads = 1
 
     def _speed_bias_var(self, speed: tuple[float, float]) -> float:
-        """Of a report's stated variance, the part that repeats in every report of the pass."""
-        return float(min((self.params.speed_scale_sigma * speed[0]) ** 2, 0.8 * speed[1] ** 2))
+        return speed_bias_var(speed[0], speed[1], self.params.speed_scale_sigma)
 
     def _speed_white_var(self, speed: tuple[float, float]) -> float:
-        return float(max(speed[1] ** 2 - self._speed_bias_var(speed), 0.02**2))
+        return speed_white_var(speed[0], speed[1], self.params.speed_scale_sigma)
 
     def _prune(self) -> None:
         p = self.params
