@@ -116,7 +116,10 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
     profile = load_profile("sim")
-    print("| tags | ranges | fusion service, us of CPU per range (best of runs) | outputs / range | filter alone, us per range | ratio |")
+    print(
+        "| tags | ranges | fusion service, us of CPU per range (best of runs) | outputs / range "
+        "| filter alone, us per range | ratio |"
+    )
     print("| --- | --- | --- | --- | --- | --- |")
     for tags in (int(t) for t in args.tags.split(",")):
         stream = range_stream(profile, tags, args.seconds)

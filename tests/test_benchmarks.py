@@ -147,3 +147,19 @@ def test_fusion_cost_benchmark_counts_what_each_range_publishes(monkeypatch, cap
     assert cells[1] == "60"  # 3 tags x 20 ranges a second x 1 s
     assert float(cells[2]) > float(cells[4]) > 0.0  # the service costs more than its filters alone
     assert 2.0 <= float(cells[3]) < 3.0  # a track and a location fix per range, and some scenes
+
+
+def test_reader_tags_benchmark_ranges_the_emulated_readers_stopped_tags(monkeypatch, capsys):
+    from rfidnav.benchmarks import reader_tags
+
+    monkeypatch.setattr(sys, "argv", ["reader_tags", "--tags", "4", "--seconds", "8"])
+    reader_tags.main()
+    rows = {
+        line.split("|")[1].strip(): [cell.strip() for cell in line.split("|")[1:-1]]
+        for line in capsys.readouterr().out.splitlines()
+        if line.startswith("| multifreq |") or line.startswith("| thesis |")
+    }
+    assert set(rows) == {"multifreq", "thesis"}
+    multifreq = rows["multifreq"]
+    assert float(multifreq[3].rstrip("%")) > 30.0  # 4 tags at 3-40 m, 20 reads/s: the near ones ok within 8 s
+    assert float(multifreq[4].rstrip("%")) < 1.0  # ok but far off

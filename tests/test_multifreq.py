@@ -387,3 +387,24 @@ def test_grid_phasors_equal_the_direct_exponentials():
     ):
         direct = np.exp(1j * np.outer(phase_per_hz, f))
         assert np.max(np.abs(grid_phasors(phase_per_hz, f) - direct)) < 1e-9
+
+
+@pytest.mark.parametrize("distance_m", [36.0, 40.0])
+def test_a_far_stopped_tag_with_no_speed_is_never_ranged_ok_as_if_crawling_past(distance_m):
+    """The pipeline benchmark's emulated reader, one stopped tag far out at 20 reads/s with the
+    reader's Doppler and no speed report: its phases are too weak for the stillness test one dwell
+    at a time, so it stays with the tracker, which locked it at 7-8 m as a tag crawling past
+    closest approach (Doppler ~0 there too) and flagged it ok. No ok estimate may be far off."""
+    from rfidnav.benchmarks.reader_tags import measure, tag_reads
+    from rfidnav.schemas.messages import RangeQuality
+    from rfidnav.services.common.config import load_profile
+
+    payloads, _ = tag_reads((distance_m,), 30.0, 20.0)
+    _, estimates = measure(load_profile("sim"), payloads, "multifreq")
+    assert len(estimates) > 300
+    far_off = [
+        e.range_m
+        for e in estimates
+        if RangeQuality.OK in e.quality and abs(e.range_m - distance_m) > max(0.5, 3 * e.sigma_m)
+    ]
+    assert not far_off, f"{len(far_off)} ok estimates far off, e.g. {far_off[:3]}"

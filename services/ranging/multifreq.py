@@ -49,6 +49,8 @@ UNKNOWN_GROUND_GAIN_DB = 2.0
 QUIET_MARGIN_DB = 15.0  # what a read may fall below the line by (fading, polarization, the pattern bound's error)
 DOPPLER_SLACK_MPS = 0.75  # range-rate model error a lock may show against the reader's Doppler
 DOPPLER_SPREAD_SIGMAS = 3.0  # median |Doppler residual| of a lock, in the reads' sigmas, beyond which it is wrong
+# a tag whose recent reads' mean Doppler radial speed is within this (m/s) is not seen moving by it
+STILL_DOPPLER_MPS = 0.3
 # Tag heights the tracker tries about the site's one, when no calibration ensemble gives its own
 TAG_HEIGHT_OFFSETS_M = (-0.6, -0.3, 0.0, 0.3, 0.6)
 TRACKER_MAX_HEIGHTS = 5  # heights from a calibration ensemble (each multiplies the bank)
@@ -315,6 +317,25 @@ class MultiFreqEstimator:
         spread = float(np.median(np.abs(residuals))) > DOPPLER_SPREAD_SIGMAS * sigma + DOPPLER_SLACK_MPS
         return biased or spread
 
+    def _slow_lock_on_a_still_doppler(self, result: MultiFreqResult) -> bool:
+        """Phase only, a lock slower than the tracker's least blind speed on a tag whose recent
+        reads' Doppler says it does not move radially: nothing has shown the tag moving, and a
+        slow lock's range then rests on the lock alone. Stopped tags 35-40 m off that the
+        stillness test missed (their phases too weak to cohere a dwell at a time), their Doppler
+        ~0, were locked at 7-8 m as if crawling past closest approach and flagged ok: 3.6 % of the
+        ok estimates of the pipeline benchmark's 100 emulated tags (``benchmarks.reader_tags``),
+        off by 20-32 m. (Without Doppler the tracker's least blind speed holds already; with it, an
+        honest slow pass shows its radial speed in its Doppler, ~1 m/s at 1 m/s.)"""
+        if self.tracker is None or result.speed_mps is None:
+            return False
+        if abs(result.speed_mps) >= self.tracker.params.blind_min_speed_mps:
+            return False
+        recent = [r for r in list(self._recent)[-20:] if r.doppler_hz is not None]
+        if len(recent) < 5:
+            return False
+        radial = [float(doppler_to_radial_mps(r.doppler_hz, r.frequency_hz)) for r in recent]
+        return abs(sum(radial) / len(radial)) < STILL_DOPPLER_MPS
+
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
         motion = context.motion
         was_still = self.stillness.still
@@ -368,6 +389,8 @@ class MultiFreqEstimator:
         if self.tracker is not None and motion.speed_mps is None and not self.params.ground_separable:
             ambiguous = True
         ambiguous = ambiguous or self._doppler_disagrees(read.time_s, result)
+        if self.tracker is not None and motion.speed_mps is None and self._slow_lock_on_a_still_doppler(result):
+            ambiguous = True
         flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + (
             (RangeQuality.AMBIGUOUS,) if ambiguous else ()
         )
