@@ -4,9 +4,9 @@
 
 The tags of ``rfidnav bench``'s emulated reader (``rfidnav sim reader``: N stopped tags from 3
 to 40 m, each read ``--rate`` times a second on the FCC hop table, the simulator's link model)
-turned into the TagReads the gateway publishes and fed, JSON and all, through the ranging core
-of the benchmark's RSU profile (every tag ranged, no speed reported: each tag's stillness is
-found from its phases). Printed per method (multifreq, and the thesis method in the same process
+turned into TagReads by the reader gateway's own core and fed, JSON and all, through the
+ranging core of the benchmark's RSU profile (every tag ranged, no speed reported: each tag's
+stillness is found from its phases). Printed per method (multifreq, and the thesis method in the same process
 as the baseline of cost): CPU per read, the share of estimates flagged ok, the share flagged ok
 but off by more than both 0.5 m and 3 sigma, and the RMSE of the ok estimates by distance.
 """
@@ -23,43 +23,34 @@ from pathlib import Path
 import numpy as np
 
 from rfidnav.benchmarks.pipeline import _bench_profile
-from rfidnav.schemas.messages import RangeEstimate, RangeQuality, TagRead
-from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+from rfidnav.schemas.messages import RangeEstimate, RangeQuality
 from rfidnav.schemas.topics import TOPICS_BY_NAME
 from rfidnav.services.common.config import LoadedProfile, load_profile
 from rfidnav.services.ranging.core import RangingCore
 from rfidnav.services.ranging.tracker_kernels import warm_up
+from rfidnav.services.reader_gateway.core import ReaderGatewayCore
+from rfidnav.services.registry import build_core
 from rfidnav.services.shell.bus import encode
 from rfidnav.sim.reader_emulator import TagFieldSource
 
-PHASE_FULL_SCALE = 4096
 STEP_US = 10_000  # the emulator is polled every 10 ms
 
 
-def tag_reads(distances: tuple[float, ...], seconds: float, rate_hz: float) -> tuple[list[bytes], dict[str, float]]:
-    """The emulated reader's reads of stopped tags at these distances as the gateway's TagRead
-    JSON, and each tag's distance by EPC."""
+def tag_reads(
+    profile: LoadedProfile, distances: tuple[float, ...], seconds: float, rate_hz: float
+) -> tuple[list[bytes], dict[str, float]]:
+    """The emulated reader's reports of stopped tags at these distances, through the profile's
+    own reader gateway core (its phase and Doppler scaling, its reader clock) as rsu1's reader,
+    as TagRead JSON; and each tag's distance by EPC."""
     source = TagFieldSource(distances_m=distances, rate_hz=rate_hz, velocity_key=bytes(32))
-    payloads, last = [], -math.inf
+    gateway = build_core("reader_gateway", profile, live=False)
+    assert isinstance(gateway, ReaderGatewayCore)
+    reader_id = profile.site.rsu("rsu1").reader_id
+    payloads = []
     for step in range(int(seconds * 1e6 / STEP_US)):
-        for report in source.take(10_000_000 + step * STEP_US):
-            time_s = max(report.first_seen_us / 1e6, last + 1e-6)  # (as the gateway keeps its clock)
-            last = time_s
-            read = TagRead(
-                reader_id="bench",
-                antenna_id=1,
-                epc=report.epc,
-                reader_time_us=report.first_seen_us,
-                host_time_s=time_s,
-                time_s=time_s,
-                channel_index=report.channel_index,
-                frequency_hz=FCC_HOP_TABLE_HZ[report.channel_index - 1],
-                phase_rad=report.phase_raw * 2 * math.pi / PHASE_FULL_SCALE,
-                peak_rssi_dbm=report.rssi_centi_dbm / 100,
-                doppler_hz=None if report.doppler_raw is None else report.doppler_raw / 16,
-                user_memory=report.user_memory,
-            )
-            payloads.append(encode(read))
+        now_us = 10_000_000 + step * STEP_US
+        for output in gateway.convert(reader_id, source.take(now_us), host_time_s=now_us / 1e6):
+            payloads.append(encode(output.message))
     return payloads, dict(zip(source.epcs, distances))
 
 
@@ -88,7 +79,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as scratch:
         profile = load_profile(str(_bench_profile(Path(scratch), "tcp/127.0.0.1:7447")))
     # as ``rfidnav sim reader --tags N`` places them (N > 6)
-    payloads, distances = tag_reads(tuple(float(d) for d in np.linspace(3, 40, args.tags)), args.seconds, args.rate)
+    distances_m = tuple(float(d) for d in np.linspace(3, 40, args.tags))
+    payloads, distances = tag_reads(profile, distances_m, args.seconds, args.rate)
     bands = sorted({int(d // 10) * 10 for d in distances.values()})
     print(
         f"{args.tags} stopped tags at 3-40 m, {args.rate:g} reads/s each: {len(payloads):,} reads in {args.seconds:g} s"

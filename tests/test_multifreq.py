@@ -399,8 +399,9 @@ def test_a_far_stopped_tag_with_no_speed_is_never_ranged_ok_as_if_crawling_past(
     from rfidnav.schemas.messages import RangeQuality
     from rfidnav.services.common.config import load_profile
 
-    payloads, _ = tag_reads((distance_m,), 30.0, 20.0)
-    _, estimates = measure(load_profile("sim"), payloads, "multifreq")
+    profile = load_profile("sim")
+    payloads, _ = tag_reads(profile, (distance_m,), 30.0, 20.0)
+    _, estimates = measure(profile, payloads, "multifreq")
     assert len(estimates) > 300
     far_off = [
         e.range_m

@@ -297,16 +297,15 @@ class MultiFreqEstimator:
         on every read) kept the lead and was flagged ok. Their mean must agree."""
         if self.tracker is None or result.along_m is None or result.speed_mps is None or result.offset_m is None:
             return False
-        recent = [r for r in list(self._recent)[-20:] if r.doppler_hz is not None]
-        if len(recent) < 5:
+        recent = self._recent_radial_mps()
+        if not recent:
             return False
         sign = -1.0 if self.tracker.approaching else 1.0
         u, v, offset_sq = result.along_m, result.speed_mps, result.offset_m**2
         residuals = []
-        for read in recent:
-            u_i = u - sign * v * (time_s - read.time_s)
+        for read_time_s, measured in recent:
+            u_i = u - sign * v * (time_s - read_time_s)
             r_i = max(math.sqrt(u_i * u_i + offset_sq), 1e-3)
-            measured = float(doppler_to_radial_mps(read.doppler_hz, read.frequency_hz))
             residuals.append(measured - sign * v * u_i / r_i)
         sigma = abs(float(doppler_to_radial_mps(self.tracker.params.doppler_sigma_hz, FCC_HOP_TABLE_HZ[0])))
         biased = abs(sum(residuals) / len(residuals)) > 3.0 * sigma / math.sqrt(len(residuals)) + DOPPLER_SLACK_MPS
@@ -330,11 +329,18 @@ class MultiFreqEstimator:
             return False
         if abs(result.speed_mps) >= self.tracker.params.blind_min_speed_mps:
             return False
-        recent = [r for r in list(self._recent)[-20:] if r.doppler_hz is not None]
-        if len(recent) < 5:
-            return False
-        radial = [float(doppler_to_radial_mps(r.doppler_hz, r.frequency_hz)) for r in recent]
-        return abs(sum(radial) / len(radial)) < STILL_DOPPLER_MPS
+        recent = self._recent_radial_mps()
+        return bool(recent) and abs(sum(radial for _, radial in recent) / len(recent)) < STILL_DOPPLER_MPS
+
+    def _recent_radial_mps(self) -> list[tuple[float, float]]:
+        """(time, radial speed) from the reader's Doppler of the last 20 reads that carry one; none
+        when fewer than 5 do (too few to test a lock against)."""
+        recent = [
+            (r.time_s, float(doppler_to_radial_mps(r.doppler_hz, r.frequency_hz)))
+            for r in list(self._recent)[-20:]
+            if r.doppler_hz is not None
+        ]
+        return recent if len(recent) >= 5 else []
 
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
         motion = context.motion
@@ -389,7 +395,7 @@ class MultiFreqEstimator:
         if self.tracker is not None and motion.speed_mps is None and not self.params.ground_separable:
             ambiguous = True
         ambiguous = ambiguous or self._doppler_disagrees(read.time_s, result)
-        if self.tracker is not None and motion.speed_mps is None and self._slow_lock_on_a_still_doppler(result):
+        if motion.speed_mps is None and self._slow_lock_on_a_still_doppler(result):
             ambiguous = True
         flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + (
             (RangeQuality.AMBIGUOUS,) if ambiguous else ()

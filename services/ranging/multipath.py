@@ -60,21 +60,26 @@ class GroundPath:
         reflected = math.sqrt(r * r + 4.0 * self.antenna_height_m * self.tag_height_m)
         return reflected - r, float(self.coefficient(r)) * r / reflected
 
+    def _one_way(self, frequency_hz, range_m: float):
+        """(g, |1 + g e^{-j turn}|): the reflection's relative amplitude at this range and the
+        one-way channel's magnitude against the direct path alone, per frequency."""
+        excess, g = self._path(range_m)
+        turn = 2.0 * math.pi * np.asarray(frequency_hz, dtype=float) * excess / C
+        return g, np.abs(1.0 + g * np.exp(-1j * turn))
+
     def phase_sensitivity(self, frequency_hz, range_m):
         """d doubled_phase / d g per unit relative error of g (radians): 4 |g| / |1 + g e^{-j turn}|.
         Near a two-ray null the reflection's phase swings with the smallest error in Gamma, so a
         model fitted on a few recordings is least trustworthy exactly there."""
-        excess, g = self._path(range_m)
-        turn = 2.0 * math.pi * np.asarray(frequency_hz, dtype=float) * excess / C
-        return 4.0 * abs(g) / np.maximum(np.abs(1.0 + g * np.exp(-1j * turn)), 1e-3)
+        g, magnitude = self._one_way(frequency_hz, range_m)
+        return 4.0 * abs(g) / np.maximum(magnitude, 1e-3)
 
     def power_gain_db(self, frequency_hz, range_m: float):
         """What the reflection does to a read's power (dB, round trip: |H|^2 twice), against the
         direct path alone: up to 20 log10((1 + |g|)^2) where the two arrive in phase, far below 0
         in a null."""
-        excess, g = self._path(range_m)
-        turn = 2.0 * math.pi * np.asarray(frequency_hz, dtype=float) * excess / C
-        return 40.0 * np.log10(np.maximum(np.abs(1.0 + g * np.exp(-1j * turn)), 1e-6))
+        _, magnitude = self._one_way(frequency_hz, range_m)
+        return 40.0 * np.log10(np.maximum(magnitude, 1e-6))
 
     def range_bias_bound(self, range_m: float) -> float:
         """How far the reflection can move the apparent range at this range: the doubled phase's
