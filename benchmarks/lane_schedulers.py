@@ -2,19 +2,22 @@
 the paper's rule against the bayes scheduler, per vehicle.
 
     python -m rfidnav.benchmarks.lane_schedulers [--seed N]
-    python -m rfidnav.benchmarks.lane_schedulers --seeds 11-18
+    python -m rfidnav.benchmarks.lane_schedulers --seeds 11-18 [--speedometer-sigma 0.03]
 
 The simulator's world starts each planned attempt at its planned time, as the live reader does
 on its own clock over LLRP (``rfidnav up --profile sim`` prints the same lines for a live run).
 ``--seeds`` runs a world per seed (each draws the vehicles' speedometer errors, the tags'
 deployment errors and the radio's noise anew) and prints the bayes scheduler's figures per seed,
-then the worst vehicle and the mean over all of them.
+then the worst vehicle and the mean over all of them. ``--speedometer-sigma`` draws the vehicles'
+speedometer scale errors with that sigma instead of the scenario's 1 % (the scheduler's prior
+stays 2 %, its rows +-6 %): how it fares with speedometers further off than it expects.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from functools import partial
 
 from rfidnav.report import RunReport, summarize
 from rfidnav.services.common.config import load_profile
@@ -34,8 +37,9 @@ def compare(seed: int | None = None) -> dict[str, RunReport]:
     return reports
 
 
-def bayes_on(seed: int) -> RunReport:
-    pipeline = run_scenario(load_profile("sim").with_options("lane_positioning", scheduler="bayes"), seed=seed)
+def bayes_on(seed: int, speedometer_sigma: float | None = None) -> RunReport:
+    profile = load_profile("sim").with_options("lane_positioning", scheduler="bayes")
+    pipeline = run_scenario(profile, seed=seed, speedometer_sigma=speedometer_sigma)
     return summarize((o.topic, json.loads(o.message.model_dump_json())) for o in pipeline.log)
 
 
@@ -47,13 +51,13 @@ def seed_list(text: str) -> list[int]:
     return [int(part) for part in text.split(",")]
 
 
-def across_seeds(seeds: list[int]) -> None:
+def across_seeds(seeds: list[int], speedometer_sigma: float | None = None) -> None:
     from concurrent.futures import ProcessPoolExecutor
 
     from rfidnav.progress import pool_map
 
     with ProcessPoolExecutor(2) as pool:
-        reports = pool_map(pool, bayes_on, seeds, description="worlds")
+        reports = pool_map(pool, partial(bayes_on, speedometer_sigma=speedometer_sigma), seeds, description="worlds")
     print("| seed | attempts that read a tag (per vehicle) | tags read | lane position RMSE m | within bound |")
     print("| --- | --- | --- | --- | --- |")
     rates = []
@@ -72,9 +76,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seed", type=int, help="the world's seed (default: the scenario's)")
     parser.add_argument("--seeds", type=seed_list, help="the bayes scheduler on a world per seed: 11-18 or 1,4,9")
+    parser.add_argument(
+        "--speedometer-sigma", type=float, help="with --seeds: draw the speedometer scale errors with this sigma"
+    )
     args = parser.parse_args()
     if args.seeds:
-        across_seeds(args.seeds)
+        across_seeds(args.seeds, args.speedometer_sigma)
         return
     reports = compare(args.seed)
     vehicles = sorted(reports["bayes"].bumper)

@@ -45,6 +45,7 @@ from rfidnav.schemas.messages import FusedTrack, LanePosition, ReadAttempt, Read
 from rfidnav.schemas.road_tag import RoadTagError, decode_epc
 from rfidnav.schemas.site import Site, road_tag_map
 from rfidnav.services.common.core import CoreBase, Output
+from rfidnav.services.common.speed_report import speed_white_var
 from rfidnav.services.lane_positioning.schedule import DriftingPosterior, attempt_positions, paper_offsets
 
 STOPPED_SPEED_MPS = 0.2
@@ -53,8 +54,10 @@ STOPPED_SPEED_MPS = 0.2
 # load, a few per cent; at 1 % (the simulator's own sigma) and 2 %, a vehicle whose speedometer
 # read 2.6 % low left its bound (94 % of positions within it, seed 3) and lost its tags for 15 s.
 ODOMETRY_SCALE_SIGMA = 0.02
-DEAD_RECKONING_SCALE_ERROR = 3 * ODOMETRY_SCALE_SIGMA
-ODOMETRY_SCALE_CELLS = 49  # the posterior's scale-error rows over +-3 sigma (0.25 % apart)
+ODOMETRY_SCALE_SPAN = 0.06
+ODOMETRY_SCALE_TAIL = 0.0
+DEAD_RECKONING_SCALE_ERROR = ODOMETRY_SCALE_SPAN
+ODOMETRY_SCALE_CELLS = 49  # the posterior's scale-error rows over +-SPAN (0.25 % apart)
 PUBLISH_INTERVAL_S = 0.1
 PERIOD_CHANGE_TO_REPUBLISH = 0.1  # a search's attempt period (D' / speed) that moved 10 % is re-sent
 LANE_CHANGE_MEMORY_S = 5.0
@@ -66,7 +69,8 @@ PLAN_FREEZE_S = 0.03  # a plan whose next attempt starts within this is held as 
 # adds that much travel. Without it the posterior's support, honest otherwise, was 5 mm short
 # once in 1,690 positions after 60 s of reads had narrowed it to 0.15 m.
 ATTEMPT_TIMING_TOLERANCE_S = 0.005
-MISSES_BEFORE_FALLBACK = 2  # map tags missed in a row before the bayes scheduler gives way
+MISSES_BEFORE_FALLBACK = 3  # map tags missed in a row before the bayes scheduler gives way
+RESUME_EVIDENCE = 0.05  # the least predicted probability of the read that resumes a posterior given up
 # The bayes posterior (metres): wide enough for eq. (18)'s first fix with an unmapped tag's 1.9 m,
 # fine enough for a 2 cm position; beyond LOST_HALF_WIDTH_M of support it is dropped (paper rule
 # until the next read).
@@ -118,6 +122,9 @@ class _VehicleState:
     reports_attempts: bool = False  # its reader reports attempts: their outcomes can be learnt from
     posterior: DriftingPosterior | None = None
     kept_posterior: DriftingPosterior | None = None  # what it learnt of its scale error, kept across fixes
+    # the odometer when the posterior was given up: the kept posterior is still the error of the
+    # dead-reckoned estimate then, and the next read may resume it (``_resume``)
+    given_up_at_odometer_m: float | None = None
     # (target, joint, estimate, odometer) before the first failure at the target: a tag missed
     # entirely says less than its failures claim (a lane change: the reader out of reach)
     before_failures: tuple[str, np.ndarray, float, float] | None = None
@@ -128,6 +135,7 @@ class _VehicleState:
     odometer_m: float = 0.0
     odometer: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=ODOMETER_HISTORY))
     attempt_busy_until_s: float = -math.inf  # the last reported attempt's end
+    speed_white_var: float = 0.0  # the last speed report's white variance (m/s)^2
     speed_reports: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=SPEED_TREND_REPORTS))
 
 
@@ -149,6 +157,7 @@ class LanePositioningCore(CoreBase):
     planned_attempts_reported: int = 0
     planned_attempts_read: int = 0
     fallbacks: int = 0  # the bayes posterior given up for the paper's rule until the next read
+    resumes: int = 0  # of those, posteriors resumed by the next read (``_resume``)
     _state: dict[str, _VehicleState] = field(default_factory=dict, init=False)
     _tags: dict[str, tuple[int, int, float]] = field(default_factory=dict, init=False)
     _lane_tags: dict[tuple[int, int], list[tuple[float, str]]] = field(default_factory=dict, init=False)
@@ -208,7 +217,10 @@ class LanePositioningCore(CoreBase):
         lo, hi = state.posterior.support()
         state.bound_m = max(-lo, hi) + abs(state.speed_mps) * ATTEMPT_TIMING_TOLERANCE_S
         if state.bound_m > LOST_HALF_WIDTH_M:
-            state.posterior = None  # no longer a posterior the grid can hold: the paper rule until a read
+            self._give_up_posterior(state)  # no longer a posterior the grid can hold: the paper rule until a read
+
+    def _give_up_posterior(self, state: _VehicleState) -> None:
+        state.posterior, state.given_up_at_odometer_m = None, state.odometer_m
 
     def _odometer_at(self, state: _VehicleState, time_s: float) -> float:
         if not state.odometer:
@@ -248,21 +260,52 @@ class LanePositioningCore(CoreBase):
         attempt until a read says the reader is back in reach."""
         state.misses_in_a_row += 1
         snapshot, state.before_failures = state.before_failures, None
+        if snapshot is not None and snapshot[0] == epc and state.posterior is not None and state.s_m is not None:
+            _, joint, s_then, odometer_then = snapshot
+            driven = state.odometer_m - odometer_then
+            state.posterior.joint = joint
+            state.posterior.travel(driven)
+            state.s_m = s_then + driven * self._lane_direction(state)
+            self._bound_from_posterior(state)
         if state.misses_in_a_row >= MISSES_BEFORE_FALLBACK and state.posterior is not None:
-            # two tags in a row unread: the posterior may be wrong, not the reader out of reach;
+            # tags in a row unread: the posterior may be wrong, not the reader out of reach;
             # the paper's rule, over a read area either side, until a read places the vehicle
+            # (which may resume the posterior kept here, if it finds that read likely)
             rear, front, _ = self.site.bumper_reader.read_area
-            state.posterior, state.bound_m = None, max(state.bound_m, front - rear)
+            self._give_up_posterior(state)
+            state.bound_m = max(state.bound_m, front - rear)
             self.fallbacks += 1
-            return
-        if snapshot is None or snapshot[0] != epc or state.posterior is None or state.s_m is None:
-            return
-        _, joint, s_then, odometer_then = snapshot
-        driven = state.odometer_m - odometer_then
-        state.posterior.joint = joint
-        state.posterior.travel(driven)
-        state.s_m = s_then + driven * self._lane_direction(state)
-        self._bound_from_posterior(state)
+
+    def _resume(self, state: _VehicleState, road_id: int, s_tag: float, direction: int, time_s: float) -> bool:
+        """After the posterior was given up (tags missed in a row), a mapped tag is read: the kept
+        posterior, drifted by what was driven since, is resumed if it finds this read likely
+        (``RESUME_EVIDENCE``). A lane change (the reader out of reach between the lanes) leaves it
+        right, and resumed it keeps its narrow estimate; a speedometer off by more than the
+        posterior expected leaves it wrong by the drift, and this read, set against it, is what
+        teaches the scale error (restarted from eq. 18 instead, a vehicle whose speedometer read
+        5 % low learnt 1 % and lost its tags every fifth tag)."""
+        kept, given_up = state.kept_posterior, state.given_up_at_odometer_m
+        state.given_up_at_odometer_m = None
+        if (
+            self.scheduler != "bayes"
+            or state.posterior is not None
+            or kept is None
+            or given_up is None
+            or state.s_m is None
+            or state.road_id != road_id
+            or self._lane_direction(state) != direction
+        ):
+            return False
+        kept.travel(state.odometer_m - given_up)
+        l_success, _ = success_strip(self.site, state.speed_mps)
+        offset = self._offset_of(state, time_s, s_tag, direction)
+        if kept.evidence(offset, l_success, self._survey_error_m, True) < RESUME_EVIDENCE:
+            # restarted from eq. (18), but the scale errors whose drift explains this read gain
+            kept.weigh_scales(offset, l_success, self._survey_error_m, True)
+            return False
+        state.posterior = kept
+        self.resumes += 1
+        return True
 
     def _start_posterior(self, state: _VehicleState, l_success: float, e_max: float) -> None:
         """After eq. (18)'s fix: the error is the strip's (uniform +-L_success/2) plus the tag's
@@ -274,6 +317,8 @@ class LanePositioningCore(CoreBase):
             WIDE_POSTERIOR_M,
             ODOMETRY_SCALE_SIGMA,
             ODOMETRY_SCALE_CELLS,
+            ODOMETRY_SCALE_SPAN,
+            ODOMETRY_SCALE_TAIL,
         )
         posterior.start(l_success / 2, e_max)
         state.posterior, state.kept_posterior = posterior, posterior
@@ -296,6 +341,8 @@ class LanePositioningCore(CoreBase):
         if attempt.duration_s + 1e-3 < self.site.bumper_reader.attempt_time_s:
             return []  # ended early (its plan replaced): a failure that says nothing of the position
         self._advance(state, attempt.time_s)
+        if state.posterior is None:
+            return self._schedule(vehicle, state)  # dead reckoning to the attempt left it wider than the grid
         if state.before_failures is None or state.before_failures[0] != attempt.target_epc:
             state.before_failures = (attempt.target_epc, state.posterior.joint.copy(), state.s_m, state.odometer_m)
         _, _, s_tag = self._tags[attempt.target_epc]
@@ -329,6 +376,11 @@ class LanePositioningCore(CoreBase):
         if state.time_s is not None and odo.time_s < state.time_s:
             return self.reject("out_of_order", f"odometry {vehicle} t={odo.time_s}")
         self._advance(state, odo.time_s)
+        if state.speed_reports and state.posterior is not None:
+            # the last report's white noise, held until this one
+            held_s = odo.time_s - state.speed_reports[-1][0]
+            state.posterior.diffuse(state.speed_white_var * held_s**2)
+        state.speed_white_var = speed_white_var(odo.speed_mps, odo.speed_sigma_mps, ODOMETRY_SCALE_SIGMA)
         state.speed_reports.append((odo.time_s, odo.speed_mps))
         state.speed_mps = self._current_speed(state, odo.speed_mps)
         outputs = self._schedule(vehicle, state)
@@ -345,7 +397,15 @@ class LanePositioningCore(CoreBase):
         attempt_s = self.site.bumper_reader.attempt_time_s
         self._count_due(state, now)
         target, times = self._plan(state, l_success) if reading else (None, [])
-        if state.plan_target is not None and target != state.plan_target and state.plan_target != state.last_tag_epc:
+        # a target whose window passed unread is missed; one dropped because the vehicle stopped is
+        # not (it is planned again on moving off: judged missed, a queue's vehicle skipped its
+        # next tag and counted two misses in a row that were not, in the demo's every run)
+        if (
+            reading
+            and state.plan_target is not None
+            and target != state.plan_target
+            and state.plan_target != state.last_tag_epc
+        ):
             self.tags_missed += 1  # its window passed without a read
             state.passed_target = state.plan_target
             self._missed(state, state.plan_target)
@@ -477,7 +537,8 @@ class LanePositioningCore(CoreBase):
         return first + step * np.arange(min(count, MAX_PLANNED_ATTEMPTS))
 
     def _on_road_tag(self, vehicle: str, state: _VehicleState, read: TagRead) -> list[Output]:
-        if self._bayes(state) and read.epc in self._tags:
+        awaiting_resume = state.reports_attempts and state.given_up_at_odometer_m is not None
+        if (self._bayes(state) or (self.scheduler == "bayes" and awaiting_resume)) and read.epc in self._tags:
             return []  # its attempt's report (``read_attempt``) places the vehicle
         return self._tag_fix(vehicle, state, read.epc, read.time_s, None)
 
@@ -514,7 +575,10 @@ class LanePositioningCore(CoreBase):
         if state.lane is not None and state.road_id == tag.road_id and state.lane != tag.lane:
             state.lane_change_time_s = time_s
         same_lane = state.road_id == tag.road_id and state.lane == tag.lane
-        if attempt is not None and state.posterior is not None and surveyed is not None and same_lane and not same_read:
+        learnable = attempt is not None and surveyed is not None and not same_read
+        if learnable and (
+            (state.posterior is not None and same_lane) or self._resume(state, tag.road_id, s_tag, direction, time_s)
+        ):
             self._learn(state, self._offset_of(state, time_s, s_tag, direction), True, extra_bound)
         elif not same_read or state.s_m is None:
             # eq. (18) places the vehicle at the attempt's start (the read's first-seen time); the
@@ -585,6 +649,7 @@ class LanePositioningCore(CoreBase):
             "planned_attempts_reported": self.planned_attempts_reported,
             "planned_attempts_read": self.planned_attempts_read,
             "bayes_fallbacks": self.fallbacks,
+            "bayes_resumes": self.resumes,
             "error_bound_max_m": round(max(bounds), 3) if bounds else -1.0,
             "vehicles": len(self._state),
         }

@@ -202,13 +202,20 @@ class DriftingPosterior:
         wide_spread: float,
         scale_sigma: float,
         scale_cells: int = 25,
+        scale_span: float | None = None,
+        scale_tail: float = 0.0,
     ):
-        self.scales = np.linspace(-3 * scale_sigma, 3 * scale_sigma, scale_cells)
+        """The scale error's prior: normal with ``scale_sigma`` over rows spanning
+        +-``scale_span`` (3 sigma by default), a share ``scale_tail`` of it uniform over the span
+        (a speedometer further off than the normal allows: unlikely, but learnable)."""
+        span = 3 * scale_sigma if scale_span is None else scale_span
+        self.scales = np.linspace(-span, span, scale_cells)
         self.rows = PositionPosterior(scale_cells, half_width, cell, half_width, candidate_step, wide_spread)
         self.marginal = PositionPosterior(1, half_width, cell, half_width, candidate_step, wide_spread)
-        self.prior_k = np.exp(-0.5 * (self.scales / scale_sigma) ** 2)
-        self.prior_k /= self.prior_k.sum()
+        normal = np.exp(-0.5 * (self.scales / scale_sigma) ** 2)
+        self.prior_k = (1 - scale_tail) * normal / normal.sum() + scale_tail / scale_cells
         self.joint = np.zeros_like(self.rows.post)
+        self._pending_variance = 0.0  # white dead-reckoning variance under a cell, not yet spread
 
     @property
     def grid(self) -> np.ndarray:
@@ -240,11 +247,45 @@ class DriftingPosterior:
         """The vehicle drove ``distance`` by its own odometry: each row's error drifts by k times it."""
         self._move_rows(self.scales * distance)
 
+    def diffuse(self, variance: float) -> None:
+        """Dead reckoning's white error: each speed report's own noise, held until the next one,
+        moves the error by that noise times the hold, independently of every other report.
+        Without it the posterior narrowed on the scale error alone while the truth walked away
+        (17 cm over 60 s at the simulator's 0.1 m/s), and after 50 s of reads a vehicle's
+        estimate sat 1-5 cm outside its bound."""
+        self._pending_variance += max(variance, 0.0)
+        cell2 = self.rows.cell**2
+        while self._pending_variance >= cell2 / 4:
+            step = min(self._pending_variance, cell2)
+            side = step / (2 * cell2)  # a 3-tap kernel of this variance (in cells^2)
+            joint = self.joint
+            blurred = (1 - 2 * side) * joint
+            blurred[:, 1:] += side * joint[:, :-1]
+            blurred[:, :-1] += side * joint[:, 1:]
+            self.joint = blurred
+            self._pending_variance -= step
+        self._normalise()
+
+    def _likelihood(self, o: float, l_success: float, e_max: float, success: bool) -> np.ndarray:
+        return self.rows.likelihood(np.array([o]), np.array([l_success]), e_max, np.array([success]))[0]
+
     def update(self, o: float, l_success: float, e_max: float, success: bool) -> None:
-        like = self.rows.likelihood(np.array([o]), np.array([l_success]), e_max, np.array([success]))[0]
-        updated = self.joint * like[None, :]
+        updated = self.joint * self._likelihood(o, l_success, e_max, success)[None, :]
         if updated.sum() > 0:
             self.joint = updated
+        self._normalise()
+
+    def evidence(self, o: float, l_success: float, e_max: float, success: bool) -> float:
+        """How likely the posterior finds an outcome, without learning from it."""
+        return float(self.marginal.post[0] @ self._likelihood(o, l_success, e_max, success))
+
+    def weigh_scales(self, o: float, l_success: float, e_max: float, success: bool) -> None:
+        """What an outcome says of the scale error alone: each row weighed by how likely it finds
+        the outcome, its position error left as it was (for a posterior about to restart)."""
+        rows = self.joint.sum(axis=1)
+        row_evidence = (self.joint @ self._likelihood(o, l_success, e_max, success)) / np.maximum(rows, 1e-300)
+        if row_evidence.max() > 0:
+            self.joint = self.joint * row_evidence[:, None]
         self._normalise()
 
     def shift(self, by: float) -> None:

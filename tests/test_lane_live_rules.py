@@ -1,0 +1,174 @@
+"""The live lane-positioning core's rules for what happens between reads, driven in a closed loop
+by a small road: a vehicle whose speed is known exactly, and a bumper reader that runs every
+planned attempt on time and reads a map tag that stands in the success strip when the attempt
+starts (``success_strip``: the read area less the travel an attempt needs). The road's tags stand
+exactly at their surveyed stations, so every miss is the scheduler's."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from rfidnav.schemas.messages import ReadAttempt, ReadCommand, VehicleOdometry
+from rfidnav.schemas.site import road_tag_map
+from rfidnav.services.lane_positioning.core import LanePositioningCore, success_strip
+from rfidnav.services.lane_positioning.schedule import DriftingPosterior
+
+STEP_S = 0.05  # the odometry's 20 Hz
+VEHICLE = "veh1"
+
+
+@dataclass
+class SmallRoad:
+    """One vehicle on the demo site's road 101, its reader and the core under test."""
+
+    site: object
+    speed_at: Callable[[float], float]
+    start_s_m: float
+    lane_at: Callable[[float], int | None] = lambda s: 0  # None: the reader is between the lanes
+    core: LanePositioningCore = field(init=False)
+    s_m: float = field(init=False)
+    time_s: float = 0.0
+    planned: list[float] = field(default_factory=list)
+    target: str | None = None
+    search_period_s: float | None = None
+    next_search_s: float | None = None
+    attempts: list[ReadAttempt] = field(default_factory=list)
+    passed: set[str] = field(default_factory=set)
+
+    def __post_init__(self) -> None:
+        self.core = LanePositioningCore(site=self.site, vehicles={VEHICLE})
+        self.s_m = self.start_s_m
+        self.tags = [(t.s_m, t.lane, t.epc) for t in road_tag_map(self.site) if t.road_id == 101]
+        self.rear, self.front, _ = self.site.bumper_reader.read_area
+        self.attempt_s = self.site.bumper_reader.attempt_time_s
+
+    def _tags_in_strip(self, speed: float) -> list[str]:
+        lane = self.lane_at(self.s_m)
+        if lane is None:
+            return []
+        l_success, _ = success_strip(self.site, speed)
+        lo, hi = self.s_m + self.front - l_success, self.s_m + self.front
+        return [epc for s, tag_lane, epc in self.tags if tag_lane == lane and lo <= s <= hi]
+
+    def _command(self, command: ReadCommand) -> None:
+        self.planned = sorted(t for t in command.attempt_times_s if t > self.time_s)
+        self.target = command.target_epc
+        period = command.attempt_period_s if command.reading and not command.attempt_times_s else None
+        if period != self.search_period_s:
+            self.next_search_s = self.time_s + period if period else None
+        self.search_period_s = period
+
+    def run(self, until_s: float) -> None:
+        while self.time_s < until_s:
+            due = [t for t in self.planned if t <= self.time_s + STEP_S]
+            search = self.next_search_s is not None and self.next_search_s <= self.time_s + STEP_S
+            speed = self.speed_at(self.time_s)
+            for start in due:  # the reader's own timer starts each at its time
+                self.planned.remove(start)
+                self._advance_to(start)
+                read = self._tags_in_strip(speed)
+                self._report(ReadAttempt(
+                    vehicle_id=VEHICLE, reader_id="bumper", time_s=start, duration_s=self.attempt_s,
+                    epcs=read, planned=True, target_epc=self.target,
+                ))  # fmt: skip
+                if self.target in read:
+                    self.planned = []  # a plan ends once its target is read
+            if search and not due:
+                assert self.next_search_s is not None and self.search_period_s is not None
+                start = self.next_search_s
+                self.next_search_s = start + self.search_period_s  # (before the report re-plans)
+                self._advance_to(start)
+                self._report(ReadAttempt(
+                    vehicle_id=VEHICLE, reader_id="bumper", time_s=start, duration_s=self.attempt_s,
+                    epcs=self._tags_in_strip(speed), planned=False,
+                ))  # fmt: skip
+            self._advance_to(self.time_s + STEP_S)
+            self._feed(
+                "odometry",
+                VehicleOdometry(vehicle_id=VEHICLE, time_s=self.time_s, speed_mps=speed, speed_sigma_mps=0.05),
+            )
+
+    def _advance_to(self, time_s: float) -> None:
+        if time_s <= self.time_s:
+            return
+        before = self.s_m
+        self.s_m += self.speed_at(self.time_s) * (time_s - self.time_s)
+        lane = self.lane_at(self.s_m)
+        if any(attempt.epcs for attempt in self.attempts):  # (from the first read on: the vehicle knows where it is)
+            self.passed |= {epc for s, tag_lane, epc in self.tags if tag_lane == lane and before < s <= self.s_m}
+        self.time_s = time_s
+
+    def _report(self, attempt: ReadAttempt) -> None:
+        self.attempts.append(attempt)
+        self._feed("read_attempt", attempt)
+
+    def _feed(self, topic: str, message) -> None:
+        for output in self.core.handle(topic, {"vehicle": VEHICLE}, message):
+            if isinstance(output.message, ReadCommand):
+                self._command(output.message)
+
+    def read(self) -> set[str]:
+        return {epc for attempt in self.attempts for epc in attempt.epcs}
+
+
+def test_a_vehicle_that_stops_reads_its_next_tag_when_it_moves_off(site):
+    """Stopping drops the plan (reading stops), and the target is planned again on moving off:
+    judged missed instead, the demo's queueing vehicle skipped its next tag and counted two
+    misses in a row that were not."""
+
+    def speed(t: float) -> float:  # 20 m/s, braking to a stop at 7 s, 3 s stopped, off again
+        return float(np.interp(t, [0, 2, 7, 10, 15, 30], [20, 20, 0, 0, 10, 10]))
+
+    road = SmallRoad(site, speed, start_s_m=300.0)
+    road.run(22.0)
+    assert road.passed and road.passed <= road.read(), sorted(road.passed - road.read())
+    assert road.core.tags_missed == 0
+    planned = [a for a in road.attempts if a.planned]
+    assert sum(bool(a.epcs) for a in planned) >= 0.8 * len(planned)
+
+
+def test_a_lane_change_out_of_the_readers_reach_resumes_the_posterior(site):
+    """Between the lanes the reader reads nothing for 45 m, tags are missed and the posterior is
+    given up. The first read in the new lane resumes it (its estimate was right all along: the
+    read is likely under it), with what it learnt of the speedometer, instead of restarting from
+    eq. (18)."""
+    speed_mps = 20.0
+    lane_change = (600.0, 645.0)
+
+    def lane(s: float) -> int | None:
+        return 0 if s < lane_change[0] else None if s < lane_change[1] else 1
+
+    road = SmallRoad(site, lambda t: speed_mps, start_s_m=400.0, lane_at=lane)
+    road.run(15.0)
+    core = road.core
+    assert core.fallbacks == 1 and core.resumes == 1
+    state = core._state[VEHICLE]
+    l_success, _ = success_strip(site, speed_mps)
+    assert state.posterior is not None and state.lane == 1
+    assert state.bound_m <= l_success / 2 + site.road_tags[0].deployment_error_max_m + 0.1
+    assert abs(state.s_m - road.s_m) <= state.bound_m
+    assert road.passed <= road.read()
+
+
+def test_dead_reckonings_white_error_widens_the_posterior_by_its_variance():
+    """Each speed report's own noise, held until the next, moves the error by noise x hold: the
+    posterior's variance grows by exactly that, however it is split into steps."""
+    posterior = DriftingPosterior(4.0, 0.02, 0.04, 0.3, 0.02)
+    posterior.start(0.5, 0.0)
+    grid = posterior.grid
+
+    def variance() -> float:
+        p = posterior.marginal.post[0]
+        mean = p @ grid
+        return float(p @ grid**2 - mean**2)
+
+    before = variance()
+    for _ in range(400):  # 20 s of 20 Hz reports at 0.1 m/s white: 400 * (0.1 * 0.05)^2 = 0.01 m^2
+        posterior.diffuse((0.1 * 0.05) ** 2)
+    assert variance() - before == pytest.approx(0.01, rel=0.05)
+    lo, hi = posterior.support()
+    assert hi - lo > 1.0 + 2 * 3 * 0.1  # the box of +-0.5 m, now with tails of the 0.1 m walk
