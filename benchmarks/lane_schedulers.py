@@ -19,7 +19,7 @@ import argparse
 import json
 from functools import partial
 
-from rfidnav.report import RunReport, summarize
+from rfidnav.report import BumperStats, RunReport, summarize
 from rfidnav.services.common.config import load_profile
 from rfidnav.sim.in_process import run_scenario
 
@@ -43,6 +43,14 @@ def bayes_on(seed: int, speedometer_sigma: float | None = None) -> RunReport:
     return summarize((o.topic, json.loads(o.message.model_dump_json())) for o in pipeline.log)
 
 
+def tags_passed_read(bumper: BumperStats) -> str:
+    """Of the tags the vehicle passed, those read: ``137/138`` (the simulator names those it
+    passed; a tag read ahead of its station at the run's end is no tag passed)."""
+    if bumper.tags_passed is None or bumper.tags_passed_read is None:
+        return str(bumper.tags_read)
+    return f"{bumper.tags_passed_read}/{bumper.tags_passed}"
+
+
 def seed_list(text: str) -> list[int]:
     """``11-18`` or ``1,4,9``."""
     if "-" in text:
@@ -58,14 +66,14 @@ def across_seeds(seeds: list[int], speedometer_sigma: float | None = None) -> No
 
     with ProcessPoolExecutor(2) as pool:
         reports = pool_map(pool, partial(bayes_on, speedometer_sigma=speedometer_sigma), seeds, description="worlds")
-    print("| seed | attempts that read a tag (per vehicle) | tags read | lane position RMSE m | within bound |")
+    print("| seed | attempts that read a tag (per vehicle) | tags passed read | lane position RMSE m | within bound |")
     print("| --- | --- | --- | --- | --- |")
     rates = []
     for seed, report in zip(seeds, reports):
         vehicles = sorted(report.bumper)
         rates += [report.bumper[v].success or 0.0 for v in vehicles]
         success = " / ".join(f"{100 * (report.bumper[v].success or 0):.1f}" for v in vehicles)
-        tags = ", ".join(str(report.bumper[v].tags_read) for v in vehicles)
+        tags = ", ".join(tags_passed_read(report.bumper[v]) for v in vehicles)
         rmse = "-" if report.lane_s is None else f"{report.lane_s.rmse:.3f}"
         within = "-" if report.lane_within_bound is None else f"{100 * report.lane_within_bound:.1f} %"
         print(f"| {seed} | {success} % | {tags} | {rmse} | {within} |")
@@ -85,12 +93,12 @@ def main() -> None:
         return
     reports = compare(args.seed)
     vehicles = sorted(reports["bayes"].bumper)
-    print("| scheduler | attempts that read a tag (" + " / ".join(vehicles) + ") | tags read | lane position RMSE m"
-          " (median) | within bound |")  # fmt: skip
+    print("| scheduler | attempts that read a tag (" + " / ".join(vehicles) + ") | tags passed read"
+          " | lane position RMSE m (median) | within bound |")  # fmt: skip
     print("| --- | --- | --- | --- | --- |")
     for scheduler, report in reports.items():
         success = " / ".join(f"{100 * (report.bumper[v].success or 0):.1f}" for v in vehicles)
-        tags = ", ".join(str(report.bumper[v].tags_read) for v in vehicles)
+        tags = ", ".join(tags_passed_read(report.bumper[v]) for v in vehicles)
         lane = report.lane_s
         rmse = "-" if lane is None else f"{lane.rmse:.3f} ({lane.median_abs:.3f})"
         within = "-" if report.lane_within_bound is None else f"{100 * report.lane_within_bound:.1f} %"

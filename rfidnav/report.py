@@ -50,6 +50,7 @@ class BumperStats:
     planned_read: int = 0
     tags_read: int = 0
     tags_passed: int | None = None
+    tags_passed_read: int | None = None  # of the tags passed, those read (the simulator's final status)
 
     @property
     def success(self) -> float | None:
@@ -180,6 +181,7 @@ def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
     by_topic: dict[str, list[dict[str, Any]]] = defaultdict(list)
     health: dict[str, dict[str, Any]] = {}
     tags_read: dict[str, set[str]] = defaultdict(set)
+    tags_passed: dict[str, list[str]] = {}
     for name, message in records:
         report.messages[name] += 1
         if name in ("truth", "range", "track", "lane_position"):
@@ -196,6 +198,7 @@ def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
             health[f"{message['service']}/{message['instance']}"] = message
         elif name == "sim_status" and message.get("finished"):
             report.sim_finished = True
+            tags_passed = message.get("bumper_tags_passed") or tags_passed
     for who, h in sorted(health.items()):
         report.rejected[who] = dict(h.get("rejected", {}))
         report.dropped[who] = int(h.get("dropped", 0))
@@ -206,6 +209,9 @@ def summarize(records: Iterable[tuple[str, dict[str, Any]]]) -> RunReport:
                     report.bumper[vehicle].tags_passed = int(value)
     for vehicle, epcs in tags_read.items():
         report.bumper[vehicle].tags_read = len(epcs)
+        if vehicle in tags_passed:  # (the final status's list, over the health's last count)
+            report.bumper[vehicle].tags_passed = len(tags_passed[vehicle])
+            report.bumper[vehicle].tags_passed_read = len(epcs & set(tags_passed[vehicle]))
     truth = Truth(by_topic["truth"])
 
     range_errors: dict[str, list[float]] = defaultdict(list)

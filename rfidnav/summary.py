@@ -71,6 +71,7 @@ def render(report: RunReport, console: Console) -> None:
 
     if not report.ranging and report.fused_s is None and report.lane_s is None:
         console.print("no simulator ground truth in this recording (a field run): no accuracy table")
+        _bumper_lines(report, console)  # (from the gateways' own attempt reports: a field run has them)
         return
     accuracy = Table(title="accuracy against simulator ground truth (metres)")
     for col in ("estimate", "n", "RMSE", "median |e|", "p95 |e|", "max |e|"):
@@ -84,20 +85,37 @@ def render(report: RunReport, console: Console) -> None:
     for flag, meaning in FLAGS:
         console.print(f"  {flag}: {meaning}")
 
-    def pct(x: float | None) -> str:
-        return "-" if x is None else f"{100 * x:.1f} %"
-
+    pct = _pct
     console.print(
         f"lane-correct rate: lane positioning {pct(report.lane_correct)}, "
         f"fused tracks {pct(report.fused_lane_correct)}; "
         f"lane positions within their error bound {pct(report.lane_within_bound)}; "
         f"scenario finished: {'yes' if report.sim_finished else 'no'}"
     )
+    _bumper_lines(report, console)
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def _bumper_lines(report: RunReport, console: Console) -> None:
+    """One line per bumper reader: its attempts, and the tags it read (of those passed, when a
+    simulator says which it passed)."""
+    pct = _pct
     for vehicle, bumper in sorted(report.bumper.items()):
-        passed = f" of {bumper.tags_passed} passed" if bumper.tags_passed is not None else ""
+        if bumper.tags_passed is not None and bumper.tags_passed_read is not None:
+            ahead = bumper.tags_read - bumper.tags_passed_read
+            tags = f"{bumper.tags_passed_read} of {bumper.tags_passed} tags passed read" + (
+                f" (+{ahead} read ahead of their station)" if ahead else ""
+            )
+        else:
+            tags = f"{bumper.tags_read} tags read" + (
+                f" of {bumper.tags_passed} passed" if bumper.tags_passed is not None else ""
+            )
         console.print(
             f"bumper reader {vehicle}: {bumper.attempts} attempts, {pct(bumper.success)} read a tag "
-            f"(planned {pct(bumper.planned_success)}); {bumper.tags_read} tags read{passed}"
+            f"(planned {pct(bumper.planned_success)}); {tags}"
         )
 
 

@@ -287,6 +287,11 @@ class SimStatus(Message):
     # wall-clock time (Foxglove's message time stamps must line up with the recording's log time)
     wall_time_s: float | None = Field(default=None, ge=0.0, le=MAX_TIME_S, description="host clock, Unix s")
     speed: float | None = Field(default=None, ge=0.0, le=1000.0, description="sim s per wall s; 0: unpaced")
+    bumper_tags_passed: dict[str, list[str]] | None = Field(
+        default=None,
+        max_length=10_000,
+        description="in the finished status: per vehicle, the map tags its bumper antenna passed in reach",
+    )
 
 
 class RawTagReport(BaseModel):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections import Counter, deque
+from collections import Counter, defaultdict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -126,6 +126,10 @@ class World:
         self.bumper_reads = 0
         self.bumper_tags_passed = 0
         self.bumper_tags_passed_by: Counter[str] = Counter()  # per vehicle
+        # per vehicle, the tags its antenna passed in reach (in the finished status): a tag can
+        # be read ahead of its station (the read area reaches in front of the antenna), so a
+        # count of reads against a count of tags passed can hide a tag missed
+        self.bumper_passed_epcs: dict[str, set[str]] = defaultdict(set)
         self.bumper_planned_attempts = 0
         self.bumper_planned_reads = 0
 
@@ -196,6 +200,11 @@ class World:
                         duration_s=self.scenario.duration_s,
                         finished=self.finished,
                         reads_generated=self.reads_generated,
+                        bumper_tags_passed=(
+                            {vehicle: sorted(epcs) for vehicle, epcs in self.bumper_passed_epcs.items()}
+                            if self.finished
+                            else None
+                        ),
                     ),
                 )
             )
@@ -226,6 +235,7 @@ class World:
             if tag.road_id == v.spec.road_id and abs(tag.lateral_m - v.lateral_m) <= half:
                 self.bumper_tags_passed += 1
                 self.bumper_tags_passed_by[v.spec.vehicle_id] += 1
+                self.bumper_passed_epcs[v.spec.vehicle_id].add(tag.epc)
         v.speed_history.append((self.time_s, speed))
         v.track_history.append((self.time_s, v.s_m, v.lateral_m))
         from_lane = v.spec.lane

@@ -107,3 +107,27 @@ def test_the_summary_keeps_benign_counts_apart_explains_the_flags_and_skips_what
     field = text([(n, m) for n, m in read_mcap(RECORDING) if n != "truth"])
     assert "no simulator ground truth" in field and "RMSE" not in field
     assert "no service health in this recording" in field
+
+
+def test_the_bumper_line_counts_the_passed_tags_read_not_reads_against_passes():
+    """A tag read ahead of its station (the read area reaches in front of the antenna) is no
+    tag passed: counted against the passes, one such read hid a missed tag ("35 tags read of
+    34 passed"); the simulator's final status names the tags passed."""
+    import io
+
+    from rich.console import Console
+
+    from rfidnav.report import summarize
+    from rfidnav.summary import render
+
+    def attempt(epcs: list[str]) -> tuple[str, dict]:
+        return "read_attempt", {"vehicle_id": "veh3", "time_s": 1.0, "epcs": epcs, "planned": True}
+
+    status = {"finished": True, "bumper_tags_passed": {"veh3": ["A", "B", "D"]}}
+    report = summarize([attempt(["A"]), attempt([]), attempt(["B"]), attempt(["C"]), ("sim_status", status)])
+    bumper = report.bumper["veh3"]
+    assert (bumper.tags_read, bumper.tags_passed_read) == (3, 2)
+    console = Console(file=io.StringIO(), width=200)
+    render(report, console)
+    line = next(row for row in console.file.getvalue().splitlines() if row.startswith("bumper reader veh3"))
+    assert "2 of 3 tags passed read (+1 read ahead of their station)" in line, line
