@@ -54,7 +54,12 @@ STOPPED_SPEED_MPS = 0.2
 # load, a few per cent; at 1 % (the simulator's own sigma) and 2 %, a vehicle whose speedometer
 # read 2.6 % low left its bound (94 % of positions within it, seed 3) and lost its tags for 15 s.
 ODOMETRY_SCALE_SIGMA = 0.02
-ODOMETRY_SCALE_SPAN = 0.06
+# The rows span 3 sigma and the prior is normal over them. A speedometer off by more is outside
+# it, and its positions leave their bound (measured: -7.7 % and -9.2 % with
+# ``lane_schedulers --speedometer-sigma 0.03``). Rows over +-10 % with 1-5 % of the prior uniform
+# over them kept those inside, but the 1 % worlds' worst vehicle fell to 59-73 % of attempts
+# (pulling away from a stop, it learnt a scale error it did not have).
+ODOMETRY_SCALE_SPAN = 3 * ODOMETRY_SCALE_SIGMA
 ODOMETRY_SCALE_TAIL = 0.0
 DEAD_RECKONING_SCALE_ERROR = ODOMETRY_SCALE_SPAN
 ODOMETRY_SCALE_CELLS = 49  # the posterior's scale-error rows over +-SPAN (0.25 % apart)
@@ -376,10 +381,13 @@ class LanePositioningCore(CoreBase):
         if state.time_s is not None and odo.time_s < state.time_s:
             return self.reject("out_of_order", f"odometry {vehicle} t={odo.time_s}")
         self._advance(state, odo.time_s)
-        if state.speed_reports and state.posterior is not None:
-            # the last report's white noise, held until this one
+        # the last report's white noise, held until this one: into the posterior, or into the one
+        # given up while it waits for the read that may resume it
+        waiting = state.kept_posterior if state.given_up_at_odometer_m is not None else None
+        posterior = state.posterior or waiting
+        if state.speed_reports and posterior is not None:
             held_s = odo.time_s - state.speed_reports[-1][0]
-            state.posterior.diffuse(state.speed_white_var * held_s**2)
+            posterior.diffuse(state.speed_white_var * held_s**2)
         state.speed_white_var = speed_white_var(odo.speed_mps, odo.speed_sigma_mps, ODOMETRY_SCALE_SIGMA)
         state.speed_reports.append((odo.time_s, odo.speed_mps))
         state.speed_mps = self._current_speed(state, odo.speed_mps)
