@@ -26,10 +26,13 @@ study's (``schedule.PositionPosterior``, the same code): once the vehicle has pl
 eq. (18) and its reader reports attempts, it keeps a grid posterior over its along-road error,
 which every attempt's outcome updates (a read: the tag was in the success strip; a failure: it
 was not), and which dead reckoning drifts by each hypothesis of the speedometer's scale error
-(``schedule.DriftingPosterior``). The estimate is the posterior's mean, its bound the
-posterior's support; each plan's first attempt is the earliest that reads the tag with 95 %
-probability (``LIVE_PROBE_SUCCESS``; the study's 90 % and 70 %), retries D' apart cover the rest
-of the support, and each outcome re-plans the rest.
+(``schedule.DriftingPosterior``), and each speed report's own white noise widens it. The
+estimate is the posterior's mean, its bound the posterior's support; each plan's first attempt
+is the earliest that reads the tag with 99 % probability (``LIVE_PROBE_SUCCESS``; the study's
+90 % and 70 %), retries D' apart cover the rest of the support, and each outcome re-plans the
+rest. A tag missed entirely has its failures undone (the reader was more likely out of reach,
+as in a lane change); after ``MISSES_BEFORE_FALLBACK`` in a row the posterior is given up for
+the paper's rule, kept, and resumed by the next read if it finds that read likely.
 """
 
 from __future__ import annotations
