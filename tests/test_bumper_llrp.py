@@ -205,6 +205,43 @@ def test_a_gateway_client_runs_a_plan_on_an_emulated_bumper_reader_over_tcp(unus
     assert all(a[3] == plan for a in attempts)
     assert [r.epc for r in reads] == [TAG]
     assert client.stats.attempts == 2 and client.stats.attempts_read == 1 and client.stats.plans_applied == 1
+    assert client.stats.attempts_cut_by_new_plan == client.stats.attempts_cut_by_plan_done == 0
+
+
+def test_an_attempt_cut_short_by_a_new_plan_is_counted(unused_port):
+    """The replace guard waits at most 0.2 s for an attempt under way: a new plan then deletes
+    the ROSpec and the attempt ends early, which health counts by what the DELETE was for."""
+
+    async def scenario():
+        server = await serve(
+            "127.0.0.1", unused_port, QueueTagSource(), reader_factory=lambda: EmulatedReader(air=lambda a, b: [])
+        )
+        attempts: list = []
+        client = LLRPClient(
+            ClientConfig("127.0.0.1", unused_port, antennas=(1,), report_every_n=1, timed_attempts=True),
+            lambda batch, host_time: None,
+            on_attempt=lambda *attempt: attempts.append(attempt),
+        )
+        stop = asyncio.Event()
+        task = asyncio.create_task(client.run(stop))
+        try:
+            deadline = time.monotonic() + 5
+            while not client.stats.connected and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            first = int(time.time() * 1e6) + 200_000
+            client.set_plan(AttemptPlan(True, 800, 2000, first, 1, TAG))  # one 0.8 s attempt
+            await asyncio.sleep(0.35)  # under way
+            client.set_plan(AttemptPlan(True, 25, 150, int(time.time() * 1e6) + 2_000_000, 1, TAG))
+            await asyncio.sleep(0.8)
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 5)
+            server.kill()
+        return first, attempts, client
+
+    first, attempts, client = asyncio.run(scenario())
+    assert len(attempts) == 1 and attempts[0][0] == first and attempts[0][1] - first < 700_000
+    assert client.stats.attempts_cut_by_new_plan == 1 and client.stats.attempts_cut_by_plan_done == 0
 
 
 @pytest.mark.parametrize("speed_mps", [10.0, 30.0])

@@ -75,6 +75,10 @@ class ClientStats:
     plans_applied: int = 0
     attempts: int = 0  # attempts the reader reported running (ROSpec start/end events)
     attempts_read: int = 0  # of those, attempts that read a tag
+    # of those, attempts that ended before their duration (their ROSpec deleted as they ran), by
+    # what the last DELETE was for: a new plan (after the replace guard), or a plan done
+    attempts_cut_by_new_plan: int = 0
+    attempts_cut_by_plan_done: int = 0
 
 
 class SessionError(Exception):
@@ -103,6 +107,7 @@ class LLRPClient:
     _last_start_us: int | None = None  # the reader's time of the last attempt start
     # reader clock - host clock, from recent events (each a lower bound: events arrive late)
     _clock_offsets: deque = field(default_factory=lambda: deque(maxlen=16))
+    _deleted_for: str = ""  # what the last DELETE_ROSPEC of the attempt ROSpec was for
 
     def set_plan(self, plan: AttemptPlan) -> None:
         """A new plan replaces the last (call on the client's event loop); carried out at once
@@ -305,6 +310,7 @@ class LLRPClient:
             if plan is None:
                 continue
             if self._rospec_added:
+                self._deleted_for = "plan_done" if self._plan_done else "new_plan"
                 await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), c.rospec_id), optional=True)
                 self._rospec_added, self._applied = False, None
             if not plan.reading or self._plan_done:
@@ -370,6 +376,11 @@ class LLRPClient:
         self._open_attempt = None
         self.stats.attempts += 1
         self.stats.attempts_read += bool(epcs)
+        if plan is not None and utc_us - start_us < plan.duration_ms * 1000 - 1000:
+            if self._deleted_for == "plan_done":
+                self.stats.attempts_cut_by_plan_done += 1
+            else:
+                self.stats.attempts_cut_by_new_plan += 1
         self.on_attempt(start_us, utc_us, epcs, plan)
         if plan is not None and plan is self._plan and plan.count is not None:
             self._attempts_in_plan += 1

@@ -132,6 +132,8 @@ def run_llrp(
                 detail[f"{reader_id}.plans_applied"] = stats.plans_applied
                 detail[f"{reader_id}.attempts"] = stats.attempts
                 detail[f"{reader_id}.attempts_read"] = stats.attempts_read
+                detail[f"{reader_id}.attempts_cut_by_new_plan"] = stats.attempts_cut_by_new_plan
+                detail[f"{reader_id}.attempts_cut_by_plan_done"] = stats.attempts_cut_by_plan_done
         state = health.state
         if state == "running" and (stale or not all(c.stats.connected for c in clients.values())):
             state = "degraded"
