@@ -162,21 +162,16 @@ def test_attempts_are_published_for_the_vehicle_on_the_common_time_base():
     assert core.diagnostics()["bumper_attempts"] == 2 and core.diagnostics()["bumper_attempts_read"] == 1
 
 
-def test_a_gateway_client_runs_a_plan_on_an_emulated_bumper_reader_over_tcp(unused_port):
-    """The plan's attempts start at the planned reader times to the microsecond; the attempt that
-    reads the target ends the plan, so the rest never run."""
-    starts: list[int] = []
-
-    def air(start_us: int, stop_us: int) -> list:
-        starts.append(start_us)
-        return [bumper_read(TAG, start_us)] if len(starts) == 2 else []
+def _bumper_session(port: int, air, steps) -> tuple[list, list, LLRPClient]:
+    """A gateway client on an emulated bumper reader over TCP: once connected, ``steps(client)``
+    (a coroutine) gives it plans; returns the attempts it reported, its reads and the client."""
 
     async def scenario():
-        server = await serve("127.0.0.1", unused_port, QueueTagSource(), reader_factory=lambda: EmulatedReader(air=air))
+        server = await serve("127.0.0.1", port, QueueTagSource(), reader_factory=lambda: EmulatedReader(air=air))
         attempts: list[tuple[int, int, list[str], AttemptPlan | None]] = []
         reads: list = []
         client = LLRPClient(
-            ClientConfig("127.0.0.1", unused_port, antennas=(1,), report_every_n=1, timed_attempts=True),
+            ClientConfig("127.0.0.1", port, antennas=(1,), report_every_n=1, timed_attempts=True),
             lambda batch, host_time: reads.extend(batch),
             on_attempt=lambda *attempt: attempts.append(attempt),
         )
@@ -186,18 +181,35 @@ def test_a_gateway_client_runs_a_plan_on_an_emulated_bumper_reader_over_tcp(unus
             deadline = time.monotonic() + 5
             while not client.stats.connected and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
-            first = int(time.time() * 1e6) + 300_000
-            plan = AttemptPlan(True, 25, 150, first, 4, TAG)
-            client.set_plan(plan)
-            await asyncio.sleep(1.2)
+            await steps(client)
         finally:
             stop.set()
             await asyncio.wait_for(task, 5)
             server.kill()
-        return first, plan, attempts, reads, client
+        return attempts, reads, client
 
-    first, plan, attempts, reads, client = asyncio.run(scenario())
-    assert starts == [first, first + 150_000]
+    return asyncio.run(scenario())
+
+
+def test_a_gateway_client_runs_a_plan_on_an_emulated_bumper_reader_over_tcp(unused_port):
+    """The plan's attempts start at the planned reader times to the microsecond; the attempt that
+    reads the target ends the plan, so the rest never run."""
+    starts: list[int] = []
+    given: list[AttemptPlan] = []
+
+    def air(start_us: int, stop_us: int) -> list:
+        starts.append(start_us)
+        return [bumper_read(TAG, start_us)] if len(starts) == 2 else []
+
+    async def steps(client: LLRPClient) -> None:
+        given.append(AttemptPlan(True, 25, 150, int(time.time() * 1e6) + 300_000, 4, TAG))
+        client.set_plan(given[0])
+        await asyncio.sleep(1.2)
+
+    attempts, reads, client = _bumper_session(unused_port, air, steps)
+    plan = given[0]
+    first = plan.first_start_us
+    assert first is not None and starts == [first, first + 150_000]
     assert [(a[0], a[1], a[2]) for a in attempts] == [
         (first, first + 25_000, []),
         (first + 150_000, first + 175_000, [TAG]),
@@ -211,36 +223,17 @@ def test_a_gateway_client_runs_a_plan_on_an_emulated_bumper_reader_over_tcp(unus
 def test_an_attempt_cut_short_by_a_new_plan_is_counted(unused_port):
     """The replace guard waits at most 0.2 s for an attempt under way: a new plan then deletes
     the ROSpec and the attempt ends early, which health counts by what the DELETE was for."""
+    firsts: list[int] = []
 
-    async def scenario():
-        server = await serve(
-            "127.0.0.1", unused_port, QueueTagSource(), reader_factory=lambda: EmulatedReader(air=lambda a, b: [])
-        )
-        attempts: list = []
-        client = LLRPClient(
-            ClientConfig("127.0.0.1", unused_port, antennas=(1,), report_every_n=1, timed_attempts=True),
-            lambda batch, host_time: None,
-            on_attempt=lambda *attempt: attempts.append(attempt),
-        )
-        stop = asyncio.Event()
-        task = asyncio.create_task(client.run(stop))
-        try:
-            deadline = time.monotonic() + 5
-            while not client.stats.connected and time.monotonic() < deadline:
-                await asyncio.sleep(0.01)
-            first = int(time.time() * 1e6) + 200_000
-            client.set_plan(AttemptPlan(True, 800, 2000, first, 1, TAG))  # one 0.8 s attempt
-            await asyncio.sleep(0.35)  # under way
-            client.set_plan(AttemptPlan(True, 25, 150, int(time.time() * 1e6) + 2_000_000, 1, TAG))
-            await asyncio.sleep(0.8)
-        finally:
-            stop.set()
-            await asyncio.wait_for(task, 5)
-            server.kill()
-        return first, attempts, client
+    async def steps(client: LLRPClient) -> None:
+        firsts.append(int(time.time() * 1e6) + 200_000)
+        client.set_plan(AttemptPlan(True, 800, 2000, firsts[0], 1, TAG))  # one 0.8 s attempt
+        await asyncio.sleep(0.35)  # under way
+        client.set_plan(AttemptPlan(True, 25, 150, int(time.time() * 1e6) + 2_000_000, 1, TAG))
+        await asyncio.sleep(0.8)
 
-    first, attempts, client = asyncio.run(scenario())
-    assert len(attempts) == 1 and attempts[0][0] == first and attempts[0][1] - first < 700_000
+    attempts, _, client = _bumper_session(unused_port, lambda start_us, stop_us: [], steps)
+    assert len(attempts) == 1 and attempts[0][0] == firsts[0] and attempts[0][1] - firsts[0] < 700_000
     assert client.stats.attempts_cut_by_new_plan == 1 and client.stats.attempts_cut_by_plan_done == 0
 
 
