@@ -59,8 +59,8 @@ STOPPED_SPEED_MPS = 0.2
 ODOMETRY_SCALE_SIGMA = 0.02
 # The rows span 3 sigma and the prior is normal over them. A speedometer off by more is outside
 # it, and its positions leave their bound (measured: -7.7 % and -9.2 % with
-# ``lane_schedulers --speedometer-sigma 0.03``). Rows over +-10 % with 1-5 % of the prior uniform
-# over them kept those inside, but the 1 % worlds' worst vehicle fell to 59-73 % of attempts
+# ``lane_schedulers --speedometer-sigma 0.03``). Rows over +-10 % with 1-2 % of the prior uniform
+# over them kept those inside, but the 1 % worlds' worst vehicle fell to 64-73 % of attempts
 # (pulling away from a stop, it learnt a scale error it did not have).
 ODOMETRY_SCALE_SPAN = 3 * ODOMETRY_SCALE_SIGMA
 ODOMETRY_SCALE_TAIL = 0.0
