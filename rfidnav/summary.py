@@ -85,11 +85,10 @@ def render(report: RunReport, console: Console) -> None:
     for flag, meaning in FLAGS:
         console.print(f"  {flag}: {meaning}")
 
-    pct = _pct
     console.print(
-        f"lane-correct rate: lane positioning {pct(report.lane_correct)}, "
-        f"fused tracks {pct(report.fused_lane_correct)}; "
-        f"lane positions within their error bound {pct(report.lane_within_bound)}; "
+        f"lane-correct rate: lane positioning {_pct(report.lane_correct)}, "
+        f"fused tracks {_pct(report.fused_lane_correct)}; "
+        f"lane positions within their error bound {_pct(report.lane_within_bound)}; "
         f"scenario finished: {'yes' if report.sim_finished else 'no'}"
     )
     _bumper_lines(report, console)
@@ -102,7 +101,6 @@ def _pct(x: float | None) -> str:
 def _bumper_lines(report: RunReport, console: Console) -> None:
     """One line per bumper reader: its attempts, and the tags it read (of those passed, when a
     simulator says which it passed)."""
-    pct = _pct
     for vehicle, bumper in sorted(report.bumper.items()):
         if bumper.tags_passed is not None and bumper.tags_passed_read is not None:
             ahead = bumper.tags_read - bumper.tags_passed_read
@@ -114,8 +112,8 @@ def _bumper_lines(report: RunReport, console: Console) -> None:
                 f" of {bumper.tags_passed} passed" if bumper.tags_passed is not None else ""
             )
         console.print(
-            f"bumper reader {vehicle}: {bumper.attempts} attempts, {pct(bumper.success)} read a tag "
-            f"(planned {pct(bumper.planned_success)}); {tags}"
+            f"bumper reader {vehicle}: {bumper.attempts} attempts, {_pct(bumper.success)} read a tag "
+            f"(planned {_pct(bumper.planned_success)}); {tags}"
         )
 
 

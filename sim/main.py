@@ -31,7 +31,7 @@ class _SimCounters(CoreBase):
 
     def diagnostics(self) -> dict[str, float | int | str]:
         passed: dict[str, float | int | str] = {
-            f"{vehicle}.bumper_tags_passed": n for vehicle, n in self.world.bumper_tags_passed_by.items()
+            f"{vehicle}.bumper_tags_passed": len(epcs) for vehicle, epcs in self.world.bumper_passed_epcs.items()
         }
         return passed | {
             "sim_time_s": round(self.world.time_s, 3),

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections import Counter, defaultdict, deque
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -125,7 +125,6 @@ class World:
         self.bumper_attempts = 0
         self.bumper_reads = 0
         self.bumper_tags_passed = 0
-        self.bumper_tags_passed_by: Counter[str] = Counter()  # per vehicle
         # per vehicle, the tags its antenna passed in reach (in the finished status): a tag can
         # be read ahead of its station (the read area reaches in front of the antenna), so a
         # count of reads against a count of tags passed can hide a tag missed
@@ -234,7 +233,6 @@ class World:
             tag = self.road_tags[index]
             if tag.road_id == v.spec.road_id and abs(tag.lateral_m - v.lateral_m) <= half:
                 self.bumper_tags_passed += 1
-                self.bumper_tags_passed_by[v.spec.vehicle_id] += 1
                 self.bumper_passed_epcs[v.spec.vehicle_id].add(tag.epc)
         v.speed_history.append((self.time_s, speed))
         v.track_history.append((self.time_s, v.s_m, v.lateral_m))

@@ -56,16 +56,14 @@ STOPPED_SPEED_MPS = 0.2
 # without the posterior grows by (3 sigma). Wheel speed is off by the tyres' wear, pressure and
 # load, a few per cent; at 1 % (the simulator's own sigma) and 2 %, a vehicle whose speedometer
 # read 2.6 % low left its bound (94 % of positions within it, seed 3) and lost its tags for 15 s.
-ODOMETRY_SCALE_SIGMA = 0.02
-# The rows span 3 sigma and the prior is normal over them. A speedometer off by more is outside
-# it, and its positions leave their bound (measured: -7.7 % and -9.2 % with
+# The posterior's rows span 3 sigma, the prior normal over them. A speedometer off by more is
+# outside it, and its positions leave their bound (measured: -7.7 % and -9.2 % with
 # ``lane_schedulers --speedometer-sigma 0.03``). Rows over +-10 % with 1-2 % of the prior uniform
 # over them kept those inside, but the 1 % worlds' worst vehicle fell to 64-73 % of attempts
 # (pulling away from a stop, it learnt a scale error it did not have).
-ODOMETRY_SCALE_SPAN = 3 * ODOMETRY_SCALE_SIGMA
-ODOMETRY_SCALE_TAIL = 0.0
-DEAD_RECKONING_SCALE_ERROR = ODOMETRY_SCALE_SPAN
-ODOMETRY_SCALE_CELLS = 49  # the posterior's scale-error rows over +-SPAN (0.25 % apart)
+ODOMETRY_SCALE_SIGMA = 0.02
+DEAD_RECKONING_SCALE_ERROR = 3 * ODOMETRY_SCALE_SIGMA
+ODOMETRY_SCALE_CELLS = 49  # the posterior's scale-error rows over +-3 sigma (0.25 % apart)
 PUBLISH_INTERVAL_S = 0.1
 PERIOD_CHANGE_TO_REPUBLISH = 0.1  # a search's attempt period (D' / speed) that moved 10 % is re-sent
 LANE_CHANGE_MEMORY_S = 5.0
@@ -295,8 +293,7 @@ class LanePositioningCore(CoreBase):
         kept, given_up = state.kept_posterior, state.given_up_at_odometer_m
         state.given_up_at_odometer_m = None
         if (
-            self.scheduler != "bayes"
-            or state.posterior is not None
+            state.posterior is not None
             or kept is None
             or given_up is None
             or state.s_m is None
@@ -325,8 +322,6 @@ class LanePositioningCore(CoreBase):
             WIDE_POSTERIOR_M,
             ODOMETRY_SCALE_SIGMA,
             ODOMETRY_SCALE_CELLS,
-            ODOMETRY_SCALE_SPAN,
-            ODOMETRY_SCALE_TAIL,
         )
         posterior.start(l_success / 2, e_max)
         state.posterior, state.kept_posterior = posterior, posterior
@@ -548,8 +543,8 @@ class LanePositioningCore(CoreBase):
         return first + step * np.arange(min(count, MAX_PLANNED_ATTEMPTS))
 
     def _on_road_tag(self, vehicle: str, state: _VehicleState, read: TagRead) -> list[Output]:
-        awaiting_resume = state.reports_attempts and state.given_up_at_odometer_m is not None
-        if (self._bayes(state) or (self.scheduler == "bayes" and awaiting_resume)) and read.epc in self._tags:
+        awaiting_resume = state.reports_attempts and state.given_up_at_odometer_m is not None  # (bayes only)
+        if (self._bayes(state) or awaiting_resume) and read.epc in self._tags:
             return []  # its attempt's report (``read_attempt``) places the vehicle
         return self._tag_fix(vehicle, state, read.epc, read.time_s, None)
 

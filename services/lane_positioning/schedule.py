@@ -202,18 +202,12 @@ class DriftingPosterior:
         wide_spread: float,
         scale_sigma: float,
         scale_cells: int = 25,
-        scale_span: float | None = None,
-        scale_tail: float = 0.0,
     ):
-        """The scale error's prior: normal with ``scale_sigma`` over rows spanning
-        +-``scale_span`` (3 sigma by default), a share ``scale_tail`` of it uniform over the span
-        (a speedometer further off than the normal allows: unlikely, but learnable)."""
-        span = 3 * scale_sigma if scale_span is None else scale_span
-        self.scales = np.linspace(-span, span, scale_cells)
+        self.scales = np.linspace(-3 * scale_sigma, 3 * scale_sigma, scale_cells)
         self.rows = PositionPosterior(scale_cells, half_width, cell, half_width, candidate_step, wide_spread)
         self.marginal = PositionPosterior(1, half_width, cell, half_width, candidate_step, wide_spread)
-        normal = np.exp(-0.5 * (self.scales / scale_sigma) ** 2)
-        self.prior_k = (1 - scale_tail) * normal / normal.sum() + scale_tail / scale_cells
+        self.prior_k = np.exp(-0.5 * (self.scales / scale_sigma) ** 2)
+        self.prior_k /= self.prior_k.sum()
         self.joint = np.zeros_like(self.rows.post)
         self._pending_variance = 0.0  # white dead-reckoning variance under a cell, not yet spread
 
