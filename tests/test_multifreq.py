@@ -8,8 +8,15 @@ import pytest
 from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ, SPEED_OF_LIGHT_MPS
 from rfidnav.schemas.scenario import RfParams
 from rfidnav.services.ranging.bounds import crlb_range_variance
-from rfidnav.services.ranging.model import K
-from rfidnav.services.ranging.static_solver import StaticRanger, grid_phasors, periodogram_peak
+from rfidnav.services.ranging.model import GroundMember, K
+from rfidnav.services.ranging.multipath import GroundPath, doubled_phase, doubled_phase_rows, fresnel_reflection
+from rfidnav.services.ranging.static_solver import (
+    StaticRanger,
+    _member_models,
+    grid_phasors,
+    member_log_likelihoods,
+    periodogram_peak,
+)
 from rfidnav.sim.rf import RoadsideLink
 
 
@@ -387,6 +394,47 @@ def test_grid_phasors_equal_the_direct_exponentials():
     ):
         direct = np.exp(1j * np.outer(phase_per_hz, f))
         assert np.max(np.abs(grid_phasors(phase_per_hz, f) - direct)) < 1e-9
+
+
+def test_compiled_ensemble_profiles_equal_the_numpy_models():
+    """The stopped-tag ensemble solve's compiled profiles (``member_log_likelihoods``) are the
+    numpy form's |models @ y| for grounds of both kinds and any slope: on the grid (a subset of
+    the FCC channels in hop order, a channel repeated, three channels far apart) and off it."""
+    rng = np.random.default_rng(8)
+    members = tuple(
+        GroundMember(GroundPath(5.5, height, gamma, permittivity), slope, 1.0)
+        for height, gamma, permittivity, slope in (
+            (1.2, -0.3, None, 1.5e-7),
+            (0.7, 0.0, 6.0, -2.4e-7),
+            (1.6, 0.4, None, 0.0),
+        )
+    )
+    ranges = np.arange(1.5, 12.0, 0.02)
+    table = np.array(FCC_HOP_TABLE_HZ)
+    for f in (
+        rng.permutation(table)[:23],
+        np.concatenate([rng.permutation(table)[:9], table[:1], table[:1]]),
+        table[[0, 17, 49]],
+        table + rng.normal(0.0, 3e3, table.size),
+    ):
+        y = rng.normal(size=f.size) + 1j * rng.normal(size=f.size)
+        expected = np.abs(_member_models(members, ranges, f) @ y)
+        assert np.max(np.abs(member_log_likelihoods(members, ranges, f, y) - expected)) < 1e-9 * expected.max()
+
+
+def test_compiled_two_ray_phases_equal_the_numpy_form():
+    """The tracker's per-hypothesis two-ray phase (``doubled_phase_rows``, compiled for one
+    frequency over a bank) is the numpy form of ``doubled_phase`` with each element's ground."""
+    rng = np.random.default_rng(9)
+    n = 500
+    ranges = rng.uniform(0.0, 45.0, n)
+    heights = rng.uniform(0.3, 1.8, n)
+    gammas = rng.uniform(-0.9, 0.9, n)
+    permittivities = np.where(rng.random(n) < 0.5, rng.uniform(2.0, 20.0, n), 0.0)
+    fresnel = fresnel_reflection(ranges, 4.5, heights, np.where(permittivities > 0, permittivities, 4.0))
+    expected = doubled_phase(915.25e6, ranges, 4.5, heights, np.where(permittivities > 0, fresnel, gammas))
+    compiled = doubled_phase_rows(915.25e6, ranges, 4.5, heights, gammas, permittivities)
+    assert np.max(np.abs(compiled - expected)) < 1e-9
 
 
 @pytest.mark.parametrize("distance_m", [36.0, 40.0])

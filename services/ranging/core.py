@@ -73,6 +73,8 @@ class RangingCore(CoreBase):
     # for ``wanted``: each tag's latest read (message time) and the vehicle its speed reports name
     _last_read_s: dict[str, float] = field(default_factory=dict, init=False)
     _vehicle_of: dict[str, str] = field(default_factory=dict, init=False)
+    # (rsu, antenna) -> (that antenna, the site's prior for it): bounded by the site's antennas
+    _geometry: dict[tuple[str, int], tuple[Antenna, MotionPrior]] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -150,6 +152,23 @@ class RangingCore(CoreBase):
     def _motion_prior(self, rsu_id: str, antenna: Antenna, epc: str, time_s: float) -> MotionPrior:
         """The site geometry (each lane's closest-approach offset, whether traffic in the beam
         approaches) and the latest injected speed, if recent."""
+        cached = self._geometry.get((rsu_id, antenna.antenna_id))
+        if cached is None or cached[0] is not antenna:
+            # the site is fixed for the core's life: its geometry is worked out once per antenna,
+            # not on every read (it was a fifth of a stopped tag's cost per read)
+            cached = self._geometry[(rsu_id, antenna.antenna_id)] = (antenna, self._site_prior(rsu_id, antenna))
+        prior = cached[1]
+        if self.assume_static:
+            return replace(prior, speed_mps=0.0, speed_time_s=time_s)
+        velocity = self._recent_velocity(epc, time_s)
+        if velocity is None:
+            return prior
+        return replace(
+            prior, speed_mps=velocity.speed_mps, speed_sigma_mps=velocity.sigma_mps, speed_time_s=velocity.time_s
+        )
+
+    def _site_prior(self, rsu_id: str, antenna: Antenna) -> MotionPrior:
+        """What the site alone says of a tag's motion past this antenna (no speed)."""
         road = self.site.road(self.site.rsu(rsu_id).road_id)
         offsets = tuple(
             perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m) for lane in road.lanes
@@ -169,14 +188,7 @@ class RangingCore(CoreBase):
             beamwidth_deg=antenna.beamwidth_deg,
             road_direction=1 if road.lanes[0].direction > 0 else -1,
         )
-        if self.assume_static:
-            return replace(prior, speed_mps=0.0, speed_time_s=time_s)
-        velocity = self._recent_velocity(epc, time_s)
-        if velocity is None:
-            return prior
-        return replace(
-            prior, speed_mps=velocity.speed_mps, speed_sigma_mps=velocity.sigma_mps, speed_time_s=velocity.time_s
-        )
+        return prior
 
     def _on_read(self, rsu_id: str, read: TagRead) -> list[Output]:
         if self.enrolled is not None and read.epc not in self.enrolled:

@@ -26,7 +26,7 @@ import numpy as np
 from rfidnav.schemas.messages import RangeQuality
 from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
 from rfidnav.services.ranging.model import GroundMember, K, MotionPrior, MultiFreqParams, MultiFreqResult
-from rfidnav.services.ranging.multipath import GroundPath
+from rfidnav.services.ranging.multipath import GroundPath, doubled_phase_rows
 from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
 from rfidnav.services.ranging.static_solver import StaticRanger, unseparated_ground_sigma_m
 from rfidnav.services.ranging.stillness import StillnessDetector
@@ -68,16 +68,38 @@ def ensemble_spread_m(members: tuple[GroundMember, ...], range_m: float) -> floa
     ground possible, and a pass runs from 2 to 40 m)."""
     if len(members) < 2:
         return 0.0
-    band = np.array([FCC_HOP_TABLE_HZ[0], FCC_HOP_TABLE_HZ[-1]])
-    shifts = np.empty(len(members))
-    weights = np.empty(len(members))
-    for i, member in enumerate(members):
-        ground = member.ground.doubled_phase(band, range_m)
-        shifts[i] = (2.0 * member.slope_rad_per_hz + (ground[1] - ground[0]) / (band[1] - band[0])) / K
-        weights[i] = member.weight
-    weights /= weights.sum()
+    heights, gammas, permittivities, slopes, weights = _member_arrays(members)
+    low, high = FCC_HOP_TABLE_HZ[0], FCC_HOP_TABLE_HZ[-1]
+    antenna_h = members[0].ground.antenna_height_m
+    at_low, at_high = (doubled_phase_rows(f, range_m, antenna_h, heights, gammas, permittivities) for f in (low, high))
+    shifts = (2.0 * slopes + (at_high - at_low) / (high - low)) / K
     mean = float(weights @ shifts)
     return math.sqrt(max(float(weights @ (shifts - mean) ** 2), 0.0))
+
+
+# per ensemble (by identity: a calibration's tuple lives as long as the params that hold it)
+_MEMBER_ARRAYS: dict[int, tuple[tuple[GroundMember, ...], tuple[np.ndarray, ...]]] = {}
+_MEMBER_ARRAYS_MAX = 256
+
+
+def _member_arrays(members: tuple[GroundMember, ...]) -> tuple[np.ndarray, ...]:
+    """(tag heights, constant Gammas, permittivities (0: constant), slopes, normalised weights)
+    of an ensemble, built once per ensemble rather than on every read."""
+    cached = _MEMBER_ARRAYS.get(id(members))
+    if cached is not None and cached[0] is members:
+        return cached[1]
+    if len(_MEMBER_ARRAYS) >= _MEMBER_ARRAYS_MAX:
+        _MEMBER_ARRAYS.clear()
+    weights = np.array([m.weight for m in members], dtype=float)
+    arrays = (
+        np.array([m.ground.tag_height_m for m in members], dtype=float),
+        np.array([m.ground.reflection for m in members], dtype=float),
+        np.array([m.ground.permittivity or 0.0 for m in members], dtype=float),
+        np.array([m.slope_rad_per_hz for m in members], dtype=float),
+        weights / weights.sum(),
+    )
+    _MEMBER_ARRAYS[id(members)] = (members, arrays)
+    return arrays
 
 
 def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Geometry, ...]:

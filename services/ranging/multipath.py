@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.services.ranging.ground_kernels import doubled_phase_each
 
 
 @dataclass(frozen=True)
@@ -102,10 +103,30 @@ class GroundPath:
 def doubled_phase_rows(frequency_hz: float, range_m, antenna_height_m: float, tag_height_m, reflection, permittivity):
     """``doubled_phase`` with a tag height, a constant Gamma and a permittivity per element (arrays
     of one shape; permittivity 0 where that element's ground is the constant Gamma): one call
-    for a bank of hypotheses that each hold their own tag height and ground."""
+    for a bank of hypotheses that each hold their own tag height and ground. One frequency and
+    1-D arrays (the tracker's bank on a read) go through the compiled ``doubled_phase_each``."""
+    if np.ndim(frequency_hz) == 0 and np.ndim(tag_height_m) == 1:
+        heights = np.asarray(tag_height_m, dtype=float)
+        return doubled_phase_each(
+            float(frequency_hz),
+            _each(range_m, heights.size),
+            float(antenna_height_m),
+            heights,
+            _each(reflection, heights.size),
+            _each(permittivity, heights.size),
+            2.0 * math.pi / C,
+        )
     fresnel = fresnel_reflection(range_m, antenna_height_m, tag_height_m, np.where(permittivity > 0, permittivity, 4.0))
     gamma = np.where(permittivity > 0, fresnel, reflection)
     return doubled_phase(frequency_hz, range_m, antenna_height_m, tag_height_m, gamma)
+
+
+def _each(values, size: int) -> np.ndarray:
+    """``values`` as a contiguous float array of ``size`` elements (a scalar repeated)."""
+    array = np.asarray(values, dtype=float)
+    if array.shape == (size,) and array.flags.c_contiguous:
+        return array
+    return np.full(size, float(array)) if array.ndim == 0 else np.ascontiguousarray(array.reshape(size))
 
 
 def fresnel_reflection(range_m, antenna_height_m: float, tag_height_m, permittivity):

@@ -15,6 +15,7 @@ import numpy as np
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 from rfidnav.services.ranging.bounds import crlb_range_variance
+from rfidnav.services.ranging.ground_kernels import ensemble_profiles
 from rfidnav.services.ranging.model import GroundMember, K, MultiFreqParams, MultiFreqResult, phase_sigma
 from rfidnav.services.ranging.multipath import GroundPath
 
@@ -343,9 +344,10 @@ def grid_phasors(phase_per_hz: np.ndarray, f: np.ndarray) -> np.ndarray:
     return powers[:, index]
 
 
-def _grid_index(f: np.ndarray) -> tuple[float, float, np.ndarray] | None:
+def _grid_index(f: np.ndarray, sparse_ok: bool = False) -> tuple[float, float, np.ndarray] | None:
     """(lowest frequency, spacing, each channel's index on the grid) when the channels lie on one
-    grid no more than four times as wide as there are channels, else None."""
+    grid no more than four times as wide as there are channels (any width if ``sparse_ok``),
+    else None."""
     if f.size < 2:
         return None
     low = float(f.min())
@@ -355,7 +357,7 @@ def _grid_index(f: np.ndarray) -> tuple[float, float, np.ndarray] | None:
         return None
     position = (f - low) / spacing
     index = np.rint(position).astype(np.int64)
-    if np.max(np.abs(position - index)) > 1e-6 or index.max() > 4 * f.size:
+    if np.max(np.abs(position - index)) > 1e-6 or (index.max() > 4 * f.size and not sparse_ok):
         return None
     return low, spacing, index
 
@@ -380,6 +382,36 @@ def _member_models(members: tuple[GroundMember, ...], ranges: np.ndarray, f: np.
         z /= np.maximum(norm * norm, 1e-36)
         models[i] = direct * z * np.exp(-2j * member.slope_rad_per_hz * f)[None, :]
     return models
+
+
+def member_log_likelihoods(
+    members: tuple[GroundMember, ...], ranges: np.ndarray, f: np.ndarray, weighted_mean: np.ndarray
+) -> np.ndarray:
+    """|models @ weighted_mean| over ``_member_models``: each member's phase log-likelihood at
+    each range, profiled over the common offset, shape (members, ranges). Channels on the hop
+    grid go through the compiled kernel (``ground_kernels``, ~10x faster, equal to 1e-9 relative);
+    frequencies on no grid through numpy."""
+    steps = _grid_index(f, sparse_ok=True)  # the kernel's cost is the grid's width, at most the band's
+    if steps is None:
+        return np.abs(_member_models(members, ranges, f) @ weighted_mean)
+    low, spacing, index = steps
+    order = np.argsort(f, kind="stable")
+    coefficients = np.empty((len(members), ranges.size))
+    for i, member in enumerate(members):
+        coefficients[i] = member.ground.coefficient(ranges)
+    slopes = np.array([member.slope_rad_per_hz for member in members])
+    means = (weighted_mean[None, :] * np.exp(-2j * slopes[:, None] * f[None, :]))[:, order]
+    return ensemble_profiles(
+        np.ascontiguousarray(ranges, dtype=float),
+        np.ascontiguousarray(index[order], dtype=np.int64),
+        low,
+        spacing,
+        K,
+        2.0 * math.pi / C,
+        np.array([4.0 * m.ground.antenna_height_m * m.ground.tag_height_m for m in members]),
+        coefficients,
+        np.ascontiguousarray(means),
+    )
 
 
 def ground_posterior_range(
@@ -409,8 +441,7 @@ def ground_posterior_range(
     ranges = ranges[ranges > 0.1]
     if ranges.size == 0:
         return coarse_m, 0.0
-    models = _member_models(members, ranges, f)
-    log_like = np.abs(models @ (weight * raw_mean))  # (members, ranges)
+    log_like = member_log_likelihoods(members, ranges, f, weight * raw_mean)  # (members, ranges)
     best = float(log_like.max())
     dof = max(f.size - 3, 1)  # range, common offset, and what the member's ground leaves free
     reduced_chi2 = 2.0 * max(float(weight.sum()) - best, 0.0) / dof

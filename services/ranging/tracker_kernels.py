@@ -14,6 +14,8 @@ import math
 import numpy as np
 from numba import njit
 
+from rfidnav.services.ranging import ground_kernels
+
 TWO_PI = 2.0 * math.pi
 N_STATE = 7
 
@@ -317,3 +319,4 @@ def warm_up() -> None:
     phase_read(x, P, ll, d, np.zeros(n), 150.0, 1.0, 0.04, 1.0, 0.02, True, -60.0, -16.0, 12.0, True, -1.0, -4.0, 0.25)
     prune_rows(x, ll, lane, offsets, lane, 25.0, 1.0, 70.0, 50.0, 4000, 0.03, 0.03, 30.0)
     bank_summary(x, P, ll, lane, offsets, 0, 3.0)
+    ground_kernels.warm_up()  # the two-ray terms of the bank's hypotheses and the stopped-tag solver
