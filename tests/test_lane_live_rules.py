@@ -29,6 +29,7 @@ class SmallRoad:
     speed_at: Callable[[float], float]
     start_s_m: float
     lane_at: Callable[[float], int | None] = lambda s: 0  # None: the reader is between the lanes
+    speedometer_scale: float = 1.0  # what the odometry reports, per unit of true speed
     core: LanePositioningCore = field(init=False)
     s_m: float = field(init=False)
     time_s: float = 0.0
@@ -89,7 +90,12 @@ class SmallRoad:
             self._advance_to(self.time_s + STEP_S)
             self._feed(
                 "odometry",
-                VehicleOdometry(vehicle_id=VEHICLE, time_s=self.time_s, speed_mps=speed, speed_sigma_mps=0.05),
+                VehicleOdometry(
+                    vehicle_id=VEHICLE,
+                    time_s=self.time_s,
+                    speed_mps=speed * self.speedometer_scale,
+                    speed_sigma_mps=0.05,
+                ),
             )
 
     def _advance_to(self, time_s: float) -> None:
@@ -172,3 +178,22 @@ def test_dead_reckonings_white_error_widens_the_posterior_by_its_variance():
     assert variance() - before == pytest.approx(0.01, rel=0.05)
     lo, hi = posterior.support()
     assert hi - lo > 1.0 + 2 * 3 * 0.1  # the box of +-0.5 m, now with tails of the 0.1 m walk
+
+
+def test_a_speedometer_off_by_more_than_the_prior_moves_the_scale_rows_and_is_learnt(site):
+    """A speedometer 9 % slow, beyond the posterior's rows (+-6 %, the prior's 3 sigma): the
+    outcomes pile the rows' mass against the edge, the rows move out, and the scale error is
+    learnt; from then on the tags are read as for a speedometer inside the prior. (With rows
+    that stop at -6 % the vehicle's estimate falls 3 % of the distance behind between tags.)"""
+    road = SmallRoad(site, lambda t: 20.0, start_s_m=300.0, speedometer_scale=0.91)
+    road.run(12.0)
+    first_half = len(road.attempts)
+    road.run(24.0)
+    state = road.core._state[VEHICLE]
+    learnt = state.kept_posterior
+    assert learnt is not None and learnt.scale_shifts >= 1
+    assert learnt.scale_mean() == pytest.approx(1.0 - 1.0 / 0.91, abs=0.01)  # true distance per reported metre, less 1
+    later = [a for a in road.attempts[first_half:] if a.planned]
+    assert sum(bool(a.epcs) for a in later) >= 0.85 * len(later)
+    assert road.core.diagnostics()["speedometers_beyond_prior"] == 1
+    assert abs(state.s_m - road.s_m) <= state.bound_m

@@ -57,10 +57,12 @@ STOPPED_SPEED_MPS = 0.2
 # load, a few per cent; at 1 % (the simulator's own sigma) and 2 %, a vehicle whose speedometer
 # read 2.6 % low left its bound (94 % of positions within it, seed 3) and lost its tags for 15 s.
 # The posterior's rows span 3 sigma, the prior normal over them. A speedometer off by more is
-# outside it, and its positions leave their bound (measured: -7.7 % and -9.2 % with
-# ``lane_schedulers --speedometer-sigma 0.03``). Rows over +-10 % with 1-2 % of the prior uniform
-# over them kept those inside, but the 1 % worlds' worst vehicle fell to 64-73 % of attempts
-# (pulling away from a stop, it learnt a scale error it did not have).
+# outside them until the outcomes move them out (``schedule.DriftingPosterior._follow_scale``,
+# ``_move_towards``): before that, -7.7 % and -9.2 % (``lane_schedulers --speedometer-sigma
+# 0.03``) kept their rows at the edge and their positions left their bound. Rows over +-10 % with
+# 1-2 % of the prior uniform over them kept those inside too, but the 1 % worlds' worst vehicle
+# fell to 64-73 % of attempts (pulling away from a stop, it learnt a scale error it did not have);
+# rows that move only on evidence leave the 1 % worlds as they were, to the digit.
 ODOMETRY_SCALE_SIGMA = 0.02
 DEAD_RECKONING_SCALE_ERROR = 3 * ODOMETRY_SCALE_SIGMA
 ODOMETRY_SCALE_CELLS = 49  # the posterior's scale-error rows over +-3 sigma (0.25 % apart)
@@ -133,7 +135,7 @@ class _VehicleState:
     given_up_at_odometer_m: float | None = None
     # (target, joint, estimate, odometer) before the first failure at the target: a tag missed
     # entirely says less than its failures claim (a lane change: the reader out of reach)
-    before_failures: tuple[str, np.ndarray, float, float] | None = None
+    before_failures: tuple[str, tuple[np.ndarray, np.ndarray], float, float] | None = None
     # (target, odometer at its start) of the last failed attempt: the next at that tag comes at
     # most D' of road after it, where the paper's spacing guarantees the strips overlap
     last_failure: tuple[str, float] | None = None
@@ -203,7 +205,7 @@ class LanePositioningCore(CoreBase):
                 if state.posterior is not None:
                     self._drift(state, abs(travelled))
                 else:
-                    state.bound_m += abs(travelled) * DEAD_RECKONING_SCALE_ERROR
+                    state.bound_m += abs(travelled) * self._dead_reckoning_rate(state)
         if state.time_s is None or time_s > state.time_s:
             state.time_s = time_s
             state.odometer.append((time_s, state.odometer_m))
@@ -211,6 +213,17 @@ class LanePositioningCore(CoreBase):
     # -- bayes ---------------------------------------------------------------------------------
     def _bayes(self, state: _VehicleState) -> bool:
         return self.scheduler == "bayes" and state.reports_attempts and state.posterior is not None
+
+    @staticmethod
+    def _dead_reckoning_rate(state: _VehicleState) -> float:
+        """How fast a bound without the posterior grows per metre: the prior's 3 sigma, or the
+        scale errors the kept posterior still holds open where they reach further (its rows
+        moved out for a speedometer off by more than the prior allows: at -9 % a bound grown at
+        6 % per metre left 0.6 % of that vehicle's positions outside it)."""
+        kept = state.kept_posterior
+        if kept is None:
+            return DEAD_RECKONING_SCALE_ERROR
+        return max(DEAD_RECKONING_SCALE_ERROR, kept.scale_reach())
 
     def _drift(self, state: _VehicleState, travelled_m: float) -> None:
         """Dead reckoning: each scale-error hypothesis drifts the position error its own way."""
@@ -267,9 +280,9 @@ class LanePositioningCore(CoreBase):
         state.misses_in_a_row += 1
         snapshot, state.before_failures = state.before_failures, None
         if snapshot is not None and snapshot[0] == epc and state.posterior is not None and state.s_m is not None:
-            _, joint, s_then, odometer_then = snapshot
+            _, before, s_then, odometer_then = snapshot
             driven = state.odometer_m - odometer_then
-            state.posterior.joint = joint
+            state.posterior.restore(before)
             state.posterior.travel(driven)
             state.s_m = s_then + driven * self._lane_direction(state)
             self._bound_from_posterior(state)
@@ -347,7 +360,7 @@ class LanePositioningCore(CoreBase):
         if state.posterior is None:
             return self._schedule(vehicle, state)  # dead reckoning to the attempt left it wider than the grid
         if state.before_failures is None or state.before_failures[0] != attempt.target_epc:
-            state.before_failures = (attempt.target_epc, state.posterior.joint.copy(), state.s_m, state.odometer_m)
+            state.before_failures = (attempt.target_epc, state.posterior.snapshot(), state.s_m, state.odometer_m)
         _, _, s_tag = self._tags[attempt.target_epc]
         offset = self._offset_of(state, attempt.time_s, s_tag, self._lane_direction(state))
         state.last_failure = (attempt.target_epc, self._odometer_at(state, attempt.time_s))
@@ -488,7 +501,7 @@ class LanePositioningCore(CoreBase):
             else:
                 # the bound the vehicle will have when it reaches the tag (dead reckoning grows it
                 # on the way), so that the plan does not creep rearward with every speed report
-                at_tag = state.bound_m + abs(s_tag - state.s_m) * DEAD_RECKONING_SCALE_ERROR
+                at_tag = state.bound_m + abs(s_tag - state.s_m) * self._dead_reckoning_rate(state)
                 if at_tag > front - rear:
                     # lost by more than a read area: no plan at one tag could find it (a plan
                     # replaces the reader's search), so the search reads every D' until a tag
@@ -645,6 +658,7 @@ class LanePositioningCore(CoreBase):
 
     def diagnostics(self) -> dict[str, float | int | str]:
         bounds = [st.bound_m for st in self._state.values() if st.s_m is not None and math.isfinite(st.bound_m)]
+        learnt = [st.kept_posterior for st in self._state.values() if st.kept_posterior is not None]
         return {
             "positions_from_tags": self.positions_from_tags,
             "planned_attempts_made": self.planned_attempts_made,
@@ -656,6 +670,10 @@ class LanePositioningCore(CoreBase):
             "planned_attempts_read": self.planned_attempts_read,
             "bayes_fallbacks": self.fallbacks,
             "bayes_resumes": self.resumes,
+            # vehicles whose speedometer the posterior found off by more than its prior's 3 sigma
+            # (its scale rows moved out), and the largest scale error learnt
+            "speedometers_beyond_prior": sum(1 for p in learnt if p.scale_shifts),
+            "speedometer_scale_error_max": round(max((abs(p.scale_mean()) for p in learnt), default=0.0), 4),
             "error_bound_max_m": round(max(bounds), 3) if bounds else -1.0,
             "vehicles": len(self._state),
         }

@@ -186,6 +186,15 @@ class PositionPosterior:
         return float(lo) - self.cell / 2, float(hi) + self.cell / 2
 
 
+# When this much of the scale rows' mass sits in the outermost rows of one side, the rows move
+# that way by SCALE_SHIFT_ROWS (the speedometer is off by more than the prior's 3 sigma); never
+# beyond MAX_SCALE_ERROR.
+SCALE_EDGE_ROWS = 4
+SCALE_EDGE_MASS = 0.5
+SCALE_SHIFT_ROWS = 12
+MAX_SCALE_ERROR = 0.25
+
+
 class DriftingPosterior:
     """The live vehicle's posterior: the study's (``PositionPosterior``) over the position error,
     jointly with the speedometer's scale error k, which the study leaves out (its odometry is
@@ -210,6 +219,7 @@ class DriftingPosterior:
         self.prior_k /= self.prior_k.sum()
         self.joint = np.zeros_like(self.rows.post)
         self._pending_variance = 0.0  # white dead-reckoning variance under a cell, not yet spread
+        self.scale_shifts = 0  # times the scale rows moved outwards (``_follow_scale``)
 
     @property
     def grid(self) -> np.ndarray:
@@ -241,6 +251,14 @@ class DriftingPosterior:
         """The vehicle drove ``distance`` by its own odometry: each row's error drifts by k times it."""
         self._move_rows(self.scales * distance)
 
+    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.joint.copy(), self.scales.copy()
+
+    def restore(self, snapshot: tuple[np.ndarray, np.ndarray]) -> None:
+        joint, scales = snapshot
+        self.joint, self.scales = joint.copy(), scales.copy()
+        self._normalise()
+
     def diffuse(self, variance: float) -> None:
         """Dead reckoning's white error: each speed report's own noise, held until the next one,
         moves the error by that noise times the hold, independently of every other report.
@@ -267,6 +285,31 @@ class DriftingPosterior:
         updated = self.joint * self._likelihood(o, l_success, e_max, success)[None, :]
         if updated.sum() > 0:
             self.joint = updated
+        elif success:
+            self._move_towards(o)
+        self._normalise()
+        self._follow_scale()
+
+    def _follow_scale(self) -> None:
+        """Move the scale rows outwards when the outcomes pile their mass against an edge: the
+        speedometer is off by more than the prior allows (tyres, load, a wrong wheel size), and
+        rows that stop at +-3 sigma drifted a vehicle 9 % slow 3 % too little per metre, so
+        that every tag's first attempts came too early. The new rows beyond the edge are as
+        likely as the edge row was (a flat tail, taken up only on evidence); the rows at the far
+        side, which the outcomes had left nearly empty, are dropped."""
+        rows = self.joint.sum(axis=1)
+        total = float(rows.sum())
+        if total <= 0.0:
+            return
+        high = float(rows[-SCALE_EDGE_ROWS:].sum()) / total
+        low = float(rows[:SCALE_EDGE_ROWS].sum()) / total
+        if max(high, low) < SCALE_EDGE_MASS:
+            return
+        moved = self._moved_out(self.scales, self.joint, 1 if high >= low else -1)
+        if moved is None:
+            return
+        self.scales, self.joint = moved
+        self.scale_shifts += 1
         self._normalise()
 
     def evidence(self, o: float, l_success: float, e_max: float, success: bool) -> float:
@@ -278,9 +321,46 @@ class DriftingPosterior:
         the outcome, its position error left as it was (for a posterior about to restart)."""
         rows = self.joint.sum(axis=1)
         row_evidence = (self.joint @ self._likelihood(o, l_success, e_max, success)) / np.maximum(rows, 1e-300)
-        if row_evidence.max() > 0:
-            self.joint = self.joint * row_evidence[:, None]
+        if row_evidence.max() <= 0:
+            # no row explains the read: a speedometer off by more than the rows reach
+            if success:
+                self._move_towards(o)
+            return
+        self.joint = self.joint * row_evidence[:, None]
         self._normalise()
+        self._follow_scale()
+
+    def _move_towards(self, o: float) -> None:
+        """An outcome at ``o`` that no row explains (a read further off than every row's drift
+        puts it): the rows move one step out towards it, as likely as the edge row was, for the
+        outcomes (or the restart) that follow to learn from. Without it, a vehicle whose
+        speedometer read 9 % slow had every such read thrown away and learnt its scale error
+        only from the reads its rows could explain: 17 s of the small road's 24 s."""
+        moved = self._moved_out(self.scales, self.joint, -1 if o < self.mean() else 1)
+        if moved is not None:
+            self.scales, self.joint = moved
+            self.scale_shifts += 1
+            self._normalise()
+
+    def _moved_out(self, scales: np.ndarray, joint: np.ndarray, direction: int):
+        """(scales, joint) with the rows moved SCALE_SHIFT_ROWS out on one side (None past
+        MAX_SCALE_ERROR): each new row a copy of the edge row, its position and weight (after a
+        few outcomes the rows that survive sit in the same success strip whatever their k, so
+        a copy is where a row beyond would be; drifted apart by k times the distance since the
+        last fix instead, the new rows left the grid, and a vehicle 9 % slow read 64.7 % of its
+        attempts against 83.1 %); the rows dropped on the far side go."""
+        step = float(scales[1] - scales[0])
+        m = min(SCALE_SHIFT_ROWS, scales.size - 1)
+        if abs(float(scales[-1 if direction > 0 else 0]) + direction * m * step) > MAX_SCALE_ERROR + 1e-12:
+            return None
+        moved = np.empty_like(joint)
+        if direction > 0:
+            moved[:-m] = joint[m:]
+            moved[-m:] = joint[-1]
+        else:
+            moved[m:] = joint[:-m]
+            moved[:m] = joint[0]
+        return scales + direction * m * step, moved
 
     def shift(self, by: float) -> None:
         """The estimate moved by ``by``: so does every row's error."""
@@ -291,6 +371,15 @@ class DriftingPosterior:
 
     def scale_mean(self) -> float:
         return float(self.joint.sum(axis=1) @ self.scales)
+
+    def scale_reach(self, mass: float = 1e-6) -> float:
+        """The largest |k| among the rows that hold at least ``mass`` of the rows' total: how
+        fast an error may grow per metre driven, as far as the outcomes have left it open."""
+        rows = self.joint.sum(axis=1)
+        total = float(rows.sum())
+        if total <= 0.0:
+            return float(np.max(np.abs(self.scales)))
+        return float(np.max(np.abs(self.scales[rows >= mass * total])))
 
     def support(self, mass: float = 1e-6) -> tuple[float, float]:
         return self.marginal.support(0, mass)
