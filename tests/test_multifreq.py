@@ -396,6 +396,27 @@ def test_grid_phasors_equal_the_direct_exponentials():
         assert np.max(np.abs(grid_phasors(phase_per_hz, f) - direct)) < 1e-9
 
 
+def test_a_far_stopped_tag_too_weak_for_the_phase_test_is_found_stopped_by_its_doppler():
+    """The same emulated reader's tag at 37 m, -78 to -80 dBm: its dwells do not cohere one at a
+    time, so the phase test never finds it stopped and it stayed with the tracker, never ok
+    (the pipeline benchmark's 30-40 m tags: 1,197 ok estimates of ~14,000). Its Doppler stays
+    near 0 for seconds on end: the stopped-tag solver takes it, and ranges it ok."""
+    from rfidnav.benchmarks.reader_tags import measure, tag_reads
+    from rfidnav.schemas.messages import RangeQuality
+    from rfidnav.services.common.config import load_profile
+
+    profile = load_profile("sim")
+    payloads, _ = tag_reads(profile, (37.0,), 20.0, 20.0)
+    _, estimates = measure(profile, payloads, "multifreq")
+    start = min(e.time_s for e in estimates)
+    later = [e for e in estimates if e.time_s > start + 5.0]
+    ok = [e for e in later if RangeQuality.OK in e.quality]
+    assert len(ok) >= 0.8 * len(later)
+    errors = np.array([e.range_m - 37.0 for e in ok])
+    assert math.sqrt(float(np.mean(errors**2))) < 0.4
+    assert np.mean(np.abs(errors) <= 2 * np.array([e.sigma_m for e in ok])) >= 0.9
+
+
 def test_compiled_ensemble_profiles_equal_the_numpy_models():
     """The stopped-tag ensemble solve's compiled profiles (``member_log_likelihoods``) are the
     numpy form's |models @ y| for grounds of both kinds and any slope: on the grid (a subset of

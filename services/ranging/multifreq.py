@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from rfidnav.schemas.messages import RangeQuality
-from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
+from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ, SPEED_OF_LIGHT_MPS
 from rfidnav.services.ranging.model import GroundMember, K, MotionPrior, MultiFreqParams, MultiFreqResult
 from rfidnav.services.ranging.multipath import GroundPath, doubled_phase_rows
 from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
@@ -51,6 +51,16 @@ DOPPLER_SLACK_MPS = 0.75  # range-rate model error a lock may show against the r
 DOPPLER_SPREAD_SIGMAS = 3.0  # median |Doppler residual| of a lock, in the reads' sigmas, beyond which it is wrong
 # a tag whose recent reads' mean Doppler radial speed is within this (m/s) is not seen moving by it
 STILL_DOPPLER_MPS = 0.3
+# With no speed report, a tag whose reader's Doppler stays within DOPPLER_STILL_MPS in each of the
+# DOPPLER_STILL_CHUNKS parts of the last DOPPLER_STILL_S (at least DOPPLER_STILL_MIN_READS reads,
+# every one with a Doppler) is stopped. A part's mean of 20 reads at 2 Hz of Doppler noise
+# (0.33 m/s a read) scatters 0.07 m/s; a pass at 1 m/s 4 m out turns its radial speed by 0.25 m/s
+# a second at closest approach, where its range changes least.
+DOPPLER_STILL_S = 3.0
+DOPPLER_STILL_CHUNKS = 3
+DOPPLER_STILL_MPS = 0.15
+DOPPLER_STILL_MIN_READS = 30
+DOPPLER_STILL_EVERY_S = 0.25
 # Tag heights the tracker tries about the site's one, when no calibration ensemble gives its own
 TAG_HEIGHT_OFFSETS_M = (-0.6, -0.3, 0.0, 0.3, 0.6)
 TRACKER_MAX_HEIGHTS = 5  # heights from a calibration ensemble (each multiplies the bank)
@@ -185,6 +195,8 @@ class MultiFreqEstimator:
     stillness: StillnessDetector = field(default_factory=StillnessDetector, init=False)
     _recent: deque[PhaseRead] = field(default_factory=lambda: deque(maxlen=400), init=False)  # ~2 s and more
     tracker: PhaseTracker | None = field(default=None, init=False)
+    _doppler_still: bool = field(default=False, init=False)
+    _doppler_judged_s: float = field(default=-math.inf, init=False)
 
     def __post_init__(self) -> None:
         self.static = StaticRanger(self.params)
@@ -354,6 +366,38 @@ class MultiFreqEstimator:
         recent = self._recent_radial_mps()
         return bool(recent) and abs(sum(radial for _, radial in recent) / len(recent)) < STILL_DOPPLER_MPS
 
+    def _doppler_says_still(self, now_s: float) -> bool:
+        """The reader's Doppler of the last DOPPLER_STILL_S: every read of it carries one, they
+        span it, and in each of its DOPPLER_STILL_CHUNKS parts the mean radial speed is within
+        DOPPLER_STILL_MPS (a tag past closest approach at walking pace turns its radial speed
+        from - to + across the window, and its parts say so). Far stopped tags read at -78 to
+        -80 dBm never pass the phase test (their dwells too weak to cohere) and stayed with the
+        tracker, never ok, at two thirds of the pipeline benchmark's ranging time."""
+        if now_s - self._doppler_judged_s < DOPPLER_STILL_EVERY_S:
+            return self._doppler_still  # judged a moment ago (the judgement walks every kept read)
+        self._doppler_judged_s = now_s
+        if not self._recent or self._recent[-1].doppler_hz is None:
+            return False
+        oldest = self._recent[0].time_s
+        full = len(self._recent) == self._recent.maxlen
+        if oldest > now_s - DOPPLER_STILL_S and not (full and now_s - oldest >= DOPPLER_STILL_S / 2):
+            return False  # the window is not covered yet (at a few hundred reads a second: what is kept)
+        start = max(oldest, now_s - DOPPLER_STILL_S)
+        width = max((now_s - start) / DOPPLER_STILL_CHUNKS, 1e-9)
+        sums = [0.0] * DOPPLER_STILL_CHUNKS
+        counts = [0] * DOPPLER_STILL_CHUNKS
+        for r in reversed(self._recent):
+            if r.time_s < start:
+                break
+            if r.doppler_hz is None:
+                return False
+            part = min(int((r.time_s - start) / width), DOPPLER_STILL_CHUNKS - 1)
+            sums[part] += r.doppler_hz * (-SPEED_OF_LIGHT_MPS / (2.0 * r.frequency_hz))
+            counts[part] += 1
+        if sum(counts) < DOPPLER_STILL_MIN_READS or min(counts) < 3:
+            return False
+        return all(abs(total / n) <= DOPPLER_STILL_MPS for total, n in zip(sums, counts))
+
     def _recent_radial_mps(self) -> list[tuple[float, float]]:
         """(time, radial speed) from the reader's Doppler of the last 20 reads that carry one; none
         when fewer than 5 do (too few to test a lock against)."""
@@ -366,15 +410,19 @@ class MultiFreqEstimator:
 
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
         motion = context.motion
-        was_still = self.stillness.still
+        was_still = self.stillness.still or self._doppler_still
         self._recent.append(read)
-        if self.stillness.update(read.time_s, read.frequency_hz, read.phase_rad) and motion.speed_mps is None:
-            # no speed report, but the phases stand still: the stopped-tag solver (still flagged
-            # no_velocity), started on the reads of the still streak; a dwell that turns hands the
-            # tag back to the tracker
+        phases_still = self.stillness.update(read.time_s, read.frequency_hz, read.phase_rad)
+        self._doppler_still = motion.speed_mps is None and self._doppler_says_still(read.time_s)
+        if (phases_still or self._doppler_still) and motion.speed_mps is None:
+            # no speed report, but the phases stand still (or, for a tag too weak for its
+            # phases to cohere a dwell at a time, the reader's Doppler does): the stopped-tag
+            # solver (still flagged no_velocity), started on the reads of the still streak; a
+            # dwell that turns hands the tag back to the tracker
             motion = replace(motion, speed_mps=0.0, speed_sigma_mps=0.0)
             if not was_still:
-                start = self.stillness.streak_started_s or read.time_s
+                start = self.stillness.streak_started_s if phases_still else read.time_s - DOPPLER_STILL_S
+                start = start or read.time_s
                 self.tracker = None
                 self.static.reset()
                 for earlier in list(self._recent)[:-1]:
