@@ -150,10 +150,16 @@ def score_rows(rows: list[dict], truth, start_s: float, settle_s: float, max_ran
 
 
 def run_installation(
-    index: int, seed: int, calibrate_at: tuple[float, ...], only: tuple[str, ...] | None = None
+    index: int,
+    seed: int,
+    calibrate_at: tuple[float, ...],
+    only: tuple[str, ...] | None = None,
+    static_doppler_hz: float = 0.0,
 ) -> tuple[str, dict[str, dict]]:
     """Every case of one installation (or the cases named in ``only``: the recordings are drawn
-    all the same, so each case sees the reads it sees in a full run)."""
+    all the same, so each case sees the reads it sees in a full run). ``static_doppler_hz`` > 0:
+    the static tags' recordings carry a reader's Doppler column, noise of that sigma (from their
+    own generator, so every other read is as without it)."""
     world = draw_installation(seed, index)
     rng = np.random.default_rng(seed + 7919)
     reader = FieldReader(world.link, world.geometry, rng)
@@ -178,7 +184,10 @@ def run_installation(
         for distance in STATIC_DISTANCES_M:
             reads = d / "static.csv"
             rows = static_reads(reader, EPC, distance, 100.0, STATIC_DURATION_S)
-            write_reads(reads, rows)
+            doppler = None
+            if static_doppler_hz:
+                doppler = (np.random.default_rng(seed + int(distance * 100)), static_doppler_hz)
+            write_reads(reads, rows, doppler)
             name = f"static {distance:g} m"
             if only is not None and name not in only:
                 continue
@@ -240,12 +249,27 @@ def main() -> None:
     parser.add_argument("--calibrate-at", default="10", help="distances of the static calibration recordings, m")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--per-world", action="store_true", help="also each world's RMSE of unflagged estimates")
+    parser.add_argument(
+        "--static-doppler-hz",
+        type=float,
+        default=0.0,
+        help="the static recordings carry a reader's Doppler column of this noise (the model writes none)",
+    )
     args = parser.parse_args()
     calibrate_at = tuple(float(x) for x in args.calibrate_at.split(","))
     indices = list(range(args.worlds))
     seeds = [args.seed_base + i for i in indices]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        runs = pool_map(pool, run_installation, indices, seeds, [calibrate_at] * len(indices), description="worlds")
+        runs = pool_map(
+            pool,
+            run_installation,
+            indices,
+            seeds,
+            [calibrate_at] * len(indices),
+            [None] * len(indices),
+            [args.static_doppler_hz] * len(indices),
+            description="worlds",
+        )
     for description, _ in runs:
         print(" ", description)
     cases = list(runs[0][1])

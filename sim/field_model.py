@@ -238,12 +238,19 @@ def velocity_rows(
     return [(float(start_s + ti), epc, float(max(v, 0.0))) for ti, v in zip(t, speed)]
 
 
-def write_reads(path: str | Path, rows: list) -> None:
+def write_reads(path: str | Path, rows: list, still_doppler: tuple[np.random.Generator, float] | None = None) -> None:
+    """READS.csv of these reads; with ``still_doppler`` (rng, noise in Hz) also the optional
+    doppler_hz column a reader reports, as it reads a tag that does not move: noise alone."""
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["time_s", "antenna", "epc", "frequency_hz", "phase_rad", "rssi_dbm"])
+        header = ["time_s", "antenna", "epc", "frequency_hz", "phase_rad", "rssi_dbm"]
+        writer.writerow(header + (["doppler_hz"] if still_doppler else []))
         for t, antenna, epc, frequency, phase, rssi in sorted(rows):
-            writer.writerow([f"{t:.6f}", antenna, epc, f"{frequency:.0f}", f"{phase:.5f}", f"{rssi:.1f}"])
+            row = [f"{t:.6f}", antenna, epc, f"{frequency:.0f}", f"{phase:.5f}", f"{rssi:.1f}"]
+            if still_doppler:
+                rng, noise_hz = still_doppler
+                row.append(f"{rng.normal(0.0, noise_hz):.3f}")
+            writer.writerow(row)
 
 
 def write_velocity(path: str | Path, rows: list) -> None:
