@@ -140,6 +140,9 @@ class _VehicleState:
     # most D' of road after it, where the paper's spacing guarantees the strips overlap
     last_failure: tuple[str, float] | None = None
     misses_in_a_row: int = 0
+    # the failures at missed tags, undone: (the rows, what they did to each row's weight), kept
+    # if the next read is of the same lane (``_judge_undone``)
+    undone_failures: tuple[np.ndarray, np.ndarray] | None = None
     odometer_m: float = 0.0
     odometer: deque[tuple[float, float]] = field(default_factory=lambda: deque(maxlen=ODOMETER_HISTORY))
     attempt_busy_until_s: float = -math.inf  # the last reported attempt's end
@@ -282,7 +285,9 @@ class LanePositioningCore(CoreBase):
         if snapshot is not None and snapshot[0] == epc and state.posterior is not None and state.s_m is not None:
             _, before, s_then, odometer_then = snapshot
             driven = state.odometer_m - odometer_then
+            failed_rows = state.posterior.joint.sum(axis=1)
             state.posterior.restore(before)
+            self._keep_undone(state, failed_rows)
             state.posterior.travel(driven)
             state.s_m = s_then + driven * self._lane_direction(state)
             self._bound_from_posterior(state)
@@ -294,6 +299,34 @@ class LanePositioningCore(CoreBase):
             self._give_up_posterior(state)
             state.bound_m = max(state.bound_m, front - rear)
             self.fallbacks += 1
+
+    @staticmethod
+    def _keep_undone(state: _VehicleState, failed_rows: np.ndarray) -> None:
+        """What the failures just undone did to each scale row (its weight after them over
+        before), held for the next read, with those of earlier missed tags while the rows stay."""
+        assert state.posterior is not None
+        rows = state.posterior.joint.sum(axis=1)
+        factors = np.where(rows > 0, failed_rows / np.maximum(rows, 1e-300), 0.0)
+        if factors.max() <= 0:
+            return
+        held = state.undone_failures
+        if held is not None and np.array_equal(held[0], state.posterior.scales):
+            factors = factors * held[1]
+        state.undone_failures = (state.posterior.scales.copy(), factors / factors.max())
+
+    @staticmethod
+    def _judge_undone(state: _VehicleState, posterior: DriftingPosterior | None, same_lane: bool) -> None:
+        """The next read after missed tags says why they were missed. In another lane: the
+        reader was out of reach (a lane change), and the failures said nothing of the vehicle.
+        In the same lane: the reader was in reach and the vehicle elsewhere than the posterior
+        put it, so what the failures said of the scale rows holds. (Undone either way, a
+        speedometer 4 % off that had stopped learnt its scale too slowly to read a third of
+        its tags; kept either way, a lane change's failures taught a scale error and the
+        resumed bound came out wider than a fresh eq. (18) fix.)"""
+        held, state.undone_failures = state.undone_failures, None
+        if held is None or posterior is None or not same_lane:
+            return
+        posterior.weigh_rows(*held)
 
     def _resume(self, state: _VehicleState, road_id: int, s_tag: float, direction: int, time_s: float) -> bool:
         """After the posterior was given up (tags missed in a row), a mapped tag is read: the kept
@@ -595,6 +628,8 @@ class LanePositioningCore(CoreBase):
             state.lane_change_time_s = time_s
         same_lane = state.road_id == tag.road_id and state.lane == tag.lane
         learnable = attempt is not None and surveyed is not None and not same_read
+        if learnable:
+            self._judge_undone(state, state.posterior or state.kept_posterior, same_lane)
         if learnable and (
             (state.posterior is not None and same_lane) or self._resume(state, tag.road_id, s_tag, direction, time_s)
         ):

@@ -312,6 +312,14 @@ class DriftingPosterior:
         self.scale_shifts += 1
         self._normalise()
 
+    def weigh_rows(self, scales: np.ndarray, factors: np.ndarray) -> None:
+        """Each scale row's weight times its factor (``factors`` for the rows ``scales``; none
+        if the rows have moved since)."""
+        if not np.array_equal(scales, self.scales) or float((self.joint * factors[:, None]).sum()) <= 0:
+            return
+        self.joint = self.joint * factors[:, None]
+        self._normalise()
+
     def evidence(self, o: float, l_success: float, e_max: float, success: bool) -> float:
         """How likely the posterior finds an outcome, without learning from it."""
         return float(self.marginal.post[0] @ self._likelihood(o, l_success, e_max, success))
