@@ -133,8 +133,9 @@ class _VehicleState:
     # the odometer when the posterior was given up: the kept posterior is still the error of the
     # dead-reckoned estimate then, and the next read may resume it (``_resume``)
     given_up_at_odometer_m: float | None = None
-    # (target, joint, estimate, odometer) before the first failure at the target: a tag missed
-    # entirely says less than its failures claim (a lane change: the reader out of reach)
+    # (target, the posterior's snapshot, estimate, odometer) before the first failure at the
+    # target: a tag missed entirely says less than its failures claim (a lane change: the reader
+    # out of reach)
     before_failures: tuple[str, tuple[np.ndarray, np.ndarray], float, float] | None = None
     # (target, odometer at its start) of the last failed attempt: the next at that tag comes at
     # most D' of road after it, where the paper's spacing guarantees the strips overlap

@@ -219,7 +219,7 @@ class DriftingPosterior:
         self.prior_k /= self.prior_k.sum()
         self.joint = np.zeros_like(self.rows.post)
         self._pending_variance = 0.0  # white dead-reckoning variance under a cell, not yet spread
-        self.scale_shifts = 0  # times the scale rows moved outwards (``_follow_scale``)
+        self.scale_shifts = 0  # times the scale rows moved outwards (``_move_out``)
 
     @property
     def grid(self) -> np.ndarray:
@@ -303,14 +303,8 @@ class DriftingPosterior:
             return
         high = float(rows[-SCALE_EDGE_ROWS:].sum()) / total
         low = float(rows[:SCALE_EDGE_ROWS].sum()) / total
-        if max(high, low) < SCALE_EDGE_MASS:
-            return
-        moved = self._moved_out(self.scales, self.joint, 1 if high >= low else -1)
-        if moved is None:
-            return
-        self.scales, self.joint = moved
-        self.scale_shifts += 1
-        self._normalise()
+        if max(high, low) >= SCALE_EDGE_MASS:
+            self._move_out(1 if high >= low else -1)
 
     def weigh_rows(self, scales: np.ndarray, factors: np.ndarray) -> None:
         """Each scale row's weight times its factor (``factors`` for the rows ``scales``; none
@@ -344,23 +338,20 @@ class DriftingPosterior:
         outcomes (or the restart) that follow to learn from. Without it, a vehicle whose
         speedometer read 9 % slow had every such read thrown away and learnt its scale error
         only from the reads its rows could explain: 17 s of the small road's 24 s."""
-        moved = self._moved_out(self.scales, self.joint, -1 if o < self.mean() else 1)
-        if moved is not None:
-            self.scales, self.joint = moved
-            self.scale_shifts += 1
-            self._normalise()
+        self._move_out(-1 if o < self.mean() else 1)
 
-    def _moved_out(self, scales: np.ndarray, joint: np.ndarray, direction: int):
-        """(scales, joint) with the rows moved SCALE_SHIFT_ROWS out on one side (None past
-        MAX_SCALE_ERROR): each new row a copy of the edge row, its position and weight (after a
-        few outcomes the rows that survive sit in the same success strip whatever their k, so
+    def _move_out(self, direction: int) -> None:
+        """The rows moved SCALE_SHIFT_ROWS out on one side (not past MAX_SCALE_ERROR), each new
+        row a copy of the edge row, its position and weight; the rows on the far side go. (After
+        a few outcomes the rows that survive sit in the same success strip whatever their k, so
         a copy is where a row beyond would be; drifted apart by k times the distance since the
         last fix instead, the new rows left the grid, and a vehicle 9 % slow read 64.7 % of its
-        attempts against 83.1 %); the rows dropped on the far side go."""
-        step = float(scales[1] - scales[0])
-        m = min(SCALE_SHIFT_ROWS, scales.size - 1)
-        if abs(float(scales[-1 if direction > 0 else 0]) + direction * m * step) > MAX_SCALE_ERROR + 1e-12:
-            return None
+        attempts against 83.1 %.)"""
+        step = float(self.scales[1] - self.scales[0])
+        m = min(SCALE_SHIFT_ROWS, self.scales.size - 1)
+        if abs(float(self.scales[-1 if direction > 0 else 0]) + direction * m * step) > MAX_SCALE_ERROR + 1e-12:
+            return
+        joint = self.joint
         moved = np.empty_like(joint)
         if direction > 0:
             moved[:-m] = joint[m:]
@@ -368,7 +359,9 @@ class DriftingPosterior:
         else:
             moved[m:] = joint[:-m]
             moved[:m] = joint[0]
-        return scales + direction * m * step, moved
+        self.scales, self.joint = self.scales + direction * m * step, moved
+        self.scale_shifts += 1
+        self._normalise()
 
     def shift(self, by: float) -> None:
         """The estimate moved by ``by``: so does every row's error."""

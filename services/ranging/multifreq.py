@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from rfidnav.schemas.messages import RangeQuality
-from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ, SPEED_OF_LIGHT_MPS
+from rfidnav.schemas.rf_bands import FCC_HOP_TABLE_HZ
 from rfidnav.services.ranging.model import GroundMember, K, MotionPrior, MultiFreqParams, MultiFreqResult
 from rfidnav.services.ranging.multipath import GroundPath, doubled_phase_rows
 from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
@@ -383,20 +383,26 @@ class MultiFreqEstimator:
         if oldest > now_s - DOPPLER_STILL_S and not (full and now_s - oldest >= DOPPLER_STILL_S / 2):
             return False  # the window is not covered yet (at a few hundred reads a second: what is kept)
         start = max(oldest, now_s - DOPPLER_STILL_S)
-        width = max((now_s - start) / DOPPLER_STILL_CHUNKS, 1e-9)
-        sums = [0.0] * DOPPLER_STILL_CHUNKS
-        counts = [0] * DOPPLER_STILL_CHUNKS
+        window = []
         for r in reversed(self._recent):
             if r.time_s < start:
                 break
             if r.doppler_hz is None:
                 return False
-            part = min(int((r.time_s - start) / width), DOPPLER_STILL_CHUNKS - 1)
-            sums[part] += r.doppler_hz * (-SPEED_OF_LIGHT_MPS / (2.0 * r.frequency_hz))
-            counts[part] += 1
-        if sum(counts) < DOPPLER_STILL_MIN_READS or min(counts) < 3:
+            window.append(r)
+        if len(window) < DOPPLER_STILL_MIN_READS:
             return False
-        return all(abs(total / n) <= DOPPLER_STILL_MPS for total, n in zip(sums, counts))
+        times, dopplers, frequencies = (
+            np.array(column) for column in zip(*((r.time_s, r.doppler_hz, r.frequency_hz) for r in window))
+        )
+        width = max((now_s - start) / DOPPLER_STILL_CHUNKS, 1e-9)
+        parts = np.minimum(((times - start) / width).astype(int), DOPPLER_STILL_CHUNKS - 1)
+        counts = np.bincount(parts, minlength=DOPPLER_STILL_CHUNKS)
+        if counts.min() < 3:
+            return False
+        radial = doppler_to_radial_mps(dopplers, frequencies)
+        means = np.bincount(parts, weights=radial, minlength=DOPPLER_STILL_CHUNKS) / counts
+        return bool(np.all(np.abs(means) <= DOPPLER_STILL_MPS))
 
     def _recent_radial_mps(self) -> list[tuple[float, float]]:
         """(time, radial speed) from the reader's Doppler of the last 20 reads that carry one; none
@@ -422,7 +428,8 @@ class MultiFreqEstimator:
             motion = replace(motion, speed_mps=0.0, speed_sigma_mps=0.0)
             if not was_still:
                 start = self.stillness.streak_started_s if phases_still else read.time_s - DOPPLER_STILL_S
-                start = start or read.time_s
+                if start is None:
+                    start = read.time_s
                 self.tracker = None
                 self.static.reset()
                 for earlier in list(self._recent)[:-1]:

@@ -42,7 +42,7 @@ N_STATE = kernels.N_STATE  # u, v, a, phi0, e, b, tau
 AMBIGUOUS_MIXTURE_SIGMA_M = 1.0
 
 
-def doppler_to_radial_mps(doppler_hz, frequency_hz: float):
+def doppler_to_radial_mps(doppler_hz, frequency_hz: float | np.ndarray):
     """Radial speed (positive: receding) from the reader's Doppler, f_D = -2 v_r f / c."""
     return -np.asarray(doppler_hz, dtype=float) * C / (2 * frequency_hz)
 
