@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -461,28 +461,26 @@ class PhaseTracker:
         # A bank that disagrees with what it was told is not to be trusted, however sure it is of
         # itself: a best hypothesis far off the injected speed (an uncalibrated offset slope or a
         # wrong geometry pulls it there), or a range beyond where the antenna reads at all.
-        if (speed is not None and abs(result.speed_mps - speed[0]) > 5.0 * speed[1] + 1.0) or (
+        # (The result is this read's own, so the flag is set in place: a dataclass copy per test
+        # cost ~60 us a read.)
+        doubted = (speed is not None and abs(result.speed_mps - speed[0]) > 5.0 * speed[1] + 1.0) or (
             result.range_m > self.range_limits[1]
-        ):
-            result = replace(result, ambiguous=True)
+        )
         blind = self._phase_only and not self._heard_doppler
-        if sum(self._misfits) > (p.fit_outliers_blind if blind else p.fit_outliers):
-            result = replace(result, ambiguous=True)
-        if blind and result.speed_mps < p.blind_min_speed_mps:
-            result = replace(result, ambiguous=True)
+        doubted |= sum(self._misfits) > (p.fit_outliers_blind if blind else p.fit_outliers)
+        doubted |= blind and result.speed_mps < p.blind_min_speed_mps
+        result.ambiguous = result.ambiguous or doubted  # the jump test below sees the flag
         if self._jumped(t, result):
             self._resettle_until = (t + p.jump_settle_s, self.reads + p.jump_settle_reads)
-        if t < self._resettle_until[0] or self.reads < self._resettle_until[1]:
-            result = replace(result, ambiguous=True)
+        doubted = result.ambiguous or t < self._resettle_until[0] or self.reads < self._resettle_until[1]
         # (after the jump test, which must see the bank's own lock: a rival lobe's wait hides none)
         if result.rival_spread_m > p.lobe_rival_m:
             self._lobe_rival_hop = self._hops
-        if not self._phase_only and self._lobe_rival_hop == self._hops:
-            result = replace(result, ambiguous=True)
+        doubted |= not self._phase_only and self._lobe_rival_hop == self._hops
         # Ambiguity with hysteresis: a bank whose rivals agree for one read after a long ambiguous
         # spell (weak far-out phases, a slow pass) has not settled; it must stay settled for
         # ``settle_s`` and ``settle_reads`` before an estimate may be ok.
-        if result.ambiguous:
+        if doubted:
             self._settled_since = None
         elif self._settled_since is None:
             self._settled_since = (t, self.reads, self._hops)
@@ -491,7 +489,8 @@ class PhaseTracker:
             and self.reads - self._settled_since[1] >= p.settle_reads
             and (not self._phase_only or self._hops - self._settled_since[2] >= p.settle_hops_phase_only)
         )
-        return result if settled else replace(result, ambiguous=True)
+        result.ambiguous = result.ambiguous or not settled
+        return result
 
     def best_ground(self) -> GroundPath | None:
         """The ground (with its tag height) of the best hypothesis' geometry; None in free space."""
@@ -504,18 +503,17 @@ class PhaseTracker:
         """Whether this read falls beyond 3 sigma of the best hypothesis' predicted phase (before
         the read updates it). A read whose predicted phase is too loose to unwrap tests nothing."""
         assert self.x is not None and self.P is not None and self.ll is not None
-        best = int(np.argmax(self.ll))
-        u = float(self.x[best, 0])
-        r = math.hypot(u, float(d[best]))
-        h = np.zeros(self.x.shape[1])
-        h[0], h[3], h[4] = -k_f * u / max(r, 1e-3), 1.0, 1.0
-        spread = float(h @ self.P[best] @ h)
-        if spread > float(self.params.max_predicted_phase_sigma_rad) ** 2:
-            misfit = False
-        else:
-            predicted = -k_f * r + self.x[best, 3] + self.x[best, 4] + offset[best]
-            innovation = (psi - predicted + math.pi) % TWO_PI - math.pi
-            misfit = innovation * innovation > 9.0 * (spread + r_var)
+        misfit = kernels.predicted_misfit(
+            self.x,
+            self.P,
+            d,
+            offset,
+            int(np.argmax(self.ll)),
+            float(k_f),
+            float(psi),
+            float(r_var),
+            float(self.params.max_predicted_phase_sigma_rad) ** 2,
+        )
         self._misfits.append(misfit)
         if len(self._misfits) > self.params.fit_window:
             self._misfits.popleft()
@@ -616,17 +614,16 @@ class PhaseTracker:
         u, v = float(x[best, 0]), float(x[best, 1])
         lane_index = int(self._geometry_lane[lane[best]])
         r_best = math.hypot(u, float(self._lane_offsets[lane[best]]))
-        # rivals: hypotheses within 3 log-likelihood units of the best
-        r, mixture_var, _, spread = kernels.bank_summary(x, P, ll, lane, self._lane_offsets, best, 3.0)
+        # rivals: hypotheses within 3 log-likelihood units of the best; u's posterior mean and spread
+        r, mixture_var, lane_probability, spread, along_mean, along_var = kernels.bank_summary(
+            x, P, ll, lane, self._lane_offsets, self._geometry_lane, best, 3.0
+        )
         ground = self.geometries[int(lane[best])].ground
         # a calibrated ground is known only roughly: a share of its reach at this range, as the
         # stopped-tag solver counts it (the phases of a pass average it only partly)
         ground_sigma = 0.0 if ground is None else self.params.ground_range_error * ground.range_bias_bound(r_best)
-        sigma = math.sqrt(mixture_var + self._systematic_floor() ** 2 + ground_sigma**2)
-        weights = np.exp(ll - ll[best])
-        lane_probability = min(float(weights[self._geometry_lane[lane] == lane_index].sum() / weights.sum()), 1.0)
-        along_mean = float(np.average(x[:, 0], weights=weights))
-        along_var = float(np.average(P[:, 0, 0] + np.square(x[:, 0] - along_mean), weights=weights))
+        floor = self._systematic_floor()
+        sigma = math.sqrt(mixture_var + floor**2 + ground_sigma**2)
         sign = -1.0 if self.approaching else 1.0
         return TrackerResult(
             range_m=r,
@@ -639,7 +636,7 @@ class PhaseTracker:
             hypotheses=int(x.shape[0]),
             offset_m=float(self._lane_offsets[lane[best]]),
             along_mean_m=along_mean,
-            along_sigma_m=math.sqrt(along_var + self._systematic_floor() ** 2 + ground_sigma**2),
+            along_sigma_m=math.sqrt(along_var + floor**2 + ground_sigma**2),
             # rivals near the best that disagree, or much of the posterior far from it (a lock
             # whose mixture spans more than a metre is a lobe winning by luck among many)
             ambiguous=spread > 0.5 or mixture_var > AMBIGUOUS_MIXTURE_SIGMA_M**2,

@@ -271,16 +271,19 @@ def prune_rows(
 
 
 @njit(cache=True)
-def bank_summary(x, P, ll, lane, lane_offsets, best: int, rival_log_likelihood: float):
+def bank_summary(x, P, ll, lane, lane_offsets, geometry_lane, best: int, rival_log_likelihood: float):
     """What an estimate reports of the whole bank, in one pass: the posterior-mean range over
     the hypotheses (weights exp(ll - ll[best])), the mixture's range variance (each one's own,
     (u / r)^2 var(u), plus its distance from the mean), the posterior weight of the best
-    hypothesis' lane, and how far in range the rivals within ``rival_log_likelihood`` of the
-    best lie from it."""
+    hypothesis' lane (``geometry_lane`` maps a hypothesis' geometry to its lane), how far in
+    range the rivals within ``rival_log_likelihood`` of the best lie from it, and the posterior
+    mean of u with the mixture's variance of it."""
     n = x.shape[0]
     r_best = math.sqrt(x[best, 0] ** 2 + lane_offsets[lane[best]] ** 2)
+    best_lane = geometry_lane[lane[best]]
     total = 0.0
     mean = 0.0
+    along = 0.0
     same_lane = 0.0
     spread = 0.0
     ranges = np.empty(n)
@@ -291,16 +294,42 @@ def bank_summary(x, P, ll, lane, lane_offsets, best: int, rival_log_likelihood: 
         ranges[i], weights[i] = r, w
         total += w
         mean += w * r
-        if lane[i] == lane[best]:
+        along += w * x[i, 0]
+        if geometry_lane[lane[i]] == best_lane:
             same_lane += w
         if ll[i] > ll[best] - rival_log_likelihood:
             spread = max(spread, abs(r - r_best))
     mean /= total
+    along /= total
     variance = 0.0
+    along_variance = 0.0
     for i in range(n):
         ratio = x[i, 0] / max(ranges[i], 1e-3)
         variance += weights[i] * (P[i, 0, 0] * ratio * ratio + (ranges[i] - mean) ** 2)
-    return mean, variance / total, same_lane / total, spread
+        along_variance += weights[i] * (P[i, 0, 0] + (x[i, 0] - along) ** 2)
+    return mean, variance / total, min(same_lane / total, 1.0), spread, along, along_variance / total
+
+
+@njit(cache=True)
+def predicted_misfit(x, P, d, offset, best: int, k_f: float, psi: float, r_var: float, max_spread: float) -> bool:
+    """Whether a read's doubled phase ``psi`` falls beyond 3 sigma of the best hypothesis'
+    prediction (before the read updates it); a prediction looser than ``max_spread`` (variance)
+    cannot be unwrapped and tests nothing."""
+    u = x[best, 0]
+    r = math.sqrt(u * u + d[best] ** 2)
+    h0 = -k_f * u / max(r, 1e-3)
+    # h = (h0, 0, 0, 1, 1, 0, ...): the phase's dependence on u, phi0 and the channel offset
+    Pb = P[best]
+    spread = (
+        h0 * (h0 * Pb[0, 0] + Pb[0, 3] + Pb[0, 4])
+        + (h0 * Pb[3, 0] + Pb[3, 3] + Pb[3, 4])
+        + (h0 * Pb[4, 0] + Pb[4, 3] + Pb[4, 4])
+    )
+    if spread > max_spread:
+        return False
+    predicted = -k_f * r + x[best, 3] + x[best, 4] + offset[best]
+    innovation = (psi - predicted + math.pi) % (2.0 * math.pi) - math.pi
+    return innovation * innovation > 9.0 * (spread + r_var)
 
 
 def warm_up() -> None:
@@ -318,5 +347,6 @@ def warm_up() -> None:
     predict_and_report(x, P, ll, 0.03, -1.0, 8.0, True, 5.0, 0.04, 0.01, True, 0.01, 0.02)
     phase_read(x, P, ll, d, np.zeros(n), 150.0, 1.0, 0.04, 1.0, 0.02, True, -60.0, -16.0, 12.0, True, -1.0, -4.0, 0.25)
     prune_rows(x, ll, lane, offsets, lane, 25.0, 1.0, 70.0, 50.0, 4000, 0.03, 0.03, 30.0)
-    bank_summary(x, P, ll, lane, offsets, 0, 3.0)
+    bank_summary(x, P, ll, lane, offsets, lane, 0, 3.0)
+    predicted_misfit(x, P, d, np.zeros(n), 0, 150.0, 1.0, 0.04, 1.0)
     ground_kernels.warm_up()  # the two-ray terms of the bank's hypotheses and the stopped-tag solver
