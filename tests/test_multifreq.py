@@ -478,3 +478,52 @@ def test_a_far_stopped_tag_with_no_speed_is_never_ranged_ok_as_if_crawling_past(
         if RangeQuality.OK in e.quality and abs(e.range_m - distance_m) > max(0.5, 3 * e.sigma_m)
     ]
     assert not far_off, f"{len(far_off)} ok estimates far off, e.g. {far_off[:3]}"
+
+
+def test_the_trackers_shortcut_kernels_equal_the_general_forms():
+    """The phase read's sparse innovation variance, the bank's in-place compaction and the
+    compiled bank summary give what the general kernel and numpy give (they replaced them on the
+    per-read path for speed, not to change a number)."""
+    from rfidnav.services.ranging import tracker_kernels as kernels
+
+    rng = np.random.default_rng(3)
+    n = 40
+    A = rng.normal(size=(n, kernels.N_STATE, kernels.N_STATE))
+    P = np.ascontiguousarray(A @ A.transpose(0, 2, 1))
+    PH_general, PH_short = np.zeros(kernels.N_STATE), np.zeros(kernels.N_STATE)
+    for i in range(n):
+        h0 = float(rng.normal())
+        H = np.zeros(kernels.N_STATE)
+        H[0], H[3], H[4] = h0, 1.0, 1.0
+        general = kernels._innovation_variance(P, i, H, 0.04, PH_general)
+        assert kernels._phase_variance(P, i, h0, 0.04, PH_short) == general
+        assert np.array_equal(PH_short, PH_general)
+        H[:] = 0.0
+        H[0], H[1] = h0, 0.7
+        general = kernels._innovation_variance(P, i, H, 0.25, PH_general)
+        assert kernels._innovation_variance_2(P, i, 0, h0, 1, 0.7, 0.25, PH_short) == general
+        assert np.array_equal(PH_short, PH_general)
+
+    x = rng.normal(size=(n, kernels.N_STATE)) * 10.0
+    ll = rng.normal(size=n)
+    lane = rng.integers(0, 3, size=n).astype(np.int64)
+    offsets = np.array([2.0, 5.5, 9.0])
+    geometry_lane = np.array([0, 0, 1], dtype=np.int64)
+    best = int(np.argmax(ll))
+    mean, variance, lane_probability, spread, along, along_variance = kernels.bank_summary(
+        x, P, ll, lane, offsets, geometry_lane, best, 3.0
+    )
+    w = np.exp(ll - ll[best])
+    r = np.hypot(x[:, 0], offsets[lane])
+    assert mean == pytest.approx(np.average(r, weights=w), rel=1e-12)
+    assert along == pytest.approx(np.average(x[:, 0], weights=w), rel=1e-12)
+    assert along_variance == pytest.approx(np.average(P[:, 0, 0] + (x[:, 0] - along) ** 2, weights=w), rel=1e-12)
+    same = geometry_lane[lane] == geometry_lane[lane[best]]
+    assert lane_probability == pytest.approx(w[same].sum() / w.sum(), rel=1e-12)
+
+    rows = np.sort(rng.choice(n, size=17, replace=False)).astype(np.int64)
+    expected = (x[rows].copy(), P[rows].copy(), lane[rows].copy(), ll[rows].copy())
+    count = kernels.keep_rows(x, P, lane, ll, rows)
+    assert count == rows.size
+    for kept, want in zip((x[:count], P[:count], lane[:count], ll[:count]), expected):
+        assert np.array_equal(kept, want)

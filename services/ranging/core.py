@@ -75,6 +75,9 @@ class RangingCore(CoreBase):
     _vehicle_of: dict[str, str] = field(default_factory=dict, init=False)
     # (rsu, antenna) -> (that antenna, the site's prior for it): bounded by the site's antennas
     _geometry: dict[tuple[str, int], tuple[Antenna, MotionPrior]] = field(default_factory=dict, init=False)
+    # per tag: the speed report its last prior was made from, and that prior (a copy per read was
+    # ~10 us; a new report is a new object)
+    _speed_prior: dict[str, tuple[MotionPrior, _Velocity, MotionPrior]] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -163,9 +166,14 @@ class RangingCore(CoreBase):
         velocity = self._recent_velocity(epc, time_s)
         if velocity is None:
             return prior
-        return replace(
+        made = self._speed_prior.get(epc)
+        if made is not None and made[0] is prior and made[1] is velocity:
+            return made[2]
+        with_speed = replace(
             prior, speed_mps=velocity.speed_mps, speed_sigma_mps=velocity.sigma_mps, speed_time_s=velocity.time_s
         )
+        _remember(self._speed_prior, epc, (prior, velocity, with_speed), self.max_tags)
+        return with_speed
 
     def _site_prior(self, rsu_id: str, antenna: Antenna) -> MotionPrior:
         """What the site alone says of a tag's motion past this antenna (no speed)."""

@@ -359,8 +359,10 @@ class PhaseTracker:
         return self.x, self.P, self.lane, self.ll
 
     def _select(self, rows: np.ndarray) -> None:
+        """Keep only ``rows`` (ascending) of the bank: compacted in place, the leading slices kept."""
         x, P, lane, ll = self._bank()
-        self.x, self.P, self.lane, self.ll = x[rows], P[rows], lane[rows], ll[rows]
+        count = kernels.keep_rows(x, P, lane, ll, rows)
+        self.x, self.P, self.lane, self.ll = x[:count], P[:count], lane[:count], ll[:count]
 
     # -- public ----------------------------------------------------------------------------
     def update(

@@ -50,6 +50,24 @@ def _innovation_variance(P, i: int, H, r_var: float, PH) -> float:
 
 
 @njit(cache=True)
+def _innovation_variance_2(P, i: int, a: int, ha: float, b: int, hb: float, r_var: float, PH) -> float:
+    """``_innovation_variance`` for an H whose only non-zeros are H[a] = ha and H[b] = hb (a < b):
+    the same sums in the same order without the zero terms, so the same numbers, at a seventh of
+    the multiplications (the phase read's H is (h0, 0, 0, 1, 1, 0, 0): ``_phase_variance``)."""
+    for j in range(N_STATE):
+        PH[j] = P[i, j, a] * ha + P[i, j, b] * hb
+    return r_var + ha * PH[a] + hb * PH[b]
+
+
+@njit(cache=True)
+def _phase_variance(P, i: int, h0: float, r_var: float, PH) -> float:
+    """``_innovation_variance`` for the phase read's H = (h0, 0, 0, 1, 1, 0, 0), term for term."""
+    for j in range(N_STATE):
+        PH[j] = P[i, j, 0] * h0 + P[i, j, 3] + P[i, j, 4]
+    return r_var + h0 * PH[0] + PH[3] + PH[4]
+
+
+@njit(cache=True)
 def _apply_gain(x, P, i: int, PH, S: float, innovation: float) -> None:
     """x += G innovation, P -= G (P H^T)^T with the Kalman gain G = P H^T / S (G, not K: K is the
     doubled wavenumber everywhere in ranging)."""
@@ -146,22 +164,20 @@ def phase_read(
     """The read's phase (psi = -K f r + phi0 + e + offset), its RSSI (weak ranging evidence) and
     its Doppler (a coarse radial-speed measurement), for every hypothesis."""
     n = x.shape[0]
-    H = np.zeros(N_STATE)
     PH = np.zeros(N_STATE)
     for i in range(n):
         u = x[i, 0]
         r = math.sqrt(u * u + d[i] * d[i])
         predicted = -K_f * r + x[i, 3] + x[i, 4] + offset[i]
         innovation = (psi - predicted + math.pi) % TWO_PI - math.pi
-        H[:] = 0.0
-        H[0], H[3], H[4] = -K_f * u / max(r, 1e-3), 1.0, 1.0
-        S = _innovation_variance(P, i, H, r_var, PH)
+        h0 = -K_f * u / max(r, 1e-3)
+        S = _phase_variance(P, i, h0, r_var, PH)
         ll[i] += _log_read_likelihood(innovation, S, outlier_probability, True)
         if S - r_var > max_state_var:
             # No better than ~a radian of predicted phase: which turn the phase made is unknown,
             # so u and v learn nothing; phi0 re-anchors on this read and, as at spawn, inherits
             # u's uncertainty (phi0 = psi + K f r(u), d phi0 / du = gain).
-            gain = -H[0]
+            gain = -h0
             x[i, 3] += innovation
             for k in range(N_STATE):
                 PH[k] = gain * P[i, 0, k]
@@ -177,10 +193,8 @@ def phase_read(
         if has_doppler:
             u, v = x[i, 0], x[i, 1]
             rr = max(math.sqrt(u * u + d[i] * d[i]), 1e-3)
-            H[:] = 0.0
-            H[0], H[1] = sign * v * d[i] * d[i] / rr**3, sign * u / rr
             innovation = measured_radial - sign * v * u / rr
-            S = _innovation_variance(P, i, H, doppler_var, PH)
+            S = _innovation_variance_2(P, i, 0, sign * v * d[i] * d[i] / rr**3, 1, sign * u / rr, doppler_var, PH)
             ll[i] += _log_read_likelihood(innovation, S, outlier_probability, False)
             if innovation * innovation < 16.0 * S:
                 _apply_gain(x, P, i, PH, S, innovation)
@@ -271,6 +285,24 @@ def prune_rows(
 
 
 @njit(cache=True)
+def keep_rows(x, P, lane, ll, rows) -> int:
+    """Move the ``rows`` kept (ascending) to the front of the bank's arrays, in place, and return
+    how many: the caller keeps the leading slices. A fancy-indexed copy of x, P (n x 7 x 7), lane
+    and ll on every prune cost ~25-55 us a read."""
+    for k in range(rows.size):
+        row = rows[k]
+        if row == k:
+            continue
+        for j in range(N_STATE):
+            x[k, j] = x[row, j]
+            for m in range(N_STATE):
+                P[k, j, m] = P[row, j, m]
+        lane[k] = lane[row]
+        ll[k] = ll[row]
+    return rows.size
+
+
+@njit(cache=True)
 def bank_summary(x, P, ll, lane, lane_offsets, geometry_lane, best: int, rival_log_likelihood: float):
     """What an estimate reports of the whole bank, in one pass: the posterior-mean range over
     the hypotheses (weights exp(ll - ll[best])), the mixture's range variance (each one's own,
@@ -348,5 +380,6 @@ def warm_up() -> None:
     phase_read(x, P, ll, d, np.zeros(n), 150.0, 1.0, 0.04, 1.0, 0.02, True, -60.0, -16.0, 12.0, True, -1.0, -4.0, 0.25)
     prune_rows(x, ll, lane, offsets, lane, 25.0, 1.0, 70.0, 50.0, 4000, 0.03, 0.03, 30.0)
     bank_summary(x, P, ll, lane, offsets, lane, 0, 3.0)
+    keep_rows(x, P, lane.copy(), ll, np.arange(n))
     predicted_misfit(x, P, d, np.zeros(n), 0, 150.0, 1.0, 0.04, 1.0)
     ground_kernels.warm_up()  # the two-ray terms of the bank's hypotheses and the stopped-tag solver
