@@ -122,13 +122,30 @@ class LiveState:
             self.sim_time_s, self.sim_duration_s = float(s.get("time_s", 0.0)), float(s.get("duration_s", 0.0))
 
 
+def ephemeral_port_range() -> tuple[int, int]:
+    """The ports the kernel hands out for outgoing connections (Linux's ip_local_port_range;
+    the IANA range elsewhere)."""
+    try:
+        low, high = (int(x) for x in open("/proc/sys/net/ipv4/ip_local_port_range").read().split())
+        return low, high
+    except (OSError, ValueError):
+        return 49152, 65535
+
+
 def free_port_block(count: int, attempts: int = 50) -> int:
-    """A base port such that base .. base+count-1 are free on loopback now."""
+    """A base port such that base .. base+count-1 are free on loopback now, below the range the
+    kernel picks outgoing connections' ports from: a port that is free when checked is bound by
+    its service a moment later, and in between any connection may take an ephemeral port (the
+    simulator's LLRP emulator lost 127.0.0.1:56228 that way once in CI: "address already in
+    use", the secure demo test failed)."""
     import random
     import socket
 
+    ceiling = min(60000, ephemeral_port_range()[0]) - count
+    if ceiling <= 20000:  # an unusual kernel setting: the old range, and hope
+        ceiling = 60000 - count
     for _ in range(attempts):
-        base = random.randint(20000, 60000 - count)
+        base = random.randint(20000, ceiling)
         sockets = []
         try:
             for port in range(base, base + count):

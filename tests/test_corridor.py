@@ -223,3 +223,19 @@ def test_a_track_coasting_on_speed_reports_grows_as_unsure_as_the_speedometers_s
     driven_error = core.params.speed_scale_sigma * 25.0 * 10.0
     assert math.sqrt(ekf.P[0, 0]) >= 0.8 * driven_error
     assert math.sqrt(ekf.P[0, 0]) <= 2.0 * driven_error, "and no looser than that"
+
+
+def test_port_blocks_for_local_services_lie_below_the_kernels_ephemeral_ports():
+    """A block chosen free is bound by its service a moment later; an outgoing connection can
+    take an ephemeral port in between (an LLRP emulator lost its port that way in CI)."""
+    import socket
+
+    from rfidnav.launcher import ephemeral_port_range, free_port_block
+
+    low, _ = ephemeral_port_range()
+    for count in (1, 4) * 10:  # (before, two thirds of the draws fell in Linux's range)
+        base = free_port_block(count)
+        assert 20000 <= base and (low <= 20000 + count or base + count <= low)
+        for port in range(base, base + count):
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", port))
