@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import socket
 import time
 from pathlib import Path
 
@@ -45,9 +44,12 @@ def site(sim_profile):
 
 
 def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback port free now, below the kernel's ephemeral range (``launcher.free_port_block``):
+    a port from bind(0) is an ephemeral one, which any outgoing connection may take before the
+    test's router listens on it."""
+    from rfidnav.launcher import free_port_block
+
+    return free_port_block(1)
 
 
 @pytest.fixture
