@@ -126,7 +126,7 @@ def ephemeral_port_range() -> tuple[int, int]:
     """The ports the kernel hands out for outgoing connections (Linux's ip_local_port_range;
     the IANA range elsewhere)."""
     try:
-        low, high = (int(x) for x in open("/proc/sys/net/ipv4/ip_local_port_range").read().split())
+        low, high = (int(x) for x in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
         return low, high
     except (OSError, ValueError):
         return 49152, 65535

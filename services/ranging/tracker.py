@@ -474,15 +474,15 @@ class PhaseTracker:
         result.ambiguous = result.ambiguous or doubted  # the jump test below sees the flag
         if self._jumped(t, result):
             self._resettle_until = (t + p.jump_settle_s, self.reads + p.jump_settle_reads)
-        doubted = result.ambiguous or t < self._resettle_until[0] or self.reads < self._resettle_until[1]
+        unsettled = result.ambiguous or t < self._resettle_until[0] or self.reads < self._resettle_until[1]
         # (after the jump test, which must see the bank's own lock: a rival lobe's wait hides none)
         if result.rival_spread_m > p.lobe_rival_m:
             self._lobe_rival_hop = self._hops
-        doubted |= not self._phase_only and self._lobe_rival_hop == self._hops
+        unsettled |= not self._phase_only and self._lobe_rival_hop == self._hops
         # Ambiguity with hysteresis: a bank whose rivals agree for one read after a long ambiguous
         # spell (weak far-out phases, a slow pass) has not settled; it must stay settled for
         # ``settle_s`` and ``settle_reads`` before an estimate may be ok.
-        if doubted:
+        if unsettled:
             self._settled_since = None
         elif self._settled_since is None:
             self._settled_since = (t, self.reads, self._hops)

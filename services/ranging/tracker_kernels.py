@@ -68,6 +68,16 @@ def _phase_variance(P, i: int, h0: float, r_var: float, PH) -> float:
 
 
 @njit(cache=True)
+def _phase_innovation(x, i: int, d, offset, K_f: float, psi: float):
+    """Hypothesis i's predicted doubled phase against the read's ``psi``: (the innovation wrapped
+    to [-pi, pi], the phase's slope in u, h0 = -K f u / r); H = (h0, 0, 0, 1, 1, 0, 0)."""
+    u = x[i, 0]
+    r = math.sqrt(u * u + d[i] * d[i])
+    predicted = -K_f * r + x[i, 3] + x[i, 4] + offset[i]
+    return (psi - predicted + math.pi) % TWO_PI - math.pi, -K_f * u / max(r, 1e-3)
+
+
+@njit(cache=True)
 def _apply_gain(x, P, i: int, PH, S: float, innovation: float) -> None:
     """x += G innovation, P -= G (P H^T)^T with the Kalman gain G = P H^T / S (G, not K: K is the
     doubled wavenumber everywhere in ranging)."""
@@ -166,11 +176,8 @@ def phase_read(
     n = x.shape[0]
     PH = np.zeros(N_STATE)
     for i in range(n):
-        u = x[i, 0]
-        r = math.sqrt(u * u + d[i] * d[i])
-        predicted = -K_f * r + x[i, 3] + x[i, 4] + offset[i]
-        innovation = (psi - predicted + math.pi) % TWO_PI - math.pi
-        h0 = -K_f * u / max(r, 1e-3)
+        innovation, h0 = _phase_innovation(x, i, d, offset, K_f, psi)
+        r = math.sqrt(x[i, 0] * x[i, 0] + d[i] * d[i])
         S = _phase_variance(P, i, h0, r_var, PH)
         ll[i] += _log_read_likelihood(innovation, S, outlier_probability, True)
         if S - r_var > max_state_var:
@@ -347,20 +354,10 @@ def predicted_misfit(x, P, d, offset, best: int, k_f: float, psi: float, r_var: 
     """Whether a read's doubled phase ``psi`` falls beyond 3 sigma of the best hypothesis'
     prediction (before the read updates it); a prediction looser than ``max_spread`` (variance)
     cannot be unwrapped and tests nothing."""
-    u = x[best, 0]
-    r = math.sqrt(u * u + d[best] ** 2)
-    h0 = -k_f * u / max(r, 1e-3)
-    # h = (h0, 0, 0, 1, 1, 0, ...): the phase's dependence on u, phi0 and the channel offset
-    Pb = P[best]
-    spread = (
-        h0 * (h0 * Pb[0, 0] + Pb[0, 3] + Pb[0, 4])
-        + (h0 * Pb[3, 0] + Pb[3, 3] + Pb[3, 4])
-        + (h0 * Pb[4, 0] + Pb[4, 3] + Pb[4, 4])
-    )
+    innovation, h0 = _phase_innovation(x, best, d, offset, k_f, psi)
+    spread = _phase_variance(P, best, h0, 0.0, np.empty(N_STATE))  # H P H^T
     if spread > max_spread:
         return False
-    predicted = -k_f * r + x[best, 3] + x[best, 4] + offset[best]
-    innovation = (psi - predicted + math.pi) % (2.0 * math.pi) - math.pi
     return innovation * innovation > 9.0 * (spread + r_var)
 
 
