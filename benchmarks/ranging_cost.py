@@ -3,10 +3,11 @@
     python -m rfidnav.benchmarks.ranging_cost [--tags 50] [--repeat 5]
 
 Interleaves the reads of many tags (stopped tags from the static scenario, moving tags from
-30 m/s passes, each tag with its own EPC) into one stream and times the ranging core alone
-(no zenoh), for the multifreq method and the thesis baseline in the same process. The tracker
-kernels are loaded before timing, as the service does at start (numba: ~0.3 s, or a compile of
-~10 s on a fresh install).
+30 m/s passes with and without velocity reports, each tag with its own EPC) into one stream and
+times the ranging core alone (no zenoh), for the multifreq method and the thesis baseline in the
+same process. Without velocity reports each pass starts with the phase-only acquisition search.
+The tracker kernels are loaded before timing, as the service does at start (numba: ~0.3 s, or a
+compile of ~10 s on a fresh install).
 """
 
 from __future__ import annotations
@@ -83,6 +84,10 @@ def main() -> None:
     cases = {
         "stopped tags": [static_recording(site, d, seed, duration_s=10.0) for seed, d in enumerate((8, 15, 25, 35))],
         "moving tags (30 m/s passes)": [moving_recording(site, 30.0, seed) for seed in range(4)],
+        # no velocity reports: each pass starts with the phase-only acquisition search
+        "moving tags, phase only (30 m/s, no velocity)": [
+            moving_recording(site, 30.0, seed, inject_velocity=False) for seed in range(4)
+        ],
     }
     print("| tags in view | method | reads/s on one core (best of runs) | median | estimates/s per tag |")
     print("| --- | --- | --- | --- | --- |")

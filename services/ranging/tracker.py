@@ -129,6 +129,33 @@ class TrackerParams:
     ground_range_error: float = 0.3  # see MultiFreqParams.ground_range_error
 
 
+# Phase only, the speeds each place of the spawn tries: this many per place, at least this far apart
+# in radial speed (the dwell's coherence has side lobes of nearly equal height), found on a grid
+# of this step in radial speed (a quarter of the ~1 m/s peak width of a 0.1 s dwell)
+ACQUISITION_PEAKS = 4
+ACQUISITION_SEPARATION_MPS = 0.6
+ACQUISITION_RADIAL_STEP_MPS = 0.4
+# ... and where the radial speed's turn through the dwell could bend its phase by more than this,
+# a search along the place's own track rather than the shared constant-radial-speed periodogram
+ACQUISITION_CHIRP_LIMIT_RAD = 1.0
+
+
+@dataclass(frozen=True)
+class AcquisitionDwell:
+    """The first dwell's reads, from which a phase-only bank takes its speeds: times after the
+    first read, doubled phases, their weights (1 / variance), the reader's Doppler as radial
+    speed (positive receding) with its variance (0: not reported), the weighted middle time, and
+    the radial speeds (|m/s|, best first) its shared constant-radial-speed periodogram peaks at."""
+
+    times_s: np.ndarray
+    psis: np.ndarray
+    weights: np.ndarray
+    radial_doppler_mps: np.ndarray
+    doppler_var: float
+    middle_s: float
+    shared_radial_mps: np.ndarray
+
+
 @dataclass(frozen=True)
 class Geometry:
     """One explanation of where the tag passes: its lane, its height (hence its closest-approach
@@ -251,8 +278,7 @@ class PhaseTracker:
         f: float,
         psi: float,
         speed: tuple[float, float] | None,
-        radial_candidates: list[float] | None = None,
-        radial_time_s: float = 0.0,
+        dwell: AcquisitionDwell | None = None,
     ) -> None:
         p = self.params
         self._misfits.clear()  # a new bank: the old best's fit says nothing of it
@@ -268,27 +294,39 @@ class PhaseTracker:
         u = np.concatenate(us)
         lane = np.concatenate(lanes).astype(np.int64)
         d = self._lane_offsets[lane]
+        sign = -1.0 if self.approaching else 1.0
         if speed is not None:
             v = np.full(u.size, max(speed[0], 0.0))
             speed_var = speed[1] ** 2
             bias_var = np.full(u.size, self._speed_bias_var(speed))
         else:
-            # phase only: the radial speeds the first dwell's phases cohere at, turned into road
-            # speed through each hypothesis' geometry (v = |v_r| r / |u|) where the tag was at
-            # the middle of those reads (``radial_time_s`` after this one). Near the antenna the
-            # radial speed turns fast (v^2 d^2 / r^3: 80 m/s^2 at 30 m/s, 5 m past a 4 m high
-            # antenna), so taken at the first read the true lane's road speed came out 6 m/s
-            # slow, its hypotheses lost to the other lane's, and that lane was tracked 3 m off.
-            candidates = np.abs(np.asarray(radial_candidates or [10.0]))
-            u, lane, d = (np.repeat(x, candidates.size) for x in (u, lane, d))
-            radial = np.tile(candidates, u.size // candidates.size)
-            sign = -1.0 if self.approaching else 1.0
-            u_mid = u
-            for _ in range(5):  # fixed point of v = |v_r| r(u_mid) / |u_mid|, u_mid = u + sign v t
-                road_per_radial = np.hypot(u_mid, d) / np.maximum(np.abs(u_mid), 0.5)
-                v = radial * road_per_radial
-                u_mid = u + sign * np.minimum(v, p.max_speed_mps) * radial_time_s
-            # the periodogram's radial speed is known to ~its peak width, and the road speed that
+            # phase only: the road speeds at which the first dwell's phases cohere along each
+            # place's own track (``kernels.acquisition_speeds``), a few per place
+            assert dwell is not None
+            candidates = np.zeros((u.size, ACQUISITION_PEAKS))
+            kernels.acquisition_speeds(
+                np.ascontiguousarray(u),
+                np.ascontiguousarray(d),
+                sign,
+                dwell.times_s,
+                dwell.psis,
+                dwell.weights,
+                float(K * f),
+                dwell.radial_doppler_mps,
+                dwell.doppler_var,
+                dwell.middle_s,
+                float(p.max_speed_mps),
+                ACQUISITION_RADIAL_STEP_MPS,
+                ACQUISITION_SEPARATION_MPS,
+                dwell.shared_radial_mps,
+                ACQUISITION_CHIRP_LIMIT_RAD,
+                candidates,
+            )
+            u, lane, d = (np.repeat(x, ACQUISITION_PEAKS) for x in (u, lane, d))
+            v = candidates.reshape(-1)
+            u_mid = u + sign * v * dwell.middle_s
+            road_per_radial = np.hypot(u_mid, d) / np.maximum(np.abs(u_mid), 0.5)
+            # the dwell's radial speed is known to ~its peak width, and the road speed that
             # it implies to that times r / |u| (near the antenna, where r >> |u|, far worse)
             speed_var = 0.15**2 + (p.acquisition_radial_sigma_mps * road_per_radial) ** 2
             bias_var = (p.speed_scale_sigma * v) ** 2  # for injected speed that may arrive later
@@ -553,40 +591,63 @@ class PhaseTracker:
     def _acquire(
         self, t: float, f: float, phase_rad: float, sigma: float, rssi_dbm: float | None, doppler_hz: float | None
     ) -> TrackerResult | None:
-        """Phase only: wait for a few reads on one channel, find the radial speeds they cohere at
-        (a periodogram over the random read times, plus the reader's Doppler of those reads when
-        it reports one), then spawn and replay them."""
+        """Phase only: wait for a few reads on one channel, spawn a bank whose speeds are those
+        the reads cohere at (plus the reader's Doppler of those reads when it reports one; see
+        ``kernels.acquisition_speeds``), then replay the reads through it."""
         if self._pending and abs(self._pending[0][1] - f) > 1.0:
             self._pending = []
         self._pending.append((t, f, phase_rad, sigma, rssi_dbm, doppler_hz))
         if len(self._pending) < 5 or t - self._pending[0][0] < 0.08:
             return None
         times = np.array([x[0] for x in self._pending]) - self._pending[0][0]
-        psis = (2.0 * np.array([x[2] for x in self._pending])) % TWO_PI
         weights = 1.0 / np.square([2 * x[3] for x in self._pending])
-        grid = np.arange(0.0, self.params.max_speed_mps, 0.05) * (-1.0 if self.approaching else 1.0)
-        # |sum w e^{j theta}| is the phase log-likelihood profiled over the unknown offset, so the
-        # Doppler reads' Gaussian log-likelihood adds to it directly. The periodogram alone, over
-        # 0.1 s, resolves radial speed only to ~1 m/s and has side lobes of nearly equal height.
-        log_like = np.abs((weights * np.exp(1j * (psis[None, :] + K * f * grid[:, None] * times[None, :]))).sum(axis=1))
-        dopplers = np.array([x[5] for x in self._pending if x[5] is not None], dtype=float)
-        if dopplers.size and self.params.doppler_sigma_hz > 0:
-            measured = doppler_to_radial_mps(dopplers, f)
-            sigma_radial = abs(float(doppler_to_radial_mps(self.params.doppler_sigma_hz, f)))
-            log_like = log_like - 0.5 * np.sum(np.square(grid[:, None] - measured[None, :]), axis=1) / sigma_radial**2
-        peaks: list[float] = []
-        for i in np.argsort(-log_like):
-            if all(abs(grid[i] - q) > 0.6 for q in peaks):
-                peaks.append(float(grid[i]))
-            if len(peaks) == 4:
-                break
+        dopplers = [x[5] for x in self._pending]
+        heard = self.params.doppler_sigma_hz > 0 and all(x is not None for x in dopplers)
+        psis = (2.0 * np.array([x[2] for x in self._pending])) % TWO_PI
+        radial_doppler = doppler_to_radial_mps(np.array([x or 0.0 for x in dopplers], dtype=float), f)
+        doppler_var = float(doppler_to_radial_mps(self.params.doppler_sigma_hz, f)) ** 2 if heard else 0.0
+        dwell = AcquisitionDwell(
+            times_s=np.ascontiguousarray(times, dtype=np.float64),
+            psis=np.ascontiguousarray(psis, dtype=np.float64),
+            weights=np.ascontiguousarray(weights, dtype=np.float64),
+            radial_doppler_mps=np.ascontiguousarray(radial_doppler, dtype=np.float64),
+            doppler_var=doppler_var,
+            middle_s=float(np.average(times, weights=weights)),
+            shared_radial_mps=self._shared_radial_peaks(times, psis, weights, f, radial_doppler, doppler_var),
+        )
         pending, self._pending = self._pending, []
         t0, f0, phase0, _, _, _ = pending[0]
-        self._spawn(t0, f0, (2.0 * phase0) % TWO_PI, None, peaks, float(np.average(times, weights=weights)))
+        self._spawn(t0, f0, (2.0 * phase0) % TWO_PI, None, dwell)
         result = None
         for tn, fn, phn, sn, rssi, doppler in pending[1:]:
             result = self.update(tn, fn, phn, sn, None, rssi_dbm=rssi, doppler_hz=doppler)
         return result
+
+    def _shared_radial_peaks(
+        self,
+        times: np.ndarray,
+        psis: np.ndarray,
+        weights: np.ndarray,
+        f: float,
+        radial_doppler: np.ndarray,
+        doppler_var: float,
+    ) -> np.ndarray:
+        """The radial speeds (|m/s|, best first, ``ACQUISITION_SEPARATION_MPS`` apart) at which
+        the dwell coheres if its radial speed is constant: |sum w e^{j theta}| is the phase
+        log-likelihood profiled over the unknown offset, so the Doppler reads' Gaussian
+        log-likelihood adds to it directly. Over 0.1 s it resolves radial speed only to ~1 m/s
+        and has side lobes of nearly equal height, hence several peaks."""
+        grid = np.arange(0.0, self.params.max_speed_mps, 0.05) * (-1.0 if self.approaching else 1.0)
+        log_like = np.abs((weights * np.exp(1j * (psis[None, :] + K * f * grid[:, None] * times[None, :]))).sum(axis=1))
+        if doppler_var > 0:
+            log_like = log_like - 0.5 * np.sum(np.square(grid[:, None] - radial_doppler[None, :]), axis=1) / doppler_var
+        peaks: list[float] = []
+        for i in np.argsort(-log_like):
+            if all(abs(abs(grid[i]) - q) > ACQUISITION_SEPARATION_MPS for q in peaks):
+                peaks.append(abs(float(grid[i])))
+            if len(peaks) == ACQUISITION_PEAKS:
+                break
+        return np.array(peaks, dtype=np.float64)
 
     def _systematic_floor(self) -> float:
         """The filter's covariance knows only the phase noise; per-channel offsets, an uncalibrated

@@ -361,6 +361,117 @@ def predicted_misfit(x, P, d, offset, best: int, k_f: float, psi: float, r_var: 
     return innovation * innovation > 9.0 * (spread + r_var)
 
 
+@njit(cache=True)
+def _acquisition_score(
+    u: float, d: float, v: float, sign: float, times, psis, weights, k_f: float, radial_doppler, doppler_var: float
+) -> float:
+    """How well one place (u, d) and road speed v explain the first dwell's reads: the phase
+    coherence |sum w exp(j(psi + K f r(t)))| along the exact track r(t) = |(u + sign v t, d)|
+    (the phase log-likelihood profiled over the unknown offset), less the reader's Doppler misfit
+    of the same track when the reads carry it (``doppler_var`` > 0)."""
+    re = 0.0
+    im = 0.0
+    misfit = 0.0
+    for i in range(times.size):
+        along = u + sign * v * times[i]
+        r = math.sqrt(along * along + d * d)
+        theta = psis[i] + k_f * r
+        re += weights[i] * math.cos(theta)
+        im += weights[i] * math.sin(theta)
+        if doppler_var > 0.0:
+            rate = sign * v * along / max(r, 1e-3)
+            misfit += (rate - radial_doppler[i]) ** 2
+    score = math.sqrt(re * re + im * im)
+    if doppler_var > 0.0:
+        score -= 0.5 * misfit / doppler_var
+    return score
+
+
+@njit(cache=True)
+def acquisition_speeds(
+    u,
+    d,
+    sign: float,
+    times,
+    psis,
+    weights,
+    k_f: float,
+    radial_doppler,
+    doppler_var: float,
+    t_mid: float,
+    max_speed: float,
+    radial_step: float,
+    separation: float,
+    shared_radial,
+    chirp_limit_rad: float,
+    out,
+) -> None:
+    """For each place (u[h], d[h]) at the first read, the road speeds (``out[h]``, best first)
+    at which the dwell's reads cohere along that place's own track, at least ``separation`` apart
+    in radial speed at ``t_mid``.
+
+    The shared periodogram over radial speed (its peaks ``shared_radial``, |m/s|) assumes the
+    radial speed constant through the dwell; within a few metres of closest approach it turns by
+    v^2 d^2 / r^3 (90 m/s^2 at 27 m/s, 6.9 m from a 6.5 m high antenna), the true radial speed
+    does not cohere, and every speed spawned at the true place was wrong. So where the turn
+    could bend the dwell's phase by more than ``chirp_limit_rad`` (at ``max_speed``), the place
+    searches its own exact track: on a grid of ``radial_step`` in radial speed (a quarter of the
+    peak width suffices), each peak refined by a parabola through its neighbours.
+    Elsewhere (most places, and the costly ones: far away a radial step is a road step) the
+    shared peaks are turned into road speed through the place's geometry at ``t_mid``."""
+    n_peaks = out.shape[1]
+    span = times[times.size - 1] - times[0]
+    for h in range(u.size):
+        r0 = math.sqrt(u[h] * u[h] + d[h] * d[h])
+        turn = max_speed * max_speed * d[h] * d[h] / max(r0 * r0 * r0, 1e-6)
+        if k_f * turn * span * span / 8.0 <= chirp_limit_rad:
+            for peak in range(n_peaks):
+                radial = shared_radial[min(peak, shared_radial.size - 1)]
+                u_mid = u[h]
+                v = 0.0
+                for _ in range(5):  # fixed point of v = |v_r| r(u_mid) / |u_mid|, u_mid = u + sign v t
+                    v = radial * math.sqrt(u_mid * u_mid + d[h] * d[h]) / max(abs(u_mid), 0.5)
+                    u_mid = u[h] + sign * min(v, max_speed) * t_mid
+                out[h, peak] = v
+            continue
+        # the grid in road speed: radial_step of radial speed at the middle of the dwell
+        stretch = math.sqrt(u[h] * u[h] + d[h] * d[h]) / max(abs(u[h]), 0.5)
+        step = min(radial_step * stretch, 1.0)
+        count = int(max_speed / step) + 1
+        scores = np.empty(count)
+        radial = np.empty(count)
+        for k in range(count):
+            v = k * step
+            scores[k] = _acquisition_score(u[h], d[h], v, sign, times, psis, weights, k_f, radial_doppler, doppler_var)
+            along = u[h] + sign * v * t_mid
+            radial[k] = sign * v * along / max(math.sqrt(along * along + d[h] * d[h]), 1e-3)
+        for peak in range(n_peaks):
+            best = -1
+            for k in range(count):
+                if best >= 0 and scores[k] <= scores[best]:
+                    continue
+                free = True
+                for q in range(peak):
+                    along = u[h] + sign * out[h, q] * t_mid
+                    taken = sign * out[h, q] * along / max(math.sqrt(along * along + d[h] * d[h]), 1e-3)
+                    if abs(radial[k] - taken) < separation:
+                        free = False
+                        break
+                if free:
+                    best = k
+            if best < 0:  # fewer distinct peaks than asked: repeat the best
+                out[h, peak] = out[h, 0]
+                continue
+            # refined by the parabola through the peak and its neighbours, kept within half a
+            # step of it: a wider move would walk a side lobe's peak up the main lobe's flank
+            offset = 0.0
+            if 0 < best < count - 1:
+                curvature = scores[best - 1] - 2.0 * scores[best] + scores[best + 1]
+                if curvature < 0.0:
+                    offset = min(max(0.5 * (scores[best - 1] - scores[best + 1]) / curvature, -0.5), 0.5)
+            out[h, peak] = min((best + offset) * step, max_speed)
+
+
 def warm_up() -> None:
     """Run every kernel once on a tiny bank, with the argument types the tracker passes: numba
     compiles on first call (~10 s on a fresh install, then loads its cache in well under a
@@ -379,4 +490,10 @@ def warm_up() -> None:
     bank_summary(x, P, ll, lane, offsets, lane, 0, 3.0)
     keep_rows(x, P, lane.copy(), ll, np.arange(n))
     predicted_misfit(x, P, d, np.zeros(n), 0, 150.0, 1.0, 0.04, 1.0)
+    speeds = np.zeros((n, 2))
+    dwell = np.linspace(0.0, 0.1, 5)
+    acquisition_speeds(
+        x[:, 0].copy(), d, 1.0, dwell, np.zeros(5), np.ones(5), 150.0, np.zeros(5), 0.0, 0.05, 45.0, 0.4, 0.6,
+        np.array([10.0, 20.0]), 0.3, speeds,
+    )  # fmt: skip
     ground_kernels.warm_up()  # the two-ray terms of the bank's hypotheses and the stopped-tag solver
