@@ -647,7 +647,7 @@ class PhaseTracker:
                 peaks.append(abs(float(grid[i])))
             if len(peaks) == ACQUISITION_PEAKS:
                 break
-        return np.array(peaks, dtype=np.float64)
+        return np.array(peaks or [0.0], dtype=np.float64)  # (none only if max_speed_mps is 0)
 
     def _systematic_floor(self) -> float:
         """The filter's covariance knows only the phase noise; per-channel offsets, an uncalibrated

@@ -412,8 +412,8 @@ def acquisition_speeds(
 
     The shared periodogram over radial speed (its peaks ``shared_radial``, |m/s|) assumes the
     radial speed constant through the dwell; within a few metres of closest approach it turns by
-    v^2 d^2 / r^3 (90 m/s^2 at 27 m/s, 6.9 m from a 6.5 m high antenna), the true radial speed
-    does not cohere, and every speed spawned at the true place was wrong. So where the turn
+    v^2 d^2 / r^3 (~100 m/s^2 at 27 m/s, 1.5 m past a closest approach of 5.8 m), the true radial
+    speed does not cohere, and every speed spawned at the true place was wrong. So where the turn
     could bend the dwell's phase by more than ``chirp_limit_rad`` (at ``max_speed``), the place
     searches its own exact track: on a grid of ``radial_step`` in radial speed (a quarter of the
     peak width suffices), each peak refined by a parabola through its neighbours.
