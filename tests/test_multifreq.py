@@ -527,3 +527,41 @@ def test_the_trackers_shortcut_kernels_equal_the_general_forms():
     assert count == rows.size
     for kept, want in zip((x[:count], P[:count], lane[:count], ll[:count]), expected):
         assert np.array_equal(kept, want)
+
+
+def _doppler_judgements(radial_mps, seconds: float, seed: int) -> list[tuple[float, bool]]:
+    """(time, still by Doppler) at every read of a tag read 20 times a second on the FCC hops,
+    its reader's Doppler that of ``radial_mps(t)`` with 2 Hz of noise, no speed reported: as
+    ``MultiFreqEstimator.estimate`` judges it (its phases left out: too weak to cohere)."""
+    from rfidnav.services.ranging.multifreq import MultiFreqEstimator
+    from rfidnav.services.ranging.ranger import PhaseRead
+
+    rng = np.random.default_rng(seed)
+    estimator = MultiFreqEstimator()
+    out, t = [], 0.0
+    while t < seconds:
+        t += rng.exponential(1 / 20)
+        f = FCC_HOP_TABLE_HZ[int(t / 0.2) * 7 % len(FCC_HOP_TABLE_HZ)]
+        doppler = -2 * radial_mps(t) * f / SPEED_OF_LIGHT_MPS + rng.normal(0.0, 2.0)
+        estimator._recent.append(PhaseRead(t, f, 0.0, -79.0, doppler))
+        estimator._doppler_still = estimator._doppler_says_still(t)
+        out.append((t, estimator._doppler_still))
+    return out
+
+
+def test_a_stopped_tag_held_by_its_doppler_stays_stopped_and_is_let_go_when_it_pulls_away():
+    """Judged every 0.25 s on the means of three 1 s parts, each of 20 reads scattering 0.07 m/s,
+    a stopped tag held only by its Doppler failed a 0.15 m/s test about one judgement in eight:
+    each failure handed it to the tracker (its reads unranged while a bank is acquired, the
+    stopped-tag solver's window lost), 14-28 times in 90 s for the pipeline benchmark's far tags.
+    Once stopped it now stays so while the parts are within 0.3 m/s (4 sigma); a vehicle pulling
+    away at 1 m/s^2 is let go within a second."""
+    start = 30.0  # the vehicle pulls away
+    for seed in range(3):
+        judged = _doppler_judgements(lambda t: 0.0, 60.0, seed)
+        first = next(t for t, still in judged if still)
+        assert first < 4.0
+        assert all(still for t, still in judged if t > first), seed
+        judged = _doppler_judgements(lambda t: max(t - start, 0.0), 33.0, seed)
+        assert all(still for t, still in judged if 5.0 < t < start)
+        assert not any(still for t, still in judged if t > start + 1.0), seed

@@ -59,6 +59,15 @@ STILL_DOPPLER_MPS = 0.3
 DOPPLER_STILL_S = 3.0
 DOPPLER_STILL_CHUNKS = 3
 DOPPLER_STILL_MPS = 0.15
+# ... and stays stopped while each part's mean stays within DOPPLER_STAY_STILL_MPS: at 0.15 m/s
+# (2 sigma of a part's mean) one judgement in eight of a truly stopped tag failed, its three
+# parts being judged every DOPPLER_STILL_EVERY_S, and each failure handed the tag to the tracker
+# (a fresh acquisition, its reads unranged, the stopped-tag solver's window lost): the pipeline
+# benchmark's far tags, which only their Doppler holds, flipped 14-28 times a minute and a half
+# and 3 % of the soak's reads got no range. 0.3 m/s is 4 sigma of a part's mean; a vehicle that
+# pulls away at 1 m/s^2, its radial speed near its road speed, takes its last part's mean over
+# it 0.8 s after it starts (over 0.15 m/s: 0.65 s), 0.3 m on.
+DOPPLER_STAY_STILL_MPS = 0.3
 DOPPLER_STILL_MIN_READS = 30
 DOPPLER_STILL_EVERY_S = 0.25
 # Tag heights the tracker tries about the site's one, when no calibration ensemble gives its own
@@ -402,7 +411,8 @@ class MultiFreqEstimator:
             return False
         radial = doppler_to_radial_mps(dopplers, frequencies)
         means = np.bincount(parts, weights=radial, minlength=DOPPLER_STILL_CHUNKS) / counts
-        return bool(np.all(np.abs(means) <= DOPPLER_STILL_MPS))
+        limit = DOPPLER_STAY_STILL_MPS if self._doppler_still else DOPPLER_STILL_MPS
+        return bool(np.all(np.abs(means) <= limit))
 
     def _recent_radial_mps(self) -> list[tuple[float, float]]:
         """(time, radial speed) from the reader's Doppler of the last 20 reads that carry one; none
