@@ -637,14 +637,15 @@ class PhaseTracker:
         log-likelihood profiled over the unknown offset, so the Doppler reads' Gaussian
         log-likelihood adds to it directly. Over 0.1 s it resolves radial speed only to ~1 m/s
         and has side lobes of nearly equal height, hence several peaks."""
-        grid = np.arange(0.0, self.params.max_speed_mps, 0.05) * (-1.0 if self.approaching else 1.0)
+        speeds = np.arange(0.0, self.params.max_speed_mps, 0.05)  # |radial speed|
+        grid = speeds * (-1.0 if self.approaching else 1.0)  # signed: approaching closes in
         log_like = np.abs((weights * np.exp(1j * (psis[None, :] + K * f * grid[:, None] * times[None, :]))).sum(axis=1))
         if doppler_var > 0:
             log_like = log_like - 0.5 * np.sum(np.square(grid[:, None] - radial_doppler[None, :]), axis=1) / doppler_var
         peaks: list[float] = []
         for i in np.argsort(-log_like):
-            if all(abs(abs(grid[i]) - q) > ACQUISITION_SEPARATION_MPS for q in peaks):
-                peaks.append(abs(float(grid[i])))
+            if all(abs(speeds[i] - q) > ACQUISITION_SEPARATION_MPS for q in peaks):
+                peaks.append(float(speeds[i]))
             if len(peaks) == ACQUISITION_PEAKS:
                 break
         return np.array(peaks or [0.0], dtype=np.float64)  # (none only if max_speed_mps is 0)

@@ -362,6 +362,14 @@ def predicted_misfit(x, P, d, offset, best: int, k_f: float, psi: float, r_var: 
 
 
 @njit(cache=True)
+def _radial_speed_at(u: float, d: float, v: float, sign: float, t: float) -> float:
+    """The radial speed (positive receding) at time t of a tag at (u, d) at t = 0 moving at road
+    speed v (du/dt = sign v)."""
+    along = u + sign * v * t
+    return sign * v * along / max(math.sqrt(along * along + d * d), 1e-3)
+
+
+@njit(cache=True)
 def _acquisition_score(
     u: float, d: float, v: float, sign: float, times, psis, weights, k_f: float, radial_doppler, doppler_var: float
 ) -> float:
@@ -379,8 +387,7 @@ def _acquisition_score(
         re += weights[i] * math.cos(theta)
         im += weights[i] * math.sin(theta)
         if doppler_var > 0.0:
-            rate = sign * v * along / max(r, 1e-3)
-            misfit += (rate - radial_doppler[i]) ** 2
+            misfit += (sign * v * along / max(r, 1e-3) - radial_doppler[i]) ** 2
     score = math.sqrt(re * re + im * im)
     if doppler_var > 0.0:
         score -= 0.5 * misfit / doppler_var
@@ -435,16 +442,14 @@ def acquisition_speeds(
                 out[h, peak] = v
             continue
         # the grid in road speed: radial_step of radial speed at the middle of the dwell
-        stretch = math.sqrt(u[h] * u[h] + d[h] * d[h]) / max(abs(u[h]), 0.5)
-        step = min(radial_step * stretch, 1.0)
+        step = min(radial_step * (r0 / max(abs(u[h]), 0.5)), 1.0)
         count = int(max_speed / step) + 1
         scores = np.empty(count)
         radial = np.empty(count)
         for k in range(count):
             v = k * step
             scores[k] = _acquisition_score(u[h], d[h], v, sign, times, psis, weights, k_f, radial_doppler, doppler_var)
-            along = u[h] + sign * v * t_mid
-            radial[k] = sign * v * along / max(math.sqrt(along * along + d[h] * d[h]), 1e-3)
+            radial[k] = _radial_speed_at(u[h], d[h], v, sign, t_mid)
         for peak in range(n_peaks):
             best = -1
             for k in range(count):
@@ -452,9 +457,7 @@ def acquisition_speeds(
                     continue
                 free = True
                 for q in range(peak):
-                    along = u[h] + sign * out[h, q] * t_mid
-                    taken = sign * out[h, q] * along / max(math.sqrt(along * along + d[h] * d[h]), 1e-3)
-                    if abs(radial[k] - taken) < separation:
+                    if abs(radial[k] - _radial_speed_at(u[h], d[h], out[h, q], sign, t_mid)) < separation:
                         free = False
                         break
                 if free:
