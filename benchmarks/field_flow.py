@@ -155,6 +155,7 @@ def run_installation(
     calibrate_at: tuple[float, ...],
     only: tuple[str, ...] | None = None,
     static_doppler_hz: float = 0.0,
+    causal: bool = False,
 ) -> tuple[str, dict[str, dict]]:
     """Every case of one installation (or the cases named in ``only``: the recordings are drawn
     all the same, so each case sees the reads it sees in a full run). ``static_doppler_hz`` > 0:
@@ -180,7 +181,7 @@ def run_installation(
             cal_files.append(str(path))
         distances = [f"{x:g}" for x in calibrate_at]
         _run("calibrate", *cal_files, "--distance", *distances, "--site", str(site), "--out", str(d / "cal.json"))
-        common = ("--site", str(site), "--calibration", str(d / "cal.json"))
+        common = ("--site", str(site), "--calibration", str(d / "cal.json")) + (("--causal",) if causal else ())
         for distance in STATIC_DISTANCES_M:
             reads = d / "static.csv"
             rows = static_reads(reader, EPC, distance, 100.0, STATIC_DURATION_S)
@@ -255,6 +256,9 @@ def main() -> None:
         default=0.0,
         help="the static recordings carry a reader's Doppler column of this noise (the model writes none)",
     )
+    parser.add_argument(
+        "--causal", action="store_true", help="`rfidnav range --causal`: every estimate as the live service gives it"
+    )
     args = parser.parse_args()
     calibrate_at = tuple(float(x) for x in args.calibrate_at.split(","))
     indices = list(range(args.worlds))
@@ -268,6 +272,7 @@ def main() -> None:
             [calibrate_at] * len(indices),
             [None] * len(indices),
             [args.static_doppler_hz] * len(indices),
+            [args.causal] * len(indices),
             description="worlds",
         )
     for description, _ in runs:

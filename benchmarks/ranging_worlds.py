@@ -1,6 +1,6 @@
 """Ranging on worlds drawn from families, through the README's flow, reported on held-out seeds.
 
-    python -m rfidnav.benchmarks.ranging_worlds [--worlds 24] [--seed-base 1000] [--json]
+    python -m rfidnav.benchmarks.ranging_worlds [--worlds 24] [--seed-base 1000] [--hindsight] [--json]
 
 One simulated world is one choice of everything the estimator was not told: each world draws its
 antenna mounting (facing oncoming or departing traffic, across the road, or on a gantry over
@@ -13,8 +13,9 @@ sign, per-channel jitter 0-0.08 rad), whether the reader reports Doppler, and it
 (20-300 reads/s). Then, as a user would: calibrate from static recordings at 3, 5, 7 and 12 m
 (with the site's heights), range static tags at 3, 10, 20 and 35 m (after 2 s), passes at 5 and
 30 m/s with injected speed and a 30 m/s pass without it (an across antenna: static tags within a
-few metres of its foot, on both sides). Seeds from ``--seed-base`` on are the report set; tune
-on others (the code's defaults were set on seeds below 1000).
+few metres of its foot, on both sides). Ranged causally, as the live service does, or with
+``--hindsight`` as ``rfidnav range`` does (``tracker.Hindsight``). Seeds from ``--seed-base``
+on are the report set; tune on others (the code's defaults were set on seeds below 1000).
 
 Per family (mounting) and for all worlds: RMSE of the unflagged estimates, their share, that
 RMSE over the root-mean-square Cramer-Rao bound at those estimates (from the reads' phases and
@@ -49,6 +50,7 @@ from rfidnav.services.fusion.core import FusionCore
 from rfidnav.services.ranging.bounds import ChannelSet, channel_set, crlb_calibrated_static_variance
 from rfidnav.services.ranging.calibration import AntennaCalibration, calibrate
 from rfidnav.services.ranging.core import RangingCore
+from rfidnav.services.ranging.tracker import Hindsight
 from rfidnav.sim.ranging_scenarios import (
     MOUNTINGS,
     Recording,
@@ -180,6 +182,14 @@ def calibrate_world(
 # Estimator parameters to try instead of the defaults (``--set name=value``): for tuning, on
 # training seeds only.
 OVERRIDES: dict[str, Any] = {}
+# ``--hindsight``: range as ``rfidnav range`` does by default, in three passes (``tracker.Hindsight``)
+# rather than causally, as the live service does
+OPTIONS: dict[str, Any] = {"hindsight": False}
+
+
+def _init_worker(overrides: dict[str, Any], options: dict[str, Any]) -> None:
+    OVERRIDES.update(overrides)
+    OPTIONS.update(options)
 
 
 def range_recording(
@@ -187,9 +197,28 @@ def range_recording(
 ) -> list[RangeEstimate]:
     """The recording's range estimates; with ``tracks``, also fused as the RSU's fusion would
     (its velocity reports too when they are injected), the fused tracks appended there."""
+    if not OPTIONS["hindsight"]:
+        return _range_pass(recording, calibration, use_velocity, tracks, None)
+    first = Hindsight()
+    _range_pass(recording, calibration, use_velocity, None, first)
+    second = first.second_pass()
+    _range_pass(recording, calibration, use_velocity, None, second)
+    return _range_pass(recording, calibration, use_velocity, tracks, second.third_pass())
+
+
+def _range_pass(
+    recording: Recording,
+    calibration: AntennaCalibration,
+    use_velocity: bool,
+    tracks: list[FusedTrack] | None,
+    hindsight: Hindsight | None,
+) -> list[RangeEstimate]:
     antenna = recording.site.rsus[0].antennas[0]
     core = RangingCore(
-        site=recording.site, use_velocity=use_velocity, calibration={str(antenna.antenna_id): calibration}
+        site=recording.site,
+        use_velocity=use_velocity,
+        calibration={str(antenna.antenna_id): calibration},
+        hindsight=hindsight,
     )
     if OVERRIDES:
         core.multifreq = replace(core.multifreq, **OVERRIDES)
@@ -408,8 +437,14 @@ def main() -> None:
     parser.add_argument(
         "--set", action="append", default=[], help="estimator parameter NAME=VALUE instead of its default (tuning)"
     )
+    parser.add_argument(
+        "--hindsight",
+        action="store_true",
+        help="range in two passes, as `rfidnav range` does (default: causally, as the live service)",
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    OPTIONS["hindsight"] = args.hindsight
     for setting in args.set:
         name, _, value = setting.partition("=")
         OVERRIDES[name] = float(value)
@@ -421,7 +456,7 @@ def main() -> None:
     for world in worlds:
         print(f"world {world.seed}: {world.describe()}", flush=True)
     with ProcessPoolExecutor(
-        max_workers=max(args.jobs, 1), initializer=OVERRIDES.update, initargs=(OVERRIDES,)
+        max_workers=max(args.jobs, 1), initializer=_init_worker, initargs=(OVERRIDES, OPTIONS)
     ) as pool:
         results = pool_map(
             pool, run_world, worlds, [base] * len(worlds), [calibration_distances] * len(worlds), description="worlds"

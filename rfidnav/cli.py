@@ -282,7 +282,15 @@ def _cmd_range(args: argparse.Namespace) -> int:
 
     site = load_site(args.site) if args.site else load_profile("sim").site
     count = run_range(
-        args.reads, site, args.out, args.velocity, args.calibration, args.method, args.rsu, static=args.static
+        args.reads,
+        site,
+        args.out,
+        velocity_csv=args.velocity,
+        calibration=args.calibration,
+        method=args.method,
+        rsu_id=args.rsu,
+        static=args.static,
+        causal=args.causal,
     )
     print(f"{count} range estimates written to {args.out}")
     return 0
@@ -570,6 +578,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rsu", help="which RSU of the site the antenna ids belong to (default: the first)")
     p.add_argument("--calibration", help="calibration JSON from `rfidnav calibrate`")
     p.add_argument("--method", default="multifreq", choices=["multifreq", "thesis"])
+    p.add_argument(
+        "--causal",
+        action="store_true",
+        help="every estimate from the reads before it, as the live service gives it (default: a moving tag's "
+        "acquisition is revised in hindsight, from the whole recording)",
+    )
     p.add_argument("--out", required=True)
     p.set_defaults(func=_cmd_range)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -15,6 +15,7 @@ from rfidnav.schemas.site import Site
 from rfidnav.services.fusion.core import FusionCore
 from rfidnav.services.ranging.calibration import calibrate, load_calibration, read_reads_csv, read_velocity_csv
 from rfidnav.services.ranging.core import RangingCore
+from rfidnav.services.ranging.tracker import Hindsight
 
 OUT_HEADER = ("time_s", "antenna", "epc", "range_m", "sigma_m", "s_m", "lane", "quality", "method")
 
@@ -75,75 +76,98 @@ def run_range(
     rsu_id: str | None = None,
     speed_sigma_mps: float = 0.15,
     static: bool = False,
+    causal: bool = False,
 ) -> int:
     """Range every read of the CSV with the ranging core (and fuse it). A velocity row's sigma is
     its ``speed_sigma_mps`` column, else ``speed_sigma_mps`` + 1 % of the speed; ``static`` says
     every tag is stopped (the stopped-tag solver); without either a tag whose phases stand still
-    is found stopped from the reads themselves."""
+    is found stopped from the reads themselves. The whole recording is at hand, so a moving tag's
+    acquisition is revised in hindsight (``tracker.Hindsight``: three passes over the reads)
+    unless ``causal``, which reports every estimate as the live service would have."""
     rsu = site.rsu(rsu_id) if rsu_id else site.rsus[0]
-    ranging = RangingCore(site=site, method=method, calibration=load_calibration(calibration), assume_static=static)
-    fusion = FusionCore(site=site)
     reads = read_reads_csv(reads_csv)
     velocities = read_velocity_csv(velocity_csv) if velocity_csv else []
     # (time, kind, index): at one time a velocity (kind 0) goes in before a read (kind 1)
     events = [(r.time_s, 1, i) for i, r in enumerate(reads)] + [(v.time_s, 0, i) for i, v in enumerate(velocities)]
     events.sort(key=lambda e: (e[0], e[1]))
+    cal = load_calibration(calibration)
+
+    def ranged(hindsight: Hindsight | None, what: str) -> Iterator[tuple[RangeEstimate, list[FusedTrack]]]:
+        """One pass over the events: each range estimate with the fused tracks it gave."""
+        ranging = RangingCore(site=site, method=method, calibration=cal, assume_static=static, hindsight=hindsight)
+        fusion = FusionCore(site=site)
+        sequence = 0
+        with counting(what, len(events)) as report_progress:
+            for done, (_, kind, index) in enumerate(events):
+                if done % REPORT_EVERY == 0:
+                    report_progress(done)
+                if kind == 0:
+                    row = velocities[index]
+                    sequence += 1
+                    sigma = row.speed_sigma_mps
+                    report = VelocityReport(
+                        vehicle_id=row.epc,
+                        epc=row.epc,
+                        time_s=row.time_s,
+                        speed_mps=row.speed_mps,
+                        speed_sigma_mps=speed_sigma_mps + 0.01 * row.speed_mps if sigma is None else sigma,
+                        source=VelocitySource.V2X,
+                        sequence=sequence,
+                    )
+                    ranging.handle("velocity", {}, report)
+                    fusion.handle("velocity", {}, report)
+                    continue
+                item = reads[index]
+                read = TagRead(
+                    reader_id=rsu.reader_id,
+                    antenna_id=item.antenna,
+                    epc=item.epc,
+                    reader_time_us=int(round(item.time_s * 1e6)),
+                    host_time_s=item.time_s,
+                    time_s=item.time_s,
+                    channel_index=1,
+                    frequency_hz=item.frequency_hz,
+                    phase_rad=item.phase_rad % 6.283185307179586,
+                    peak_rssi_dbm=item.rssi_dbm,
+                    doppler_hz=item.doppler_hz,
+                )
+                for output in ranging.handle("rsu_tag_read", {"rsu": rsu.rsu_id, "antenna": str(item.antenna)}, read):
+                    estimate = output.message
+                    assert isinstance(estimate, RangeEstimate)
+                    tracks = [
+                        o.message for o in fusion.handle("range", {}, estimate) if isinstance(o.message, FusedTrack)
+                    ]
+                    yield estimate, tracks
+
+    hindsight = None
+    if not causal and method == "multifreq" and not static:
+        first = Hindsight()
+        for _ in ranged(first, f"ranging {reads_csv}, pass 1 of 3"):
+            pass
+        second = first.second_pass()
+        for _ in ranged(second, f"ranging {reads_csv}, pass 2 of 3"):
+            pass
+        hindsight = second.third_pass()
     written = 0
-    sequence = 0
-    with open(out, "w", newline="") as f, counting(f"ranging {reads_csv}", len(events)) as report_progress:
+    final = f"ranging {reads_csv}" if hindsight is None else f"ranging {reads_csv}, pass 3 of 3"
+    with open(out, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(OUT_HEADER)
-        for done, (_, kind, index) in enumerate(events):
-            if done % REPORT_EVERY == 0:
-                report_progress(done)
-            if kind == 0:
-                row = velocities[index]
-                sequence += 1
-                sigma = row.speed_sigma_mps
-                report = VelocityReport(
-                    vehicle_id=row.epc,
-                    epc=row.epc,
-                    time_s=row.time_s,
-                    speed_mps=row.speed_mps,
-                    speed_sigma_mps=speed_sigma_mps + 0.01 * row.speed_mps if sigma is None else sigma,
-                    source=VelocitySource.V2X,
-                    sequence=sequence,
-                )
-                ranging.handle("velocity", {}, report)
-                fusion.handle("velocity", {}, report)
-                continue
-            item = reads[index]
-            read = TagRead(
-                reader_id=rsu.reader_id,
-                antenna_id=item.antenna,
-                epc=item.epc,
-                reader_time_us=int(round(item.time_s * 1e6)),
-                host_time_s=item.time_s,
-                time_s=item.time_s,
-                channel_index=1,
-                frequency_hz=item.frequency_hz,
-                phase_rad=item.phase_rad % 6.283185307179586,
-                peak_rssi_dbm=item.rssi_dbm,
-                doppler_hz=item.doppler_hz,
+        for estimate, tracks in ranged(hindsight, final):
+            s_m = f"{tracks[-1].s_m:.4f}" if tracks else ""
+            lane = str(tracks[-1].lane) if tracks else ""
+            writer.writerow(
+                [
+                    f"{estimate.time_s:.6f}",
+                    estimate.antenna_id,
+                    estimate.epc,
+                    f"{estimate.range_m:.4f}",
+                    f"{estimate.sigma_m:.4f}",
+                    s_m,
+                    lane,
+                    "|".join(q.value for q in estimate.quality),
+                    estimate.method,
+                ]
             )
-            for output in ranging.handle("rsu_tag_read", {"rsu": rsu.rsu_id, "antenna": str(item.antenna)}, read):
-                estimate = output.message
-                assert isinstance(estimate, RangeEstimate)
-                tracks = [o.message for o in fusion.handle("range", {}, estimate) if isinstance(o.message, FusedTrack)]
-                s_m = f"{tracks[-1].s_m:.4f}" if tracks else ""
-                lane = str(tracks[-1].lane) if tracks else ""
-                writer.writerow(
-                    [
-                        f"{estimate.time_s:.6f}",
-                        estimate.antenna_id,
-                        estimate.epc,
-                        f"{estimate.range_m:.4f}",
-                        f"{estimate.sigma_m:.4f}",
-                        s_m,
-                        lane,
-                        "|".join(q.value for q in estimate.quality),
-                        estimate.method,
-                    ]
-                )
-                written += 1
+            written += 1
     return written

@@ -33,6 +33,7 @@ from rfidnav.services.ranging.multifreq import MultiFreqEstimator
 from rfidnav.services.ranging.multipath import GroundPath
 from rfidnav.services.ranging.ranger import PhaseRead, Ranger, ReadContext
 from rfidnav.services.ranging.thesis import ThesisParams, ThesisRanger
+from rfidnav.services.ranging.tracker import Hindsight
 
 VELOCITY_MAX_AGE_S = 1.0
 _V = TypeVar("_V")
@@ -65,6 +66,8 @@ class RangingCore(CoreBase):
     # first, before any state is kept for them, a flood of them costs almost nothing.
     enrolled: frozenset[str] | None = None
     fleet_vehicles: dict[str, str] = field(default_factory=dict)  # EPC -> vehicle id, where enrolled
+    # offline ranging in three passes (``tracker.Hindsight``: ``rfidnav range``); None in the live service
+    hindsight: Hindsight | None = None
     estimates: int = 0
     _rangers: dict[tuple[str, int, str], Ranger] = field(default_factory=dict, init=False)
     _velocity: dict[str, _Velocity] = field(default_factory=dict, init=False)
@@ -319,7 +322,8 @@ class RangingCore(CoreBase):
                 free_space_slope_rad_per_hz=cal.free_space_slope_rad_per_hz,
                 offset_slope_sigma_rad_per_hz=0.0 if cal.calibrated else UNCALIBRATED_SLOPE_SIGMA_RAD_PER_HZ,
                 rssi_at_1m_dbm=self.multifreq.rssi_at_1m_dbm if cal.rssi_at_1m_dbm is None else cal.rssi_at_1m_dbm,
-            )
+            ),
+            self.hindsight,
         )
 
     def diagnostics(self) -> dict[str, float | int | str]:

@@ -30,7 +30,14 @@ from rfidnav.services.ranging.multipath import GroundPath, doubled_phase_rows
 from rfidnav.services.ranging.ranger import Estimate, PhaseRead, ReadContext
 from rfidnav.services.ranging.static_solver import StaticRanger, unseparated_ground_sigma_m
 from rfidnav.services.ranging.stillness import StillnessDetector
-from rfidnav.services.ranging.tracker import Geometry, PhaseTracker, TrackerParams, doppler_to_radial_mps
+from rfidnav.services.ranging.tracker import (
+    Geometry,
+    Hindsight,
+    PhaseTracker,
+    Resolution,
+    TrackerParams,
+    doppler_to_radial_mps,
+)
 
 NEAREST_STOPPED_TAG_M = 0.5
 MAX_ALONG_STRETCH = 3.0  # of a range error into along-road error (r / |u|), near closest approach
@@ -199,6 +206,7 @@ class MultiFreqEstimator:
     ``StaticRanger``; a moving one the road-coordinate EKF bank of ``tracker.PhaseTracker``."""
 
     params: MultiFreqParams = field(default_factory=MultiFreqParams)
+    hindsight: Hindsight | None = None  # offline ranging in three passes (``tracker.Hindsight``)
     ok_without_velocity = True  # the motion comes from the phase; the injected speed is a prior
     static: StaticRanger = field(init=False)
     stillness: StillnessDetector = field(default_factory=StillnessDetector, init=False)
@@ -206,6 +214,8 @@ class MultiFreqEstimator:
     tracker: PhaseTracker | None = field(default=None, init=False)
     _doppler_still: bool = field(default=False, init=False)
     _doppler_judged_s: float = field(default=-math.inf, init=False)
+    # pass 1 of a hindsight: the ok estimate waiting to be confirmed (bank, its best, when, hops then)
+    _candidate: tuple[int, int, Resolution, int] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         self.static = StaticRanger(self.params)
@@ -243,6 +253,7 @@ class MultiFreqEstimator:
                     ground_range_error=self.params.ground_range_error,
                 ),
                 tracker_geometries(self.params, motion),
+                self.hindsight,
             )
         speed = None if motion.speed_mps is None else (motion.speed_mps, motion.speed_sigma_mps)
         result = self.tracker.update(
@@ -414,6 +425,29 @@ class MultiFreqEstimator:
         limit = DOPPLER_STAY_STILL_MPS if self._doppler_still else DOPPLER_STILL_MPS
         return bool(np.all(np.abs(means) <= limit))
 
+    def _note_lock(self, time_s: float, result: MultiFreqResult, ok: bool) -> None:
+        """Pass 1 of a ``Hindsight``: a bank's resolution is an ok estimate that a later one, after
+        a channel hop (the absolute range tested afresh), confirms: its best hypothesis then is
+        the same one, or still lives within two of its sigmas. An ok that none confirmed: a
+        30 m/s pass of the second physical model was ok for three reads 1.9 m short (sigma
+        0.8 m), then never again; taken as the winner, it put the half second before it 2.1 m
+        short too, flagged ok."""
+        assert self.hindsight is not None and self.tracker is not None
+        bank, best = self.tracker.bank_id, self.tracker.best_id
+        if not ok or bank is None or best is None or bank in self.hindsight.found:
+            return
+        candidate = self._candidate
+        if candidate is not None and candidate[0] == bank and self.tracker.hops > candidate[3]:
+            winner_range = self.tracker.hypothesis_range(candidate[1])
+            if candidate[1] == best or (
+                winner_range is not None and abs(winner_range - result.range_m) <= 2.0 * result.sigma_m
+            ):
+                self.hindsight.found[bank] = (candidate[1], candidate[2])
+                return
+        if candidate is None or candidate[0] != bank or self.tracker.hops > candidate[3]:
+            resolution = Resolution(time_s, result.sigma_m, result.lane_probability or 0.0)
+            self._candidate = (bank, best, resolution, self.tracker.hops)
+
     def _recent_radial_mps(self) -> list[tuple[float, float]]:
         """(time, radial speed) from the reader's Doppler of the last 20 reads that carry one; none
         when fewer than 5 do (too few to test a lock against)."""
@@ -487,6 +521,8 @@ class MultiFreqEstimator:
         flags = ((RangeQuality.WARMING_UP,) if result.warming_up else ()) + (
             (RangeQuality.AMBIGUOUS,) if ambiguous else ()
         )
+        if self.hindsight is not None and self.tracker is not None:
+            self._note_lock(read.time_s, result, ok=not flags)
         return Estimate(
             range_m=result.range_m,
             sigma_m=max(result.sigma_m, 1e-4),

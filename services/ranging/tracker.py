@@ -173,6 +173,107 @@ class Geometry:
     log_prior: float = 0.0
 
 
+@dataclass(frozen=True)
+class Resolution:
+    """Where a first pass over a recording found a bank sure of itself (an ok estimate that a later
+    one confirmed, ``MultiFreqEstimator._note_lock``): its time, sigma and lane probability."""
+
+    time_s: float
+    sigma_m: float
+    lane_probability: float
+
+
+# How far before a bank's resolution hindsight revises its flagged estimates: the acquisition,
+# while rival lobes still stood. Not further: a 5 m/s pass's winner had been followed for 3 s
+# before that, at 30 m 2 m short of the truth with a filtered sigma of 0.6 m (its speed 0.4 m/s
+# off: the hops pulled it on later), and smoothing it back gave the same.
+HINDSIGHT_LOOKBACK_S = 1.0
+
+
+@dataclass
+class Hindsight:
+    """Offline ranging over a whole recording (``rfidnav range``), in three passes over the same
+    reads, each of which spawns the same banks in the same order (hypothesis ids are handed out
+    in that order, and a hypothesis is never split, so an id names one filter from its spawn on):
+
+    1. causal, as the live service: for every bank, the hypothesis it became sure of (its best
+       at an ok estimate that a later one, after a channel hop, confirmed), when, and that
+       estimate's sigma;
+    2. that hypothesis' filtered state at each read of the ``HINDSIGHT_LOOKBACK_S`` before then
+       (``trails``), smoothed afterwards (Rauch-Tung-Striebel, through the filters' own motion
+       model): there the bank still held rival lobes, and the winner's filtered states were only
+       as good as the reads before them;
+    3. at those reads, wherever the causal estimate was flagged, the smoothed state instead,
+       its sigma at least the confirmed estimate's, every check of the estimate (the link, the
+       reader's Doppler, the injected speed) applied to it.
+
+    Every other read is reported as it was. The live service keeps none of this: its estimates
+    are causal, and ``found`` grows by one entry a bank.
+    """
+
+    plan: dict[int, Resolution] = field(default_factory=dict)  # winner id -> its resolution (passes 2, 3)
+    found: dict[int, tuple[int, Resolution]] = field(default_factory=dict)  # bank -> (best id, resolution)
+    # pass 2: per winner, per read (the bank's read count) its filtered x, P and the step to it (dt, hop)
+    trails: dict[int, list[tuple[int, np.ndarray, np.ndarray, float, bool]]] = field(default_factory=dict)
+    # ... and the filter's motion model: (du/dt sign, jerk, channel offset variance)
+    models: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    smoothed: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] | None = None  # pass 3: winner -> read -> x, P
+    next_id: int = 0
+
+    def take(self, n: int) -> np.ndarray:
+        """Ids for a new bank's ``n`` hypotheses: unique over the ranging core's life."""
+        ids = np.arange(self.next_id, self.next_id + n, dtype=np.int64)
+        self.next_id += n
+        return ids
+
+    def second_pass(self) -> Hindsight:
+        """What the second pass starts from: every bank's winner, ids handed out afresh."""
+        return Hindsight(plan={best: resolution for best, resolution in self.found.values()})
+
+    def third_pass(self) -> Hindsight:
+        """What the third pass starts from: the second's trails, smoothed."""
+        smoothed = {winner: smooth_trail(trail, *self.models[winner]) for winner, trail in self.trails.items()}
+        return Hindsight(plan=dict(self.plan), smoothed=smoothed)
+
+
+def transition(
+    dt: float, hop: bool, sign: float, jerk: float, channel_offset_var: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q of ``kernels.predict_and_report``'s step (constant acceleration, jerk noise, a hop's
+    fresh channel offset e), for the smoother."""
+    F = np.eye(N_STATE)
+    Q = np.zeros((N_STATE, N_STATE))
+    if dt > 0.0:
+        F[0, 1], F[0, 2], F[1, 2] = sign * dt, sign * dt * dt / 2.0, dt
+        g = np.array([sign * dt**3 / 6.0, dt * dt / 2.0, dt])
+        Q[:3, :3] = np.outer(g, g) * jerk * jerk
+    if hop:
+        F[4, 4] = 0.0
+        Q[4, 4] = channel_offset_var
+    return F, Q
+
+
+def smooth_trail(
+    trail: list[tuple[int, np.ndarray, np.ndarray, float, bool]], sign: float, jerk: float, channel_offset_var: float
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Rauch-Tung-Striebel over one hypothesis' filtered states: read -> smoothed (x, P). (The
+    filter's stop at rest is left out: a pass does not stop in the zone and go on.)"""
+    reads = [entry[0] for entry in trail]
+    xs = [entry[1] for entry in trail]
+    Ps = [entry[2] for entry in trail]
+    out = {reads[-1]: (xs[-1], Ps[-1])}
+    x_next, P_next = xs[-1], Ps[-1]
+    for k in range(len(trail) - 2, -1, -1):
+        F, Q = transition(trail[k + 1][3], trail[k + 1][4], sign, jerk, channel_offset_var)
+        predicted_x = F @ xs[k]
+        predicted_P = F @ Ps[k] @ F.T + Q
+        gain = np.linalg.lstsq(predicted_P, F @ Ps[k], rcond=1e-12)[0].T  # P F^T predicted_P^-1
+        x_next = xs[k] + gain @ (x_next - predicted_x)
+        P_next = Ps[k] + gain @ (P_next - predicted_P) @ gain.T
+        out[reads[k]] = (x_next, P_next)
+    return out
+
+
 @dataclass
 class TrackerResult:
     range_m: float
@@ -201,6 +302,7 @@ class PhaseTracker:
     # every (lane, tag height, ground) the bank tries; empty: one per lane offset, with the
     # params' slope and ground
     geometries: tuple[Geometry, ...] = ()
+    hindsight: Hindsight | None = None  # offline ranging in three passes (``Hindsight``); None live
     x: np.ndarray | None = field(default=None, init=False)  # (H, N_STATE)
     P: np.ndarray | None = field(default=None, init=False)  # (H, N_STATE, N_STATE)
     # (H,) each hypothesis' geometry, an index into ``geometries`` (the kernels call it the lane)
@@ -226,6 +328,9 @@ class PhaseTracker:
     _floor: tuple[int, float] = field(default=(0, 0.0), init=False)  # (channels seen, range floor)
     _channel_offset_var: float = field(default=0.0, init=False)
     _misfits: deque = field(default_factory=deque, init=False)  # the best's recent reads: beyond 3 sigma?
+    ids: np.ndarray | None = field(default=None, init=False)  # (H,) each hypothesis' id, with a hindsight
+    _winner: tuple[int, Resolution] | None = field(default=None, init=False)  # this bank's, from the plan
+    _bank_first_id: int = field(default=-1, init=False)
 
     def __post_init__(self) -> None:
         p = self.params
@@ -353,6 +458,11 @@ class PhaseTracker:
         self.P[:, 4, 4] = self._channel_offset_var
         self.P[:, 6, 6] = p.speed_lag_sigma_s**2
         self.lane, self.ll = lane, np.array([self.geometries[i].log_prior for i in lane], dtype=float).reshape(n)
+        if self.hindsight is not None:
+            self.ids = self.hindsight.take(n)
+            first, last = int(self.ids[0]), int(self.ids[-1])
+            self._bank_first_id = first
+            self._winner = next(((i, r) for i, r in self.hindsight.plan.items() if first <= i <= last), None)
         self.time_s = t
         self._settled_since = None
         self._phase_only = speed is None
@@ -401,6 +511,8 @@ class PhaseTracker:
         x, P, lane, ll = self._bank()
         count = kernels.keep_rows(x, P, lane, ll, rows)
         self.x, self.P, self.lane, self.ll = x[:count], P[:count], lane[:count], ll[:count]
+        if self.ids is not None:
+            self.ids = self.ids[rows]
 
     # -- public ----------------------------------------------------------------------------
     def update(
@@ -530,7 +642,94 @@ class PhaseTracker:
             and (not self._phase_only or self._hops - self._settled_since[2] >= p.settle_hops_phase_only)
         )
         result.ambiguous = result.ambiguous or not settled
+        if self._winner is not None:
+            # (after every causal test above: their state must evolve as in the first pass)
+            revised = self._winner_result(t, float(dt), hop, speed)
+            # (pass 3 revises only what the causal tests flagged; pass 2 records either way)
+            if revised is not None and result.ambiguous:
+                return revised
         return result
+
+    @property
+    def bank_id(self) -> int | None:
+        """The first id of the current bank (with a hindsight): it names the bank."""
+        return None if self.ids is None or self.x is None else self._bank_first_id
+
+    @property
+    def hops(self) -> int:
+        """Channel hops since the bank was spawned."""
+        return self._hops
+
+    def hypothesis_range(self, hypothesis_id: int) -> float | None:
+        """The range of the hypothesis with this id (with a hindsight), None once it is pruned."""
+        if self.ids is None or self.x is None:
+            return None
+        rows = np.flatnonzero(self.ids == hypothesis_id)
+        if rows.size == 0:
+            return None
+        row = int(rows[0])
+        return math.hypot(float(self.x[row, 0]), float(self._lane_offsets[self._bank()[2][row]]))
+
+    @property
+    def best_id(self) -> int | None:
+        return None if self.ids is None or self.ll is None else int(self.ids[int(np.argmax(self.ll))])
+
+    def _winner_result(self, t: float, dt: float, hop: bool, speed: tuple[float, float] | None) -> TrackerResult | None:
+        """Passes 2 and 3 of a ``Hindsight``: the hypothesis the first pass ended up sure of, while
+        it lives and up to the time of that last ok estimate. Pass 2 records its filtered state and
+        reports it; pass 3 reports its smoothed state. Its own tests still apply: its speed
+        against the injected one, its range within the antenna's reach."""
+        assert self._winner is not None and self.ids is not None and self.hindsight is not None
+        winner, resolution = self._winner
+        if not resolution.time_s - HINDSIGHT_LOOKBACK_S <= t <= resolution.time_s:
+            return None
+        rows = np.flatnonzero(self.ids == winner)
+        if rows.size == 0:
+            return None
+        x_bank, P_bank, lane, _ = self._bank()
+        row = int(rows[0])
+        if self.hindsight.smoothed is None:
+            sign = -1.0 if self.approaching else 1.0
+            self.hindsight.models[winner] = (sign, float(self.params.jerk_mps3), self._channel_offset_var)
+            self.hindsight.trails.setdefault(winner, []).append(
+                (self.reads, x_bank[row].copy(), P_bank[row].copy(), dt, hop)
+            )
+            x, P = x_bank[row], P_bank[row]
+        else:
+            smoothed = self.hindsight.smoothed.get(winner, {}).get(self.reads)
+            if smoothed is None:
+                return None
+            x, P = smoothed
+        u, v = float(x[0]), max(float(x[1]), 0.0)
+        offset = float(self._lane_offsets[lane[row]])
+        r = max(math.hypot(u, offset), 1e-3)
+        u_var = max(float(P[0, 0]), 0.0)
+        systematic_var = self._systematic_var(int(lane[row]), r)
+        sign = -1.0 if self.approaching else 1.0
+        doubted = (speed is not None and abs(v - speed[0]) > 5.0 * speed[1] + 1.0) or r > self.range_limits[1]
+        return TrackerResult(
+            range_m=r,
+            sigma_m=max(math.sqrt((u / r) ** 2 * u_var + systematic_var), resolution.sigma_m),
+            range_rate_mps=sign * v * u / r,
+            along_m=u,
+            speed_mps=v,
+            lane_index=int(self._geometry_lane[lane[row]]),
+            lane_probability=resolution.lane_probability,
+            hypotheses=int(x_bank.shape[0]),
+            ambiguous=bool(doubted),
+            offset_m=offset,
+            along_mean_m=u,
+            along_sigma_m=max(math.sqrt(u_var + systematic_var), resolution.sigma_m),
+        )
+
+    def _systematic_var(self, geometry: int, range_m: float) -> float:
+        """What the filters' covariance does not hold, as a range variance: the channel spread's
+        floor and a share of the geometry's calibrated ground reach at this range."""
+        ground = self.geometries[geometry].ground
+        # a calibrated ground is known only roughly: a share of its reach at this range, as the
+        # stopped-tag solver counts it (the phases of a pass average it only partly)
+        ground_sigma = 0.0 if ground is None else self.params.ground_range_error * ground.range_bias_bound(range_m)
+        return self._systematic_floor() ** 2 + ground_sigma**2
 
     def best_ground(self) -> GroundPath | None:
         """The ground (with its tag height) of the best hypothesis' geometry; None in free space."""
@@ -682,12 +881,8 @@ class PhaseTracker:
         r, mixture_var, lane_probability, spread, along_mean, along_var = kernels.bank_summary(
             x, P, ll, lane, self._lane_offsets, self._geometry_lane, best, 3.0
         )
-        ground = self.geometries[int(lane[best])].ground
-        # a calibrated ground is known only roughly: a share of its reach at this range, as the
-        # stopped-tag solver counts it (the phases of a pass average it only partly)
-        ground_sigma = 0.0 if ground is None else self.params.ground_range_error * ground.range_bias_bound(r_best)
-        floor = self._systematic_floor()
-        sigma = math.sqrt(mixture_var + floor**2 + ground_sigma**2)
+        systematic_var = self._systematic_var(int(lane[best]), r_best)
+        sigma = math.sqrt(mixture_var + systematic_var)
         sign = -1.0 if self.approaching else 1.0
         return TrackerResult(
             range_m=r,
@@ -700,7 +895,7 @@ class PhaseTracker:
             hypotheses=int(x.shape[0]),
             offset_m=float(self._lane_offsets[lane[best]]),
             along_mean_m=along_mean,
-            along_sigma_m=math.sqrt(along_var + floor**2 + ground_sigma**2),
+            along_sigma_m=math.sqrt(along_var + systematic_var),
             # rivals near the best that disagree, or much of the posterior far from it (a lock
             # whose mixture spans more than a metre is a lobe winning by luck among many)
             ambiguous=spread > 0.5 or mixture_var > AMBIGUOUS_MIXTURE_SIGMA_M**2,
