@@ -3,7 +3,9 @@ written apart from the simulator the estimators were tuned on): per drawn instal
 static calibration recording (``rfidnav calibrate --site``, at 10 m unless ``--calibrate-at``),
 then ``rfidnav range`` on static recordings at 2-40 m (no velocity file), on passes at 5, 15
 and 30 m/s with their VEL.csv, and on a 30 m/s pass without one (phase only). Every step runs
-the CLI's own entry point on CSV files in a scratch directory, as a user types it.
+the CLI's own entry point on CSV files in a scratch directory, as a user types it (``rfidnav
+range`` in hindsight, its default, or with ``--causal`` every estimate as the live service
+gives it).
 
 The installations are drawn from families (antenna 1-3 m high and 3.5-7 m beside the near lane,
 facing oncoming traffic; the tag 0.9-1.5 m high, as the site says; a Fresnel ground of
@@ -13,7 +15,7 @@ world 0 of every run is the one the ranging issue describes (the demo site's ant
 8 dB stronger than the simulator's, a slope of 2e-7 rad/Hz). Seeds below 1000 are for looking
 into failures; the README reports seeds 1000 and up.
 
-    python -m rfidnav.benchmarks.field_flow [--worlds 6] [--seed-base 1000] [--calibrate-at 10]
+    python -m rfidnav.benchmarks.field_flow [--worlds 6] [--seed-base 1000] [--calibrate-at 10] [--causal]
 """
 
 from __future__ import annotations
