@@ -543,7 +543,7 @@ def _doppler_judgements(radial_mps, seconds: float, seed: int) -> list[tuple[flo
         t += rng.exponential(1 / 20)
         f = FCC_HOP_TABLE_HZ[int(t / 0.2) * 7 % len(FCC_HOP_TABLE_HZ)]
         doppler = -2 * radial_mps(t) * f / SPEED_OF_LIGHT_MPS + rng.normal(0.0, 2.0)
-        estimator._recent.append(PhaseRead(t, f, 0.0, -79.0, doppler))
+        estimator._keep(PhaseRead(t, f, 0.0, -79.0, doppler))
         estimator._doppler_still = estimator._doppler_says_still(t)
         out.append((t, estimator._doppler_still))
     return out

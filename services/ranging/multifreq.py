@@ -76,6 +76,7 @@ DOPPLER_STILL_MPS = 0.15
 # it 0.8 s after it starts (over 0.15 m/s: 0.65 s), 0.3 m on.
 DOPPLER_STAY_STILL_MPS = 0.3
 DOPPLER_STILL_MIN_READS = 30
+RECENT_READS = 400  # the reads a tag's estimator keeps for its checks: ~2 s at 200 reads/s, and more
 DOPPLER_STILL_EVERY_S = 0.25
 # Tag heights the tracker tries about the site's one, when no calibration ensemble gives its own
 TAG_HEIGHT_OFFSETS_M = (-0.6, -0.3, 0.0, 0.3, 0.6)
@@ -210,7 +211,12 @@ class MultiFreqEstimator:
     ok_without_velocity = True  # the motion comes from the phase; the injected speed is a prior
     static: StaticRanger = field(init=False)
     stillness: StillnessDetector = field(default_factory=StillnessDetector, init=False)
-    _recent: deque[PhaseRead] = field(default_factory=lambda: deque(maxlen=400), init=False)  # ~2 s and more
+    _recent: deque[PhaseRead] = field(default_factory=lambda: deque(maxlen=RECENT_READS), init=False)  # ~2 s and more
+    # the same reads' (time, Doppler or NaN, frequency), a ring written at ``_doppler_next``: the
+    # Doppler stillness test reads them as arrays (walking the deque was a seventh of the
+    # pipeline benchmark's ranging time)
+    _doppler_rows: np.ndarray = field(default_factory=lambda: np.zeros((RECENT_READS, 3)), init=False)
+    _doppler_next: int = field(default=0, init=False)
     tracker: PhaseTracker | None = field(default=None, init=False)
     _doppler_still: bool = field(default=False, init=False)
     _doppler_judged_s: float = field(default=-math.inf, init=False)
@@ -403,18 +409,20 @@ class MultiFreqEstimator:
         if oldest > now_s - DOPPLER_STILL_S and not (full and now_s - oldest >= DOPPLER_STILL_S / 2):
             return False  # the window is not covered yet (at a few hundred reads a second: what is kept)
         start = max(oldest, now_s - DOPPLER_STILL_S)
-        window = []
-        for r in reversed(self._recent):
-            if r.time_s < start:
-                break
-            if r.doppler_hz is None:
-                return False
-            window.append(r)
-        if len(window) < DOPPLER_STILL_MIN_READS:
+        # the kept reads since ``start``, newest first (the order the sums below were taken in)
+        rows = self._doppler_rows
+        kept = len(self._recent)
+        if kept == rows.shape[0]:
+            rows = np.concatenate((rows[self._doppler_next :], rows[: self._doppler_next]))
+        else:
+            rows = rows[:kept]
+        before = np.flatnonzero(rows[:, 0] < start)
+        window = rows[int(before[-1]) + 1 if before.size else 0 :][::-1]
+        if np.isnan(window[:, 1]).any():  # a read without the reader's Doppler
             return False
-        times, dopplers, frequencies = (
-            np.array(column) for column in zip(*((r.time_s, r.doppler_hz, r.frequency_hz) for r in window))
-        )
+        if window.shape[0] < DOPPLER_STILL_MIN_READS:
+            return False
+        times, dopplers, frequencies = window[:, 0], window[:, 1], window[:, 2]
         width = max((now_s - start) / DOPPLER_STILL_CHUNKS, 1e-9)
         parts = np.minimum(((times - start) / width).astype(int), DOPPLER_STILL_CHUNKS - 1)
         counts = np.bincount(parts, minlength=DOPPLER_STILL_CHUNKS)
@@ -448,6 +456,16 @@ class MultiFreqEstimator:
             resolution = Resolution(time_s, result.sigma_m, result.lane_probability or 0.0)
             self._candidate = (bank, best, resolution, self.tracker.hops)
 
+    def _keep(self, read: PhaseRead) -> None:
+        """The read among the recent ones the checks look back on (the deque and its Doppler ring)."""
+        self._recent.append(read)
+        self._doppler_rows[self._doppler_next] = (
+            read.time_s,
+            math.nan if read.doppler_hz is None else read.doppler_hz,
+            read.frequency_hz,
+        )
+        self._doppler_next = (self._doppler_next + 1) % RECENT_READS
+
     def _recent_radial_mps(self) -> list[tuple[float, float]]:
         """(time, radial speed) from the reader's Doppler of the last 20 reads that carry one; none
         when fewer than 5 do (too few to test a lock against)."""
@@ -461,7 +479,7 @@ class MultiFreqEstimator:
     def estimate(self, read: PhaseRead, context: ReadContext) -> Estimate | None:
         motion = context.motion
         was_still = self.stillness.still or self._doppler_still
-        self._recent.append(read)
+        self._keep(read)
         phases_still = self.stillness.update(read.time_s, read.frequency_hz, read.phase_rad)
         self._doppler_still = motion.speed_mps is None and self._doppler_says_still(read.time_s)
         if (phases_still or self._doppler_still) and motion.speed_mps is None:

@@ -282,11 +282,7 @@ def channel_periodogram_peak(
         grid_z = np.zeros(FFT_SIZE, dtype=complex)
         np.add.at(grid_z, index.astype(int), z)
         spectrum = np.abs(np.fft.ifft(grid_z)) * FFT_SIZE
-        # bin m <-> u = m / N cycles per channel index, R = u * c / (4 * step)
-        r_bins = np.arange(FFT_SIZE) * C / (4 * step * FFT_SIZE)
-        unambiguous = C / (4 * step)
-        r_bins = np.concatenate([r_bins - unambiguous, r_bins])
-        spectrum = np.concatenate([spectrum, spectrum])
+        r_bins, spectrum = _fft_bins_within(spectrum, step, lo, hi)
     else:
         r_bins = np.arange(lo, hi, 0.02)
         spectrum = np.abs(np.exp(1j * K * np.outer(r_bins, f)) @ z)
@@ -325,6 +321,24 @@ def channel_periodogram_peak(
         offset = 0.5 * (a - c) / denom if denom != 0 else 0.0
         return Peak(float(fine[i] + offset * (fine[1] - fine[0])), ambiguous)
     return Peak(float(fine[i]), ambiguous)
+
+
+def _fft_bins_within(spectrum: np.ndarray, step: float, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """The periodogram's FFT bins near [lo, hi] (a margin of a bin each side; the caller masks)
+    and their ranges. Bin m is u = m / N cycles per channel index, R = u c / (4 step); the FFT
+    is periodic in R with period c / (4 step) = 150 m, so over two periods each R in [-150, 150)
+    m has one bin: R = m c / (4 step N) - 150 m for the first, without the 150 m for the second.
+    Only the window's bins are formed, each as the whole two-period grid would give it, to the
+    bit (forming and masking all 8,192 was a fifth of a stopped tag's solve)."""
+    n = spectrum.size
+    delta = C / (4 * step * n)
+    first = max(int(math.floor(lo / delta)) - 1 + n, 0)
+    last = min(int(math.ceil(hi / delta)) + 2 + n, 2 * n)
+    j = np.arange(first, last)
+    m = np.where(j < n, j, j - n)
+    r = m * C / (4 * step * n)
+    r = np.where(j < n, r - C / (4 * step), r)
+    return r, spectrum[m]
 
 
 def grid_phasors(phase_per_hz: np.ndarray, f: np.ndarray) -> np.ndarray:
