@@ -138,3 +138,52 @@ def test_the_range_command_revises_in_hindsight_unless_told_causal(sim_profile, 
     for before, after in zip(causal, revised):
         if "ok" in before["quality"].split("|"):
             assert [before[c] for c in ranging_columns] == [after[c] for c in ranging_columns]
+
+
+def test_tags_interleaved_in_one_recording_are_each_revised_as_if_alone(sim_profile, tmp_path):
+    """Hypothesis ids are handed out over the whole core, every tag's banks among the others':
+    two passes interleaved in one file, the second tag's reads half a second later, get the
+    same ranges, flags and sigmas as each pass ranged on its own."""
+    first = moving_recording(sim_profile.site, 30.0, seed=2)
+    second = moving_recording(sim_profile.site, 15.0, seed=0)
+    write_csvs(first, tmp_path / "a.csv", tmp_path / "a_vel.csv")
+    write_csvs(second, tmp_path / "b.csv", tmp_path / "b_vel.csv")
+    other = "e2801170000002ffffffff01"
+
+    def rows(name: str) -> tuple[list[str], list[list[str]]]:
+        with open(tmp_path / name) as f:
+            table = list(csv.reader(f))
+        return table[0], table[1:]
+
+    def shifted(table: list[list[str]], epc_column: int) -> list[list[str]]:
+        return [[f"{float(r[0]) + 0.5:.6f}", *r[1:epc_column], other, *r[epc_column + 1 :]] for r in table]
+
+    for kind, epc_column in (("", 2), ("_vel", 1)):
+        header, a = rows(f"a{kind}.csv")
+        _, b = rows(f"b{kind}.csv")
+        merged = sorted(a + shifted(b, epc_column), key=lambda r: float(r[0]))
+        with open(tmp_path / f"ab{kind}.csv", "w", newline="") as f:
+            csv.writer(f).writerows([header, *merged])
+
+    def ranged(stem: str) -> list[dict]:
+        subprocess.run(
+            [sys.executable, "-m", "rfidnav", "range", str(tmp_path / f"{stem}.csv"), "--velocity"]
+            + [str(tmp_path / f"{stem}_vel.csv"), "--out", str(tmp_path / f"{stem}_out.csv")],
+            cwd=REPO,
+            check=True,
+            capture_output=True,
+        )
+        with open(tmp_path / f"{stem}_out.csv") as f:
+            return list(csv.DictReader(f))
+
+    columns = ("range_m", "sigma_m", "quality")
+    together = ranged("ab")
+    alone_a, alone_b = ranged("a"), ranged("b")
+    epc_a = alone_a[0]["epc"]
+    assert [[r[c] for c in columns] for r in together if r["epc"] == epc_a] == [
+        [r[c] for c in columns] for r in alone_a
+    ]
+    assert [[r[c] for c in columns] for r in together if r["epc"] == other] == [
+        [r[c] for c in columns] for r in alone_b
+    ]
+    assert sum("ok" in r["quality"].split("|") for r in together) > 40
