@@ -565,3 +565,38 @@ def test_a_stopped_tag_held_by_its_doppler_stays_stopped_and_is_let_go_when_it_p
         judged = _doppler_judgements(lambda t: max(t - start, 0.0), 33.0, seed)
         assert all(still for t, still in judged if 5.0 < t < start)
         assert not any(still for t, still in judged if t > start + 1.0), seed
+
+
+def test_after_one_calibration_distance_passes_are_tracked_with_the_free_space_slope():
+    """One distance cannot tell the ground from the slope, so the tracker runs without a ground;
+    the slope it then needs is the one fitted without one (exact at the calibration's distance),
+    not the one fitted together with a ground it no longer has."""
+    from rfidnav.services.ranging.model import MotionPrior, MultiFreqParams
+    from rfidnav.services.ranging.multifreq import tracker_geometries, tracking_slope
+
+    ground = GroundPath(1.4, 1.2, -0.6)
+    one = MultiFreqParams(
+        offset_slope_rad_per_hz=2e-7,
+        ground=ground,
+        ground_separable=False,
+        calibration_distances_m=(10.0,),
+        free_space_slope_rad_per_hz=1.4e-7,
+    )
+    assert tracking_slope(one) == 1.4e-7
+    motion = MotionPrior(
+        speed_mps=20.0,
+        speed_sigma_mps=0.2,
+        radial_sign=-1.0,
+        lane_offsets_m=(6.8, 10.4),
+        lane_laterals_m=(6.8, 10.4),
+        antenna_height_m=1.4,
+        tag_height_m=1.2,
+    )
+    geometries = tracker_geometries(one, motion)
+    assert geometries and all(g.ground is None and g.slope_rad_per_hz == 1.4e-7 for g in geometries)
+    # recordings at several distances separate them: the slope goes with its ground
+    several = MultiFreqParams(
+        offset_slope_rad_per_hz=2e-7, ground=ground, calibration_distances_m=(3.0, 5.0, 7.0, 12.0)
+    )
+    assert tracking_slope(several) == 2e-7
+    assert all(g.slope_rad_per_hz == 2e-7 for g in tracker_geometries(several, motion))

@@ -129,6 +129,21 @@ def _member_arrays(members: tuple[GroundMember, ...]) -> tuple[np.ndarray, ...]:
     return arrays
 
 
+def tracking_slope(params: MultiFreqParams) -> float:
+    """The offset slope a pass is tracked with when no calibrated ground goes with it. After one
+    calibration distance the ground cannot be told from the slope, so the tracker runs in free
+    space, and the slope fitted with no ground is the one that ranges the calibration's own
+    distance right (as the stopped-tag solver does then): the slope fitted together with a
+    ground, without that ground, leaves its tilt at the calibration's distance as a bias on every
+    range. A fresh installation of the second physical model (an antenna 1.4 m up over a wet
+    road, calibrated at 10 m) was tracked 1.3 m short over whole passes at 5, 15 and 30 m/s,
+    sigma 0.5 m, flagged ok."""
+    one_distance = not params.ground_separable and len(set(params.calibration_distances_m)) <= 1
+    if one_distance and params.free_space_slope_rad_per_hz is not None:
+        return params.free_space_slope_rad_per_hz
+    return params.offset_slope_rad_per_hz
+
+
 def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Geometry, ...]:
     """The (lane, tag height, slope, ground) hypotheses for a pass. From a calibration ensemble:
     per tag height its best-fitting member (at most ``TRACKER_MAX_HEIGHTS`` heights, evenly
@@ -174,7 +189,7 @@ def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Ge
                 if ground is None
                 else GroundPath(ground.antenna_height_m, h, ground.reflection, ground.permittivity)
             )
-            options.append((h, params.offset_slope_rad_per_hz, path, 0.0))
+            options.append((h, tracking_slope(params) if path is None else params.offset_slope_rad_per_hz, path, 0.0))
     # the site's height first: a height whose offset is within SAME_OFFSET_M of one already in,
     # with no ground to tell them apart, is the same hypothesis (an antenna at tag height sees
     # 0.6 m lower and 0.6 m higher tags at one offset) and would only double the bank
@@ -252,7 +267,9 @@ class MultiFreqEstimator:
                 motion.radial_sign < 0,
                 range_limits,
                 TrackerParams(
-                    offset_slope_rad_per_hz=self.params.offset_slope_rad_per_hz,
+                    offset_slope_rad_per_hz=tracking_slope(self.params)
+                    if self.params.ground is None or not self.params.ground_separable
+                    else self.params.offset_slope_rad_per_hz,
                     rssi_at_1m_dbm=self.params.rssi_at_1m_dbm,
                     channel_offset_sigma_rad=self.params.channel_offset_sigma_rad,
                     ground=self.params.ground,
