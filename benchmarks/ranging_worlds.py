@@ -199,11 +199,10 @@ def range_recording(
     (its velocity reports too when they are injected), the fused tracks appended there."""
     if not OPTIONS["hindsight"]:
         return _range_pass(recording, calibration, use_velocity, tracks, None)
-    first = Hindsight()
-    _range_pass(recording, calibration, use_velocity, None, first)
-    second = first.second_pass()
-    _range_pass(recording, calibration, use_velocity, None, second)
-    return _range_pass(recording, calibration, use_velocity, tracks, second.third_pass())
+    hindsight = Hindsight.prepared(
+        lambda pass_hindsight, _: _range_pass(recording, calibration, use_velocity, None, pass_hindsight)
+    )
+    return _range_pass(recording, calibration, use_velocity, tracks, hindsight)
 
 
 def _range_pass(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import asdict
 from pathlib import Path
@@ -141,13 +142,9 @@ def run_range(
 
     hindsight = None
     if not causal and method == "multifreq" and not static:
-        first = Hindsight()
-        for _ in ranged(first, f"ranging {reads_csv}, pass 1 of 3"):
-            pass
-        second = first.second_pass()
-        for _ in ranged(second, f"ranging {reads_csv}, pass 2 of 3"):
-            pass
-        hindsight = second.third_pass()
+        hindsight = Hindsight.prepared(
+            lambda pass_hindsight, number: deque(ranged(pass_hindsight, f"ranging {reads_csv}, pass {number} of 3"), 0)
+        )
     written = 0
     final = f"ranging {reads_csv}" if hindsight is None else f"ranging {reads_csv}, pass 3 of 3"
     with open(out, "w", newline="") as f:

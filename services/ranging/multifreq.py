@@ -189,7 +189,7 @@ def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Ge
                 if ground is None
                 else GroundPath(ground.antenna_height_m, h, ground.reflection, ground.permittivity)
             )
-            options.append((h, tracking_slope(params) if path is None else params.offset_slope_rad_per_hz, path, 0.0))
+            options.append((h, tracking_slope(params), path, 0.0))
     # the site's height first: a height whose offset is within SAME_OFFSET_M of one already in,
     # with no ground to tell them apart, is the same hypothesis (an antenna at tag height sees
     # 0.6 m lower and 0.6 m higher tags at one offset) and would only double the bank
@@ -267,9 +267,7 @@ class MultiFreqEstimator:
                 motion.radial_sign < 0,
                 range_limits,
                 TrackerParams(
-                    offset_slope_rad_per_hz=tracking_slope(self.params)
-                    if self.params.ground is None or not self.params.ground_separable
-                    else self.params.offset_slope_rad_per_hz,
+                    offset_slope_rad_per_hz=tracking_slope(self.params),
                     rssi_at_1m_dbm=self.params.rssi_at_1m_dbm,
                     channel_offset_sigma_rad=self.params.channel_offset_sigma_rad,
                     ground=self.params.ground,

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -234,6 +235,16 @@ class Hindsight:
         """What the third pass starts from: the second's trails, smoothed."""
         smoothed = {winner: smooth_trail(trail, *self.models[winner]) for winner, trail in self.trails.items()}
         return Hindsight(plan=dict(self.plan), smoothed=smoothed)
+
+    @staticmethod
+    def prepared(run: Callable[[Hindsight, int], object]) -> Hindsight:
+        """Passes 1 and 2 (``run(hindsight, pass_number)`` ranges every read with that hindsight):
+        the hindsight the third pass ranges with."""
+        first = Hindsight()
+        run(first, 1)
+        second = first.second_pass()
+        run(second, 2)
+        return second.third_pass()
 
 
 def transition(
@@ -662,34 +673,38 @@ class PhaseTracker:
 
     def hypothesis_range(self, hypothesis_id: int) -> float | None:
         """The range of the hypothesis with this id (with a hindsight), None once it is pruned."""
+        row = self._row_of(hypothesis_id)
+        if row is None:
+            return None
+        x, _, lane, _ = self._bank()
+        return math.hypot(float(x[row, 0]), float(self._lane_offsets[lane[row]]))
+
+    def _row_of(self, hypothesis_id: int) -> int | None:
+        """The bank row of the hypothesis with this id (with a hindsight), None once it is pruned."""
         if self.ids is None or self.x is None:
             return None
         rows = np.flatnonzero(self.ids == hypothesis_id)
-        if rows.size == 0:
-            return None
-        row = int(rows[0])
-        return math.hypot(float(self.x[row, 0]), float(self._lane_offsets[self._bank()[2][row]]))
+        return int(rows[0]) if rows.size else None
 
     @property
     def best_id(self) -> int | None:
         return None if self.ids is None or self.ll is None else int(self.ids[int(np.argmax(self.ll))])
 
     def _winner_result(self, t: float, dt: float, hop: bool, speed: tuple[float, float] | None) -> TrackerResult | None:
-        """Passes 2 and 3 of a ``Hindsight``: the hypothesis the first pass ended up sure of, while
-        it lives and up to the time of that last ok estimate. Pass 2 records its filtered state and
-        reports it; pass 3 reports its smoothed state. Its own tests still apply: its speed
+        """Passes 2 and 3 of a ``Hindsight``: the hypothesis the first pass became sure of, over the
+        ``HINDSIGHT_LOOKBACK_S`` up to its confirmed ok estimate. Pass 2 records its filtered state
+        and reports it; pass 3 reports its smoothed state. Its own tests still apply: its speed
         against the injected one, its range within the antenna's reach."""
-        assert self._winner is not None and self.ids is not None and self.hindsight is not None
+        assert self._winner is not None and self.hindsight is not None
         winner, resolution = self._winner
         if not resolution.time_s - HINDSIGHT_LOOKBACK_S <= t <= resolution.time_s:
             return None
-        rows = np.flatnonzero(self.ids == winner)
-        if rows.size == 0:
+        row = self._row_of(winner)
+        if row is None:
             return None
         x_bank, P_bank, lane, _ = self._bank()
-        row = int(rows[0])
+        sign = -1.0 if self.approaching else 1.0
         if self.hindsight.smoothed is None:
-            sign = -1.0 if self.approaching else 1.0
             self.hindsight.models[winner] = (sign, float(self.params.jerk_mps3), self._channel_offset_var)
             self.hindsight.trails.setdefault(winner, []).append(
                 (self.reads, x_bank[row].copy(), P_bank[row].copy(), dt, hop)
@@ -705,7 +720,6 @@ class PhaseTracker:
         r = max(math.hypot(u, offset), 1e-3)
         u_var = max(float(P[0, 0]), 0.0)
         systematic_var = self._systematic_var(int(lane[row]), r)
-        sign = -1.0 if self.approaching else 1.0
         doubted = (speed is not None and abs(v - speed[0]) > 5.0 * speed[1] + 1.0) or r > self.range_limits[1]
         return TrackerResult(
             range_m=r,
