@@ -74,6 +74,12 @@ class MultiFreqParams:
     offset_slope_sigma_rad_per_hz: float = 0.0
 
     @property
+    def one_calibration_distance(self) -> bool:
+        """Whether the calibration could not tell its ground from its slope because all its
+        recordings stood at one distance: its ground and its link are known there only."""
+        return not self.ground_separable and len(set(self.calibration_distances_m)) <= 1
+
+    @property
     def slope_range_sigma_m(self) -> float:
         """The offset slope's uncertainty as range: m c / (4 pi) (thesis eq. 3.2)."""
         return self.offset_slope_sigma_rad_per_hz * C / (4 * math.pi)

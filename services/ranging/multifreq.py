@@ -138,8 +138,7 @@ def tracking_slope(params: MultiFreqParams) -> float:
     range. A fresh installation of the second physical model (an antenna 1.4 m up over a wet
     road, calibrated at 10 m) was tracked 1.3 m short over whole passes at 5, 15 and 30 m/s,
     sigma 0.5 m, flagged ok."""
-    one_distance = not params.ground_separable and len(set(params.calibration_distances_m)) <= 1
-    if one_distance and params.free_space_slope_rad_per_hz is not None:
+    if params.one_calibration_distance and params.free_space_slope_rad_per_hz is not None:
         return params.free_space_slope_rad_per_hz
     return params.offset_slope_rad_per_hz
 
@@ -345,12 +344,24 @@ class MultiFreqEstimator:
           30 m/s phase-only departure tracked at 8 m while 25 m away, 20 dB too quiet.
 
         Either way the phases have locked on a range the link does not support: the estimate is not
-        ok, whatever the phases' own agreement."""
+        ok, whatever the phases' own agreement.
+
+        After a calibration at one distance P1 holds the ground's fade there as well, which that
+        recording cannot tell apart (every channel fades alike): a recording in a two-ray null
+        puts P1 arbitrarily low, one where the reflection arrives in phase up to 12 dB high, and
+        no ground is known to predict what the reflection adds where the estimate is. So only the
+        quiet side is tested then, its margin widened by those 12 dB. With the full check, on
+        the second physical model's README flow (one recording at 10 m), the link alone flagged
+        36 % of the 5 m/s estimates of report installations 1000-1023 (the live service's, before
+        any hindsight), 79-95 % of them within 0.5 m: single passes ran from 16 dB below the line
+        to 19 dB above it."""
         recent = [r.rssi_dbm for r in list(self._recent)[-20:] if r.rssi_dbm is not None]
         if self.params.rssi_at_1m_dbm is None or len(recent) < 5:
             return False
         line = self.params.rssi_at_1m_dbm - 40.0 * math.log10(max(range_m, 0.5)) + pattern_gain_db
         mean = sum(recent) / len(recent)
+        if self.params.one_calibration_distance:
+            return mean < line - QUIET_MARGIN_DB - GROUND_GAIN_BOUND_DB
         return mean > line + self._ground_gain_db(range_m) + RSSI_MARGIN_DB or mean < line - QUIET_MARGIN_DB
 
     def _ground_gain_db(self, range_m: float) -> float:

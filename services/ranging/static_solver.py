@@ -117,8 +117,7 @@ class StaticRanger:
         # shape sets the mean: 0.2-0.5 m off at the calibration's own distance.
         # (With recordings at several distances the free-space slope is only their compromise,
         # exact at none of them: there the posterior stays, 0.01 m better on the simulator's worlds.)
-        one_distance = not self.params.ground_separable and len(set(self.params.calibration_distances_m)) <= 1
-        free_slope = self.params.free_space_slope_rad_per_hz if one_distance else None
+        free_slope = self.params.free_space_slope_rad_per_hz if self.params.one_calibration_distance else None
         free_space = free_slope is not None
         offset_slope = self.params.offset_slope_rad_per_hz if free_slope is None else free_slope
         slope = np.exp(-2j * offset_slope * f)  # the calibrated offset slope
