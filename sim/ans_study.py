@@ -520,7 +520,7 @@ class _PositionPosterior(PositionPosterior):
     here (exact odometry keeps the error constant between tags)."""
 
     def __init__(
-        self, runs: int, true_error: np.ndarray, l_read: float, half_width_ft: float = 12.0, cell_ft: float = 0.08
+        self, runs: int, true_error: np.ndarray, l_read: float, half_width_ft: float = 16.0, cell_ft: float = 0.08
     ):
         super().__init__(runs, half_width_ft, cell_ft, 9.0, 0.15, WIDE_POSTERIOR_FT)  # starts within +-9 ft
         self.l_read = l_read
@@ -547,22 +547,27 @@ class _PositionPosterior(PositionPosterior):
         earliest = np.full(runs, -np.inf)  # the vehicle only moves forward: later attempts, larger o
         l_min = np.maximum(self.l_read - l_success, 0.0)
         limit = np.full(runs, 12) if manoeuvre is None else np.where(manoeuvre, 2, 12)
+        # what this tag's attempts said of U = error + d (they share its d): the position error
+        # is conditioned on all of them together once the tag is behind
+        outcomes = np.ones((runs, self.grid.size))
         for i in range(12):
             # only the runs still trying at this tag are computed (after the first attempt, few)
             rows = np.nonzero(~done & (i < limit))[0]
             if rows.size == 0:
                 break
             ls = l_success[rows]
-            o = self.choose(rows, ls, e_max, earliest[rows])
+            o = self.choose(rows, ls, e_max, earliest[rows], tag_likelihood=outcomes[rows])
             u = d[rows] + self.error[rows] - o
             success = (u >= -ls) & (u <= 0.0)
             if visible is not None:
                 success &= visible[rows]
             attempts[rows] += 1
             learn = None if manoeuvre is None else success | ~manoeuvre[rows]
-            self.update(rows, o, ls, e_max, success, learn)
+            outcomes[rows] *= self.tag_outcomes(o, ls, e_max, success, learn)
             earliest[rows] = o + l_min[rows] + 1e-6
             done[rows] |= success
+        tried = np.nonzero(attempts > 0)[0]
+        self.condition_on_tag(tried, outcomes[tried], e_max, done[tried])
         return done, attempts, np.abs(self.error - self.mean())
 
 

@@ -130,3 +130,53 @@ def test_design_cli_prints_the_example():
         [sys.executable, "-m", "rfidnav", "design"], cwd=REPO, capture_output=True, text=True, check=True
     ).stdout
     assert "6.900" in out and "8.800" in out and "0.046" in out and "144.0" in out
+
+
+def test_bayes_is_ahead_of_the_papers_rule_at_the_largest_deployment_error():
+    """At 60 % deployment error (Fig. 8's last point) the bayes scheduler read 95 % of the tags
+    with 45 % of its attempts, behind the paper's rule on attempts: each attempt at a tag counted
+    that tag's survey error afresh, and past its candidate grid it tried again from the grid's
+    rear, behind the vehicle. It now conditions on a tag's attempts together."""
+    cfg = StudyConfig(tags=300, runs=20)
+    paper = run_point(cfg, 70, 0.6, "paper", np.random.default_rng(5))
+    bayes = run_point(cfg, 70, 0.6, "bayes", np.random.default_rng(5))
+    assert bayes.tags_read >= 0.99 > paper.tags_read
+    assert bayes.attempts_successful > paper.attempts_successful + 0.1
+    assert bayes.position_error_mean_ft < paper.position_error_mean_ft
+
+
+def test_a_tags_attempts_condition_the_position_together():
+    """The attempts at one tag share its survey error d: the posterior after them is the prior
+    times the mean over d of their joint likelihood (checked against a direct sum over d), not
+    the product of their likelihoods each against a fresh d; and the tag's next attempt is
+    chosen where its earlier attempts have not already looked."""
+    from rfidnav.services.lane_positioning.schedule import UNEXPLAINED_MISS, PositionPosterior
+
+    def fresh() -> PositionPosterior:
+        return PositionPosterior(1, 6.0, 0.02, 3.0, 0.05, 10.0)
+
+    rows, l_success, e_max = np.array([0]), np.array([1.0]), 1.5
+    together, apart = fresh(), fresh()
+    outcomes = np.ones((1, together.grid.size))
+    for o in (-0.5, 0.5):
+        attempt = np.array([o])
+        outcomes *= together.tag_outcomes(attempt, l_success, e_max, np.array([False]))
+        apart.update(rows, attempt, l_success, e_max, np.array([False]))
+    together.condition_on_tag(rows, outcomes, e_max, np.array([True]))  # (as if read later: no unreadable share)
+    grid = together.grid
+    d = np.linspace(-e_max, e_max, 3001)
+    u = grid[:, None] + d[None, :]
+    missed = [1.0 - (1.0 - UNEXPLAINED_MISS) * ((u >= o - 1.0) & (u <= o)) for o in (-0.5, 0.5)]
+    direct = (np.abs(grid) <= 3.0) * np.mean(missed[0] * missed[1], axis=1)
+    direct /= direct.sum()
+    assert np.abs(together.post[0] - direct).max() < 0.02 * direct.max()
+    assert np.abs(apart.post[0] - direct).max() > 0.05 * direct.max()
+    # after one miss at this tag the next attempt looks elsewhere than the missed window
+    searched = fresh()
+    first = searched.choose(rows, l_success, e_max, np.array([-np.inf]))
+    missed_once = searched.tag_outcomes(first, l_success, e_max, np.array([False]))
+    again = searched.choose(rows, l_success, e_max, np.array([-np.inf]), tag_likelihood=missed_once)
+    assert again[0] > first[0] + 0.2, (first, again)
+    assert searched.choose(rows, l_success, e_max, np.array([-np.inf]))[0] == first[0]
+    # past the candidates there is nothing behind the vehicle to try
+    assert together.choose(rows, l_success, e_max, np.array([7.0]))[0] == 7.0

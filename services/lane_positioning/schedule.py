@@ -61,6 +61,10 @@ PROBE_SUCCESS_WIDE = 0.70
 # An attempt can also fail for reasons the position does not explain (the reader off to the
 # side, interference): without this floor one such miss would wreck the posterior.
 UNEXPLAINED_MISS = 0.01
+# ... and a whole tag can be out of reach (the reader off to the side of its lane, a tag missing):
+# every attempt at it fails together, so its failures are not each 1 % unexplained. Without this
+# a tag the reader could not see, tried 12 times, moved the posterior off the truth for good.
+UNREADABLE_TAG = 0.02
 
 
 class PositionPosterior:
@@ -107,10 +111,15 @@ class PositionPosterior:
         shifted = np.concatenate([np.zeros((cdf.shape[0], width)), cdf[:, :-width]], axis=1)
         return (cdf - shifted) / width  # density of U = error + d on the grid (shifted by -E)
 
-    def _u_cumulative(self, e_max: float, post: np.ndarray) -> np.ndarray:
+    def _u_cumulative(self, e_max: float, post: np.ndarray, tag_likelihood: np.ndarray | None = None) -> np.ndarray:
         """P(U < x) on the grid (shifted by -E), for each row of ``post``: what both questions
-        of ``choose`` need, computed once per attempt."""
-        return np.cumsum(self._u_cdf(e_max, post), axis=1)
+        of ``choose`` need, computed once per attempt. ``tag_likelihood`` (over the same U grid,
+        ``tag_outcomes``): what the attempts at this tag so far said of U."""
+        density = self._u_cdf(e_max, post)
+        if tag_likelihood is not None:
+            density = density * tag_likelihood
+            density = density / np.maximum(density.sum(axis=1, keepdims=True), 1e-300)
+        return np.cumsum(density, axis=1)
 
     def _cdf_at(self, cdf: np.ndarray, x: np.ndarray, e_max: float) -> np.ndarray:
         index = np.clip(((x - (self.grid[0] - e_max)) / self.cell).astype(int), 0, self.grid.size - 1)
@@ -129,11 +138,13 @@ class PositionPosterior:
         earliest: np.ndarray,
         probe_success: float = PROBE_SUCCESS,
         probe_success_wide: float = PROBE_SUCCESS_WIDE,
+        tag_likelihood: np.ndarray | None = None,
     ) -> np.ndarray:
         """The offset of the next attempt for each of ``rows`` (none before ``earliest``: the
-        vehicle only moves forward, and one attempt ends before the next starts)."""
+        vehicle only moves forward, and one attempt ends before the next starts), given what the
+        earlier attempts at this tag said (``tag_likelihood``, one row each; None: nothing)."""
         post = self.post[rows]
-        cdf = self._u_cumulative(e_max, post)
+        cdf = self._u_cumulative(e_max, post, tag_likelihood)
         candidates = self.candidates
         prob = self.success_probability(
             cdf, np.broadcast_to(candidates, (rows.size, candidates.size)), l_success, e_max
@@ -148,7 +159,10 @@ class PositionPosterior:
         below = self._cdf_at(cdf, candidates[None, :] - l_success[:, None], e_max)  # mass an attempt would skip
         start_cover = np.where(allowed & (below > 0.005), 1, 0).argmax(axis=1) - 1
         start_cover = np.clip(np.maximum(start_cover, allowed.argmax(axis=1)), 0, candidates.size - 1)
-        return candidates[np.where(good.any(axis=1), earliest_good, start_cover)]
+        chosen = candidates[np.where(good.any(axis=1), earliest_good, start_cover)]
+        # past the last candidate the posterior holds nothing more: try again as soon as possible
+        # (not from the first candidate, which lies behind the vehicle)
+        return np.where(allowed.any(axis=1), chosen, earliest)
 
     def likelihood(self, o: np.ndarray, l_success: np.ndarray, e_max: float, success: np.ndarray) -> np.ndarray:
         e = max(e_max, self.cell / 2)
@@ -165,6 +179,41 @@ class PositionPosterior:
         chosen = slice(None) if learn is None else learn
         updated = post.copy()
         updated[chosen] = post[chosen] * like[chosen]
+        total = updated.sum(axis=1, keepdims=True)
+        self.post[rows] = np.where(total > 0, updated / np.maximum(total, 1e-300), post)
+
+    def tag_outcomes(self, o: np.ndarray, l_success: np.ndarray, e_max: float, success, learn=None) -> np.ndarray:
+        """One attempt's outcome as a likelihood over U (``_u_cdf``'s grid, one row per attempt):
+        the attempts at one tag share its survey error d, so their outcomes multiply over U and
+        say something of the position error only together (``condition_on_tag``). Counted one by
+        one against fresh survey errors, as ``update`` does, a miss left the U it had searched as
+        likely as before for the tag's next attempt, and the misses' joint evidence was misweighed
+        (disjoint windows say more together than apart; the same window twice says less): at 60 %
+        deployment error the study's bayes scheduler read 95 % of the tags, 99.6 % now.
+        ``learn`` False: the outcome says nothing."""
+        u = self.grid[None, :] - e_max
+        inside = (u >= o[:, None] - l_success[:, None]) & (u <= o[:, None])
+        p_success = (1.0 - UNEXPLAINED_MISS) * inside
+        like = np.where(np.asarray(success)[:, None], p_success, 1.0 - p_success)
+        if learn is not None:
+            like = np.where(np.asarray(learn)[:, None], like, 1.0)
+        return like
+
+    def condition_on_tag(self, rows: np.ndarray, tag_likelihood: np.ndarray, e_max: float, read: np.ndarray) -> None:
+        """The position error given every outcome at one tag: P(outcomes | error) is the mean of
+        their product over U = error + d for d uniform in +-E, the grid points i .. i + 2E / cell
+        of U's grid (past its end, its last value). A tag not ``read`` may have been out of reach
+        whatever the position (``UNREADABLE_TAG``): its failures then say nothing together."""
+        width = max(int(round(2 * e_max / self.cell)), 1)
+        tag_likelihood = np.where(
+            np.asarray(read)[:, None], tag_likelihood, UNREADABLE_TAG + (1.0 - UNREADABLE_TAG) * tag_likelihood
+        )
+        padded = np.pad(tag_likelihood, ((0, 0), (0, width)), mode="edge")
+        cumulative = np.concatenate([np.zeros((padded.shape[0], 1)), np.cumsum(padded, axis=1)], axis=1)
+        n = self.grid.size
+        like = (cumulative[:, width : width + n] - cumulative[:, :n]) / width
+        post = self.post[rows]
+        updated = post * like
         total = updated.sum(axis=1, keepdims=True)
         self.post[rows] = np.where(total > 0, updated / np.maximum(total, 1e-300), post)
 
