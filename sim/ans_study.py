@@ -567,7 +567,7 @@ class _PositionPosterior(PositionPosterior):
             earliest[rows] = o + l_min[rows] + 1e-6
             done[rows] |= success
         tried = np.nonzero(attempts > 0)[0]
-        self.condition_on_tag(tried, outcomes[tried], e_max, done[tried])
+        self.condition_on_tag(tried, outcomes[tried], e_max)
         return done, attempts, np.abs(self.error - self.mean())
 
 

@@ -162,7 +162,7 @@ def test_a_tags_attempts_condition_the_position_together():
         attempt = np.array([o])
         outcomes *= together.tag_outcomes(attempt, l_success, e_max, np.array([False]))
         apart.update(rows, attempt, l_success, e_max, np.array([False]))
-    together.condition_on_tag(rows, outcomes, e_max, np.array([True]))  # (as if read later: no unreadable share)
+    together.condition_on_tag(rows, outcomes, e_max)
     grid = together.grid
     d = np.linspace(-e_max, e_max, 3001)
     u = grid[:, None] + d[None, :]

@@ -61,10 +61,6 @@ PROBE_SUCCESS_WIDE = 0.70
 # An attempt can also fail for reasons the position does not explain (the reader off to the
 # side, interference): without this floor one such miss would wreck the posterior.
 UNEXPLAINED_MISS = 0.01
-# ... and a whole tag can be out of reach (the reader off to the side of its lane, a tag missing):
-# every attempt at it fails together, so its failures are not each 1 % unexplained. Without this
-# a tag the reader could not see, tried 12 times, moved the posterior off the truth for good.
-UNREADABLE_TAG = 0.02
 
 
 class PositionPosterior:
@@ -189,7 +185,7 @@ class PositionPosterior:
         one against fresh survey errors, as ``update`` does, a miss left the U it had searched as
         likely as before for the tag's next attempt, and the misses' joint evidence was misweighed
         (disjoint windows say more together than apart; the same window twice says less): at 60 %
-        deployment error the study's bayes scheduler read 95 % of the tags, 99.6 % now.
+        deployment error the study's bayes scheduler read 95 % of the tags, 99.8 % now.
         ``learn`` False: the outcome says nothing."""
         u = self.grid[None, :] - e_max
         inside = (u >= o[:, None] - l_success[:, None]) & (u <= o[:, None])
@@ -199,15 +195,13 @@ class PositionPosterior:
             like = np.where(np.asarray(learn)[:, None], like, 1.0)
         return like
 
-    def condition_on_tag(self, rows: np.ndarray, tag_likelihood: np.ndarray, e_max: float, read: np.ndarray) -> None:
+    def condition_on_tag(self, rows: np.ndarray, tag_likelihood: np.ndarray, e_max: float) -> None:
         """The position error given every outcome at one tag: P(outcomes | error) is the mean of
         their product over U = error + d for d uniform in +-E, the grid points i .. i + 2E / cell
-        of U's grid (past its end, its last value). A tag not ``read`` may have been out of reach
-        whatever the position (``UNREADABLE_TAG``): its failures then say nothing together."""
+        of U's grid (past its end, its last value). (A share for a tag out of reach whatever the
+        position, its misses then saying nothing together, was tried: at 60 % deployment error
+        2 % of it read 99.55 % of the tags, against 99.76 % without.)"""
         width = max(int(round(2 * e_max / self.cell)), 1)
-        tag_likelihood = np.where(
-            np.asarray(read)[:, None], tag_likelihood, UNREADABLE_TAG + (1.0 - UNREADABLE_TAG) * tag_likelihood
-        )
         padded = np.pad(tag_likelihood, ((0, 0), (0, width)), mode="edge")
         cumulative = np.concatenate([np.zeros((padded.shape[0], 1)), np.cumsum(padded, axis=1)], axis=1)
         n = self.grid.size
