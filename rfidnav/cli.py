@@ -271,6 +271,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                 f"  antenna {antenna}: these recordings cannot tell the offset slope from the ground reflection "
                 "(record at two or more distances, e.g. 3, 5, 7 and 12 m)"
             )
+            if len(set(cal.get("distances_m") or ())) <= 1:
+                print(
+                    f"  antenna {antenna}: from one distance, ranges elsewhere keep that distance's ground bias "
+                    "(their sigmas include it), and the RSSI at 1 m holds the ground's fade there, so ranging "
+                    "only checks that a tag is not far too quiet for its range"
+                )
     print(f"wrote {args.out}")
     return 0
 
