@@ -222,6 +222,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+CALIBRATION_SPAN_M = 5.0  # the range a calibration's recordings should span to pin the ground between them
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from rfidnav.offline import run_calibrate
     from rfidnav.schemas.site import load_site
@@ -277,6 +280,17 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                     "(their sigmas include it), and the RSSI at 1 m holds the ground's fade there, so ranging "
                     "only checks that a tag is not far too quiet for its range"
                 )
+        distinct = sorted({round(d, 1) for d in cal.get("distances_m") or ()})
+        if len(distinct) >= 2 and (len(distinct) < 3 or distinct[-1] - distinct[0] < CALIBRATION_SPAN_M):
+            # (an across-road antenna's recordings along the road can all stand within half a metre
+            # of range: on a training world calibrated at 7.8 and 8.2 m, tag heights 2.5 cm either
+            # side of the truth ranged a tag 8.7 m away at 8.19 and 8.83 m)
+            print(
+                f"  antenna {antenna}: the recordings stand at {len(distinct)} ranges over "
+                f"{distinct[-1] - distinct[0]:.1f} m ({', '.join(f'{d:g}' for d in distinct)} m): the ground and "
+                f"tag height are pinned only near them; record at 3 or more ranges over {CALIBRATION_SPAN_M:g} m "
+                "or more (e.g. 3, 5, 7 and 12 m from the antenna)"
+            )
     print(f"wrote {args.out}")
     return 0
 

@@ -207,6 +207,15 @@ def test_site_calibration_fits_slope_and_ground_reflection_and_ranging_uses_them
     loaded = load_calibration(str(tmp_path / "cal.json"))["1"]
     assert loaded.ground_reflection != 0.0 and loaded.slope_rad_per_hz != 0.0
     assert loaded.ensemble and "explanations fit about as well" in printed.stdout.decode()
+    assert "the recordings stand at" not in printed.stdout.decode()  # 3-10 m: they span enough
+    close = subprocess.run(
+        [sys.executable, "-m", "rfidnav", "calibrate", *paths[:2], "--distance", "3", "4"]
+        + ["--site", str(site_file), "--out", str(tmp_path / "close.json")],
+        cwd=REPO,
+        check=True,
+        capture_output=True,
+    ).stdout.decode()
+    assert "the recordings stand at 2 ranges over 1.0 m (3, 4 m)" in close
     # the demo site's antenna is not the bench layout's: fit with the bench heights directly
     reads = [(read_reads_csv(p), d) for p, d in zip(paths, distances)]
     cal = calibrate(reads[0][0], reads[0][1], (1.2, 1.2), tuple(reads[1:]))
