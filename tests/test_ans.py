@@ -161,7 +161,8 @@ def test_a_tags_attempts_condition_the_position_together():
     for o in (-0.5, 0.5):
         attempt = np.array([o])
         outcomes *= together.tag_outcomes(attempt, l_success, e_max, np.array([False]))
-        apart.update(rows, attempt, l_success, e_max, np.array([False]))
+        apart.post *= apart.likelihood(attempt, l_success, e_max, np.array([False]))  # against fresh d's
+        apart.post /= apart.post.sum()
     together.condition_on_tag(rows, outcomes, e_max)
     grid = together.grid
     d = np.linspace(-e_max, e_max, 3001)

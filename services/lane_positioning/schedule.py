@@ -66,7 +66,8 @@ UNEXPLAINED_MISS = 0.01
 class PositionPosterior:
     """**The "bayes" scheduler**: a grid posterior over the vehicle's position error (estimate -
     truth, along its direction of travel), one row per vehicle (the study: one per run), updated
-    by every attempt's outcome. Units are the caller's (the study's feet, the live metres).
+    by the outcomes of each tag's attempts, together (``tag_outcomes``, ``condition_on_tag``).
+    Units are the caller's (the study's feet, the live metres).
 
     With a tag's deployment error d uniform in +-E, an attempt at offset o succeeds with
     probability P(d + error in [o - L_success, o]); the posterior of U = error + d is the error's
@@ -74,7 +75,8 @@ class PositionPosterior:
     The next attempt at a tag (``choose``) is the earliest that succeeds with PROBE_SUCCESS
     probability (PROBE_SUCCESS_WIDE while the posterior is wide), so its outcome cuts the
     posterior and a failure leaves the tag ahead, where a later attempt still reads it; when no
-    attempt is that likely, it starts where the uncertain region starts, so nothing is skipped.
+    attempt is that likely, it starts where the uncertain region starts (of what the tag's earlier
+    attempts left), so nothing is skipped.
     """
 
     def __init__(
@@ -168,21 +170,12 @@ class PositionPosterior:
         p_success = (1.0 - UNEXPLAINED_MISS) * overlap
         return np.where(success[:, None], p_success, 1.0 - p_success)
 
-    def update(self, rows: np.ndarray, o: np.ndarray, l_success: np.ndarray, e_max: float, success, learn=None) -> None:
-        """An attempt at offset ``o`` succeeded or failed (``learn`` False: say nothing of it)."""
-        post = self.post[rows]
-        like = self.likelihood(o, l_success, e_max, np.asarray(success))
-        chosen = slice(None) if learn is None else learn
-        updated = post.copy()
-        updated[chosen] = post[chosen] * like[chosen]
-        total = updated.sum(axis=1, keepdims=True)
-        self.post[rows] = np.where(total > 0, updated / np.maximum(total, 1e-300), post)
-
     def tag_outcomes(self, o: np.ndarray, l_success: np.ndarray, e_max: float, success, learn=None) -> np.ndarray:
         """One attempt's outcome as a likelihood over U (``_u_cdf``'s grid, one row per attempt):
         the attempts at one tag share its survey error d, so their outcomes multiply over U and
         say something of the position error only together (``condition_on_tag``). Counted one by
-        one against fresh survey errors, as ``update`` does, a miss left the U it had searched as
+        one against fresh survey errors (each outcome's ``likelihood`` into the posterior at
+        once, as the study did before), a miss left the U it had searched as
         likely as before for the tag's next attempt, and the misses' joint evidence was misweighed
         (disjoint windows say more together than apart; the same window twice says less): at 60 %
         deployment error the study's bayes scheduler read 95 % of the tags, 99.8 % now.
