@@ -135,7 +135,7 @@ def _estimates(path: Path) -> list[dict]:
 def score_rows(rows: list[dict], truth, start_s: float, settle_s: float, max_range_m: float) -> dict[str, list]:
     """Per estimate after the settle (and within ``max_range_m`` of truth): its error, sigma and
     whether it was flagged ok; fused along-road errors where fusion gave a position."""
-    out: dict[str, list] = {"err": [], "sigma": [], "ok": [], "s_err": []}
+    out: dict[str, list] = {"err": [], "sigma": [], "ok": [], "s_err": [], "s_sigma": []}
     for row in rows:
         t = float(row["time_s"])
         if t < start_s + settle_s:
@@ -148,6 +148,7 @@ def score_rows(rows: list[dict], truth, start_s: float, settle_s: float, max_ran
         out["ok"].append("ok" in row["quality"].split("|"))
         if row["s_m"]:
             out["s_err"].append(float(row["s_m"]) - true_s)
+            out["s_sigma"].append(float(row["s_sigma_m"]))
     return out
 
 
@@ -232,6 +233,7 @@ def summarize(parts: list[dict]) -> dict[str, float]:
     sigma = np.concatenate([np.asarray(p["sigma"], dtype=float) for p in parts]) if parts else np.zeros(0)
     ok = np.concatenate([np.asarray(p["ok"], dtype=bool) for p in parts]) if parts else np.zeros(0, bool)
     s_err = np.concatenate([np.asarray(p["s_err"], dtype=float) for p in parts]) if parts else np.zeros(0)
+    s_sigma = np.concatenate([np.asarray(p["s_sigma"], dtype=float) for p in parts]) if parts else np.zeros(0)
     e, s = err[ok], sigma[ok]
     nan = float("nan")
     return {
@@ -242,6 +244,8 @@ def summarize(parts: list[dict]) -> dict[str, float]:
         "within_2sigma": float(np.mean(np.abs(e) <= 2 * s)) if e.size else nan,
         "ok_far_off": float(np.mean((np.abs(e) > 0.5) & (np.abs(e) > 3 * s))) if e.size else nan,
         "fused_rmse": float(np.sqrt(np.mean(s_err**2))) if s_err.size else nan,
+        "fused_over_1m": float(np.mean(np.abs(s_err) > 1.0)) if s_err.size else nan,
+        "fused_within_2sigma": float(np.mean(np.abs(s_err) <= 2 * s_sigma)) if s_err.size else nan,
     }
 
 
@@ -283,9 +287,10 @@ def main() -> None:
     print()
     print(
         "| case | estimates | unflagged | RMSE of unflagged m | RMSE of all m | within 2 sigma "
-        "| ok but > 0.5 m and 3 sigma | fused s RMSE m | worst world: RMSE of unflagged m |"
+        "| ok but > 0.5 m and 3 sigma | fused s RMSE m | fused s > 1 m off | fused s within 2 sigma "
+        "| worst world: RMSE of unflagged m |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for case in cases:
         parts = [results[case] for _, results in runs]
         row = summarize(parts)
@@ -296,7 +301,7 @@ def main() -> None:
             f"| {case} | {row['estimates']:.0f} | {row['unflagged']:.0%} | {row['rmse_ok']:.3f} "
             f"| {row['rmse_all']:.3f} "
             f"| {row['within_2sigma']:.0%} | {row['ok_far_off']:.1%} | {row['fused_rmse']:.3f} "
-            f"| {worst[1]}: {worst[0]:.3f} |"
+            f"| {row['fused_over_1m']:.1%} | {row['fused_within_2sigma']:.0%} | {worst[1]}: {worst[0]:.3f} |"
         )
     if args.per_world:
         print()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import asdict
@@ -18,7 +19,7 @@ from rfidnav.services.ranging.calibration import calibrate, load_calibration, re
 from rfidnav.services.ranging.core import RangingCore
 from rfidnav.services.ranging.tracker import Hindsight
 
-OUT_HEADER = ("time_s", "antenna", "epc", "range_m", "sigma_m", "s_m", "lane", "quality", "method")
+OUT_HEADER = ("time_s", "antenna", "epc", "range_m", "sigma_m", "s_m", "s_sigma_m", "lane", "quality", "method")
 
 
 def run_calibrate(
@@ -152,6 +153,7 @@ def run_range(
         writer.writerow(OUT_HEADER)
         for estimate, tracks in ranged(hindsight, final):
             s_m = f"{tracks[-1].s_m:.4f}" if tracks else ""
+            s_sigma_m = f"{math.sqrt(max(tracks[-1].covariance[0][0], 0.0)):.4f}" if tracks else ""
             lane = str(tracks[-1].lane) if tracks else ""
             writer.writerow(
                 [
@@ -161,6 +163,7 @@ def run_range(
                     f"{estimate.range_m:.4f}",
                     f"{estimate.sigma_m:.4f}",
                     s_m,
+                    s_sigma_m,
                     lane,
                     "|".join(q.value for q in estimate.quality),
                     estimate.method,

@@ -356,6 +356,35 @@ def test_fusion_puts_a_track_on_the_side_of_the_antenna_the_estimator_found(site
     assert abs(track.s_m - s_true) < 0.3
 
 
+def test_a_wrong_best_lane_far_out_leaves_the_fused_position_within_its_sigma(site):
+    """Far out, one range and its rate hardly tell the lanes apart, and the estimator's along-road
+    position is its best lane's: when that lane is the wrong one (here: lane 1 at 0.7, the tag in
+    lane 0 30-40 m before the antenna), the other lane takes the range on its own geometry, so
+    the published position sits between the lanes with their spread in its sigma, instead of
+    every lane's filter sliding onto the wrong lane's position (about 1 m off, sigma 0.1-0.3 m)."""
+    antenna = site.antenna("rsu1", 1)
+    road = site.road(101)
+    side = road.lane(0).direction * (1 if math.cos(math.radians(antenna.yaw_deg)) > 0 else -1)
+    height = site.vehicle_tag_height_m
+    offset_0 = perpendicular_offset(antenna, road.lane(0).center_offset_m, height)
+    offset_1 = perpendicular_offset(antenna, road.lane(1).center_offset_m, height)
+    core = FusionCore(site=site)
+    misses = []
+    for i in range(100):
+        t = i * 0.02
+        s_true = antenna.s_m + side * (40.0 - 5.0 * t)
+        r = slant_range(antenna, s_true, road.lane(0).center_offset_m, height)
+        along_lane_1 = side * math.sqrt(r**2 - offset_1**2)  # where lane 1 puts this range
+        estimate = _along_estimate(antenna, t, r, along_lane_1, 0.1).model_copy(
+            update={"lane": 1, "lane_probability": 0.7}
+        )
+        tracks = [o.message for o in core.handle("range", {}, estimate) if o.topic == "track"]
+        fused = tracks[-1]
+        misses.append(abs(fused.s_m - s_true) > 2 * math.sqrt(fused.covariance[0][0]))
+    assert abs(offset_1 - offset_0) > 2.0  # (the lanes are apart: their s differ by ~1 m out there)
+    assert sum(misses) <= 5, f"{sum(misses)} of 100 fused positions beyond 2 sigma"
+
+
 def test_fusing_one_antennas_estimates_never_makes_a_track_surer_than_they_are(site):
     """Its estimates are one filter's output and share its error: 200 of them in 2 s must leave
     the track's position sigma at the estimates' own (0.2 m), not 0.2 / sqrt(200)."""

@@ -335,9 +335,11 @@ class FusionCore(CoreBase):
         # track's time along its own speed, with that speed's uncertainty over the lag
         lag = max(track.time_s - estimate.time_s, 0.0)
         accepted = False
-        for h in track.hypotheses:
-            z = antenna.s_m + estimate.along_road_m + float(h.ekf.x[1, 0]) * lag
-            variance_now = variance + float(h.ekf.P[1, 1]) * lag**2
+        for h, (along, along_variance) in zip(
+            track.hypotheses, self._along_by_lane(track, antenna, estimate, variance)
+        ):
+            z = antenna.s_m + along + float(h.ekf.x[1, 0]) * lag
+            variance_now = along_variance + float(h.ekf.P[1, 1]) * lag**2
             innovation_var = float(h.ekf.P[0, 0]) + variance_now
             if (z - float(h.ekf.x[0, 0])) ** 2 / innovation_var > GATE_CHI2:
                 continue
@@ -360,6 +362,48 @@ class FusionCore(CoreBase):
                 h.ekf.P[0, :] *= scale
                 h.ekf.P[:, 0] *= scale
         return accepted
+
+    def _along_by_lane(
+        self, track: Track, antenna: Antenna, estimate: RangeEstimate, variance: float
+    ) -> list[tuple[float, float]]:
+        """Each lane's along-road position (s minus the antenna's) for this estimate, with its
+        variance. The estimate's along-road position is its best lane's: another lane puts the
+        same range elsewhere along the road (1.1 m further out at 38 m for lanes 3.6 m apart), on
+        the same side of the antenna, u_k^2 + d_k^2 = u^2 + d_best^2. Given the best lane's
+        position, every lane's filter slid onto it, the lanes' spread left the published
+        covariance, and a wrong best lane far out (training world 118 of the second model: its
+        speedometer 4 % high, which the far lane's lower range rate explains) was fused 1.0-1.3 m
+        off with sigma 0.3 m. (Mapped from the estimator's position rather than taken from the
+        range: the estimator found the tag's height and the side, the site's geometry gives the
+        lanes' difference. Each lane's own range update let a lane sit on the mirror side of
+        the antenna, which a range fits as well.)"""
+        along = float(estimate.along_road_m or 0.0)
+        if estimate.lane is None:
+            return [(along, variance)] * len(track.hypotheses)
+        height = self.site.vehicle_tag_height_m
+        offsets = {
+            h.lane.index: perpendicular_offset(antenna, h.lane.center_offset_m, height) for h in track.hypotheses
+        }
+        best = offsets.get(estimate.lane)
+        if best is None:
+            return [(along, variance)] * len(track.hypotheses)
+        out: list[tuple[float, float]] = []
+        for h in track.hypotheses:
+            if h.lane.index == estimate.lane:
+                out.append((along, variance))
+                continue
+            squared = along**2 + best**2 - offsets[h.lane.index] ** 2
+            if squared <= 0.0:
+                # this lane cannot be at this range (nearer the antenna than the lane passes it):
+                # its filter takes the best lane's position, rather than coast off on its own
+                # with the weight the estimator's clipped posterior still leaves it (2 % of a
+                # drift of metres moved the published position by a decimetre)
+                out.append((along, variance))
+                continue
+            mapped = math.copysign(math.sqrt(squared), along)
+            # d u_k / d u = u / u_k: nearer the antenna than the best lane's position, it spreads
+            out.append((mapped, variance * max((along / mapped) ** 2, 1.0)))
+        return out
 
     def _range_update(self, track: Track, antenna: Antenna, estimate: RangeEstimate) -> bool:
         if estimate.along_road_m is not None and estimate.along_sigma_m is not None:
