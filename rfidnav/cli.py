@@ -228,6 +228,7 @@ CALIBRATION_SPAN_M = 5.0  # the range a calibration's recordings should span to 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from rfidnav.offline import run_calibrate
     from rfidnav.schemas.site import load_site
+    from rfidnav.services.ranging.model import from_one_distance
 
     if len(args.distance) != len(args.reads):
         print("give one --distance per reads CSV", file=sys.stderr)
@@ -274,7 +275,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                 f"  antenna {antenna}: these recordings cannot tell the offset slope from the ground reflection "
                 "(record at two or more distances, e.g. 3, 5, 7 and 12 m)"
             )
-            if len(set(cal.get("distances_m") or ())) <= 1:
+            if from_one_distance(cal.get("separable", True), cal.get("distances_m") or ()):
                 print(
                     f"  antenna {antenna}: from one distance, ranges elsewhere keep that distance's ground bias "
                     "(their sigmas include it), and the RSSI at 1 m holds the ground's fade there, so ranging "

@@ -5,6 +5,7 @@ result both estimators return."""
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
@@ -36,6 +37,12 @@ class GroundMember:
     ground: GroundPath
     slope_rad_per_hz: float
     weight: float
+
+
+def from_one_distance(separable: bool, distances_m: Iterable[float]) -> bool:
+    """A calibration that could not separate ground and slope, all of whose recordings stood at
+    one distance (``rfidnav calibrate``'s warning and ranging's rules after it share this)."""
+    return not separable and len(set(distances_m)) <= 1
 
 
 @dataclass(frozen=True)
@@ -77,7 +84,7 @@ class MultiFreqParams:
     def one_calibration_distance(self) -> bool:
         """Whether the calibration could not tell its ground from its slope because all its
         recordings stood at one distance: its ground and its link are known there only."""
-        return not self.ground_separable and len(set(self.calibration_distances_m)) <= 1
+        return from_one_distance(self.ground_separable, self.calibration_distances_m)
 
     @property
     def slope_range_sigma_m(self) -> float:
