@@ -17,7 +17,6 @@ import math
 from rfidnav.schemas.messages import (
     FoxgloveColor,
     FoxgloveCube,
-    FoxgloveCylinder,
     FoxgloveDuration,
     FoxgloveKeyValue,
     FoxgloveLine,
@@ -52,6 +51,7 @@ LANE_COLOURS = (
 )
 DISC_COLOURS = tuple(colour.model_copy(update={"a": 0.35}) for colour in LANE_COLOURS)  # the 2-sigma discs
 VEHICLE_LIFETIME = FoxgloveDuration(sec=int(VEHICLE_LIFETIME_S), nsec=int(VEHICLE_LIFETIME_S % 1 * 1e9))
+VEHICLE_BOX = FoxgloveVector3(x=VEHICLE_SIZE_M[0], y=VEHICLE_SIZE_M[1], z=VEHICLE_SIZE_M[2])
 
 
 def road_frame(road: Road) -> str:
@@ -206,45 +206,61 @@ def site_scene(site: Site, time_s: float) -> SceneUpdate:
     return SceneUpdate(entities=entities)
 
 
+def _pose_fields(road: Road, s_m: float, lateral_m: float, z: float) -> dict[str, dict[str, float]]:
+    """``_on_road`` (yaw 0) as the fields of a pose, for one validation of a whole entity."""
+    segment = road.segment_at(s_m)
+    x, y = segment.plane_xy(s_m, lateral_m)
+    half_turn = segment.plane_turn_rad / 2
+    return {
+        "position": {"x": x, "y": y, "z": z},
+        "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(half_turn), "w": math.cos(half_turn)},
+    }
+
+
 def vehicle_entity(track: FusedTrack, road: Road, wall_time_s: float) -> FoxgloveSceneEntity:
     """One tracked vehicle: a box in its lane (its tag at the front bumper, so the box extends
-    behind the tag along the direction of travel) and its along-road 2-sigma disc."""
+    behind the tag along the direction of travel) and its along-road 2-sigma disc. Validated in
+    one call from plain fields: building its ~30 models one by one was a fifth of fusion's CPU
+    at 100 tags."""
     lane = road.lane(track.lane)
     sigma_s = math.sqrt(max(track.covariance[0][0], 0.0))
     length, width, height = VEHICLE_SIZE_M
     behind = -lane.direction * length / 2
     colour = LANE_COLOURS[track.lane % len(LANE_COLOURS)]
     disc = DISC_COLOURS[track.lane % len(DISC_COLOURS)]
-    return FoxgloveSceneEntity(
-        timestamp=FoxgloveTime.of(wall_time_s),
-        frame_id=road_frame(road),
-        id=f"vehicle/{track.epc}",
-        lifetime=VEHICLE_LIFETIME,
-        cubes=[
-            FoxgloveCube(
-                pose=_on_road(road, track.s_m + behind, lane.center_offset_m, height / 2),
-                size=_point(length, width, height),
-                color=colour,
-            )
-        ],
-        cylinders=[
-            FoxgloveCylinder(
-                pose=_on_road(road, track.s_m, lane.center_offset_m, 0.03),
-                size=_point(max(4 * sigma_s, 0.05), lane.width_m, 0.05),
-                color=disc,
-            )
-        ],
-        texts=[
-            FoxgloveText(
-                pose=_on_road(road, track.s_m + behind, lane.center_offset_m, height + 0.6),
-                font_size=12.0,
-                color=colour,
-                text=f"{track.vehicle_id or track.epc[-8:]} {abs(track.speed_mps):.1f} m/s",
-            )
-        ],
-        metadata=[
-            FoxgloveKeyValue(key="epc", value=track.epc),
-            FoxgloveKeyValue(key="time_s", value=f"{track.time_s:.6f}"),
-            FoxgloveKeyValue(key="lane_probability", value=f"{track.lane_probability:.3f}"),
-        ],
+    centre = lane.center_offset_m
+    return FoxgloveSceneEntity.model_validate(
+        {
+            "timestamp": FoxgloveTime.of(wall_time_s),
+            "frame_id": road_frame(road),
+            "id": f"vehicle/{track.epc}",
+            "lifetime": VEHICLE_LIFETIME,
+            "cubes": [
+                {
+                    "pose": _pose_fields(road, track.s_m + behind, centre, height / 2),
+                    "size": VEHICLE_BOX,
+                    "color": colour,
+                }
+            ],
+            "cylinders": [
+                {
+                    "pose": _pose_fields(road, track.s_m, centre, 0.03),
+                    "size": {"x": max(4 * sigma_s, 0.05), "y": lane.width_m, "z": 0.05},
+                    "color": disc,
+                }
+            ],
+            "texts": [
+                {
+                    "pose": _pose_fields(road, track.s_m + behind, centre, height + 0.6),
+                    "font_size": 12.0,
+                    "color": colour,
+                    "text": f"{track.vehicle_id or track.epc[-8:]} {abs(track.speed_mps):.1f} m/s",
+                }
+            ],
+            "metadata": [
+                {"key": "epc", "value": track.epc},
+                {"key": "time_s", "value": f"{track.time_s:.6f}"},
+                {"key": "lane_probability", "value": f"{track.lane_probability:.3f}"},
+            ],
+        }
     )
