@@ -88,7 +88,7 @@ def test_range_cli_over_a_logged_pass(sim_profile, tmp_path):
     recording = moving_recording(sim_profile.site, 15.0, seed=0)
     write_csvs(recording, tmp_path / "reads.csv", tmp_path / "vel.csv")
     rows = _range_cli(tmp_path, "--velocity", str(tmp_path / "vel.csv"))
-    assert {"time_s", "antenna", "epc", "range_m", "sigma_m", "s_m"} <= set(rows[0])
+    assert {"time_s", "antenna", "epc", "range_m", "sigma_m", "s_m", "s_sigma_m"} <= set(rows[0])
     good = [r for r in rows if "ambiguous" not in r["quality"] and "warming_up" not in r["quality"]]
     times = np.array([float(r["time_s"]) for r in good])
     errors = np.array([float(r["range_m"]) for r in good]) - recording.true_range(times)
@@ -96,6 +96,9 @@ def test_range_cli_over_a_logged_pass(sim_profile, tmp_path):
     # with 0.1 rad, which on drawn worlds flagged 2-6 % of passes ok and metres off)
     assert len(good) >= 8 and float(np.sqrt(np.mean(errors**2))) < 0.5
     assert any(r["s_m"] for r in rows)
+    # the fused position's sigma goes with it, and covers it as the track's covariance does
+    assert all(bool(r["s_m"]) == bool(r["s_sigma_m"]) for r in rows)
+    assert all(float(r["s_sigma_m"]) > 0 for r in rows if r["s_sigma_m"])
 
 
 @pytest.mark.parametrize("how", ["no velocity file", "--static", "zero speed with its sigma"])
