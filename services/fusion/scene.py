@@ -220,8 +220,8 @@ def _pose_fields(road: Road, s_m: float, lateral_m: float, z: float) -> dict[str
 def vehicle_entity(track: FusedTrack, road: Road, wall_time_s: float) -> FoxgloveSceneEntity:
     """One tracked vehicle: a box in its lane (its tag at the front bumper, so the box extends
     behind the tag along the direction of travel) and its along-road 2-sigma disc. Validated in
-    one call from plain fields: building its ~30 models one by one was a fifth of fusion's CPU
-    at 100 tags."""
+    one call from plain fields, the same JSON as its ~30 models built one by one at two thirds
+    of the cost (21 against 32 us; a busy fusion builds one for every second range)."""
     lane = road.lane(track.lane)
     sigma_s = math.sqrt(max(track.covariance[0][0], 0.0))
     length, width, height = VEHICLE_SIZE_M
