@@ -191,6 +191,28 @@ def _bumper_session(port: int, air, steps) -> tuple[list, list, LLRPClient]:
     return asyncio.run(scenario())
 
 
+def test_the_client_carries_the_readers_time_forward_at_the_readers_own_clock_rate(monkeypatch):
+    """An emulated reader keeps simulated time (2x in the sim profile). The guard against replacing
+    a ROSpec just before its attempt needs the reader's time now, from its last events: carried
+    forward at 1x, a second after the last event it was half a second behind, and a plan was
+    replaced as its attempt came due. A real reader's clock keeps 1x, and the estimate is as before."""
+    from rfidnav.services.reader_gateway import llrp_client
+
+    host = [100.0]
+    monkeypatch.setattr(llrp_client.time, "time", lambda: host[0])
+    for rate in (2.0, 1.0):
+        client = LLRPClient(ClientConfig("127.0.0.1", 1, timed_attempts=True), lambda batch, t: None)
+        reader_us = 5_000_000
+        for _ in range(6):  # an attempt's start and end events, 0.2 s of host time apart
+            client._on_rospec_event(reader_us, 0, client.config.rospec_id)
+            host[0] += 0.2
+            reader_us += int(0.2e6 * rate)
+        host[0] += 1.0  # a second with no event
+        expected = reader_us - int(0.2e6 * rate) + int(1.2e6 * rate)
+        assert abs(client._reader_now_us() - expected) < 2_000, rate
+        host[0] = 100.0
+
+
 def test_a_gateway_client_runs_a_plan_on_an_emulated_bumper_reader_over_tcp(unused_port):
     """The plan's attempts start at the planned reader times to the microsecond; the attempt that
     reads the target ends the plan, so the rest never run."""

@@ -34,6 +34,8 @@ log = logging.getLogger("rfidnav.llrp")
 # A plan is not replaced when the reader's next attempt is due within this: DELETE, ADD and
 # ENABLE take a few round trips, and an attempt started meanwhile would be cut short.
 REPLACE_GUARD_US = 15_000
+RATE_SPAN_US = 500_000  # the reader's clock rate is measured over events at least this far apart
+MIN_CLOCK_RATE, MAX_CLOCK_RATE = 0.25, 8.0  # reader seconds per host second believed
 
 
 @dataclass(frozen=True)
@@ -105,8 +107,9 @@ class LLRPClient:
     _power_index: int | None = None
     _applied: AttemptPlan | None = None  # the plan the reader holds
     _last_start_us: int | None = None  # the reader's time of the last attempt start
-    # reader clock - host clock, from recent events (each a lower bound: events arrive late)
-    _clock_offsets: deque = field(default_factory=lambda: deque(maxlen=16))
+    # (host time, reader time) of recent events, us: each a lower bound of the reader's time then
+    # (events arrive late)
+    _clock_samples: deque = field(default_factory=lambda: deque(maxlen=16))
     _deleted_for: str = ""  # what the last DELETE_ROSPEC of the attempt ROSpec was for
 
     def set_plan(self, plan: AttemptPlan) -> None:
@@ -327,9 +330,26 @@ class LLRPClient:
             self.stats.plans_applied += 1
 
     def _reader_now_us(self) -> int | None:
-        if not self._clock_offsets:
+        """The reader's time now: each recent event's time carried forward at the reader's clock
+        rate, the latest of those bounds."""
+        if not self._clock_samples:
             return None
-        return int(time.time() * 1e6) + max(self._clock_offsets)
+        now_us = int(time.time() * 1e6)
+        rate = self._reader_clock_rate()
+        return max(int(reader_us + rate * (now_us - host_us)) for host_us, reader_us in self._clock_samples)
+
+    def _reader_clock_rate(self) -> float:
+        """Reader seconds per host second over the recent events (1 until they span
+        ``RATE_SPAN_US``). A reader's crystal keeps 1 to within parts per million; an emulated
+        reader keeps simulated time, 2x in the sim profile. Carried forward at 1 there, the
+        estimate of its time fell behind by half the time since its last event (0.5 s after a
+        second without one), the guard against replacing a ROSpec just before its attempt saw
+        no attempt due, and a planned attempt was deleted as it came due (the demo's veh3 lost
+        its 41.28 s attempt that way and missed the tag)."""
+        (host_0, reader_0), (host_1, reader_1) = self._clock_samples[0], self._clock_samples[-1]
+        if host_1 - host_0 < RATE_SPAN_US:
+            return 1.0
+        return min(max((reader_1 - reader_0) / (host_1 - host_0), MIN_CLOCK_RATE), MAX_CLOCK_RATE)
 
     def _next_start_us(self, now_us: int) -> int | None:
         """When the reader's running plan starts its next attempt (or started the one that may
@@ -366,7 +386,7 @@ class LLRPClient:
         """Start (0) and end (1; 2: preempted) of the attempt ROSpec: one attempt each."""
         if spec_id != self.config.rospec_id or not self.config.timed_attempts:
             return
-        self._clock_offsets.append(utc_us - int(time.time() * 1e6))
+        self._clock_samples.append((int(time.time() * 1e6), utc_us))
         if kind == 0:
             self._open_attempt, self._last_start_us = (utc_us, [], self._applied), utc_us
             return
