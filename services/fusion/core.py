@@ -378,14 +378,12 @@ class FusionCore(CoreBase):
         lanes' difference. Each lane's own range update let a lane sit on the mirror side of
         the antenna, which a range fits as well.)"""
         along = float(estimate.along_road_m or 0.0)
-        if estimate.lane is None:
-            return [(along, variance)] * len(track.hypotheses)
         height = self.site.vehicle_tag_height_m
         offsets = {
             h.lane.index: perpendicular_offset(antenna, h.lane.center_offset_m, height) for h in track.hypotheses
         }
-        best = offsets.get(estimate.lane)
-        if best is None:
+        best = None if estimate.lane is None else offsets.get(estimate.lane)
+        if best is None:  # no best lane (or one this road lacks): its position for every lane
             return [(along, variance)] * len(track.hypotheses)
         out: list[tuple[float, float]] = []
         for h in track.hypotheses:

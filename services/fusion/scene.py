@@ -69,9 +69,18 @@ def _at(x: float, y: float, z: float = 0.0, yaw_rad: float = 0.0) -> FoxglovePos
 def _on_road(road: Road, s_m: float, lateral_m: float, z: float = 0.0, yaw_rad: float = 0.0) -> FoxglovePose:
     """A pose given in road coordinates (station, lateral, up; yaw against +s) in the road's
     frame: on a straight road the same numbers, past a vertex turned and moved with its piece."""
+    return FoxglovePose.model_validate(_pose_fields(road, s_m, lateral_m, z, yaw_rad))
+
+
+def _pose_fields(road: Road, s_m: float, lateral_m: float, z: float, yaw_rad: float = 0.0) -> dict[str, dict]:
+    """``_on_road``'s pose as plain fields, for one validation of a whole entity."""
     segment = road.segment_at(s_m)
     x, y = segment.plane_xy(s_m, lateral_m)
-    return _at(x, y, z, yaw_rad + segment.plane_turn_rad)
+    half_turn = (yaw_rad + segment.plane_turn_rad) / 2
+    return {
+        "position": {"x": x, "y": y, "z": z},
+        "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(half_turn), "w": math.cos(half_turn)},
+    }
 
 
 def _road_line(road: Road, lateral_m: float) -> list[FoxgloveVector3]:
@@ -204,17 +213,6 @@ def site_scene(site: Site, time_s: float) -> SceneUpdate:
                 )
             )
     return SceneUpdate(entities=entities)
-
-
-def _pose_fields(road: Road, s_m: float, lateral_m: float, z: float) -> dict[str, dict[str, float]]:
-    """``_on_road`` (yaw 0) as the fields of a pose, for one validation of a whole entity."""
-    segment = road.segment_at(s_m)
-    x, y = segment.plane_xy(s_m, lateral_m)
-    half_turn = segment.plane_turn_rad / 2
-    return {
-        "position": {"x": x, "y": y, "z": z},
-        "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(half_turn), "w": math.cos(half_turn)},
-    }
 
 
 def vehicle_entity(track: FusedTrack, road: Road, wall_time_s: float) -> FoxgloveSceneEntity:

@@ -344,8 +344,8 @@ class LLRPClient:
         reader keeps simulated time, 2x in the sim profile. Carried forward at 1 there, the
         estimate of its time fell behind by half the time since its last event (0.5 s after a
         second without one), the guard against replacing a ROSpec just before its attempt saw
-        no attempt due, and a planned attempt was deleted as it came due (the demo's veh3 lost
-        its 41.28 s attempt that way and missed the tag)."""
+        no attempt due, and a planned attempt could be deleted as it came due (most likely how
+        the demo's veh3 lost its 41.28 s attempt and missed the tag)."""
         (host_0, reader_0), (host_1, reader_1) = self._clock_samples[0], self._clock_samples[-1]
         if host_1 - host_0 < RATE_SPAN_US:
             return 1.0
