@@ -213,6 +213,76 @@ def test_the_client_carries_the_readers_time_forward_at_the_readers_own_clock_ra
         host[0] = 100.0
 
 
+def first_start_in(params) -> int | None:
+    """The UTC first start anywhere in a ROSpec's parameter tree (None: none)."""
+    for param in params:
+        if getattr(param, "type", None) == P.UTC_TIMESTAMP:
+            return param.fields[0]
+        found = first_start_in(getattr(param, "children", ()))
+        if found is not None:
+            return found
+    return None
+
+
+def test_a_plan_replaced_while_its_rospec_is_being_deleted_is_never_added_again():
+    """Each request the planner awaits lets a new plan or a read in. The target of plan A is
+    read, the planner deletes A's ROSpec, and plan B comes while the DELETE is under way: B goes
+    to the reader, not A (A re-added, with its first start in the past and its count no longer
+    watched, ran its periodic ROSpec on: the demo's runaway attempts)."""
+    first = 1_000_000_000
+    a = AttemptPlan(True, 25, 59, first, 2, TAG)
+    b = AttemptPlan(True, 25, 60, first + 400_000, 2, OTHER)
+    client = LLRPClient(ClientConfig("127.0.0.1", 1, timed_attempts=True), lambda batch, t: None)
+    sent: list[tuple[int, int | None]] = []  # (message type, first start of an added ROSpec)
+
+    async def fake_request(message, optional=False):
+        added = None
+        if message.type == Msg.ADD_ROSPEC:
+            added = first_start_in(message.params)
+        sent.append((message.type, added))
+        await asyncio.sleep(0)
+        if message.type == Msg.DELETE_ROSPEC and len(sent) == 3:
+            client.set_plan(b)  # the scheduler's next plan, while A's ROSpec is being deleted
+        return llrp.simple(Msg.DELETE_ROSPEC_RESPONSE, message.id)
+
+    async def scenario():
+        client._request = fake_request
+        client._plan_wake = asyncio.Event()
+        planner = asyncio.create_task(client._carry_out_plans())
+        client.set_plan(a)
+        await asyncio.sleep(0.01)
+        client._open_attempt = (first, [], a)
+        client._deliver([bumper_read(TAG, first)], 0.0)  # A's target read: A is done
+        client._open_attempt = None
+        await asyncio.sleep(0.01)
+        planner.cancel()
+
+    asyncio.run(scenario())
+    assert sent == [
+        (Msg.ADD_ROSPEC, first),
+        (Msg.ENABLE_ROSPEC, None),
+        (Msg.DELETE_ROSPEC, None),
+        (Msg.ADD_ROSPEC, first + 400_000),
+        (Msg.ENABLE_ROSPEC, None),
+    ]
+    assert client._applied is b
+
+
+def test_a_plan_for_the_tag_just_read_is_moot_and_a_plan_for_another_tag_is_not():
+    """A scheduler re-plans on every speed report, so a plan for the target can be sent after
+    the reader read it and before the scheduler heard: dropped (counted), the reader stays free."""
+    client = LLRPClient(ClientConfig("127.0.0.1", 1, timed_attempts=True), lambda batch, t: None)
+    client.set_plan(AttemptPlan(True, 25, 59, 1_000_000, 2, TAG))
+    client._open_attempt = (1_000_000, [], client._plan)
+    client._deliver([bumper_read(TAG, 1_000_000)], 0.0)
+    resent = AttemptPlan(True, 25, 0, 1_027_000, 1, TAG)  # off the first plan's grid
+    client.set_plan(resent)
+    assert client._plan_done and client._plan is not resent and client.stats.moot_plans == 1
+    following = AttemptPlan(True, 25, 60, 1_400_000, 2, OTHER)
+    client.set_plan(following)
+    assert client._plan is following and not client._plan_done and client.stats.moot_plans == 1
+
+
 def test_a_gateway_client_runs_a_plan_on_an_emulated_bumper_reader_over_tcp(unused_port):
     """The plan's attempts start at the planned reader times to the microsecond; the attempt that
     reads the target ends the plan, so the rest never run."""

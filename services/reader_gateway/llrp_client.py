@@ -81,6 +81,7 @@ class ClientStats:
     # what the last DELETE was for: a new plan (after the replace guard), or a plan done
     attempts_cut_by_new_plan: int = 0
     attempts_cut_by_plan_done: int = 0
+    moot_plans: int = 0  # plans dropped because their target was read since they were sent
 
 
 class SessionError(Exception):
@@ -100,6 +101,7 @@ class LLRPClient:
     _writer: asyncio.StreamWriter | None = None
     _plan: AttemptPlan | None = None
     _plan_done: bool = False  # its attempts ran, or its target was read: the reader is to stop
+    _target_read: str | None = None  # the last plan's target, once read
     _plan_wake: asyncio.Event | None = None
     _attempts_in_plan: int = 0
     _open_attempt: tuple[int, list[str], AttemptPlan | None] | None = None
@@ -117,7 +119,13 @@ class LLRPClient:
         if connected, else once the reader is."""
         if self._plan is not None and not self._plan_done and plan.continues(self._plan):
             return  # the same attempts again (a scheduler re-sends its plan): the running ones stay
+        if plan.planned and plan.target_epc is not None and plan.target_epc == self._target_read:
+            # sent before the read reached the scheduler (it re-plans on every speed report):
+            # run, it would re-read a tag already read and hold the reader from the next one
+            self.stats.moot_plans += 1
+            return
         self._plan, self._plan_done, self._attempts_in_plan = plan, False, 0
+        self._target_read = None
         if self._plan_wake is not None:
             self._plan_wake.set()
 
@@ -316,7 +324,11 @@ class LLRPClient:
                 self._deleted_for = "plan_done" if self._plan_done else "new_plan"
                 await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), c.rospec_id), optional=True)
                 self._rospec_added, self._applied = False, None
-            if not plan.reading or self._plan_done:
+            # Each await above and below lets a new plan or a read in: only the latest plan, not
+            # done, goes to the reader (the wake is set again, and the next pass takes what came).
+            # A plan captured before the DELETE and added after it, its target read meanwhile,
+            # ran its periodic ROSpec on with no one counting: the demo's runaway attempts.
+            if plan is not self._plan or not plan.reading or self._plan_done:
                 continue
             spec = llrp.attempt_rospec(
                 c.rospec_id, c.antennas, plan.duration_ms, plan.period_ms, plan.first_start_us, self._power_index
@@ -325,6 +337,8 @@ class LLRPClient:
             if answer is None or llrp.status_of(answer)[0] != 0:
                 continue
             self._rospec_added = True
+            if plan is not self._plan or self._plan_done:
+                continue  # added, not enabled: the next pass deletes it
             await self._request(llrp.simple(Msg.ENABLE_ROSPEC, self._id(), c.rospec_id), optional=True)
             self._applied = plan
             self.stats.plans_applied += 1
@@ -498,5 +512,6 @@ class LLRPClient:
                 and latest.target_epc == plan.target_epc
                 and plan.target_epc in epcs
             ):
+                self._target_read = plan.target_epc
                 self._finish_plan()  # the tag it was sent for is read: the rest is moot
         self.on_reports(reports, host_time)

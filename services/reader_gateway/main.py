@@ -134,6 +134,7 @@ def run_llrp(
                 detail[f"{reader_id}.attempts_read"] = stats.attempts_read
                 detail[f"{reader_id}.attempts_cut_by_new_plan"] = stats.attempts_cut_by_new_plan
                 detail[f"{reader_id}.attempts_cut_by_plan_done"] = stats.attempts_cut_by_plan_done
+                detail[f"{reader_id}.moot_plans"] = stats.moot_plans
         state = health.state
         if state == "running" and (stale or not all(c.stats.connected for c in clients.values())):
             state = "degraded"
