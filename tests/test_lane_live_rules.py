@@ -39,6 +39,14 @@ class SmallRoad:
     next_search_s: float | None = None
     attempts: list[ReadAttempt] = field(default_factory=list)
     passed: set[str] = field(default_factory=set)
+    # each attempt's report reaches the core this long after the attempt ends (live: tens of ms,
+    # so a speed report can come between an attempt's end and its outcome)
+    report_delay_s: float = 0.0
+    in_flight: list[tuple[float, ReadAttempt]] = field(default_factory=list)
+    commands: list[ReadCommand] = field(default_factory=list)
+    commands_awaiting_outcome: int = 0  # plans a speed report changed while an outcome was on its way
+    target_reads: int = 0  # reports of an attempt that read its target
+    target_reads_planned_on: int = 0  # of those, reports on which the next tag's plan was sent
 
     def __post_init__(self) -> None:
         self.core = LanePositioningCore(site=self.site, vehicles={VEHICLE})
@@ -65,6 +73,9 @@ class SmallRoad:
 
     def run(self, until_s: float) -> None:
         while self.time_s < until_s:
+            for arrival, attempt in [(t, a) for t, a in self.in_flight if t <= self.time_s]:
+                self.in_flight.remove((arrival, attempt))
+                self._feed("read_attempt", attempt)
             due = [t for t in self.planned if t <= self.time_s + STEP_S]
             search = self.next_search_s is not None and self.next_search_s <= self.time_s + STEP_S
             speed = self.speed_at(self.time_s)
@@ -110,11 +121,21 @@ class SmallRoad:
 
     def _report(self, attempt: ReadAttempt) -> None:
         self.attempts.append(attempt)
-        self._feed("read_attempt", attempt)
+        if self.report_delay_s > 0:
+            self.in_flight.append((attempt.time_s + attempt.duration_s + self.report_delay_s, attempt))
+        else:
+            self._feed("read_attempt", attempt)
 
     def _feed(self, topic: str, message) -> None:
-        for output in self.core.handle(topic, {"vehicle": VEHICLE}, message):
+        outputs = self.core.handle(topic, {"vehicle": VEHICLE}, message)
+        if topic == "read_attempt" and message.target_epc in message.epcs:
+            self.target_reads += 1
+            self.target_reads_planned_on += any(isinstance(o.message, ReadCommand) for o in outputs)
+        for output in outputs:
             if isinstance(output.message, ReadCommand):
+                if topic == "odometry" and any(a.planned for _, a in self.in_flight):
+                    self.commands_awaiting_outcome += 1
+                self.commands.append(output.message)
                 self._command(output.message)
 
     def read(self) -> set[str]:
@@ -141,7 +162,9 @@ def test_a_lane_change_out_of_the_readers_reach_resumes_the_posterior(site):
     """Between the lanes the reader reads nothing for 45 m, tags are missed and the posterior is
     given up. The first read in the new lane resumes it (its estimate was right all along: the
     read is likely under it), with what it learnt of the speedometer, instead of restarting from
-    eq. (18)."""
+    eq. (18). (Its support may come out a little wider than a fresh fix's: the scale rows' walk
+    over the gap keeps neighbouring rows open, 1.33 m against 1.29 m without the walk, with an
+    error of 0.12 m against 0.23 m.)"""
     speed_mps = 20.0
     lane_change = (600.0, 645.0)
 
@@ -155,7 +178,7 @@ def test_a_lane_change_out_of_the_readers_reach_resumes_the_posterior(site):
     state = core._state[VEHICLE]
     l_success, _ = success_strip(site, speed_mps)
     assert state.posterior is not None and state.lane == 1
-    assert state.bound_m <= l_success / 2 + site.road_tags[0].deployment_error_max_m + 0.1
+    assert state.bound_m <= l_success / 2 + site.road_tags[0].deployment_error_max_m + 0.15
     assert abs(state.s_m - road.s_m) <= state.bound_m
     assert road.passed <= road.read()
 
@@ -199,3 +222,69 @@ def test_a_speedometer_off_by_more_than_the_prior_moves_the_scale_rows_and_is_le
     assert sum(bool(a.epcs) for a in later) >= 0.8 * len(later)
     assert road.core.diagnostics()["speedometers_beyond_prior"] == 1
     assert abs(state.s_m - road.s_m) <= state.bound_m
+
+
+@pytest.mark.parametrize("report_delay_s", [0.04, 0.1])
+def test_a_plan_waits_for_the_outcome_of_an_attempt_it_started(site, report_delay_s):
+    """The reader's report of an attempt comes tens of milliseconds after its end, and speed
+    reports come meanwhile. Planned again on one of those, the plan saw a posterior that had not
+    learnt the outcome: it took the attempt to be still to come and planned one "at once", which
+    replaced the retry the reader held at D' and reached it late (the demo's veh2 lost three tags
+    in a row so). The plan now holds until the outcome is in, and no attempt is planned sooner
+    than the command's lead after the latest message. (A report 0.1 s late comes after the
+    plan's retry was due: the read of its target ends the wait, as the reader ran no retry.)"""
+    from rfidnav.services.lane_positioning.core import COMMAND_LEAD_S
+
+    road = SmallRoad(site, lambda t: 20.0, start_s_m=300.0, speedometer_scale=1.012, report_delay_s=report_delay_s)
+    road.run(30.0)
+    assert road.commands_awaiting_outcome == 0
+    assert road.target_reads > 50 and road.target_reads_planned_on == road.target_reads
+    planned = [c for c in road.commands if c.attempt_times_s]
+    assert len(planned) > 50
+    assert all(min(c.attempt_times_s) >= c.time_s + COMMAND_LEAD_S - 1e-9 for c in planned)
+    assert road.passed and road.passed <= road.read(), sorted(road.passed - road.read())
+    made = [a for a in road.attempts if a.planned]
+    assert sum(bool(a.epcs) for a in made) >= 0.9 * len(made)
+
+
+def test_a_speedometer_between_the_posteriors_scale_rows_stays_inside_the_posterior(site):
+    """The scale rows are 0.25 % apart. A speedometer between two, sure of one row, drifted that
+    row's error by the difference past every strip the reads cut, every read a success, until
+    the truth sat in the posterior's outermost 2 % at 37 % of the outcomes (a speedometer 1.37 %
+    fast, 50 s). The rows' random walk keeps mass in the neighbouring rows for the outcomes to
+    weigh: 11 %."""
+    road = SmallRoad(site, lambda t: 20.0, start_s_m=300.0, speedometer_scale=1.0137)
+    core = road.core
+    learn = core._learn
+    tails: list[bool] = []
+
+    def watched(state, offset, success, e_max):
+        learn(state, offset, success, e_max)
+        if state.posterior is not None:
+            error = state.s_m - road.s_m  # (the attempt's report comes at its start: one time)
+            cdf = float(state.posterior.marginal.post[0][state.posterior.grid <= error].sum())
+            tails.append(cdf < 0.02 or cdf > 0.98)
+
+    core._learn = watched
+    road.run(50.0)
+    assert len(tails) > 100
+    assert sum(tails) <= 0.2 * len(tails)
+    assert road.passed <= road.read()
+
+
+def test_the_scale_rows_walk_by_their_variance_and_keep_their_mass():
+    """The walk's variance over the rows grows by SCALE_WALK_PER_M per metre driven."""
+    from rfidnav.services.lane_positioning.schedule import SCALE_WALK_PER_M
+
+    posterior = DriftingPosterior(4.0, 0.02, 0.04, 0.3, 0.02, 49)
+    posterior.start(0.5, 0.0)
+    middle = posterior.scales.size // 2
+    posterior.joint[:] = 0.0
+    posterior.joint[middle] = posterior.marginal.post[0]  # sure of the middle row
+    posterior.joint /= posterior.joint.sum()
+    for _ in range(200):  # 2 km in 10 m steps, the position drift left out
+        posterior._walk_scales(10.0)
+    rows = posterior.joint.sum(axis=1)
+    k = posterior.scales - posterior.scales[middle]
+    assert rows.sum() == pytest.approx(1.0)
+    assert float(rows @ k**2) == pytest.approx(SCALE_WALK_PER_M * 2000.0, rel=0.1)

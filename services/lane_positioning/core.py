@@ -72,6 +72,14 @@ LANE_CHANGE_MEMORY_S = 5.0
 MAX_PLANNED_ATTEMPTS = 32
 REPLAN_SHIFT_S = 0.002  # a plan whose attempt times moved less than this is not sent again
 PLAN_FREEZE_S = 0.03  # a plan whose next attempt starts within this is held as it is
+# A planned attempt that has started is awaited for its outcome this long after its end before
+# the plan is made again without it (the reader's report is tens of milliseconds on its way).
+OUTCOME_WAIT_S = 0.15
+# No attempt is planned sooner than this after the latest message's time: the command has the
+# bus, the gateway and the reader's DELETE/ADD/ENABLE round trips ahead of it, and the message
+# that prompted it was itself late (in process an attempt's report comes 10-15 ms after its
+# end). Planned "at once", a retry was past when it reached the reader: dropped, or run late.
+COMMAND_LEAD_S = 0.02
 # An attempt's start is known to the reader's clock, synchronised with the vehicle's to a few
 # milliseconds (the simulator's own air interface starts attempts on its 5 ms step): the bound
 # adds that much travel. Without it the posterior's support, honest otherwise, was 5 mm short
@@ -449,6 +457,12 @@ class LanePositioningCore(CoreBase):
         now = state.time_s or 0.0
         attempt_s = self.site.bumper_reader.attempt_time_s
         self._count_due(state, now)
+        if reading and self._bayes(state) and self._awaiting_outcome(state, now, period):
+            # Planned again before the outcome is in, the plan saw a posterior that had not
+            # learnt it: it took the attempt still to be made and planned one "at once",
+            # which replaced the retry the reader held at D' and started tens of ms late, the
+            # tag by then behind the strip (the demo's veh2 lost three tags in a row that way).
+            return []
         target, times = self._plan(state, l_success) if reading else (None, [])
         # a target whose window passed unread is missed; one dropped because the vehicle stopped is
         # not (it is planned again on moving off: judged missed, a queue's vehicle skipped its
@@ -503,6 +517,19 @@ class LanePositioningCore(CoreBase):
                 ),
             )
         ]
+
+    def _awaiting_outcome(self, state: _VehicleState, now: float, period_s: float) -> bool:
+        """Whether a planned attempt has started whose report has not come (for up to
+        ``OUTCOME_WAIT_S`` after its end). A reader that kept its running plan starts an attempt
+        up to a tenth of the spacing off the latest plan's time (``AttemptPlan.continues``)."""
+        if state.plan_target is not None and state.plan_target == state.last_tag_epc:
+            return False  # its target is read: the reader runs none of the plan's other attempts
+        attempt_s = self.site.bumper_reader.attempt_time_s
+        slack = 0.1 * period_s + 0.002
+        return any(
+            t <= now <= t + attempt_s + OUTCOME_WAIT_S and state.attempt_busy_until_s < t + attempt_s - slack
+            for t in state.plan_times
+        )
 
     def _count_due(self, state: _VehicleState, now: float) -> None:
         """Planned attempts whose start has come are made (the reader runs each when due)."""
@@ -564,7 +591,9 @@ class LanePositioningCore(CoreBase):
         attempt_s = self.site.bumper_reader.attempt_time_s
         # not before the attempt under way (reported, or planned and due) has ended
         busy = max([state.attempt_busy_until_s] + [t + attempt_s for t in state.plan_times if t <= state.time_s])
-        earliest_s = max(state.time_s, busy if epc == state.plan_target else state.attempt_busy_until_s)
+        earliest_s = max(
+            state.time_s + COMMAND_LEAD_S, busy if epc == state.plan_target else state.attempt_busy_until_s
+        )
         o_min = (state.s_m - s_tag) * direction + front + speed * (earliest_s - state.time_s)
         _, hi = state.posterior.support()
         u_hi = hi + self._survey_error_m

@@ -229,6 +229,12 @@ SCALE_EDGE_ROWS = 4
 SCALE_EDGE_MASS = 0.5
 SCALE_SHIFT_ROWS = 12
 MAX_SCALE_ERROR = 0.25
+# Variance of the scale error's random walk per metre driven (k^2 / m): 0.033 % over a tag's 11 m.
+# Chosen on seeds 1-8 and 11-14 (``lane_schedulers``, and where the truth fell in the posterior
+# after each outcome): without it 6.0 % of the truths fell in the posterior's top 5 %, 0.9 % in
+# its top 1 %; at 1e-8 3.6 % and 0.4 %; at 5e-8 3.3 % and 0.3 %, but with speedometers drawn at
+# 3 % the worst vehicle (9-10 % off) fell from 82 % of attempts to 78 %.
+SCALE_WALK_PER_M = 1e-8
 
 
 class DriftingPosterior:
@@ -255,6 +261,7 @@ class DriftingPosterior:
         self.prior_k /= self.prior_k.sum()
         self.joint = np.zeros_like(self.rows.post)
         self._pending_variance = 0.0  # white dead-reckoning variance under a cell, not yet spread
+        self._pending_walk = 0.0  # scale-error walk variance not yet spread over the rows
         self.scale_shifts = 0  # times the scale rows moved outwards (``_move_out``)
 
     @property
@@ -284,8 +291,32 @@ class DriftingPosterior:
         self._normalise()
 
     def travel(self, distance: float) -> None:
-        """The vehicle drove ``distance`` by its own odometry: each row's error drifts by k times it."""
+        """The vehicle drove ``distance`` by its own odometry: each row's error drifts by k times it,
+        and the rows leak into their neighbours (``SCALE_WALK_PER_M``)."""
         self._move_rows(self.scales * distance)
+        self._walk_scales(abs(distance))
+
+    def _walk_scales(self, distance: float) -> None:
+        """A random walk of the scale error over the rows: the speedometer's true k lies between
+        two rows, and a posterior sure of one row drifts that row's error by the difference,
+        past every strip the reads cut, for as long as it is sure. The walk keeps a share of the
+        mass in the neighbouring rows, which the outcomes weigh. (Seed 3's speedometer read
+        2.56 % low, 0.13 % between rows: 95 % on one row, its error ran 0.9 m from its estimate
+        in 20 s with every read a success, the truth in the posterior's lowest 2-4 %.)"""
+        self._pending_walk += SCALE_WALK_PER_M * distance
+        step = float(self.scales[1] - self.scales[0]) if self.scales.size > 1 else 0.0
+        if step <= 0 or self._pending_walk < 0.01 * step**2:
+            return
+        side = min(self._pending_walk / (2 * step**2), 0.25)  # a 3-tap kernel of that variance
+        self._pending_walk = 0.0
+        joint = self.joint
+        walked = (1 - 2 * side) * joint
+        walked[1:] += side * joint[:-1]
+        walked[:-1] += side * joint[1:]
+        walked[0] += side * joint[0]  # (the edges keep what would leave the rows)
+        walked[-1] += side * joint[-1]
+        self.joint = walked
+        self._normalise()
 
     def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
         return self.joint.copy(), self.scales.copy()
