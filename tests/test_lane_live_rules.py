@@ -255,17 +255,17 @@ def test_a_speedometer_between_the_posteriors_scale_rows_stays_inside_the_poster
     weigh: 11 %."""
     road = SmallRoad(site, lambda t: 20.0, start_s_m=300.0, speedometer_scale=1.0137)
     core = road.core
-    learn = core._learn
+    learn = core._learn_read
     tails: list[bool] = []
 
-    def watched(state, offset, success, e_max):
-        learn(state, offset, success, e_max)
+    def watched(state, *read):
+        learn(state, *read)
         if state.posterior is not None:
             error = state.s_m - road.s_m  # (the attempt's report comes at its start: one time)
             cdf = float(state.posterior.marginal.post[0][state.posterior.grid <= error].sum())
             tails.append(cdf < 0.02 or cdf > 0.98)
 
-    core._learn = watched
+    core._learn_read = watched
     road.run(50.0)
     assert len(tails) > 100
     assert sum(tails) <= 0.2 * len(tails)

@@ -24,15 +24,18 @@ are counted.
 **The "bayes" scheduler** (the default; ``scheduler = "paper"`` selects the rule above) is the
 study's (``schedule.PositionPosterior``, the same code): once the vehicle has placed itself with
 eq. (18) and its reader reports attempts, it keeps a grid posterior over its along-road error,
-which every attempt's outcome updates (a read: the tag was in the success strip; a failure: it
+which the attempts' outcomes update (a read: the tag was in the success strip; a failure: it
 was not), and which dead reckoning drifts by each hypothesis of the speedometer's scale error
-(``schedule.DriftingPosterior``), and each speed report's own white noise widens it. The
-estimate is the posterior's mean, its bound the posterior's support; each plan's first attempt
-is the earliest that reads the tag with 99 % probability (``LIVE_PROBE_SUCCESS``; the study's
-90 % and 70 %), retries D' apart cover the rest of the support, and each outcome re-plans the
-rest. A tag missed entirely has its failures undone (the reader was more likely out of reach,
-as in a lane change); after ``MISSES_BEFORE_FALLBACK`` in a row the posterior is given up for
-the paper's rule, kept, and resumed by the next read if it finds that read likely.
+(``schedule.DriftingPosterior``, whose rows also walk), and each speed report's own white noise
+widens it. As in the study, the outcomes at one tag share its survey error: a failure is held,
+the next attempt at the tag planned with it (``tag_likelihood``), and all of them weighed at
+once when the tag is read (``condition_on_tag``). The estimate is the posterior's mean, its
+bound the posterior's support; each plan's first attempt is the earliest that reads the tag with
+99 % probability (``LIVE_PROBE_SUCCESS``; the study's 90 % and 70 %), retries D' apart cover the
+rest of the support, and each outcome re-plans the rest (not before it is in:
+``OUTCOME_WAIT_S``). A tag missed entirely has its failures dropped (the reader was more likely
+out of reach, as in a lane change); after ``MISSES_BEFORE_FALLBACK`` in a row the posterior is
+given up for the paper's rule, kept, and resumed by the next read if it finds that read likely.
 """
 
 from __future__ import annotations
@@ -49,7 +52,12 @@ from rfidnav.schemas.road_tag import RoadTagError, decode_epc
 from rfidnav.schemas.site import Site, road_tag_map
 from rfidnav.services.common.core import CoreBase, Output
 from rfidnav.services.common.speed_report import speed_white_var
-from rfidnav.services.lane_positioning.schedule import DriftingPosterior, attempt_positions, paper_offsets
+from rfidnav.services.lane_positioning.schedule import (
+    DriftingPosterior,
+    TagOutcome,
+    attempt_positions,
+    paper_offsets,
+)
 
 STOPPED_SPEED_MPS = 0.2
 # 1-sigma speedometer scale error the posterior is blurred by, and the scale error a bound
@@ -141,10 +149,11 @@ class _VehicleState:
     # the odometer when the posterior was given up: the kept posterior is still the error of the
     # dead-reckoned estimate then, and the next read may resume it (``_resume``)
     given_up_at_odometer_m: float | None = None
-    # (target, the posterior's snapshot, estimate, odometer) before the first failure at the
-    # target: a tag missed entirely says less than its failures claim (a lane change: the reader
-    # out of reach)
-    before_failures: tuple[str, tuple[np.ndarray, np.ndarray], float, float] | None = None
+    # (target, [(odometer at the attempt's start, its L_success)]): the failures at the target,
+    # held until the tag is read (then weighed with the read at once: they share its survey
+    # error) or missed (then dropped: a tag missed entirely says less than its failures claim,
+    # as in a lane change with the reader out of reach)
+    held_failures: tuple[str, list[tuple[float, float]]] | None = None
     # (target, odometer at its start) of the last failed attempt: the next at that tag comes at
     # most D' of road after it, where the paper's spacing guarantees the strips overlap
     last_failure: tuple[str, float] | None = None
@@ -273,33 +282,41 @@ class LanePositioningCore(CoreBase):
         xi_then = state.s_m * direction - (state.odometer_m - odometer_m)
         return xi_then - s_tag * direction + front
 
-    def _learn(self, state: _VehicleState, offset: float, success: bool, e_max: float) -> None:
-        """An attempt's outcome into the posterior; the estimate moves to its new mean."""
+    def _held_outcomes(self, state: _VehicleState, epc: str, s_tag: float, direction: int) -> list[TagOutcome]:
+        """The failures held at ``epc``, as outcomes against the estimate now."""
+        held = state.held_failures
+        if held is None or held[0] != epc:
+            return []
+        return [
+            TagOutcome(self._offset_at_odometer(state, odometer, s_tag, direction), l_success, False,
+                       state.odometer_m - odometer)
+            for odometer, l_success in held[1]
+        ]  # fmt: skip
+
+    def _learn_read(self, state: _VehicleState, epc: str, offset: float, s_tag: float, e_max: float) -> None:
+        """A read of ``epc`` at ``offset`` into the posterior, with the failures held at that tag
+        (``DriftingPosterior.condition_on_tag``); the estimate moves to the new mean."""
         assert state.posterior is not None and state.s_m is not None
         l_success, _ = success_strip(self.site, state.speed_mps)
-        state.posterior.update(offset, l_success, e_max, success)
+        outcomes = self._held_outcomes(state, epc, s_tag, self._lane_direction(state))
+        state.posterior.condition_on_tag([*outcomes, TagOutcome(offset, l_success, True, 0.0)], e_max)
         mean = state.posterior.mean()
         state.s_m -= mean * self._lane_direction(state)
         state.posterior.shift(-mean)
-        if success:
-            state.misses_in_a_row, state.before_failures = 0, None
+        state.misses_in_a_row, state.held_failures = 0, None
         self._bound_from_posterior(state)
 
     def _missed(self, state: _VehicleState, epc: str) -> None:
-        """A target's window passed unread: its failures are undone (they more likely mean the
-        reader was out of reach than that the vehicle was elsewhere), and the next tag gets one
-        attempt until a read says the reader is back in reach."""
+        """A target's window passed unread: its failures are dropped (they more likely mean the
+        reader was out of reach than that the vehicle was elsewhere), what they said of the scale
+        rows kept for the next read to judge, and the next tag gets one attempt until a read says
+        the reader is back in reach."""
         state.misses_in_a_row += 1
-        snapshot, state.before_failures = state.before_failures, None
-        if snapshot is not None and snapshot[0] == epc and state.posterior is not None and state.s_m is not None:
-            _, before, s_then, odometer_then = snapshot
-            driven = state.odometer_m - odometer_then
-            failed_rows = state.posterior.joint.sum(axis=1)
-            state.posterior.restore(before)
-            self._keep_undone(state, failed_rows)
-            state.posterior.travel(driven)
-            state.s_m = s_then + driven * self._lane_direction(state)
-            self._bound_from_posterior(state)
+        if state.posterior is not None and state.s_m is not None and epc in self._tags:
+            outcomes = self._held_outcomes(state, epc, self._tags[epc][2], self._lane_direction(state))
+            if outcomes:
+                self._keep_undone(state, state.posterior.row_evidence(outcomes, self._survey_error_m))
+        state.held_failures = None
         if state.misses_in_a_row >= MISSES_BEFORE_FALLBACK and state.posterior is not None:
             # tags in a row unread: the posterior may be wrong, not the reader out of reach;
             # the paper's rule, over a read area either side, until a read places the vehicle
@@ -310,12 +327,10 @@ class LanePositioningCore(CoreBase):
             self.fallbacks += 1
 
     @staticmethod
-    def _keep_undone(state: _VehicleState, failed_rows: np.ndarray) -> None:
-        """What the failures just undone did to each scale row (its weight after them over
+    def _keep_undone(state: _VehicleState, factors: np.ndarray) -> None:
+        """What the failures just dropped say of each scale row (its weight after them over
         before), held for the next read, with those of earlier missed tags while the rows stay."""
         assert state.posterior is not None
-        rows = state.posterior.joint.sum(axis=1)
-        factors = np.where(rows > 0, failed_rows / np.maximum(rows, 1e-300), 0.0)
         if factors.max() <= 0:
             return
         held = state.undone_failures
@@ -401,12 +416,12 @@ class LanePositioningCore(CoreBase):
         self._advance(state, attempt.time_s)
         if state.posterior is None:
             return self._schedule(vehicle, state)  # dead reckoning to the attempt left it wider than the grid
-        if state.before_failures is None or state.before_failures[0] != attempt.target_epc:
-            state.before_failures = (attempt.target_epc, state.posterior.snapshot(), state.s_m, state.odometer_m)
-        _, _, s_tag = self._tags[attempt.target_epc]
-        offset = self._offset_of(state, attempt.time_s, s_tag, self._lane_direction(state))
-        state.last_failure = (attempt.target_epc, self._odometer_at(state, attempt.time_s))
-        self._learn(state, offset, False, self._survey_error_m)
+        if state.held_failures is None or state.held_failures[0] != attempt.target_epc:
+            state.held_failures = (attempt.target_epc, [])
+        odometer_then = self._odometer_at(state, attempt.time_s)
+        l_success, _ = success_strip(self.site, state.speed_mps)
+        state.held_failures[1].append((odometer_then, l_success))
+        state.last_failure = (attempt.target_epc, odometer_then)
         return self._schedule(vehicle, state)
 
     def _current_speed(self, state: _VehicleState, reported: float) -> float:
@@ -599,7 +614,8 @@ class LanePositioningCore(CoreBase):
         u_hi = hi + self._survey_error_m
         if o_min - l_success > u_hi:
             return None
-        first = state.posterior.choose(l_success, self._survey_error_m, o_min, LIVE_PROBE_SUCCESS)
+        so_far = state.posterior.tag_likelihood(self._held_outcomes(state, epc, s_tag, direction), self._survey_error_m)
+        first = state.posterior.choose(l_success, self._survey_error_m, o_min, LIVE_PROBE_SUCCESS, so_far)
         step = 0.9 * l_success  # D'
         if state.last_failure is not None and state.last_failure[0] == epc:
             # a retry: D' after the attempt that failed, where the paper's spacing makes the two
@@ -609,11 +625,11 @@ class LanePositioningCore(CoreBase):
             # short of the front edge passed the whole strip before a retry 2.3 m on, live.)
             failed_o = self._offset_at_odometer(state, state.last_failure[1], s_tag, direction)
             retry = max(failed_o + step, o_min)
-            likely = state.posterior.success_at(l_success, self._survey_error_m, first) >= LIVE_PROBE_SUCCESS
+            likely = state.posterior.success_at(l_success, self._survey_error_m, first, so_far) >= LIVE_PROBE_SUCCESS
             first = first if likely and first < retry else retry
         count = max(int(np.ceil((u_hi - first) / step)) + 1, 1) if u_hi > first else 1
         if state.misses_in_a_row:  # the last tag was missed entirely: one probe per tag until a read
-            if state.before_failures is not None and state.before_failures[0] == epc:
+            if state.held_failures is not None and state.held_failures[0] == epc:
                 return None  # this tag's probe failed: on to the next
             count = 1
         return first + step * np.arange(min(count, MAX_PLANNED_ATTEMPTS))
@@ -663,7 +679,7 @@ class LanePositioningCore(CoreBase):
         if learnable and (
             (state.posterior is not None and same_lane) or self._resume(state, tag.road_id, s_tag, direction, time_s)
         ):
-            self._learn(state, self._offset_of(state, time_s, s_tag, direction), True, extra_bound)
+            self._learn_read(state, epc, self._offset_of(state, time_s, s_tag, direction), s_tag, extra_bound)
         elif not same_read or state.s_m is None:
             # eq. (18) places the vehicle at the attempt's start (the read's first-seen time); the
             # report reaches us later, so carry the estimate forward to our current time.
@@ -674,7 +690,7 @@ class LanePositioningCore(CoreBase):
         if attempt is not None and state.posterior is None and self.scheduler == "bayes":
             self._start_posterior(state, l_success, extra_bound)
         state.road_id, state.lane, state.direction = tag.road_id, tag.lane, tag.direction
-        state.misses_in_a_row, state.before_failures = 0, None  # the reader reads
+        state.misses_in_a_row, state.held_failures = 0, None  # the reader reads
         if same_read:
             return self._schedule(vehicle, state)
         state.last_tag_epc, state.last_tag_time_s = epc, time_s

@@ -20,6 +20,9 @@ searches again.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import NamedTuple
+
 import numpy as np
 
 SPACING_FRACTION = 0.9  # D' = 0.9 L_success (supplement section 5)
@@ -194,15 +197,21 @@ class PositionPosterior:
         of U's grid (past its end, its last value). (A share for a tag out of reach whatever the
         position, its misses then saying nothing together, was tried: at 60 % deployment error
         2 % of it read 99.55 % of the tags, against 99.76 % without.)"""
-        width = max(int(round(2 * e_max / self.cell)), 1)
-        padded = np.pad(tag_likelihood, ((0, 0), (0, width)), mode="edge")
-        cumulative = np.concatenate([np.zeros((padded.shape[0], 1)), np.cumsum(padded, axis=1)], axis=1)
-        n = self.grid.size
-        like = (cumulative[:, width : width + n] - cumulative[:, :n]) / width
+        like = self.error_likelihood(tag_likelihood, e_max)
         post = self.post[rows]
         updated = post * like
         total = updated.sum(axis=1, keepdims=True)
         self.post[rows] = np.where(total > 0, updated / np.maximum(total, 1e-300), post)
+
+    def error_likelihood(self, tag_likelihood: np.ndarray, e_max: float) -> np.ndarray:
+        """P(outcomes | error) on the grid from their likelihood over U = error + d (one row
+        each), d uniform in +-E: the mean over the grid points i .. i + 2E / cell of U's grid
+        (past its end, its last value)."""
+        width = max(int(round(2 * e_max / self.cell)), 1)
+        padded = np.pad(tag_likelihood, ((0, 0), (0, width)), mode="edge")
+        cumulative = np.concatenate([np.zeros((padded.shape[0], 1)), np.cumsum(padded, axis=1)], axis=1)
+        n = self.grid.size
+        return (cumulative[:, width : width + n] - cumulative[:, :n]) / width
 
     def mean(self) -> np.ndarray:
         return self.post @ self.grid
@@ -235,6 +244,16 @@ MAX_SCALE_ERROR = 0.25
 # its top 1 %; at 1e-8 3.6 % and 0.4 %; at 5e-8 3.3 % and 0.3 %, but with speedometers drawn at
 # 3 % the worst vehicle (9-10 % off) fell from 82 % of attempts to 78 %.
 SCALE_WALK_PER_M = 1e-8
+
+
+class TagOutcome(NamedTuple):
+    """One attempt at a tag: its offset (the study's o, against the estimate now), the success
+    strip it had, whether it read the tag, and the distance driven since it started."""
+
+    offset: float
+    l_success: float
+    success: bool
+    driven_since_m: float
 
 
 class DriftingPosterior:
@@ -318,14 +337,6 @@ class DriftingPosterior:
         self.joint = walked
         self._normalise()
 
-    def snapshot(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.joint.copy(), self.scales.copy()
-
-    def restore(self, snapshot: tuple[np.ndarray, np.ndarray]) -> None:
-        joint, scales = snapshot
-        self.joint, self.scales = joint.copy(), scales.copy()
-        self._normalise()
-
     def diffuse(self, variance: float) -> None:
         """Dead reckoning's white error: each speed report's own noise, held until the next one,
         moves the error by that noise times the hold, independently of every other report.
@@ -347,15 +358,6 @@ class DriftingPosterior:
 
     def _likelihood(self, o: float, l_success: float, e_max: float, success: bool) -> np.ndarray:
         return self.rows.likelihood(np.array([o]), np.array([l_success]), e_max, np.array([success]))[0]
-
-    def update(self, o: float, l_success: float, e_max: float, success: bool) -> None:
-        updated = self.joint * self._likelihood(o, l_success, e_max, success)[None, :]
-        if updated.sum() > 0:
-            self.joint = updated
-        elif success:
-            self._move_towards(o)
-        self._normalise()
-        self._follow_scale()
 
     def _follow_scale(self) -> None:
         """Move the scale rows outwards when the outcomes pile their mass against an edge: the
@@ -380,6 +382,50 @@ class DriftingPosterior:
             return
         self.joint = self.joint * factors[:, None]
         self._normalise()
+
+    def tag_likelihood(self, outcomes: Sequence[TagOutcome], e_max: float) -> np.ndarray | None:
+        """The outcomes at one tag so far as one likelihood over U (``PositionPosterior.choose``'s
+        ``tag_likelihood``, one row), the drift since each left out (a few metres at one tag)."""
+        if not outcomes:
+            return None
+        like = np.ones((1, self.grid.size))
+        for outcome in outcomes:
+            like = like * self.rows.tag_outcomes(
+                np.array([outcome.offset]), np.array([outcome.l_success]), e_max, np.array([outcome.success])
+            )
+        return like
+
+    def _row_tag_likelihood(self, outcomes: Sequence[TagOutcome], e_max: float) -> np.ndarray:
+        """P(the outcomes at one tag | error now) for each scale row: they share the tag's
+        survey error d (the study's ``condition_on_tag``), and a row's error now is its error at
+        each attempt plus k times the distance driven since, so its attempt at offset o reads
+        as one at o + k * driven."""
+        like = np.ones_like(self.joint)
+        for outcome in outcomes:
+            offsets = outcome.offset + self.scales * outcome.driven_since_m
+            like = like * self.rows.tag_outcomes(
+                offsets, np.full(self.scales.size, outcome.l_success), e_max, np.full(self.scales.size, outcome.success)
+            )
+        return self.rows.error_likelihood(like, e_max)
+
+    def condition_on_tag(self, outcomes: Sequence[TagOutcome], e_max: float) -> None:
+        """Every outcome at one tag at once, when the tag is read. (One by one, each against a
+        survey error of its own, a failure and then the read counted the tag's d twice: the
+        posterior came out narrower than its evidence, as the study's did before.)"""
+        updated = self.joint * self._row_tag_likelihood(outcomes, e_max)
+        if updated.sum() > 0:
+            self.joint = updated
+        elif any(outcome.success for outcome in outcomes):
+            self._move_towards(outcomes[-1].offset)
+        self._normalise()
+        self._follow_scale()
+
+    def row_evidence(self, outcomes: Sequence[TagOutcome], e_max: float) -> np.ndarray:
+        """How likely each scale row finds the outcomes at one tag (its weight after them over
+        before), without learning from them."""
+        rows = self.joint.sum(axis=1)
+        weighed = (self.joint * self._row_tag_likelihood(outcomes, e_max)).sum(axis=1)
+        return np.where(rows > 0, weighed / np.maximum(rows, 1e-300), 0.0)
 
     def evidence(self, o: float, l_success: float, e_max: float, success: bool) -> float:
         """How likely the posterior finds an outcome, without learning from it."""
@@ -452,14 +498,25 @@ class DriftingPosterior:
     def support(self, mass: float = 1e-6) -> tuple[float, float]:
         return self.marginal.support(0, mass)
 
-    def choose(self, l_success: float, e_max: float, earliest: float, probe_success: float = PROBE_SUCCESS) -> float:
-        """The study's rule on the marginal; ``probe_success`` for both of its thresholds."""
+    def choose(
+        self,
+        l_success: float,
+        e_max: float,
+        earliest: float,
+        probe_success: float = PROBE_SUCCESS,
+        tag_likelihood: np.ndarray | None = None,
+    ) -> float:
+        """The study's rule on the marginal; ``probe_success`` for both of its thresholds;
+        ``tag_likelihood``: what the attempts at this tag said so far (``tag_likelihood``)."""
         o = self.marginal.choose(
-            np.array([0]), np.array([l_success]), e_max, np.array([earliest]), probe_success, probe_success
-        )
+            np.array([0]), np.array([l_success]), e_max, np.array([earliest]), probe_success, probe_success,
+            tag_likelihood,
+        )  # fmt: skip
         return float(o[0])
 
-    def success_at(self, l_success: float, e_max: float, offset: float) -> float:
-        """The predicted success of an attempt at ``offset``."""
-        cdf = self.marginal._u_cumulative(e_max, self.marginal.post)
+    def success_at(
+        self, l_success: float, e_max: float, offset: float, tag_likelihood: np.ndarray | None = None
+    ) -> float:
+        """The predicted success of an attempt at ``offset``, given the attempts at the tag so far."""
+        cdf = self.marginal._u_cumulative(e_max, self.marginal.post, tag_likelihood)
         return float(self.marginal.success_probability(cdf, np.array([[offset]]), np.array([l_success]), e_max)[0, 0])
