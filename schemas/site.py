@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 from pyproj import Geod
 
 from rfidnav.schemas.messages import GeodeticPosition
@@ -80,6 +80,7 @@ class Road(_Strict):
         description="where the centre line bends: WGS84 points it passes through after the origin, in order "
         "(straight geodesic segments between them, and on past the last); none: one geodesic at heading_deg",
     )
+    _segments_cache: tuple[tuple[int, float, int, int], tuple[RoadSegment, ...]] | None = PrivateAttr(default=None)
 
     @model_validator(mode="after")
     def _vertices_agree(self) -> Road:
@@ -99,10 +100,20 @@ class Road(_Strict):
     @property
     def segments(self) -> tuple[RoadSegment, ...]:
         """The centre line's straight pieces, the first leaving the origin at ``heading_deg``.
-        (Cached by the geometry, not on the model: ``model_copy`` would carry a cached value over
-        to a copy with another origin or heading.)"""
+        (Cached by the geometry; on the model only with the very objects it was made from:
+        ``model_copy`` carries private state over to a copy with another origin, heading or
+        vertices, whose key then differs. Fusion asks 3-4 times a range: the tuple built to
+        look the geometry up cost it 12 us a range at 100 tags.)"""
+        key = (id(self.origin), self.heading_deg, id(self.vertices), len(self.vertices))
+        private = self.__pydantic_private__  # (read directly: pydantic's __getattr__ took 1.8 us)
+        assert private is not None
+        cached: tuple[tuple[int, float, int, int], tuple[RoadSegment, ...]] | None = private["_segments_cache"]
+        if cached is not None and cached[0] == key:
+            return cached[1]
         vertices = tuple((v.latitude_deg, v.longitude_deg) for v in self.vertices)
-        return _road_segments(self.origin.latitude_deg, self.origin.longitude_deg, self.heading_deg, vertices)
+        segments = _road_segments(self.origin.latitude_deg, self.origin.longitude_deg, self.heading_deg, vertices)
+        private["_segments_cache"] = (key, segments)
+        return segments
 
     def segment_at(self, s_m: float) -> RoadSegment:
         """The straight piece holding station ``s`` (the first one before the origin too)."""

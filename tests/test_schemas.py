@@ -194,3 +194,23 @@ def test_a_road_that_disagrees_with_its_vertices_or_bends_in_a_read_range_is_ref
     raw["roads"][0]["vertices"] = [{"latitude_deg": near.latitude_deg, "longitude_deg": near.longitude_deg}]
     with pytest.raises(ValidationError, match="rsu2 antenna 1: road 101 has a vertex within its read range"):
         Site.model_validate(raw)
+
+
+def test_a_roads_segments_are_cached_and_a_copy_with_another_geometry_has_its_own():
+    """``Road.segments`` is kept on the road (fusion asks for it 3-4 times a range); a copy with
+    another heading, origin or vertices, which carries the cache over, recomputes it."""
+    from rfidnav.schemas.site import GeodeticOrigin, RoadVertex
+    from rfidnav.services.common.config import load_profile
+
+    road = load_profile("sim").site.roads[0]
+    assert road.segments is road.segments and road.model_copy().segments is road.segments
+    turned = road.model_copy(update={"heading_deg": road.heading_deg + 10.0})
+    moved = road.model_copy(update={"origin": GeodeticOrigin(latitude_deg=10.0, longitude_deg=20.0, altitude_m=0.0)})
+    far = road.to_geodetic(500.0, 0.0)
+    bent = road.model_copy(
+        update={"vertices": [RoadVertex(latitude_deg=far.latitude_deg, longitude_deg=far.longitude_deg)]}
+    )
+    for copy in (turned, moved, bent):
+        fresh = copy.model_copy(update={"heading_deg": copy.heading_deg})  # (a copy made fresh)
+        fresh.__pydantic_private__["_segments_cache"] = None
+        assert copy.segments == fresh.segments and copy.segments != road.segments

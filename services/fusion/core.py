@@ -30,9 +30,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from pydantic import BaseModel
 
 from rfidnav.schemas.messages import (
-    FoxgloveKeyValue,
     FoxgloveTime,
-    FoxgloveVector3,
     FusedTrack,
     LanePosition,
     LocationFix,
@@ -818,20 +816,24 @@ def location_fix(track: FusedTrack, road: Road, lane: Lane, wall_time_s: float |
     # vehicle's; the track's speed is ds/dt, signed, so along * speed is its east-north velocity
     forward = 1.0 if lane.direction > 0 else -1.0
     heading = math.atan2(east * forward, north * forward) % (2 * math.pi)
-    return LocationFix(
-        timestamp=FoxgloveTime.of(track.time_s if wall_time_s is None else wall_time_s),
-        frame_id=f"road_{road.road_id}",
-        latitude=track.position.latitude_deg,
-        longitude=track.position.longitude_deg,
-        altitude=track.position.altitude_m,
-        position_covariance=cov,
-        position_covariance_type=3,
-        heading=heading,
-        velocity=FoxgloveVector3(x=east * track.speed_mps, y=north * track.speed_mps, z=0.0),
-        metadata=[
-            FoxgloveKeyValue(key="epc", value=track.epc),
-            FoxgloveKeyValue(key="track_id", value=track.track_id),
-            FoxgloveKeyValue(key="lane", value=str(track.lane)),
-            FoxgloveKeyValue(key="time_s", value=f"{track.time_s:.6f}"),
-        ],
+    # validated in one call from plain fields (as ``scene.vehicle_entity``): the same JSON as its
+    # seven models built one by one, at a fraction of the cost, once for every range fused
+    return LocationFix.model_validate(
+        {
+            "timestamp": FoxgloveTime.of(track.time_s if wall_time_s is None else wall_time_s),
+            "frame_id": f"road_{road.road_id}",
+            "latitude": track.position.latitude_deg,
+            "longitude": track.position.longitude_deg,
+            "altitude": track.position.altitude_m,
+            "position_covariance": cov,
+            "position_covariance_type": 3,
+            "heading": heading,
+            "velocity": {"x": east * track.speed_mps, "y": north * track.speed_mps, "z": 0.0},
+            "metadata": [
+                {"key": "epc", "value": track.epc},
+                {"key": "track_id", "value": track.track_id},
+                {"key": "lane", "value": str(track.lane)},
+                {"key": "time_s", "value": f"{track.time_s:.6f}"},
+            ],
+        }
     )
