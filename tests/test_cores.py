@@ -633,3 +633,33 @@ def test_reader_clock_steps_keep_read_spacing_and_reads_without_phase_are_flagge
     assert blind.phase_missing and core.diagnostics()["reads_without_phase"] == 1
     ranging = RangingCore(site=site)
     assert ranging.handle("rsu_tag_read", {"rsu": "rsu1"}, blind) == [] and ranging.rejected["no_phase"] == 1
+
+
+@pytest.mark.parametrize("tags, per_second", [(3, 10.0), (100, 2.0)])
+def test_a_busy_rsu_sends_its_3d_vehicles_less_often_and_every_track_as_before(tags, per_second):
+    """The 3D vehicles of an RSU go out together at 10 Hz, and at most VEHICLE_ENTITIES_PER_S
+    vehicles a second (down to 2 Hz): at 100 tags they were 15 % of the fusion process. Every
+    range still gives its track and its location fix."""
+    from rfidnav.benchmarks.fusion_cost import range_stream
+    from rfidnav.schemas.topics import TOPICS_BY_NAME
+    from rfidnav.services.common.config import load_profile
+    from rfidnav.services.fusion.core import VEHICLE_ENTITIES_PER_S
+    from rfidnav.services.registry import build_core
+
+    profile = load_profile("sim")
+    seconds = 5.0
+    core = build_core("fusion", profile, live=False)
+    topic = TOPICS_BY_NAME["range"]
+    counts: dict[str, int] = {}
+    vehicle_scenes, entities = 0, 0
+    for key, payload in range_stream(profile, tags, seconds):
+        for output in core.handle("range", topic.parse_key(key) or {}, topic.model.model_validate_json(payload)):
+            counts[output.topic] = counts.get(output.topic, 0) + 1
+            ids = [e.id for e in getattr(output.message, "entities", [])]
+            if ids and all(i.startswith("vehicle/") for i in ids):
+                vehicle_scenes += 1
+                entities += len(ids)
+    ranges = int(seconds * 20) * tags
+    assert counts["track"] == counts["location_fix"] == ranges
+    assert 0.9 * per_second * seconds <= vehicle_scenes <= per_second * seconds + 1
+    assert entities <= VEHICLE_ENTITIES_PER_S * seconds * 1.1 + tags

@@ -62,6 +62,12 @@ NEAR_ANTENNA_M = 60.0  # ... or while a neighbour has it this close to one of th
 MIN_STALE_WINDOW_S, MAX_STALE_WINDOW_S = 0.3, 2.0  # velocity report age against its track, see _stale_window
 SITE_SCENE_PERIOD_S = 5.0  # the Foxglove site scene and road frames, resent this often (message time)
 VEHICLE_SCENE_INTERVAL_S = 0.1  # the 3D vehicles of an RSU at most this often (10 Hz is smooth to look at)
+# ... and at most this many vehicle entities a second per RSU, the scene's interval stretched up
+# to MAX_VEHICLE_SCENE_INTERVAL_S (within the entities' 1 s lifetime) for more vehicles: at 100
+# tags a 3D vehicle for every second range was 15 % of the fusion process, and fusion fell behind.
+# The tracks are what fusion is for; the 3D panel of a busy RSU slows to 2 Hz first.
+VEHICLE_ENTITIES_PER_S = 200
+MAX_VEHICLE_SCENE_INTERVAL_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -775,7 +781,10 @@ class FusionCore(CoreBase):
         pending[track.epc] = (fused, track.road, wall)
         due = self._next_vehicle_scene_s.get(fields["rsu"], -math.inf)
         if track.time_s >= due:
-            self._next_vehicle_scene_s[fields["rsu"]] = track.time_s + VEHICLE_SCENE_INTERVAL_S
+            interval = min(
+                max(VEHICLE_SCENE_INTERVAL_S, len(pending) / VEHICLE_ENTITIES_PER_S), MAX_VEHICLE_SCENE_INTERVAL_S
+            )
+            self._next_vehicle_scene_s[fields["rsu"]] = track.time_s + interval
             entities = [vehicle_entity(*made_from) for made_from in pending.values()]
             outputs.append(Output("scene", rsu, SceneUpdate(entities=entities)))
             pending.clear()
