@@ -283,6 +283,26 @@ def test_a_plan_for_the_tag_just_read_is_moot_and_a_plan_for_another_tag_is_not(
     assert client._plan is following and not client._plan_done and client.stats.moot_plans == 1
 
 
+def test_the_replace_guard_covers_the_slowest_recent_replacement_in_reader_time(monkeypatch):
+    """No plan replaces the reader's ROSpec within the guard before its next attempt: at least
+    15 ms, and the slowest of the recent replacements (DELETE to ENABLE, wall time) times the
+    reader's clock rate and a margin. (Fixed at 15 ms, a replacement 31 ms of the emulated
+    reader's 2x time before an attempt landed after it, and the attempt was lost.)"""
+    from rfidnav.services.reader_gateway import llrp_client
+
+    host = [100.0]
+    monkeypatch.setattr(llrp_client.time, "time", lambda: host[0])
+    client = LLRPClient(ClientConfig("127.0.0.1", 1, timed_attempts=True), lambda batch, t: None)
+    assert client.replace_guard_us() == llrp_client.REPLACE_GUARD_US
+    reader_us = 5_000_000
+    for _ in range(6):  # events at a 2x reader clock
+        client._on_rospec_event(reader_us, 0, client.config.rospec_id)
+        host[0] += 0.2
+        reader_us += 400_000
+    client._replace_s.extend([0.004, 0.020, 0.008])
+    assert client.replace_guard_us() == pytest.approx(llrp_client.REPLACE_GUARD_MARGIN * 0.020e6 * 2.0)
+
+
 def test_a_gateway_client_runs_a_plan_on_an_emulated_bumper_reader_over_tcp(unused_port):
     """The plan's attempts start at the planned reader times to the microsecond; the attempt that
     reads the target ends the plan, so the rest never run."""

@@ -32,8 +32,10 @@ from rfidnav.services.reader_gateway.llrp import Message, Msg
 log = logging.getLogger("rfidnav.llrp")
 
 # A plan is not replaced when the reader's next attempt is due within this: DELETE, ADD and
-# ENABLE take a few round trips, and an attempt started meanwhile would be cut short.
+# ENABLE take a few round trips, and an attempt started meanwhile would be cut short. At least
+# this; more when the replacements measured take longer (``LLRPClient.replace_guard_us``).
 REPLACE_GUARD_US = 15_000
+REPLACE_GUARD_MARGIN = 1.5  # the guard: the slowest of the recent replacements, times this
 RATE_SPAN_US = 500_000  # the reader's clock rate is measured over events at least this far apart
 MIN_CLOCK_RATE, MAX_CLOCK_RATE = 0.25, 8.0  # reader seconds per host second believed
 
@@ -113,6 +115,8 @@ class LLRPClient:
     # (events arrive late)
     _clock_samples: deque = field(default_factory=lambda: deque(maxlen=16))
     _deleted_for: str = ""  # what the last DELETE_ROSPEC of the attempt ROSpec was for
+    # wall seconds the recent replacements of the attempt ROSpec took (DELETE to ENABLE answered)
+    _replace_s: deque = field(default_factory=lambda: deque(maxlen=8))
 
     def set_plan(self, plan: AttemptPlan) -> None:
         """A new plan replaces the last (call on the client's event loop); carried out at once
@@ -320,6 +324,7 @@ class LLRPClient:
             plan = self._plan
             if plan is None:
                 continue
+            started = time.monotonic()
             if self._rospec_added:
                 self._deleted_for = "plan_done" if self._plan_done else "new_plan"
                 await self._request(llrp.simple(Msg.DELETE_ROSPEC, self._id(), c.rospec_id), optional=True)
@@ -340,8 +345,19 @@ class LLRPClient:
             if plan is not self._plan or self._plan_done:
                 continue  # added, not enabled: the next pass deletes it
             await self._request(llrp.simple(Msg.ENABLE_ROSPEC, self._id(), c.rospec_id), optional=True)
+            self._replace_s.append(time.monotonic() - started)
             self._applied = plan
             self.stats.plans_applied += 1
+
+    def replace_guard_us(self) -> float:
+        """How long before the reader's next attempt a plan is not replaced, in reader time: the
+        slowest recent replacement (wall time, times the reader's clock rate), with a margin.
+        A fixed 15 ms was too little for the emulated reader's 2x clock with a busy gateway: a
+        plan replaced 31 ms of reader time before its first attempt was in place after it, its
+        periodic ROSpec then ran from its next slot 300 ms on, and the demo's veh3 lost a tag."""
+        slowest = max(self._replace_s, default=0.0)
+        rate = self._reader_clock_rate() if self._clock_samples else 1.0
+        return max(REPLACE_GUARD_US, REPLACE_GUARD_MARGIN * slowest * 1e6 * rate)
 
     def _reader_now_us(self) -> int | None:
         """The reader's time now: each recent event's time carried forward at the reader's clock
@@ -391,7 +407,7 @@ class LLRPClient:
                 continue
             now_us = self._reader_now_us()
             start_us = None if now_us is None else self._next_start_us(now_us)
-            if now_us is None or start_us is None or not (start_us - now_us < REPLACE_GUARD_US):
+            if now_us is None or start_us is None or not (start_us - now_us < self.replace_guard_us()):
                 return
             duration_us = self._applied.duration_ms * 1000 if self._applied is not None else 0
             await asyncio.sleep(max(start_us + duration_us - now_us, 0) / 1e6 + 0.002)

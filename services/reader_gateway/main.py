@@ -135,6 +135,7 @@ def run_llrp(
                 detail[f"{reader_id}.attempts_cut_by_new_plan"] = stats.attempts_cut_by_new_plan
                 detail[f"{reader_id}.attempts_cut_by_plan_done"] = stats.attempts_cut_by_plan_done
                 detail[f"{reader_id}.moot_plans"] = stats.moot_plans
+                detail[f"{reader_id}.replace_guard_ms"] = round(client.replace_guard_us() / 1000, 1)
         state = health.state
         if state == "running" and (stale or not all(c.stats.connected for c in clients.values())):
             state = "degraded"
