@@ -242,6 +242,8 @@ class FusionCore(CoreBase):
     # (what each entity is made from: built only when the scene goes out, the latest per track)
     _pending_vehicles: dict[str, dict[str, tuple[FusedTrack, Road, float]]] = field(default_factory=dict, init=False)
     _next_vehicle_scene_s: dict[str, float] = field(default_factory=dict, init=False)
+    # (antenna, lane centre) -> the lane's perpendicular distance from the antenna at tag height
+    _lane_offsets: dict[tuple[int, float], float] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
         self._ranges = StreamClock(max_streams=4 * self.max_tracks, idle_s=self.track_idle_s)
@@ -367,6 +369,17 @@ class FusionCore(CoreBase):
                 h.ekf.P[:, 0] *= scale
         return accepted
 
+    def _lane_offset(self, antenna: Antenna, lane: Lane) -> float:
+        """The lane's perpendicular distance from the antenna at the site's tag height: the same
+        for every range, looked up instead of computed in each lane's update."""
+        key = (id(antenna), lane.center_offset_m)
+        offset = self._lane_offsets.get(key)
+        if offset is None:
+            offset = self._lane_offsets[key] = perpendicular_offset(
+                antenna, lane.center_offset_m, self.site.vehicle_tag_height_m
+            )
+        return offset
+
     def _along_by_lane(
         self, track: Track, antenna: Antenna, estimate: RangeEstimate, variance: float
     ) -> list[tuple[float, float]]:
@@ -382,10 +395,7 @@ class FusionCore(CoreBase):
         lanes' difference. Each lane's own range update let a lane sit on the mirror side of
         the antenna, which a range fits as well.)"""
         along = float(estimate.along_road_m or 0.0)
-        height = self.site.vehicle_tag_height_m
-        offsets = {
-            h.lane.index: perpendicular_offset(antenna, h.lane.center_offset_m, height) for h in track.hypotheses
-        }
+        offsets = {h.lane.index: self._lane_offset(antenna, h.lane) for h in track.hypotheses}
         best = None if estimate.lane is None else offsets.get(estimate.lane)
         if best is None:  # no best lane (or one this road lacks): its position for every lane
             return [(along, variance)] * len(track.hypotheses)
@@ -416,7 +426,7 @@ class FusionCore(CoreBase):
         accepted = False
         moving = abs(float(track.best_hypothesis().ekf.x[1, 0])) > STOPPED_SPEED_MPS
         for h in track.hypotheses:
-            d_perp = perpendicular_offset(antenna, h.lane.center_offset_m, self.site.vehicle_tag_height_m)
+            d_perp = self._lane_offset(antenna, h.lane)
             # h(x) = sqrt((s - s_a)^2 + d_perp^2) and its Jacobian row (d/ds only)
             along = float(h.ekf.x[0, 0]) - antenna.s_m
             predicted = math.hypot(along, d_perp)
@@ -453,7 +463,7 @@ class FusionCore(CoreBase):
                 s0 = antenna.s_m + estimate.along_road_m  # where the estimator has it
                 var_s = max(estimate.along_sigma_m, MIN_RANGE_SIGMA_M) ** 2 * 4 + 1.0
             else:
-                d_perp = perpendicular_offset(antenna, lane.center_offset_m, self.site.vehicle_tag_height_m)
+                d_perp = self._lane_offset(antenna, lane)
                 along = math.sqrt(max(estimate.range_m**2 - d_perp**2, 0.0))
                 # The tag is in the antenna's beam: upstream of it when it faces oncoming traffic.
                 facing = math.cos(math.radians(antenna.yaw_deg))

@@ -388,25 +388,26 @@ class DriftingPosterior:
         ``tag_likelihood``, one row), the drift since each left out (a few metres at one tag)."""
         if not outcomes:
             return None
-        like = np.ones((1, self.grid.size))
+        return self._u_likelihood(outcomes, e_max, np.zeros(1))
+
+    def _u_likelihood(self, outcomes: Sequence[TagOutcome], e_max: float, scales: np.ndarray) -> np.ndarray:
+        """The outcomes' product over U, one row per scale error in ``scales``: a row's error now
+        is its error at each attempt plus k times the distance driven since, so its attempt at
+        offset o reads as one at o + k * driven."""
+        like = np.ones((scales.size, self.grid.size))
         for outcome in outcomes:
             like = like * self.rows.tag_outcomes(
-                np.array([outcome.offset]), np.array([outcome.l_success]), e_max, np.array([outcome.success])
+                outcome.offset + scales * outcome.driven_since_m,
+                np.full(scales.size, outcome.l_success),
+                e_max,
+                np.full(scales.size, outcome.success),
             )
         return like
 
     def _row_tag_likelihood(self, outcomes: Sequence[TagOutcome], e_max: float) -> np.ndarray:
         """P(the outcomes at one tag | error now) for each scale row: they share the tag's
-        survey error d (the study's ``condition_on_tag``), and a row's error now is its error at
-        each attempt plus k times the distance driven since, so its attempt at offset o reads
-        as one at o + k * driven."""
-        like = np.ones_like(self.joint)
-        for outcome in outcomes:
-            offsets = outcome.offset + self.scales * outcome.driven_since_m
-            like = like * self.rows.tag_outcomes(
-                offsets, np.full(self.scales.size, outcome.l_success), e_max, np.full(self.scales.size, outcome.success)
-            )
-        return self.rows.error_likelihood(like, e_max)
+        survey error d (the study's ``condition_on_tag``)."""
+        return self.rows.error_likelihood(self._u_likelihood(outcomes, e_max, self.scales), e_max)
 
     def condition_on_tag(self, outcomes: Sequence[TagOutcome], e_max: float) -> None:
         """Every outcome at one tag at once, when the tag is read. (One by one, each against a
