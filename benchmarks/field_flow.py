@@ -5,7 +5,8 @@ then ``rfidnav range`` on static recordings at 2-40 m (no velocity file), on pas
 and 30 m/s with their VEL.csv, and on a 30 m/s pass without one (phase only). Every step runs
 the CLI's own entry point on CSV files in a scratch directory, as a user types it (``rfidnav
 range`` in hindsight, its default, or with ``--causal`` every estimate as the live service
-gives it).
+gives it). With ``--ray-pattern`` the calibration weighs the ground-reflected ray by the site
+antenna's vertical pattern (``rfidnav calibrate --ray-pattern``), as this model's rays are.
 
 The installations are drawn from families (antenna 1-3 m high and 3.5-7 m beside the near lane,
 facing oncoming traffic; the tag 0.9-1.5 m high, as the site says; a Fresnel ground of
@@ -16,6 +17,7 @@ world 0 of every run is the one the ranging issue describes (the demo site's ant
 into failures; the README reports seeds 1000 and up.
 
     python -m rfidnav.benchmarks.field_flow [--worlds 6] [--seed-base 1000] [--calibrate-at 10] [--causal]
+        [--ray-pattern]
 """
 
 from __future__ import annotations
@@ -159,6 +161,7 @@ def run_installation(
     only: tuple[str, ...] | None = None,
     static_doppler_hz: float = 0.0,
     causal: bool = False,
+    ray_pattern: bool = False,
 ) -> tuple[str, dict[str, dict]]:
     """Every case of one installation (or the cases named in ``only``: the recordings are drawn
     all the same, so each case sees the reads it sees in a full run). ``static_doppler_hz`` > 0:
@@ -183,7 +186,8 @@ def run_installation(
             write_reads(path, static_reads(reader, EPC, distance, 0.0, CALIBRATION_DURATION_S))
             cal_files.append(str(path))
         distances = [f"{x:g}" for x in calibrate_at]
-        _run("calibrate", *cal_files, "--distance", *distances, "--site", str(site), "--out", str(d / "cal.json"))
+        site_args = ["--site", str(site)] + (["--ray-pattern"] if ray_pattern else [])
+        _run("calibrate", *cal_files, "--distance", *distances, *site_args, "--out", str(d / "cal.json"))
         common = ("--site", str(site), "--calibration", str(d / "cal.json")) + (("--causal",) if causal else ())
         for distance in STATIC_DISTANCES_M:
             reads = d / "static.csv"
@@ -265,6 +269,9 @@ def main() -> None:
     parser.add_argument(
         "--causal", action="store_true", help="`rfidnav range --causal`: every estimate as the live service gives it"
     )
+    parser.add_argument(
+        "--ray-pattern", action="store_true", help="`rfidnav calibrate --ray-pattern`: both rays through the beam"
+    )
     args = parser.parse_args()
     calibrate_at = tuple(float(x) for x in args.calibrate_at.split(","))
     indices = list(range(args.worlds))
@@ -279,6 +286,7 @@ def main() -> None:
             [None] * len(indices),
             [args.static_doppler_hz] * len(indices),
             [args.causal] * len(indices),
+            [args.ray_pattern] * len(indices),
             description="worlds",
         )
     for description, _ in runs:

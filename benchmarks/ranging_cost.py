@@ -23,6 +23,7 @@ from rfidnav.services.common.config import load_profile
 from rfidnav.services.common.core import Output
 from rfidnav.services.ranging.calibration import AntennaCalibration, calibrate
 from rfidnav.services.ranging.core import RangingCore
+from rfidnav.services.ranging.multipath import RayPattern
 from rfidnav.services.ranging.tracker_kernels import warm_up
 from rfidnav.sim.ranging_scenarios import as_outputs, moving_recording, static_recording
 
@@ -59,10 +60,11 @@ def measure(
     return reads / cpu, estimates, estimates / max(duration, 1e-9)
 
 
-def ground_calibration(site) -> dict[str, AntennaCalibration]:
+def ground_calibration(site, ray_pattern: bool = False) -> dict[str, AntennaCalibration]:
     """What ``rfidnav calibrate`` gives from static recordings at 3, 5, 7 and 12 m with the
     site's heights: a fitted ground and its ensemble, so the stopped-tag solver marginalizes over
-    the ensemble and the tracker carries its tag-height hypotheses (the deployed cost)."""
+    the ensemble and the tracker carries its tag-height hypotheses (the deployed cost). With
+    ``ray_pattern``, as ``--ray-pattern`` gives it: both rays through the antenna's beam."""
     antenna = site.rsus[0].antennas[0]
     recordings = []
     for seed, distance in enumerate((3.0, 5.0, 7.0, 12.0)):
@@ -70,7 +72,8 @@ def ground_calibration(site) -> dict[str, AntennaCalibration]:
         true_range = float(recording.true_range(np.array([recording.reads[0].time_s]))[0])
         recordings.append((as_csv_reads(recording), true_range))
     heights = (antenna.height_m, site.vehicle_tag_height_m)
-    fitted = calibrate(recordings[0][0], recordings[0][1], heights, tuple(recordings[1:]))
+    pattern = RayPattern.of(antenna) if ray_pattern else None
+    fitted = calibrate(recordings[0][0], recordings[0][1], heights, tuple(recordings[1:]), pattern)
     return {str(antenna.antenna_id): fitted.for_ranging()}
 
 
@@ -97,6 +100,7 @@ def main() -> None:
         for method, calibration in (
             ("multifreq", None),
             ("multifreq, calibrated ground", ground_calibration(site_used)),
+            ("multifreq, calibrated ground through the beam", ground_calibration(site_used, ray_pattern=True)),
             ("thesis", None),
         ):
             # the best of a few runs: on a shared (virtual) machine the slow runs measure the

@@ -233,15 +233,22 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     if len(args.distance) != len(args.reads):
         print("give one --distance per reads CSV", file=sys.stderr)
         return 2
-    heights = None
+    if args.ray_pattern and not args.site:
+        print("--ray-pattern needs --site (the antenna's beamwidth and down-tilt)", file=sys.stderr)
+        return 2
+    from rfidnav.services.ranging.multipath import RayPattern
+
+    heights = patterns = None
     if args.site:
         site = load_site(args.site)
         rsu = site.rsu(args.rsu) if args.rsu else site.rsus[0]
         heights = {a.antenna_id: (a.height_m, site.vehicle_tag_height_m) for a in rsu.antennas}
+        if args.ray_pattern:
+            patterns = {a.antenna_id: RayPattern.of(a) for a in rsu.antennas}
     from rfidnav.progress import fits
 
     with fits("calibrating") as report:
-        result = run_calibrate(list(zip(args.reads, args.distance)), args.out, args.per_tag, heights, report)
+        result = run_calibrate(list(zip(args.reads, args.distance)), args.out, args.per_tag, heights, report, patterns)
     for antenna, cal in result["antennas"].items():
         line = (
             f"antenna {antenna}: m = {cal['slope_rad_per_hz'] * 1e6:.5f} +- {cal['slope_sigma_rad_per_hz'] * 1e6:.5f} "
@@ -258,6 +265,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             line += f", ground reflection {cal['ground_reflection']:+.2f} +- {cal['ground_reflection_sigma']:.2f}"
             if cal.get("residual_fresnel_rad") is not None:
                 line += f" (residual {cal['residual_constant_rad']:.3f} rad; Fresnel {cal['residual_fresnel_rad']:.3f})"
+        if heights and cal.get("ray_pattern"):
+            beam = cal["ray_pattern"]
+            line += (
+                f", both rays weighed by the site's {beam['beamwidth_deg']:g}-degree beam"
+                f" (tilted {beam['down_tilt_deg'] or 0:.0f} degrees)"
+            )
         if cal.get("rssi_at_1m_dbm") is not None:
             line += f", RSSI at 1 m {cal['rssi_at_1m_dbm']:.1f} dBm (spread {cal['rssi_spread_db']:.1f} dB)"
         print(f"{line}, {cal['channels']} channels, {cal['reads']} reads, residual {cal['residual_rad']:.3f} rad")
@@ -582,6 +595,13 @@ def build_parser() -> argparse.ArgumentParser:
         "tag heights from the site; use recordings at 2+ distances, e.g. 3, 5, 7, 12 m)",
     )
     p.add_argument("--rsu", help="which RSU of the site the antenna ids belong to (default: the first)")
+    p.add_argument(
+        "--ray-pattern",
+        action="store_true",
+        help="with --site: weigh the ground-reflected ray by the antenna's vertical pattern (the 3GPP "
+        "parabola of the site's beamwidth_deg and down_tilt_deg) in the fit and in ranging; for an "
+        "antenna whose vertical beam has that shape",
+    )
     p.add_argument("--per-tag", action="store_true", help="also fit each tag separately")
     p.add_argument("--out", required=True, help="calibration JSON")
     p.set_defaults(func=_cmd_calibrate)

@@ -17,6 +17,7 @@ from rfidnav.schemas.site import Site
 from rfidnav.services.fusion.core import FusionCore
 from rfidnav.services.ranging.calibration import calibrate, load_calibration, read_reads_csv, read_velocity_csv
 from rfidnav.services.ranging.core import RangingCore
+from rfidnav.services.ranging.multipath import RayPattern
 from rfidnav.services.ranging.tracker import Hindsight
 
 OUT_HEADER = ("time_s", "antenna", "epc", "range_m", "sigma_m", "s_m", "s_sigma_m", "lane", "quality", "method")
@@ -28,11 +29,13 @@ def run_calibrate(
     per_tag: bool = False,
     heights: dict[int, tuple[float, float]] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    patterns: dict[int, RayPattern] | None = None,
 ) -> dict:
     """Calibrate every antenna in the CSVs (static recordings at known distances). With
     ``heights`` (antenna id -> antenna and tag height, from the site) the ground reflection is
-    fitted too. ``progress(done, total)`` is told after each fit (an antenna, or a tag with
-    ``per_tag``; each takes a few seconds with the ground ensemble)."""
+    fitted too, both rays through the antenna's ``patterns`` (antenna id -> its beam).
+    ``progress(done, total)`` is told after each fit (an antenna, or a tag with ``per_tag``; each
+    takes a few seconds with the ground ensemble)."""
     data = [(read_reads_csv(path), distance) for path, distance in recordings]
     result: dict[str, Any] = {
         "recordings": [{"source": str(p), "distance_m": d} for p, d in recordings],
@@ -44,7 +47,9 @@ def run_calibrate(
         parts = [([r for r in reads if select(r)], distance) for reads, distance in data]
         parts = [(rows, distance) for rows, distance in parts if rows]
         antenna = next(r.antenna for rows, _ in parts for r in rows)
-        cal = calibrate(parts[0][0], parts[0][1], (heights or {}).get(antenna), tuple(parts[1:]))
+        cal = calibrate(
+            parts[0][0], parts[0][1], (heights or {}).get(antenna), tuple(parts[1:]), (patterns or {}).get(antenna)
+        )
         return asdict(cal)
 
     antennas = sorted({r.antenna for reads, _ in data for r in reads})

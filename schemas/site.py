@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import ArrayLike
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 from pyproj import Geod
 
@@ -474,6 +475,46 @@ def off_boresight_rad(yaw_deg: float, down_tilt_deg: float | None, ds_m: float, 
         norm = max(math.sqrt(ds_m * ds_m + dy_m * dy_m + dz_m * dz_m), 1e-6)
         cos_angle = (math.cos(tilt) * (ds_m * math.cos(yaw) + dy_m * math.sin(yaw)) - math.sin(tilt) * dz_m) / norm
     return math.acos(max(-1.0, min(1.0, cos_angle)))
+
+
+PATTERN_FLOOR_DB = 25.0  # the parabolic pattern's floor below boresight (3GPP TR 36.814)
+
+
+def vertical_gain_db(elevation_deg: ArrayLike, beamwidth_deg: float, down_tilt_deg: float | None) -> np.ndarray:
+    """An antenna's power gain (dB) in its vertical plane, towards rays at ``elevation_deg``
+    (negative: below horizontal): -min(12 ((e + tilt) / beamwidth)^2, 25), the vertical cut of the
+    3GPP separable pattern. An antenna with no down-tilt looks horizontally."""
+    tilt = down_tilt_deg or 0.0
+    loss: np.ndarray = np.minimum(
+        12.0 * ((np.asarray(elevation_deg, dtype=float) + tilt) / beamwidth_deg) ** 2, PATTERN_FLOOR_DB
+    )
+    return -loss
+
+
+def two_ray_gain_ratio(
+    range_m: ArrayLike,
+    antenna_height_m: float,
+    tag_height_m: ArrayLike,
+    beamwidth_deg: float,
+    down_tilt_deg: float | None,
+) -> np.ndarray:
+    """The ground-reflected ray's one-way amplitude gain over the direct ray's, from the antenna's
+    vertical pattern alone: the reflected ray leaves towards the tag's image under the road, more
+    steeply than the direct ray (at 6 m from a 2 m antenna, 28 against 8 degrees down), so a
+    horizontal beam sends it ~2 dB weaker and a down-tilted one can send it stronger. Both rays
+    share the azimuth (the image lies straight below the tag), so in a separable pattern only the
+    vertical cut differs. ``range_m`` is the direct path; the reflected path is
+    sqrt(range^2 + 4 h_a h_t). Broadcasts numpy arrays."""
+    r = np.maximum(np.asarray(range_m, dtype=float), 1e-3)
+    tag_h = np.asarray(tag_height_m, dtype=float)
+    reflected = np.sqrt(r * r + 4.0 * antenna_height_m * tag_h)
+    direct_deg = np.degrees(np.arcsin(np.clip((tag_h - antenna_height_m) / r, -1.0, 1.0)))
+    reflected_deg = -np.degrees(np.arcsin(np.clip((antenna_height_m + tag_h) / reflected, -1.0, 1.0)))
+    difference_db = vertical_gain_db(reflected_deg, beamwidth_deg, down_tilt_deg) - vertical_gain_db(
+        direct_deg, beamwidth_deg, down_tilt_deg
+    )
+    ratio: np.ndarray = 10.0 ** (difference_db / 20.0)
+    return ratio
 
 
 def perpendicular_offset(antenna: Antenna, lateral_m: float, tag_height_m: float) -> float:

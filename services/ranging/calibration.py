@@ -22,7 +22,7 @@ import numpy as np
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
 from rfidnav.services.ranging.model import K
-from rfidnav.services.ranging.multipath import doubled_phase, fresnel_reflection
+from rfidnav.services.ranging.multipath import RayPattern, doubled_phase, fresnel_reflection, pattern_ratio
 
 READS_HEADER = ("time_s", "antenna", "epc", "frequency_hz", "phase_rad", "rssi_dbm")
 VELOCITY_HEADER = ("time_s", "epc", "speed_mps")  # optional: speed_sigma_mps
@@ -135,6 +135,7 @@ class AntennaCalibration:
     calibrated: bool = True  # False: nothing measured this antenna's offset slope (see model.UNCALIBRATED_...)
     distances_m: tuple[float, ...] = ()  # the recordings' distances (where the fitted slope holds its ground)
     free_space_slope_rad_per_hz: float | None = None  # the slope fitted with no ground (None: an older file)
+    ray_pattern: RayPattern | None = None  # the antenna pattern the grounds were fitted through (None: none)
 
 
 @dataclass(frozen=True)
@@ -159,6 +160,7 @@ class OffsetCalibration:
     distances_m: tuple[float, ...] = ()  # the recordings' distances
     # the slope fitted with no ground (Gamma 0): the whole of the recordings' frequency tilt
     free_space_slope_rad_per_hz: float | None = None
+    ray_pattern: RayPattern | None = None  # the antenna pattern both rays were weighed by
 
     def for_ranging(self) -> AntennaCalibration:
         return AntennaCalibration(
@@ -170,6 +172,7 @@ class OffsetCalibration:
             self.separable,
             distances_m=self.distances_m,
             free_space_slope_rad_per_hz=self.free_space_slope_rad_per_hz,
+            ray_pattern=self.ray_pattern,
         )
 
 
@@ -194,29 +197,42 @@ def _reduce(reads: list[CsvRead], distance_m: float) -> _Recording:
     return _Recording(freqs, phasor, counts, distance_m)
 
 
-def _channel_offsets(recording: _Recording, heights, reflection):
+def _channel_offsets(recording: _Recording, heights, reflection, pattern: RayPattern | None):
     """Per-channel circular mean of the doubled offset once the range (and the two-ray term)
     is removed: (frequencies, unwrapped offsets, read counts)."""
     phasor = recording.phasor
     gamma = reflection(recording.distance_m) if callable(reflection) else reflection
     if gamma:
+        gamma = gamma * pattern_ratio(pattern, recording.distance_m, heights[0], heights[1])
         ground = doubled_phase(recording.frequencies, recording.distance_m, heights[0], heights[1], gamma)
         phasor = phasor * np.exp(-1j * ground)
     return recording.frequencies, np.unwrap(np.angle(phasor)), recording.counts
 
 
-def _fit_slope(recordings: list[_Recording], tag_height_m: float, antenna_height_m: float, gammas: np.ndarray):
+def _fit_slope(
+    recordings: list[_Recording],
+    tag_height_m: float,
+    antenna_height_m: float,
+    gammas: np.ndarray,
+    pattern: RayPattern | None,
+):
     """One slope 2m for every recording and an intercept each, for many grounds at once:
     ``gammas`` is (grounds, recordings), each ground's reflection coefficient at each recording's
-    distance (0: no ground). Returns (slope2, weighted RSS) per ground, dof, and the slope's
-    normal-equation denominator and channel count (for its sigma)."""
+    distance (0: no ground), seen through the antenna's ``pattern``. Returns (slope2, weighted RSS)
+    per ground, dof, and the slope's normal-equation denominator and channel count (for its
+    sigma)."""
     num = np.zeros(gammas.shape[0])
     den = 0.0
     centred = []
     channels = 0
     for j, recording in enumerate(recordings):
+        gain = pattern_ratio(pattern, recording.distance_m, antenna_height_m, tag_height_m)
         ground = doubled_phase(
-            recording.frequencies[None, :], recording.distance_m, antenna_height_m, tag_height_m, gammas[:, j : j + 1]
+            recording.frequencies[None, :],
+            recording.distance_m,
+            antenna_height_m,
+            tag_height_m,
+            gammas[:, j : j + 1] * gain,
         )
         offsets = np.unwrap(np.angle(recording.phasor[None, :] * np.exp(-1j * ground)), axis=1)
         w = recording.counts
@@ -269,7 +285,9 @@ def _fresnel_at(antenna_height_m: float, tag_height_m: float, permittivity: floa
 _Row = tuple[float, float, float, float, float | None]  # rss, slope2, tag height, Gamma at 10 m, permittivity
 
 
-def _height_group(recordings: list[_Recording], antenna_height_m: float, height: float, fresnel: bool):
+def _height_group(
+    recordings: list[_Recording], antenna_height_m: float, height: float, fresnel: bool, pattern: RayPattern | None
+):
     """Every ground of one model at one tag height, fitted: (rows, dof)."""
     if fresnel:
         distances = np.array([r.distance_m for r in recordings])
@@ -280,14 +298,16 @@ def _height_group(recordings: list[_Recording], antenna_height_m: float, height:
         labels = GAMMA_GRID[np.abs(GAMMA_GRID) <= ENSEMBLE_MAX_GAMMA]
         gammas = np.repeat(labels[:, None], len(recordings), axis=1)
         params = [None] * labels.size
-    slopes, rss_values, dof, _, _ = _fit_slope(recordings, height, antenna_height_m, gammas)
+    slopes, rss_values, dof, _, _ = _fit_slope(recordings, height, antenna_height_m, gammas, pattern)
     rows: list[_Row] = [
         (float(r), float(m), height, float(g), e) for r, m, g, e in zip(rss_values, slopes, labels, params)
     ]
     return rows, dof
 
 
-def _refine_height(recordings: list[_Recording], antenna_height_m: float, group: list[_Row], fresnel: bool):
+def _refine_height(
+    recordings: list[_Recording], antenna_height_m: float, group: list[_Row], fresnel: bool, pattern: RayPattern | None
+):
     """The group's height moved to the best within one grid step either side (golden section on
     the best fit over the model's parameter): a 7 mm height error under a 5 m antenna can cost a
     true Fresnel ground more misfit than a wrong (height, constant Gamma) alias has."""
@@ -298,7 +318,7 @@ def _refine_height(recordings: list[_Recording], antenna_height_m: float, group:
 
     def misfit(h: float) -> float:
         if h not in cache:
-            cache[h] = _height_group(recordings, antenna_height_m, h, fresnel)[0]
+            cache[h] = _height_group(recordings, antenna_height_m, h, fresnel, pattern)[0]
         return min(row[0] for row in cache[h])
 
     a, b = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
@@ -314,7 +334,9 @@ def _refine_height(recordings: list[_Recording], antenna_height_m: float, group:
     return refined if min(r[0] for r in refined) < min(r[0] for r in group) else group
 
 
-def _ground_ensemble(recordings: list[_Recording], antenna_height_m: float) -> tuple[GroundHypothesis, ...]:
+def _ground_ensemble(
+    recordings: list[_Recording], antenna_height_m: float, pattern: RayPattern | None
+) -> tuple[GroundHypothesis, ...]:
     """Every (tag height, ground model and parameter, slope) whose fit is within
     ``ENSEMBLE_MAX_DELTA_CHI2`` of the best: per height and model the best parameter and the
     lowest and highest that still fit, so that the set spans the valley the recordings leave open.
@@ -326,12 +348,12 @@ def _ground_ensemble(recordings: list[_Recording], antenna_height_m: float) -> t
     for fresnel in models:
         groups = []
         for height in ENSEMBLE_TAG_HEIGHTS_M:
-            rows, dof = _height_group(recordings, antenna_height_m, height, fresnel)
+            rows, dof = _height_group(recordings, antenna_height_m, height, fresnel, pattern)
             groups.append(rows)
         ranked = sorted(range(len(groups)), key=lambda i: min(row[0] for row in groups[i]))
         refined: list[list[_Row]] = []
         for i in ranked[:ENSEMBLE_REFINED_HEIGHTS]:
-            group = _refine_height(recordings, antenna_height_m, groups[i], fresnel)
+            group = _refine_height(recordings, antenna_height_m, groups[i], fresnel, pattern)
             # neighbouring grid heights often refine into the same valley: one member for it
             if any(abs(group[0][2] - other[0][2]) < ENSEMBLE_SAME_HEIGHT_M for other in refined):
                 groups[i] = []
@@ -373,6 +395,7 @@ def calibrate(
     distance_m: float,
     heights: tuple[float, float] | None = None,
     more: tuple[tuple[list[CsvRead], float], ...] = (),
+    pattern: RayPattern | None = None,
 ) -> OffsetCalibration:
     """Fit the offset slope m (thesis eq. 3.2) from static recordings at known distances.
 
@@ -383,7 +406,13 @@ def calibrate(
     are fitted, a constant Gamma and a Fresnel ground (Gamma by grazing angle, from one
     permittivity, ``multipath.fresnel_reflection``); the one with the smaller residual is kept,
     both residuals are reported, and ``separable`` says False when the recordings cannot tell the
-    slope from the ground (one distance, or a flat residual).
+    slope from the ground (one distance, or a flat residual). ``pattern`` (the antenna's beamwidth
+    and down-tilt, from the site) weighs the reflected ray by the antenna's vertical pattern; the
+    fitted grounds hold for ranging that applies the same pattern (``ray_pattern`` in the result).
+    The pattern is the caller's to give (``rfidnav calibrate --ray-pattern``): the recordings
+    cannot tell whether the antenna's beam has that shape, and a wrong choice decides how the
+    grounds extrapolate beyond them (docs/measurements.md, "Both rays through the antenna's
+    pattern").
     """
     for rows, _ in ((reads, distance_m), *more):
         if len(rows) < 10:
@@ -393,8 +422,9 @@ def calibrate(
     recordings = [_reduce(rows, distance) for rows, distance in ((reads, distance_m), *more)]
     grid = GAMMA_GRID if heights is not None else np.zeros(1)
     antenna_h, tag_h = heights if heights is not None else (0.0, 0.0)
+    pattern = pattern if heights is not None else None
     slopes, rss, dof, den, channels = _fit_slope(
-        recordings, tag_h, antenna_h, np.repeat(grid[:, None], len(recordings), axis=1)
+        recordings, tag_h, antenna_h, np.repeat(grid[:, None], len(recordings), axis=1), pattern
     )
     best = int(np.argmin(rss))
     slope2, rss_best = float(slopes[best]), float(rss[best])
@@ -413,7 +443,11 @@ def calibrate(
         eps_grid = PERMITTIVITY_GRID
         at_distances = np.array([r.distance_m for r in recordings])
         f_slopes, f_rss, *_ = _fit_slope(
-            recordings, tag_h, antenna_h, fresnel_reflection(at_distances[None, :], antenna_h, tag_h, eps_grid[:, None])
+            recordings,
+            tag_h,
+            antenna_h,
+            fresnel_reflection(at_distances[None, :], antenna_h, tag_h, eps_grid[:, None]),
+            pattern,
         )
         f_best = int(np.argmin(f_rss))
         residual_fresnel = math.sqrt(float(f_rss[f_best]) / reads_total)
@@ -427,12 +461,12 @@ def calibrate(
             gamma_sigma = 0.0
     separable = heights is None or (len(distances) >= 2 and gamma_sigma < 0.3)
     slope = slope2 / 2  # the doubled offset has slope 2m
-    first = _channel_offsets(recordings[0], heights, reflection)
+    first = _channel_offsets(recordings[0], heights, reflection, pattern)
     intercept2 = float(
         np.average(first[1] - slope2 * (first[0] - np.average(first[0], weights=first[2])), weights=first[2])
     )
     rssi_at_1m, rssi_spread = _rssi_at_1m(((reads, distance_m), *more))
-    ensemble = _ground_ensemble(recordings, heights[0]) if heights is not None else ()
+    ensemble = _ground_ensemble(recordings, heights[0], pattern) if heights is not None else ()
     return OffsetCalibration(
         slope_rad_per_hz=float(slope),
         slope_sigma_rad_per_hz=math.sqrt(sigma2 / den) / 2,
@@ -453,6 +487,7 @@ def calibrate(
         ensemble=ensemble,
         distances_m=(float(distance_m), *(float(d) for _, d in more)),
         free_space_slope_rad_per_hz=float(slopes[int(np.argmin(np.abs(grid)))]) / 2,  # the grid holds Gamma 0
+        ray_pattern=pattern,
     )
 
 
@@ -486,6 +521,7 @@ def load_calibration(path: str | Path | None) -> dict[str, AntennaCalibration]:
             value.get("separable", True),
             distances_m=tuple(value.get("distances_m", ())),
             free_space_slope_rad_per_hz=value.get("free_space_slope_rad_per_hz"),
+            ray_pattern=RayPattern(**value["ray_pattern"]) if value.get("ray_pattern") else None,
         )
         for key, value in entries.items()
     }

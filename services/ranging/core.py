@@ -298,14 +298,23 @@ class RangingCore(CoreBase):
         if self.method == "thesis":
             params = self.thesis if not slope else replace(self.thesis, offset_slope_rad_per_hz=slope)
             return ThesisRanger(params)
+        # the grounds hold through the pattern they were fitted with (a site's own Gamma, with no
+        # calibration file, was measured by nothing that could tell: both rays at one gain)
+        pattern = cal.ray_pattern
         ground = (
-            GroundPath(antenna.height_m, self.site.vehicle_tag_height_m, cal.ground_reflection, cal.ground_permittivity)
+            GroundPath(
+                antenna.height_m,
+                self.site.vehicle_tag_height_m,
+                cal.ground_reflection,
+                cal.ground_permittivity,
+                pattern,
+            )
             if cal.ground_reflection or cal.ground_permittivity is not None
             else None
         )
         ensemble = tuple(
             GroundMember(
-                GroundPath(antenna.height_m, member.tag_height_m, member.reflection, member.permittivity),
+                GroundPath(antenna.height_m, member.tag_height_m, member.reflection, member.permittivity, pattern),
                 member.slope_rad_per_hz,
                 member.weight,
             )

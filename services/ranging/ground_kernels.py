@@ -17,6 +17,8 @@ import math
 import numpy as np
 from numba import njit
 
+from rfidnav.schemas.site import PATTERN_FLOOR_DB
+
 
 @njit(cache=True, fastmath=True)
 def ensemble_profiles(
@@ -117,7 +119,7 @@ def _advance(re: np.ndarray, im: np.ndarray, step_re: np.ndarray, step_im: np.nd
 def warm_up() -> None:
     """Compile (or load from numba's cache) with the argument types the solver and the tracker
     pass."""
-    doubled_phase_each(915e6, np.array([5.0]), 3.0, np.array([1.2]), np.array([-0.3]), np.array([0.0]), 2e-8)
+    doubled_phase_each(915e6, np.array([5.0]), 3.0, np.array([1.2]), np.array([-0.3]), np.array([0.0]), 2e-8, 63.0, 0.0)
     ensemble_profiles(
         np.array([5.0, 5.02]),
         np.array([0, 1, 3], dtype=np.int64),
@@ -140,12 +142,15 @@ def doubled_phase_each(
     gammas: np.ndarray,
     permittivities: np.ndarray,
     two_pi_over_c: float,
+    beamwidth_deg: float,
+    down_tilt_deg: float,
 ) -> np.ndarray:
     """``multipath.doubled_phase_rows`` at one frequency for 1-D arrays of one length: each
     element its own range, tag height and ground (a Fresnel permittivity, or 0 for the constant
-    Gamma). The tracker asks it for every hypothesis on every read; in numpy that was ~20 array
-    calls, each a fixed cost larger than the arithmetic of a few hundred hypotheses, and the
-    Fresnel coefficient was computed for the constant grounds too."""
+    Gamma), both rays through the antenna's vertical pattern (``site.two_ray_gain_ratio``;
+    ``beamwidth_deg`` 0: no pattern). The tracker asks it for every hypothesis on every read; in
+    numpy that was ~20 array calls, each a fixed cost larger than the arithmetic of a few hundred
+    hypotheses, and the Fresnel coefficient was computed for the constant grounds too."""
     out = np.empty(ranges.size)
     for i in range(ranges.size):
         r = max(ranges[i], 1e-3)
@@ -162,6 +167,12 @@ def doubled_phase_each(
             gamma = (sin - root) / (sin + root)
         reflected = math.sqrt(r * r + 4.0 * antenna_height_m * h)
         g = gamma * r / reflected
+        if beamwidth_deg > 0.0:
+            direct_deg = math.degrees(math.asin(min(max((h - antenna_height_m) / r, -1.0), 1.0)))
+            reflected_deg = -math.degrees(math.asin(min((antenna_height_m + h) / reflected, 1.0)))
+            direct_db = -min(12.0 * ((direct_deg + down_tilt_deg) / beamwidth_deg) ** 2, PATTERN_FLOOR_DB)
+            reflected_db = -min(12.0 * ((reflected_deg + down_tilt_deg) / beamwidth_deg) ** 2, PATTERN_FLOOR_DB)
+            g *= 10.0 ** ((reflected_db - direct_db) / 20.0)
         turn = two_pi_over_c * frequency_hz * (reflected - r)
         out[i] = 4.0 * math.atan2(-g * math.sin(turn), 1.0 + g * math.cos(turn))
     return out

@@ -98,7 +98,10 @@ def ensemble_spread_m(members: tuple[GroundMember, ...], range_m: float) -> floa
     heights, gammas, permittivities, slopes, weights = _member_arrays(members)
     low, high = FCC_HOP_TABLE_HZ[0], FCC_HOP_TABLE_HZ[-1]
     antenna_h = members[0].ground.antenna_height_m
-    at_low, at_high = (doubled_phase_rows(f, range_m, antenna_h, heights, gammas, permittivities) for f in (low, high))
+    pattern = members[0].ground.pattern
+    at_low, at_high = (
+        doubled_phase_rows(f, range_m, antenna_h, heights, gammas, permittivities, pattern) for f in (low, high)
+    )
     shifts = (2.0 * slopes + (at_high - at_low) / (high - low)) / K
     mean = float(weights @ shifts)
     return math.sqrt(max(float(weights @ (shifts - mean) ** 2), 0.0))
@@ -186,7 +189,7 @@ def tracker_geometries(params: MultiFreqParams, motion: MotionPrior) -> tuple[Ge
             path = (
                 None
                 if ground is None
-                else GroundPath(ground.antenna_height_m, h, ground.reflection, ground.permittivity)
+                else GroundPath(ground.antenna_height_m, h, ground.reflection, ground.permittivity, ground.pattern)
             )
             options.append((h, tracking_slope(params), path, 0.0))
     # the site's height first: a height whose offset is within SAME_OFFSET_M of one already in,

@@ -19,6 +19,17 @@ relative permittivity eps, Gamma(psi) = (sin psi - sqrt(eps - cos^2 psi)) / (sin
 cos^2 psi)): about -0.4 at 2 m and -0.93 at 40 m for eps = 4 and 1.2 m heights. A constant
 fitted at 10 m is then wrong at 2 m and at 40 m, so ``GroundPath`` also takes a permittivity
 (``calibration`` fits whichever model explains the recordings better).
+
+Nor do the two rays leave the antenna alike: the reflected one heads for the tag's image under
+the road, more steeply, and the antenna's vertical pattern weighs it differently
+(``site.two_ray_gain_ratio``): ~0.8 of the direct ray's amplitude at 6 m from a 2 m antenna with
+a horizontal 63-degree beam, ~0.99 at 40 m. Left out, a calibration fits a ground too weak far
+out or too strong near the antenna, and its bias changes with range the way Fresnel's does.
+``calibration`` weighs the rays by the site's pattern when asked (``rfidnav calibrate
+--ray-pattern``), and the grounds it fits carry the pattern they were fitted through
+(``RayPattern``; measured in docs/measurements.md, "Both rays through the antenna's pattern").
+``g`` below is the reflection's amplitude relative to the direct ray: Gamma times d1 / d2 times
+that ratio.
 """
 
 from __future__ import annotations
@@ -29,7 +40,35 @@ from dataclasses import dataclass
 import numpy as np
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
+from rfidnav.schemas.site import two_ray_gain_ratio
 from rfidnav.services.ranging.ground_kernels import doubled_phase_each
+
+
+@dataclass(frozen=True)
+class RayPattern:
+    """The antenna's vertical pattern, as the site gives it: half-power beamwidth and down-tilt."""
+
+    beamwidth_deg: float
+    down_tilt_deg: float | None = None
+
+    def ratio(self, range_m, antenna_height_m: float, tag_height_m):
+        """The reflected ray's amplitude gain over the direct ray's (``site.two_ray_gain_ratio``)."""
+        return two_ray_gain_ratio(range_m, antenna_height_m, tag_height_m, self.beamwidth_deg, self.down_tilt_deg)
+
+    @classmethod
+    def of(cls, antenna) -> RayPattern:
+        """A site antenna's pattern (``schemas.site.Antenna``: its beamwidth and down-tilt)."""
+        return cls(float(antenna.beamwidth_deg), antenna.down_tilt_deg)
+
+    @property
+    def kernel_args(self) -> tuple[float, float]:
+        """(beamwidth, tilt) for the compiled kernels."""
+        return self.beamwidth_deg, self.down_tilt_deg or 0.0
+
+
+def pattern_ratio(pattern: RayPattern | None, range_m, antenna_height_m: float, tag_height_m):
+    """``pattern.ratio``, or 1 without a pattern."""
+    return 1.0 if pattern is None else pattern.ratio(range_m, antenna_height_m, tag_height_m)
 
 
 @dataclass(frozen=True)
@@ -40,16 +79,22 @@ class GroundPath:
     tag_height_m: float
     reflection: float  # Gamma, real, in [-1, 1]; 0 switches the model off (unless a permittivity is given)
     permittivity: float | None = None  # a Fresnel ground instead of the constant Gamma
+    pattern: RayPattern | None = None  # the antenna's vertical pattern on both rays (None: alike)
 
     @property
     def active(self) -> bool:
         return self.reflection != 0.0 or self.permittivity is not None
 
     def coefficient(self, range_m):
-        """Gamma at this range: the constant, or Fresnel at the range's grazing angle."""
+        """Gamma at this range (the constant, or Fresnel at the range's grazing angle), times the
+        antenna's gain on the reflected ray over the direct one."""
         if self.permittivity is None:
-            return self.reflection
-        return fresnel_reflection(range_m, self.antenna_height_m, self.tag_height_m, self.permittivity)
+            gamma = self.reflection
+        else:
+            gamma = fresnel_reflection(range_m, self.antenna_height_m, self.tag_height_m, self.permittivity)
+        if self.pattern is None:
+            return gamma
+        return gamma * self.pattern.ratio(range_m, self.antenna_height_m, self.tag_height_m)
 
     def doubled_phase(self, frequency_hz, range_m):
         """The reflection's contribution to the doubled phase (radians), broadcasting numpy arrays."""
@@ -100,13 +145,23 @@ class GroundPath:
         ) / (2 * step_m)
 
 
-def doubled_phase_rows(frequency_hz: float, range_m, antenna_height_m: float, tag_height_m, reflection, permittivity):
+def doubled_phase_rows(
+    frequency_hz: float,
+    range_m,
+    antenna_height_m: float,
+    tag_height_m,
+    reflection,
+    permittivity,
+    pattern: RayPattern | None = None,
+):
     """``doubled_phase`` with a tag height, a constant Gamma and a permittivity per element (arrays
     of one shape; permittivity 0 where that element's ground is the constant Gamma): one call
-    for a bank of hypotheses that each hold their own tag height and ground. One frequency and
-    1-D arrays (the tracker's bank on a read) go through the compiled ``doubled_phase_each``."""
+    for a bank of hypotheses that each hold their own tag height and ground, seen through one
+    antenna's ``pattern``. One frequency and 1-D arrays (the tracker's bank on a read) go through
+    the compiled ``doubled_phase_each``."""
     if np.ndim(frequency_hz) == 0 and np.ndim(tag_height_m) == 1:
         heights = np.asarray(tag_height_m, dtype=float)
+        beamwidth, tilt = pattern.kernel_args if pattern is not None else (0.0, 0.0)
         return doubled_phase_each(
             float(frequency_hz),
             _each(range_m, heights.size),
@@ -115,9 +170,13 @@ def doubled_phase_rows(frequency_hz: float, range_m, antenna_height_m: float, ta
             _each(reflection, heights.size),
             _each(permittivity, heights.size),
             2.0 * math.pi / C,
+            beamwidth,
+            tilt,
         )
     fresnel = fresnel_reflection(range_m, antenna_height_m, tag_height_m, np.where(permittivity > 0, permittivity, 4.0))
-    gamma = np.where(permittivity > 0, fresnel, reflection)
+    gamma = np.where(permittivity > 0, fresnel, reflection) * pattern_ratio(
+        pattern, range_m, antenna_height_m, tag_height_m
+    )
     return doubled_phase(frequency_hz, range_m, antenna_height_m, tag_height_m, gamma)
 
 

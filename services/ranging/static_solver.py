@@ -297,8 +297,11 @@ def channel_periodogram_peak(
     span = max(float(f.max() - f.min()), step)
     lobe = C / (4 * span)
     outside = np.abs(rb - coarse) > lobe
-    # ambiguous when another lobe is within 3 log-likelihood units of the best
-    ambiguous = bool(np.any(outside) and sp[outside].max() > sp[best] - 3.0)
+    # ambiguous when another lobe is within 3 log-likelihood units of the best, or when the best
+    # is the searched interval's end: a flank still rising there belongs to a lobe outside it
+    # (a stopped tag 20.8 m from a gantry antenna, looked for up to 65 m, was ranged 65.0 m, sigma
+    # 3.7 m, flagged ok, for its first 3 s)
+    ambiguous = bool(np.any(outside) and sp[outside].max() > sp[best] - 3.0) or best in (0, sp.size - 1)
     if ground is not None and ground.active:
         # Near the antenna the reflection's phase turns with range fast enough that the apparent
         # range R + b(R) folds (db/dR ~ 1.6 at 2 m for Gamma = -0.3, 1.2 m heights): a plateau of

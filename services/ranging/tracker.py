@@ -370,6 +370,7 @@ class PhaseTracker:
         self._geometry_gamma = np.array([0.0 if gr is None else gr.reflection for gr in grounds], dtype=float)
         self._geometry_eps = np.array([(gr.permittivity or 0.0) if gr is not None else 0.0 for gr in grounds])
         self._antenna_height = next((gr.antenna_height_m for gr in grounds if gr is not None), None)
+        self._ray_pattern = next((gr.pattern for gr in grounds if gr is not None), None)  # one antenna's
         self._channel_offset_var = float(max((2 * p.channel_offset_sigma_rad) ** 2, 1e-12))  # doubled
 
     def _model_offset(self, f: float, r: np.ndarray, geometry: np.ndarray) -> np.ndarray:
@@ -385,6 +386,7 @@ class PhaseTracker:
             self._geometry_height[geometry],
             self._geometry_gamma[geometry],
             self._geometry_eps[geometry],
+            self._ray_pattern,
         )
 
     # -- hypotheses ------------------------------------------------------------------------
