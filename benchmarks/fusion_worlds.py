@@ -1,6 +1,7 @@
 """Fusion along a corridor of two RSUs drawn from the world families, reported on held-out seeds.
 
-    python -m rfidnav.benchmarks.fusion_worlds [--corridors 24] [--seed-base 1000] [--layout pole] [--json]
+    python -m rfidnav.benchmarks.fusion_worlds [--corridors 24] [--seed-base 1000] [--layout pole] [--ray-pattern]
+        [--json]
 
 Each corridor puts two roadside units 40-100 m apart on the demo road, each antenna drawn as one
 world of ``benchmarks.ranging_worlds`` draws it (mounting, height, offset, tilt), with one link,
@@ -20,6 +21,8 @@ runs (`rsu_service_sets`, or one host per RSU): the second RSU's track starts fr
 latest track (the handover; both take the vehicle's speed), and ``per-rsu-no-handover`` shows what
 the second RSU does when it starts from its own first range alone.
 
+``--ray-pattern`` calibrates each antenna through its beam (``rfidnav calibrate --ray-pattern``).
+
 ``--layout pole`` puts both antennas on one RSU at the same place along the road instead (one
 ranging core, two antennas, two calibrations): a track then fuses two antennas' estimates of
 one pass at once, each its own estimator's output (no handover).
@@ -37,7 +40,15 @@ from typing import Any
 
 import numpy as np
 
-from rfidnav.benchmarks.ranging_worlds import World, calibrate_world, draw_world, score_fused, summarize_fused
+from rfidnav.benchmarks.ranging_worlds import (
+    OPTIONS,
+    World,
+    _init_worker,
+    calibrate_world,
+    draw_world,
+    score_fused,
+    summarize_fused,
+)
 from rfidnav.progress import pool_map
 from rfidnav.schemas.messages import FusedTrack, RangeEstimate
 from rfidnav.schemas.site import Antenna, Site
@@ -225,14 +236,16 @@ def main() -> None:
         default="site",
         help="one fusion core for the corridor, or one per RSU (with or without the handover)",
     )
+    parser.add_argument("--ray-pattern", action="store_true", help="calibrate each antenna through its beam")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    OPTIONS["ray_pattern"] = args.ray_pattern
     base = load_profile("sim").site
     draw = draw_corridor if args.layout == "corridor" else draw_pole
     corridors = [draw(base, args.seed_base + i) for i in range(args.corridors)]
     for corridor in corridors:
         print(f"corridor {corridor.seed}: {corridor.describe()}", flush=True)
-    with ProcessPoolExecutor(max_workers=max(args.jobs, 1)) as pool:
+    with ProcessPoolExecutor(max_workers=max(args.jobs, 1), initializer=_init_worker, initargs=({}, OPTIONS)) as pool:
         results = pool_map(
             pool,
             run_corridor,

@@ -1,6 +1,7 @@
 """Ranging on worlds drawn from families, through the README's flow, reported on held-out seeds.
 
-    python -m rfidnav.benchmarks.ranging_worlds [--worlds 24] [--seed-base 1000] [--hindsight] [--json]
+    python -m rfidnav.benchmarks.ranging_worlds [--worlds 24] [--seed-base 1000] [--hindsight] [--ray-pattern]
+        [--json]
 
 One simulated world is one choice of everything the estimator was not told: each world draws its
 antenna mounting (facing oncoming or departing traffic, across the road, or on a gantry over
@@ -14,7 +15,9 @@ sign, per-channel jitter 0-0.08 rad), whether the reader reports Doppler, and it
 (with the site's heights), range static tags at 3, 10, 20 and 35 m (after 2 s), passes at 5 and
 30 m/s with injected speed and a 30 m/s pass without it (an across antenna: static tags within a
 few metres of its foot, on both sides). Ranged causally, as the live service does, or with
-``--hindsight`` as ``rfidnav range`` does (``tracker.Hindsight``). Seeds from ``--seed-base``
+``--hindsight`` as ``rfidnav range`` does (``tracker.Hindsight``); with ``--ray-pattern`` calibrated
+through the antenna's beam as ``rfidnav calibrate --ray-pattern`` does (the simulator's own rays
+share one gain: this measures that flag on a world it does not fit). Seeds from ``--seed-base``
 on are the report set; tune on others (the code's defaults were set on seeds below 1000).
 
 Per family (mounting) and for all worlds: RMSE of the unflagged estimates, their share, that
@@ -50,6 +53,7 @@ from rfidnav.services.fusion.core import FusionCore
 from rfidnav.services.ranging.bounds import ChannelSet, channel_set, crlb_calibrated_static_variance
 from rfidnav.services.ranging.calibration import AntennaCalibration, calibrate
 from rfidnav.services.ranging.core import RangingCore
+from rfidnav.services.ranging.multipath import RayPattern
 from rfidnav.services.ranging.tracker import Hindsight
 from rfidnav.sim.ranging_scenarios import (
     MOUNTINGS,
@@ -169,7 +173,9 @@ def calibrate_recordings(world: World, recordings: list[tuple[Recording, float]]
         return AntennaCalibration(calibrated=False)
     antenna = world.site.rsus[0].antennas[0]
     rows = [(as_csv_reads(recording), distance) for recording, distance in recordings]
-    cal = calibrate(rows[0][0], rows[0][1], (antenna.height_m, world.site.vehicle_tag_height_m), tuple(rows[1:]))
+    heights = (antenna.height_m, world.site.vehicle_tag_height_m)
+    pattern = RayPattern.of(antenna) if OPTIONS["ray_pattern"] else None
+    cal = calibrate(rows[0][0], rows[0][1], heights, tuple(rows[1:]), pattern)
     return cal.for_ranging()
 
 
@@ -183,8 +189,8 @@ def calibrate_world(
 # training seeds only.
 OVERRIDES: dict[str, Any] = {}
 # ``--hindsight``: range as ``rfidnav range`` does by default, in three passes (``tracker.Hindsight``)
-# rather than causally, as the live service does
-OPTIONS: dict[str, Any] = {"hindsight": False}
+# rather than causally, as the live service does; ``--ray-pattern``: calibrate through the beam
+OPTIONS: dict[str, Any] = {"hindsight": False, "ray_pattern": False}
 
 
 def _init_worker(overrides: dict[str, Any], options: dict[str, Any]) -> None:
@@ -441,9 +447,11 @@ def main() -> None:
         action="store_true",
         help="range in two passes, as `rfidnav range` does (default: causally, as the live service)",
     )
+    parser.add_argument("--ray-pattern", action="store_true", help="calibrate through the antenna's beam")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     OPTIONS["hindsight"] = args.hindsight
+    OPTIONS["ray_pattern"] = args.ray_pattern
     for setting in args.set:
         name, _, value = setting.partition("=")
         OVERRIDES[name] = float(value)
