@@ -43,9 +43,9 @@ import numpy as np
 from rfidnav.benchmarks.ranging_worlds import (
     OPTIONS,
     World,
-    _init_worker,
     calibrate_world,
     draw_world,
+    init_worker,
     score_fused,
     summarize_fused,
 )
@@ -245,7 +245,7 @@ def main() -> None:
     corridors = [draw(base, args.seed_base + i) for i in range(args.corridors)]
     for corridor in corridors:
         print(f"corridor {corridor.seed}: {corridor.describe()}", flush=True)
-    with ProcessPoolExecutor(max_workers=max(args.jobs, 1), initializer=_init_worker, initargs=({}, OPTIONS)) as pool:
+    with ProcessPoolExecutor(max_workers=max(args.jobs, 1), initializer=init_worker, initargs=({}, OPTIONS)) as pool:
         results = pool_map(
             pool,
             run_corridor,

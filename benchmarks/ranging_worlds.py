@@ -193,7 +193,8 @@ OVERRIDES: dict[str, Any] = {}
 OPTIONS: dict[str, Any] = {"hindsight": False, "ray_pattern": False}
 
 
-def _init_worker(overrides: dict[str, Any], options: dict[str, Any]) -> None:
+def init_worker(overrides: dict[str, Any], options: dict[str, Any]) -> None:
+    """A pool worker takes the parent's ``--set`` overrides and options (fusion_worlds's too)."""
     OVERRIDES.update(overrides)
     OPTIONS.update(options)
 
@@ -463,7 +464,7 @@ def main() -> None:
     for world in worlds:
         print(f"world {world.seed}: {world.describe()}", flush=True)
     with ProcessPoolExecutor(
-        max_workers=max(args.jobs, 1), initializer=_init_worker, initargs=(OVERRIDES, OPTIONS)
+        max_workers=max(args.jobs, 1), initializer=init_worker, initargs=(OVERRIDES, OPTIONS)
     ) as pool:
         results = pool_map(
             pool, run_world, worlds, [base] * len(worlds), [calibration_distances] * len(worlds), description="worlds"

@@ -480,15 +480,18 @@ def off_boresight_rad(yaw_deg: float, down_tilt_deg: float | None, ds_m: float, 
 PATTERN_FLOOR_DB = 25.0  # the parabolic pattern's floor below boresight (3GPP TR 36.814)
 
 
+def parabolic_gain_db(off_axis_deg: ArrayLike, beamwidth_deg: float) -> np.ndarray:
+    """The standard parabolic pattern's power gain (dB) relative to boresight (3GPP TR 36.814),
+    -min(12 (theta / beamwidth)^2, 25), ``off_axis_deg`` from boresight. Broadcasts numpy arrays."""
+    loss: np.ndarray = np.minimum(12.0 * (np.asarray(off_axis_deg, dtype=float) / beamwidth_deg) ** 2, PATTERN_FLOOR_DB)
+    return -loss
+
+
 def vertical_gain_db(elevation_deg: ArrayLike, beamwidth_deg: float, down_tilt_deg: float | None) -> np.ndarray:
     """An antenna's power gain (dB) in its vertical plane, towards rays at ``elevation_deg``
-    (negative: below horizontal): -min(12 ((e + tilt) / beamwidth)^2, 25), the vertical cut of the
-    3GPP separable pattern. An antenna with no down-tilt looks horizontally."""
-    tilt = down_tilt_deg or 0.0
-    loss: np.ndarray = np.minimum(
-        12.0 * ((np.asarray(elevation_deg, dtype=float) + tilt) / beamwidth_deg) ** 2, PATTERN_FLOOR_DB
-    )
-    return -loss
+    (negative: below horizontal): the vertical cut of the 3GPP separable pattern, the parabola
+    about the boresight's elevation. An antenna with no down-tilt looks horizontally."""
+    return parabolic_gain_db(np.asarray(elevation_deg, dtype=float) + (down_tilt_deg or 0.0), beamwidth_deg)
 
 
 def two_ray_gain_ratio(

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rfidnav.services.ranging.model import K
-from rfidnav.services.ranging.multipath import GroundPath, RayPattern
+from rfidnav.services.ranging.multipath import GroundPath
 
 
 def crlb_range_variance(
@@ -228,7 +228,6 @@ def crlb_calibrated_static_variance(
     reflection: float,
     permittivity: float | None,
     channel_jitter_rad: float = 0.0,
-    pattern: RayPattern | None = None,
 ) -> float:
     """Cramer-Rao bound on a stopped tag's range when the offset slope, the tag height and the
     ground (a constant Gamma, or a Fresnel ground's permittivity) are unknown too, and known only
@@ -255,11 +254,7 @@ def crlb_calibrated_static_variance(
         f = s.frequencies_hz
         centred = f - REFERENCE_FREQUENCY_HZ  # what is constant across the band joins c_j
         ground = GroundPath(
-            antenna_height_m,
-            float(height),
-            0.0 if fresnel else float(value),
-            math.exp(value) if fresnel else None,
-            pattern,
+            antenna_height_m, float(height), 0.0 if fresnel else float(value), math.exp(value) if fresnel else None
         )
         mp = ground.doubled_phase(f, distance) if ground.active else np.zeros_like(f)
         return -K * centred * distance + 2.0e-9 * slope * centred + mp

@@ -9,7 +9,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 from rfidnav.schemas.rf_bands import SPEED_OF_LIGHT_MPS as C
-from rfidnav.schemas.site import off_boresight_rad
+from rfidnav.schemas.site import off_boresight_rad, parabolic_gain_db
 from rfidnav.services.ranging.multipath import GroundPath
 
 K = 8 * math.pi / C  # doubled phase per metre per hertz
@@ -146,12 +146,12 @@ class MotionPrior:
 
     def pattern_gain_db(self, along_m: float, lane_index: int) -> float:
         """The antenna's gain there relative to boresight, from the standard parabolic pattern
-        -min(12 (theta / beamwidth)^2, 25) dB (3GPP TR 36.814): a bound a real patch meets or beats
-        off-axis, not a model of this antenna's lobes."""
+        (``site.parabolic_gain_db``): a bound a real patch meets or beats off-axis, not a model of
+        this antenna's lobes."""
         angle = self.off_boresight_rad(along_m, lane_index)
         if angle is None or not self.beamwidth_deg:
             return 0.0
-        return -min(12.0 * (math.degrees(angle) / self.beamwidth_deg) ** 2, 25.0)
+        return float(parabolic_gain_db(math.degrees(angle), self.beamwidth_deg))
 
     def lane_offset(self, lane_index: int, tag_height_m: float) -> float:
         """Closest-approach distance to a lane for a tag at this height."""

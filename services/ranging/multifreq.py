@@ -98,7 +98,7 @@ def ensemble_spread_m(members: tuple[GroundMember, ...], range_m: float) -> floa
     heights, gammas, permittivities, slopes, weights = _member_arrays(members)
     low, high = FCC_HOP_TABLE_HZ[0], FCC_HOP_TABLE_HZ[-1]
     antenna_h = members[0].ground.antenna_height_m
-    pattern = members[0].ground.pattern
+    pattern = members[0].ground.pattern  # one calibration's: every member was fitted through it
     at_low, at_high = (
         doubled_phase_rows(f, range_m, antenna_h, heights, gammas, permittivities, pattern) for f in (low, high)
     )
