@@ -8,7 +8,9 @@ Two parts, each printed as a table:
 - **Bare zenoh-python** across processes: a client process puts TagRead-sized JSON payloads,
   with the pipeline's encoding, as fast as it can for ``--seconds``; this process (the router)
   counts what arrives. Then ping-pong between this process and another: the round trip's
-  p50/p99. This is the baseline the pipeline's figures are divided by.
+  p50/p99. This is the baseline the pipeline's figures are divided by. And what one message
+  costs its publisher: back to back (batched) against one every 5 ms, as a roadside service
+  sends them, next to what a bare wake-up from a sleep costs the process on this machine.
 - **The pipeline**: an emulated LLRP reader (``rfidnav sim reader``, N static tags at ``--rate``
   reads/s each) -> reader gateway -> ranging -> fusion, each its own process, talking through
   this process's zenoh router. This process is the outside client: it keeps every tag_read,
@@ -24,7 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
+import math
 import socket
 import subprocess
 import sys
@@ -37,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from rfidnav.benchmarks.llrp_throughput import free_port
+from rfidnav.supervisor import process_cpu_seconds
 
 SERVICES_UNDER_TEST = ("reader_gateway", "ranging", "fusion")
 SITE = Path(__file__).resolve().parents[1] / "deploy" / "sites" / "demo.toml"
@@ -95,12 +98,62 @@ def _publisher_role(endpoint: str, seconds: float) -> None:
             "bench/bare/tag_read", encoding=zenoh.Encoding(encoding), congestion_control=zenoh.CongestionControl.BLOCK
         )
         time.sleep(0.5)  # the router's subscriber is known before the first put
-        sent, deadline = 0, time.monotonic() + seconds
+        sent, deadline, cpu = 0, time.monotonic() + seconds, time.process_time()
         while time.monotonic() < deadline:
             for _ in range(100):
                 publisher.put(payload)
             sent += 100
-        print(json.dumps({"sent": sent}), flush=True)
+        print(json.dumps({"sent": sent, "cpu_s": time.process_time() - cpu}), flush=True)
+
+
+def _paced_role(endpoint: str, seconds: float) -> None:
+    """What one message costs when messages come apart, as a roadside service's do (tens to
+    hundreds a second, each on its own): the process's CPU, all of its threads, for a loop that
+    sleeps ``PACED_INTERVAL_S`` between puts, against the same loop without the puts."""
+    import zenoh
+
+    payload, encoding = tag_read_payload()
+    with zenoh.open(_client_config(endpoint)) as session:
+        publisher = session.declare_publisher(
+            "bench/bare/paced", encoding=zenoh.Encoding(encoding), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        time.sleep(0.5)
+        loops = max(int(seconds / PACED_INTERVAL_S), 50)
+
+        def cpu_per_loop(put: bool) -> float:
+            cpu = time.process_time()
+            for _ in range(loops):
+                if put:
+                    publisher.put(payload)
+                time.sleep(PACED_INTERVAL_S)
+            return (time.process_time() - cpu) / loops
+
+        idle = cpu_per_loop(put=False)
+        paced = cpu_per_loop(put=True)
+        print(json.dumps({"wakeup_s": idle, "put_s": paced - idle, "puts": loops}), flush=True)
+
+
+def _paced_sink_role(endpoint: str, seconds: float) -> None:
+    """The receiving side of ``_paced_role``: this process's CPU (all threads) from the first
+    paced message to the last, per message."""
+    import zenoh
+
+    marks: list[float] = []
+
+    def on_sample(_sample: zenoh.Sample) -> None:
+        now = time.process_time()
+        if not marks:
+            marks.append(now)
+        marks[1:] = [now]
+        counts[0] += 1
+
+    counts = [0]
+    with zenoh.open(_client_config(endpoint)) as session:
+        session.declare_subscriber("bench/bare/paced", on_sample)
+        print("ready", flush=True)
+        time.sleep(seconds)
+    cpu = marks[-1] - marks[0] if len(marks) == 2 else math.nan
+    print(json.dumps({"received": counts[0], "cpu_s": cpu}), flush=True)
 
 
 def _pong_role(endpoint: str, seconds: float) -> None:
@@ -113,12 +166,22 @@ def _pong_role(endpoint: str, seconds: float) -> None:
         time.sleep(seconds)
 
 
+PACED_INTERVAL_S = 0.005  # 200 messages a second, one at a time
+
+
 @dataclass
 class BareFigures:
     throughput_msgs_per_s: float
     round_trip_p50_ms: float
     round_trip_p99_ms: float
     payload_bytes: int
+    # the publisher's CPU (all its threads) per message: back to back (zenoh batches them), one
+    # every PACED_INTERVAL_S (each its own wake-up of zenoh's transmit thread, its own write),
+    # and what one wake-up from a sleep costs the process here, with no message at all
+    cpu_us_per_put_back_to_back: float = math.nan
+    cpu_us_per_put_paced: float = math.nan
+    cpu_us_per_wakeup: float = math.nan
+    cpu_us_per_receive_paced: float = math.nan  # a subscriber's, the same paced messages
 
 
 def bare_zenoh(seconds: float, pings: int = 2000) -> BareFigures:
@@ -135,11 +198,24 @@ def bare_zenoh(seconds: float, pings: int = 2000) -> BareFigures:
             while count[0] == 0 and time.monotonic() < deadline:
                 time.sleep(0.01)
             first, started = count[0], time.monotonic()
-            publisher.wait(timeout=seconds + 30)
+            out, _ = publisher.communicate(timeout=seconds + 30)
             elapsed = time.monotonic() - started
             throughput = (count[0] - first) / max(elapsed, 1e-9)
+            back_to_back = json.loads(out.strip().splitlines()[-1])
         finally:
             stop_processes([publisher])
+        paced_seconds = min(seconds, 2.0)
+        sink = _role_process("sink", endpoint, 2 * paced_seconds + 3.0)  # the idle loop, the paced one, set-up
+        paced_process = None
+        try:
+            assert sink.stdout is not None and sink.stdout.readline().strip() == "ready"
+            paced_process = _role_process("paced", endpoint, paced_seconds)
+            out, _ = paced_process.communicate(timeout=60)
+            paced = json.loads(out.strip().splitlines()[-1])
+            out, _ = sink.communicate(timeout=60)
+            received = json.loads(out.strip().splitlines()[-1])
+        finally:
+            stop_processes([sink] + ([paced_process] if paced_process else []))
         pong = _role_process("pong", endpoint, 60.0)
         try:
             assert pong.stdout is not None and pong.stdout.readline().strip() == "ready"
@@ -157,7 +233,16 @@ def bare_zenoh(seconds: float, pings: int = 2000) -> BareFigures:
         finally:
             stop_processes([pong])
     ms = np.array(rtts) * 1e3 if rtts else np.array([np.nan])
-    return BareFigures(throughput, float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), len(payload))
+    return BareFigures(
+        throughput,
+        float(np.percentile(ms, 50)),
+        float(np.percentile(ms, 99)),
+        len(payload),
+        cpu_us_per_put_back_to_back=1e6 * back_to_back["cpu_s"] / max(back_to_back["sent"], 1),
+        cpu_us_per_put_paced=1e6 * paced["put_s"],
+        cpu_us_per_wakeup=1e6 * paced["wakeup_s"],
+        cpu_us_per_receive_paced=1e6 * received["cpu_s"] / max(received["received"] - 1, 1),
+    )
 
 
 def _role_process(role: str, endpoint: str, seconds: float) -> subprocess.Popen:
@@ -200,11 +285,7 @@ class PipelineFigures:
 
 
 def _cpu_seconds(pid: int) -> float:
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return process_cpu_seconds(pid) or 0.0
 
 
 def _wait_for_port(port: int, timeout_s: float = 30.0) -> None:
@@ -361,6 +442,15 @@ def print_tables(bare: BareFigures, runs: list[PipelineFigures]) -> None:
     size, rate = bare.payload_bytes, bare.throughput_msgs_per_s
     print(f"| throughput, {size}-byte TagRead JSON, one publisher | {rate:,.0f} msgs/s |")
     print(f"| round trip p50 / p99 | {bare.round_trip_p50_ms:.3f} / {bare.round_trip_p99_ms:.3f} ms |")
+    back_to_back, paced = bare.cpu_us_per_put_back_to_back, bare.cpu_us_per_put_paced
+    print(f"| publisher CPU per put, back to back | {back_to_back:.1f} us |")
+    print(
+        f"| publisher CPU per put, one every {1e3 * PACED_INTERVAL_S:g} ms | {paced:.1f} us "
+        f"({paced / max(back_to_back, 1e-9):.0f}x back to back) |"
+    )
+    print(f"| subscriber CPU per message, the same paced messages | {bare.cpu_us_per_receive_paced:.1f} us |")
+    wakeup = bare.cpu_us_per_wakeup
+    print(f"| CPU of one wake-up from a {1e3 * PACED_INTERVAL_S:g} ms sleep, no message | {wakeup:.1f} us |")
     print()
     print(
         "| tags | offered reads/s | reads/s received | ratio to bare zenoh | reads without a range | ranges / read "
@@ -398,6 +488,9 @@ def print_soak(run: PipelineFigures, seconds: float) -> None:
         )
 
 
+ROLES = {"publish": _publisher_role, "pong": _pong_role, "paced": _paced_role, "sink": _paced_sink_role}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="rfidnav bench", description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
@@ -416,7 +509,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.role:
         role, endpoint, seconds = args.role
-        {"publish": _publisher_role, "pong": _pong_role}[role](endpoint, float(seconds))
+        {"publish": _publisher_role, "pong": _pong_role, "paced": _paced_role, "sink": _paced_sink_role}[role](
+            endpoint, float(seconds)
+        )
         return 0
     if args.soak:
         run = pipeline(int(args.tags.split(",")[0]), args.rate, args.soak, soak=True)

@@ -12,12 +12,25 @@ Children whose end is the end of the run (the simulator) are watched, not restar
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def process_cpu_seconds(pid: int) -> float | None:
+    """User + system CPU a process has used, from /proc (None where there is no /proc or no such
+    process)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
 @dataclass(frozen=True)
@@ -27,6 +40,11 @@ class RestartPolicy:
     healthy_reset_s: float = 30.0  # alive and reporting this long: the next failure starts from initial_backoff_s
     hung_after_s: float = 2.5  # no health for this long (health comes at 1 Hz): hung
     start_grace_s: float = 30.0  # a (re)started child may take this long to send its first health
+    # ... and longer while it is still using CPU (importing, compiling), up to this: 27 services
+    # starting at once on 2 cores (the corridor profile) take 30-40 s to import, and a child
+    # killed for it at 30 s starts over on a machine as loaded as before
+    start_busy_limit_s: float = 120.0
+    start_idle_s: float = 5.0  # no first health and no CPU used for this long after the grace: hung
 
 
 @dataclass(frozen=True)
@@ -50,6 +68,8 @@ class Supervised:
     down_since: float | None = None  # detected dead or hung at
     down_reason: str = ""
     wait_s: float = 0.0  # from detection to restart, this time
+    cpu_s: float | None = None  # CPU seconds it had used when last looked at (while starting)
+    cpu_advanced_at: float = 0.0  # when that last grew
 
 
 @dataclass
@@ -58,6 +78,7 @@ class Supervisor:
     children: dict[str, Supervised] = field(default_factory=dict)
     events: list[RestartEvent] = field(default_factory=list)
     run_started: float = field(default_factory=time.monotonic)
+    cpu_seconds: Callable[[int], float | None] = process_cpu_seconds
 
     def start(self, child: Supervised) -> None:
         self.children[child.name] = child
@@ -73,6 +94,7 @@ class Supervisor:
                 start_new_session=True,  # a Ctrl-C on the terminal reaches the launcher only
             )
         child.started_at = time.monotonic()
+        child.cpu_s, child.cpu_advanced_at = None, child.started_at
 
     def poll(self, last_health: Callable[[str], float | None], now: float | None = None) -> None:
         """One supervision pass. ``last_health(name)`` is the monotonic time the launcher last
@@ -110,11 +132,17 @@ class Supervisor:
         code = child.process.poll()
         if code is not None:
             return f"killed by signal {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
-        since = child.started_at if heard is None or heard < child.started_at else heard
-        limit = self.policy.start_grace_s if heard is None or heard < child.started_at else self.policy.hung_after_s
-        if now - since > limit:
-            return f"no health for {now - since:.1f} s"
-        return None
+        if heard is not None and heard >= child.started_at:
+            return f"no health for {now - heard:.1f} s" if now - heard > self.policy.hung_after_s else None
+        starting = now - child.started_at
+        cpu = self.cpu_seconds(child.process.pid)
+        if cpu is not None and (child.cpu_s is None or cpu > child.cpu_s):
+            child.cpu_s, child.cpu_advanced_at = cpu, now
+        if starting <= self.policy.start_grace_s:
+            return None
+        if starting > self.policy.start_busy_limit_s or now - child.cpu_advanced_at > self.policy.start_idle_s:
+            return f"no health for {starting:.1f} s"
+        return None  # past the grace but still working at its start-up: a loaded machine, not a hang
 
     def alive(self, name: str) -> bool:
         child = self.children.get(name)

@@ -63,6 +63,9 @@ class FusionOptions(StateBounds):
     handover_radius_m: float = Field(
         3000.0, ge=0, description="RSUs on the same road this close hand tracks over (one service set per RSU)"
     )
+    coast_publish_interval_s: float = Field(
+        0.5, gt=0, le=10, description="a track coasting on speed alone (no range for 0.5 s) is published this often"
+    )
 
 
 class LanePositioningOptions(_Options):
@@ -268,11 +271,12 @@ def _ranging(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
 
 
 def _fusion(profile: LoadedProfile, vehicle: str | None) -> CoreBase:
-    from rfidnav.services.fusion.core import FusionCore
+    from rfidnav.services.fusion.core import FusionCore, FusionParams
 
     options = service_options(profile, "fusion", FusionOptions)
     return FusionCore(
         site=profile.site,
+        params=FusionParams(coast_publish_interval_s=options.coast_publish_interval_s),
         max_tracks=options.max_tags,
         track_idle_s=options.tag_idle_s,
         velocity_keys=fleet_keys(profile),

@@ -86,6 +86,15 @@ def test_the_pipeline_benchmark_measures_a_real_pipeline_against_bare_zenoh(caps
     out = capsys.readouterr().out
     throughput = next(line for line in out.splitlines() if line.startswith("| throughput"))
     assert float(throughput.split("|")[2].split()[0].replace(",", "")) > 1000
+
+    def microseconds(row_start: str) -> float:
+        row = next(line for line in out.splitlines() if line.startswith(row_start))
+        return float(row.split("|")[2].split()[0])
+
+    # what one message costs: measured, not judged (the machine's), but a real CPU figure each
+    back_to_back = microseconds("| publisher CPU per put, back to back")
+    paced = microseconds("| publisher CPU per put, one every")
+    assert 0 < back_to_back < paced and microseconds("| subscriber CPU per message") > 0
     row = next(line for line in out.splitlines() if line.startswith("| 1 |"))
     cells = [c.strip() for c in row.split("|")[1:-1]]
     assert float(cells[2]) > 5  # reads/s received of the 20 offered

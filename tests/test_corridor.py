@@ -17,7 +17,7 @@ from rfidnav.schemas.messages import (
     VelocityReport,
     VelocitySource,
 )
-from rfidnav.services.fusion.core import FusionCore
+from rfidnav.services.fusion.core import FusionCore, FusionParams
 from rfidnav.services.ranging.core import WANTED_FOR_S, RangingCore
 from rfidnav.services.registry import input_selectors, load_profile, neighbour_rsus, on_demand, reader_endpoints
 from tests.factories import EPC, tag_read
@@ -223,6 +223,39 @@ def test_a_track_coasting_on_speed_reports_grows_as_unsure_as_the_speedometers_s
     driven_error = core.params.speed_scale_sigma * 25.0 * 10.0
     assert math.sqrt(ekf.P[0, 0]) >= 0.8 * driven_error
     assert math.sqrt(ekf.P[0, 0]) <= 2.0 * driven_error, "and no looser than that"
+
+
+def test_a_track_is_published_at_10_hz_near_its_ranges_and_at_2_hz_once_it_coasts(site):
+    """Speed reports keep a track current; while its ranges are recent (0.5 s) it goes out at
+    10 Hz, and once it coasts on speed alone at ``coast_publish_interval_s`` (2 Hz): a prediction
+    every 0.1 s was ~70 % of a corridor's track traffic."""
+    core = FusionCore(site=site)
+    s_antenna = site.rsu("rsu1").antennas[0].s_m
+    for i in range(20):
+        core.handle("range", {}, _estimate_at(site, "rsu1", 10.0 + 0.05 * i, s_antenna - 40.0 + 1.25 * i))
+    published: list[FusedTrack] = []
+    for i in range(1, 101):  # 5 s of speed reports alone, 20 a second, from 0.05 s after the last range
+        report = _velocity(10.95 + 0.05 * i).model_copy(update={"sequence": 1000 + i})
+        outputs = core.handle("velocity", {"vehicle": "veh9", "source": "tag_memory"}, report)
+        published += [o.message for o in outputs if o.topic == "track"]
+    near = [t for t in published if not t.coasting]
+    coasting = [t for t in published if t.coasting]
+    assert 3 <= len(near) <= 5 and all(t.time_s <= 11.45 + 1e-9 for t in near)  # about 0.1 s apart
+    assert all(b.time_s - a.time_s >= 0.5 - 1e-9 for a, b in zip(coasting, coasting[1:]))
+    assert 8 <= len(coasting) <= 10  # 4.5 s of coasting at 2 Hz
+    every_tenth = FusionCore(site=site, params=FusionParams(coast_publish_interval_s=0.1))
+    for i in range(20):
+        every_tenth.handle("range", {}, _estimate_at(site, "rsu1", 10.0 + 0.05 * i, s_antenna - 40.0 + 1.25 * i))
+    outputs = [
+        o
+        for i in range(1, 101)
+        for o in every_tenth.handle(
+            "velocity",
+            {"vehicle": "veh9", "source": "tag_memory"},
+            _velocity(10.95 + 0.05 * i).model_copy(update={"sequence": 1000 + i}),
+        )
+    ]
+    assert sum(1 for o in outputs if o.topic == "track" and o.message.coasting) >= 30  # the option holds
 
 
 def test_port_blocks_for_local_services_lie_below_the_kernels_ephemeral_ports():

@@ -55,7 +55,8 @@ LANE_HINT_WEIGHT = 0.5  # per estimate that names a lane without a probability
 LANE_PROBABILITY_RANGE = (0.02, 0.98)  # the estimator's lane posterior is trusted this far, no further
 STOPPED_SPEED_MPS = 0.5
 REINIT_AFTER_GATED = 15
-COAST_PUBLISH_INTERVAL_S = 0.1
+TRACK_PUBLISH_INTERVAL_S = 0.1  # a track updated by speed reports alone, within 0.5 s of its last range
+COASTING_AFTER_S = 0.5  # no range for this long: the track coasts on the motion model and speed
 DROP_AFTER_S = 120.0
 WANTED_FOR_S = 5.0  # a vehicle's V2X speed is wanted while its track was ranged this recently
 NEAR_ANTENNA_M = 60.0  # ... or while a neighbour has it this close to one of this RSU's antennas
@@ -103,6 +104,14 @@ class FusionParams:
     # independent, 20 reports a second made a coasting track sure of its place to 0.4 m after
     # 10 s when a 1 % scale error moves it 2.5 m, and the next RSU refused the handover.
     speed_scale_sigma: float = 0.01
+    # A coasting track (no range for COASTING_AFTER_S) is published at most this often. It is a
+    # prediction, and at 10 Hz, as before, it was ~70 % of a corridor's track and location-fix
+    # publications (100 vehicles, 8 RSUs: ~100 of ~140 tracks a second), each received by the
+    # recorder, both neighbouring RSUs and any back office: on a virtualised host every message
+    # costs its sender and each receiver ~0.3 ms of CPU (`rfidnav bench`'s bare-zenoh rows).
+    # The next RSU's handover predicts the neighbour's latest track forward, so an older one costs
+    # it only the prediction's growth over the extra half second.
+    coast_publish_interval_s: float = 0.5
 
 
 # The filter's state is [s, v, b]: along-road position, speed, and the speed reports' bias.
@@ -714,7 +723,7 @@ class FusionCore(CoreBase):
             return []
         self._predict(track, max(measured_at, track.time_s))
         self._speed_update(track, report.speed_mps * track.best_hypothesis().lane.direction, report.speed_sigma_mps)
-        return self._maybe_publish(track, coasting=report.time_s - track.last_range_time_s > 0.5)
+        return self._maybe_publish(track, coasting=report.time_s - track.last_range_time_s > COASTING_AFTER_S)
 
     def _on_lane_position(self, position: LanePosition) -> list[Output]:
         try:
@@ -744,7 +753,8 @@ class FusionCore(CoreBase):
         track.vehicle_lane_until_s = position.time_s + self.params.vehicle_lane_max_age_s
 
     def _maybe_publish(self, track: Track, coasting: bool) -> list[Output]:
-        if track.time_s - track.last_publish_time_s < COAST_PUBLISH_INTERVAL_S:
+        interval = self.params.coast_publish_interval_s if coasting else TRACK_PUBLISH_INTERVAL_S
+        if track.time_s - track.last_publish_time_s < interval:
             return []
         return self._publish(track, coasting)
 
