@@ -90,7 +90,10 @@ def launch(endpoint: str, run_dir: Path, duration: float, speed: float) -> subpr
 
 def test_demo_runs_end_to_end_and_a_user_script_receives_tracks(endpoint, tmp_path):
     run_dir = tmp_path / "runs"
-    launcher = launch(endpoint, run_dir, duration=14.0, speed=2.0)
+    # 18 s at 2x: long enough that a loaded machine's slow start (a fresh clone compiles its
+    # kernels) still leaves the simulator running when `rfidnav status` looks (at 14 s it had
+    # finished once, and the table had every service but it)
+    launcher = launch(endpoint, run_dir, duration=18.0, speed=2.0)
     script = tmp_path / "print_tracks.py"
     script.write_text(readme_snippet(endpoint, seconds=20))
     wait_for_port(endpoint)  # a user starts the script while the demo runs
@@ -114,13 +117,17 @@ def test_demo_runs_end_to_end_and_a_user_script_receives_tracks(endpoint, tmp_pa
         text=True,
         timeout=40,
     )
-    status = subprocess.run(
-        [sys.executable, "-m", "rfidnav", "status", "--connect", endpoint, "--seconds", "2.5"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=40,
-    )
+    wanted = ("ranging", "fusion", "reader_gateway", "recorder", "sim")
+    for _ in range(4):  # each service is seen once it has published a health, while the run lasts
+        status = subprocess.run(
+            [sys.executable, "-m", "rfidnav", "status", "--connect", endpoint, "--seconds", "2.5"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=40,
+        )
+        if all(service in status.stdout for service in wanted) or launcher.poll() is not None:
+            break
     try:
         out, _ = launcher.communicate(timeout=120)
         user_out, _ = user.communicate(timeout=40)
@@ -131,7 +138,7 @@ def test_demo_runs_end_to_end_and_a_user_script_receives_tracks(endpoint, tmp_pa
     assert launcher.returncode == 0, out
     lines = [json.loads(line) for line in echo.stdout.splitlines() if line.startswith("{")]
     assert len(lines) == 3 and all(x["encoding"].startswith("application/json;rfidnav.VehicleOdometry") for x in lines)
-    for service in ("ranging", "fusion", "reader_gateway", "recorder", "sim"):
+    for service in wanted:
         assert service in status.stdout, status.stdout
     track_lines = [line for line in user_out.splitlines() if " lane " in line and " s=" in line]
     assert len(track_lines) > 10, user_out
