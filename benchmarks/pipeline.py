@@ -204,7 +204,7 @@ def bare_zenoh(seconds: float, pings: int = 2000) -> BareFigures:
             back_to_back = json.loads(out.strip().splitlines()[-1])
         finally:
             stop_processes([publisher])
-        paced_seconds = min(seconds, 2.0)
+        paced_seconds = min(seconds / 2, 1.0)  # 200 puts at 5 ms: the figure settles well before
         sink = _role_process("sink", endpoint, 2 * paced_seconds + 3.0)  # the idle loop, the paced one, set-up
         paced_process = None
         try:
