@@ -9,8 +9,8 @@ Two parts, each printed as a table:
   with the pipeline's encoding, as fast as it can for ``--seconds``; this process (the router)
   counts what arrives. Then ping-pong between this process and another: the round trip's
   p50/p99. This is the baseline the pipeline's figures are divided by. And what one message
-  costs its publisher: back to back (batched) against one every 5 ms, as a roadside service
-  sends them, next to what a bare wake-up from a sleep costs the process on this machine.
+  costs: its publisher back to back (batched) against one every 5 ms, as a roadside service
+  sends them, its subscriber for those paced ones, and a bare wake-up from a sleep, no message.
 - **The pipeline**: an emulated LLRP reader (``rfidnav sim reader``, N static tags at ``--rate``
   reads/s each) -> reader gateway -> ranging -> fusion, each its own process, talking through
   this process's zenoh router. This process is the outside client: it keeps every tag_read,
@@ -106,6 +106,9 @@ def _publisher_role(endpoint: str, seconds: float) -> None:
         print(json.dumps({"sent": sent, "cpu_s": time.process_time() - cpu}), flush=True)
 
 
+PACED_INTERVAL_S = 0.005  # 200 messages a second, one at a time
+
+
 def _paced_role(endpoint: str, seconds: float) -> None:
     """What one message costs when messages come apart, as a roadside service's do (tens to
     hundreds a second, each on its own): the process's CPU, all of its threads, for a loop that
@@ -138,22 +141,20 @@ def _paced_sink_role(endpoint: str, seconds: float) -> None:
     paced message to the last, per message."""
     import zenoh
 
-    marks: list[float] = []
+    first_cpu, last_cpu, received = math.nan, math.nan, 0
 
     def on_sample(_sample: zenoh.Sample) -> None:
-        now = time.process_time()
-        if not marks:
-            marks.append(now)
-        marks[1:] = [now]
-        counts[0] += 1
+        nonlocal first_cpu, last_cpu, received
+        last_cpu = time.process_time()
+        if received == 0:
+            first_cpu = last_cpu
+        received += 1
 
-    counts = [0]
     with zenoh.open(_client_config(endpoint)) as session:
         session.declare_subscriber("bench/bare/paced", on_sample)
         print("ready", flush=True)
         time.sleep(seconds)
-    cpu = marks[-1] - marks[0] if len(marks) == 2 else math.nan
-    print(json.dumps({"received": counts[0], "cpu_s": cpu}), flush=True)
+    print(json.dumps({"received": received, "cpu_s": last_cpu - first_cpu}), flush=True)
 
 
 def _pong_role(endpoint: str, seconds: float) -> None:
@@ -164,9 +165,6 @@ def _pong_role(endpoint: str, seconds: float) -> None:
         session.declare_subscriber("bench/bare/ping", lambda sample: reply.put(sample.payload))
         print("ready", flush=True)
         time.sleep(seconds)
-
-
-PACED_INTERVAL_S = 0.005  # 200 messages a second, one at a time
 
 
 @dataclass
@@ -509,9 +507,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.role:
         role, endpoint, seconds = args.role
-        {"publish": _publisher_role, "pong": _pong_role, "paced": _paced_role, "sink": _paced_sink_role}[role](
-            endpoint, float(seconds)
-        )
+        ROLES[role](endpoint, float(seconds))
         return 0
     if args.soak:
         run = pipeline(int(args.tags.split(",")[0]), args.rate, args.soak, soak=True)
